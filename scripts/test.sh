@@ -1,0 +1,15 @@
+#!/usr/bin/env bash
+# The project's test command: install with the test and docs extras, lint, run the
+# default test suite (tests marked `slow` are excluded by pyproject's addopts), and
+# build the documentation with warnings treated as errors.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+python -m pip install -e ".[test,docs]"
+python -m ruff --version
+python -m pytest --version
+python -m sphinx --version
+
+python -m ruff check .
+python -m pytest
+python -m sphinx -W --keep-going -b html docs docs/_build/html
