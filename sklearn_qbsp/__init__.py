@@ -1,0 +1,7 @@
+"""Q-BSP trees: Bayesian oblique binary-space-partitioning trees with a scikit-learn API."""
+
+from .export import export_text
+from .tree import QBSPRegressor
+
+__all__ = ["QBSPRegressor", "export_text"]
+__version__ = "0.1.0"

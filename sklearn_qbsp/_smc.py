@@ -1,0 +1,124 @@
+"""Ordered conditional SMC over the stages of the budgeted BSP process (SPEC section 5)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from ._tree import Particle, TreeData
+from .kernels.grow import reference_log_weights
+
+_SEED_MAX = 2**31 - 1
+
+
+def stage_limits(budget: float | None, max_leaf_nodes: int | None,
+                 n_stages: int) -> list[tuple[float, float]]:
+    """``(time_limit, leaf_limit)`` of every stage.
+
+    With a budget, stages split it evenly (``B_i = budget * i / S``) and ``max_leaf_nodes``
+    caps every stage. Without one the process runs on an unbounded clock and stage ``i`` ends
+    when the tree reaches ``ceil(max_leaf_nodes * i / S)`` leaves: the process truncated at a
+    stopping time, which makes every stage cut however the data are scaled.
+    """
+    if budget is None:
+        return [(np.inf, float(np.ceil(max_leaf_nodes * i / n_stages)))
+                for i in range(1, n_stages + 1)]
+    cap = np.inf if max_leaf_nodes is None else float(max_leaf_nodes)
+    return [(budget * i / n_stages, cap) for i in range(1, n_stages + 1)]
+
+
+class _Reference:
+    """The current tree as the conditional particle: its stage prefixes and their weights."""
+
+    def __init__(self, particle: Particle, data: TreeData, stages, seed: int):
+        self.particle = particle
+        offsets, idx = particle.hulls(data)
+        n_cuts = (particle.n_nodes - 1) // 2
+        p = particle
+        self.cut_log_w = reference_log_weights(
+            data.XT, data.pair_i, data.pair_j, data.y, data.w, data.rank_thr, data.rank_mode,
+            data.rank_cost, p.perm, p.seg, p.left, p.right, p.pair, p.cut, p.stats, offsets, idx,
+            n_cuts, data.n_candidates, data.n_bins, data.min_split, data.sigma2, data.prior_var,
+            data.n_real, seed)
+        times = particle.cut_times()
+        self.n_cuts = [min(int(np.searchsorted(times, t_lim, side="right")), int(l_lim - 1)
+                       if np.isfinite(l_lim) else n_cuts) for t_lim, l_lim in stages]
+        self.clocks = []
+        for (t_lim, l_lim), c in zip(stages, self.n_cuts, strict=True):
+            stopped_by_leaves = np.isfinite(l_lim) and c >= l_lim - 1
+            if np.isfinite(t_lim) and not stopped_by_leaves:
+                self.clocks.append(t_lim)
+            else:
+                self.clocks.append(times[c - 1] if c > 0 else 0.0)
+
+    def stage_log_weight(self, stage: int) -> float:
+        before = self.n_cuts[stage - 1] if stage > 0 else 0
+        return float(self.cut_log_w[before:self.n_cuts[stage]].sum())
+
+    def at_stage(self, data: TreeData, stage: int, seed: int) -> Particle:
+        return self.particle.truncated(data, self.n_cuts[stage], self.clocks[stage], seed)
+
+
+def _normalised(log_w: np.ndarray) -> np.ndarray:
+    w = np.exp(log_w - log_w.max())
+    return w / w.sum()
+
+
+def conditional_smc(data: TreeData, stages: Sequence[tuple[float, float]], n_particles: int,
+                    rng: np.random.Generator, reference: Particle | None = None,
+                    pool: ThreadPoolExecutor | None = None) -> Particle:
+    """Sample a tree with ``n_particles`` free particles (plus ``reference`` if given).
+
+    The reference path is never resampled away; resampling is multinomial and happens when
+    the effective sample size falls below half the number of particles. The returned particle
+    is drawn with probability proportional to its final weight. Particles grow in ``pool``'s
+    threads when given (the kernels release the GIL); every call gets its seed up front, so
+    the result does not depend on the threads.
+    """
+    def seed() -> int:
+        return int(rng.integers(_SEED_MAX))
+
+    def each(fn, items):
+        return list(pool.map(fn, items)) if pool is not None else [fn(i) for i in items]
+
+    ref = _Reference(reference, data, stages, seed()) if reference is not None else None
+    particles = each(lambda s: Particle.root(data, s), [seed() for _ in range(n_particles)])
+    n_total = n_particles + (ref is not None)
+    log_w = np.zeros(n_total)
+    for stage, (t_lim, l_lim) in enumerate(stages):
+        jobs = [(part, t_lim, l_lim, seed()) for part in particles]
+        log_w[:n_particles] += each(lambda job: job[0].grow(data, *job[1:]), jobs)
+        if ref is not None:
+            log_w[-1] += ref.stage_log_weight(stage)
+        if stage == len(stages) - 1:
+            break
+        weights = _normalised(log_w)
+        if 1.0 / np.sum(weights**2) < n_total / 2.0:
+            particles = _resample(particles, ref, data, stage, rng.choice(
+                n_total, size=n_particles, p=weights), seed)
+            log_w[:] = 0.0
+    winner = int(rng.choice(n_total, p=_normalised(log_w)))
+    if winner == n_particles:
+        return ref.at_stage(data, len(stages) - 1, seed())
+    return particles[winner]
+
+
+def _resample(particles, ref, data, stage, ancestors, seed) -> list[Particle]:
+    """New free particles from the chosen ancestors; a repeated one is copied.
+
+    Copies keep their ancestor's proposal candidates (shared auxiliary draws are valid); they
+    diverge at their next cut, whose children draw their own.
+    """
+    taken = set()
+    out = []
+    for a in ancestors:
+        if a == len(particles):
+            out.append(ref.at_stage(data, stage, seed()))
+        elif a in taken:
+            out.append(particles[a].copy())
+        else:
+            out.append(particles[a])
+            taken.add(a)
+    return out

@@ -1,0 +1,252 @@
+"""Particles of the budgeted BSP process and the fitted flat tree.
+
+:class:`TreeData` is everything one output's sampler reads; :class:`Particle` is a growing tree
+with its data partition (the kernels in :mod:`sklearn_qbsp.kernels.grow` do the work); a
+:class:`FlatTree` is the fitted result: flat arrays only, so it pickles and predicts in one
+jitted loop.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .kernels import grow as K
+from .kernels.stats import posterior_mean, posterior_var
+
+_INITIAL_CAPACITY = 63
+
+
+@dataclass
+class TreeData:
+    """Scaled data and sampler settings for one output tree."""
+
+    XT: np.ndarray  # (n_features_aug, n) scaled features, one row per feature
+    pair_i: np.ndarray  # (n_pairs,) first feature of each pair
+    pair_j: np.ndarray  # (n_pairs,) second feature of each pair
+    y: np.ndarray  # (n,) standardised target of this output
+    w: np.ndarray  # (n,) sample weights
+    sorted_perm: np.ndarray  # (n_pairs, n) points sorted lexicographically on each pair
+    sorted_rank: np.ndarray  # (n_pairs, n) position of each point in sorted_perm
+    tau: float
+    min_split: float
+    n_candidates: int
+    n_bins: int
+    sigma2: float
+    prior_var: float
+    n_real: int  # features that are not the constant partner of a single feature
+    rank_thr: np.ndarray = field(default_factory=lambda: np.empty(0))
+    rank_mode: np.ndarray = field(default_factory=lambda: np.empty(0, dtype=np.int8))
+    rank_cost: np.ndarray = field(default_factory=lambda: np.empty(0))
+
+    @property
+    def n_pairs(self) -> int:
+        return self.pair_i.shape[0]
+
+
+def presort(XT: np.ndarray, pair_i: np.ndarray, pair_j: np.ndarray):
+    """Per pair, the lexicographic order of the points and each point's rank in it."""
+    n = XT.shape[1]
+    perm = np.empty((pair_i.shape[0], n), dtype=np.int32)
+    rank = np.empty_like(perm)
+    for p, (i, j) in enumerate(zip(pair_i, pair_j, strict=True)):
+        perm[p] = np.lexsort((XT[j], XT[i]))
+        rank[p, perm[p]] = np.arange(n, dtype=np.int32)
+    return perm, rank
+
+
+class Particle:
+    """A tree of the budgeted process together with its partition of the data."""
+
+    _ARRAYS = ("perm", "seg", "left", "right", "pair", "cut", "times", "perim", "stats",
+               "cand_pair", "cand_dir", "cand_lohi", "cand_logz", "zbar")
+
+    def __init__(self, perm, capacity, n_pairs, n_candidates):
+        self.perm = perm
+        self.seg = np.zeros((capacity, 2), dtype=np.int64)
+        self.left = np.full(capacity, -1, dtype=np.int64)
+        self.right = np.full(capacity, -1, dtype=np.int64)
+        self.pair = np.full(capacity, -1, dtype=np.int64)
+        self.cut = np.zeros((capacity, 3))
+        self.times = np.zeros((capacity, 2))
+        self.perim = np.zeros((capacity, n_pairs))
+        self.stats = np.zeros((capacity, 3))
+        # Each leaf's proposal candidates (see sklearn_qbsp.kernels.grow).
+        self.cand_pair = np.zeros((capacity, n_candidates), dtype=np.int64)
+        self.cand_dir = np.zeros((capacity, n_candidates, 2))
+        self.cand_lohi = np.zeros((capacity, n_candidates, 2))
+        self.cand_logz = np.zeros((capacity, n_candidates))
+        self.zbar = np.zeros(capacity)
+        self.n_nodes = 1
+        self.n_leaves = 1
+        self.clock = 0.0
+
+    @classmethod
+    def root(cls, data: TreeData, seed: int) -> Particle:
+        part = cls(data.sorted_perm.copy(), _INITIAL_CAPACITY, data.n_pairs, data.n_candidates)
+        n = data.XT.shape[1]
+        part.seg[0] = (0, n)
+        part.stats[0] = K._segment_stats(part.perm[0], 0, n, data.y, data.w)
+        part.times[0] = (0.0, np.inf)
+        part.prepare_leaves(data, seed)
+        return part
+
+    @classmethod
+    def from_tree(cls, data: TreeData, left, right, pair, cut, times) -> Particle:
+        """A fully grown particle for an existing tree structure on ``data``."""
+        n_nodes = left.shape[0]
+        part = cls(data.sorted_perm.copy(), n_nodes, data.n_pairs, data.n_candidates)
+        part.left[:] = left
+        part.right[:] = right
+        part.pair[:] = pair
+        part.cut[:] = cut
+        part.times[:] = times
+        part.n_nodes = n_nodes
+        part.n_leaves = int((left < 0).sum())
+        K.partition_tree(data.XT, data.pair_i, data.pair_j, data.y, data.w, part.perm,
+                         part.seg, part.left, part.right, part.pair, part.cut, part.stats,
+                         n_nodes)
+        return part
+
+    def prepare_leaves(self, data: TreeData, seed: int) -> None:
+        """Perimeters and fresh proposal candidates for every leaf."""
+        K.prepare_leaves(data.XT, data.pair_i, data.pair_j, data.y, data.w, self.perm, self.seg,
+                         self.left, self.perim, self.stats, self.cand_pair, self.cand_dir,
+                         self.cand_lohi, self.cand_logz, self.zbar, self.n_nodes, data.sigma2,
+                         data.prior_var, data.n_bins, data.n_real, seed)
+
+    def copy(self) -> Particle:
+        new = object.__new__(Particle)
+        for name in self._ARRAYS:
+            setattr(new, name, getattr(self, name).copy())
+        new.n_nodes, new.n_leaves, new.clock = self.n_nodes, self.n_leaves, self.clock
+        return new
+
+    def _grow_capacity(self) -> None:
+        old = self.left.shape[0]
+        extra = old + 1
+        for name in self._ARRAYS[1:]:
+            arr = getattr(self, name)
+            pad_value = -1 if name in ("left", "right", "pair") else 0
+            pad = np.full((extra, *arr.shape[1:]), pad_value, dtype=arr.dtype)
+            setattr(self, name, np.concatenate((arr, pad)))
+
+    def grow(self, data: TreeData, time_limit: float, leaf_limit: float, seed: int) -> float:
+        """Make the cuts of one stage; returns the stage's incremental log weight."""
+        log_w = 0.0
+        while True:
+            self.n_nodes, self.n_leaves, inc, self.clock, status = K.grow(
+                data.XT, data.pair_i, data.pair_j, data.y, data.w, data.rank_thr,
+                data.rank_mode, data.rank_cost, self.perm, self.seg, self.left, self.right,
+                self.pair, self.cut, self.times, self.perim, self.stats, self.cand_pair,
+                self.cand_dir, self.cand_lohi, self.cand_logz, self.zbar, self.n_nodes,
+                self.n_leaves, self.clock, time_limit, leaf_limit, data.tau, data.min_split,
+                data.sigma2, data.prior_var, data.n_bins, data.n_real, seed)
+            log_w += inc
+            if status != K.NEED_CAPACITY:
+                return log_w
+            self._grow_capacity()
+            seed = -1
+
+    def hulls(self, data: TreeData):
+        return K.node_hulls(data.XT, data.pair_i, data.pair_j, self.perm, self.seg, self.left,
+                            self.right, self.n_nodes)
+
+    def truncated(self, data: TreeData, n_cuts: int, clock: float, seed: int) -> Particle:
+        """Copy holding only the first ``n_cuts`` cuts, at time ``clock``, with fresh candidates
+        (the reference's own candidates are not draws from the proposal)."""
+        new = self.copy()
+        n_nodes = 2 * n_cuts + 1
+        cut_off = new.left[:n_nodes] >= n_nodes
+        for name in ("left", "right", "pair"):
+            getattr(new, name)[:n_nodes][cut_off] = -1
+            getattr(new, name)[n_nodes:] = -1
+        new.times[:n_nodes, 1][cut_off] = np.inf
+        new.n_nodes = n_nodes
+        new.n_leaves = n_cuts + 1
+        new.clock = clock
+        K.resort_leaves(new.perm, data.sorted_rank, new.seg, new.left, n_nodes)
+        new.prepare_leaves(data, seed)
+        return new
+
+    def cut_times(self) -> np.ndarray:
+        """Time of cut ``j`` (the birth time of node ``2j + 1``), in order."""
+        return self.times[1:self.n_nodes:2, 0].copy()
+
+    def leaf_values(self, data: TreeData) -> np.ndarray:
+        """Posterior mean of every point's leaf, in standardised units."""
+        n = self.n_nodes
+        is_leaf = self.left[:n] < 0
+        means = np.where(
+            is_leaf,
+            posterior_mean(self.stats[:n, 0], self.stats[:n, 1], data.sigma2, data.prior_var),
+            0.0)
+        out = np.empty(data.XT.shape[1])
+        for k in np.flatnonzero(is_leaf):
+            out[self.perm[0, self.seg[k, 0]:self.seg[k, 1]]] = means[k]
+        return out
+
+
+@dataclass
+class FlatTree:
+    """A fitted Q-BSP tree for one output, in the estimator's scaled feature space.
+
+    Node ``k`` is a leaf when ``left[k] < 0``; otherwise points with
+    ``x[feature[pair[k], 0]] * cut[k, 0] + x[feature[pair[k], 1]] * cut[k, 1] <= cut[k, 2]`` go
+    to ``left[k]``. ``times[k]`` holds the birth and cut times, ``stats[k]`` the weighted
+    ``(n, sum y, sum y^2)`` of standardised targets, and the hull of node ``k`` on pair ``p`` is
+    ``hull_vertices[hull_offsets[k, p]:hull_offsets[k, p + 1]]`` (scaled coordinates).
+    """
+
+    left: np.ndarray
+    right: np.ndarray
+    pair: np.ndarray
+    cut: np.ndarray
+    times: np.ndarray
+    stats: np.ndarray
+    hull_offsets: np.ndarray
+    hull_vertices: np.ndarray
+    sigma2: float
+    prior_var: float
+
+    @classmethod
+    def from_particle(cls, part: Particle, data: TreeData) -> FlatTree:
+        n = part.n_nodes
+        offsets, idx = part.hulls(data)
+        counts = np.diff(offsets, axis=1).ravel()
+        pair_of_vertex = np.repeat(np.tile(np.arange(data.n_pairs), n), counts)
+        vertices = np.column_stack((data.XT[data.pair_i[pair_of_vertex], idx],
+                                    data.XT[data.pair_j[pair_of_vertex], idx]))
+        return cls(left=part.left[:n].copy(), right=part.right[:n].copy(),
+                   pair=part.pair[:n].copy(), cut=part.cut[:n].copy(),
+                   times=part.times[:n].copy(), stats=part.stats[:n].copy(),
+                   hull_offsets=offsets, hull_vertices=vertices, sigma2=float(data.sigma2),
+                   prior_var=float(data.prior_var))
+
+    @property
+    def n_nodes(self) -> int:
+        return self.left.shape[0]
+
+    @property
+    def n_leaves(self) -> int:
+        return int((self.left < 0).sum())
+
+    def depth(self) -> int:
+        depth = np.zeros(self.n_nodes, dtype=np.int64)
+        for k in range(self.n_nodes):
+            if self.left[k] >= 0:
+                depth[self.left[k]] = depth[self.right[k]] = depth[k] + 1
+        return int(depth.max())
+
+    def node_mean(self) -> np.ndarray:
+        """Posterior mean of every node's value, standardised units."""
+        return posterior_mean(self.stats[:, 0], self.stats[:, 1], self.sigma2, self.prior_var)
+
+    def node_var(self) -> np.ndarray:
+        """Posterior variance of every node's value, standardised units."""
+        return posterior_var(self.stats[:, 0], self.sigma2, self.prior_var)
+
+    def hull(self, node: int, pair: int) -> np.ndarray:
+        a, b = self.hull_offsets[node, pair], self.hull_offsets[node, pair + 1]
+        return self.hull_vertices[a:b]

@@ -1,0 +1,771 @@
+"""The budgeted BSP process on data, grown top-down one cut at a time.
+
+A particle is a set of flat arrays with room for ``capacity`` nodes; node ids are given in order
+of birth, so the tree truncated at any time is a prefix of the arrays. Points live in one
+permutation per feature pair (``perm[p]``), presorted lexicographically on that pair; a node owns
+the segment ``seg[k, 0]:seg[k, 1]`` of every permutation, and a cut stably partitions the segment,
+so the points of every leaf stay sorted and a hull costs one monotone-chain pass.
+
+The process: with leaf rates ``PE_k`` (sums of hull perimeters) the next cut comes after an
+``Exp(sum_k PE_k)`` wait, on leaf ``k`` with probability ``PE_k / sum PE``, on pair ``p`` with
+probability ``P_p / PE_k``, in a direction with density ``w(t) / P_p`` and at a uniform offset.
+The sampler keeps the wait from the process and proposes the rest with importance weights:
+
+- each leaf holds ``n_candidates`` directions drawn at its birth (from the process, or near the
+  pair's axes with probability ``AXIS_MIX``), each Rao-Blackwellised over the offset with a
+  binned likelihood ratio ``rt``; ``zbar`` is their mean ratio;
+- the leaf is chosen with probability proportional to ``PE_k * zbar_k``, a candidate in
+  proportion to its ratio, a bin in proportion to ``rt``, and the offset inside the bin in
+  proportion to the exact ratio;
+- the incremental log weight is ``log(sum_k PE_k zbar_k / sum PE) + log(exact mean ratio over
+  the bin) - log rt(bin) + ranking term``, an unbiased estimate of the target's ratio whatever
+  ``rt`` is (a nested multiple-try), so the approximations cost variance only.
+
+With ``n_candidates == 1`` and ``n_bins == 1`` this is the process itself (prior proposal).
+
+Randomness comes from numba's generator, seeded from the caller's ``seed`` (``seed < 0`` goes on
+with the stream of the previous call on this thread, which is how a growth that ran out of
+capacity resumes without changing the result).
+"""
+
+import numpy as np
+from numba import njit
+
+from .cut import sample_direction, stable_partition
+from .hull import lexsort_indices, monotone_chain, perimeter
+from .stats import posterior_mean, split_log_ratio
+
+OK = 0
+NEED_CAPACITY = 1
+#: Probability that an axis slot's candidate cuts its feature alone (up to
+#: ``AXIS_HALF_WIDTH``); otherwise it draws from the process, which keeps the proposal's
+#: support that of the process.
+AXIS_MIX = 0.99
+#: Half-width (radians) of the axis component of the direction proposal.
+AXIS_HALF_WIDTH = 0.001
+
+
+@njit(cache=True, nogil=True)
+def _logsumexp(a):
+    top = -np.inf
+    for v in a:
+        top = max(top, v)
+    if top == -np.inf:
+        return -np.inf
+    acc = 0.0
+    for v in a:
+        acc += np.exp(v - top)
+    return top + np.log(acc)
+
+
+@njit(cache=True, nogil=True)
+def _choose(log_p):
+    """Index drawn with probability proportional to ``exp(log_p)``."""
+    top = -np.inf
+    for v in log_p:
+        top = max(top, v)
+    acc = np.empty(log_p.shape[0])
+    total = 0.0
+    for a in range(log_p.shape[0]):
+        total += np.exp(log_p[a] - top)
+        acc[a] = total
+    target = np.random.random() * total
+    for a in range(log_p.shape[0]):
+        if target < acc[a]:
+            return a
+    return log_p.shape[0] - 1
+
+
+@njit(cache=True, nogil=True)
+def _segment_stats(perm0, start, end, y, w):
+    n = 0.0
+    s = 0.0
+    q = 0.0
+    for pos in range(start, end):
+        p = perm0[pos]
+        n += w[p]
+        s += w[p] * y[p]
+        q += w[p] * y[p] * y[p]
+    return n, s, q
+
+
+@njit(cache=True, nogil=True)
+def node_perimeters(XT, pair_i, pair_j, perm, start, end, hull_buf, out):
+    """Perimeter of the node's hull on every pair (its segments must be sorted)."""
+    for p in range(pair_i.shape[0]):
+        xs = XT[pair_i[p]]
+        ys = XT[pair_j[p]]
+        nv = monotone_chain(xs, ys, perm[p], start, end, hull_buf)
+        out[p] = perimeter(xs, ys, hull_buf, nv)
+
+
+@njit(cache=True, nogil=True)
+def _candidate(xs, ys, verts, nv, ct, st, perm0, start, end, y, w, n_tot, s_tot,
+               sigma2, prior_var, log_rt, refine):
+    """Project the node's hull on ``(ct, st)`` and bin its points; fills ``log_rt`` and returns
+    ``(lo, hi, log Z)``."""
+    lo = np.inf
+    hi = -np.inf
+    for a in range(nv):
+        v = xs[verts[a]] * ct + ys[verts[a]] * st
+        lo = min(lo, v)
+        hi = max(hi, v)
+    return lo, hi, _candidate_bins(xs, ys, lo, hi, ct, st, perm0, start, end, y, w, n_tot,
+                                   s_tot, sigma2, prior_var, log_rt, refine)
+
+
+@njit(cache=True, nogil=True)
+def _candidate_bins(xs, ys, lo, hi, ct, st, perm0, start, end, y, w, n_tot, s_tot, sigma2,
+                    prior_var, log_rt, refine):
+    """Log ratio ``log_rt[b]`` of offsets in each of ``len(log_rt)`` equal bins of ``[lo, hi]``
+    and ``log Z``, its mean.
+
+    A bin's value is the larger of the exact ratios at its two edges; with ``refine`` the two
+    best bins get their exact mean ratio instead, since a boundary that falls between two
+    edges is what makes candidates differ.
+    """
+    n_bins = log_rt.shape[0]
+    if not hi - lo > 1e-12 * max(1.0, abs(lo), abs(hi)):
+        return -np.inf
+    m = end - start
+    cnt = np.zeros(n_bins)
+    sm = np.zeros(n_bins)
+    pts = np.zeros(n_bins, dtype=np.int64)
+    refine = refine and n_bins > 1
+    proj = np.empty(m if refine else 0)
+    bidx = np.empty(m if refine else 0, dtype=np.int64)
+    scale = n_bins / (hi - lo)
+    for pos in range(start, end):
+        p = perm0[pos]
+        v = xs[p] * ct + ys[p] * st
+        b = min(max(int((v - lo) * scale), 0), n_bins - 1)
+        cnt[b] += w[p]
+        sm[b] += w[p] * y[p]
+        pts[b] += 1
+        if refine:
+            proj[pos - start] = v
+            bidx[pos - start] = b
+    nl = 0.0
+    sl = 0.0
+    kl = 0
+    prev_edge = 0.0
+    for b in range(n_bins):
+        nl += cnt[b]
+        sl += sm[b]
+        kl += pts[b]
+        if kl == 0 or kl == m:
+            edge = 0.0
+        else:
+            edge = split_log_ratio(nl, sl, max(n_tot - nl, 0.0), s_tot - sl, sigma2, prior_var)
+        log_rt[b] = max(prev_edge, edge)
+        prev_edge = edge
+    if refine:
+        order = np.argsort(log_rt)
+        for b in (order[n_bins - 1], order[n_bins - 2]):
+            vs = np.empty(pts[b])
+            ws = np.empty(pts[b])
+            ss = np.empty(pts[b])
+            a = 0
+            for pos in range(m):
+                if bidx[pos] == b:
+                    p = perm0[start + pos]
+                    vs[a] = proj[pos]
+                    ws[a] = w[p]
+                    ss[a] = w[p] * y[p]
+                    a += 1
+            e_lo, e_hi = _bin_edges(lo, hi, b, n_bins)
+            log_rt[b] = _bin_pieces(vs, ws, ss, cnt[:b].sum(), sm[:b].sum(), pts[:b].sum(), m,
+                                    e_lo, e_hi, n_tot, s_tot, sigma2, prior_var)[2]
+    return _logsumexp(log_rt) - np.log(n_bins)
+
+
+@njit(cache=True, nogil=True)
+def _bin_edges(lo, hi, b, n_bins):
+    step = (hi - lo) / n_bins
+    return lo + b * step, (hi if b == n_bins - 1 else lo + (b + 1) * step)
+
+
+@njit(cache=True, nogil=True)
+def _bin_pieces(vs, ws, ss, nl, sl, kl, n_pts, e_lo, e_hi, n_tot, s_tot, sigma2, prior_var):
+    """The exact likelihood ratio of offsets inside one bin, constant between consecutive
+    projections.
+
+    ``vs, ws, ss`` are the projections, weights and weighted targets of the bin's points and
+    ``nl, sl, kl`` the weight, weighted target sum and count below the bin. Returns
+    ``(log_terms, bounds, log_mean)``: piece ``a`` is ``[bounds[a], bounds[a + 1])`` with
+    ``log_terms[a] = log(length) + log ratio``, and ``log_mean`` is the log of the ratio's
+    mean over the bin.
+    """
+    m = vs.shape[0]
+    order = np.argsort(vs)
+    log_terms = np.empty(m + 1)
+    bounds = np.empty(m + 2)
+    bounds[0] = e_lo
+    for a in range(m):
+        bounds[a + 1] = min(max(vs[order[a]], e_lo), e_hi)
+    bounds[m + 1] = e_hi
+    for a in range(m + 1):
+        if a > 0:
+            nl += ws[order[a - 1]]
+            sl += ss[order[a - 1]]
+            kl += 1
+        length = bounds[a + 1] - bounds[a]
+        if length <= 0.0 or kl == 0 or kl == n_pts:
+            log_terms[a] = -np.inf
+        else:
+            log_terms[a] = np.log(length) + split_log_ratio(
+                nl, sl, max(n_tot - nl, 0.0), s_tot - sl, sigma2, prior_var)
+    return log_terms, bounds, _logsumexp(log_terms) - np.log(e_hi - e_lo)
+
+
+@njit(cache=True, nogil=True)
+def _bin_offsets(xs, ys, ct, st, perm0, start, end, y, w, lo, hi, b, n_bins, n_tot, s_tot,
+                 sigma2, prior_var):
+    """:func:`_bin_pieces` of bin ``b`` of the projections on ``(ct, st)``."""
+    scale = n_bins / (hi - lo)
+    v_buf = np.empty(end - start)
+    w_buf = np.empty(end - start)
+    s_buf = np.empty(end - start)
+    nl = 0.0
+    sl = 0.0
+    kl = 0
+    m = 0
+    for pos in range(start, end):
+        p = perm0[pos]
+        v = xs[p] * ct + ys[p] * st
+        bi = min(max(int((v - lo) * scale), 0), n_bins - 1)
+        if bi < b:
+            nl += w[p]
+            sl += w[p] * y[p]
+            kl += 1
+        elif bi == b:
+            v_buf[m] = v
+            w_buf[m] = w[p]
+            s_buf[m] = w[p] * y[p]
+            m += 1
+    e_lo, e_hi = _bin_edges(lo, hi, b, n_bins)
+    return _bin_pieces(v_buf[:m], w_buf[:m], s_buf[:m], nl, sl, kl, end - start, e_lo, e_hi,
+                       n_tot, s_tot, sigma2, prior_var)
+
+
+@njit(cache=True, nogil=True)
+def _rank_delta(perm0, start, end, go_left, mean_parent, mean_left, mean_right,
+                rank_thr, rank_mode, rank_cost):
+    """Change in the weighted count of greedy-action disagreements caused by a split."""
+    delta = 0.0
+    for pos in range(start, end):
+        p = perm0[pos]
+        mode = rank_mode[p]
+        if mode == 0:
+            continue
+        new = mean_left if go_left[p] else mean_right
+        if mode > 0:
+            old_ok = mean_parent > rank_thr[p]
+            new_ok = new > rank_thr[p]
+        else:
+            old_ok = mean_parent < rank_thr[p]
+            new_ok = new < rank_thr[p]
+        if old_ok != new_ok:
+            delta += rank_cost[p] if old_ok else -rank_cost[p]
+    return delta
+
+
+@njit(cache=True, nogil=True)
+def _feature_perimeter(perim_k, pair_i, pair_j, f):
+    """Sum of the node's perimeters over the pairs that contain feature ``f``."""
+    total = 0.0
+    for p in range(perim_k.shape[0]):
+        if pair_i[p] == f or pair_j[p] == f:
+            total += perim_k[p]
+    return total
+
+
+@njit(cache=True, nogil=True)
+def _log_prior_ratio(width_t, perim_k, pair_i, pair_j, p, t, f):
+    """``log p / q`` of direction ``t`` on pair ``p`` for a slot whose axis feature is ``f``.
+
+    The process draws ``(p, t)`` with density ``w_p(t) / PE``; the slot's proposal is
+    ``q = (1 - AXIS_MIX) p + AXIS_MIX A_f`` where ``A_f`` picks a pair containing ``f`` in
+    proportion to its perimeter and ``t`` uniformly within ``AXIS_HALF_WIDTH`` of the
+    direction that cuts ``f`` alone.
+    """
+    prior = width_t / perim_k.sum()
+    axis = 0.0
+    if pair_i[p] == f:
+        near = min(t, np.pi - t) < AXIS_HALF_WIDTH
+    elif pair_j[p] == f:
+        near = abs(t - 0.5 * np.pi) < AXIS_HALF_WIDTH
+    else:
+        near = False
+    if near:
+        axis = perim_k[p] / _feature_perimeter(perim_k, pair_i, pair_j, f) \
+            / (2.0 * AXIS_HALF_WIDTH)
+    return np.log(prior) - np.log((1.0 - AXIS_MIX) * prior + AXIS_MIX * axis)
+
+
+@njit(cache=True, nogil=True)
+def _draw_pair(perim_k, pair_i, pair_j, f):
+    """A pair drawn in proportion to its perimeter, among those containing ``f`` if
+    ``f >= 0``."""
+    total = _feature_perimeter(perim_k, pair_i, pair_j, f) if f >= 0 else perim_k.sum()
+    target = np.random.random() * total
+    acc = 0.0
+    last = -1
+    for q in range(perim_k.shape[0]):
+        if f >= 0 and pair_i[q] != f and pair_j[q] != f:
+            continue
+        last = q
+        acc += perim_k[q]
+        if target < acc:
+            return q
+    return last
+
+
+@njit(cache=True, nogil=True)
+def _slot_axis(c, n_real, axis_offset, n_cand):
+    """Axis feature of candidate slot ``c``, or -1 for a slot that draws from the process.
+
+    The first ``n_cand // 2`` slots are axis slots, their features rotated by the node's random
+    ``axis_offset`` so that every feature is on offer across nodes.
+    """
+    if c < n_cand // 2:
+        return (c + axis_offset) % n_real
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def _draw_candidates(XT, pair_i, pair_j, perm, start, end, perim_k, hull_nv, hull_vs,
+                     y, w, n_tot, s_tot, sigma2, prior_var, informed, n_real, axis_offset,
+                     cand_pair, cand_dir, cand_lo, cand_hi, log_z, log_rt, skip):
+    """Fill every candidate slot but ``skip`` with a direction from its proposal.
+
+    A process slot draws from the process (pair ``P_p / PE``, direction ``w(t) / P_p``). An axis
+    slot for feature ``f`` (only when ``informed``) cuts ``f`` alone, up to a tilt of at most
+    ``AXIS_HALF_WIDTH``, with probability ``AXIS_MIX`` and draws from the process otherwise, so
+    that its proposal covers the process. Slots are independent given ``axis_offset``, so the
+    multiple-try weights stay exact; ``log_z`` carries each slot's ``log p / q``.
+    """
+    n_cand = log_z.shape[0]
+    for c in range(n_cand):
+        if c == skip:
+            continue
+        f = _slot_axis(c, n_real, axis_offset, n_cand) if informed else -1
+        axis_cut = f >= 0 and np.random.random() < AXIS_MIX \
+            and _feature_perimeter(perim_k, pair_i, pair_j, f) > 0.0
+        p = _draw_pair(perim_k, pair_i, pair_j, f if axis_cut else -1)
+        xs = XT[pair_i[p]]
+        ys = XT[pair_j[p]]
+        if hull_nv[p] < 0:
+            hull_nv[p] = monotone_chain(xs, ys, perm[p], start, end, hull_vs[p])
+        if axis_cut:
+            axis = 0.0 if pair_i[p] == f else 0.5 * np.pi
+            t = (axis + (2.0 * np.random.random() - 1.0) * AXIS_HALF_WIDTH) % np.pi
+        else:
+            t = sample_direction(xs, ys, hull_vs[p], hull_nv[p], np.random.random(),
+                                 np.random.random())
+        cand_pair[c] = p
+        cand_dir[c, 0] = np.cos(t)
+        cand_dir[c, 1] = np.sin(t)
+        cand_lo[c], cand_hi[c], log_z[c] = _candidate(
+            xs, ys, hull_vs[p], hull_nv[p], cand_dir[c, 0], cand_dir[c, 1], perm[0], start, end,
+            y, w, n_tot, s_tot, sigma2, prior_var, log_rt[c], informed)
+        if log_z[c] > -np.inf and f >= 0:
+            log_z[c] += _log_prior_ratio(cand_hi[c] - cand_lo[c], perim_k, pair_i, pair_j, p, t,
+                                         f)
+
+
+@njit(cache=True, nogil=True)
+def _node_candidates(XT, pair_i, pair_j, perm, start, end, perim_k, n_tot, s_tot, y, w,
+                     sigma2, prior_var, informed, n_real, axis_offset, hull_vs, hull_nv,
+                     cand_pair, cand_dir, cand_lohi, cand_logz, log_rt, skip):
+    """Draw the candidates of one node (all slots but ``skip``, which the caller filled);
+    returns the node's log mean ratio ``zbar``.
+
+    ``hull_nv[p] < 0`` marks hulls still to compute from the (sorted) segment.
+    """
+    n_cand = cand_logz.shape[0]
+    lo = cand_lohi[:, 0].copy()
+    hi = cand_lohi[:, 1].copy()
+    _draw_candidates(XT, pair_i, pair_j, perm, start, end, perim_k, hull_nv, hull_vs, y, w,
+                     n_tot, s_tot, sigma2, prior_var, informed, n_real, axis_offset, cand_pair,
+                     cand_dir, lo, hi, cand_logz, log_rt, skip)
+    cand_lohi[:, 0] = lo
+    cand_lohi[:, 1] = hi
+    return _logsumexp(cand_logz) - np.log(n_cand)
+
+
+@njit(cache=True, nogil=True)
+def _eligible(k, left, seg, stats, perim, zbar, min_split):
+    return (left[k] < 0 and seg[k, 1] - seg[k, 0] >= 2 and stats[k, 0] >= min_split
+            and perim[k].sum() > 0.0 and zbar[k] > -np.inf)
+
+
+@njit(cache=True, nogil=True)
+def _offset_terms(xs, ys, ct, st, perm0, start, end, y, w, lo, hi, n_tot, s_tot, sigma2,
+                  prior_var, log_rt, b, informed):
+    """Pieces of the offset proposal inside bin ``b`` (see :func:`_bin_offsets`); without
+    refinement the bin is one piece of uniform density."""
+    if informed:
+        return _bin_offsets(xs, ys, ct, st, perm0, start, end, y, w, lo, hi, b,
+                            log_rt.shape[0], n_tot, s_tot, sigma2, prior_var)
+    e_lo, e_hi = _bin_edges(lo, hi, b, log_rt.shape[0])
+    return np.zeros(1), np.array([e_lo, e_hi]), np.nan
+
+
+@njit(cache=True, nogil=True)
+def prepare_leaves(XT, pair_i, pair_j, y, w, perm, seg, left, perim, stats, cand_pair,
+                   cand_dir, cand_lohi, cand_logz, zbar, n_nodes, sigma2, prior_var, n_bins,
+                   n_real, seed):
+    """Perimeters and fresh candidates for every leaf (their segments must be sorted)."""
+    np.random.seed(seed)
+    n = XT.shape[1]
+    n_pairs = pair_i.shape[0]
+    hull_vs = np.empty((n_pairs, n + 1), dtype=np.int64)
+    hull_nv = np.empty(n_pairs, dtype=np.int64)
+    log_rt = np.empty((cand_logz.shape[1], n_bins))
+    informed = cand_logz.shape[1] > 1
+    for k in range(n_nodes):
+        if left[k] >= 0:
+            continue
+        node_perimeters(XT, pair_i, pair_j, perm, seg[k, 0], seg[k, 1], hull_vs[0], perim[k])
+        hull_nv[:] = -1
+        zbar[k] = _node_candidates(XT, pair_i, pair_j, perm, seg[k, 0], seg[k, 1], perim[k],
+                                   stats[k, 0], stats[k, 1], y, w, sigma2, prior_var, informed,
+                                   n_real, int(np.random.random() * n_real), hull_vs, hull_nv,
+                                   cand_pair[k], cand_dir[k], cand_lohi[k], cand_logz[k],
+                                   log_rt, -1)
+
+
+@njit(cache=True, nogil=True)
+def grow(XT, pair_i, pair_j, y, w, rank_thr, rank_mode, rank_cost, perm, seg, left, right,
+         pair, cut, times, perim, stats, cand_pair, cand_dir, cand_lohi, cand_logz, zbar,
+         n_nodes, n_leaves, clock, time_limit, leaf_limit, tau, min_split, sigma2, prior_var,
+         n_bins, n_real, seed):
+    """Make the particle's cuts until the clock passes ``min(time_limit, tau)`` or it has
+    ``leaf_limit`` leaves.
+
+    Returns ``(n_nodes, n_leaves, log_weight_increment, clock, status)``; ``status`` is
+    ``NEED_CAPACITY`` when the arrays are full (grow them and call again with ``seed=-1``).
+    """
+    if seed >= 0:
+        np.random.seed(seed)
+    n = XT.shape[1]
+    n_pairs = pair_i.shape[0]
+    n_cand = cand_logz.shape[1]
+    informed = n_cand > 1
+    use_rank = rank_cost.shape[0] == n
+    go_left = np.zeros(n, dtype=np.bool_)
+    buf = np.empty(n, dtype=perm.dtype)
+    hull_vs = np.empty((n_pairs, n + 1), dtype=np.int64)
+    hull_nv = np.empty(n_pairs, dtype=np.int64)
+    log_rt = np.empty((n_cand, n_bins))
+    log_p = np.empty(left.shape[0])
+    limit = min(time_limit, tau)
+    log_w = 0.0
+    while n_leaves < leaf_limit:
+        total = 0.0
+        for k in range(n_nodes):
+            log_p[k] = -np.inf
+            if _eligible(k, left, seg, stats, perim, zbar, min_split):
+                rate = perim[k].sum()
+                total += rate
+                log_p[k] = np.log(rate) + zbar[k]
+        if total == 0.0:
+            break
+        if n_nodes + 2 > left.shape[0]:
+            return n_nodes, n_leaves, log_w, clock, NEED_CAPACITY
+        t_next = clock - np.log(1.0 - np.random.random()) / total
+        if t_next > limit:
+            if limit < np.inf:
+                clock = limit
+            break
+        log_leaf = _logsumexp(log_p[:n_nodes]) - np.log(total)
+        k = _choose(log_p[:n_nodes])
+        c = _choose(cand_logz[k])
+        start = seg[k, 0]
+        end = seg[k, 1]
+        n_tot = stats[k, 0]
+        s_tot = stats[k, 1]
+        p = cand_pair[k, c]
+        xs = XT[pair_i[p]]
+        ys = XT[pair_j[p]]
+        ct = cand_dir[k, c, 0]
+        st = cand_dir[k, c, 1]
+        lo = cand_lohi[k, c, 0]
+        hi = cand_lohi[k, c, 1]
+        _candidate_bins(xs, ys, lo, hi, ct, st, perm[0], start, end, y, w, n_tot, s_tot,
+                        sigma2, prior_var, log_rt[0], informed)
+        b = _choose(log_rt[0])
+        log_terms, bounds, log_offset = _offset_terms(
+            xs, ys, ct, st, perm[0], start, end, y, w, lo, hi, n_tot, s_tot, sigma2, prior_var,
+            log_rt[0], b, informed)
+        if log_offset == -np.inf:
+            zbar[k] = -np.inf
+            continue
+        a = _choose(log_terms)
+        u = bounds[a] + np.random.random() * (bounds[a + 1] - bounds[a])
+        n_left_pts = 0
+        for pos in range(start, end):
+            pt = perm[0, pos]
+            go_left[pt] = xs[pt] * ct + ys[pt] * st <= u
+            n_left_pts += go_left[pt]
+        if n_left_pts == 0 or n_left_pts == end - start:
+            zbar[k] = -np.inf  # a cut lost to rounding: the leaf stays a leaf
+            continue
+        for q in range(n_pairs):
+            stable_partition(perm[q], start, end, go_left, buf)
+        mid = start + n_left_pts
+        kl = n_nodes
+        kr = n_nodes + 1
+        stats[kl, 0], stats[kl, 1], stats[kl, 2] = _segment_stats(perm[0], start, mid, y, w)
+        stats[kr, 0] = stats[k, 0] - stats[kl, 0]
+        stats[kr, 1] = stats[k, 1] - stats[kl, 1]
+        stats[kr, 2] = stats[k, 2] - stats[kl, 2]
+        if not informed:
+            log_offset = split_log_ratio(stats[kl, 0], stats[kl, 1], stats[kr, 0],
+                                         stats[kr, 1], sigma2, prior_var)
+        log_rank = 0.0
+        if use_rank:
+            log_rank = -_rank_delta(
+                perm[0], start, end, go_left, posterior_mean(n_tot, s_tot, sigma2, prior_var),
+                posterior_mean(stats[kl, 0], stats[kl, 1], sigma2, prior_var),
+                posterior_mean(stats[kr, 0], stats[kr, 1], sigma2, prior_var),
+                rank_thr, rank_mode, rank_cost)
+        log_w += log_leaf + log_offset + log_rank - log_rt[0, b]
+        seg[kl, 0] = start
+        seg[kl, 1] = mid
+        seg[kr, 0] = mid
+        seg[kr, 1] = end
+        for child in (kl, kr):
+            node_perimeters(XT, pair_i, pair_j, perm, seg[child, 0], seg[child, 1], hull_vs[0],
+                            perim[child])
+            hull_nv[:] = -1
+            zbar[child] = _node_candidates(
+                XT, pair_i, pair_j, perm, seg[child, 0], seg[child, 1], perim[child],
+                stats[child, 0], stats[child, 1], y, w, sigma2, prior_var, informed, n_real,
+                int(np.random.random() * n_real), hull_vs, hull_nv, cand_pair[child],
+                cand_dir[child], cand_lohi[child], cand_logz[child], log_rt, -1)
+            left[child] = -1
+            right[child] = -1
+            pair[child] = -1
+            times[child, 0] = t_next
+            times[child, 1] = np.inf
+        left[k] = kl
+        right[k] = kr
+        pair[k] = p
+        cut[k, 0] = ct
+        cut[k, 1] = st
+        cut[k, 2] = u
+        times[k, 1] = t_next
+        n_nodes += 2
+        n_leaves += 1
+        clock = t_next
+    return n_nodes, n_leaves, log_w, clock, OK
+
+
+@njit(cache=True, nogil=True)
+def reference_log_weights(XT, pair_i, pair_j, y, w, rank_thr, rank_mode, rank_cost, perm,
+                          seg, left, right, pair, cut, stats, hull_offsets, hull_idx, n_cuts,
+                          n_candidates, n_bins, min_split, sigma2, prior_var, n_real, seed):
+    """Incremental log weight of each cut of a reference tree under the sampler's proposal.
+
+    Every node gets candidates as it would in :func:`grow`, except that a node the reference
+    cuts holds that cut in one slot (the conditional multiple-try construction). Cut ``j`` is
+    the one that created nodes ``2j + 1`` and ``2j + 2``; ``hull_idx`` holds each node's hull.
+    """
+    np.random.seed(seed)
+    n = XT.shape[1]
+    n_pairs = pair_i.shape[0]
+    n_nodes = 2 * n_cuts + 1
+    informed = n_candidates > 1
+    use_rank = rank_cost.shape[0] == n
+    go_left = np.zeros(n, dtype=np.bool_)
+    hull_vs = np.empty((n_pairs, n + 1), dtype=np.int64)
+    hull_nv = np.empty(n_pairs, dtype=np.int64)
+    cand_pair = np.empty(n_candidates, dtype=np.int64)
+    cand_dir = np.empty((n_candidates, 2))
+    cand_lohi = np.empty((n_candidates, 2))
+    cand_logz = np.empty(n_candidates)
+    log_rt = np.empty((n_candidates, n_bins))
+    perim = np.zeros((n_nodes, n_pairs))
+    zbar = np.empty(n_nodes)
+    cut_step = np.full(n_nodes, n_cuts + 1, dtype=np.int64)
+    log_corr = np.zeros(n_cuts)
+    for k in range(n_nodes):
+        for p in range(n_pairs):
+            a = hull_offsets[k, p]
+            nv = hull_offsets[k, p + 1] - a
+            hull_vs[p, :nv] = hull_idx[a:a + nv]
+            hull_nv[p] = nv
+            perim[k, p] = perimeter(XT[pair_i[p]], XT[pair_j[p]], hull_vs[p], nv)
+        start = seg[k, 0]
+        end = seg[k, 1]
+        n_tot = stats[k, 0]
+        s_tot = stats[k, 1]
+        axis_offset = int(np.random.random() * n_real)
+        # The reference cut takes a uniformly chosen slot, as in the extended target.
+        slot = int(np.random.random() * n_candidates) if left[k] >= 0 else -1
+        p = max(pair[k], 0)
+        xs = XT[pair_i[p]]
+        ys = XT[pair_j[p]]
+        if slot >= 0:
+            cand_pair[slot] = p
+            cand_dir[slot, 0] = cut[k, 0]
+            cand_dir[slot, 1] = cut[k, 1]
+            lo, hi, cand_logz[slot] = _candidate(xs, ys, hull_vs[p], hull_nv[p], cut[k, 0],
+                                                 cut[k, 1], perm[0], start, end, y, w, n_tot,
+                                                 s_tot, sigma2, prior_var, log_rt[slot],
+                                                 informed)
+            cand_lohi[slot, 0] = lo
+            cand_lohi[slot, 1] = hi
+            f = _slot_axis(slot, n_real, axis_offset, n_candidates) if informed else -1
+            if cand_logz[slot] > -np.inf and f >= 0:
+                t = np.arctan2(cut[k, 1], cut[k, 0]) % np.pi
+                cand_logz[slot] += _log_prior_ratio(hi - lo, perim[k], pair_i, pair_j, p, t, f)
+        zbar[k] = _node_candidates(XT, pair_i, pair_j, perm, start, end, perim[k], n_tot,
+                                   s_tot, y, w, sigma2, prior_var, informed, n_real,
+                                   axis_offset, hull_vs, hull_nv, cand_pair, cand_dir,
+                                   cand_lohi, cand_logz, log_rt, slot)
+        if slot < 0:
+            continue
+        j = (left[k] - 1) // 2
+        cut_step[k] = j
+        lo = cand_lohi[slot, 0]
+        hi = cand_lohi[slot, 1]
+        if not hi > lo:
+            log_corr[j] = -np.inf
+            continue
+        _candidate_bins(xs, ys, lo, hi, cut[k, 0], cut[k, 1], perm[0], start, end, y, w, n_tot,
+                        s_tot, sigma2, prior_var, log_rt[0], informed)
+        b = min(max(int((cut[k, 2] - lo) / (hi - lo) * n_bins), 0), n_bins - 1)
+        kl = left[k]
+        kr = right[k]
+        if informed:
+            log_offset = _bin_offsets(xs, ys, cut[k, 0], cut[k, 1], perm[0], start, end, y, w,
+                                      lo, hi, b, n_bins, n_tot, s_tot, sigma2,
+                                      prior_var)[2]
+        else:
+            log_offset = split_log_ratio(stats[kl, 0], stats[kl, 1], stats[kr, 0],
+                                         stats[kr, 1], sigma2, prior_var)
+        log_rank = 0.0
+        if use_rank:
+            for pos in range(seg[kl, 0], seg[kl, 1]):
+                go_left[perm[0, pos]] = True
+            for pos in range(seg[kr, 0], seg[kr, 1]):
+                go_left[perm[0, pos]] = False
+            log_rank = -_rank_delta(
+                perm[0], start, end, go_left, posterior_mean(n_tot, s_tot, sigma2, prior_var),
+                posterior_mean(stats[kl, 0], stats[kl, 1], sigma2, prior_var),
+                posterior_mean(stats[kr, 0], stats[kr, 1], sigma2, prior_var),
+                rank_thr, rank_mode, rank_cost)
+        log_corr[j] = log_offset + log_rank - log_rt[0, b]
+    out = np.empty(n_cuts)
+    log_p = np.empty(n_nodes)
+    for j in range(n_cuts):
+        total = 0.0
+        for k in range(2 * j + 1):
+            log_p[k] = -np.inf
+            if cut_step[k] >= j and seg[k, 1] - seg[k, 0] >= 2 and stats[k, 0] >= min_split \
+                    and perim[k].sum() > 0.0 and zbar[k] > -np.inf:
+                total += perim[k].sum()
+                log_p[k] = np.log(perim[k].sum()) + zbar[k]
+        out[j] = _logsumexp(log_p[:2 * j + 1]) - np.log(total) + log_corr[j]
+    return out
+
+@njit(cache=True, nogil=True)
+def node_hulls(XT, pair_i, pair_j, perm, seg, left, right, n_nodes):
+    """Hull vertex indices of every node on every pair, children merged into parents.
+
+    Leaves' segments must be sorted. Returns ``(offsets, idx)``: node ``k``'s hull on pair ``p``
+    is ``idx[offsets[k, p]:offsets[k, p + 1]]`` (offsets has ``n_pairs + 1`` columns, and
+    ``offsets[k, n_pairs] == offsets[k + 1, 0]``).
+    """
+    n_pairs = pair_i.shape[0]
+    n = XT.shape[1]
+    per_node = [np.empty(0, dtype=np.int64) for _ in range(n_nodes * n_pairs)]
+    hull_buf = np.empty(n + 1, dtype=np.int64)
+    for k in range(n_nodes - 1, -1, -1):
+        for p in range(n_pairs):
+            xs = XT[pair_i[p]]
+            ys = XT[pair_j[p]]
+            if left[k] < 0:
+                nv = monotone_chain(xs, ys, perm[p], seg[k, 0], seg[k, 1], hull_buf)
+                per_node[k * n_pairs + p] = hull_buf[:nv].copy()
+            else:
+                a = per_node[left[k] * n_pairs + p]
+                b = per_node[right[k] * n_pairs + p]
+                merged = np.concatenate((a, b))
+                lexsort_indices(xs, ys, merged)
+                nv = monotone_chain(xs, ys, merged, 0, merged.shape[0], hull_buf)
+                per_node[k * n_pairs + p] = hull_buf[:nv].copy()
+    offsets = np.zeros((n_nodes, n_pairs + 1), dtype=np.int64)
+    total = 0
+    for k in range(n_nodes):
+        for p in range(n_pairs):
+            offsets[k, p] = total
+            total += per_node[k * n_pairs + p].shape[0]
+        offsets[k, n_pairs] = total
+    idx = np.empty(total, dtype=np.int64)
+    for k in range(n_nodes):
+        for p in range(n_pairs):
+            a = offsets[k, p]
+            v = per_node[k * n_pairs + p]
+            idx[a:a + v.shape[0]] = v
+    return offsets, idx
+
+
+@njit(cache=True, nogil=True)
+def partition_tree(XT, pair_i, pair_j, y, w, perm, seg, left, right, pair, cut, stats,
+                   n_nodes):
+    """Route the data down an existing tree: fill every node's segment and statistics.
+
+    The root's segments must be sorted; stable partitions keep every leaf's sorted.
+    """
+    n = XT.shape[1]
+    go_left = np.zeros(n, dtype=np.bool_)
+    buf = np.empty(n, dtype=perm.dtype)
+    seg[0, 0] = 0
+    seg[0, 1] = n
+    stats[0, 0], stats[0, 1], stats[0, 2] = _segment_stats(perm[0], 0, n, y, w)
+    for k in range(n_nodes):
+        if left[k] < 0:
+            continue
+        start = seg[k, 0]
+        end = seg[k, 1]
+        xs = XT[pair_i[pair[k]]]
+        ys = XT[pair_j[pair[k]]]
+        n_left = 0
+        for pos in range(start, end):
+            pt = perm[0, pos]
+            go_left[pt] = xs[pt] * cut[k, 0] + ys[pt] * cut[k, 1] <= cut[k, 2]
+            n_left += go_left[pt]
+        for q in range(pair_i.shape[0]):
+            stable_partition(perm[q], start, end, go_left, buf)
+        kl = left[k]
+        kr = right[k]
+        seg[kl, 0] = start
+        seg[kl, 1] = start + n_left
+        seg[kr, 0] = start + n_left
+        seg[kr, 1] = end
+        stats[kl, 0], stats[kl, 1], stats[kl, 2] = _segment_stats(perm[0], start, start + n_left,
+                                                                  y, w)
+        stats[kr, 0], stats[kr, 1], stats[kr, 2] = _segment_stats(perm[0], start + n_left, end,
+                                                                  y, w)
+
+
+@njit(cache=True, nogil=True)
+def resort_leaves(perm, rank, seg, left, n_nodes):
+    """Sort every leaf's segment of every permutation by the presorted rank of its points."""
+    for k in range(n_nodes):
+        if left[k] >= 0:
+            continue
+        start = seg[k, 0]
+        end = seg[k, 1]
+        for p in range(perm.shape[0]):
+            part = perm[p, start:end].copy()
+            keys = np.empty(end - start, dtype=rank.dtype)
+            for a in range(end - start):
+                keys[a] = rank[p, part[a]]
+            o = np.argsort(keys)
+            for a in range(end - start):
+                perm[p, start + a] = part[o[a]]

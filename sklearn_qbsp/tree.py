@@ -1,0 +1,367 @@
+"""The Q-BSP tree regressor: one Bayesian oblique BSP tree per output."""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import nullcontext
+from itertools import combinations
+from numbers import Integral, Real
+
+import numpy as np
+from joblib import cpu_count
+from scipy.special import gammainccinv
+from sklearn.base import BaseEstimator, RegressorMixin, _fit_context
+from sklearn.utils import check_random_state
+from sklearn.utils._param_validation import Interval
+from sklearn.utils.validation import _check_sample_weight, check_is_fitted, validate_data
+
+from ._smc import conditional_smc, stage_limits
+from ._tree import FlatTree, Particle, TreeData, presort
+from .kernels.cut import route
+from .kernels.stats import leaf_sse
+
+#: InvGamma shape of the noise prior (SPEC 4).
+_NOISE_SHAPE = 1.5
+#: Quantile of the noise prior placed at the least-squares residual variance.
+_NOISE_QUANTILE = 0.9
+#: Floor on the residual variance, standardised units (a target fitted exactly by a line).
+_MIN_SIGMA2 = 1e-6
+
+
+class QBSPRegressor(RegressorMixin, BaseEstimator):
+    """Bayesian binary-space-partitioning tree regressor with oblique cuts.
+
+    Each output gets one tree whose cuts are lines in a pair of features. Trees are sampled
+    from the posterior of the budgeted BSP process by an ordered conditional sequential Monte
+    Carlo sampler; with several outputs, a ranking term makes the trees agree with the
+    target's argmax over outputs (the greedy action, when the outputs are Q-values).
+
+    Parameters
+    ----------
+    n_particles : int, default=20
+        Free particles of the sampler (a reference particle joins them when refining an
+        existing tree).
+    n_stages : int, default=8
+        Stages the process is grown in; particles are reweighted after each stage and
+        resampled when the effective sample size falls below half.
+    budget : float or None, default=None
+        Lifetime ``tau`` of the BSP process in scaled feature units. ``None`` runs the process
+        until each tree has ``max_leaf_nodes`` leaves (the process truncated at that stopping
+        time), with stage ``i`` ending at ``ceil(max_leaf_nodes * i / n_stages)`` leaves.
+    max_leaf_nodes : int or None, default=32
+        Leaves per output tree at most. Required when ``budget`` is None.
+    min_samples_split : float, default=2
+        Smallest total sample weight a leaf needs to be cut (with unit weights, a count).
+    rank_weight : float, default=1.0
+        Weight ``alpha`` of the ranking term: a tree's target is multiplied by
+        ``exp(-alpha * sum_i w_i * [argmax disagrees with the target's argmax on sample i])``.
+        Only used with two or more outputs; 0 turns it off.
+    n_candidates : int, default=8
+        Directions drawn from the process per proposed cut (a multiple-try proposal; 1 is the
+        plain prior proposal).
+    n_bins : int, default=32
+        Bins of the offset approximation inside the proposal.
+    n_sweeps : int, default=1
+        Passes of the sampler over the outputs; after each, the noise variance gets a Gibbs
+        update and the next pass refines the trees with the current ones as reference.
+    prior_k : float, default=2.0
+        BART's ``k``: leaf means have prior standard deviation
+        ``range(y) / std(y) / (2 k)`` in standardised units.
+    n_threads : int or None, default=None
+        Threads the particles grow in (the kernels release the GIL). None uses every CPU,
+        as scikit-learn's histogram gradient boosting does. The fitted model does not depend
+        on it.
+    random_state : int, RandomState instance or None, default=None
+        Seeds every random draw, in the kernels too.
+
+    Attributes
+    ----------
+    trees_ : list of FlatTree
+        One fitted tree per output.
+    n_outputs_ : int
+        Number of outputs.
+    n_features_in_ : int
+        Number of features seen in ``fit``.
+    feature_pairs_ : ndarray of shape (n_pairs, 2)
+        Feature indices of every pair the cuts can use; with one feature the second index is
+        ``n_features_in_``, a constant zero feature.
+    x_center_, x_scale_ : ndarray of shape (n_features_in_,)
+        The frozen feature scaling ``(x - center) / scale``.
+    y_center_, y_scale_ : ndarray of shape (n_outputs_,)
+        The frozen target standardisation.
+    sigma2_ : ndarray of shape (n_outputs_,)
+        Noise variance of each output, standardised units.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from sklearn_qbsp import QBSPRegressor
+    >>> rng = np.random.default_rng(0)
+    >>> X = rng.uniform(-1, 1, size=(500, 2))
+    >>> y = (X[:, 0] + X[:, 1] > 0).astype(float)
+    >>> model = QBSPRegressor(max_leaf_nodes=4, random_state=0).fit(X, y)
+    >>> model.get_n_leaves()
+    4
+    """
+
+    _parameter_constraints: dict = {
+        "n_particles": [Interval(Integral, 1, None, closed="left")],
+        "n_stages": [Interval(Integral, 1, None, closed="left")],
+        "budget": [Interval(Real, 0, None, closed="neither"), None],
+        "max_leaf_nodes": [Interval(Integral, 1, None, closed="left"), None],
+        "min_samples_split": [Interval(Real, 0, None, closed="left")],
+        "rank_weight": [Interval(Real, 0, None, closed="left")],
+        "n_candidates": [Interval(Integral, 1, None, closed="left")],
+        "n_bins": [Interval(Integral, 1, None, closed="left")],
+        "n_sweeps": [Interval(Integral, 1, None, closed="left")],
+        "prior_k": [Interval(Real, 0, None, closed="neither")],
+        "n_threads": [Interval(Integral, 1, None, closed="left"), None],
+        "random_state": ["random_state"],
+    }
+
+    def __init__(self, *, n_particles=20, n_stages=8, budget=None, max_leaf_nodes=32,
+                 min_samples_split=2, rank_weight=1.0, n_candidates=8, n_bins=32, n_sweeps=1,
+                 prior_k=2.0, n_threads=None, random_state=None):
+        self.n_particles = n_particles
+        self.n_stages = n_stages
+        self.budget = budget
+        self.max_leaf_nodes = max_leaf_nodes
+        self.min_samples_split = min_samples_split
+        self.rank_weight = rank_weight
+        self.n_candidates = n_candidates
+        self.n_bins = n_bins
+        self.n_sweeps = n_sweeps
+        self.prior_k = prior_k
+        self.n_threads = n_threads
+        self.random_state = random_state
+
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.target_tags.multi_output = True
+        return tags
+
+    @_fit_context(prefer_skip_nested_validation=True)
+    def fit(self, X, y, sample_weight=None):
+        """Sample one tree per output from the posterior given ``(X, y)``.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features)
+            Training inputs; finite numbers.
+        y : array-like of shape (n_samples,) or (n_samples, n_outputs)
+            Targets; one tree is fitted per column.
+        sample_weight : array-like of shape (n_samples,), default=None
+            Non-negative weights; an integer weight acts as that many copies of the sample.
+
+        Returns
+        -------
+        self : QBSPRegressor
+            The fitted estimator.
+        """
+        if self.budget is None and self.max_leaf_nodes is None:
+            raise ValueError("QBSPRegressor needs max_leaf_nodes when budget is None: "
+                             "the process would otherwise never stop.")
+        X, y = validate_data(self, X, y, multi_output=True, y_numeric=True, dtype=np.float64)
+        sample_weight = _check_sample_weight(sample_weight, X, dtype=np.float64,
+                                             ensure_non_negative=True)
+        keep = sample_weight > 0
+        X, y, sample_weight = X[keep], y[keep], sample_weight[keep]
+        self._y_1d = y.ndim == 1
+        Y = y.reshape(len(y), -1)
+        self.n_outputs_ = Y.shape[1]
+        rng = np.random.default_rng(check_random_state(self.random_state).randint(2**31 - 1))
+        self._set_scalers(X, Y, sample_weight)
+        XT = self._scaled_features(X)
+        Ys = (Y - self.y_center_) / self.y_scale_
+        self.feature_pairs_ = np.array(list(combinations(range(XT.shape[0]), 2)), dtype=np.int64)
+        pair_i, pair_j = self.feature_pairs_[:, 0].copy(), self.feature_pairs_[:, 1].copy()
+        perm, rank = presort(XT, pair_i, pair_j)
+        prior_var, sigma2_hat = self._priors(XT, Ys, sample_weight)
+        self._noise_scale = sigma2_hat * gammainccinv(_NOISE_SHAPE, _NOISE_QUANTILE)
+        self.sigma2_ = sigma2_hat.copy()
+        stages = stage_limits(self.budget, self.max_leaf_nodes, self.n_stages)
+        tau = np.inf if self.budget is None else float(self.budget)
+        n_real = self.n_features_in_
+
+        def tree_data(j: int) -> TreeData:
+            return TreeData(XT, pair_i, pair_j, Ys[:, j].copy(), sample_weight, perm, rank, tau,
+                            float(self.min_samples_split), self.n_candidates, self.n_bins,
+                            float(self.sigma2_[j]), float(prior_var[j]), n_real)
+
+        particles: list[Particle | None] = [None] * self.n_outputs_
+        fitted = np.tile(self.y_center_, (X.shape[0], 1))
+        n_threads = cpu_count() if self.n_threads is None else self.n_threads
+        with ThreadPoolExecutor(n_threads) if n_threads > 1 else nullcontext() as pool:
+            for _ in range(self.n_sweeps):
+                for j in range(self.n_outputs_):
+                    data = tree_data(j)
+                    self._set_ranking(data, Y, fitted, j, sample_weight)
+                    particles[j] = conditional_smc(data, stages, self.n_particles, rng,
+                                                   reference=particles[j], pool=pool)
+                    self.sigma2_[j] = self._gibbs_sigma2(particles[j], j, rng)
+                    fitted[:, j] = self.y_center_[j] + self.y_scale_[j] * \
+                        particles[j].leaf_values(tree_data(j))
+        self.trees_ = [FlatTree.from_particle(particles[j], tree_data(j))
+                       for j in range(self.n_outputs_)]
+        return self
+
+    def _set_scalers(self, X, Y, w) -> None:
+        total = w.sum()
+        self.x_center_ = w @ X / total
+        scale = np.sqrt(w @ (X - self.x_center_) ** 2 / total)
+        self.x_scale_ = np.where(scale > 1e-12 * np.maximum(1.0, np.abs(self.x_center_)),
+                                 scale, 1.0)
+        self.y_center_ = w @ Y / total
+        scale = np.sqrt(w @ (Y - self.y_center_) ** 2 / total)
+        self.y_scale_ = np.where(scale > 1e-12 * np.maximum(1.0, np.abs(self.y_center_)),
+                                 scale, 1.0)
+
+    def _scaled_features(self, X) -> np.ndarray:
+        """Scaled features as rows; a single feature is paired with a constant zero row."""
+        XT = ((X - self.x_center_) / self.x_scale_).T
+        if XT.shape[0] == 1:
+            XT = np.vstack((XT, np.zeros_like(XT)))
+        return np.ascontiguousarray(XT)
+
+    def _priors(self, XT, Ys, w):
+        """Leaf-mean prior variance (BART's rule) and least-squares residual variance."""
+        span = Ys.max(axis=0) - Ys.min(axis=0)
+        prior_sd = np.maximum(span, 1e-12) / (2.0 * self.prior_k)
+        design = np.column_stack((np.ones(XT.shape[1]), XT.T)) * np.sqrt(w)[:, None]
+        coef, *_ = np.linalg.lstsq(design, Ys * np.sqrt(w)[:, None], rcond=None)
+        resid = Ys * np.sqrt(w)[:, None] - design @ coef
+        sigma2_hat = np.maximum((resid**2).sum(axis=0) / w.sum(), _MIN_SIGMA2)
+        return prior_sd**2, sigma2_hat
+
+    def _set_ranking(self, data: TreeData, Y, fitted, j: int, w) -> None:
+        """Per-sample thresholds that decide whether tree ``j``'s value keeps the argmax."""
+        if self.n_outputs_ < 2 or self.rank_weight == 0:
+            return
+        target = Y.argmax(axis=1)
+        others = np.delete(fitted, j, axis=1)
+        other_idx = np.delete(np.arange(self.n_outputs_), j)
+        best_other = others.max(axis=1)
+        mode = np.where(target == j, 1, -1).astype(np.int8)
+        target_value = fitted[np.arange(len(target)), target]
+        others_keep_target = other_idx[others.argmax(axis=1)] == target
+        thr = np.where(target == j, best_other, target_value)
+        mode[(target != j) & ~others_keep_target] = 0
+        data.rank_thr = (thr - self.y_center_[j]) / self.y_scale_[j]
+        data.rank_mode = mode
+        data.rank_cost = self.rank_weight * w
+
+    def _gibbs_sigma2(self, part: Particle, j: int, rng: np.random.Generator) -> float:
+        """Draw the noise variance from InvGamma(1.5 + N / 2, lambda + SSE / 2)."""
+        n = part.n_nodes
+        sse, total = leaf_sse(part.stats[:n], part.left[:n] < 0)
+        rate = self._noise_scale[j] + sse / 2.0
+        return max(float(rate / rng.gamma(_NOISE_SHAPE + total / 2.0)), _MIN_SIGMA2)
+
+    def _routing(self, tree: FlatTree):
+        """The tree's cuts in original feature units, for :func:`route` on raw ``X``."""
+        feat = self.feature_pairs_[np.maximum(tree.pair, 0)]
+        scale = np.append(self.x_scale_, 1.0)
+        center = np.append(self.x_center_, 0.0)
+        coef = tree.cut[:, :2] / scale[feat]
+        threshold = tree.cut[:, 2] + (coef * center[feat]).sum(axis=1)
+        constant = feat[:, 1] == self.n_features_in_
+        coef[constant, 1] = 0.0
+        feat[constant, 1] = feat[constant, 0]
+        return feat, coef, threshold
+
+    def _leaves(self, X) -> np.ndarray:
+        out = np.empty((X.shape[0], self.n_outputs_), dtype=np.int64)
+        leaf = np.empty(X.shape[0], dtype=np.int64)
+        for j, tree in enumerate(self.trees_):
+            feat, coef, threshold = self._routing(tree)
+            route(X, tree.left, tree.right, np.ascontiguousarray(feat[:, 0]),
+                  np.ascontiguousarray(feat[:, 1]), np.ascontiguousarray(coef[:, 0]),
+                  np.ascontiguousarray(coef[:, 1]), threshold, leaf)
+            out[:, j] = leaf
+        return out
+
+    def _validate_for_predict(self, X) -> np.ndarray:
+        check_is_fitted(self)
+        X = validate_data(self, X, reset=False, dtype=np.float64)
+        return np.ascontiguousarray(X)
+
+    def _shape_output(self, values: np.ndarray) -> np.ndarray:
+        return values[:, 0] if self._y_1d else values
+
+    def predict(self, X, return_std=False):
+        """Posterior mean of each output, and optionally its predictive standard deviation.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features)
+            Inputs; rows outside the training hull are routed by the cut lines too.
+        return_std : bool, default=False
+            Also return ``sqrt(sigma^2 + Var(mu_leaf))`` in target units.
+
+        Returns
+        -------
+        mean : ndarray of shape (n_samples,) or (n_samples, n_outputs)
+            Predictions, shaped like the training ``y``.
+        std : ndarray of the same shape
+            Posterior predictive standard deviation; only with ``return_std=True``.
+        """
+        X = self._validate_for_predict(X)
+        leaves = self._leaves(X)
+        mean = np.empty(leaves.shape)
+        std = np.empty(leaves.shape)
+        for j, tree in enumerate(self.trees_):
+            mean[:, j] = self.y_center_[j] + self.y_scale_[j] * tree.node_mean()[leaves[:, j]]
+            if return_std:
+                std[:, j] = self.y_scale_[j] * np.sqrt(tree.sigma2 + tree.node_var()[leaves[:, j]])
+        if return_std:
+            return self._shape_output(mean), self._shape_output(std)
+        return self._shape_output(mean)
+
+    def apply(self, X):
+        """Index of the leaf each sample reaches.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features)
+            Inputs.
+
+        Returns
+        -------
+        leaves : ndarray of shape (n_samples,) or (n_samples, n_outputs)
+            Node indices into each output tree's arrays (one column per output).
+        """
+        return self._shape_output(self._leaves(self._validate_for_predict(X)))
+
+    def get_n_leaves(self) -> int:
+        """Total number of leaves over all output trees."""
+        check_is_fitted(self)
+        return sum(tree.n_leaves for tree in self.trees_)
+
+    def get_depth(self) -> int:
+        """Largest depth over all output trees (a root-only tree has depth 0)."""
+        check_is_fitted(self)
+        return max(tree.depth() for tree in self.trees_)
+
+    @property
+    def feature_importances_(self) -> np.ndarray:
+        """Impurity-decrease importance of each feature, normalised to sum to one.
+
+        A cut's decrease in weighted squared error (standardised units, summed over outputs)
+        is shared between its two features in proportion to the absolute cut coefficients in
+        scaled units; the constant partner of a single feature gets nothing.
+        """
+        check_is_fitted(self)
+        importance = np.zeros(self.n_features_in_ + 1)
+        for tree in self.trees_:
+            n, s, q = tree.stats.T
+            sse = q - np.divide(s * s, n, out=np.zeros_like(s), where=n > 0)
+            for k in np.flatnonzero(tree.left >= 0):
+                gain = sse[k] - sse[tree.left[k]] - sse[tree.right[k]]
+                share = np.abs(tree.cut[k, :2])
+                feats = self.feature_pairs_[tree.pair[k]]
+                if feats[1] == self.n_features_in_:
+                    share = np.array([1.0, 0.0])
+                importance[feats] += max(gain, 0.0) * share / share.sum()
+        importance = importance[:self.n_features_in_]
+        total = importance.sum()
+        return importance / total if total > 0 else importance
