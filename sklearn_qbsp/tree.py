@@ -269,24 +269,24 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         feat[constant, 1] = feat[constant, 0]
         return feat, coef, threshold
 
-    def _leaves(self, X) -> np.ndarray:
-        out = np.empty((X.shape[0], self.n_outputs_), dtype=np.int64)
-        leaf = np.empty(X.shape[0], dtype=np.int64)
-        for j, tree in enumerate(self.trees_):
+    def _leaves(self, X) -> list[np.ndarray]:
+        """The leaf every row reaches, one array per output tree."""
+        leaves = []
+        for tree in self.trees_:
             feat, coef, threshold = self._routing(tree)
-            route(X, tree.left, tree.right, np.ascontiguousarray(feat[:, 0]),
-                  np.ascontiguousarray(feat[:, 1]), np.ascontiguousarray(coef[:, 0]),
-                  np.ascontiguousarray(coef[:, 1]), threshold, leaf)
-            out[:, j] = leaf
-        return out
+            leaf = np.empty(X.shape[0], dtype=np.int64)
+            route(X, np.column_stack((tree.left, feat)), np.column_stack((coef, threshold)),
+                  leaf)
+            leaves.append(leaf)
+        return leaves
 
     def _validate_for_predict(self, X) -> np.ndarray:
         check_is_fitted(self)
         X = validate_data(self, X, reset=False, dtype=np.float64)
         return np.ascontiguousarray(X)
 
-    def _shape_output(self, values: np.ndarray) -> np.ndarray:
-        return values[:, 0] if self._y_1d else values
+    def _shape_output(self, columns: list[np.ndarray]) -> np.ndarray:
+        return columns[0] if self._y_1d else np.column_stack(columns)
 
     def predict(self, X, return_std=False):
         """Posterior mean of each output, and optionally its predictive standard deviation.
@@ -307,15 +307,13 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         """
         X = self._validate_for_predict(X)
         leaves = self._leaves(X)
-        mean = np.empty(leaves.shape)
-        std = np.empty(leaves.shape)
-        for j, tree in enumerate(self.trees_):
-            mean[:, j] = self.y_center_[j] + self.y_scale_[j] * tree.node_mean()[leaves[:, j]]
-            if return_std:
-                std[:, j] = self.y_scale_[j] * np.sqrt(tree.sigma2 + tree.node_var()[leaves[:, j]])
-        if return_std:
-            return self._shape_output(mean), self._shape_output(std)
-        return self._shape_output(mean)
+        mean = [(self.y_center_[j] + self.y_scale_[j] * tree.node_mean())[leaf]
+                for j, (tree, leaf) in enumerate(zip(self.trees_, leaves, strict=True))]
+        if not return_std:
+            return self._shape_output(mean)
+        std = [(self.y_scale_[j] * np.sqrt(tree.sigma2 + tree.node_var()))[leaf]
+               for j, (tree, leaf) in enumerate(zip(self.trees_, leaves, strict=True))]
+        return self._shape_output(mean), self._shape_output(std)
 
     def apply(self, X):
         """Index of the leaf each sample reaches.

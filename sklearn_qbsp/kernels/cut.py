@@ -68,15 +68,41 @@ def stable_partition(perm, start, end, go_left, buf):
     return nl
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _step(X, r, k, nodes_int, nodes_float):
+    """One step of row ``r`` from node ``k`` (a leaf stays where it is)."""
+    left = nodes_int[k, 0]
+    if left < 0:
+        return k
+    proj = X[r, nodes_int[k, 1]] * nodes_float[k, 0] + X[r, nodes_int[k, 2]] * nodes_float[k, 1]
+    return left + (proj > nodes_float[k, 2])
+
+
 @njit(cache=True, nogil=True)
-def route(X, left, right, feat_i, feat_j, coef_i, coef_j, threshold, out):
-    """Write the leaf reached by every row of ``X`` to ``out`` (cuts in the units of ``X``)."""
-    for r in range(X.shape[0]):
-        node = 0
-        while left[node] >= 0:
-            if X[r, feat_i[node]] * coef_i[node] + X[r, feat_j[node]] * coef_j[node] \
-                    <= threshold[node]:
-                node = left[node]
-            else:
-                node = right[node]
-        out[r] = node
+def route(X, nodes_int, nodes_float, out):
+    """Write the leaf reached by every row of ``X`` to ``out`` (cuts in the units of ``X``).
+
+    Node ``k`` is ``nodes_int[k] = (left, feature_i, feature_j)`` and ``nodes_float[k] =
+    (coef_i, coef_j, threshold)``; its children are ``left`` and ``left + 1`` and a leaf has
+    ``left < 0``. Rows go four at a time: the four independent paths keep the processor's
+    loads in flight where one row's path is a chain of dependent loads.
+    """
+    n = X.shape[0]
+    r = 0
+    while r + 4 <= n:
+        k0 = k1 = k2 = k3 = 0
+        while max(nodes_int[k0, 0], nodes_int[k1, 0], nodes_int[k2, 0], nodes_int[k3, 0]) >= 0:
+            k0 = _step(X, r, k0, nodes_int, nodes_float)
+            k1 = _step(X, r + 1, k1, nodes_int, nodes_float)
+            k2 = _step(X, r + 2, k2, nodes_int, nodes_float)
+            k3 = _step(X, r + 3, k3, nodes_int, nodes_float)
+        out[r] = k0
+        out[r + 1] = k1
+        out[r + 2] = k2
+        out[r + 3] = k3
+        r += 4
+    for q in range(r, n):
+        k = 0
+        while nodes_int[k, 0] >= 0:
+            k = _step(X, q, k, nodes_int, nodes_float)
+        out[q] = k
