@@ -85,11 +85,11 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     feature_pairs_ : ndarray of shape (n_pairs, 2)
         Feature indices of every pair the cuts can use; with one feature the second index is
         ``n_features_in_``, a constant zero feature.
-    x_center_, x_scale_ : ndarray of shape (n_features_in_,)
+    x_center_, x_scale_ : ndarray of shape (n_features,)
         The frozen feature scaling ``(x - center) / scale``.
-    y_center_, y_scale_ : ndarray of shape (n_outputs_,)
+    y_center_, y_scale_ : ndarray of shape (n_outputs,)
         The frozen target standardisation.
-    sigma2_ : ndarray of shape (n_outputs_,)
+    sigma2_ : ndarray of shape (n_outputs,)
         Noise variance of each output, standardised units.
 
     Examples
