@@ -9,6 +9,7 @@ import numpy as np
 
 from ._tree import Particle, TreeData
 from .kernels.grow import reference_log_weights
+from .kernels.stats import leaf_log_marginal
 
 _SEED_MAX = 2**31 - 1
 
@@ -68,7 +69,7 @@ def _normalised(log_w: np.ndarray) -> np.ndarray:
 
 def conditional_smc(data: TreeData, stages: Sequence[tuple[float, float]], n_particles: int,
                     rng: np.random.Generator, reference: Particle | None = None,
-                    pool: ThreadPoolExecutor | None = None) -> Particle:
+                    pool: ThreadPoolExecutor | None = None, selection: str = "map") -> Particle:
     """Sample a tree with ``n_particles`` free particles (plus ``reference`` if given).
 
     The reference path is never resampled away; resampling is multinomial and happens when
@@ -99,26 +100,56 @@ def conditional_smc(data: TreeData, stages: Sequence[tuple[float, float]], n_par
             particles = _resample(particles, ref, data, stage, rng.choice(
                 n_total, size=n_particles, p=weights), seed)
             log_w[:] = 0.0
-    winner = int(rng.choice(n_total, p=_normalised(log_w)))
-    if winner == n_particles:
-        return ref.at_stage(data, len(stages) - 1, seed())
-    return particles[winner]
+    final = particles + ([ref.at_stage(data, len(stages) - 1, seed())] if ref else [])
+    if selection == "map":
+        return final[int(np.argmax([log_target(part, data) for part in final]))]
+    return final[int(rng.choice(n_total, p=_normalised(log_w)))]
+
+
+def log_target(part: Particle, data: TreeData) -> float:
+    """Log of the sampler's target at a particle's tree: process prior, marginal likelihood
+    and ranking term, up to a constant.
+
+    In leaf-count or time order, the process proposes each cut with density
+    ``(PE_k / sum PE)(P_p / PE_k)(w(t) / P_p)(1 / w(t)) = 1 / sum PE`` over (leaf, pair, t, u),
+    so the prior is ``-sum_j log(sum PE before cut j)``.
+    """
+    n = part.n_nodes
+    rate = part.perim[:n].sum(axis=1)
+    left = part.left[:n]
+    size = part.seg[:n, 1] - part.seg[:n, 0]
+    eligible = (size >= 2) & (part.stats[:n, 0] >= data.min_split) & (rate > 0)
+    n_cuts = (n - 1) // 2
+    cut_step = np.where(left >= 0, (left - 1) // 2, n_cuts + 1)
+    log_prior = 0.0
+    for j in range(n_cuts):
+        live = eligible[:2 * j + 1] & (cut_step[:2 * j + 1] >= j)
+        log_prior -= np.log(rate[:2 * j + 1][live].sum())
+    leaf = left < 0
+    n_l, s_l, q_l = part.stats[:n][leaf].T
+    log_lik = float(np.sum(leaf_log_marginal(n_l, s_l, q_l, data.sigma2, data.prior_var)))
+    log_rank = 0.0
+    if data.rank_cost.shape[0] == data.XT.shape[1]:
+        value = part.leaf_values(data)
+        ok = np.where(data.rank_mode > 0, value > data.rank_thr, value < data.rank_thr)
+        log_rank = -float(data.rank_cost[(data.rank_mode != 0) & ~ok].sum())
+    return log_prior + log_lik + log_rank
 
 
 def _resample(particles, ref, data, stage, ancestors, seed) -> list[Particle]:
     """New free particles from the chosen ancestors; a repeated one is copied.
 
     Copies keep their ancestor's proposal candidates (shared auxiliary draws are valid); they
-    diverge at their next cut, whose children draw their own.
+    diverge at their next cut, whose children draw their own. The reference is truncated once
+    per stage, with fresh candidates, and copied for further picks.
     """
-    taken = set()
+    taken: dict[int, Particle] = {}
     out = []
     for a in ancestors:
-        if a == len(particles):
-            out.append(ref.at_stage(data, stage, seed()))
-        elif a in taken:
-            out.append(particles[a].copy())
+        if a in taken:
+            out.append(taken[a].copy())
         else:
-            out.append(particles[a])
-            taken.add(a)
+            taken[a] = ref.at_stage(data, stage, seed()) if a == len(particles) \
+                else particles[a]
+            out.append(taken[a])
     return out

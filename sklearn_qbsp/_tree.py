@@ -107,6 +107,7 @@ class Particle:
         K.partition_tree(data.XT, data.pair_i, data.pair_j, data.y, data.w, part.perm,
                          part.seg, part.left, part.right, part.pair, part.cut, part.stats,
                          n_nodes)
+        K.hull_perimeters(data.XT, data.pair_i, data.pair_j, *part.hulls(data), part.perim)
         return part
 
     def prepare_leaves(self, data: TreeData, seed: int) -> None:
@@ -209,6 +210,7 @@ class FlatTree:
     hull_vertices: np.ndarray
     sigma2: float
     prior_var: float
+    clock: float  # time of the process the tree stands at (its last cut, or the budget)
 
     @classmethod
     def from_particle(cls, part: Particle, data: TreeData) -> FlatTree:
@@ -222,7 +224,7 @@ class FlatTree:
                    pair=part.pair[:n].copy(), cut=part.cut[:n].copy(),
                    times=part.times[:n].copy(), stats=part.stats[:n].copy(),
                    hull_offsets=offsets, hull_vertices=vertices, sigma2=float(data.sigma2),
-                   prior_var=float(data.prior_var))
+                   prior_var=float(data.prior_var), clock=float(part.clock))
 
     @property
     def n_nodes(self) -> int:

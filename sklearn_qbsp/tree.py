@@ -12,9 +12,10 @@ from joblib import cpu_count
 from scipy.special import gammainccinv
 from sklearn.base import BaseEstimator, RegressorMixin, _fit_context
 from sklearn.utils import check_random_state
-from sklearn.utils._param_validation import Interval
+from sklearn.utils._param_validation import Interval, StrOptions
 from sklearn.utils.validation import _check_sample_weight, check_is_fitted, validate_data
 
+from ._online import Memory, extend_tree, leaf_memory
 from ._smc import conditional_smc, stage_limits
 from ._tree import FlatTree, Particle, TreeData, presort
 from .kernels.cut import route
@@ -44,10 +45,14 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     n_stages : int, default=8
         Stages the process is grown in; particles are reweighted after each stage and
         resampled when the effective sample size falls below half.
-    budget : float or None, default=None
+    budget : float, "grow" or None, default=None
         Lifetime ``tau`` of the BSP process in scaled feature units. ``None`` runs the process
         until each tree has ``max_leaf_nodes`` leaves (the process truncated at that stopping
         time), with stage ``i`` ending at ``ceil(max_leaf_nodes * i / n_stages)`` leaves.
+        ``"grow"`` lets the budget grow with the weight ``n`` seen so far,
+        ``tau_n = budget_scale * n ** (1 / (n_features + 1))``, as online BSP forests do.
+    budget_scale : float, default=1.0
+        The constant ``c`` of the growing budget.
     max_leaf_nodes : int or None, default=32
         Leaves per output tree at most. Required when ``budget`` is None.
     min_samples_split : float, default=2
@@ -67,6 +72,16 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     prior_k : float, default=2.0
         BART's ``k``: leaf means have prior standard deviation
         ``range(y) / std(y) / (2 k)`` in standardised units.
+    selection : {"map", "weight"}, default="map"
+        How the tree is taken from the final particles: ``"map"`` the one with the highest
+        target density (process prior times marginal likelihood times ranking term);
+        ``"weight"`` a draw in proportion to the SMC weights. The multiple-try weights are
+        exact but, with thousands of points, so peaked and so driven by one-step lookahead
+        that a draw follows them rather than the trees' fit; on a drifting stream ``"map"``
+        halved the gap to a batch fit (see the docs).
+    reservoir_size : int, default=128
+        Weighted points each leaf keeps for later ``partial_fit`` calls (besides the points on
+        its hulls, which carry the geometry but no weight).
     n_threads : int or None, default=None
         Threads the particles grow in (the kernels release the GIL). None uses every CPU,
         as scikit-learn's histogram gradient boosting does. The fitted model does not depend
@@ -107,7 +122,8 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     _parameter_constraints: dict = {
         "n_particles": [Interval(Integral, 1, None, closed="left")],
         "n_stages": [Interval(Integral, 1, None, closed="left")],
-        "budget": [Interval(Real, 0, None, closed="neither"), None],
+        "budget": [Interval(Real, 0, None, closed="neither"), StrOptions({"grow"}), None],
+        "budget_scale": [Interval(Real, 0, None, closed="neither")],
         "max_leaf_nodes": [Interval(Integral, 1, None, closed="left"), None],
         "min_samples_split": [Interval(Real, 0, None, closed="left")],
         "rank_weight": [Interval(Real, 0, None, closed="left")],
@@ -115,16 +131,20 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         "n_bins": [Interval(Integral, 1, None, closed="left")],
         "n_sweeps": [Interval(Integral, 1, None, closed="left")],
         "prior_k": [Interval(Real, 0, None, closed="neither")],
+        "selection": [StrOptions({"map", "weight"})],
+        "reservoir_size": [Interval(Integral, 1, None, closed="left")],
         "n_threads": [Interval(Integral, 1, None, closed="left"), None],
         "random_state": ["random_state"],
     }
 
-    def __init__(self, *, n_particles=20, n_stages=8, budget=None, max_leaf_nodes=32,
-                 min_samples_split=2, rank_weight=1.0, n_candidates=8, n_bins=32, n_sweeps=1,
-                 prior_k=2.0, n_threads=None, random_state=None):
+    def __init__(self, *, n_particles=20, n_stages=8, budget=None, budget_scale=1.0,
+                 max_leaf_nodes=32, min_samples_split=2, rank_weight=1.0, n_candidates=8,
+                 n_bins=32, n_sweeps=1, prior_k=2.0, selection="map", reservoir_size=128,
+                 n_threads=None, random_state=None):
         self.n_particles = n_particles
         self.n_stages = n_stages
         self.budget = budget
+        self.budget_scale = budget_scale
         self.max_leaf_nodes = max_leaf_nodes
         self.min_samples_split = min_samples_split
         self.rank_weight = rank_weight
@@ -132,6 +152,8 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         self.n_bins = n_bins
         self.n_sweeps = n_sweeps
         self.prior_k = prior_k
+        self.selection = selection
+        self.reservoir_size = reservoir_size
         self.n_threads = n_threads
         self.random_state = random_state
 
@@ -158,52 +180,123 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         self : QBSPRegressor
             The fitted estimator.
         """
+        X, Y, w = self._validate_batch(X, y, sample_weight, first=True)
+        self._start(X, Y, w)
+        self._learn(X, Y, w)
+        return self
+
+    @_fit_context(prefer_skip_nested_validation=True)
+    def partial_fit(self, X, y, sample_weight=None):
+        """Update the trees with a batch of a stream.
+
+        The first call sets the feature scaling, the target standardisation and the priors;
+        later calls extend each tree to the batch (new parent cuts that separate points
+        outside the hulls, at rates given by the perimeter gains) and then refresh it by
+        conditional SMC on the batch together with the tree's memory, with the current tree as
+        reference. Memory stays bounded: per leaf, ``reservoir_size`` weighted points plus the
+        points on its hulls.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features)
+            A batch of inputs, with the feature count of the first batch.
+        y : array-like of shape (n_samples,) or (n_samples, n_outputs)
+            Its targets, with the output count of the first batch.
+        sample_weight : array-like of shape (n_samples,), default=None
+            Non-negative weights.
+
+        Returns
+        -------
+        self : QBSPRegressor
+            The updated estimator. A batch that fails validation leaves it unchanged.
+        """
+        first = not hasattr(self, "trees_")
+        X, Y, w = self._validate_batch(X, y, sample_weight, first=first)
+        if first:
+            self._start(X, Y, w)
+        self._learn(X, Y, w)
+        return self
+
+    def _validate_batch(self, X, y, sample_weight, first: bool):
         if self.budget is None and self.max_leaf_nodes is None:
             raise ValueError("QBSPRegressor needs max_leaf_nodes when budget is None: "
                              "the process would otherwise never stop.")
-        X, y = validate_data(self, X, y, multi_output=True, y_numeric=True, dtype=np.float64)
-        sample_weight = _check_sample_weight(sample_weight, X, dtype=np.float64,
-                                             ensure_non_negative=True)
-        keep = sample_weight > 0
-        X, y, sample_weight = X[keep], y[keep], sample_weight[keep]
-        self._y_1d = y.ndim == 1
+        X, y = validate_data(self, X, y, reset=first, multi_output=True, y_numeric=True,
+                             dtype=np.float64)
         Y = y.reshape(len(y), -1)
+        if not first and Y.shape[1] != self.n_outputs_:
+            raise ValueError(f"y has {Y.shape[1]} outputs but {type(self).__name__} was fitted "
+                             f"with {self.n_outputs_}.")
+        w = _check_sample_weight(sample_weight, X, dtype=np.float64, ensure_non_negative=True)
+        if first:
+            self._y_1d = y.ndim == 1
+        keep = w > 0
+        return X[keep], Y[keep], w[keep]
+
+    def _start(self, X, Y, w) -> None:
+        """Freeze the scaling, the pairs and the priors on the first data."""
         self.n_outputs_ = Y.shape[1]
-        rng = np.random.default_rng(check_random_state(self.random_state).randint(2**31 - 1))
-        self._set_scalers(X, Y, sample_weight)
+        self._rng = np.random.default_rng(
+            check_random_state(self.random_state).randint(2**31 - 1))
+        self._set_scalers(X, Y, w)
         XT = self._scaled_features(X)
-        Ys = (Y - self.y_center_) / self.y_scale_
         self.feature_pairs_ = np.array(list(combinations(range(XT.shape[0]), 2)), dtype=np.int64)
-        pair_i, pair_j = self.feature_pairs_[:, 0].copy(), self.feature_pairs_[:, 1].copy()
-        perm, rank = presort(XT, pair_i, pair_j)
-        prior_var, sigma2_hat = self._priors(XT, Ys, sample_weight)
+        self._prior_var, sigma2_hat = self._priors(XT, (Y - self.y_center_) / self.y_scale_, w)
         self._noise_scale = sigma2_hat * gammainccinv(_NOISE_SHAPE, _NOISE_QUANTILE)
         self.sigma2_ = sigma2_hat.copy()
-        stages = stage_limits(self.budget, self.max_leaf_nodes, self.n_stages)
-        tau = np.inf if self.budget is None else float(self.budget)
-        n_real = self.n_features_in_
+        self.n_seen_ = 0.0
+        self._memories = [Memory.empty(self.n_features_in_, self.n_outputs_)
+                          for _ in range(self.n_outputs_)]
+        self.trees_: list[FlatTree | None] = [None] * self.n_outputs_
+
+    def _budget(self) -> float | None:
+        if self.budget == "grow":
+            return self.budget_scale * self.n_seen_ ** (1.0 / (self.n_features_in_ + 1))
+        return self.budget
+
+    def _learn(self, X, Y, w) -> None:
+        """Extend, then resample every output tree on its memory plus the batch."""
+        rng = self._rng
+        XT_batch = ((X - self.x_center_) / self.x_scale_).T
+        Ys_batch = (Y - self.y_center_) / self.y_scale_
+        pair_i, pair_j = self.feature_pairs_[:, 0].copy(), self.feature_pairs_[:, 1].copy()
+        extended = [None if tree is None else extend_tree(
+            tree, self._augmented(XT_batch), Ys_batch[:, j].copy(), w, pair_i, pair_j,
+            int(rng.integers(2**31 - 1))) for j, tree in enumerate(self.trees_)]
+        self.n_seen_ += w.sum()
+        budget = self._budget()
+        stages = stage_limits(budget, self.max_leaf_nodes, self.n_stages)
+        tau = np.inf if budget is None else float(budget)
+        memories = [m.with_batch(XT_batch, Ys_batch, w) for m in self._memories]
+        presorted = [presort(self._augmented(m.XT), pair_i, pair_j) for m in memories]
 
         def tree_data(j: int) -> TreeData:
-            return TreeData(XT, pair_i, pair_j, Ys[:, j].copy(), sample_weight, perm, rank, tau,
-                            float(self.min_samples_split), self.n_candidates, self.n_bins,
-                            float(self.sigma2_[j]), float(prior_var[j]), n_real)
+            mem = memories[j]
+            perm, rank = presorted[j]
+            return TreeData(self._augmented(mem.XT), pair_i, pair_j, mem.Y[:, j].copy(), mem.w,
+                            perm, rank, tau, float(self.min_samples_split), self.n_candidates,
+                            self.n_bins, float(self.sigma2_[j]), float(self._prior_var[j]),
+                            self.n_features_in_)
 
-        particles: list[Particle | None] = [None] * self.n_outputs_
-        fitted = np.tile(self.y_center_, (X.shape[0], 1))
+        particles: list[Particle | None] = [
+            None if tree is None else Particle.from_tree(tree_data(j), tree.left, tree.right,
+                                                         tree.pair, tree.cut, tree.times)
+            for j, tree in enumerate(extended)]
         n_threads = cpu_count() if self.n_threads is None else self.n_threads
         with ThreadPoolExecutor(n_threads) if n_threads > 1 else nullcontext() as pool:
             for _ in range(self.n_sweeps):
                 for j in range(self.n_outputs_):
                     data = tree_data(j)
-                    self._set_ranking(data, Y, fitted, j, sample_weight)
+                    self._set_ranking(data, memories[j], j)
                     particles[j] = conditional_smc(data, stages, self.n_particles, rng,
-                                                   reference=particles[j], pool=pool)
+                                                   reference=particles[j], pool=pool,
+                                                   selection=self.selection)
                     self.sigma2_[j] = self._gibbs_sigma2(particles[j], j, rng)
-                    fitted[:, j] = self.y_center_[j] + self.y_scale_[j] * \
-                        particles[j].leaf_values(tree_data(j))
-        self.trees_ = [FlatTree.from_particle(particles[j], tree_data(j))
-                       for j in range(self.n_outputs_)]
-        return self
+                    data.sigma2 = float(self.sigma2_[j])
+                    self.trees_[j] = FlatTree.from_particle(particles[j], data)
+        for j in range(self.n_outputs_):
+            keep, weights = leaf_memory(particles[j], tree_data(j), self.reservoir_size, rng)
+            self._memories[j] = memories[j].subset(keep, weights)
 
     def _set_scalers(self, X, Y, w) -> None:
         total = w.sum()
@@ -217,8 +310,12 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
                                  scale, 1.0)
 
     def _scaled_features(self, X) -> np.ndarray:
-        """Scaled features as rows; a single feature is paired with a constant zero row."""
-        XT = ((X - self.x_center_) / self.x_scale_).T
+        """Scaled features as rows, augmented (see :meth:`_augmented`)."""
+        return self._augmented(((X - self.x_center_) / self.x_scale_).T)
+
+    @staticmethod
+    def _augmented(XT) -> np.ndarray:
+        """Feature rows as the kernels take them: one feature is paired with a zero row."""
         if XT.shape[0] == 1:
             XT = np.vstack((XT, np.zeros_like(XT)))
         return np.ascontiguousarray(XT)
@@ -233,10 +330,19 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         sigma2_hat = np.maximum((resid**2).sum(axis=0) / w.sum(), _MIN_SIGMA2)
         return prior_sd**2, sigma2_hat
 
-    def _set_ranking(self, data: TreeData, Y, fitted, j: int, w) -> None:
-        """Per-sample thresholds that decide whether tree ``j``'s value keeps the argmax."""
+    def _set_ranking(self, data: TreeData, memory: Memory, j: int) -> None:
+        """Per-sample thresholds that decide whether tree ``j``'s value keeps the argmax.
+
+        The other outputs are valued by their current trees (their means before any tree).
+        """
         if self.n_outputs_ < 2 or self.rank_weight == 0:
             return
+        Y = self.y_center_ + self.y_scale_ * memory.Y
+        fitted = np.tile(self.y_center_, (memory.n_points, 1))
+        for z, tree in enumerate(self.trees_):
+            if tree is not None and z != j:
+                fitted[:, z] = self.y_center_[z] + self.y_scale_[z] * \
+                    tree.node_mean()[self._scaled_leaves(tree, data.XT)]
         target = Y.argmax(axis=1)
         others = np.delete(fitted, j, axis=1)
         other_idx = np.delete(np.arange(self.n_outputs_), j)
@@ -248,7 +354,14 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         mode[(target != j) & ~others_keep_target] = 0
         data.rank_thr = (thr - self.y_center_[j]) / self.y_scale_[j]
         data.rank_mode = mode
-        data.rank_cost = self.rank_weight * w
+        data.rank_cost = self.rank_weight * data.w
+
+    def _scaled_leaves(self, tree: FlatTree, XT) -> np.ndarray:
+        """Leaves reached by the scaled (augmented) feature rows ``XT``."""
+        leaf = np.empty(XT.shape[1], dtype=np.int64)
+        route(np.ascontiguousarray(XT.T), np.column_stack((tree.left, self.feature_pairs_[
+            np.maximum(tree.pair, 0)])), tree.cut, leaf)
+        return leaf
 
     def _gibbs_sigma2(self, part: Particle, j: int, rng: np.random.Generator) -> float:
         """Draw the noise variance from InvGamma(1.5 + N / 2, lambda + SSE / 2)."""

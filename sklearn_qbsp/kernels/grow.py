@@ -715,6 +715,15 @@ def node_hulls(XT, pair_i, pair_j, perm, seg, left, right, n_nodes):
 
 
 @njit(cache=True, nogil=True)
+def hull_perimeters(XT, pair_i, pair_j, offsets, idx, out):
+    """Perimeter of every node's hull on every pair, from :func:`node_hulls`' output."""
+    for k in range(offsets.shape[0]):
+        for p in range(pair_i.shape[0]):
+            verts = idx[offsets[k, p]:offsets[k, p + 1]]
+            out[k, p] = perimeter(XT[pair_i[p]], XT[pair_j[p]], verts, verts.shape[0])
+
+
+@njit(cache=True, nogil=True)
 def partition_tree(XT, pair_i, pair_j, y, w, perm, seg, left, right, pair, cut, stats,
                    n_nodes):
     """Route the data down an existing tree: fill every node's segment and statistics.
