@@ -72,11 +72,16 @@ def conditional_smc(data: TreeData, stages: Sequence[tuple[float, float]], n_par
                     pool: ThreadPoolExecutor | None = None, selection: str = "map") -> Particle:
     """Sample a tree with ``n_particles`` free particles (plus ``reference`` if given).
 
-    The reference path is never resampled away; resampling is multinomial and happens when
-    the effective sample size falls below half the number of particles. The returned particle
-    is drawn with probability proportional to its final weight. Particles grow in ``pool``'s
-    threads when given (the kernels release the GIL); every call gets its seed up front, so
-    the result does not depend on the threads.
+    Resampling is multinomial and happens when the effective sample size falls below half
+    the number of particles. With ``selection="weight"`` this is conditional SMC as specified:
+    the reference path takes part in resampling, is never resampled away, and the tree is drawn
+    in proportion to the final weights. With ``selection="map"`` the free particles resample
+    among themselves and the tree is the final particle, or the reference, of highest target
+    density (:func:`log_target`): the multiple-try weights estimate one-step-ahead potential,
+    and a reference whose cut order is not greedy looks better by them than its fit warrants,
+    so in that mode it competes on its fit alone. Particles grow in ``pool``'s threads when
+    given (the kernels release the GIL); every call gets its seed up front, so the result
+    does not depend on the threads.
     """
     def seed() -> int:
         return int(rng.integers(_SEED_MAX))
@@ -85,13 +90,14 @@ def conditional_smc(data: TreeData, stages: Sequence[tuple[float, float]], n_par
         return list(pool.map(fn, items)) if pool is not None else [fn(i) for i in items]
 
     ref = _Reference(reference, data, stages, seed()) if reference is not None else None
+    conditional = ref is not None and selection == "weight"
     particles = each(lambda s: Particle.root(data, s), [seed() for _ in range(n_particles)])
-    n_total = n_particles + (ref is not None)
+    n_total = n_particles + conditional
     log_w = np.zeros(n_total)
     for stage, (t_lim, l_lim) in enumerate(stages):
         jobs = [(part, t_lim, l_lim, seed()) for part in particles]
         log_w[:n_particles] += each(lambda job: job[0].grow(data, *job[1:]), jobs)
-        if ref is not None:
+        if conditional:
             log_w[-1] += ref.stage_log_weight(stage)
         if stage == len(stages) - 1:
             break
