@@ -65,9 +65,10 @@ def extend(XT, y, w, pair_i, pair_j, left, right, parent, pair, cut, times, stat
            n_nodes, clock, seed):
     """Extend the tree to the points ``XT[:, r]`` one at a time, in order.
 
-    Returns ``(n_nodes, status)``; on ``NEED_NODES`` or ``NEED_VERTICES`` the arrays were too
-    small and are left half-updated: call again on a fresh copy with more room and the same
-    seed, which reproduces the same result.
+    Node 0 must be the root; a parent inserted above the root becomes the new root (the caller
+    renumbers nodes by birth, which puts it back at 0). Returns ``(n_nodes, status)``; on
+    ``NEED_NODES`` or ``NEED_VERTICES`` the arrays were too small and are left half-updated:
+    call again on a fresh copy with more room and the same seed, which reproduces the result.
     """
     np.random.seed(seed)
     n_pairs = pair_i.shape[0]
@@ -76,8 +77,9 @@ def extend(XT, y, w, pair_i, pair_j, left, right, parent, pair, cut, times, stat
     mx = np.empty((n_pairs, v_max + 1))
     my = np.empty((n_pairs, v_max + 1))
     mn = np.empty(n_pairs, dtype=np.int64)
+    root = 0
     for r in range(XT.shape[1]):
-        k = 0
+        k = root
         while True:
             total = 0.0
             for p in range(n_pairs):
@@ -103,6 +105,8 @@ def extend(XT, y, w, pair_i, pair_j, left, right, parent, pair, cut, times, stat
                         return n_nodes, NEED_NODES
                     if _insert(XT, y, w, r, k, t_new, gain, total, mx, my, mn, pair_i, pair_j,
                                left, right, parent, pair, cut, times, stats, hv, hn, n_nodes):
+                        if k == root:
+                            root = n_nodes
                         n_nodes += 2
                         break
             for p in range(n_pairs):
