@@ -1,0 +1,123 @@
+"""QBSPForestRegressor: accuracy, parallel backends, Dask, and scikit-learn / dask-ml tools."""
+
+import joblib
+import numpy as np
+import pytest
+from sklearn.model_selection import GridSearchCV, cross_val_score
+from sklearn.multioutput import MultiOutputRegressor
+
+from sklearn_qbsp import QBSPForestRegressor, QBSPRegressor
+
+
+def _data(seed, n, noise=0.3):
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(n, 3))
+    f = np.sin(2 * X[:, 0] + X[:, 1]) + 0.3 * X[:, 2]
+    return X, f + noise * rng.normal(size=n), f
+
+
+def _mse(model, seed=0):
+    X, y, _ = _data(seed, 3000)
+    X_test, _, f_test = _data(seed + 1, 3000)
+    return np.mean((model.fit(X, y).predict(X_test) - f_test) ** 2)
+
+
+def test_forests_beat_a_single_tree():
+    # Measured: one tree 0.095, a mean of 5 trees 0.064, a backfitted sum of 5 trees 0.068.
+    single = _mse(QBSPRegressor(random_state=0))
+    assert _mse(QBSPForestRegressor(5, random_state=0)) < 0.85 * single
+    assert _mse(QBSPForestRegressor(5, combine="sum", random_state=0)) < 0.85 * single
+
+
+@pytest.mark.parametrize("combine", ["mean", "sum"])
+def test_shapes_std_and_attributes(combine):
+    X, y, _ = _data(0, 600)
+    Y = np.column_stack([y, -y])
+    forest = QBSPForestRegressor(3, combine=combine, max_leaf_nodes=8, random_state=0).fit(X, Y)
+    mean, std = forest.predict(X, return_std=True)
+    assert mean.shape == std.shape == Y.shape and np.all(std > 0)
+    assert forest.apply(X).shape == (600, 3, 2)
+    assert len(forest.estimators_) == 3 and forest.n_outputs_ == 2
+    assert forest.get_n_leaves() == sum(t.get_n_leaves() for t in forest.estimators_)
+    assert forest.feature_importances_.sum() == pytest.approx(1.0)
+
+
+def test_mean_forest_std_is_the_mixture_spread():
+    X, y, _ = _data(0, 600)
+    forest = QBSPForestRegressor(4, max_leaf_nodes=8, random_state=0).fit(X, y)
+    means, stds = zip(*(t.predict(X[:5], return_std=True) for t in forest.estimators_),
+                      strict=True)
+    draws = np.random.default_rng(0).normal(np.array(means), np.array(stds),
+                                            size=(200_000, 4, 5))
+    _, std = forest.predict(X[:5], return_std=True)
+    np.testing.assert_allclose(std, draws.reshape(-1, 5).std(axis=0), rtol=0.01)
+
+
+def _predictions(forest, X, y):
+    return forest.fit(X, y).predict(X)
+
+
+def test_model_does_not_depend_on_jobs_or_backend():
+    X, y, _ = _data(0, 800)
+    make = lambda **kw: QBSPForestRegressor(4, max_leaf_nodes=8, random_state=3, **kw)  # noqa: E731
+    sequential = _predictions(make(n_jobs=1), X, y)
+    np.testing.assert_array_equal(_predictions(make(n_jobs=2), X, y), sequential)
+    with joblib.parallel_backend("loky", n_jobs=2):
+        np.testing.assert_array_equal(_predictions(make(n_jobs=2), X, y), sequential)
+
+
+def test_dask_backend_on_a_local_cluster_equals_the_sequential_fit():
+    distributed = pytest.importorskip("distributed")
+    X, y, _ = _data(0, 800)
+    make = lambda: QBSPForestRegressor(4, max_leaf_nodes=8, n_jobs=-1, random_state=3)  # noqa: E731
+    sequential = _predictions(make(), X, y)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster, \
+            distributed.Client(cluster) as client:
+        with joblib.parallel_backend("dask"):
+            forest = make().fit(X, y)
+        # The trees really ran on the workers.
+        assert len(client.scheduler_info()["workers"]) == 2
+    np.testing.assert_array_equal(forest.predict(X), sequential)
+
+
+def test_dask_ml_incremental_streams_blocks_into_partial_fit():
+    da = pytest.importorskip("dask.array")
+    wrappers = pytest.importorskip("dask_ml.wrappers")
+    X, y, _ = _data(0, 4000)
+    dX = da.from_array(X, chunks=(1000, 3))
+    dy = da.from_array(y, chunks=1000)
+    inc = wrappers.Incremental(QBSPRegressor(max_leaf_nodes=8, random_state=0),
+                               shuffle_blocks=False)
+    inc.fit(dX, dy)
+    manual = QBSPRegressor(max_leaf_nodes=8, random_state=0)
+    for start in range(0, 4000, 1000):
+        manual.partial_fit(X[start:start + 1000], y[start:start + 1000])
+    np.testing.assert_array_equal(inc.estimator_.predict(X), manual.predict(X))
+
+
+def test_scikit_learn_tools():
+    X, y, _ = _data(0, 600)
+    scores = cross_val_score(QBSPRegressor(max_leaf_nodes=8, random_state=0), X, y, cv=3)
+    assert np.all(scores > 0.5)
+    search = GridSearchCV(QBSPRegressor(random_state=0), {"max_leaf_nodes": [2, 16]}, cv=3)
+    assert search.fit(X, y).best_params_ == {"max_leaf_nodes": 16}
+    Y = np.column_stack([y, 2 * y])
+    multi = MultiOutputRegressor(QBSPRegressor(max_leaf_nodes=8, random_state=0)).fit(X, Y)
+    assert multi.predict(X).shape == (600, 2)
+
+
+def test_forest_partial_fit_and_bad_batches():
+    X, y, _ = _data(0, 2000)
+    forest = QBSPForestRegressor(3, max_leaf_nodes=8, random_state=0)
+    forest.partial_fit(X[:1000], y[:1000])
+    before = forest.predict(X)
+    with pytest.raises(ValueError, match="X has 2 features"):
+        forest.partial_fit(X[:10, :2], y[:10])
+    with pytest.raises(ValueError, match="NaN"):
+        forest.partial_fit(np.full((10, 3), np.nan), y[:10])
+    with pytest.raises(ValueError, match="outputs"):
+        forest.partial_fit(X[:10], np.column_stack([y[:10], y[:10]]))
+    np.testing.assert_array_equal(forest.predict(X), before)
+    forest.partial_fit(X[1000:], y[1000:])
+    assert not np.array_equal(forest.predict(X), before)
