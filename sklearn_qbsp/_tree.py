@@ -93,8 +93,8 @@ class Particle:
         return part
 
     @classmethod
-    def from_tree(cls, data: TreeData, left, right, pair, cut, times) -> Particle:
-        """A fully grown particle for an existing tree structure on ``data``."""
+    def from_tree(cls, data: TreeData, left, right, pair, cut, times, clock) -> Particle:
+        """A fully grown particle for an existing tree structure on ``data``, at ``clock``."""
         n_nodes = left.shape[0]
         part = cls(data.sorted_perm.copy(), n_nodes, data.n_pairs, data.n_candidates)
         part.left[:] = left
@@ -104,6 +104,7 @@ class Particle:
         part.times[:] = times
         part.n_nodes = n_nodes
         part.n_leaves = int((left < 0).sum())
+        part.clock = clock
         K.partition_tree(data.XT, data.pair_i, data.pair_j, data.y, data.w, part.perm,
                          part.seg, part.left, part.right, part.pair, part.cut, part.stats,
                          n_nodes)

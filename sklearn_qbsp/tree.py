@@ -82,6 +82,9 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     reservoir_size : int, default=128
         Weighted points each leaf keeps for later ``partial_fit`` calls (besides the points on
         its hulls, which carry the geometry but no weight).
+    refresh_every : int, default=1
+        ``partial_fit`` resamples the trees on every ``refresh_every``-th batch; in between it
+        only extends them and merges the batch into their memory, which is much faster.
     n_threads : int or None, default=None
         Threads the particles grow in (the kernels release the GIL). None uses every CPU,
         as scikit-learn's histogram gradient boosting does. The fitted model does not depend
@@ -133,6 +136,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         "prior_k": [Interval(Real, 0, None, closed="neither")],
         "selection": [StrOptions({"map", "weight"})],
         "reservoir_size": [Interval(Integral, 1, None, closed="left")],
+        "refresh_every": [Interval(Integral, 1, None, closed="left")],
         "n_threads": [Interval(Integral, 1, None, closed="left"), None],
         "random_state": ["random_state"],
     }
@@ -140,7 +144,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     def __init__(self, *, n_particles=20, n_stages=8, budget=None, budget_scale=1.0,
                  max_leaf_nodes=32, min_samples_split=2, rank_weight=1.0, n_candidates=8,
                  n_bins=32, n_sweeps=1, prior_k=2.0, selection="map", reservoir_size=128,
-                 n_threads=None, random_state=None):
+                 refresh_every=1, n_threads=None, random_state=None):
         self.n_particles = n_particles
         self.n_stages = n_stages
         self.budget = budget
@@ -154,6 +158,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         self.prior_k = prior_k
         self.selection = selection
         self.reservoir_size = reservoir_size
+        self.refresh_every = refresh_every
         self.n_threads = n_threads
         self.random_state = random_state
 
@@ -255,7 +260,8 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         return self.budget
 
     def _learn(self, X, Y, w) -> None:
-        """Extend, then resample every output tree on its memory plus the batch."""
+        """Extend every output tree to the batch, merge the batch into its memory and, when a
+        refresh is due, resample the tree on that memory."""
         rng = self._rng
         XT_batch = ((X - self.x_center_) / self.x_scale_).T
         Ys_batch = (Y - self.y_center_) / self.y_scale_
@@ -264,29 +270,45 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
             tree, self._augmented(XT_batch), Ys_batch[:, j].copy(), w, pair_i, pair_j,
             int(rng.integers(2**31 - 1))) for j, tree in enumerate(self.trees_)]
         self.n_seen_ += w.sum()
+        self.n_batches_ = getattr(self, "n_batches_", 0) + 1
+        refresh = extended[0] is None or self.n_batches_ % self.refresh_every == 0
         budget = self._budget()
-        stages = stage_limits(budget, self.max_leaf_nodes, self.n_stages)
         tau = np.inf if budget is None else float(budget)
-        memories = [m.with_batch(XT_batch, Ys_batch, w) for m in self._memories]
-        presorted = [presort(self._augmented(m.XT), pair_i, pair_j) for m in memories]
 
-        def tree_data(j: int) -> TreeData:
-            mem = memories[j]
-            perm, rank = presorted[j]
-            return TreeData(self._augmented(mem.XT), pair_i, pair_j, mem.Y[:, j].copy(), mem.w,
-                            perm, rank, tau, float(self.min_samples_split), self.n_candidates,
-                            self.n_bins, float(self.sigma2_[j]), float(self._prior_var[j]),
+        def tree_data(memory: Memory, j: int) -> TreeData:
+            XT = self._augmented(memory.XT)
+            perm, rank = presort(XT, pair_i, pair_j)
+            return TreeData(XT, pair_i, pair_j, memory.Y[:, j].copy(), memory.w, perm, rank,
+                            tau, float(self.min_samples_split), self.n_candidates, self.n_bins,
+                            float(self.sigma2_[j]), float(self._prior_var[j]),
                             self.n_features_in_)
 
+        def on_tree(memory: Memory, j: int, tree: FlatTree) -> tuple[Particle, TreeData]:
+            data = tree_data(memory, j)
+            return Particle.from_tree(data, tree.left, tree.right, tree.pair, tree.cut,
+                                      tree.times, tree.clock), data
+
+        memories = []
+        for j, tree in enumerate(extended):
+            merged = self._memories[j].with_batch(XT_batch, Ys_batch, w)
+            if tree is None:
+                memories.append(merged)
+                continue
+            part, data = on_tree(merged, j, tree)
+            memories.append(merged.subset(*leaf_memory(part, data, self.reservoir_size, rng)))
+            self.trees_[j] = FlatTree.from_particle(part, data)
+        self._memories = memories
+        if not refresh:
+            return
+        stages = stage_limits(budget, self.max_leaf_nodes, self.n_stages)
         particles: list[Particle | None] = [
-            None if tree is None else Particle.from_tree(tree_data(j), tree.left, tree.right,
-                                                         tree.pair, tree.cut, tree.times)
+            None if tree is None else on_tree(memories[j], j, tree)[0]
             for j, tree in enumerate(extended)]
         n_threads = cpu_count() if self.n_threads is None else self.n_threads
         with ThreadPoolExecutor(n_threads) if n_threads > 1 else nullcontext() as pool:
             for _ in range(self.n_sweeps):
                 for j in range(self.n_outputs_):
-                    data = tree_data(j)
+                    data = tree_data(memories[j], j)
                     self._set_ranking(data, memories[j], j)
                     particles[j] = conditional_smc(data, stages, self.n_particles, rng,
                                                    reference=particles[j], pool=pool,
@@ -294,9 +316,9 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
                     self.sigma2_[j] = self._gibbs_sigma2(particles[j], j, rng)
                     data.sigma2 = float(self.sigma2_[j])
                     self.trees_[j] = FlatTree.from_particle(particles[j], data)
-        for j in range(self.n_outputs_):
-            keep, weights = leaf_memory(particles[j], tree_data(j), self.reservoir_size, rng)
-            self._memories[j] = memories[j].subset(keep, weights)
+                    if _ == self.n_sweeps - 1:
+                        self._memories[j] = memories[j].subset(
+                            *leaf_memory(particles[j], data, self.reservoir_size, rng))
 
     def _set_scalers(self, X, Y, w) -> None:
         total = w.sum()
