@@ -1,7 +1,11 @@
 #!/usr/bin/env bash
-# The project's main job: install the package and run the quick-start example.
+# The project's main job: install the package with its RL extra and distil the shipped
+# CartPole oracle into Q-BSP trees (fidelity and gameplay table; model and rules saved to
+# qbsp-output/).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-python -m pip install -e .
-python examples/quickstart.py
+# The CPU build of torch first: a plain torch requirement resolved alone may pull a CUDA build.
+python -m pip install "torch==2.13.0"
+python -m pip install -e ".[rl]"
+qbsp distill CartPole-v1

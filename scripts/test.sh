@@ -5,7 +5,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-python -m pip install -e ".[test,docs]"
+# The CPU build of torch first: a plain torch requirement resolved alone may pull a CUDA build.
+python -m pip install "torch==2.13.0"
+python -m pip install -e ".[test,docs,rl]"
 python -m ruff --version
 python -m pytest --version
 python -m sphinx --version

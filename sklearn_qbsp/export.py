@@ -58,6 +58,8 @@ def export_text(model, feature_names=None, output_names=None, decimals: int = 3)
         The rules, one line per node.
     """
     check_is_fitted(model)
+    if hasattr(model, "value_"):
+        return _export_dueling(model, feature_names, output_names, decimals)
     d = model.n_features_in_
     if feature_names is None:
         feature_names = [f"x{i}" for i in range(d)]
@@ -91,3 +93,23 @@ def export_text(model, feature_names=None, output_names=None, decimals: int = 3)
             stack.append((tree.right[node], depth + 1, "else: "))
             stack.append((tree.left[node], depth + 1, ""))
     return "\n".join(lines) + "\n"
+
+
+def _export_dueling(model, feature_names, output_names, decimals: int) -> str:
+    """Value tree, then advantage trees: ``Q(s, a) = V(s) + A(s, a)``."""
+    n_actions = model.n_outputs_
+    if output_names is None:
+        output_names = [f"action {a}" for a in range(n_actions)]
+    output_names = list(output_names)
+    if len(output_names) != n_actions:
+        raise ValueError(f"output_names has {len(output_names)} names but the model has "
+                         f"{n_actions} actions.")
+    text = ["Q(s, a) = V(s) + A(s, a); the greedy action maximises A.\n",
+            "V (state value):\n", export_text(model.value_, feature_names, decimals=decimals)]
+    if n_actions == 2:
+        text += [f"{output_names[0]} - {output_names[1]} (the Q gap; A = +/- gap / 2):\n",
+                 export_text(model.advantage_, feature_names, decimals=decimals)]
+    else:
+        text.append(export_text(model.advantage_, feature_names,
+                                [f"A({name})" for name in output_names], decimals))
+    return "".join(text)

@@ -1,0 +1,216 @@
+"""Value-plus-advantage Q-BSP trees: the greedy action from the advantage trees alone."""
+
+from __future__ import annotations
+
+from numbers import Integral
+
+import numpy as np
+from sklearn.base import BaseEstimator, RegressorMixin, _fit_context
+from sklearn.utils import check_random_state
+from sklearn.utils._param_validation import Interval
+from sklearn.utils.validation import check_is_fitted, validate_data
+
+from .tree import QBSPRegressor
+
+#: Parameters handed to both the value and the advantage regressors.
+_SHARED = ("n_particles", "n_stages", "min_samples_split", "n_candidates", "n_bins",
+           "n_sweeps", "prior_k", "selection", "reservoir_size", "refresh_every", "n_threads")
+
+
+class DuelingQBSPRegressor(RegressorMixin, BaseEstimator):
+    """Q-values as ``Q(s, a) = V(s) + A(s, a)`` with Q-BSP trees for ``V`` and ``A``.
+
+    Per-action regression trees fit each ``Q(., a)`` well, yet where the actions' values are
+    close their independent errors swamp the gap and the greedy action is lost. As in a
+    dueling network, this estimator fits one tree to the state value ``V = mean_a Q`` and the
+    advantages ``A = Q - V`` separately: with two actions a single tree fits the gap
+    ``Q_0 - Q_1``; with more, one tree per action fits ``A_a`` (with the ranking term across
+    them). The greedy action is the argmax of the advantage trees alone.
+
+    Parameters
+    ----------
+    value_leaves : int, default=22
+        Leaves of the value tree.
+    advantage_leaves : int, default=22
+        Leaves of each advantage tree.
+    rank_weight : float, default=1.0
+        Ranking term across the advantage trees (three or more actions).
+    random_state : int or None, default=None
+        Seeds both regressors.
+    n_particles, n_stages, min_samples_split, n_candidates, n_bins, n_sweeps, prior_k, \
+selection, reservoir_size, refresh_every, n_threads
+        Passed to both :class:`QBSPRegressor` instances.
+
+    Attributes
+    ----------
+    value_ : QBSPRegressor
+        The tree of ``V``.
+    advantage_ : QBSPRegressor
+        The tree of ``Q_0 - Q_1`` (two actions) or the trees of ``A_a``.
+    n_outputs_ : int
+        Number of actions.
+    """
+
+    _parameter_constraints: dict = {
+        **{name: QBSPRegressor._parameter_constraints[name] for name in _SHARED},
+        "value_leaves": [Interval(Integral, 1, None, closed="left")],
+        "advantage_leaves": [Interval(Integral, 1, None, closed="left")],
+        "rank_weight": QBSPRegressor._parameter_constraints["rank_weight"],
+        "random_state": ["random_state"],
+    }
+
+    def __init__(self, value_leaves=22, advantage_leaves=22, *, rank_weight=1.0, n_particles=20,
+                 n_stages=8, min_samples_split=2, n_candidates=8, n_bins=32, n_sweeps=1,
+                 prior_k=2.0, selection="map", reservoir_size=128, refresh_every=1,
+                 n_threads=None, random_state=None):
+        self.value_leaves = value_leaves
+        self.advantage_leaves = advantage_leaves
+        self.rank_weight = rank_weight
+        self.n_particles = n_particles
+        self.n_stages = n_stages
+        self.min_samples_split = min_samples_split
+        self.n_candidates = n_candidates
+        self.n_bins = n_bins
+        self.n_sweeps = n_sweeps
+        self.prior_k = prior_k
+        self.selection = selection
+        self.reservoir_size = reservoir_size
+        self.refresh_every = refresh_every
+        self.n_threads = n_threads
+        self.random_state = random_state
+
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.target_tags.multi_output = True
+        tags.target_tags.single_output = False
+        return tags
+
+    def _targets(self, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        value = Q.mean(axis=1)
+        if Q.shape[1] == 2:
+            return value, Q[:, 0] - Q[:, 1]
+        return value, Q - value[:, None]
+
+    def _validate(self, X, Q, first: bool):
+        X, Q = validate_data(self, X, Q, reset=first, multi_output=True, y_numeric=True,
+                             dtype=np.float64)
+        if Q.ndim != 2 or Q.shape[1] < 2:
+            raise ValueError("DuelingQBSPRegressor needs Q-values of at least two actions, "
+                             f"got y of shape {Q.shape}")
+        if not first and Q.shape[1] != self.n_outputs_:
+            raise ValueError(f"y has {Q.shape[1]} actions but DuelingQBSPRegressor was fitted "
+                             f"with {self.n_outputs_}.")
+        return X, Q
+
+    def _new(self) -> None:
+        shared = {name: getattr(self, name) for name in _SHARED}
+        seed = check_random_state(self.random_state).randint(2**31 - 1, size=2)
+        self.value_ = QBSPRegressor(max_leaf_nodes=self.value_leaves, random_state=seed[0],
+                                    **shared)
+        self.advantage_ = QBSPRegressor(max_leaf_nodes=self.advantage_leaves,
+                                        rank_weight=self.rank_weight, random_state=seed[1],
+                                        **shared)
+
+    @_fit_context(prefer_skip_nested_validation=True)
+    def fit(self, X, y, sample_weight=None):
+        """Fit the value and advantage trees to Q-values ``y`` of shape (n, n_actions).
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features)
+            States.
+        y : array-like of shape (n_samples, n_actions)
+            Q-values.
+        sample_weight : array-like of shape (n_samples,), default=None
+            Non-negative weights.
+
+        Returns
+        -------
+        self : DuelingQBSPRegressor
+            The fitted estimator.
+        """
+        X, Q = self._validate(X, y, first=True)
+        self.n_outputs_ = Q.shape[1]
+        self._new()
+        value, advantage = self._targets(Q)
+        self.value_.fit(X, value, sample_weight)
+        self.advantage_.fit(X, advantage, sample_weight)
+        return self
+
+    @_fit_context(prefer_skip_nested_validation=True)
+    def partial_fit(self, X, y, sample_weight=None):
+        """Update both regressors with a batch (see :meth:`QBSPRegressor.partial_fit`).
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features)
+            States.
+        y : array-like of shape (n_samples, n_actions)
+            Their Q-values.
+        sample_weight : array-like of shape (n_samples,), default=None
+            Non-negative weights.
+
+        Returns
+        -------
+        self : DuelingQBSPRegressor
+            The updated estimator; a batch that fails validation leaves it unchanged.
+        """
+        first = not hasattr(self, "value_")
+        X, Q = self._validate(X, y, first=first)
+        value, advantage = self._targets(Q)
+        if first:
+            self.n_outputs_ = Q.shape[1]
+            self._new()
+        else:
+            self.value_._validate_batch(X, value, sample_weight, first=False)
+            self.advantage_._validate_batch(X, advantage, sample_weight, first=False)
+        self.value_.partial_fit(X, value, sample_weight)
+        self.advantage_.partial_fit(X, advantage, sample_weight)
+        return self
+
+    def predict_advantage(self, X) -> np.ndarray:
+        """Advantages ``A(s, a)`` of shape (n, n_actions); their argmax is the greedy action."""
+        check_is_fitted(self)
+        advantage = self.advantage_.predict(X)
+        if self.n_outputs_ == 2:
+            return np.column_stack((advantage / 2, -advantage / 2))
+        return advantage
+
+    def predict(self, X, return_std=False):
+        """Q-values ``V + A`` of shape (n, n_actions), optionally with a standard deviation.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features)
+            States.
+        return_std : bool, default=False
+            Also return the predictive standard deviation, the value and advantage trees'
+            taken as independent.
+
+        Returns
+        -------
+        Q : ndarray of shape (n_samples, n_actions)
+        std : ndarray of shape (n_samples, n_actions)
+            Only with ``return_std=True``.
+        """
+        check_is_fitted(self)
+        X = validate_data(self, X, reset=False, dtype=np.float64)
+        q = self.value_.predict(X)[:, None] + self.predict_advantage(X)
+        if not return_std:
+            return q
+        _, value_std = self.value_.predict(X, return_std=True)
+        _, adv_std = self.advantage_.predict(X, return_std=True)
+        if self.n_outputs_ == 2:
+            adv_std = np.column_stack((adv_std, adv_std)) / 2
+        return q, np.sqrt(value_std[:, None] ** 2 + adv_std**2)
+
+    def get_n_leaves(self) -> int:
+        """Leaves of the value and advantage trees together."""
+        check_is_fitted(self)
+        return self.value_.get_n_leaves() + self.advantage_.get_n_leaves()
+
+    @property
+    def feature_importances_(self) -> np.ndarray:
+        """Impurity importances of the advantage trees, which decide the greedy action."""
+        check_is_fitted(self)
+        return self.advantage_.feature_importances_

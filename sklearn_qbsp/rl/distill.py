@@ -1,0 +1,160 @@
+"""The distillation loop: collect, partial_fit, evaluate, keep the best iterate."""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from ..dueling import DuelingQBSPRegressor
+from .evaluate import evaluate_policy
+from .oracle import as_oracle
+from .rollouts import RolloutStream
+
+#: The default student's leaf budget per action: 2 x 22 = 44 for CartPole (the thesis' tree
+#: had 45) and 3 x 22 = 66 for MountainCar (thesis: 68), shared evenly by its trees.
+LEAVES_PER_ACTION = 22
+
+
+@dataclass
+class Iteration:
+    """What one iteration of :func:`distill` measured."""
+
+    iteration: int
+    acting: str
+    n_samples: int
+    mae: float
+    rmse: float
+    agreement: float
+    leaves: int
+    mean_return: float
+    std_return: float
+
+
+def default_student(n_actions: int, seed: int = 0) -> DuelingQBSPRegressor:
+    """The student :func:`distill` uses when given none: value and advantage trees sharing
+    ``LEAVES_PER_ACTION * n_actions`` leaves (one advantage tree for two actions, one per
+    action otherwise).
+
+    Measured on CartPole-v1 with the shipped oracle, 44 leaves, 6 batches of 5,000: per-action
+    trees agreed with the oracle's action on 0.73-0.78 of held-out states and played 80-260;
+    value and advantage trees agreed on 0.75-0.92 and played 330-500.
+    """
+    n_trees = 2 if n_actions == 2 else n_actions + 1
+    leaves = round(LEAVES_PER_ACTION * n_actions / n_trees)
+    return DuelingQBSPRegressor(leaves, leaves, random_state=seed)
+
+
+def q_gap_weights(Q: np.ndarray) -> np.ndarray:
+    """Per-state weights ``max_a Q - min_a Q``, normalised to mean one (VIPER's weighting):
+    states where the action matters count more."""
+    gap = Q.max(axis=1) - Q.min(axis=1)
+    mean = gap.mean()
+    return gap / mean if mean > 0 else np.ones(len(Q))
+
+
+def fidelity(model, S: np.ndarray, Q: np.ndarray) -> dict[str, float]:
+    """MAE and RMSE of the predicted Q-values and the share of states with the oracle's
+    greedy action."""
+    pred = np.asarray(model.predict(S)).reshape(Q.shape)
+    return {"mae": float(np.abs(pred - Q).mean()),
+            "rmse": float(np.sqrt(((pred - Q) ** 2).mean())),
+            "agreement": float((pred.argmax(axis=1) == Q.argmax(axis=1)).mean())}
+
+
+def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
+            batch_size: int = 5000, acting: str = "dagger", beta: float = 0.5,
+            weight_by_gap: bool = True, test_size: int = 10_000, eval_episodes: int = 20,
+            max_episode_steps: int | None = None, keep_best: bool = True, seed: int = 0,
+            progress: bool = True):
+    """Distil an oracle's Q-function into ``estimator`` by playing ``env_id``.
+
+    Each iteration plays ``batch_size`` steps, labels every visited state with the oracle's
+    Q-values, feeds them to ``estimator.partial_fit`` and measures fidelity on a held-out set
+    of oracle transitions and the student's return.
+
+    Parameters
+    ----------
+    env_id : str
+        A gymnasium environment with Box observations and Discrete actions.
+    oracle : str, callable, torch module or None, default=None
+        The teacher: None loads the shipped oracle of ``env_id``; a path loads an oracle file;
+        a torch module or any callable maps (n, d) states to (n, m) Q-values.
+    estimator : regressor with partial_fit, default=None
+        The student, any regressor with ``partial_fit`` and a ``predict`` that returns
+        (n, n_actions) Q-values; None uses :func:`default_student`.
+    iterations : int, default=8
+        Batches to collect and learn.
+    batch_size : int, default=5000
+        Steps per batch.
+    acting : {"dagger", "oracle", "student"}, default="dagger"
+        Who acts after the first batch (always the oracle's): a mixture where the oracle acts
+        with probability ``beta`` at each step, the oracle alone, or the student alone.
+    beta : float, default=0.5
+        The oracle's share of the steps for ``acting="dagger"``.
+    weight_by_gap : bool, default=True
+        Weight states by their Q-gap (see :func:`q_gap_weights`).
+    test_size : int, default=10000
+        Held-out oracle transitions for MAE, RMSE and action agreement.
+    eval_episodes : int, default=20
+        Episodes of the student's return per iteration (0 skips the evaluation).
+    max_episode_steps : int or None, default=None
+        Episode cap for collection and evaluation (gymnasium's own when None).
+    keep_best : bool, default=True
+        Return the iterate with the best return (then agreement) rather than the last.
+    seed : int, default=0
+        Seeds the rollouts, the evaluation episodes and the default student.
+    progress : bool, default=True
+        Show a progress bar (tqdm) with each iteration's figures.
+
+    Returns
+    -------
+    estimator : regressor
+        The distilled student.
+    history : list of dict
+        One :class:`Iteration` (as a dict) per iteration.
+    """
+    if acting not in ("dagger", "oracle", "student"):
+        raise ValueError(f"acting must be 'dagger', 'oracle' or 'student', got {acting!r}")
+    teacher = as_oracle(env_id if oracle is None else oracle)
+    train = RolloutStream(env_id, teacher, seed=seed, max_episode_steps=max_episode_steps)
+    test = RolloutStream(env_id, teacher, seed=seed + 1_000_000,
+                         max_episode_steps=max_episode_steps).batch(test_size)
+    student = default_student(int(train.env.action_space.n), seed) if estimator is None \
+        else estimator
+    history: list[dict] = []
+    best, best_key = student, None
+    bar = _progress(iterations, env_id) if progress else None
+    for it in range(iterations):
+        mode = "oracle" if it == 0 or acting == "oracle" else acting
+        share = {"oracle": 1.0, "dagger": beta, "student": 0.0}[mode]
+        batch = train.batch(batch_size, student=None if it == 0 else student.predict,
+                            beta=share)
+        weights = q_gap_weights(batch.Q) if weight_by_gap else None
+        student.partial_fit(batch.S, batch.Q, sample_weight=weights)
+        scores = fidelity(student, test.S, test.Q)
+        mean_ret, std_ret = (evaluate_policy(env_id, student, n_episodes=eval_episodes,
+                                             seed=seed + 2_000_000,
+                                             max_episode_steps=max_episode_steps)
+                             if eval_episodes else (np.nan, np.nan))
+        record = Iteration(it, mode, (it + 1) * batch_size, scores["mae"], scores["rmse"],
+                           scores["agreement"], int(student.get_n_leaves()), float(mean_ret),
+                           float(std_ret))
+        history.append(asdict(record))
+        key = (np.nan_to_num(mean_ret, nan=-np.inf), scores["agreement"])
+        if keep_best and (best_key is None or key > best_key):
+            best, best_key = copy.deepcopy(student), key
+        if bar is not None:
+            bar.set_postfix(ret=f"{mean_ret:.1f}", agree=f"{scores['agreement']:.3f}",
+                            leaves=record.leaves)
+            bar.update()
+    if bar is not None:
+        bar.close()
+    return (best if keep_best else student), history
+
+
+def _progress(total: int, env_id: str):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=f"distilling {env_id}", unit="batch")

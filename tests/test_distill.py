@@ -1,0 +1,103 @@
+"""Distillation: rollouts, the dueling student, distill's loop and the qbsp command."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("gymnasium")
+
+from sklearn_qbsp import DuelingQBSPRegressor, QBSPRegressor
+from sklearn_qbsp.cli import main
+from sklearn_qbsp.rl.distill import default_student, distill, q_gap_weights
+from sklearn_qbsp.rl.oracle import load_oracle
+from sklearn_qbsp.rl.rollouts import RolloutStream
+
+
+def test_rollouts_are_reproducible_and_labelled_by_the_oracle():
+    oracle = load_oracle("CartPole-v1")
+    a = RolloutStream("CartPole-v1", oracle, seed=3).batch(600)
+    b = RolloutStream("CartPole-v1", oracle, seed=3).batch(600)
+    np.testing.assert_array_equal(a.S, b.S)
+    np.testing.assert_allclose(a.Q, oracle(a.S))
+    assert a.S.shape == (600, 4) and a.Q.shape == (600, 2)
+    # The shipped oracle balances the pole for the whole first episode.
+    assert b.returns == [] or b.returns[0] == 500.0
+    # A student that always pushes left fails fast: many short episodes in the batch.
+    left = RolloutStream("CartPole-v1", oracle, seed=3).batch(
+        600, student=lambda s: np.tile([1.0, 0.0], (len(s), 1)), beta=0.0)
+    assert len(left.returns) > 10 and max(left.returns) < 30
+
+
+def test_dueling_regressor_keeps_the_greedy_action_where_per_action_trees_lose_it():
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1, 1, size=(4000, 3))
+    base = 3 * np.sin(2 * X[:, 0]) + 2 * X[:, 1] ** 2
+    Q = np.column_stack([base, base + 0.2 * np.tanh(5 * (X[:, 2] - 0.3 * X[:, 0]))])
+    X_test = rng.uniform(-1, 1, size=(4000, 3))
+    b = 3 * np.sin(2 * X_test[:, 0]) + 2 * X_test[:, 1] ** 2
+    Q_test = np.column_stack([b, b + 0.2 * np.tanh(5 * (X_test[:, 2] - 0.3 * X_test[:, 0]))])
+    dueling = DuelingQBSPRegressor(8, 8, random_state=0).fit(X, Q)
+    per_action = QBSPRegressor(max_leaf_nodes=8, random_state=0).fit(X, Q)
+
+    def agreement(model):
+        return (model.predict(X_test).argmax(axis=1) == Q_test.argmax(axis=1)).mean()
+
+    assert dueling.get_n_leaves() <= 16 == per_action.get_n_leaves()
+    # Measured: 0.96 against 0.52 (chance is 0.5).
+    assert agreement(dueling) > 0.9 > 0.6 > agreement(per_action)
+    mean, std = dueling.predict(X_test, return_std=True)
+    assert mean.shape == std.shape == Q_test.shape and np.all(std > 0)
+    with pytest.raises(ValueError, match="at least two actions"):
+        DuelingQBSPRegressor().fit(X, Q[:, 0])
+
+
+def test_default_student_shares_the_leaf_budget():
+    assert default_student(2).get_params()["value_leaves"] == 22
+    three = default_student(3)
+    assert 4 * three.get_params()["advantage_leaves"] <= 68
+
+
+def test_q_gap_weights():
+    Q = np.array([[1.0, 1.0], [0.0, 2.0], [5.0, 3.0]])
+    np.testing.assert_allclose(q_gap_weights(Q), [0.0, 1.5, 1.5])
+
+
+def test_distill_short_run_records_history():
+    model, history = distill("CartPole-v1", iterations=2, batch_size=800, test_size=500,
+                             eval_episodes=2, progress=False, seed=0)
+    assert [h["iteration"] for h in history] == [0, 1]
+    assert history[0]["acting"] == "oracle" and history[1]["acting"] == "dagger"
+    assert all(h["leaves"] <= 44 and 0 <= h["agreement"] <= 1 for h in history)
+    assert model.predict(np.zeros((3, 4))).shape == (3, 2)
+    with pytest.raises(ValueError, match="acting"):
+        distill("CartPole-v1", acting="random", progress=False)
+
+
+def test_qbsp_command_end_to_end(tmp_path, capsys):
+    assert main(["distill", "CartPole-v1", "--iterations", "2", "--batch-size", "800",
+                 "--eval-episodes", "2", "--episodes", "3", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "student" in out and "oracle" in out and "MAE" in out
+    model = tmp_path / "CartPole-v1.joblib"
+    assert model.is_file() and (tmp_path / "CartPole-v1.rules.txt").is_file()
+    assert main(["evaluate", str(model), "--episodes", "2"]) == 0
+    assert "CartPole-v1:" in capsys.readouterr().out
+    assert main(["rules", str(model)]) == 0
+    assert "pole_angle" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["distill", "Foo-v0"], "no shipped oracle"),
+    (["evaluate", "missing.joblib"], "no such model file"),
+])
+def test_qbsp_command_errors_are_one_line(argv, message, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("qbsp: error:") and message in err and err.count("\n") == 1
+
+
+def test_qbsp_rejects_a_file_that_is_not_a_model(tmp_path, capsys):
+    bogus = tmp_path / "bogus.joblib"
+    bogus.write_text("not a model")
+    assert main(["rules", str(bogus)]) == 2
+    assert "is not a model saved by 'qbsp distill'" in capsys.readouterr().err

@@ -1,0 +1,151 @@
+"""DQN oracles: shipped files, the oracle file format, the trainer and greedy evaluation."""
+
+from importlib import resources
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+gym = pytest.importorskip("gymnasium")
+
+from sklearn_qbsp.rl import QNetwork, TorchOracle, evaluate_policy, load_oracle, train_dqn  # noqa: E402
+from sklearn_qbsp.rl.oracle import SHIPPED, as_oracle, save_oracle  # noqa: E402
+
+SHAPES = {"CartPole-v1": (4, 2), "MountainCar-v0": (2, 3), "Acrobot-v1": (6, 3)}
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Small networks run fastest on one thread, and the test machine may be shared."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.mark.parametrize("env_id", SHIPPED)
+def test_shipped_oracle_loads_and_maps_states_to_q_values(env_id):
+    path = resources.files("sklearn_qbsp.rl") / "pretrained" / f"{env_id}.pt"
+    with resources.as_file(path) as file:
+        data = torch.load(file, weights_only=True)
+    assert data["format"] == 1 and data["env_id"] == env_id
+    assert data["train"]["eval_episodes"] == 100
+
+    oracle = load_oracle(env_id)
+    d, m = SHAPES[env_id]
+    assert (oracle.env_id, oracle.obs_dim, oracle.n_actions) == (env_id, d, m)
+    assert isinstance(oracle.network, QNetwork)
+    states = np.random.default_rng(0).normal(size=(7, d))
+    Q = oracle(states)
+    assert Q.shape == (7, m) and Q.dtype == np.float64 and np.isfinite(Q).all()
+    np.testing.assert_allclose(oracle(states[3]), Q[3], rtol=1e-5, atol=1e-5)
+
+
+def test_oracle_rejects_wrong_number_of_observations():
+    oracle = load_oracle("CartPole-v1")
+    with pytest.raises(ValueError, match="oracle for CartPole-v1 expects 4 observations, got 6"):
+        oracle(np.zeros((3, 6)))
+
+
+def test_unknown_env_id_is_rejected():
+    with pytest.raises(ValueError, match=r"no shipped oracle for 'Foo-v0'; shipped: CartPole-v1"):
+        load_oracle("Foo-v0")
+
+
+def test_missing_corrupt_and_mismatched_files_are_rejected(tmp_path):
+    with pytest.raises(ValueError, match="does not exist"):
+        load_oracle(tmp_path / "absent.pt")
+
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"this is not a torch file")
+    with pytest.raises(ValueError, match=r"corrupt\.pt is not a sklearn-qbsp oracle \("):
+        load_oracle(corrupt)
+
+    not_oracle = tmp_path / "plain.pt"
+    torch.save({"weights": torch.zeros(3)}, not_oracle)
+    with pytest.raises(ValueError, match=r"is not a sklearn-qbsp oracle \(missing format"):
+        load_oracle(not_oracle)
+
+    mismatched = tmp_path / "mismatched.pt"
+    save_oracle(QNetwork(4, 2, (8,)), mismatched, "CartPole-v1", {})
+    data = torch.load(mismatched, weights_only=True)
+    data["hidden"] = [16]
+    torch.save(data, mismatched)
+    with pytest.raises(ValueError, match="network does not match"):
+        load_oracle(mismatched)
+
+
+def test_save_load_round_trip(tmp_path):
+    torch.manual_seed(0)
+    net = QNetwork(3, 2, (8, 8))
+    path = tmp_path / "oracle.pt"
+    info = {"seed": np.int64(3), "hidden": (8, 8), "torch": torch.__version__}
+    save_oracle(net, path, "Custom-v0", info)
+    oracle = load_oracle(path)
+    assert oracle.env_id == "Custom-v0"
+    assert oracle.train_info == {"seed": 3, "hidden": [8, 8], "torch": str(torch.__version__)}
+    X = np.random.default_rng(1).normal(size=(5, 3))
+    with torch.no_grad():
+        expected = net(torch.as_tensor(X, dtype=torch.float32)).numpy()
+    np.testing.assert_allclose(oracle(X), expected, rtol=1e-6)
+
+
+def test_from_module_and_as_oracle():
+    module = torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.ReLU(), torch.nn.Linear(8, 2))
+    oracle = TorchOracle.from_module(module)
+    assert (oracle.obs_dim, oracle.n_actions) == (4, 2)
+    assert oracle(np.zeros((2, 4))).shape == (2, 2)
+    assert isinstance(as_oracle(module), TorchOracle)
+    assert as_oracle("CartPole-v1").env_id == "CartPole-v1"
+
+    def q_function(X):
+        return np.zeros((len(X), 2))
+
+    assert as_oracle(q_function) is q_function
+    with pytest.raises(TypeError, match="cannot use a int as an oracle"):
+        as_oracle(3)
+
+
+def test_train_dqn_is_reproducible():
+    first, history = train_dqn("CartPole-v1", total_steps=2000, seed=0, eval_episodes=3)
+    second, _ = train_dqn("CartPole-v1", total_steps=2000, seed=0, eval_episodes=3)
+    assert history["steps"] == 2000 and history["evals"]
+    assert first.state_dict().keys() == second.state_dict().keys()
+    for key, value in first.state_dict().items():
+        assert torch.equal(value, second.state_dict()[key]), key
+
+
+def test_shipped_cartpole_oracle_plays_well():
+    mean, _ = evaluate_policy("CartPole-v1", load_oracle("CartPole-v1"), n_episodes=5)
+    assert mean >= 450
+
+
+class _ConstantRegressor:
+    """A fitted-regressor stand-in whose Q-values always prefer ``action``."""
+
+    def __init__(self, action, n_actions):
+        self.action, self.n_actions = action, n_actions
+
+    def predict(self, X):
+        Q = np.zeros((len(X), self.n_actions))
+        Q[:, self.action] = 1.0
+        return Q
+
+
+def test_evaluate_policy_accepts_regressors_and_callables():
+    regressor = _ConstantRegressor(1, 2)
+    from_predict = evaluate_policy("CartPole-v1", regressor, n_episodes=4, seed=3)
+    from_callable = evaluate_policy("CartPole-v1", regressor.predict, n_episodes=4, seed=3)
+    assert from_predict == from_callable
+    capped, _ = evaluate_policy("CartPole-v1", load_oracle("CartPole-v1"), n_episodes=2,
+                                max_episode_steps=200)
+    assert capped <= 200
+
+
+def test_evaluate_policy_rejects_bad_environments_and_policies():
+    with pytest.raises(ValueError, match=r"Pendulum-v1 has Box actions; .*Discrete"):
+        evaluate_policy("Pendulum-v1", lambda X: np.zeros((len(X), 1)), n_episodes=1)
+    with pytest.raises(ValueError, match="unknown environment 'Foo-v0'"):
+        evaluate_policy("Foo-v0", lambda X: X, n_episodes=1)
+    with pytest.raises(ValueError, match=r"shape \(1, 3\) for 1 states; CartPole-v1 needs"):
+        evaluate_policy("CartPole-v1", _ConstantRegressor(0, 3), n_episodes=1)
