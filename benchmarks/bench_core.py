@@ -33,7 +33,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, is_dataclass
 from pathlib import Path
 from typing import Any
 
@@ -394,7 +394,7 @@ def stamp(sizes: Sizes, quick: bool, digest: str) -> dict[str, Any]:
         "date_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "seeds": {"data": DATA_SEED, "predict_data": PREDICT_SEED, "model": MODEL_SEED},
         "quick": quick,
-        "sizes": asdict(sizes),
+        "sizes": asdict(sizes) if is_dataclass(sizes) else dict(sizes),
     }
 
 
