@@ -64,7 +64,7 @@ def fidelity(model, S: np.ndarray, Q: np.ndarray) -> dict[str, float]:
 
 
 def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
-            batch_size: int = 5000, acting: str = "dagger", beta: float = 0.5,
+            batch_size: int = 5000, acting: str = "dagger", beta: float = 0.8,
             weight_by_gap: bool = True, test_size: int = 10_000, eval_episodes: int = 20,
             max_episode_steps: int | None = None, keep_best: bool = True, seed: int = 0,
             progress: bool = True):
@@ -91,8 +91,10 @@ def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
     acting : {"dagger", "oracle", "student"}, default="dagger"
         Who acts after the first batch (always the oracle's): a mixture where the oracle acts
         with probability ``beta`` at each step, the oracle alone, or the student alone.
-    beta : float, default=0.5
-        The oracle's share of the steps for ``acting="dagger"``.
+    beta : float, default=0.8
+        The oracle's share of the steps for ``acting="dagger"``. Measured with the default
+        student (seed 0, 100 episodes of the best iterate): 0.5 gave CartPole-v1 494.61 and
+        MountainCar-v0 -126.42, 0.8 gave 500.00 and -111.30.
     weight_by_gap : bool, default=True
         Weight states by their Q-gap (see :func:`q_gap_weights`).
     test_size : int, default=10000
