@@ -250,6 +250,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         self._noise_scale = sigma2_hat * gammainccinv(_NOISE_SHAPE, _NOISE_QUANTILE)
         self.sigma2_ = sigma2_hat.copy()
         self.n_seen_ = 0.0
+        self.n_batches_ = 0
         self._memories = [Memory.empty(self.n_features_in_, self.n_outputs_)
                           for _ in range(self.n_outputs_)]
         self.trees_: list[FlatTree | None] = [None] * self.n_outputs_
@@ -270,7 +271,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
             tree, self._augmented(XT_batch), Ys_batch[:, j].copy(), w, pair_i, pair_j,
             int(rng.integers(2**31 - 1))) for j, tree in enumerate(self.trees_)]
         self.n_seen_ += w.sum()
-        self.n_batches_ = getattr(self, "n_batches_", 0) + 1
+        self.n_batches_ += 1
         refresh = extended[0] is None or self.n_batches_ % self.refresh_every == 0
         budget = self._budget()
         tau = np.inf if budget is None else float(budget)
