@@ -1,0 +1,43 @@
+"""Formal verification of Q-BSP policies with Z3, exactly in linear real arithmetic.
+
+Needs the ``verify`` extra (``pip install sklearn-qbsp[verify]``: z3-solver). A fitted tree,
+forest or dueling model becomes a :class:`TreePolicy` (:func:`as_policy`) whose cuts are linear
+inequalities and whose action is the argmax of its action scores, ties to the lowest action as
+:func:`numpy.argmax` breaks them. :func:`bounded_safety` proves a bound on one coordinate of
+the linear closed loop ``x' = A x + B u`` up to a horizon, or finds a replayable
+counterexample; :func:`inductive_invariant` proves it for every horizon from an invariant set
+and :func:`find_invariant` searches for one. :func:`cartpole_linear` is CartPole's linearised
+Euler step.
+"""
+
+from .dynamics import ReachBounds, cartpole_linear, simulate
+from .encode import PolicyEncoder, StepEncoding
+from .policy import LinearTree, TreePolicy, as_policy, greedy_actions
+from .safety import (
+    InvariantResult,
+    InvariantSearch,
+    SafetyResult,
+    bounded_safety,
+    find_invariant,
+    inductive_invariant,
+    template_directions,
+)
+
+__all__ = [
+    "InvariantResult",
+    "InvariantSearch",
+    "LinearTree",
+    "PolicyEncoder",
+    "ReachBounds",
+    "SafetyResult",
+    "StepEncoding",
+    "TreePolicy",
+    "as_policy",
+    "bounded_safety",
+    "cartpole_linear",
+    "find_invariant",
+    "greedy_actions",
+    "inductive_invariant",
+    "simulate",
+    "template_directions",
+]

@@ -1,0 +1,235 @@
+"""Greedy policies of fitted Q-BSP models as plain linear-cut trees.
+
+A :class:`TreePolicy` is what the verifier reads: trees whose every cut is one linear
+inequality in the original features, and an action that is the argmax, ties to the lowest
+index as :func:`numpy.argmax` breaks them, of a fixed linear combination of the trees' leaf
+values. :func:`as_policy` builds one from a fitted :class:`~sklearn_qbsp.QBSPRegressor`,
+:class:`~sklearn_qbsp.DuelingQBSPRegressor` or :class:`~sklearn_qbsp.QBSPForestRegressor`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from sklearn.utils.validation import check_is_fitted
+
+from ..dueling import DuelingQBSPRegressor
+from ..forest import QBSPForestRegressor
+from ..tree import QBSPRegressor
+
+
+@dataclass(frozen=True)
+class LinearTree:
+    """A binary tree whose cuts are linear inequalities.
+
+    A row ``x`` at internal node ``k`` goes to child ``left[k]`` when
+    ``coef[k] @ x <= threshold[k]`` and to ``left[k] + 1`` otherwise; node ``k`` is a leaf
+    when ``left[k] < 0``.
+
+    Parameters
+    ----------
+    left : ndarray of shape (n_nodes,)
+        First child of every node, negative at leaves.
+    coef : ndarray of shape (n_nodes, n_features)
+        Cut coefficients, original feature units (rows of leaves are ignored).
+    threshold : ndarray of shape (n_nodes,)
+        Cut thresholds.
+    value : ndarray of shape (n_nodes,)
+        Leaf values (entries of internal nodes are ignored).
+    """
+
+    left: np.ndarray
+    coef: np.ndarray
+    threshold: np.ndarray
+    value: np.ndarray
+
+    @property
+    def n_nodes(self) -> int:
+        """Number of nodes."""
+        return self.left.shape[0]
+
+    def parents(self) -> np.ndarray:
+        """Parent of every node (-1 at the root)."""
+        parent = np.full(self.n_nodes, -1, dtype=np.int64)
+        for k in np.flatnonzero(self.left >= 0):
+            parent[self.left[k]] = parent[self.left[k] + 1] = k
+        return parent
+
+    def apply(self, X: np.ndarray) -> np.ndarray:
+        """Leaf reached by every row of ``X``, in floating point as the fitted model routes."""
+        node = np.zeros(X.shape[0], dtype=np.int64)
+        active = self.left[node] >= 0
+        while active.any():
+            k = node[active]
+            proj = (X[active] * self.coef[k]).sum(axis=1)
+            node[active] = self.left[k] + (proj > self.threshold[k])
+            active = self.left[node] >= 0
+        return node
+
+
+@dataclass(frozen=True)
+class TreePolicy:
+    """The greedy policy ``argmax_a (offset[a] + sum_k weight[a, k] * trees[k](x))``.
+
+    Ties go to the lowest action, as :func:`numpy.argmax` breaks them.
+
+    Parameters
+    ----------
+    trees : tuple of LinearTree
+        The trees whose leaf values make the action scores.
+    weight : ndarray of shape (n_actions, n_trees)
+        How much each tree adds to each action's score.
+    offset : ndarray of shape (n_actions,)
+        Constant part of each action's score.
+    n_features : int
+        Length of the state.
+    """
+
+    trees: tuple[LinearTree, ...]
+    weight: np.ndarray
+    offset: np.ndarray
+    n_features: int
+
+    @property
+    def n_actions(self) -> int:
+        """Number of actions."""
+        return self.offset.shape[0]
+
+    @classmethod
+    def constant(cls, action: int, n_actions: int, n_features: int) -> TreePolicy:
+        """The policy that always takes ``action``.
+
+        Parameters
+        ----------
+        action : int
+            The action taken in every state.
+        n_actions : int
+            Number of actions.
+        n_features : int
+            Length of the state.
+
+        Returns
+        -------
+        policy : TreePolicy
+        """
+        offset = np.zeros(n_actions)
+        offset[action] = 1.0
+        return cls((), np.zeros((n_actions, 0)), offset, n_features)
+
+    @classmethod
+    def linear_switch(cls, gain, threshold: float = 0.0) -> TreePolicy:
+        """The two-action bang-bang rule "action 1 iff ``gain @ x > threshold``" as a one-cut tree.
+
+        Parameters
+        ----------
+        gain : array-like of shape (n_features,)
+            Normal of the switching hyperplane.
+        threshold : float, default=0.0
+            Its offset.
+
+        Returns
+        -------
+        policy : TreePolicy
+        """
+        gain = np.asarray(gain, dtype=np.float64)
+        d = gain.shape[0]
+        tree = LinearTree(left=np.array([1, -1, -1]), coef=np.vstack((gain, np.zeros((2, d)))),
+                          threshold=np.array([threshold, 0.0, 0.0]),
+                          value=np.array([0.0, 1.0, -1.0]))
+        return cls((tree,), np.array([[1.0], [-1.0]]), np.zeros(2), d)
+
+    def scores(self, X: np.ndarray) -> np.ndarray:
+        """Action scores of every row of ``X``, shape (n_samples, n_actions)."""
+        X = np.asarray(X, dtype=np.float64)
+        values = np.column_stack([tree.value[tree.apply(X)] for tree in self.trees]) \
+            if self.trees else np.zeros((X.shape[0], 0))
+        return self.offset + values @ self.weight.T
+
+    def act(self, X: np.ndarray) -> np.ndarray:
+        """Greedy action of every row of ``X``."""
+        return self.scores(X).argmax(axis=1)
+
+
+def _regressor_trees(model: QBSPRegressor) -> list[LinearTree]:
+    """One :class:`LinearTree` per output tree of a fitted regressor, in original units."""
+    trees = []
+    d = model.n_features_in_
+    for j, tree in enumerate(model.trees_):
+        feat, coef, threshold = model._routing(tree)
+        internal = tree.left >= 0
+        dense = np.zeros((tree.n_nodes, d))
+        rows = np.flatnonzero(internal)
+        np.add.at(dense, (rows, feat[rows, 0]), coef[rows, 0])
+        np.add.at(dense, (rows, feat[rows, 1]), coef[rows, 1])
+        value = model.y_center_[j] + model.y_scale_[j] * tree.node_mean()
+        trees.append(LinearTree(left=tree.left.copy(), coef=dense,
+                                threshold=np.where(internal, threshold, 0.0), value=value))
+    return trees
+
+
+def as_policy(model) -> TreePolicy:
+    """The greedy policy of a fitted model, with its cuts as linear inequalities.
+
+    Parameters
+    ----------
+    model : TreePolicy, QBSPRegressor, DuelingQBSPRegressor or QBSPForestRegressor
+        A regressor of two or more outputs (one per action); a dueling model acts on its
+        advantage trees alone; a forest on the mean or sum of its trees (the same argmax).
+
+    Returns
+    -------
+    policy : TreePolicy
+        Takes the action ``greedy_actions(model, X)`` takes, reading the model's float cut
+        coefficients and leaf values as exact numbers.
+    """
+    if isinstance(model, TreePolicy):
+        return model
+    check_is_fitted(model)
+    if isinstance(model, DuelingQBSPRegressor):
+        trees = _regressor_trees(model.advantage_)
+        weight = np.array([[0.5], [-0.5]]) if model.n_outputs_ == 2 else np.eye(len(trees))
+        return TreePolicy(tuple(trees), weight, np.zeros(model.n_outputs_),
+                          model.n_features_in_)
+    if isinstance(model, QBSPForestRegressor):
+        m = model.n_outputs_
+        trees = [t for est in model.estimators_ for t in _regressor_trees(est)]
+        share = 1.0 / len(model.estimators_) if model.combine == "mean" else 1.0
+        weight = np.tile(np.eye(m), len(model.estimators_)) * share
+        _check_actions(m)
+        return TreePolicy(tuple(trees), weight, np.zeros(m), model.n_features_in_)
+    if isinstance(model, QBSPRegressor):
+        _check_actions(model.n_outputs_)
+        return TreePolicy(tuple(_regressor_trees(model)), np.eye(model.n_outputs_),
+                          np.zeros(model.n_outputs_), model.n_features_in_)
+    raise TypeError(f"cannot read a policy from {type(model).__name__}")
+
+
+def _check_actions(n_outputs: int) -> None:
+    if n_outputs < 2:
+        raise ValueError(f"a greedy policy needs one output per action (at least two), got "
+                         f"{n_outputs}")
+
+
+def greedy_actions(model, X) -> np.ndarray:
+    """The action a model takes in every row of ``X``, computed by the model itself.
+
+    Parameters
+    ----------
+    model : TreePolicy or fitted regressor
+        A :class:`TreePolicy` acts by :meth:`TreePolicy.act`; a
+        :class:`~sklearn_qbsp.DuelingQBSPRegressor` by the argmax of ``predict_advantage``;
+        any other regressor by the argmax of ``predict``.
+    X : array-like of shape (n_samples, n_features)
+        States.
+
+    Returns
+    -------
+    actions : ndarray of shape (n_samples,)
+    """
+    X = np.atleast_2d(np.asarray(X, dtype=np.float64))
+    if isinstance(model, TreePolicy):
+        return model.act(X)
+    if isinstance(model, DuelingQBSPRegressor):
+        return model.predict_advantage(X).argmax(axis=1)
+    return np.asarray(model.predict(X)).reshape(X.shape[0], -1).argmax(axis=1)

@@ -1,0 +1,218 @@
+"""sklearn_qbsp.verify: exact Z3 encodings of tree policies and safety of a linear closed loop."""
+
+from fractions import Fraction
+
+import numpy as np
+import pytest
+
+z3 = pytest.importorskip("z3")
+
+from sklearn_qbsp import DuelingQBSPRegressor, QBSPForestRegressor, QBSPRegressor  # noqa: E402
+from sklearn_qbsp.verify import (  # noqa: E402
+    PolicyEncoder,
+    ReachBounds,
+    TreePolicy,
+    as_policy,
+    bounded_safety,
+    cartpole_linear,
+    find_invariant,
+    greedy_actions,
+    inductive_invariant,
+    simulate,
+)
+from sklearn_qbsp.verify.encode import z3_value  # noqa: E402
+
+INIT = np.array([[-0.05, 0.05]] * 4)
+#: A stabilising bang-bang rule: push right (action 1) when theta + theta_dot / 4 > 0.
+GAIN = (0.0, 0.0, 1.0, 0.25)
+
+
+def _q_data(seed: int = 0, n: int = 800):
+    """CartPole-scale states and two Q-values whose argmax follows an oblique rule."""
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-0.15, 0.15, size=(n, 4))
+    gap = X[:, 2] + 0.3 * X[:, 3] - 0.2 * X[:, 0] + 0.02 * rng.normal(size=n)
+    base = 1.0 + X[:, 1]
+    return X, np.column_stack((base - gap, base + gap))
+
+
+@pytest.fixture(scope="module")
+def models():
+    X, Q = _q_data()
+    return {
+        "tree": QBSPRegressor(max_leaf_nodes=8, random_state=0).fit(X, Q),
+        "dueling": DuelingQBSPRegressor(6, 8, random_state=0).fit(X, Q),
+        "forest": QBSPForestRegressor(3, max_leaf_nodes=6, random_state=0).fit(X, Q),
+    }
+
+
+def _states(seed: int, n: int) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(-0.2, 0.2, size=(n, 4))
+
+
+def _pin(x, state):
+    return [xi == z3_value(Fraction(v)) for xi, v in zip(x, state, strict=True)]
+
+
+def _chosen(model, step) -> int:
+    taken = [a for a, literal in step.actions.items()
+             if z3.is_true(model.eval(literal, model_completion=True))]
+    assert len(taken) == 1
+    return taken[0]
+
+
+@pytest.mark.parametrize("name", ["tree", "dueling", "forest"])
+def test_encoding_takes_the_models_action(models, name):
+    model = models[name]
+    policy = as_policy(model)
+    states = _states(1, 500)
+    expected = greedy_actions(model, states)
+    assert 0.2 < expected.mean() < 0.8  # both actions occur
+    np.testing.assert_array_equal(policy.act(states), expected)
+    encoder = PolicyEncoder(policy)
+    x = [z3.Real(f"x{i}") for i in range(4)]
+    step = encoder.encode(x, np.full(4, -np.inf), np.full(4, np.inf), "t")
+    assert set(step.actions) == {0, 1}
+    solver = z3.Solver()
+    solver.add(*step.constraints)
+    for k, state in enumerate(states):
+        solver.push()
+        solver.add(*_pin(x, state))
+        assert solver.check() == z3.sat
+        assert _chosen(solver.model(), step) == expected[k]
+        if k < 100:  # the action is forced, not merely allowed
+            solver.add(z3.Not(step.actions[int(expected[k])]))
+            assert solver.check() == z3.unsat
+        solver.pop()
+
+
+@pytest.mark.parametrize("name", ["tree", "dueling", "forest"])
+def test_pruning_to_a_box_keeps_the_action(models, name):
+    model = models[name]
+    encoder = PolicyEncoder(as_policy(model))
+    rng = np.random.default_rng(2)
+    x = [z3.Real(f"x{i}") for i in range(4)]
+    full = sum(tree.n_nodes for tree in encoder.policy.trees)
+    kept = []
+    for b in range(40):
+        center = rng.uniform(-0.1, 0.1, size=4)
+        half = rng.uniform(0.0, 0.05, size=4)
+        step = encoder.encode(x, center - half, center + half, f"b{b}")
+        kept.append(step.n_leaves)
+        states = center + half * rng.uniform(-1, 1, size=(10, 4))
+        expected = greedy_actions(model, states)
+        solver = z3.Solver()
+        solver.add(*step.constraints)
+        for state, a in zip(states, expected, strict=True):
+            solver.push()
+            solver.add(*_pin(x, state))
+            assert solver.check() == z3.sat
+            assert _chosen(solver.model(), step) == a
+            solver.pop()
+    assert min(kept) < full / 2  # the interval test drops most leaves of small boxes
+
+
+def test_cartpole_linear_matches_gymnasium_jacobian():
+    from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+
+    A, B, forces = cartpole_linear()
+    np.testing.assert_array_equal(forces, [-10.0, 10.0])
+    env = CartPoleEnv()
+
+    def step(state, action):
+        env.reset(seed=0)
+        env.state = np.array(state, dtype=np.float64)
+        env.step(action)
+        return np.asarray(env.state)
+
+    h = 1e-6
+    for a in (0, 1):
+        jac = np.column_stack([(step(h * e, a) - step(-h * e, a)) / (2 * h) for e in np.eye(4)])
+        np.testing.assert_allclose(jac, A, atol=1e-6)
+        np.testing.assert_allclose(step(np.zeros(4), a), B * forces[a], atol=1e-12)
+
+
+def test_reach_bounds_contain_sampled_trajectories():
+    A, B, forces = cartpole_linear()
+    policy = TreePolicy.linear_switch(GAIN)
+    reach = ReachBounds(A, B, INIT[:, 0], INIT[:, 1])
+    X = np.random.default_rng(3).uniform(-0.05, 0.05, size=(2000, 4))
+    for _ in range(15):
+        X = X @ A.T + np.outer(forces[policy.act(X)], B)
+        lo, hi = reach.step(forces.min(), forces.max())
+        assert np.all(X >= lo) and np.all(X <= hi)
+
+
+def test_pushing_one_way_gives_a_replayable_counterexample():
+    rng = np.random.default_rng(4)
+    X = rng.uniform(-0.1, 0.1, size=(300, 4))
+    Q = np.column_stack((np.zeros(300), 1.0 + 0.1 * X[:, 0]))  # action 1 (push right) wins
+    model = QBSPRegressor(max_leaf_nodes=2, random_state=0).fit(X, Q)
+    A, B, forces = cartpole_linear()
+    horizon = 10
+    result = bounded_safety(model, A, B, forces, INIT, 2, 0.1, horizon, timeout=30)
+    assert result.status == "counterexample" and result.replayed
+    assert 1 <= result.violation_step <= horizon
+    assert np.all(np.abs(result.initial_state) <= 0.05)
+    states, actions = simulate(model, A, B, forces, result.initial_state, horizon)
+    assert np.all(actions == 1)
+    broken = np.flatnonzero(np.abs(states[1:, 2]) > 0.1) + 1
+    assert broken.size and broken[0] == result.violation_step
+    np.testing.assert_allclose(states[:result.violation_step + 1], result.trajectory)
+    # The constant policy object fails the same way.
+    constant = bounded_safety(TreePolicy.constant(0, 2, 4), A, B, forces, INIT, 2, 0.1,
+                              horizon)
+    assert constant.status == "counterexample" and constant.replayed
+
+
+@pytest.mark.parametrize("assert_bounds", [False, True])
+def test_bang_bang_controller_is_proved_at_horizon_10(assert_bounds):
+    A, B, forces = cartpole_linear()
+    policy = TreePolicy.linear_switch(GAIN)
+    result = bounded_safety(policy, A, B, forces, INIT, 2, 0.1, 10, timeout=30,
+                            assert_bounds=assert_bounds)
+    assert result.status == "proved" and result.proved_horizon == 10
+    assert len(result.step_times) == 10 and result.cumulative_times[-1] <= result.time
+    # Sampled rollouts agree.
+    for x0 in np.random.default_rng(5).uniform(-0.05, 0.05, size=(200, 4)):
+        states, _ = simulate(policy, A, B, forces, x0, 10)
+        assert np.all(np.abs(states[:, 2]) <= 0.1)
+
+
+def test_timeout_gives_unknown():
+    A, B, forces = cartpole_linear()
+    result = bounded_safety(TreePolicy.linear_switch(GAIN), A, B, forces, INIT, 2, 0.1, 200,
+                            timeout=0.5)
+    assert result.status == "unknown" and result.proved_horizon < 200
+
+
+def test_inductive_invariant_statuses():
+    A, B, forces = cartpole_linear()
+    policy = TreePolicy.linear_switch(GAIN)
+    # A box cannot be invariant: theta' = theta + tau theta_dot leaves through theta = high.
+    leaves = inductive_invariant(policy, A, B, forces, INIT, 2, 0.1, init_box=INIT)
+    assert leaves.status == "counterexample" and leaves.kind == "leaves"
+    assert np.all(np.abs(leaves.state) <= 0.05 + 1e-12)
+    nxt = A @ leaves.state + B * forces[leaves.action]
+    np.testing.assert_allclose(nxt, leaves.next_state)
+    assert np.any(np.abs(nxt) > 0.05)
+    unsafe = inductive_invariant(policy, A, B, forces, 2 * INIT + [[-0.2, 0.2]], 2, 0.1)
+    assert unsafe.status == "counterexample" and unsafe.kind == "unsafe"
+    small = inductive_invariant(policy, A, B, forces, INIT / 2, 2, 0.1, init_box=INIT)
+    assert small.status == "counterexample" and small.kind == "init"
+    # A contraction keeps every centred box: proved, as a box and as (H, h).
+    A_half = 0.5 * np.eye(4)
+    B_small = np.full(4, 1e-3)
+    assert inductive_invariant(policy, A_half, B_small, forces, INIT, 2, 0.1,
+                               init_box=INIT).status == "proved"
+    H = np.vstack((np.eye(4), -np.eye(4)))
+    assert inductive_invariant(policy, A_half, B_small, forces, (H, np.full(8, 0.06)), 2,
+                               0.1, init_box=INIT).status == "proved"
+
+
+def test_find_invariant_on_a_contraction():
+    policy = TreePolicy.linear_switch(GAIN)
+    search = find_invariant(policy, 0.5 * np.eye(4), np.full(4, 1e-3), [-10.0, 10.0], INIT,
+                            2, 0.1, timeout=60)
+    assert search.found and search.result.status == "proved"
+    assert search.H.shape[0] == 32  # the octagon template in four coordinates
