@@ -193,10 +193,10 @@ def as_policy(model) -> TreePolicy:
                           model.n_features_in_)
     if isinstance(model, QBSPForestRegressor):
         m = model.n_outputs_
+        _check_actions(m)
         trees = [t for est in model.estimators_ for t in _regressor_trees(est)]
         share = 1.0 / len(model.estimators_) if model.combine == "mean" else 1.0
         weight = np.tile(np.eye(m), len(model.estimators_)) * share
-        _check_actions(m)
         return TreePolicy(tuple(trees), weight, np.zeros(m), model.n_features_in_)
     if isinstance(model, QBSPRegressor):
         _check_actions(model.n_outputs_)

@@ -1,0 +1,161 @@
+"""Distil CartPole into a Q-BSP policy and verify it on the linearised dynamics with Z3.
+
+The property is VIPER's: from every initial state in [-0.05, 0.05]^4, |theta| <= 0.1 rad at
+every step up to the horizon, under x' = A x + B u (CartPole's Euler step linearised about the
+upright equilibrium, u = +-10 N). The script proves horizon 10, finds the longest horizon
+proved within 60 s (the horizons 10, 20, 30, ... of one incremental run), tries inductive
+invariants, prints a table and writes it to sklearn_qbsp/verify/RESULTS.md.
+
+Needs the rl and verify extras. Run: python scripts/verify_cartpole.py
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import z3
+
+from sklearn_qbsp.rl.distill import distill
+from sklearn_qbsp.verify import (
+    bounded_safety,
+    cartpole_linear,
+    find_invariant,
+    greedy_actions,
+    inductive_invariant,
+    simulate,
+)
+
+INIT = np.array([[-0.05, 0.05]] * 4)
+ANGLE, BOUND = 2, 0.1
+HORIZON_LIMIT = 60.0
+MAX_HORIZON = 500
+RESULTS = Path(__file__).resolve().parents[1] / "sklearn_qbsp" / "verify" / "RESULTS.md"
+
+
+def describe(result) -> str:
+    """One cell: the status, and the violation step of a counterexample."""
+    if result.status == "counterexample":
+        return f"counterexample at step {result.violation_step}"
+    if result.status == "unknown":
+        return f"unknown ({result.reason}) after proving {result.proved_horizon} steps"
+    return "proved"
+
+
+def nonlinear_replay(x0: np.ndarray, model, steps: int) -> float:
+    """Largest |theta| over ``steps`` steps of gymnasium's own (nonlinear) CartPole."""
+    from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+
+    env = CartPoleEnv()
+    env.reset(seed=0)
+    env.state = x0.astype(np.float64)
+    worst = 0.0
+    for _ in range(steps):
+        action = int(model.predict_advantage(np.asarray(env.state)[None]).argmax())
+        env.step(action)
+        worst = max(worst, abs(float(env.state[ANGLE])))
+    return worst
+
+
+def sampled_violation(model, A, B, forces, n: int = 100_000, steps: int = 200, seed: int = 0):
+    """First step at which one of ``n`` sampled initial states breaks the bound (None if none
+    does within ``steps``), the largest |theta| seen, and that initial state."""
+    X0 = np.random.default_rng(seed).uniform(INIT[:, 0], INIT[:, 1], size=(n, 4))
+    X, worst = X0.copy(), 0.0
+    for step in range(1, steps + 1):
+        X = X @ A.T + np.outer(forces[greedy_actions(model, X)], B)
+        worst = max(worst, float(np.abs(X[:, ANGLE]).max()))
+        broken = np.flatnonzero(np.abs(X[:, ANGLE]) > BOUND)
+        if broken.size:
+            return step, worst, X0[broken[0]]
+    return None, worst, None
+
+
+def main() -> None:
+    rows: list[tuple[str, str, str]] = []
+    start = time.perf_counter()
+    model, history = distill("CartPole-v1", iterations=6, progress=False, seed=0)
+    best = max(history, key=lambda h: (h["mean_return"], h["agreement"]))
+    leaves = model.get_n_leaves()
+    assert leaves <= 45, leaves
+    rows.append(("distilled student", f"{leaves} leaves ({model.advantage_.get_n_leaves()} "
+                 "in the advantage tree that acts)",
+                 f"{time.perf_counter() - start:.0f} s; return {best['mean_return']:.1f}, "
+                 f"agreement {best['agreement']:.3f}"))
+    print(rows[-1])
+    A, B, forces = cartpole_linear()
+
+    first = bounded_safety(model, A, B, forces, INIT, ANGLE, BOUND, 10, timeout=600)
+    rows.append(("bounded safety, horizon 10", describe(first), f"{first.time:.2f} s"))
+    print(rows[-1])
+    steps = ", ".join(f"{t}: {c:.2f}" for t, c in enumerate(first.cumulative_times, 1))
+    rows.append(("  cumulative time per horizon (s)", steps, "one incremental solver"))
+    rows.append(("  leaves kept per step (of "
+                 f"{model.advantage_.get_n_leaves()})",
+                 ", ".join(str(n) for n in first.step_leaves), "interval pruning"))
+    if first.status == "counterexample":
+        worst = nonlinear_replay(first.initial_state, model, first.violation_step)
+        rows.append(("  counterexample", np.array2string(first.initial_state, precision=5),
+                     f"nonlinear CartPole max abs(theta) {worst:.4f}"))
+
+    # One incremental solver proves horizon after horizon: horizon h is proved within the
+    # limit when the cumulative time of its first h steps is.
+    long = bounded_safety(model, A, B, forces, INIT, ANGLE, BOUND, MAX_HORIZON,
+                          timeout=HORIZON_LIMIT)
+    cumulative = long.cumulative_times
+    for horizon in range(10, long.proved_horizon + 1, 10):
+        rows.append((f"bounded safety, horizon {horizon}", "proved",
+                     f"{cumulative[horizon - 1]:.2f} s (cumulative)"))
+    rows.append((f"longest horizon proved within {HORIZON_LIMIT:.0f} s", describe(long),
+                 f"{long.proved_horizon} steps, {long.time:.2f} s; longest multiple of 10: "
+                 f"{long.proved_horizon // 10 * 10}"))
+    print(rows[-1])
+    if long.status == "counterexample":
+        worst = nonlinear_replay(long.initial_state, model, long.violation_step)
+        rows.append(("  counterexample", np.array2string(long.initial_state, precision=5),
+                     f"nonlinear CartPole max abs(theta) {worst:.4f}"))
+
+    step, worst, x0 = sampled_violation(model, A, B, forces)
+    rows.append(("sampled rollouts (100,000 initial states, 200 steps)",
+                 "no violation" if step is None else f"first violation at step {step}",
+                 f"max abs(theta) {worst:.4f}" + ("" if x0 is None else
+                                               f"; x0 = {np.array2string(x0, precision=4)}")))
+    print(rows[-1])
+
+    box = inductive_invariant(model, A, B, forces, INIT, ANGLE, BOUND, init_box=INIT)
+    rows.append(("inductive invariant: the initial box", f"{box.status} ({box.kind})",
+                 f"{box.time:.2f} s"))
+    print(rows[-1])
+    search = find_invariant(model, A, B, forces, INIT, ANGLE, BOUND, max_iter=40, timeout=180)
+    outcome = "found" if search.found else f"not found ({search.history[-1]})"
+    rows.append((f"invariant search, octagon template ({search.H.shape[0]} faces)", outcome,
+                 f"{search.iterations} iterations, {search.time:.0f} s"))
+    print(rows[-1])
+    if search.result.kind == "leaves":
+        x = search.result.state
+        states, _ = simulate(model, A, B, forces, x, 1)
+        rows.append(("  last state that leaves", np.array2string(x, precision=4),
+                     f"to {np.array2string(states[1], precision=4)}"))
+
+    table = ["| check | result | figures |", "| --- | --- | --- |"]
+    table += [f"| {a.strip()} | {b} | {c} |" for a, b, c in rows]
+    text = "\n".join([
+        "# CartPole verification results",
+        "",
+        "Written by `scripts/verify_cartpole.py`: the default student of "
+        "`distill(\"CartPole-v1\", iterations=6, seed=0)` on the linearised CartPole "
+        "(`cartpole_linear()`), initial box [-0.05, 0.05]^4, |theta| <= 0.1 rad at every step. "
+        f"Z3 {z3.get_version_string()}, Python {platform.python_version()}, "
+        f"{platform.machine()}.",
+        "",
+        *table,
+        "",
+    ])
+    RESULTS.write_text(text)
+    print("\n".join(table))
+
+
+if __name__ == "__main__":
+    main()
