@@ -26,6 +26,15 @@ def oblique_rule(model, tree, node: int, feature_names) -> tuple[list[tuple[floa
     return terms, float(t)
 
 
+def _names(given, count: int, default: str, argument: str, what: str) -> list[str]:
+    """``given`` as a list checked to hold ``count`` names, or default names."""
+    names = [default.format(i) for i in range(count)] if given is None else list(given)
+    if len(names) != count:
+        raise ValueError(f"{argument} has {len(names)} names but the model has {count} "
+                         f"{what}.")
+    return names
+
+
 def _format_rule(terms, threshold, decimals: int) -> str:
     if len(terms) == 1:
         coef, name = terms[0]
@@ -68,19 +77,10 @@ def export_text(model, feature_names=None, output_names=None, decimals: int = 3)
         return _export_dueling(model, feature_names, output_names, decimals)
     if hasattr(model, "estimators_"):
         return _export_forest(model, feature_names, output_names, decimals)
-    d = model.n_features_in_
-    if feature_names is None:
-        feature_names = [f"x{i}" for i in range(d)]
-    feature_names = list(feature_names)
-    if len(feature_names) != d:
-        raise ValueError(f"feature_names has {len(feature_names)} names but the model has "
-                         f"{d} features.")
-    if output_names is None:
-        output_names = [f"output {j}" for j in range(model.n_outputs_)]
-    output_names = list(output_names)
-    if len(output_names) != model.n_outputs_:
-        raise ValueError(f"output_names has {len(output_names)} names but the model has "
-                         f"{model.n_outputs_} outputs.")
+    feature_names = _names(feature_names, model.n_features_in_, "x{}", "feature_names",
+                           "features")
+    output_names = _names(output_names, model.n_outputs_, "output {}", "output_names",
+                          "outputs")
     names = [*feature_names, "1"]
     lines = []
     for j, tree in enumerate(model.trees_):
@@ -106,12 +106,7 @@ def export_text(model, feature_names=None, output_names=None, decimals: int = 3)
 def _export_dueling(model, feature_names, output_names, decimals: int) -> str:
     """Value tree, then advantage trees: ``Q(s, a) = V(s) + A(s, a)``."""
     n_actions = model.n_outputs_
-    if output_names is None:
-        output_names = [f"action {a}" for a in range(n_actions)]
-    output_names = list(output_names)
-    if len(output_names) != n_actions:
-        raise ValueError(f"output_names has {len(output_names)} names but the model has "
-                         f"{n_actions} actions.")
+    output_names = _names(output_names, n_actions, "action {}", "output_names", "actions")
     text = ["Q(s, a) = V(s) + A(s, a); the greedy action maximises A.\n",
             "V (state value):\n", export_text(model.value_, feature_names, decimals=decimals)]
     if n_actions == 2:
