@@ -26,15 +26,6 @@ def oblique_rule(model, tree, node: int, feature_names) -> tuple[list[tuple[floa
     return terms, float(t)
 
 
-def _names(given, count: int, default: str, argument: str, what: str) -> list[str]:
-    """``given`` as a list checked to hold ``count`` names, or default names."""
-    names = [default.format(i) for i in range(count)] if given is None else list(given)
-    if len(names) != count:
-        raise ValueError(f"{argument} has {len(names)} names but the model has {count} "
-                         f"{what}.")
-    return names
-
-
 def _format_rule(terms, threshold, decimals: int) -> str:
     if len(terms) == 1:
         coef, name = terms[0]
@@ -77,9 +68,9 @@ def export_text(model, feature_names=None, output_names=None, decimals: int = 3)
         return _export_dueling(model, feature_names, output_names, decimals)
     if hasattr(model, "estimators_"):
         return _export_forest(model, feature_names, output_names, decimals)
-    feature_names = _names(feature_names, model.n_features_in_, "x{}", "feature_names",
+    feature_names = _checked_names(feature_names, model.n_features_in_, "x{}", "feature_names",
                            "features")
-    output_names = _names(output_names, model.n_outputs_, "output {}", "output_names",
+    output_names = _checked_names(output_names, model.n_outputs_, "output {}", "output_names",
                           "outputs")
     names = [*feature_names, "1"]
     lines = []
@@ -106,7 +97,7 @@ def export_text(model, feature_names=None, output_names=None, decimals: int = 3)
 def _export_dueling(model, feature_names, output_names, decimals: int) -> str:
     """Value tree, then advantage trees: ``Q(s, a) = V(s) + A(s, a)``."""
     n_actions = model.n_outputs_
-    output_names = _names(output_names, n_actions, "action {}", "output_names", "actions")
+    output_names = _checked_names(output_names, n_actions, "action {}", "output_names", "actions")
     text = ["Q(s, a) = V(s) + A(s, a); the greedy action maximises A.\n",
             "V (state value):\n", export_text(model.value_, feature_names, decimals=decimals)]
     if n_actions == 2:
