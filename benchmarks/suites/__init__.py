@@ -1,0 +1,1 @@
+"""Benchmark suites: each module defines ``run(ctx: benchmarks._common.Context)``."""
