@@ -23,6 +23,7 @@ import json
 import math
 import os
 import platform
+import re
 import subprocess
 import sys
 import time
@@ -310,6 +311,11 @@ def to_jsonable(obj: Any) -> Any:
     return str(obj)
 
 
+#: A string cell that reads as a number (``1,234``, ``0.076 ± 0.003``, ``12.5 %``, ``1.2x``).
+_NUMERIC_CELL = re.compile(r"^[-+]?[\d,]*\.?\d+(e[-+]?\d+)?( ± [\d,]*\.?\d+(e[-+]?\d+)?)?"
+                           r"\s?(%|x|s|M)?$")
+
+
 def _cell(value: Any) -> str:
     """One Markdown table cell: floats to 4 significant digits, ``None`` empty, ``|`` escaped."""
     if value is None:
@@ -334,7 +340,8 @@ def markdown_table(header: list[str], rows: list[list]) -> str:
         Column titles.
     rows : list of list
         Cells; strings are kept, ints get thousands separators, floats 4 significant digits,
-        ``None`` is empty. Columns whose cells are all numbers (or empty) are right-aligned.
+        ``None`` is empty. Columns whose cells are all numbers, strings that read as numbers
+        (``"0.076 ± 0.003"``) or empty are right-aligned.
 
     Returns
     -------
@@ -342,6 +349,8 @@ def markdown_table(header: list[str], rows: list[list]) -> str:
         Markdown, ending with a newline.
     """
     def numeric(v: Any) -> bool:
+        if isinstance(v, str):
+            return v in ("", "n/a") or _NUMERIC_CELL.match(v) is not None
         return v is None or (isinstance(v, (int, float, np.integer, np.floating))
                              and not isinstance(v, (bool, np.bool_)))
 
@@ -349,7 +358,7 @@ def markdown_table(header: list[str], rows: list[list]) -> str:
     for j in range(len(header)):
         cells = [row[j] for row in rows if j < len(row)]
         align.append("---:" if cells and all(numeric(c) for c in cells)
-                     and any(c is not None for c in cells) else "---")
+                     and any(c not in (None, "", "n/a") for c in cells) else "---")
     lines = ["| " + " | ".join(_cell(h) for h in header) + " |",
              "|" + "|".join(align) + "|"]
     for row in rows:

@@ -1,0 +1,154 @@
+"""Entry point of the benchmark suites.
+
+Run from the repository root::
+
+    python -m benchmarks.run --suite all               # every suite, then publish
+    python -m benchmarks.run --suite speed --quick     # one suite, smoke-test sizes
+    python -m benchmarks.run --suite all --quick --out "$(mktemp -d)"   # CI
+
+Each suite is the module ``benchmarks.suites.<name>``, imported only when it runs, with a
+function ``run(ctx)`` that saves its results through :meth:`benchmarks._common.Context.save`.
+A suite that fails (or whose module does not exist) is reported and the others still run; the
+exit code is non-zero if any did. Every run writes ``run.json`` and ``run.md`` (status and wall
+time of each suite, and the total) to the results directory. A complete non-quick ``all`` run
+into the default directory then calls :mod:`benchmarks.publish`, which rewrites the README's
+benchmark block and the generated docs page; ``--out`` elsewhere never touches them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import sys
+import time
+import traceback
+from pathlib import Path
+from typing import Any
+
+from ._common import DEFAULT_OUT, Context, log, markdown_table, stamp, stamp_lines, to_jsonable
+
+#: Every suite, in the order ``--suite all`` runs them.
+SUITES = ("fidelity", "gameplay", "influence", "speed", "verify", "regression")
+#: Lines of a failing suite's traceback kept in ``run.json`` / ``run.md``.
+TRACEBACK_LINES = 12
+
+
+def _is_missing_module(exc: ModuleNotFoundError, module: str) -> bool:
+    """Whether ``exc`` says ``module`` itself is missing (not a module it imports)."""
+    return exc.name == module
+
+
+def run_suite(name: str, ctx: Context) -> dict[str, Any]:
+    """Import ``benchmarks.suites.<name>`` and call its ``run(ctx)``.
+
+    Parameters
+    ----------
+    name : str
+        Suite name.
+    ctx : Context
+        The run's context; the suite gets a copy with its own start time.
+
+    Returns
+    -------
+    entry : dict
+        ``status`` (``ok``, ``missing`` or ``failed``), ``seconds``, and for a failure the
+        error line and the last lines of its traceback.
+    """
+    module_name = f"benchmarks.suites.{name}"
+    start = time.perf_counter()
+    log(f"suite {name}: start")
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if _is_missing_module(exc, module_name):
+            log(f"suite {name}: MISSING (no module {module_name})")
+            return {"status": "missing", "seconds": 0.0,
+                    "error": f"no module {module_name}"}
+        return _failure(name, exc, start)
+    except Exception as exc:  # an import-time failure of the suite is that suite's failure
+        return _failure(name, exc, start)
+    try:
+        module.run(ctx.fresh())
+    except Exception as exc:  # reported, and the other suites still run
+        return _failure(name, exc, start)
+    seconds = time.perf_counter() - start
+    log(f"suite {name}: ok in {seconds:.1f} s")
+    return {"status": "ok", "seconds": round(seconds, 2)}
+
+
+def _failure(name: str, exc: BaseException, start: float) -> dict[str, Any]:
+    """The ``failed`` entry of a suite that raised ``exc``, logged with its traceback tail."""
+    seconds = time.perf_counter() - start
+    lines = "".join(traceback.format_exception(exc)).rstrip().splitlines()
+    tail = lines[-TRACEBACK_LINES:]
+    log(f"suite {name}: FAILED after {seconds:.1f} s: {type(exc).__name__}: {exc}")
+    print("\n".join("    " + line for line in tail), file=sys.stderr, flush=True)
+    return {"status": "failed", "seconds": round(seconds, 2),
+            "error": f"{type(exc).__name__}: {exc}", "traceback": tail}
+
+
+def write_summary(ctx: Context, suites: dict[str, dict[str, Any]], total: float,
+                  argv: list[str]) -> None:
+    """Write ``run.json`` and ``run.md``: each suite's status and wall time, and the total."""
+    ctx.out.mkdir(parents=True, exist_ok=True)
+    st = stamp(ctx)
+    st["run_seconds"] = round(total, 2)
+    payload = {"stamp": st, "data": {"argv": argv, "suites": suites,
+                                     "total_seconds": round(total, 2)}}
+    (ctx.out / "run.json").write_text(json.dumps(to_jsonable(payload), indent=2) + "\n")
+    rows = [[name, e["status"], round(e["seconds"], 1), e.get("error", "")]
+            for name, e in suites.items()]
+    rows.append(["total", "", round(total, 1), ""])
+    md = ["# Benchmark run", "", *stamp_lines(st), "",
+          f"Command: `python -m benchmarks.run {' '.join(argv)}`", "",
+          markdown_table(["Suite", "Status", "Wall time (s)", "Error"], rows)]
+    for name, e in suites.items():
+        if e["status"] == "failed":
+            md += [f"## {name} failed", "", "```", *e["traceback"], "```", ""]
+    (ctx.out / "run.md").write_text("\n".join(md))
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    """The command line."""
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.run",
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument("--suite", required=True, choices=(*SUITES, "all"),
+                        help="suite to run, or all of them in order")
+    parser.add_argument("--quick", action="store_true",
+                        help="small sizes and one seed: a smoke test, not figures to quote")
+    parser.add_argument("--seeds", type=int, nargs="+", default=None,
+                        help="seeds (default 0 1 2; 0 with --quick)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help=f"results directory (default {DEFAULT_OUT}); README and docs are "
+                             "published only from the default")
+    parser.add_argument("--no-publish", action="store_true",
+                        help="do not publish after a full 'all' run")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the selected suites; returns the exit code (non-zero if any suite failed)."""
+    argv = sys.argv[1:] if argv is None else argv
+    args = parse_args(argv)
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    ctx = Context.make(quick=args.quick, seeds=args.seeds, out=args.out)
+    names = SUITES if args.suite == "all" else (args.suite,)
+    log(f"suites {', '.join(names)}; quick={ctx.quick}; seeds={ctx.seeds}; out={ctx.out}")
+    start = time.perf_counter()
+    results = {name: run_suite(name, ctx) for name in names}
+    total = time.perf_counter() - start
+    write_summary(ctx, results, total, argv)
+    bad = [n for n, e in results.items() if e["status"] != "ok"]
+    log(f"done in {total:.1f} s; " + (f"not ok: {', '.join(bad)}" if bad else "all ok"))
+    default_out = ctx.out.resolve() == DEFAULT_OUT.resolve()
+    if args.suite == "all" and not ctx.quick and default_out and not args.no_publish:
+        from . import publish
+
+        publish.main([])
+    return 1 if bad else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
