@@ -84,6 +84,27 @@ def test_qbsp_command_end_to_end(tmp_path, capsys):
     assert "CartPole-v1:" in capsys.readouterr().out
     assert main(["rules", str(model)]) == 0
     assert "pole_angle" in capsys.readouterr().out
+    assert main(["explain", str(model), "--states", "400", "--repeats", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "IG (oracle, greedy Q)" in out and "Spearman" in out
+    for suffix in ("rules.txt", "influence.md", "influence.json", "tree.png", "partition.png"):
+        assert (tmp_path / f"CartPole-v1.{suffix}").stat().st_size > 0
+    status = main(["verify", str(model), "--horizon", "2", "--timeout", "120"])
+    out = capsys.readouterr().out
+    assert (status, out.split("\n")[1].split()[0]) in ((0, "proved"), (1, "counterexample"))
+
+
+def test_qbsp_verify_names_the_missing_dynamics(tmp_path, capsys):
+    import joblib
+
+    from sklearn_qbsp import QBSPRegressor
+
+    X = np.random.default_rng(0).normal(size=(50, 2))
+    model = QBSPRegressor(n_particles=2, max_leaf_nodes=2).fit(X, np.c_[X[:, 0], -X[:, 0]])
+    path = tmp_path / "mc.joblib"
+    joblib.dump({"env_id": "MountainCar-v0", "model": model}, path)
+    assert main(["verify", str(path)]) == 2
+    assert "no linearised dynamics preset for 'MountainCar-v0'" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(("argv", "message"), [
