@@ -114,8 +114,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     """The command line."""
     parser = argparse.ArgumentParser(prog="python -m benchmarks.run",
                                      description=__doc__.splitlines()[0])
-    parser.add_argument("--suite", required=True, choices=(*SUITES, "all"),
-                        help="suite to run, or all of them in order")
+    parser.add_argument("--suite", required=True, nargs="+", choices=(*SUITES, "all"),
+                        help="suite(s) to run, or all of them in order")
     parser.add_argument("--quick", action="store_true",
                         help="small sizes and one seed: a smoke test, not figures to quote")
     parser.add_argument("--seeds", type=int, nargs="+", default=None,
@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     os.environ.setdefault("MPLBACKEND", "Agg")
     ctx = Context.make(quick=args.quick, seeds=args.seeds, out=args.out)
-    names = SUITES if args.suite == "all" else (args.suite,)
+    names = SUITES if "all" in args.suite else tuple(dict.fromkeys(args.suite))
     log(f"suites {', '.join(names)}; quick={ctx.quick}; seeds={ctx.seeds}; out={ctx.out}")
     start = time.perf_counter()
     results = {name: run_suite(name, ctx) for name in names}
@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     bad = [n for n, e in results.items() if e["status"] != "ok"]
     log(f"done in {total:.1f} s; " + (f"not ok: {', '.join(bad)}" if bad else "all ok"))
     default_out = ctx.out.resolve() == DEFAULT_OUT.resolve()
-    if args.suite == "all" and not ctx.quick and default_out and not args.no_publish:
+    if "all" in args.suite and not ctx.quick and default_out and not args.no_publish:
         from . import publish
 
         publish.main([])
