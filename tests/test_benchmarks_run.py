@@ -1,0 +1,152 @@
+"""Fast tests of the benchmark plumbing: ``benchmarks._common``, ``benchmarks.run`` and
+``benchmarks.publish`` (no suite is actually run)."""
+
+from __future__ import annotations
+
+import json
+import sys
+import types
+
+import numpy as np
+import pytest
+
+from benchmarks import _common, publish, run
+from benchmarks._common import Context, markdown_table, mean_std
+
+
+@pytest.fixture
+def ctx(tmp_path):
+    return Context.make(quick=True, out=tmp_path / "results")
+
+
+def test_context_defaults(tmp_path):
+    assert Context.make().seeds == (0, 1, 2)
+    assert Context.make(quick=True).seeds == (0,)
+    assert Context.make(seeds=[4, 5], out=tmp_path).seeds == (4, 5)
+    assert Context.make().out == _common.DEFAULT_OUT
+
+
+def test_save_writes_json_md_png_with_stamp(ctx):
+    fig, ax = _common.new_figure()
+    ax.plot([0, 1], [1, 0])
+    data = {"a": np.float32(1.5), "b": np.arange(3), "c": (1, 2), "nan": float("nan"),
+            "flag": np.bool_(True)}
+    table = markdown_table(["x", "y"], [[1, 2.5]])
+    paths = ctx.save("demo", data, {"Title one": table}, {"plot": fig})
+
+    payload = json.loads((ctx.out / "demo.json").read_text())
+    assert payload["data"] == {"a": 1.5, "b": [0, 1, 2], "c": [1, 2], "nan": None,
+                               "flag": True}
+    st = payload["stamp"]
+    for key in ("sklearn_qbsp", "git", "python", "versions", "cpu_model", "cpu_count",
+                "platform", "seeds", "quick", "date_utc", "run_seconds"):
+        assert key in st
+    assert st["seeds"] == [0] and st["quick"] is True
+    assert st["versions"]["numpy"] == np.__version__
+
+    md = (ctx.out / "demo.md").read_text()
+    assert "## Title one" in md and "| x | y |" in md and "seeds 0" in md
+    assert (ctx.out / "demo_plot.png").read_bytes()[:4] == b"\x89PNG"
+    assert set(paths) == {"json", "md", "png:plot"}
+
+
+def test_mean_std():
+    assert mean_std([0.076, 0.079, 0.073]) == "0.076 ± 0.003"
+    assert mean_std([2.0]) == "2.000"
+    assert mean_std([1.0, None, float("nan")], ".1f") == "1.0"
+    assert mean_std([]) == "n/a"
+    assert mean_std([1000, 3000], ",.0f") == "2,000 ± 1,414"
+
+
+def test_markdown_table():
+    table = markdown_table(["Model", "R^2", "n"],
+                           [["a|b", "0.5 ± 0.1", 1234], ["c", None, 2.5]])
+    lines = table.splitlines()
+    assert lines[0] == "| Model | R^2 | n |"
+    assert lines[1] == "|---|---:|---:|"
+    assert lines[2] == "| a\\|b | 0.5 ± 0.1 | 1,234 |"
+    assert lines[3] == "| c |  | 2.5 |"
+    assert table.endswith("\n")
+
+
+def _fake_suite(monkeypatch, name, body):
+    module = types.ModuleType(f"benchmarks.suites.{name}")
+    module.run = body
+    monkeypatch.setitem(sys.modules, module.__name__, module)
+
+
+def test_run_reports_missing_and_failing_suites(monkeypatch, tmp_path, capsys):
+    ran = []
+
+    def ok(ctx):
+        ran.append(ctx)
+        ctx.save("fake_ok", {"x": 1}, {"T": markdown_table(["a"], [[1]])})
+
+    def fail(ctx):
+        raise RuntimeError("boom")
+
+    _fake_suite(monkeypatch, "fake_ok", ok)
+    _fake_suite(monkeypatch, "fake_fail", fail)
+    monkeypatch.setattr(run, "SUITES", ("fake_fail", "fake_missing", "fake_ok"))
+    out = tmp_path / "res"
+    code = run.main(["--suite", "all", "--quick", "--out", str(out)])
+
+    assert code == 1
+    assert len(ran) == 1 and ran[0].quick and ran[0].out == out
+    summary = json.loads((out / "run.json").read_text())["data"]
+    suites = summary["suites"]
+    assert list(suites) == ["fake_fail", "fake_missing", "fake_ok"]
+    assert suites["fake_fail"]["status"] == "failed"
+    assert "RuntimeError: boom" in suites["fake_fail"]["error"]
+    assert any("boom" in line for line in suites["fake_fail"]["traceback"])
+    assert suites["fake_missing"]["status"] == "missing"
+    assert suites["fake_ok"]["status"] == "ok"
+    assert summary["total_seconds"] >= 0
+    assert (out / "fake_ok.json").is_file()
+    md = (out / "run.md").read_text()
+    assert "fake_fail failed" in md and "| fake_missing | missing |" in md
+    assert "FAILED" in capsys.readouterr().err
+
+
+def test_run_single_ok_suite_exits_zero(monkeypatch, tmp_path):
+    _fake_suite(monkeypatch, "fake_ok", lambda ctx: None)
+    monkeypatch.setattr(run, "SUITES", ("fake_ok",))
+    assert run.main(["--suite", "fake_ok", "--out", str(tmp_path), "--seeds", "3"]) == 0
+    assert json.loads((tmp_path / "run.json").read_text())["stamp"]["seeds"] == [3]
+
+
+def test_import_error_inside_a_suite_is_a_failure(monkeypatch, tmp_path):
+    def boom(ctx):
+        import benchmarks_no_such_dependency  # noqa: F401
+
+    _fake_suite(monkeypatch, "fake_dep", boom)
+    entry = run.run_suite("fake_dep", Context.make(quick=True, out=tmp_path))
+    assert entry["status"] == "failed"
+    assert "benchmarks_no_such_dependency" in entry["error"]
+
+
+def test_publish_replaces_readme_block_and_writes_docs(ctx, tmp_path):
+    table = markdown_table(["Model", "R^2"], [["QBSP `fit`", "0.9 ± 0.1"]])
+    ctx.save("regression", {"x": 1}, {"Held-out R^2": table + "\nA note with n_leaves_.\n",
+                                      "Other": table})
+    readme = tmp_path / "README.md"
+    readme.write_text(f"intro\n{publish.START}\nold\n{publish.END}\nrest\n")
+    docs = tmp_path / "gen"
+    assert publish.publish(ctx.out, readme, docs) == ["regression"]
+
+    text = readme.read_text()
+    assert "old" not in text and text.startswith("intro\n") and text.endswith("rest\n")
+    assert "### General regression" in text and "| QBSP `fit` | 0.9 ± 0.1 |" in text
+    assert "Other" not in text  # only the headline section goes to the README
+    inc = (docs / "benchmarks.inc").read_text()
+    assert ".. csv-table:: Held-out R^2" in inc and ".. csv-table:: Other" in inc
+    assert '"QBSP ``fit``","0.9 ± 0.1"' in inc
+    assert "n_leaves\\_" in inc
+
+
+def test_publish_without_results_keeps_markers(tmp_path):
+    readme = tmp_path / "README.md"
+    readme.write_text(f"{publish.START}\n{publish.END}\n")
+    assert publish.publish(tmp_path / "none", readme, tmp_path / "gen") == []
+    text = readme.read_text()
+    assert publish.START in text and publish.END in text and "No benchmark results" in text
