@@ -1,0 +1,640 @@
+"""Peers of Q-BSP for the fidelity and gameplay suites, behind one interface.
+
+Every Q-function peer is a :class:`Peer`: ``fit(S, Q)`` on states (n, d) and the oracle's
+Q-values (n, n_actions), ``predict(S) -> (n, n_actions)`` Q-hat, ``n_leaves`` (the total over
+its per-action models) and ``info`` (settings and per-model details for the JSON). Single-output
+learners get one model per action, all trained on the same transitions.
+
+* :class:`CART` - :class:`sklearn.tree.DecisionTreeRegressor`, either at a total leaf budget
+  split evenly across actions, or unrestricted;
+* :class:`M5P` - Weka's M5P model tree (a small Java helper, compiled on first use, trains it
+  through Weka's API and serves its predictions to Python at full double precision);
+* :class:`HTR` - River's ``HoeffdingTreeRegressor(leaf_prediction="model")``, streamed one
+  sample at a time;
+* :class:`AMF` - River's ``AMFRegressor`` (aggregated Mondrian forest), features scaled to
+  [0, 1] with the training minimum and maximum, streamed;
+* :class:`QBSP` - :func:`sklearn_qbsp.rl.distill.default_student` fed with ``partial_fit``
+  in batches of 5,000 (the thesis' protocol).
+
+:func:`viper` is VIPER (Bastani et al., 2018): DAgger with Q-gap-weighted resampling into a
+:class:`sklearn.tree.DecisionTreeClassifier`; it has no Q-values, so it only plays
+(:class:`TreePolicy` turns its actions into one-hot "Q-values" for
+:func:`sklearn_qbsp.rl.evaluate_policy`).
+
+The peers the package never depends on (Weka, River) are installed by
+``benchmarks/install_peers.sh``.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import os
+import re
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sklearn.tree import DecisionTreeClassifier, DecisionTreeRegressor
+
+from .data import CACHE_DIR
+
+#: Weka jars tried in order when ``WEKA_JAR`` is not set (Debian's package first).
+WEKA_JARS = ("/usr/share/java/weka.jar", "/usr/share/weka/weka.jar",
+             "/usr/local/share/java/weka.jar")
+#: Batch size of the Q-BSP student's ``partial_fit`` calls (the thesis' protocol).
+QBSP_BATCH = 5000
+
+
+class PeerUnavailable(RuntimeError):
+    """A peer's software (Java, Weka, River) is not installed."""
+
+
+class Peer:
+    """Common interface: ``fit(S, Q)``, ``predict(S) -> (n, n_actions)``, ``n_leaves``.
+
+    Attributes
+    ----------
+    name : str
+        Row label in the tables.
+    n_leaves : int
+        Leaves summed over the per-action models (after ``fit``).
+    fit_seconds : float
+        Wall time of ``fit`` (for Weka, the model building inside the JVM; JVM start-up and
+        file writing excluded).
+    info : dict
+        Settings and per-model figures, JSON-serialisable.
+    """
+
+    name = "peer"
+
+    def __init__(self) -> None:
+        self.n_leaves = 0
+        self.fit_seconds = float("nan")
+        self.info: dict[str, Any] = {}
+        self.n_actions = 0
+
+    def fit(self, S: np.ndarray, Q: np.ndarray) -> Peer:
+        raise NotImplementedError
+
+    def predict(self, S: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Release external resources (a Java process, temporary files)."""
+
+
+# --------------------------------------------------------------------------------------------
+# CART
+
+
+class CART(Peer):
+    """One :class:`~sklearn.tree.DecisionTreeRegressor` per action.
+
+    Parameters
+    ----------
+    total_leaves : int or None
+        Total leaf budget, split evenly across actions (``max(2, total // n_actions)`` each);
+        None grows unrestricted trees (scikit-learn's defaults).
+    seed : int
+        ``random_state`` of the trees.
+    """
+
+    def __init__(self, total_leaves: int | None = None, seed: int = 0) -> None:
+        super().__init__()
+        self.total_leaves = total_leaves
+        self.seed = seed
+        self.name = "CART (unrestricted)" if total_leaves is None else "CART @ Q-BSP leaves"
+
+    def fit(self, S, Q):
+        self.n_actions = Q.shape[1]
+        per_action = None if self.total_leaves is None else \
+            max(2, int(self.total_leaves) // self.n_actions)
+        start = time.perf_counter()
+        self.models_ = [DecisionTreeRegressor(max_leaf_nodes=per_action, random_state=self.seed)
+                        .fit(S, Q[:, a]) for a in range(self.n_actions)]
+        self.fit_seconds = time.perf_counter() - start
+        leaves = [int(m.get_n_leaves()) for m in self.models_]
+        self.n_leaves = sum(leaves)
+        self.info = {"max_leaf_nodes_per_action": per_action, "leaves_per_action": leaves}
+        return self
+
+    def predict(self, S):
+        return np.column_stack([m.predict(S) for m in self.models_])
+
+
+# --------------------------------------------------------------------------------------------
+# Weka M5P
+
+_JAVA_CLASS = "QbspWekaHelper"
+_JAVA_SOURCE = r"""
+import java.io.*;
+import java.util.*;
+import weka.classifiers.Classifier;
+import weka.core.Instances;
+import weka.core.SerializationHelper;
+import weka.core.Utils;
+
+/** train <arff> <model-out> <classifier> [options...]: build, save, print timing and model.
+ *  serve <model>...: read ARFF blocks ended by a line "%%END" on stdin, answer one line per
+ *  instance with every model's prediction (Double.toString, full precision). */
+public class QbspWekaHelper {
+  public static void main(String[] args) throws Exception {
+    if (args[0].equals("train")) {
+      Instances data = new Instances(new BufferedReader(new FileReader(args[1])));
+      data.setClassIndex(data.numAttributes() - 1);
+      Classifier c = (Classifier) Class.forName(args[3]).newInstance();
+      String[] opts = Arrays.copyOfRange(args, 4, args.length);
+      ((weka.core.OptionHandler) c).setOptions(opts);
+      long t0 = System.nanoTime();
+      c.buildClassifier(data);
+      double sec = (System.nanoTime() - t0) / 1e9;
+      SerializationHelper.write(args[2], c);
+      System.out.println("%%SECONDS " + sec);
+      System.out.println(c.toString());
+      return;
+    }
+    Classifier[] models = new Classifier[args.length - 1];
+    for (int i = 1; i < args.length; i++)
+      models[i - 1] = (Classifier) SerializationHelper.read(args[i]);
+    BufferedReader in = new BufferedReader(new InputStreamReader(System.in));
+    PrintWriter out = new PrintWriter(new BufferedWriter(new OutputStreamWriter(System.out)));
+    StringBuilder block = new StringBuilder();
+    String line;
+    while ((line = in.readLine()) != null) {
+      if (!line.equals("%%END")) { block.append(line).append('\n'); continue; }
+      Instances data = new Instances(new StringReader(block.toString()));
+      data.setClassIndex(data.numAttributes() - 1);
+      block.setLength(0);
+      StringBuilder answer = new StringBuilder();
+      for (int r = 0; r < data.numInstances(); r++) {
+        for (int m = 0; m < models.length; m++) {
+          if (m > 0) answer.append(',');
+          answer.append(Double.toString(models[m].classifyInstance(data.instance(r))));
+        }
+        answer.append('\n');
+      }
+      out.print(answer);
+      out.println("%%DONE");
+      out.flush();
+    }
+  }
+}
+"""
+
+
+def weka_jar() -> str:
+    """Path of ``weka.jar`` (``WEKA_JAR`` or one of :data:`WEKA_JARS`)."""
+    candidates = [os.environ["WEKA_JAR"]] if os.environ.get("WEKA_JAR") else list(WEKA_JARS)
+    for jar in candidates:
+        if Path(jar).is_file():
+            return jar
+    raise PeerUnavailable("Weka not found (tried " + ", ".join(candidates) + "); run "
+                          "`bash benchmarks/install_peers.sh` or set WEKA_JAR")
+
+
+def _java_helper() -> tuple[str, str]:
+    """``(java, classpath)`` for the compiled helper, compiling it on first use."""
+    java, javac = shutil.which("java"), shutil.which("javac")
+    if java is None:
+        raise PeerUnavailable("java not found; run `bash benchmarks/install_peers.sh`")
+    jar = weka_jar()
+    build = CACHE_DIR / "java"
+    source = build / f"{_JAVA_CLASS}.java"
+    compiled = build / f"{_JAVA_CLASS}.class"
+    if not compiled.is_file() or not source.is_file() or source.read_text() != _JAVA_SOURCE:
+        if javac is None:
+            raise PeerUnavailable("javac (a JDK) is needed to compile the Weka helper; run "
+                                  "`bash benchmarks/install_peers.sh`")
+        build.mkdir(parents=True, exist_ok=True)
+        source.write_text(_JAVA_SOURCE)
+        proc = subprocess.run([javac, "-nowarn", "-cp", jar, "-d", str(build), str(source)],
+                              capture_output=True, text=True, check=False)
+        if proc.returncode != 0:
+            raise PeerUnavailable(f"compiling the Weka helper failed:\n{proc.stderr[-2000:]}")
+    return java, os.pathsep.join([jar, str(build)])
+
+
+def weka_version() -> str | None:
+    """Weka's version string, or None when Weka or Java is missing."""
+    try:
+        java, cp = shutil.which("java"), weka_jar()
+    except PeerUnavailable:
+        return None
+    if java is None:
+        return None
+    proc = subprocess.run([java, "-cp", cp, "weka.core.Version"], capture_output=True,
+                          text=True, check=False)
+    return proc.stdout.strip().splitlines()[0] if proc.returncode == 0 and proc.stdout else None
+
+
+def _arff(S: np.ndarray, y: np.ndarray | None) -> str:
+    """An ARFF document of ``S`` with a numeric class ``y`` (``?`` when None)."""
+    d = S.shape[1]
+    lines = ["@relation qbsp", *(f"@attribute x{j} numeric" for j in range(d)),
+             "@attribute q numeric", "@data"]
+    cls = ["?"] * len(S) if y is None else [repr(float(v)) for v in y]
+    lines += [",".join(map(repr, row)) + "," + c for row, c in zip(S.tolist(), cls, strict=True)]
+    return "\n".join(lines) + "\n"
+
+
+class M5P(Peer):
+    """Weka's M5P model tree, one per action.
+
+    Parameters
+    ----------
+    min_instances : int, default=4
+        ``-M``, Weka's minimum number of instances per leaf (4 is Weka's default). All other
+        settings are Weka's defaults: pruned tree, smoothed predictions, model (not
+        regression) tree.
+    heap : str, default="2g"
+        JVM ``-Xmx``.
+    """
+
+    def __init__(self, min_instances: int = 4, heap: str = "2g", cache: bool = True) -> None:
+        super().__init__()
+        self.min_instances = int(min_instances)
+        self.heap = heap
+        self.cache = cache
+        self.name = "M5P (Weka defaults, M=4)" if self.min_instances == 4 else \
+            f"M5P (M={self.min_instances})"
+        self._proc: subprocess.Popen | None = None
+        self._dir: str | None = None
+
+    def _train_one(self, java: str, cp: str, S: np.ndarray, y: np.ndarray) -> dict:
+        """Train (or load from the cache) one M5P on ``(S, y)``; its model file and figures."""
+        text = _arff(S, y)
+        options = ["-M", str(self.min_instances)]
+        key = hashlib.sha256((text + " ".join(options)).encode()).hexdigest()[:24]
+        folder = CACHE_DIR / "m5p" if self.cache else Path(self._dir)
+        model, meta = folder / f"{key}.model", folder / f"{key}.json"
+        if self.cache and model.is_file() and meta.is_file():
+            return {**json.loads(meta.read_text()), "model": str(model), "cached": True}
+        folder.mkdir(parents=True, exist_ok=True)
+        train = Path(self._dir) / "train.arff"
+        train.write_text(text)
+        proc = subprocess.run([java, f"-Xmx{self.heap}", "-cp", cp, _JAVA_CLASS, "train",
+                               str(train), str(model), "weka.classifiers.trees.M5P", *options],
+                              capture_output=True, text=True, check=False)
+        train.unlink()
+        if proc.returncode != 0:
+            raise RuntimeError(f"M5P training failed: {proc.stderr[-2000:]}")
+        found = re.search(r"Number of Rules\s*:\s*(\d+)", proc.stdout)
+        sec = re.search(r"%%SECONDS (\S+)", proc.stdout)
+        if found is None or sec is None:
+            raise RuntimeError(f"unexpected M5P output:\n{proc.stdout[-2000:]}")
+        record = {"leaves": int(found.group(1)), "seconds": float(sec.group(1)),
+                  "text": proc.stdout.split("\n", 1)[1]}
+        meta.write_text(json.dumps(record))
+        return {**record, "model": str(model), "cached": False}
+
+    def fit(self, S, Q):
+        java, cp = _java_helper()
+        self.close()
+        self._dir = tempfile.mkdtemp(prefix="qbsp_m5p_")
+        self.n_actions = Q.shape[1]
+        fitted = [self._train_one(java, cp, S, Q[:, a]) for a in range(self.n_actions)]
+        self.model_files_ = [f["model"] for f in fitted]
+        self.model_texts_ = [f["text"] for f in fitted]
+        leaves = [f["leaves"] for f in fitted]
+        seconds = [f["seconds"] for f in fitted]
+        self.n_leaves = sum(leaves)
+        self.fit_seconds = float(sum(seconds))
+        self.info = {"options": f"-M {self.min_instances} (Weka defaults otherwise: pruned, "
+                     "smoothed model tree)", "leaves_per_action": leaves,
+                     "build_seconds_per_action": seconds,
+                     "loaded_from_cache": [f["cached"] for f in fitted],
+                     "seconds_note": "model building inside the JVM (JVM start-up and ARFF "
+                     "writing excluded); a cached model reports its original build time"}
+        return self
+
+    def _server(self) -> subprocess.Popen:
+        if self._proc is None or self._proc.poll() is not None:
+            java, cp = _java_helper()
+            self._proc = subprocess.Popen([java, f"-Xmx{self.heap}", "-cp", cp, _JAVA_CLASS,
+                                           "serve", *self.model_files_],
+                                          stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                          text=True, bufsize=1 << 16)
+        return self._proc
+
+    def predict(self, S):
+        S = np.atleast_2d(np.asarray(S, dtype=np.float64))
+        proc = self._server()
+        assert proc.stdin is not None and proc.stdout is not None
+        proc.stdin.write(_arff(S, None) + "%%END\n")
+        proc.stdin.flush()
+        rows = []
+        for line in iter(proc.stdout.readline, ""):
+            if line.startswith("%%DONE"):
+                break
+            rows.append([float(v) for v in line.split(",")])
+        if len(rows) != len(S):
+            raise RuntimeError(f"the Weka helper answered {len(rows)} rows for {len(S)}")
+        return np.asarray(rows, dtype=np.float64).reshape(len(S), self.n_actions)
+
+    def close(self):
+        if self._proc is not None:
+            if self._proc.poll() is None:
+                self._proc.stdin.close()
+                try:
+                    self._proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    self._proc.kill()
+            self._proc = None
+        if self._dir is not None:
+            shutil.rmtree(self._dir, ignore_errors=True)
+            self._dir = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:  # interpreter shutdown
+            pass
+
+    def __deepcopy__(self, memo):
+        raise TypeError("M5P holds a Java process and temporary files; refit instead")
+
+
+# --------------------------------------------------------------------------------------------
+# River
+
+
+def _river():
+    try:
+        import river  # noqa: F401
+        from river import forest, tree
+    except ImportError as exc:
+        raise PeerUnavailable("river is not installed; run `bash benchmarks/install_peers.sh`"
+                              ) from exc
+    return forest, tree
+
+
+def _dicts(S: np.ndarray) -> list[dict[str, float]]:
+    names = [f"x{j}" for j in range(S.shape[1])]
+    return [dict(zip(names, row, strict=True)) for row in S.tolist()]
+
+
+class _RiverPeer(Peer):
+    """One River regressor per action, streamed in the order of the transitions."""
+
+    def _make(self):
+        raise NotImplementedError
+
+    def _inputs(self, S: np.ndarray) -> np.ndarray:
+        return S
+
+    def fit(self, S, Q):
+        self.n_actions = Q.shape[1]
+        self.models_ = [self._make() for _ in range(self.n_actions)]
+        rows = _dicts(self._inputs(S))
+        targets = Q.tolist()
+        start = time.perf_counter()
+        for x, q in zip(rows, targets, strict=True):
+            for model, value in zip(self.models_, q, strict=True):
+                model.learn_one(x, value)
+        self.fit_seconds = time.perf_counter() - start
+        self._count()
+        return self
+
+    def predict(self, S):
+        rows = _dicts(self._inputs(np.atleast_2d(np.asarray(S, dtype=np.float64))))
+        return np.array([[m.predict_one(x) for m in self.models_] for x in rows],
+                        dtype=np.float64).reshape(len(rows), self.n_actions)
+
+
+class HTR(_RiverPeer):
+    """River's ``HoeffdingTreeRegressor(leaf_prediction="model")`` per action (FIMT-DD
+    lineage: linear models in the leaves; River's defaults otherwise)."""
+
+    name = "HTR (River, model leaves)"
+
+    def _make(self):
+        _, tree = _river()
+        return tree.HoeffdingTreeRegressor(leaf_prediction="model")
+
+    def _count(self):
+        leaves = [int(m.n_leaves) for m in self.models_]
+        self.n_leaves = sum(leaves)
+        self.info = {"options": 'leaf_prediction="model", River defaults otherwise',
+                     "leaves_per_action": leaves,
+                     "height_per_action": [int(m.height) for m in self.models_]}
+
+
+class AMF(_RiverPeer):
+    """River's ``AMFRegressor`` per action, on features scaled to [0, 1] with the training
+    minimum and maximum (test values outside are clipped).
+
+    Parameters
+    ----------
+    n_estimators : int, default=10
+        Mondrian trees per forest (River's default).
+    seed : int, default=0
+        The forests' seed.
+    """
+
+    name = "AMF (River, 10 trees)"
+
+    def __init__(self, n_estimators: int = 10, seed: int = 0) -> None:
+        super().__init__()
+        self.n_estimators = n_estimators
+        self.seed = seed
+        if n_estimators != 10:
+            self.name = f"AMF (River, {n_estimators} trees)"
+
+    def _make(self):
+        forest, _ = _river()
+        return forest.AMFRegressor(n_estimators=self.n_estimators, seed=self.seed)
+
+    def fit(self, S, Q):
+        self.low_, high = S.min(axis=0), S.max(axis=0)
+        self.span_ = np.where(high > self.low_, high - self.low_, 1.0)
+        return super().fit(S, Q)
+
+    def _inputs(self, S):
+        return np.clip((S - self.low_) / self.span_, 0.0, 1.0)
+
+    def _count(self):
+        per_tree = []
+        for model in self.models_:
+            nodes = [getattr(t, "_n_nodes", None) for t in model.data]
+            per_tree.append([None if n is None else (int(n) + 1) // 2 for n in nodes])
+        known = [n for trees in per_tree for n in trees if n is not None]
+        self.n_leaves = int(sum(known))
+        self.info = {"options": f"n_estimators={self.n_estimators}, seed={self.seed}, River "
+                     "defaults otherwise; features min-max scaled on the training set",
+                     "n_estimators": self.n_estimators,
+                     "leaves_per_tree_per_action": per_tree,
+                     "mean_leaves_per_tree": float(np.mean(known)) if known else None,
+                     "leaves_note": "leaves = (nodes + 1) / 2 of each binary Mondrian tree, "
+                     "summed over the trees of every action's forest"}
+
+
+# --------------------------------------------------------------------------------------------
+# Q-BSP
+
+
+class QBSP(Peer):
+    """:func:`sklearn_qbsp.rl.distill.default_student` streamed with ``partial_fit``.
+
+    Parameters
+    ----------
+    seed : int
+        The student's ``random_state``.
+    batch : int, default=5000
+        Transitions per ``partial_fit`` call.
+    estimator : regressor with partial_fit, optional
+        Replaces the default student (e.g. another leaf budget).
+    """
+
+    name = "Q-BSP (default student)"
+
+    def __init__(self, seed: int = 0, batch: int = QBSP_BATCH, estimator=None) -> None:
+        super().__init__()
+        self.seed, self.batch, self.estimator = seed, batch, estimator
+
+    def fit(self, S, Q):
+        from sklearn_qbsp.rl.distill import default_student
+
+        self.n_actions = Q.shape[1]
+        self.model_ = default_student(self.n_actions, self.seed) if self.estimator is None \
+            else copy.deepcopy(self.estimator)
+        start = time.perf_counter()
+        for lo in range(0, len(S), self.batch):
+            self.model_.partial_fit(S[lo:lo + self.batch], Q[lo:lo + self.batch])
+        self.fit_seconds = time.perf_counter() - start
+        self.n_leaves = int(self.model_.get_n_leaves())
+        self.info = {"estimator": repr(self.model_), "batch": self.batch,
+                     "n_batches": -(-len(S) // self.batch)}
+        return self
+
+    def predict(self, S):
+        return np.asarray(self.model_.predict(S), dtype=np.float64).reshape(len(S), -1)
+
+
+def fidelity_peers(qbsp_leaves: int, seed: int, m5p_matched: int | None = None,
+                   include: tuple[str, ...] = ("cart", "cart_full", "m5p", "htr", "amf")
+                   ) -> list[Peer]:
+    """The Q-function peers of the fidelity suite, unfitted.
+
+    ``qbsp_leaves`` is the Q-BSP student's leaf count (the CART budget); ``m5p_matched`` adds
+    an M5P at that ``-M`` next to the default one.
+    """
+    peers: list[Peer] = []
+    if "cart" in include:
+        peers.append(CART(qbsp_leaves, seed))
+    if "cart_full" in include:
+        peers.append(CART(None, seed))
+    if "m5p" in include:
+        peers.append(M5P())
+        if m5p_matched is not None and m5p_matched != 4:
+            peers.append(M5P(m5p_matched))
+    if "htr" in include:
+        peers.append(HTR())
+    if "amf" in include:
+        peers.append(AMF(seed=seed))
+    return peers
+
+
+# --------------------------------------------------------------------------------------------
+# VIPER
+
+
+class TreePolicy:
+    """A classifier's actions as one-hot Q-values, so Q-function tools can play it.
+
+    ``predict(S)`` is (n, n_actions) with 1 at the predicted action and 0 elsewhere.
+    """
+
+    def __init__(self, classifier, n_actions: int) -> None:
+        self.classifier = classifier
+        self.n_actions = int(n_actions)
+
+    def predict(self, S):
+        actions = np.asarray(self.classifier.predict(np.atleast_2d(S)), dtype=np.int64)
+        out = np.zeros((len(actions), self.n_actions))
+        out[np.arange(len(actions)), actions] = 1.0
+        return out
+
+    __call__ = predict
+
+    def get_n_leaves(self) -> int:
+        return int(self.classifier.get_n_leaves())
+
+
+def viper(env_id: str, oracle=None, max_leaf_nodes: int = 32, iterations: int = 8,
+          batch_size: int = 5000, seed: int = 0, *, eval_episodes: int = 20,
+          max_episode_steps: int | None = None, return_history: bool = False):
+    """VIPER (Bastani, Pu and Solar-Lezama, 2018): a decision-tree policy by Q-DAgger.
+
+    Iteration 0 plays the oracle; iteration ``i > 0`` plays the previous tree. Every visited
+    state is labelled with the oracle's greedy action and its Q-values; the aggregated data
+    set is resampled (with replacement, as many draws as states) with probabilities
+    proportional to ``max_a Q(s, a) - min_a Q(s, a)``, and a
+    :class:`~sklearn.tree.DecisionTreeClassifier` with ``max_leaf_nodes`` leaves is fitted
+    to the resample. The iterate with the best mean return over ``eval_episodes`` episodes
+    (seeds ``seed + 3,000,000 + k``, never used by the suites' final evaluation) is returned.
+
+    Parameters
+    ----------
+    env_id : str
+        A gymnasium environment with Box observations and Discrete actions.
+    oracle : str, callable, torch module or None, default=None
+        The teacher (None: the shipped oracle of ``env_id``), as in
+        :func:`sklearn_qbsp.rl.distill.distill`.
+    max_leaf_nodes : int, default=32
+        Leaf budget of the tree.
+    iterations : int, default=8
+        DAgger iterations (each collects ``batch_size`` transitions).
+    batch_size : int, default=5000
+        Transitions per iteration.
+    seed : int, default=0
+        Seeds the rollouts, the resampling and the trees.
+    eval_episodes : int, default=20
+        Episodes per iterate to pick the best.
+    max_episode_steps : int or None, default=None
+        Episode cap (gymnasium's own when None).
+    return_history : bool, default=False
+        Also return a list of per-iteration dicts (samples, leaves, mean return).
+
+    Returns
+    -------
+    tree : DecisionTreeClassifier
+        The best iterate; its ``classes_`` are action indices (ints).
+    history : list of dict
+        Only with ``return_history=True``.
+    """
+    from sklearn_qbsp.rl.evaluate import evaluate_policy
+    from sklearn_qbsp.rl.oracle import as_oracle
+    from sklearn_qbsp.rl.rollouts import RolloutStream
+
+    teacher = as_oracle(env_id if oracle is None else oracle)
+    stream = RolloutStream(env_id, teacher, seed=seed, max_episode_steps=max_episode_steps)
+    n_actions = int(stream.env.action_space.n)
+    rng = np.random.default_rng(seed)
+    S_parts, Q_parts, history = [], [], []
+    best, best_return, policy = None, -np.inf, None
+    for it in range(iterations):
+        batch = stream.batch(batch_size, student=None if policy is None else policy.predict,
+                             beta=1.0 if policy is None else 0.0)
+        S_parts.append(batch.S)
+        Q_parts.append(batch.Q)
+        S, Q = np.concatenate(S_parts), np.concatenate(Q_parts)
+        gap = Q.max(axis=1) - Q.min(axis=1)
+        p = gap / gap.sum() if gap.sum() > 0 else None
+        idx = rng.choice(len(S), size=len(S), replace=True, p=p)
+        tree = DecisionTreeClassifier(max_leaf_nodes=max_leaf_nodes, random_state=seed)
+        tree.fit(S[idx], Q[idx].argmax(axis=1))
+        policy = TreePolicy(tree, n_actions)
+        mean_ret, _ = evaluate_policy(env_id, policy, n_episodes=eval_episodes,
+                                      seed=seed + 3_000_000,
+                                      max_episode_steps=max_episode_steps)
+        history.append({"iteration": it, "n_samples": len(S),
+                        "leaves": int(tree.get_n_leaves()), "mean_return": float(mean_ret)})
+        if best is None or mean_ret > best_return:
+            best, best_return = tree, mean_ret
+    return (best, history) if return_history else best

@@ -1,0 +1,283 @@
+"""Gameplay suite: the average return per episode (APER) of every model played greedily
+(thesis table 4.7), and APER against leaves.
+
+Per environment and seed: the shipped DQN oracle; Q-BSP distilled with
+:func:`sklearn_qbsp.rl.distill.distill` (DAgger, the package's defaults, best iterate chosen
+on its own evaluation seeds); VIPER (:func:`benchmarks.peers.viper`) at Q-BSP's leaf count;
+and the Q-function peers of the fidelity suite (trained on the same oracle transitions,
+:func:`benchmarks.suites.fidelity.train_models`) played greedily on their Q-hat. Every model
+plays the same ``episodes`` episodes, seeded ``10,000,000 + 1,000 * seed + k``, which no model
+used to pick an iterate.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from .._common import Context, log, markdown_table, mean_std, new_figure, summary
+from ..data import ENVS
+from ..peers import QBSP, TreePolicy, viper, weka_version
+from . import fidelity
+
+#: Sizes of a full and of a ``--quick`` run. ``distill`` and ``viper`` get ``iterations`` and
+#: ``batch`` (the package's defaults in full mode); ``single_seed`` environments use only the
+#: first seed (Acrobot's distillation takes about 20 minutes per seed on 2 busy cores).
+FULL = {"envs": ENVS, "episodes": 100, "iterations": 8, "batch": 5000, "test_size": 10_000,
+        "select_episodes": 20, "single_seed": ("Acrobot-v1",),
+        "fidelity": fidelity.FULL, "m5p_matched": True,
+        "cart_sweep": (8, 16, 32, 64, 128, 256, 1024), "viper_sweep": (8, 128),
+        "viper_sweep_envs": ("CartPole-v1", "MountainCar-v0"),
+        "qbsp_sweep": {"CartPole-v1": ((4, 4), (8, 8))}}
+QUICK = {"envs": ("CartPole-v1",), "episodes": 10, "iterations": 2, "batch": 2000,
+         "test_size": 1000, "select_episodes": 5, "single_seed": (),
+         "fidelity": fidelity.QUICK, "m5p_matched": False,
+         "cart_sweep": (8, 32), "viper_sweep": (), "viper_sweep_envs": (), "qbsp_sweep": {}}
+#: Episode cap of the thesis' CartPole; CartPole is also evaluated at it.
+THESIS_CAP = 200
+#: Thesis table 4.7 (its own DQNs; CartPole at a 200-step cap).
+THESIS = {"DQN": (193.88, -126.43), "FIMT-DD": (40.54, -189.29), "LMUT": (147.91, -149.91),
+          "Q-BSP tree": (200.00, -141.65)}
+ORACLE = "DQN oracle (shipped)"
+QBSP_DISTILL = "Q-BSP (distill, DAgger)"
+VIPER = "VIPER (DAgger, Q-weighted)"
+
+
+def eval_seed(seed: int) -> int:
+    """First episode seed of the final evaluation of run seed ``seed``."""
+    return 10_000_000 + 1_000 * seed
+
+
+def play(env_id: str, policy, size: dict[str, Any], seed: int) -> dict[str, Any]:
+    """APER of ``policy`` at the environment's cap, and for CartPole also at the thesis' cap."""
+    from sklearn_qbsp.rl.evaluate import evaluate_policy
+
+    start = time.perf_counter()
+    mean, std = evaluate_policy(env_id, policy, n_episodes=size["episodes"],
+                                seed=eval_seed(seed))
+    out = {"mean": mean, "std": std}
+    if env_id == "CartPole-v1":
+        out["mean_cap200"], out["std_cap200"] = evaluate_policy(
+            env_id, policy, n_episodes=size["episodes"], seed=eval_seed(seed),
+            max_episode_steps=THESIS_CAP)
+    out["play_seconds"] = time.perf_counter() - start
+    return out
+
+
+def _record(rows: dict, name: str, result: dict[str, Any], leaves: int | None,
+            extra: dict | None = None) -> None:
+    row = rows.setdefault(name, {"mean": [], "std": [], "mean_cap200": [], "leaves": [],
+                                 "extra": []})
+    row["mean"].append(result["mean"])
+    row["std"].append(result["std"])
+    row["mean_cap200"].append(result.get("mean_cap200"))
+    row["leaves"].append(leaves)
+    row["extra"].append(extra or {})
+
+
+def run(ctx: Context) -> dict:
+    """Distil, train, play every model on every environment and seed; save tables and plot."""
+    from sklearn_qbsp.dueling import DuelingQBSPRegressor
+    from sklearn_qbsp.rl.distill import distill
+    from sklearn_qbsp.rl.oracle import load_oracle
+
+    size = dict(QUICK if ctx.quick else FULL)
+    ctx.extra_stamp["weka"] = weka_version()
+    envs: dict[str, Any] = {}
+    for env_id in size["envs"]:
+        seeds = ctx.seeds[:1] if env_id in size["single_seed"] else ctx.seeds
+        rows: dict[str, dict] = {}
+        sweeps: dict[str, list] = {"CART": [], "VIPER": [], "Q-BSP": []}
+        unavailable: dict[str, str] = {}
+        m5p_m = None
+        for seed in seeds:
+            log(f"gameplay: {env_id} seed {seed}: oracle")
+            _record(rows, ORACLE, play(env_id, load_oracle(env_id), size, seed), None)
+            start = time.perf_counter()
+            student, history = distill(env_id, iterations=size["iterations"],
+                                       batch_size=size["batch"], test_size=size["test_size"],
+                                       eval_episodes=size["select_episodes"], seed=seed,
+                                       progress=False)
+            seconds = time.perf_counter() - start
+            leaves = int(student.get_n_leaves())
+            log(f"gameplay: {env_id} seed {seed}: distilled, {leaves} leaves, {seconds:.0f} s")
+            _record(rows, QBSP_DISTILL, play(env_id, student, size, seed), leaves,
+                    {"distill_seconds": seconds, "history": history})
+            start = time.perf_counter()
+            tree, vhist = viper(env_id, max_leaf_nodes=leaves, iterations=size["iterations"],
+                                batch_size=size["batch"], seed=seed,
+                                eval_episodes=size["select_episodes"], return_history=True)
+            seconds = time.perf_counter() - start
+            n_actions = int(student.predict(np.zeros((1, tree.n_features_in_))).shape[1])
+            log(f"gameplay: {env_id} seed {seed}: VIPER, {tree.get_n_leaves()} leaves, "
+                f"{seconds:.0f} s")
+            _record(rows, VIPER, play(env_id, TreePolicy(tree, n_actions), size, seed),
+                    int(tree.get_n_leaves()), {"viper_seconds": seconds, "history": vhist})
+            if m5p_m is None and size["m5p_matched"] and weka_version() is not None:
+                fsize = size["fidelity"]
+                d = fidelity.transitions(env_id, seed, fsize["n_train"], fsize["n_test"])
+                target = QBSP(seed, fsize["batch"]).fit(d.S_train, d.Q_train).n_leaves / \
+                    d.n_actions
+                m5p_m = fidelity.match_m5p(env_id, fsize, target, seed)["min_instances"]
+            models, missing, data = fidelity.train_models(env_id, seed, size["fidelity"], m5p_m)
+            unavailable.update(missing)
+            for model in models:
+                if model.name == QBSP.name:
+                    name = "Q-BSP (streamed on oracle transitions)"
+                else:
+                    name = model.name
+                log(f"gameplay: {env_id} seed {seed}: playing {name}")
+                _record(rows, name, play(env_id, model, size, seed), int(model.n_leaves),
+                        {"fit_seconds": model.fit_seconds})
+                model.close()
+            if seed == seeds[0]:
+                sweeps.update(sweep(env_id, seed, size, data, n_actions,
+                                    DuelingQBSPRegressor, distill))
+        envs[env_id] = {"seeds": list(seeds), "models": rows, "sweeps": sweeps,
+                        "unavailable": unavailable,
+                        "summary": {n: {k: summary(r[k]) for k in ("mean", "mean_cap200",
+                                                                     "leaves")}
+                                    for n, r in rows.items()}}
+    data = {"sizes": {k: v for k, v in size.items() if k != "fidelity"},
+            "fidelity_sizes": size["fidelity"], "envs": envs, "thesis": THESIS,
+            "eval_seeds": {s: eval_seed(s) for s in ctx.seeds}}
+    tables = {"Average return per episode (APER)": aper_table(envs),
+              "Thesis table 4.7 (quoted)": thesis_table(), "Notes": notes(size, envs, ctx)}
+    ctx.save("gameplay", data, tables, {"leaves": figure(envs)})
+    return data
+
+
+def sweep(env_id: str, seed: int, size: dict[str, Any], data, n_actions: int,
+          dueling_cls, distill) -> dict[str, list]:
+    """APER at a few leaf budgets (first seed only): CART on the fidelity transitions, VIPER,
+    and Q-BSP distilled with smaller value and advantage trees."""
+    from ..peers import CART
+
+    out: dict[str, list] = {"CART": [], "VIPER": [], "Q-BSP": []}
+    for budget in size["cart_sweep"]:
+        cart = CART(budget, seed).fit(data.S_train, data.Q_train)
+        out["CART"].append({"budget": budget, "leaves": cart.n_leaves,
+                            **play(env_id, cart, size, seed)})
+    if env_id in size["viper_sweep_envs"]:
+        for budget in size["viper_sweep"]:
+            tree = viper(env_id, max_leaf_nodes=budget, iterations=size["iterations"],
+                         batch_size=size["batch"], seed=seed,
+                         eval_episodes=size["select_episodes"])
+            out["VIPER"].append({"budget": budget, "leaves": int(tree.get_n_leaves()),
+                                 **play(env_id, TreePolicy(tree, n_actions), size, seed)})
+            log(f"gameplay: {env_id} VIPER sweep {budget}: {out['VIPER'][-1]['mean']:.1f}")
+    for value_leaves, advantage_leaves in size["qbsp_sweep"].get(env_id, ()):
+        est = dueling_cls(value_leaves, advantage_leaves, random_state=seed)
+        student, _ = distill(env_id, estimator=est, iterations=size["iterations"],
+                             batch_size=size["batch"], test_size=size["test_size"],
+                             eval_episodes=size["select_episodes"], seed=seed, progress=False)
+        out["Q-BSP"].append({"budget": [value_leaves, advantage_leaves],
+                             "leaves": int(student.get_n_leaves()),
+                             **play(env_id, student, size, seed)})
+        log(f"gameplay: {env_id} Q-BSP sweep {value_leaves}+{advantage_leaves}: "
+            f"{out['Q-BSP'][-1]['mean']:.1f}")
+    return out
+
+
+def aper_table(envs: dict[str, Any]) -> str:
+    """Rows: models; per environment, APER (mean ± std over seeds) and leaves."""
+    names: list[str] = []
+    for entry in envs.values():
+        names += [n for n in entry["models"] if n not in names]
+    header = ["Model"]
+    for env_id, entry in envs.items():
+        header += [f"{env_id} APER ({len(entry['seeds'])} seed(s))", f"{env_id} leaves"]
+        if env_id == "CartPole-v1":
+            header.insert(len(header) - 1, f"CartPole-v1 APER @ {THESIS_CAP}-step cap")
+    rows = []
+    for name in names:
+        row: list[Any] = [name]
+        for env_id, entry in envs.items():
+            r = entry["models"].get(name)
+            if r is None:
+                row += ["n/a", "n/a"] + (["n/a"] if env_id == "CartPole-v1" else [])
+                continue
+            row.append(mean_std(r["mean"], ".2f"))
+            if env_id == "CartPole-v1":
+                row.append(mean_std(r["mean_cap200"], ".2f"))
+            leaves = [v for v in r["leaves"] if v is not None]
+            row.append(mean_std(leaves, ".0f") if leaves else "")
+        rows.append(row)
+    return markdown_table(header, rows)
+
+
+def thesis_table() -> str:
+    """Thesis table 4.7, quoted."""
+    rows = [[name, f"{cp:.2f}", f"{mc:.2f}", "quoted, thesis; its own DQN; CartPole capped "
+             f"at {THESIS_CAP} steps"] for name, (cp, mc) in THESIS.items()]
+    return markdown_table(["Model", "CartPole APER", "MountainCar APER", "Source"], rows)
+
+
+def notes(size: dict[str, Any], envs: dict[str, Any], ctx: Context) -> str:
+    """Protocol and caveats."""
+    single = [e for e in size["single_seed"] if e in envs]
+    lines = [
+        f"- APER: mean return over {size['episodes']} greedy episodes per seed (episode seeds "
+        "10,000,000 + 1,000 seed + k, used by no model to pick an iterate); mean ± sample std "
+        "over the seeds' APERs. Per-episode standard deviations are in the JSON. Episode caps "
+        "are gymnasium's (CartPole-v1: 500); CartPole is also played at the thesis' "
+        f"{THESIS_CAP}-step cap, the cap of its table 4.7.",
+        f"- Q-BSP (distill): `distill(env_id, seed=seed)`: {size['iterations']} DAgger "
+        f"iterations of {size['batch']:,} steps, the best iterate by return over "
+        f"{size['select_episodes']} episodes of its own seeds. VIPER: {size['iterations']} "
+        f"iterations of {size['batch']:,} steps (the first played by the oracle, the others "
+        "by the previous tree), resampled with probability proportional to max_a Q - min_a Q, "
+        "`DecisionTreeClassifier(max_leaf_nodes=<Q-BSP's leaves>)`, best iterate by return "
+        f"over {size['select_episodes']} episodes of its own seeds.",
+        "- The other rows are the fidelity suite's models (trained on "
+        f"{size['fidelity']['n_train']:,} oracle transitions, no DAgger) played greedily on "
+        "their predicted Q-values. Leaves are summed over per-action models (AMF: over all "
+        "trees of all forests).",
+    ]
+    if single:
+        lines.append(f"- {', '.join(single)}: first seed only (distillation takes about 20 "
+                     "minutes per seed on 2 cores).")
+    if not ctx.quick:
+        lines.append("- Leaf sweeps (plot only, first seed): CART at total budgets "
+                     f"{', '.join(map(str, size['cart_sweep']))}; VIPER at "
+                     f"{', '.join(map(str, size['viper_sweep']))} leaves on "
+                     f"{', '.join(size['viper_sweep_envs'])}; Q-BSP distilled with smaller "
+                     "value+advantage trees on " + ", ".join(size["qbsp_sweep"]) + ".")
+    else:
+        lines.append("- **Quick run**: CartPole only, 2 short iterations, 10 episodes, one "
+                     "seed; the figures only check that the suite works.")
+    return "\n".join(lines) + "\n"
+
+
+def figure(envs: dict[str, Any]):
+    """APER against leaves (log scale), one panel per environment."""
+    fig, axes = new_figure(1, len(envs), figsize=(5.5 * len(envs), 4.2), squeeze=False)
+    markers = "osD^v<>ph*X"
+    for ax, (env_id, entry) in zip(axes[0], envs.items(), strict=True):
+        i = 0
+        for name, r in entry["models"].items():
+            mean = float(np.mean(r["mean"]))
+            leaves = [v for v in r["leaves"] if v is not None]
+            if not leaves:
+                ax.axhline(mean, color="k", ls="--", lw=1, label=f"{name}: {mean:.1f}")
+                continue
+            ax.errorbar(float(np.mean(leaves)), mean,
+                        yerr=float(np.std(r["mean"], ddof=1)) if len(r["mean"]) > 1 else None,
+                        marker=markers[i % len(markers)], ls="none", ms=7, capsize=3,
+                        label=name)
+            i += 1
+        for name, points in entry["sweeps"].items():
+            if points:
+                pts = sorted(points, key=lambda p: p["leaves"])
+                ax.plot([p["leaves"] for p in pts], [p["mean"] for p in pts], ls=":",
+                        marker=".", label=f"{name} leaf sweep (first seed)")
+        ax.set_xscale("log")
+        ax.set_xlabel("leaves (summed over per-action models)")
+        ax.set_ylabel("APER")
+        ax.set_title(env_id)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    return fig

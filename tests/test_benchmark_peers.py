@@ -1,0 +1,118 @@
+"""Small, fast checks of the benchmark peers (benchmarks/peers.py) and data (benchmarks/data.py)."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+peers = pytest.importorskip("benchmarks.peers")
+
+
+def _toy(n=300, seed=0):
+    rng = np.random.default_rng(seed)
+    S = rng.normal(size=(n, 2))
+    Q = np.column_stack([2 * S[:, 0] + (S[:, 1] > 0), S[:, 1] - S[:, 0]])
+    return S, Q
+
+
+def test_cart_splits_the_budget_across_actions():
+    S, Q = _toy()
+    cart = peers.CART(10, seed=0).fit(S, Q)
+    assert cart.predict(S).shape == Q.shape
+    assert cart.info["leaves_per_action"] == [5, 5] and cart.n_leaves == 10
+    assert peers.CART(None).fit(S, Q).n_leaves > 10
+
+
+def _weka_ready() -> bool:
+    try:
+        peers.weka_jar()
+    except peers.PeerUnavailable:
+        return False
+    return shutil.which("java") is not None and shutil.which("javac") is not None
+
+
+@pytest.mark.skipif(not _weka_ready(), reason="Weka, java or javac not installed "
+                    "(bash benchmarks/install_peers.sh)")
+def test_m5p_round_trip_matches_weka_own_predictions(tmp_path, monkeypatch):
+    monkeypatch.setattr(peers, "CACHE_DIR", tmp_path)
+    S, Q = _toy(200)
+    S_test, _ = _toy(30, seed=1)
+    m5p = peers.M5P(min_instances=10, cache=False).fit(S, Q)
+    try:
+        pred = m5p.predict(S_test)
+        assert pred.shape == (30, 2) and np.isfinite(pred).all()
+        assert m5p.n_leaves == sum(m5p.info["leaves_per_action"]) >= 2
+        assert "LM1" in m5p.model_texts_[0]
+        # Weka's own command line, on the same serialized model, prints 3 decimals.
+        test = tmp_path / "test.arff"
+        test.write_text(peers._arff(S_test, np.zeros(len(S_test))))
+        out = subprocess.run(["java", "-cp", peers.weka_jar(), "weka.classifiers.trees.M5P",
+                              "-l", m5p.model_files_[0], "-T", str(test), "-p", "0"],
+                             capture_output=True, text=True, check=True).stdout
+        weka = [float(m.group(1)) for m in
+                re.finditer(r"^\s*\d+\s+\S+\s+(\S+)\s+\S+\s*$", out, re.MULTILINE)]
+        assert len(weka) == 30
+        np.testing.assert_allclose(pred[:, 0], weka, atol=1e-3)
+        # a second predict reuses the running helper
+        np.testing.assert_array_equal(m5p.predict(S_test[:3]), pred[:3])
+    finally:
+        m5p.close()
+
+
+def test_river_wrappers_stream_and_predict():
+    pytest.importorskip("river")
+    S, Q = _toy(400)
+    htr = peers.HTR().fit(S, Q)
+    assert htr.predict(S[:7]).shape == (7, 2)
+    assert htr.n_leaves == sum(htr.info["leaves_per_action"]) >= 2
+    amf = peers.AMF(n_estimators=3, seed=0).fit(S, Q)
+    pred = amf.predict(S)
+    assert pred.shape == Q.shape
+    assert np.abs(pred - Q).mean() < np.abs(Q - Q.mean(axis=0)).mean()
+    per_tree = amf.info["leaves_per_tree_per_action"]
+    assert len(per_tree) == 2 and all(len(t) == 3 for t in per_tree)
+    assert amf.n_leaves == sum(sum(t) for t in per_tree)
+    # scaling uses the training range and clips outside it
+    assert amf._inputs(np.array([[1e6, -1e6]])).tolist() == [[1.0, 0.0]]
+
+
+def test_viper_returns_a_tree_that_plays():
+    pytest.importorskip("gymnasium")
+    pytest.importorskip("torch")
+    from sklearn.tree import DecisionTreeClassifier
+
+    from sklearn_qbsp.rl.evaluate import evaluate_policy
+
+    tree, history = peers.viper("CartPole-v1", max_leaf_nodes=8, iterations=2,
+                                batch_size=400, seed=0, eval_episodes=2,
+                                return_history=True)
+    assert isinstance(tree, DecisionTreeClassifier)
+    assert tree.get_n_leaves() <= 8 and set(tree.classes_) <= {0, 1}
+    assert [h["n_samples"] for h in history] == [400, 800]
+    policy = peers.TreePolicy(tree, 2)
+    q = policy.predict(np.zeros((3, 4)))
+    assert q.shape == (3, 2) and (q.sum(axis=1) == 1).all()
+    mean, _ = evaluate_policy("CartPole-v1", policy, n_episodes=3, seed=123)
+    assert mean > 20
+
+
+def test_transitions_are_consecutive_and_cached(tmp_path, monkeypatch):
+    pytest.importorskip("gymnasium")
+    pytest.importorskip("torch")
+    from benchmarks import data
+
+    monkeypatch.setattr(data, "CACHE_DIR", tmp_path)
+    first = data.transitions("CartPole-v1", 0, n_train=60, n_test=20)
+    S_train, Q_train, S_test, _ = first
+    assert S_train.shape == (60, 4) and Q_train.shape == (60, 2) and S_test.shape == (20, 4)
+    assert len(list(tmp_path.glob("*.npz"))) == 1
+    again = data.transitions("CartPole-v1", 0, n_train=60, n_test=20)
+    np.testing.assert_array_equal(again.S_test, S_test)
+    np.testing.assert_array_equal(again.Q_train, Q_train)
+    # the test states continue the training stream (one longer draw, uncached, agrees)
+    long = data.transitions("CartPole-v1", 0, n_train=80, n_test=1, cache=False)
+    np.testing.assert_allclose(long.S_train[60:], S_test)
