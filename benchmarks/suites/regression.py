@@ -51,7 +51,7 @@ class Sizes:
     n_splits: int
 
 
-FULL = Sizes(n_samples=2000, n_splits=5)
+FULL = Sizes(n_samples=1500, n_splits=3)
 QUICK = Sizes(n_samples=600, n_splits=2)
 
 

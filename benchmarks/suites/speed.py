@@ -100,6 +100,8 @@ class Sizes:
         half a minute); otherwise it uses the default cache, which the suite's warm-ups fill.
     memory_all_models : bool
         Memory runs for every model; otherwise only the Q-BSP tree and the Hoeffding tree.
+    m5p : bool
+        Whether Weka's M5P runs (its fit takes minutes on the full stream).
     """
 
     n_stream: int
@@ -111,14 +113,15 @@ class Sizes:
     first_call_repeats: int
     first_call_cold: bool
     memory_all_models: bool
+    m5p: bool
 
 
 FULL = Sizes(n_stream=50_000, batch_size=5_000, n_test=10_000, n_predict=1_000_000,
              n_memory_long=1_000_000, river_fallback=200_000, first_call_repeats=3,
-             first_call_cold=True, memory_all_models=True)
+             first_call_cold=True, memory_all_models=True, m5p=True)
 QUICK = Sizes(n_stream=10_000, batch_size=2_500, n_test=2_000, n_predict=100_000,
               n_memory_long=50_000, river_fallback=50_000, first_call_repeats=1,
-              first_call_cold=False, memory_all_models=False)
+              first_call_cold=False, memory_all_models=False, m5p=False)
 
 
 # --------------------------------------------------------------------------------------- data
@@ -190,8 +193,9 @@ class Model:
     label : str
         Name in the tables.
     kind : str
-        ``"qbsp"`` (``fit``, ``partial_fit``, ``predict``), ``"batch"`` (``fit``, ``predict``)
-        or ``"river"`` (``learn_one``, ``predict_one``).
+        ``"qbsp"`` (``fit``, ``partial_fit``, ``predict``), ``"batch"`` (``fit``, ``predict``),
+        ``"river"`` (``learn_one``, ``predict_one``) or ``"weka"`` (M5P through
+        :mod:`benchmarks.peers`: fit time inside the JVM, predictions piped to a JVM).
     """
 
     label: str
@@ -207,6 +211,7 @@ MODELS = {
     "rf": Model(f"RandomForest ({RF_ESTIMATORS} trees, n_jobs=1)", "batch"),
     "htr": Model("River HoeffdingTree (model leaves)", "river"),
     "amf": Model("River AMF (10 trees)", "river"),
+    "m5p": Model("Weka M5P (defaults)", "weka"),
 }
 
 
@@ -301,6 +306,9 @@ def bench_seed(seed: int, sizes: Sizes) -> dict[str, Any]:
     for name, spec in MODELS.items():
         log(f"speed seed {seed}: {name}")
         entry: dict[str, Any] = {}
+        if spec.kind == "weka" and not sizes.m5p:
+            out[name] = {"error": "skipped (--quick)"}
+            continue
         try:
             if spec.kind in ("qbsp", "batch"):
                 model = make_model(name, seed, qbsp_leaves)
@@ -322,6 +330,8 @@ def bench_seed(seed: int, sizes: Sizes) -> dict[str, Any]:
                              stream_samples_per_s=n / sum(times),
                              stream_n_leaves=n_leaves_of(model),
                              stream_accuracy=accuracy(y_test, model.predict(X_test)))
+            if spec.kind == "weka":
+                entry.update(bench_m5p(X_all, y_all, X_test, y_test))
             if spec.kind == "river":
                 model = make_model(name, seed)
                 convert_s = learn_s = 0.0
@@ -347,6 +357,30 @@ def bench_seed(seed: int, sizes: Sizes) -> dict[str, Any]:
             log(f"speed seed {seed}: {name} FAILED: {entry['error']}")
         out[name] = entry
     return out
+
+
+def bench_m5p(X: np.ndarray, y: np.ndarray, X_test: np.ndarray,
+              y_test: np.ndarray) -> dict[str, Any]:
+    """Weka's M5P (defaults) through :class:`benchmarks.peers.M5P`, without its model cache.
+
+    ``fit_s`` is the model building inside the JVM (what the peer reports; JVM start-up and
+    the ARFF file excluded), ``fit_wall_s`` the whole call. Predictions go through a JVM
+    server over a pipe: one untimed call on a few rows starts it, then the held-out rows are
+    timed, so ``predict_rows_per_s`` includes the text round trip.
+    """
+    from ..peers import M5P, weka_version
+
+    model = M5P(cache=False)
+    try:
+        wall, _ = _timed(lambda: model.fit(X, y[:, None]))
+        model.predict(X_test[:10])
+        pred_s, pred = _timed(lambda: model.predict(X_test)[:, 0])
+        return {"fit_s": model.fit_seconds, "fit_wall_s": wall,
+                "fit_samples_per_s": len(y) / model.fit_seconds, "n_leaves": model.n_leaves,
+                "fit_accuracy": accuracy(y_test, pred), "predict_s": pred_s,
+                "predict_rows_per_s": len(X_test) / pred_s, "weka": weka_version()}
+    finally:
+        model.close()
 
 
 # ------------------------------------------------------------------------------------ memory
@@ -463,6 +497,8 @@ def bench_memory(sizes: Sizes, seed: int, first: dict[str, Any]) -> dict[str, An
     for name, spec in MODELS.items():
         if name in ("qbsp_1_thread", "cart_leaves"):
             continue  # same model and data as qbsp / cart
+        if spec.kind == "weka":
+            continue  # the model lives in a JVM, not in the measured interpreter
         if not sizes.memory_all_models and name not in ("qbsp", "htr"):
             continue
         mode = "stream" if spec.kind in ("qbsp", "river") else "fit"
@@ -553,6 +589,7 @@ RATIOS = (
     ("fit_s", "qbsp_1_thread", "rf", "fit time; above 1: Q-BSP slower"),
     ("fit_s", "qbsp", "cart_leaves", "fit time; above 1: Q-BSP slower"),
     ("fit_s", "qbsp_forest", "rf", "fit time; above 1: Q-BSP slower"),
+    ("fit_s", "qbsp", "m5p", "fit time; above 1: Q-BSP slower"),
     ("stream_samples_per_s", "qbsp", "htr", "partial_fit samples/s; above 1: Q-BSP faster"),
     ("stream_samples_per_s", "qbsp", "amf", "partial_fit samples/s; above 1: Q-BSP faster"),
     ("stream_samples_per_s", "qbsp_1_thread", "htr",
@@ -617,15 +654,21 @@ def tables(data: dict[str, Any]) -> dict[str, str]:
     rows = []
     for name, spec in MODELS.items():
         failed = [s[name]["error"] for s in seeds if "error" in s[name]]
+        note = ""
+        if failed:
+            note = (" (skipped in --quick)" if failed[0].startswith("skipped")
+                    else f" (failed: {failed[0]})")
         rows.append([
             spec.label,
             mean_std(figs(name, "fit_s"), ".3f") if spec.kind != "river" else "",
-            _rate(figs(name, "stream_samples_per_s")) if spec.kind != "batch" else "",
+            _rate(figs(name, "stream_samples_per_s"))
+            if spec.kind not in ("batch", "weka") else "",
             _rate(figs(name, "predict_rows_per_s")),
             mean_std(figs(name, "fit_r2"), ".4f") if spec.kind != "river" else "",
-            mean_std(figs(name, "stream_r2"), ".4f") if spec.kind != "batch" else "",
+            mean_std(figs(name, "stream_r2"), ".4f")
+            if spec.kind not in ("batch", "weka") else "",
             mean_std(figs(name, "n_leaves" if spec.kind != "river" else "stream_n_leaves"),
-                     ",.0f") + (f" (failed: {failed[0]})" if failed else ""),
+                     ",.0f") + note,
         ])
     throughput = markdown_table(
         ["Model", f"Fit {sizes['n_stream']:,}x{N_FEATURES} (s)",
@@ -634,7 +677,9 @@ def tables(data: dict[str, Any]) -> dict[str, str]:
     bayes = summary([s["bayes"]["r2"] for s in seeds])["mean"]
     throughput += (f"\nMean ± standard deviation over {n_seeds} seed(s). Predict: "
                    f"{sizes['n_predict']:,} rows for the numpy models, `predict_one` on the "
-                   f"{sizes['n_test']:,} held-out rows for River. River's learn_one figures "
+                   f"{sizes['n_test']:,} held-out rows for River, and those rows piped to a "
+                   "JVM for M5P (whose fit time is the model building inside the JVM, JVM "
+                   "start-up excluded). River's learn_one figures "
                    "exclude the conversion of numpy rows to dicts (timed apart in the JSON). "
                    f"R^2 on {sizes['n_test']:,} noiseless held-out rows over the whole drift; "
                    f"the best achievable (E[y | x]) is {bayes:.4f}.\n")
