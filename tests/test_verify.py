@@ -19,8 +19,10 @@ from sklearn_qbsp.verify import (  # noqa: E402
     greedy_actions,
     inductive_invariant,
     simulate,
+    verification_time_curve,
 )
 from sklearn_qbsp.verify.encode import z3_value  # noqa: E402
+from sklearn_qbsp.verify.policy import _float32_threshold  # noqa: E402
 
 INIT = np.array([[-0.05, 0.05]] * 4)
 #: A stabilising bang-bang rule: push right (action 1) when theta + theta_dot / 4 > 0.
@@ -165,12 +167,13 @@ def test_pushing_one_way_gives_a_replayable_counterexample():
     assert constant.status == "counterexample" and constant.replayed
 
 
-@pytest.mark.parametrize("assert_bounds", [False, True])
-def test_bang_bang_controller_is_proved_at_horizon_10(assert_bounds):
+@pytest.mark.parametrize("method, assert_bounds",
+                         [("pieces", False), ("smt", False), ("smt", True)])
+def test_bang_bang_controller_is_proved_at_horizon_10(method, assert_bounds):
     A, B, forces = cartpole_linear()
     policy = TreePolicy.linear_switch(GAIN)
     result = bounded_safety(policy, A, B, forces, INIT, 2, 0.1, 10, timeout=30,
-                            assert_bounds=assert_bounds)
+                            method=method, assert_bounds=assert_bounds)
     assert result.status == "proved" and result.proved_horizon == 10
     assert len(result.step_times) == 10 and result.cumulative_times[-1] <= result.time
     # Sampled rollouts agree.
@@ -179,11 +182,142 @@ def test_bang_bang_controller_is_proved_at_horizon_10(assert_bounds):
         assert np.all(np.abs(states[:, 2]) <= 0.1)
 
 
-def test_timeout_gives_unknown():
+@pytest.mark.parametrize("method", ["pieces", "smt"])
+def test_timeout_gives_unknown(method):
     A, B, forces = cartpole_linear()
-    result = bounded_safety(TreePolicy.linear_switch(GAIN), A, B, forces, INIT, 2, 0.1, 200,
-                            timeout=0.5)
-    assert result.status == "unknown" and result.proved_horizon < 200
+    result = bounded_safety(TreePolicy.linear_switch(GAIN), A, B, forces, INIT, 2, 0.1, 300,
+                            timeout=0.3, method=method)
+    assert result.status == "unknown" and result.proved_horizon < 300
+
+
+def _sklearn_trees():
+    from sklearn.tree import DecisionTreeClassifier, DecisionTreeRegressor
+
+    X, Q = _q_data(seed=6)
+    y = Q.argmax(axis=1)
+    Q3 = np.column_stack((Q, 1.0 + 0.5 * X[:, 0]))
+    return (DecisionTreeClassifier(max_leaf_nodes=12, random_state=0).fit(X, y),
+            DecisionTreeRegressor(max_leaf_nodes=12, random_state=0).fit(X, Q3))
+
+
+def _threshold_states(model, n: int = 10) -> np.ndarray:
+    """Random states with one feature set at, or one float64 step around, a threshold and
+    the point where the float32 cast of a state changes side."""
+    t = model.tree_
+    base = _states(8, n)
+    out = []
+    for f, th in zip(t.feature[t.feature >= 0], t.threshold[t.feature >= 0], strict=True):
+        m = _float32_threshold(float(th))
+        for v in (th, m, np.nextafter(m, np.inf), np.nextafter(m, -np.inf),
+                  float(np.float32(th))):
+            states = base.copy()
+            states[:, f] = v
+            out.append(states)
+    return np.vstack(out)
+
+
+def test_sklearn_trees_take_the_models_action():
+    for model in _sklearn_trees():
+        policy = as_policy(model)
+        assert len(policy.trees) == 1
+        states = np.vstack((_states(9, 2000), _threshold_states(model)))
+        expected = greedy_actions(model, states)
+        if hasattr(model, "classes_"):
+            np.testing.assert_array_equal(expected, model.predict(states))
+        else:
+            np.testing.assert_array_equal(expected, model.predict(states).argmax(axis=1))
+        assert len(np.unique(expected)) == policy.n_actions
+        np.testing.assert_array_equal(policy.act(states), expected)
+        encoder = PolicyEncoder(policy)
+        x = [z3.Real(f"x{i}") for i in range(4)]
+        step = encoder.encode(x, np.full(4, -np.inf), np.full(4, np.inf), "k")
+        solver = z3.Solver()
+        solver.add(*step.constraints)
+        for k in range(0, states.shape[0], 7):
+            solver.push()
+            solver.add(*_pin(x, states[k]))
+            assert solver.check() == z3.sat
+            assert _chosen(solver.model(), step) == expected[k]
+            solver.pop()
+
+
+def test_float32_threshold_matches_the_cast():
+    rng = np.random.default_rng(10)
+    for th in np.concatenate((rng.uniform(-1, 1, 300), [0.0, 1.5, -0.25, 1e-40])):
+        m = _float32_threshold(float(th))
+        for v in (m, np.nextafter(m, np.inf), np.nextafter(m, -np.inf), th):
+            assert (np.float32(v) <= th) == (v <= m)
+
+
+def test_sklearn_tree_errors():
+    from sklearn.tree import DecisionTreeClassifier, DecisionTreeRegressor
+
+    X, Q = _q_data(seed=7, n=200)
+    y = Q.argmax(axis=1)
+    with pytest.raises(ValueError, match="classes_"):
+        as_policy(DecisionTreeClassifier(max_depth=2).fit(X, y + 1))
+    with pytest.raises(ValueError, match="classes_"):
+        as_policy(DecisionTreeClassifier(max_depth=2).fit(X, np.array(["l", "r"])[y]))
+    with pytest.raises(ValueError, match="single output"):
+        as_policy(DecisionTreeClassifier(max_depth=2).fit(X, np.column_stack((y, y))))
+    with pytest.raises(ValueError, match="one output per action"):
+        as_policy(DecisionTreeRegressor(max_depth=2).fit(X, Q[:, 0]))
+
+
+def _small_policies(models):
+    rng = np.random.default_rng(4)
+    X = rng.uniform(-0.1, 0.1, size=(300, 4))
+    right = QBSPRegressor(max_leaf_nodes=2, random_state=0).fit(
+        X, np.column_stack((np.zeros(300), 1.0 + 0.1 * X[:, 0])))
+    return {**models, "right": right, "switch": TreePolicy.linear_switch(GAIN),
+            "weak switch": TreePolicy.linear_switch((0.0, 0.0, 1.0, 0.02), 0.01),
+            "classifier": _sklearn_trees()[0]}
+
+
+def test_pieces_agree_with_smt(models):
+    A, B, forces = cartpole_linear()
+    statuses = set()
+    for name, model in _small_policies(models).items():
+        # The six-tree forest is slow for both methods: a short horizon.
+        cases = ((0.1, 3),) if name == "forest" else ((0.1, 6), (0.06, 4))
+        for bound, horizon in cases:
+            fast = bounded_safety(model, A, B, forces, INIT, 2, bound, horizon, timeout=30)
+            smt = bounded_safety(model, A, B, forces, INIT, 2, bound, horizon, timeout=30,
+                                 method="smt")
+            assert smt.status != "unknown"
+            assert fast.status == smt.status, (name, bound)
+            assert fast.proved_horizon == smt.proved_horizon, (name, bound)
+            statuses.add(fast.status)
+            if fast.status == "counterexample":
+                assert fast.replayed and fast.violation_step == smt.violation_step
+                assert np.all(np.abs(fast.initial_state) <= 0.05)
+                states, actions = simulate(model, A, B, forces, fast.initial_state,
+                                           fast.violation_step)
+                np.testing.assert_array_equal(states, fast.trajectory)
+                np.testing.assert_array_equal(actions, fast.actions)
+                assert abs(states[-1, 2]) > bound
+                assert np.all(np.abs(states[1:-1, 2]) <= bound)
+            else:
+                assert len(fast.step_pieces) == horizon
+    assert statuses == {"proved", "counterexample"}
+
+
+def test_verification_time_curve():
+    A, B, forces = cartpole_linear()
+    curve = verification_time_curve(TreePolicy.linear_switch(GAIN), A, B, forces, INIT, 2,
+                                    0.1, [3, 10, 6])
+    assert [(h, status) for h, status, _ in curve] == [(3, "proved"), (10, "proved"),
+                                                       (6, "proved")]
+    assert curve[0][2] <= curve[2][2] <= curve[1][2]
+    bad = verification_time_curve(TreePolicy.constant(0, 2, 4), A, B, forces, INIT, 2, 0.1,
+                                  [1, 30])
+    assert bad[0][1] == "proved" and bad[1][1] == "counterexample"
+    slow = verification_time_curve(TreePolicy.linear_switch(GAIN), A, B, forces, INIT, 2,
+                                   0.1, [300], time_limit=0.2)
+    assert slow == [(300, "unknown", 0.2)]
+    with pytest.raises(ValueError):
+        verification_time_curve(TreePolicy.linear_switch(GAIN), A, B, forces, INIT, 2, 0.1,
+                                [0])
 
 
 def test_inductive_invariant_statuses():

@@ -1,12 +1,15 @@
-"""Formal verification of Q-BSP policies with Z3, exactly in linear real arithmetic.
+"""Formal verification of tree policies in linear real arithmetic.
 
-Needs the ``verify`` extra (``pip install sklearn-qbsp[verify]``: z3-solver). A fitted tree,
-forest or dueling model becomes a :class:`TreePolicy` (:func:`as_policy`) whose cuts are linear
-inequalities and whose action is the argmax of its action scores, ties to the lowest action as
-:func:`numpy.argmax` breaks them. :func:`bounded_safety` proves a bound on one coordinate of
-the linear closed loop ``x' = A x + B u`` up to a horizon, or finds a replayable
-counterexample; :func:`inductive_invariant` proves it for every horizon from an invariant set
-and :func:`find_invariant` searches for one. :func:`cartpole_linear` is CartPole's linearised
+Needs the ``verify`` extra (``pip install sklearn-qbsp[verify]``: z3-solver). A fitted Q-BSP
+tree, forest or dueling model, or a scikit-learn decision tree, becomes a :class:`TreePolicy`
+(:func:`as_policy`) whose cuts are linear inequalities and whose action is the argmax of its
+action scores, ties to the lowest action as :func:`numpy.argmax` breaks them.
+:func:`bounded_safety` proves a bound on one coordinate of the linear closed loop
+``x' = A x + B u`` up to a horizon, or finds a replayable counterexample: by default over the
+loop's affine pieces (:mod:`sklearn_qbsp.verify.paths`), or by one Z3 encoding
+(``method="smt"``). :func:`verification_time_curve` times it per horizon;
+:func:`inductive_invariant` proves the bound for every horizon from an invariant set and
+:func:`find_invariant` searches for one. :func:`cartpole_linear` is CartPole's linearised
 Euler step.
 """
 
@@ -21,6 +24,7 @@ from .safety import (
     find_invariant,
     inductive_invariant,
     template_directions,
+    verification_time_curve,
 )
 
 __all__ = [
@@ -40,4 +44,5 @@ __all__ = [
     "inductive_invariant",
     "simulate",
     "template_directions",
+    "verification_time_curve",
 ]

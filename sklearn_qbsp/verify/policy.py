@@ -4,7 +4,8 @@ A :class:`TreePolicy` is what the verifier reads: trees whose every cut is one l
 inequality in the original features, and an action that is the argmax, ties to the lowest
 index as :func:`numpy.argmax` breaks them, of a fixed linear combination of the trees' leaf
 values. :func:`as_policy` builds one from a fitted :class:`~sklearn_qbsp.QBSPRegressor`,
-:class:`~sklearn_qbsp.DuelingQBSPRegressor` or :class:`~sklearn_qbsp.QBSPForestRegressor`.
+:class:`~sklearn_qbsp.DuelingQBSPRegressor` or :class:`~sklearn_qbsp.QBSPForestRegressor`,
+and from scikit-learn's axis-aligned decision trees (VIPER's policies).
 """
 
 from __future__ import annotations
@@ -12,6 +13,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from sklearn.base import is_classifier
+from sklearn.tree import DecisionTreeClassifier, DecisionTreeRegressor
 from sklearn.utils.validation import check_is_fitted
 
 from ..dueling import DuelingQBSPRegressor
@@ -173,15 +176,29 @@ def as_policy(model) -> TreePolicy:
 
     Parameters
     ----------
-    model : TreePolicy, QBSPRegressor, DuelingQBSPRegressor or QBSPForestRegressor
+    model : TreePolicy, QBSPRegressor, DuelingQBSPRegressor, QBSPForestRegressor, \
+DecisionTreeClassifier or DecisionTreeRegressor
         A regressor of two or more outputs (one per action); a dueling model acts on its
         advantage trees alone; a forest on the mean or sum of its trees (the same argmax).
+        A scikit-learn :class:`~sklearn.tree.DecisionTreeClassifier` (VIPER's policies)
+        acts by ``predict``, so its ``classes_`` must be the action indices ``0..n-1``; a
+        multi-output :class:`~sklearn.tree.DecisionTreeRegressor` by the argmax of its
+        outputs, ties to the lowest.
 
     Returns
     -------
     policy : TreePolicy
         Takes the action ``greedy_actions(model, X)`` takes, reading the model's float cut
-        coefficients and leaf values as exact numbers.
+        coefficients and leaf values as exact numbers. A scikit-learn tree compares
+        ``float32(x_j) <= threshold`` (it casts the states to float32); each threshold is
+        replaced by the float64 that makes ``x_j <= threshold'`` the same test on every
+        float64 state, so the policy agrees with ``predict`` on every float64 state.
+
+    Raises
+    ------
+    ValueError
+        For a classifier of several outputs or whose classes are not ``0..n-1``, and for a
+        regressor of fewer than two outputs.
     """
     if isinstance(model, TreePolicy):
         return model
@@ -202,7 +219,81 @@ def as_policy(model) -> TreePolicy:
         _check_actions(model.n_outputs_)
         return TreePolicy(tuple(_regressor_trees(model)), np.eye(model.n_outputs_),
                           np.zeros(model.n_outputs_), model.n_features_in_)
+    if isinstance(model, (DecisionTreeClassifier, DecisionTreeRegressor)):
+        return _sklearn_policy(model)
     raise TypeError(f"cannot read a policy from {type(model).__name__}")
+
+
+def _float32_threshold(threshold: float) -> float:
+    """The float64 ``m`` with ``float32(x) <= threshold`` exactly when ``x <= m``, for every
+    float64 ``x``: scikit-learn's trees cast the states to float32 before comparing.
+
+    ``float32(x) <= threshold`` holds when ``x`` rounds to at most ``f``, the largest float32
+    not above the threshold, that is below the midpoint of ``f`` and the next float32, and at
+    the midpoint when the tie rounds to ``f`` (even significand). The midpoint is a float64;
+    when the tie goes up, the float64 just below it.
+    """
+    f = np.float32(threshold)
+    if not np.isfinite(f):
+        return float(threshold)
+    if float(f) > threshold:
+        f = np.nextafter(f, np.float32(-np.inf))
+    up = np.nextafter(f, np.float32(np.inf))
+    if not np.isfinite(up):
+        return float(threshold)
+    mid = (float(f) + float(up)) / 2  # exact: 25 significant bits
+    if int(f.view(np.uint32)) & 1:
+        mid = float(np.nextafter(mid, -np.inf))
+    return mid
+
+
+def _sklearn_policy(model) -> TreePolicy:
+    """A fitted scikit-learn decision tree as a one-tree :class:`TreePolicy`.
+
+    The tree is renumbered so that the two children of a node are consecutive, each cut
+    becomes ``x_feature <= m`` with ``m`` from :func:`_float32_threshold`, and a leaf's value is
+    its action ``a``; the scores ``2 b a - b**2 = a**2 - (a - b)**2`` of the actions ``b`` are
+    linear in that value and largest exactly at ``b = a``.
+    """
+    check_is_fitted(model)
+    raw = model.tree_
+    if isinstance(model, DecisionTreeClassifier):
+        if model.n_outputs_ != 1:
+            raise ValueError("a DecisionTreeClassifier policy must have a single output, got "
+                             f"{model.n_outputs_}")
+        classes = np.asarray(model.classes_)
+        if (classes.dtype.kind not in "iub" or classes.shape[0] < 2
+                or not np.array_equal(classes, np.arange(classes.shape[0]))):
+            raise ValueError("a DecisionTreeClassifier policy needs classes_ equal to the "
+                             f"action indices 0, 1, ..., n_actions - 1, got {classes!r}")
+        leaf_action = raw.value[:, 0, :].argmax(axis=1)
+        n_actions = classes.shape[0]
+    else:
+        _check_actions(model.n_outputs_)
+        leaf_action = raw.value[:, :, 0].argmax(axis=1)
+        n_actions = model.n_outputs_
+    d = model.n_features_in_
+    n = raw.node_count
+    new_id = np.zeros(n, dtype=np.int64)
+    order = [0]
+    left = np.full(n, -1, dtype=np.int64)
+    coef = np.zeros((n, d))
+    threshold = np.zeros(n)
+    value = np.zeros(n)
+    for old in order:  # breadth first; appends while iterating
+        k = new_id[old]
+        a, b = raw.children_left[old], raw.children_right[old]
+        if a < 0:
+            value[k] = float(leaf_action[old])
+            continue
+        left[k] = len(order)
+        new_id[a], new_id[b] = len(order), len(order) + 1
+        order += [int(a), int(b)]
+        coef[k, raw.feature[old]] = 1.0
+        threshold[k] = _float32_threshold(float(raw.threshold[old]))
+    tree = LinearTree(left=left, coef=coef, threshold=threshold, value=value)
+    actions = np.arange(n_actions, dtype=np.float64)
+    return TreePolicy((tree,), (2.0 * actions)[:, None], -actions ** 2, d)
 
 
 def _check_actions(n_outputs: int) -> None:
@@ -216,10 +307,11 @@ def greedy_actions(model, X) -> np.ndarray:
 
     Parameters
     ----------
-    model : TreePolicy or fitted regressor
+    model : TreePolicy, fitted regressor or fitted classifier
         A :class:`TreePolicy` acts by :meth:`TreePolicy.act`; a
         :class:`~sklearn_qbsp.DuelingQBSPRegressor` by the argmax of ``predict_advantage``;
-        any other regressor by the argmax of ``predict``.
+        a classifier by ``predict`` (its classes are the actions); any other regressor by
+        the argmax of ``predict``.
     X : array-like of shape (n_samples, n_features)
         States.
 
@@ -232,4 +324,6 @@ def greedy_actions(model, X) -> np.ndarray:
         return model.act(X)
     if isinstance(model, DuelingQBSPRegressor):
         return model.predict_advantage(X).argmax(axis=1)
+    if is_classifier(model):
+        return np.asarray(model.predict(X)).astype(np.int64)
     return np.asarray(model.predict(X)).reshape(X.shape[0], -1).argmax(axis=1)

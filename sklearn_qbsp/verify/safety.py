@@ -1,12 +1,14 @@
 """Safety of a tree policy in a linear closed loop: bounded horizons and inductive invariants.
 
-:func:`bounded_safety` unrolls ``x_{t+1} = A x_t + B u_t`` with ``u_t`` the force of the
-policy's action in one incremental Z3 solver: step ``t`` is encoded once, pruned by sound
-interval bounds on ``x_t``, and the query "can ``x_t`` break the bound?" is asked under an
-assumption literal; once refuted, the bound at step ``t`` is asserted as a proved lemma and the
-next step reuses everything learned. :func:`inductive_invariant` checks in one query that a
-box or polytope is closed under one closed-loop step, which proves the bound for every horizon;
-:func:`find_invariant` searches for such a polytope.
+:func:`bounded_safety` decides safety of ``x_{t+1} = A x_t + B u_t``, ``u_t`` the force of
+the policy's action, up to a horizon: by default over the loop's affine pieces
+(:mod:`~sklearn_qbsp.verify.paths`); with ``method="smt"`` in one incremental Z3 solver:
+step ``t`` is encoded once, pruned by sound interval bounds on ``x_t``, and the query "can
+``x_t`` break the bound?" is asked under an assumption literal; once refuted, the bound at
+step ``t`` is asserted as a proved lemma and the next step reuses everything learned.
+:func:`inductive_invariant` checks in one query that a box or polytope is closed under one
+closed-loop step, which proves the bound for every horizon; :func:`find_invariant` searches
+for such a polytope.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from scipy.optimize import linprog
 
 from .dynamics import ReachBounds, simulate
 from .encode import PolicyEncoder, linear, rational, z3_value
+from .paths import PiecewiseSearch
 from .policy import TreePolicy, as_policy
 
 
@@ -44,7 +47,8 @@ class SafetyResult:
         Seconds spent on each step ``1, 2, ...`` reached: extending the proof from horizon
         ``t - 1`` to ``t``. Their cumulative sum is the time to prove each horizon.
     step_leaves : list of int
-        Leaves kept at each step ``0, 1, ...`` after the interval pruning.
+        With ``method="smt"``, leaves kept at each step ``0, 1, ...`` after the interval
+        pruning.
     initial_state : ndarray or None
         With a counterexample, the initial state.
     trajectory : ndarray or None
@@ -60,6 +64,14 @@ class SafetyResult:
         no interior one could be found).
     reason : str
         The solver's reason when unknown.
+    step_pieces : list of int
+        With ``method="pieces"``, the number of pieces (convex sets of initial states with
+        one action sequence) alive after each proved step ``1, 2, ...``.
+    stats : dict
+        With ``method="pieces"``, counters of the search: ``candidates`` (pieces whose
+        vertices crossed the bound), ``fallback`` (Z3 calls), ``uncertified_cuts``
+        (branches kept because the certificate of their emptiness failed) and
+        ``saturated`` (pieces left unrefined because they hit 64 inequalities).
     """
 
     status: str
@@ -74,6 +86,8 @@ class SafetyResult:
     violation_step: int | None = None
     replayed: bool = False
     reason: str = ""
+    step_pieces: list[int] = field(default_factory=list)
+    stats: dict = field(default_factory=dict)
 
     @property
     def cumulative_times(self) -> np.ndarray:
@@ -123,14 +137,32 @@ def _violates(value: z3.ArithRef, bound: float) -> z3.BoolRef:
 
 
 def bounded_safety(policy, A, B, action_forces, init_box, angle_index: int, bound: float,
-                   horizon: int, *, timeout: float = 60.0,
+                   horizon: int, *, timeout: float = 60.0, method: str = "pieces",
                    assert_bounds: bool = False) -> SafetyResult:
     """Prove ``|x_t[angle_index]| <= bound`` for ``t = 1..horizon`` from every initial state.
 
-    The states are linear terms in the initial state and the inputs ``u_0, u_1, ...`` (no
-    variables per step), each ``u_t`` tied to the action literals of step ``t``. Step ``t``'s
-    policy is pruned by the :class:`~sklearn_qbsp.verify.ReachBounds` box of ``x_t``; when that
-    box already lies inside the bound no query is needed.
+    Two methods decide the same exact question (the policy's floats, the dynamics read by
+    :func:`~sklearn_qbsp.verify.encode.rational`):
+
+    ``"pieces"`` (default)
+        :mod:`~sklearn_qbsp.verify.paths`: the closed loop is piecewise affine, so the
+        initial box is split, step after step, into convex pieces that share an action
+        sequence (a piece splits only where the policy's action changes over it), and
+        ``theta_t`` is bounded over every piece. Vertices screen, and every pruned branch
+        and every safe bound rests on a dual certificate with an outward margin far above
+        float rounding (see that module's docstring); counterexamples are confirmed by an
+        exact rational replay, or else by Z3. On the 44-leaf CartPole student it proves
+        horizon 10 in about 0.1 s where the SMT encoding took 50-80 s, because each
+        question is a tiny convex one instead of a case split over every leaf of every step.
+        Its cost grows with the number of pieces, exponentially in the horizon, and with
+        ``2**n_features`` vertices per box: meant for low-dimensional states.
+    ``"smt"``
+        One incremental Z3 query per step over the whole unrolled loop. The states are
+        linear terms in the initial state and the inputs ``u_0, u_1, ...`` (no variables
+        per step), each ``u_t`` tied to the action literals of step ``t``. Step ``t``'s policy
+        is pruned by the :class:`~sklearn_qbsp.verify.ReachBounds` box of ``x_t``; when that
+        box already lies inside the bound no query is needed. Fully exact, no float step;
+        kept for high-dimensional states and as the reference the tests compare to.
 
     Parameters
     ----------
@@ -152,10 +184,13 @@ def bounded_safety(policy, A, B, action_forces, init_box, angle_index: int, boun
         Steps to prove.
     timeout : float, default=60.0
         Seconds for the whole call; the result is ``"unknown"`` when they run out.
+    method : {"pieces", "smt"}, default="pieces"
+        The decision procedure (above).
     assert_bounds : bool, default=False
-        Also assert the interval box of every step (rounded outwards to multiples of
-        ``2**-24``). They are implied, and on CartPole they made Z3 slower (more atoms to
-        keep in the simplex tableau), so by default they serve the pruning only.
+        With ``method="smt"``, also assert the interval box of every step (rounded outwards
+        to multiples of ``2**-24``). They are implied, and on CartPole they made Z3 slower
+        (more atoms to keep in the simplex tableau), so by default they serve the pruning
+        only.
 
     Returns
     -------
@@ -171,6 +206,11 @@ def bounded_safety(policy, A, B, action_forces, init_box, angle_index: int, boun
     start = time.perf_counter()
     policy, A, B, forces = _problem(policy, A, B, action_forces)
     lo, hi = _box(init_box, policy.n_features)
+    if method == "pieces":
+        return _pieces_safety(policy, A, B, forces, lo, hi, angle_index, bound, horizon,
+                              timeout, start)
+    if method != "smt":
+        raise ValueError(f"method must be 'pieces' or 'smt', got {method!r}")
     encoder = PolicyEncoder(policy)
     solver = z3.Solver()
     x = [z3.Real(f"x0_{i}") for i in range(policy.n_features)]
@@ -220,6 +260,39 @@ def bounded_safety(policy, A, B, action_forces, init_box, angle_index: int, boun
             result.status, result.reason = "unknown", solver.reason_unknown()
         break
     result.time = time.perf_counter() - start
+    return result
+
+
+def _pieces_safety(policy, A, B, forces, lo, hi, angle_index: int, bound: float,
+                   horizon: int, timeout: float, start: float) -> SafetyResult:
+    """:func:`bounded_safety` by :class:`~sklearn_qbsp.verify.paths.PiecewiseSearch`."""
+    search = PiecewiseSearch(policy, A, B, forces, lo, hi, angle_index, bound)
+    result = SafetyResult("proved", horizon, 0, 0.0)
+    deadline = start + timeout
+    for t in range(1, horizon + 1):
+        step_start = time.perf_counter()
+        try:
+            x0 = search.step(deadline)
+        except TimeoutError:
+            result.status, result.reason = "unknown", "timeout"
+            break
+        result.step_times.append(time.perf_counter() - step_start)
+        if x0 is None:
+            result.proved_horizon = t
+            result.step_pieces.append(len(search.frontier))
+            continue
+        result.status = "counterexample"
+        exact_step = search.replay_exact(x0, horizon)
+        initial = np.array([float(v) for v in x0])
+        traj, acts = simulate(policy, A, B, forces, initial, horizon)
+        broken = np.flatnonzero(np.abs(traj[1:, angle_index]) > bound)
+        stop = int(broken[0]) + 1 if broken.size else (exact_step or t)
+        result.replayed = bool(broken.size)
+        result.initial_state, result.violation_step = initial, stop
+        result.trajectory, result.actions = traj[:stop + 1], acts[:stop]
+        break
+    result.time = time.perf_counter() - start
+    result.stats = dict(search.stats, uncertified_cuts=search.bounder.failed)
     return result
 
 
@@ -667,3 +740,68 @@ def find_invariant(policy, A, B, action_forces, init_box, angle_index: int, boun
         h = new
     return InvariantSearch(False, H, candidate, result, len(history),
                            time.perf_counter() - start, history)
+
+
+def verification_time_curve(policy, A, B, action_forces, init_box, angle_index: int,
+                            bound: float, horizons, *, time_limit: float = 60.0,
+                            method: str = "pieces") -> list[tuple[int, str, float]]:
+    """Status and seconds of :func:`bounded_safety` at every horizon of ``horizons``.
+
+    Both methods work step after step, and the search for horizon ``h`` is exactly the first
+    ``h`` steps of the search for any longer horizon, so one call up to ``max(horizons)``
+    gives every horizon's time: the cumulative time of its first ``h`` steps.
+
+    Parameters
+    ----------
+    policy : TreePolicy, fitted Q-BSP model or fitted scikit-learn decision tree
+        The controller, read by :func:`~sklearn_qbsp.verify.as_policy`.
+    A, B, action_forces
+        The dynamics, as in :func:`bounded_safety`.
+    init_box : array-like of shape (n_features, 2)
+        ``[low, high]`` of every coordinate of the initial states.
+    angle_index : int
+        The bounded coordinate.
+    bound : float
+        The safe range is ``[-bound, bound]``.
+    horizons : iterable of int
+        Horizons to report (positive).
+    time_limit : float, default=60.0
+        Seconds for the whole curve; a horizon not settled by then is ``"unknown"``.
+    method : {"pieces", "smt"}, default="pieces"
+        Passed to :func:`bounded_safety`.
+
+    Returns
+    -------
+    curve : list of (int, str, float)
+        ``(horizon, status, seconds)`` in the order of ``horizons``: ``"proved"`` with the
+        seconds to prove that horizon; ``"counterexample"`` (some initial state breaks the
+        bound within the horizon) with the seconds until it was found; ``"unknown"`` with
+        ``time_limit`` when the time ran out first.
+
+    Examples
+    --------
+    >>> from sklearn_qbsp.verify import TreePolicy, cartpole_linear, verification_time_curve
+    >>> A, B, forces = cartpole_linear()
+    >>> policy = TreePolicy.linear_switch([0.0, 0.0, 1.0, 0.25])
+    >>> curve = verification_time_curve(policy, A, B, forces, [[-0.05, 0.05]] * 4, 2, 0.1,
+    ...                                 [5, 10])
+    >>> [(h, status) for h, status, _ in curve]
+    [(5, 'proved'), (10, 'proved')]
+    """
+    horizons = [int(h) for h in horizons]
+    if not horizons or min(horizons) < 1:
+        raise ValueError("horizons must be positive integers")
+    result = bounded_safety(policy, A, B, action_forces, init_box, angle_index, bound,
+                            max(horizons), timeout=time_limit, method=method)
+    cumulative = result.cumulative_times
+    curve = []
+    for h in horizons:
+        if h <= result.proved_horizon:
+            curve.append((h, "proved", float(cumulative[h - 1])))
+        elif result.status == "counterexample" and h >= result.violation_step:
+            curve.append((h, "counterexample", float(result.time)))
+        elif result.status == "proved":
+            curve.append((h, "proved", float(result.time)))
+        else:
+            curve.append((h, "unknown", float(time_limit)))
+    return curve

@@ -1,0 +1,402 @@
+"""Bounded safety by enumerating the affine pieces of the closed loop.
+
+Under a tree policy the closed loop ``x_{t+1} = A x_t + B u(x_t)`` is piecewise affine: along
+a fixed sequence of actions, ``x_t = M_t x_0 + c_t`` with ``M_t = A^t`` and ``c_t`` fixed by
+the actions. :func:`piecewise_safety` walks the horizon level by level over *pieces*: convex
+polytopes of initial states that share an action sequence. A piece at step ``t`` is cut by the
+policy's tree cuts, each a linear inequality in ``x_0`` once ``x_t`` is substituted, into the
+convex cells where the action is constant; a subtree whose reachable leaves all take the same
+action is not split, so a piece splits only where the action really changes. At every step
+each piece's ``theta_t`` is bounded over the piece.
+
+Every piece is kept both as inequalities and as its vertices (incremental double
+description in the initial-state space, usually four dimensions). The vertices answer every
+question cheaply (which side of a cut is empty, how large ``theta_t`` gets) but only to
+*screen*: a branch is dropped, and a piece declared safe, only on a certificate, a
+nonnegative combination of the piece's inequalities (read off the optimal vertex) that bounds
+the linear form over the piece, evaluated with an outward margin. Soundness therefore does
+not rest on the vertices being right; a wrong vertex set can only cost precision, and a
+failed certificate keeps the branch.
+
+What is exact and what is a margin
+----------------------------------
+The policy's floats, the dynamics read by :func:`~sklearn_qbsp.verify.encode.rational` and
+the bound define the exact system, as for the SMT encoding. Rows and bounds are computed in
+float64 and every one is moved outwards by ``_MARGIN = 1e-9`` times the sum of the
+magnitudes of its terms (``|w| |A|^t |x_0|``, ``|w| |c_t|``, ...). A float product of ``t``
+4x4 steps is within ``(d + 1) t 2^-53`` of its exact value relative to those magnitudes, so
+the margin dominates the rounding error by more than 10^4 up to horizons of 10^3 (and
+remains sound up to about 10^5): every polytope kept contains the exact set of initial
+states it stands for, and every certified bound holds exactly. A counterexample is confirmed
+by an exact rational replay of the closed loop (the policy routed exactly, as the SMT encoding
+routes it) and replayed in floats; a candidate that no exact replay confirms is decided by Z3
+on the piece's exact constraints (a pure conjunction).
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from fractions import Fraction
+
+import numpy as np
+import z3
+
+from .encode import PolicyEncoder, linear, rational, z3_value
+
+#: Relative outward margin of every float row and bound (see the module docstring).
+_MARGIN = 1e-9
+#: Relative tolerance of the vertex screen (on which side of a cut a vertex lies).
+_TOL = 1e-12
+#: Incidence sets are 64-bit masks: a polytope keeps at most this many inequalities.
+_MAX_ROWS = 64
+
+
+class _Poly:
+    """A bounded polytope ``G x <= h``, its vertices ``V`` and, per vertex, the bit mask of
+    the rows tight at it."""
+
+    __slots__ = ("G", "V", "h", "inc")
+
+    def __init__(self, G, h, V, inc):
+        self.G, self.h, self.V, self.inc = G, h, V, inc
+
+
+def _box_poly(lo: np.ndarray, hi: np.ndarray) -> _Poly:
+    d = lo.shape[0]
+    G = np.vstack((np.eye(d), -np.eye(d)))
+    h = np.concatenate((hi, -lo))
+    corners = np.array(list(itertools.product((0, 1), repeat=d)), dtype=bool)
+    V = np.where(corners, hi, lo)
+    bits = np.where(corners, np.arange(d), d + np.arange(d)).astype(np.uint64)
+    inc = np.bitwise_or.reduce(np.uint64(1) << bits, axis=1)
+    return _Poly(G, h, V, inc)
+
+
+class _Bounder:
+    """Certified bounds of linear forms over polytopes contained in the box ``[lo, hi]``."""
+
+    def __init__(self, lo: np.ndarray, hi: np.ndarray):
+        self.lo, self.hi = lo, hi
+        self.xmax = np.maximum(np.abs(lo), np.abs(hi))
+        self.failed = 0
+
+    def upper(self, P: _Poly, q: np.ndarray, vertex: int) -> float:
+        """A certified upper bound of ``q @ x`` over ``G x <= h`` within the box, from the
+        rows tight at ``vertex`` (the screen's maximiser): ``q = G_S^T y + r`` with
+        ``y >= 0``, so ``q @ x <= y @ h_S + max_box r @ x``, minus nothing and plus the
+        rounding margin."""
+        rows = _bits(int(P.inc[vertex]))
+        GS, hS = P.G[rows], P.h[rows]
+        y = np.zeros(len(rows))
+        if len(rows) == q.shape[0]:
+            try:
+                y = np.linalg.solve(GS.T, q)
+            except np.linalg.LinAlgError:
+                y = np.linalg.lstsq(GS.T, q, rcond=None)[0]
+        elif rows:
+            y = np.linalg.lstsq(GS.T, q, rcond=None)[0]
+        y = np.maximum(y, 0.0)
+        r = q - GS.T @ y
+        value = y @ hS + np.maximum(r * self.lo, r * self.hi).sum()
+        mag = (np.abs(y) @ np.abs(hS) + np.abs(r) @ self.xmax
+               + (np.abs(GS).T @ np.abs(y) + np.abs(q)) @ self.xmax)
+        return float(value + _MARGIN * (mag + 1e-300))
+
+
+def _bits(mask: int) -> list[int]:
+    out = []
+    while mask:
+        low = mask & -mask
+        out.append(low.bit_length() - 1)
+        mask ^= low
+    return out
+
+
+def _cut(P: _Poly, g: np.ndarray, e: float, bounder: _Bounder, stats: dict) -> _Poly | None:
+    """``P`` intersected with ``g @ x <= e``: None when certified empty, otherwise a polytope
+    that contains the intersection (``P`` itself when the screen finds the half-space
+    redundant or cannot certify that it is empty)."""
+    s = P.V @ g - e
+    tol = _TOL * (np.abs(P.V) @ np.abs(g) + abs(e))
+    keep = s <= tol
+    if keep.all():
+        return P
+    if not keep.any():
+        if -bounder.upper(P, -g, int(np.argmin(s))) > e:
+            return None
+        bounder.failed += 1
+        return P
+    inside = np.flatnonzero(s < -tol)
+    outside = np.flatnonzero(~keep)
+    m = P.G.shape[0]
+    if m >= _MAX_ROWS:
+        stats["saturated"] += 1
+        return P
+    d = P.V.shape[1]
+    common = P.inc[inside][:, None] & P.inc[outside][None, :]
+    ii, jj = np.nonzero(np.bitwise_count(common) >= d - 1)
+    new_V = np.empty((0, d))
+    new_inc = np.empty(0, dtype=np.uint64)
+    if ii.size:
+        shared = common[ii, jj]
+        holders = ((P.inc[None, :] & shared[:, None]) == shared[:, None]).sum(axis=1)
+        adjacent = holders == 2
+        i, j = inside[ii[adjacent]], outside[jj[adjacent]]
+        lam = (s[i] / (s[i] - s[j]))[:, None]
+        new_V = P.V[i] + lam * (P.V[j] - P.V[i])
+        new_inc = shared[adjacent] | np.uint64(1 << m)
+    on = keep & (s >= -tol)
+    old_inc = P.inc[keep] | np.where(on[keep], np.uint64(1 << m), np.uint64(0))
+    V = np.vstack((P.V[keep], new_V))
+    inc = np.concatenate((old_inc, new_inc))
+    G = np.vstack((P.G, g))
+    h = np.append(P.h, e)
+    used = int(np.bitwise_or.reduce(inc))
+    if used != (1 << (m + 1)) - 1:  # drop the rows no vertex lies on: they are redundant
+        rows = _bits(used)
+        remapped = np.zeros_like(inc)
+        for new, old in enumerate(rows):
+            remapped |= ((inc >> np.uint64(old)) & np.uint64(1)) << np.uint64(new)
+        G, h, inc = G[rows], h[rows], remapped
+    return _Poly(G, h, V, inc)
+
+
+class _Piece:
+    """Initial states that share an action sequence: the polytope, ``c_t`` of
+    ``x_t = M_t x_0 + c_t`` with the magnitude of its terms, and the actions and cuts taken
+    (as linked tuples, for the exact fallback)."""
+
+    __slots__ = ("actions", "c", "cmag", "path", "poly")
+
+    def __init__(self, poly, c, cmag, actions, path):
+        self.poly, self.c, self.cmag, self.actions, self.path = poly, c, cmag, actions, path
+
+
+def _unlink(chain) -> list:
+    out = []
+    while chain is not None:
+        chain, item = chain
+        out.append(item)
+    return out[::-1]
+
+
+class PiecewiseSearch:
+    """The level-by-level search of :func:`piecewise_safety` (see the module docstring).
+
+    Parameters
+    ----------
+    policy : TreePolicy
+    A, B, forces : ndarray
+        The closed loop, as :func:`~sklearn_qbsp.verify.bounded_safety` reads it.
+    lo, hi : ndarray
+        The initial box.
+    angle_index : int
+    bound : float
+    """
+
+    def __init__(self, policy, A, B, forces, lo, hi, angle_index: int, bound: float):
+        self.policy, self.A, self.B, self.forces = policy, A, B, forces
+        self.encoder = PolicyEncoder(policy)
+        self.angle, self.bound = angle_index, float(bound)
+        self.bound_exact = rational(bound)
+        d = policy.n_features
+        # The exact box is rational(lo), rational(hi); one ulp outwards contains it.
+        self.lo = np.nextafter(lo, -np.inf)
+        self.hi = np.nextafter(hi, np.inf)
+        self.box_exact = [(rational(a), rational(b)) for a, b in zip(lo, hi, strict=True)]
+        self.bounder = _Bounder(self.lo, self.hi)
+        self.absA = np.abs(A)
+        self.M = np.eye(d)
+        self.Mmag = np.eye(d)
+        self.t = 0
+        self.stats = {"saturated": 0, "fallback": 0, "candidates": 0}
+        self.frontier = [_Piece(_box_poly(self.lo, self.hi), np.zeros(d), np.zeros(d),
+                                None, None)]
+        self._subtree: dict = {}
+        self.A_exact = [[rational(a) for a in row] for row in A]
+        self.B_exact = [rational(b) for b in B]
+        self.forces_exact = [rational(f) for f in forces]
+
+    # -- the policy's cells --------------------------------------------------------------
+    def _subtree_actions(self, i: int, k: int, leaves: tuple) -> frozenset:
+        """Actions of the leaves under node ``k`` of the last tree, the earlier trees' leaves
+        fixed."""
+        key = (i, k, leaves)
+        if key not in self._subtree:
+            tree = self.policy.trees[i]
+            stack, acts = [k], set()
+            while stack:
+                n = stack.pop()
+                if tree.left[n] < 0:
+                    acts.add(self.encoder.action([*leaves, n]))
+                else:
+                    stack += [int(tree.left[n]), int(tree.left[n]) + 1]
+            self._subtree[key] = frozenset(acts)
+        return self._subtree[key]
+
+    def _cells(self, piece: _Piece, rows, t: int) -> list:
+        """``(polytope, action, cuts)`` covering the piece, one per reachable cell."""
+        trees = self.policy.trees
+        n_trees = len(trees)
+
+        def descend(i, k, Q, leaves, cuts):
+            if i == n_trees:
+                return [(Q, self.encoder.action(list(leaves)), cuts)]
+            tree = trees[i]
+            if tree.left[k] < 0:
+                return descend(i + 1, 0, Q, (*leaves, k), cuts)
+            if i == n_trees - 1:
+                acts = self._subtree_actions(i, k, leaves)
+                if len(acts) == 1:
+                    return [(Q, next(iter(acts)), cuts)]
+            g, e, slack = rows[i][0][k], rows[i][1][k], rows[i][2][k]
+            found = []
+            left = int(tree.left[k])
+            Q_left = _cut(Q, g, e + slack, self.bounder, self.stats)
+            if Q_left is not None:
+                found += descend(i, left, Q_left, leaves, (cuts, (t, i, k, 0)))
+            Q_right = _cut(Q, -g, -e + slack, self.bounder, self.stats)
+            if Q_right is not None:
+                found += descend(i, left + 1, Q_right, leaves, (cuts, (t, i, k, 1)))
+            if len(found) > 1 and len({a for _, a, _ in found}) == 1:
+                return [(Q, found[0][1], cuts)]  # one action over the node's whole cell
+            return found
+
+        return descend(0, 0, piece.poly, (), piece.path)
+
+    # -- one step ------------------------------------------------------------------------
+    def step(self, deadline: float):
+        """Extend every piece by one step and bound ``theta`` there. Returns None when the
+        step is proved, a counterexample initial state (exact Fractions) otherwise, or
+        raises TimeoutError."""
+        A, B = self.A, self.B
+        xmax = self.bounder.xmax
+        t = self.t
+        # The cuts of every tree at step t as rows in x_0: (w M_t) x_0 <= thr - w c_t.
+        base = []
+        for tree in self.policy.trees:
+            Gt = tree.coef @ self.M
+            Gmag = np.abs(tree.coef) @ self.Mmag @ xmax
+            base.append((Gt, Gmag))
+        M_next = A @ self.M
+        Mmag_next = self.absA @ self.Mmag
+        q = M_next[self.angle]
+        qmag = Mmag_next[self.angle] @ xmax
+        new_frontier = []
+        for n, piece in enumerate(self.frontier):
+            if n % 64 == 0 and time.perf_counter() > deadline:
+                raise TimeoutError
+            rows = []
+            for tree, (Gt, Gmag) in zip(self.policy.trees, base, strict=True):
+                wc = tree.coef @ piece.c
+                e = tree.threshold - wc
+                slack = _MARGIN * (Gmag + np.abs(tree.coef) @ piece.cmag
+                                   + np.abs(tree.threshold))
+                rows.append((Gt, e, slack))
+            for Q, action, cuts in self._cells(piece, rows, t):
+                f = self.forces[action]
+                c = A @ piece.c + B * f
+                cmag = self.absA @ piece.cmag + np.abs(B) * abs(f)
+                child = _Piece(Q, c, cmag, (piece.actions, action), cuts)
+                offset = c[self.angle]
+                slack = _MARGIN * (qmag + cmag[self.angle] + self.bound)
+                values = Q.V @ q + offset
+                top, bottom = int(np.argmax(values)), int(np.argmin(values))
+                spread = np.abs(q) @ xmax
+                for sign, vertex in ((1.0, top), (-1.0, bottom)):
+                    if spread + sign * offset + slack <= self.bound:
+                        continue  # the whole initial box is safe at this step
+                    if sign * values[vertex] > self.bound + slack:
+                        x0 = self._confirm(child, sign, sign * q, sign * offset, t + 1)
+                    elif (self.bounder.upper(Q, sign * q, vertex) + sign * offset + slack
+                          <= self.bound):
+                        continue
+                    else:  # too close to the bound for the float certificate
+                        x0 = self._z3_piece(child, sign, t + 1)
+                    if x0 is not None:
+                        return x0
+                new_frontier.append(child)
+        self.frontier = new_frontier
+        self.M, self.Mmag = M_next, Mmag_next
+        self.t = t + 1
+        return None
+
+    # -- exact confirmation --------------------------------------------------------------
+    def replay_exact(self, x0, horizon: int) -> int | None:
+        """First step ``1..horizon`` at which the exact closed loop from the rational ``x0``
+        breaks the bound, or None."""
+        x = [Fraction(v) for v in x0]
+        d = len(x)
+        for step in range(1, horizon + 1):
+            a = self.encoder.action(self.encoder.leaves(x))
+            u = self.forces_exact[a]
+            x = [sum((self.A_exact[i][j] * x[j] for j in range(d)), Fraction(0))
+                 + self.B_exact[i] * u for i in range(d)]
+            if abs(x[self.angle]) > self.bound_exact:
+                return step
+        return None
+
+    def _in_box(self, x0) -> bool:
+        return all(a <= Fraction(v) <= b for v, (a, b) in zip(x0, self.box_exact, strict=True))
+
+    def _confirm(self, piece: _Piece, sign: float, q: np.ndarray, offset: float, t: int):
+        """An initial state of the piece with ``q @ x_0 + offset > bound`` (``+-theta_t``),
+        found in floating point and confirmed by exact replay, else by Z3; None when there is
+        none."""
+        self.stats["candidates"] += 1
+        for x0 in self._candidates(piece, q, offset):
+            if self._in_box(x0) and self.replay_exact(x0, t) is not None:
+                return [Fraction(v) for v in x0]
+        return self._z3_piece(piece, sign, t)
+
+    def _candidates(self, piece: _Piece, q: np.ndarray, offset: float):
+        from scipy.optimize import linprog
+
+        Q = piece.poly
+        values = Q.V @ q + offset
+        over = Q.V[values > self.bound]
+        # A Chebyshev centre of the part of the piece beyond the bound.
+        G = np.vstack((Q.G, -q))
+        h = np.append(Q.h, offset - self.bound)
+        norms = np.linalg.norm(G, axis=1)
+        d = Q.V.shape[1]
+        res = linprog(np.append(np.zeros(d), -1.0), A_ub=np.column_stack((G, norms)), b_ub=h,
+                      bounds=[(a, b) for a, b in zip(self.lo, self.hi, strict=True)]
+                      + [(0, None)], method="highs")
+        if res.status == 0 and res.x[-1] > 0:
+            yield res.x[:d]
+        if over.shape[0]:
+            yield over.mean(axis=0)
+            yield from over[np.argsort(-values[values > self.bound])][:3]
+
+    def _z3_piece(self, piece: _Piece, sign: float, t: int):
+        """Z3 on the piece's exact constraints and the violation at step ``t``: an exact
+        initial state, or None."""
+        self.stats["fallback"] += 1
+        d = self.policy.n_features
+        x = [z3.Real(f"p{i}") for i in range(d)]
+        solver = z3.SolverFor("QF_LRA")
+        for xi, (a, b) in zip(x, self.box_exact, strict=True):
+            solver.add(z3_value(a) <= xi, xi <= z3_value(b))
+        actions = _unlink(piece.actions)
+        cuts = _unlink(piece.path)
+        # cuts are recorded per step in order; rebuild the states step by step
+        states = [x]
+        for a in actions:
+            prev = states[-1]
+            states.append([z3.simplify(linear([(j, self.A_exact[i][j]) for j in range(d)
+                                               if self.A_exact[i][j] != 0], prev)
+                                       + z3_value(self.B_exact[i] * self.forces_exact[a]))
+                           for i in range(d)])
+        for step, i, k, side in cuts:
+            lhs = linear(self.encoder._terms[i][k], states[step])
+            thr = z3_value(self.encoder._threshold[i][k])
+            solver.add(lhs <= thr if side == 0 else lhs > thr)
+        theta = states[t][self.angle]
+        b = z3_value(self.bound_exact)
+        solver.add(theta > b if sign > 0 else theta < -b)
+        if solver.check() == z3.sat:
+            model = solver.model()
+            return [model.eval(v, model_completion=True).as_fraction() for v in x]
+        return None
