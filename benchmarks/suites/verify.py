@@ -1,0 +1,144 @@
+"""Formal verification time against horizon, for Q-BSP and VIPER CartPole policies.
+
+The property is VIPER's: from every initial state in [-0.05, 0.05]^4 the pole angle stays
+within 0.1 rad at every step, on CartPole's Euler step linearised about the upright
+equilibrium (:func:`sklearn_qbsp.verify.cartpole_linear`). For every seed the suite distils
+the package's default CartPole student (``distill(..., iterations=6)``, 44 leaves, as
+``scripts/verify_cartpole.py`` does) and fits VIPER's decision-tree policy
+(:func:`benchmarks.peers.viper`) at a small and at the student's leaf count, then proves
+horizon after horizon with one incremental :func:`~sklearn_qbsp.verify.bounded_safety` call
+limited to :data:`TIME_LIMIT` seconds. Reported per policy: the time to prove horizon 10, the
+longest horizon proved within the limit (or the first counterexample), the first violation
+among sampled rollouts of the same dynamics, and the return in the real environment.
+
+The thesis' 492 s for an 8-step property and VIPER's 1.5 s for 10 steps on a 3-node tree are
+quoted as published: other policies, other machines.
+
+Quick mode: one seed, a 2-iteration student of 1,000-step batches, VIPER at 8 leaves only, a
+10 s limit.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from sklearn.tree import DecisionTreeClassifier
+
+from sklearn_qbsp.rl.distill import distill
+from sklearn_qbsp.rl.evaluate import evaluate_policy
+from sklearn_qbsp.verify import as_policy, bounded_safety, cartpole_linear, greedy_actions
+
+from .._common import Context, log, markdown_table, mean_std
+from ..peers import TreePolicy, viper
+
+ENV = "CartPole-v1"
+INIT = np.array([[-0.05, 0.05]] * 4)
+ANGLE, BOUND = 2, 0.1
+TIME_LIMIT = 60.0
+MAX_HORIZON = 200
+QUOTED = [
+    ["QBSP tree (thesis, quoted)", "45", "8 steps proved in about 492 s", "", "", ""],
+    ["VIPER (paper, quoted)", "3 nodes", "10 steps proved in 1.5 s", "", "", ""],
+]
+
+
+def sampled_violation(policy, A, B, forces, n: int, steps: int, seed: int) -> int | None:
+    """First step at which one of ``n`` uniformly sampled initial states breaks the bound."""
+    X = np.random.default_rng(seed).uniform(INIT[:, 0], INIT[:, 1], size=(n, 4))
+    for step in range(1, steps + 1):
+        X = X @ A.T + np.outer(forces[greedy_actions(policy, X)], B)
+        if np.any(np.abs(X[:, ANGLE]) > BOUND):
+            return step
+    return None
+
+
+def _measure(name: str, model, leaves: int, seed: int, limit: float, quick: bool) -> dict:
+    """Verification figures of one policy."""
+    A, B, forces = cartpole_linear()
+    log(f"verify {name} ({leaves} leaves) seed {seed}")
+    policy = as_policy(model)
+    result = bounded_safety(policy, A, B, forces, INIT, ANGLE, BOUND, MAX_HORIZON,
+                            timeout=limit)
+    cumulative = result.cumulative_times.tolist()
+    reached = result.proved_horizon
+    player = TreePolicy(model, 2) if isinstance(model, DecisionTreeClassifier) else model
+    mean_return, _ = evaluate_policy(ENV, player, n_episodes=10 if quick else 50,
+                                     seed=50_000 + seed)
+    return {
+        "policy": name, "seed": seed, "leaves": leaves, "status": result.status,
+        "proved_horizon": reached, "cumulative_seconds": cumulative,
+        "horizon10_seconds": cumulative[9] if reached >= 10 else None,
+        "violation_step": result.violation_step,
+        "sampled_violation": sampled_violation(policy, A, B, forces, 20_000 if quick else
+                                               100_000, MAX_HORIZON, seed),
+        "return": mean_return, "seconds": result.time,
+    }
+
+
+def _policies(seed: int, quick: bool):
+    """(name, policy, leaves) of the policies verified for one seed."""
+    iterations, batch, episodes = (2, 1000, 5) if quick else (6, 5000, 20)
+    student, _ = distill(ENV, iterations=iterations, batch_size=batch, progress=False,
+                         eval_episodes=episodes, seed=seed)
+    yield "QBSP (default student)", student, student.get_n_leaves()
+    for leaves in ((8,) if quick else (8, student.get_n_leaves())):
+        tree = viper(ENV, max_leaf_nodes=leaves, iterations=iterations, batch_size=batch,
+                     eval_episodes=episodes, seed=seed)
+        yield f"VIPER ({leaves} leaves)", tree, tree.get_n_leaves()
+
+
+def _figure(rows: list[dict], limit: float):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    colours = {}
+    for row in rows:
+        colour = colours.setdefault(row["policy"], f"C{len(colours)}")
+        times = row["cumulative_seconds"]
+        ax.plot(np.arange(1, len(times) + 1), np.maximum(times, 1e-3), color=colour,
+                label=row["policy"] if row["seed"] == rows[0]["seed"] else None)
+    ax.axhline(limit, color="grey", linestyle=":", label=f"{limit:.0f} s limit")
+    ax.set_yscale("log")
+    ax.set_xlabel("horizon (steps proved)")
+    ax.set_ylabel("cumulative solver time (s)")
+    ax.set_title(f"{ENV}: |theta| <= {BOUND} from [-0.05, 0.05]^4, linearised")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def _outcome(row: dict) -> str:
+    if row["status"] == "counterexample":
+        return f"counterexample at step {row['violation_step']}"
+    if row["status"] == "proved":
+        return f"proved all {MAX_HORIZON}"
+    return f"{row['proved_horizon']} (time limit)"
+
+
+def run(ctx: Context) -> dict:
+    limit = 10.0 if ctx.quick else TIME_LIMIT
+    rows = [_measure(name, policy, leaves, seed, limit, ctx.quick)
+            for seed in ctx.seeds for name, policy, leaves in _policies(seed, ctx.quick)]
+    table = []
+    for name in dict.fromkeys(r["policy"] for r in rows):
+        mine = [r for r in rows if r["policy"] == name]
+        h10 = [r["horizon10_seconds"] for r in mine]
+        proved10 = sum(t is not None for t in h10)
+        table.append([
+            name, mean_std([r["leaves"] for r in mine], ".0f"),
+            f"{proved10}/{len(mine)} proved, {mean_std([t for t in h10 if t is not None], '.2f')} s"
+            if proved10 else "not proved",
+            "; ".join(_outcome(r) for r in mine),
+            ", ".join(str(r["sampled_violation"] or f"none in {MAX_HORIZON}") for r in mine),
+            mean_std([r["return"] for r in mine], ".1f"),
+        ])
+    header = ["policy", "leaves", "horizon 10", f"longest horizon within {limit:.0f} s",
+              "first sampled violation (step)", "return (real CartPole)"]
+    tables = {f"Verification time, {len(ctx.seeds)} seeds (values per seed)":
+              markdown_table(header, table + QUOTED)}
+    data = {"rows": rows, "time_limit": limit, "max_horizon": MAX_HORIZON,
+            "property": {"init_box": INIT.tolist(), "angle_index": ANGLE, "bound": BOUND}}
+    ctx.save("verify", data, tables, {"horizon": _figure(rows, limit)})
+    return data
