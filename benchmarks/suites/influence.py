@@ -10,11 +10,15 @@ of the seed-averaged relative importance and the mean +- std over seeds; the the
 (GI, MDA, IG of its own DQN and QBSP forest) are quoted beside them. Rank agreement between
 tree and network is Spearman's rho per seed, averaged.
 
-Quick mode: CartPole-v1 only, 10,000 training and 2,000 test transitions, 3 permutations.
+Acrobot-v1 gets the first seed only (its student is several times slower to fit). Each
+environment and seed is cached in ``benchmarks/.cache`` under the package's source digest, so
+a stopped run resumes. Quick mode: CartPole-v1 only, 10,000 training and 2,000 test
+transitions, 3 permutations.
 """
 
 from __future__ import annotations
 
+import json
 import time
 
 import numpy as np
@@ -26,7 +30,7 @@ from sklearn_qbsp.rl.influence import policy_influence
 from sklearn_qbsp.rl.oracle import load_oracle
 
 from .._common import Context, log, markdown_table, mean_std
-from ..data import transitions
+from ..data import CACHE_DIR, transitions
 
 #: Thesis tables 4.8 and 4.9 as published: feature -> (GI, MDA, IG), each (rank, relative).
 THESIS = {
@@ -41,8 +45,25 @@ THESIS = {
         "velocity": ((2, 0.216), (2, 0.479), (2, 0.47)),
     },
 }
-FULL_ENVS = ("CartPole-v1", "MountainCar-v0", "Acrobot-v1")
+#: Environments of a full run and how many of the run's seeds each gets: Acrobot's six
+#: features (15 pairs) make its student several times slower to fit, so it gets one seed.
+FULL_ENVS = {"CartPole-v1": None, "MountainCar-v0": None, "Acrobot-v1": 1}
 BATCH = 5000
+
+
+def _cached(env_id: str, seed: int, ctx: Context) -> dict:
+    """:func:`_one`, kept in the benchmark cache by source digest so a stopped run resumes."""
+    path = CACHE_DIR / f"influence_{env_id}_s{seed}_{'quick' if ctx.quick else 'full'}.json"
+    if path.is_file():
+        saved = json.loads(path.read_text())
+        if saved.get("digest") == ctx.digest:
+            log(f"influence {env_id} seed {seed}: cached")
+            return saved["run"]
+    log(f"influence {env_id} seed {seed}")
+    result = _one(env_id, seed, ctx.quick)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"digest": ctx.digest, "run": result}))
+    return result
 
 
 def _one(env_id: str, seed: int, quick: bool) -> dict:
@@ -131,12 +152,11 @@ def _figure(per_env: dict[str, list[dict]]):
 
 
 def run(ctx: Context) -> dict:
-    envs = ("CartPole-v1",) if ctx.quick else FULL_ENVS
+    envs = {"CartPole-v1": None} if ctx.quick else FULL_ENVS
     per_env: dict[str, list[dict]] = {}
-    for env_id in envs:
-        for seed in ctx.seeds:
-            log(f"influence {env_id} seed {seed}")
-            per_env.setdefault(env_id, []).append(_one(env_id, seed, ctx.quick))
+    for env_id, n_seeds in envs.items():
+        for seed in ctx.seeds[:n_seeds]:
+            per_env.setdefault(env_id, []).append(_cached(env_id, seed, ctx))
     tables, summaries = {}, {}
     for env_id, runs in per_env.items():
         leaves = mean_std([r["leaves"] for r in runs], ".0f")
@@ -145,6 +165,7 @@ def run(ctx: Context) -> dict:
         tables[title], summaries[env_id] = _env_table(env_id, runs)
     tables["Rank agreement, tree against network"], agreement = _agreement_table(per_env)
     data = {"runs": per_env, "summary": summaries, "agreement": agreement,
+            "headline": ["CartPole-v1:", "MountainCar-v0:", "Rank agreement"],
             "thesis": {env: {f: list(v) for f, v in t.items()} for env, t in THESIS.items()}}
     ctx.save("influence", data, tables, {"bars": _figure(per_env)})
     return data
