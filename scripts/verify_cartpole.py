@@ -2,9 +2,11 @@
 
 The property is VIPER's: from every initial state in [-0.05, 0.05]^4, |theta| <= 0.1 rad at
 every step up to the horizon, under x' = A x + B u (CartPole's Euler step linearised about the
-upright equilibrium, u = +-10 N). The script proves horizon 10, finds the longest horizon
-proved within 60 s (the horizons 10, 20, 30, ... of one incremental run), tries inductive
-invariants, prints a table and writes it to sklearn_qbsp/verify/RESULTS.md.
+upright equilibrium, u = +-10 N). The script proves horizon 10 with both methods of
+bounded_safety (the affine pieces, the default, and the former SMT encoding), finds the longest
+horizon proved within 60 s (the horizons 10, 20, 30, ... of one level-by-level run), replays the
+first sampled violation exactly, tries inductive invariants, prints a table and writes it to
+sklearn_qbsp/verify/RESULTS.md.
 
 Needs the rl and verify extras. Run: python scripts/verify_cartpole.py
 """
@@ -20,6 +22,7 @@ import z3
 
 from sklearn_qbsp.rl.distill import distill
 from sklearn_qbsp.verify import (
+    as_policy,
     bounded_safety,
     cartpole_linear,
     find_invariant,
@@ -27,6 +30,7 @@ from sklearn_qbsp.verify import (
     inductive_invariant,
     simulate,
 )
+from sklearn_qbsp.verify.paths import PiecewiseSearch
 
 INIT = np.array([[-0.05, 0.05]] * 4)
 ANGLE, BOUND = 2, 0.1
@@ -88,26 +92,32 @@ def main() -> None:
     A, B, forces = cartpole_linear()
 
     first = bounded_safety(model, A, B, forces, INIT, ANGLE, BOUND, 10, timeout=600)
-    rows.append(("bounded safety, horizon 10", describe(first), f"{first.time:.2f} s"))
+    rows.append(("bounded safety, horizon 10 (pieces, the default)", describe(first),
+                 f"{first.time:.2f} s"))
     print(rows[-1])
-    steps = ", ".join(f"{t}: {c:.2f}" for t, c in enumerate(first.cumulative_times, 1))
-    rows.append(("  cumulative time per horizon (s)", steps, "one incremental solver"))
-    rows.append(("  leaves kept per step (of "
-                 f"{model.advantage_.get_n_leaves()})",
-                 ", ".join(str(n) for n in first.step_leaves), "interval pruning"))
+    steps = ", ".join(f"{t}: {c:.3f}" for t, c in enumerate(first.cumulative_times, 1))
+    rows.append(("  cumulative time per horizon (s)", steps, "level by level"))
+    rows.append(("  pieces alive per step", ", ".join(str(n) for n in first.step_pieces),
+                 "convex sets of initial states with one action sequence"))
+    smt = bounded_safety(model, A, B, forces, INIT, ANGLE, BOUND, 10, timeout=600,
+                         method="smt")
+    rows.append(("bounded safety, horizon 10 (method=\"smt\", the former default)",
+                 describe(smt), f"{smt.time:.2f} s, same machine"))
+    print(rows[-1])
     if first.status == "counterexample":
         worst = nonlinear_replay(first.initial_state, model, first.violation_step)
         rows.append(("  counterexample", np.array2string(first.initial_state, precision=5),
                      f"nonlinear CartPole max abs(theta) {worst:.4f}"))
 
-    # One incremental solver proves horizon after horizon: horizon h is proved within the
-    # limit when the cumulative time of its first h steps is.
+    # The search for horizon h is the first h levels of any longer one: horizon h is proved
+    # within the limit when the cumulative time of its first h steps is.
     long = bounded_safety(model, A, B, forces, INIT, ANGLE, BOUND, MAX_HORIZON,
                           timeout=HORIZON_LIMIT)
     cumulative = long.cumulative_times
     for horizon in range(10, long.proved_horizon + 1, 10):
         rows.append((f"bounded safety, horizon {horizon}", "proved",
-                     f"{cumulative[horizon - 1]:.2f} s (cumulative)"))
+                     f"{cumulative[horizon - 1]:.2f} s (cumulative); "
+                     f"{long.step_pieces[horizon - 1]} pieces"))
     rows.append((f"longest horizon proved within {HORIZON_LIMIT:.0f} s", describe(long),
                  f"{long.proved_horizon} steps, {long.time:.2f} s; longest multiple of 10: "
                  f"{long.proved_horizon // 10 * 10}"))
@@ -116,6 +126,10 @@ def main() -> None:
         worst = nonlinear_replay(long.initial_state, model, long.violation_step)
         rows.append(("  counterexample", np.array2string(long.initial_state, precision=5),
                      f"nonlinear CartPole max abs(theta) {worst:.4f}"))
+    growth = np.array(long.step_pieces[-10:], dtype=float)
+    rate = (growth[-1] / growth[0]) ** (1 / max(len(growth) - 1, 1))
+    rows.append(("  growth of the pieces", f"x{rate:.3f} per step over the last 10",
+                 "exponential: the cost of every exact enumeration of the action sequences"))
 
     step, worst, x0 = sampled_violation(model, A, B, forces)
     rows.append(("sampled rollouts (100,000 initial states, 200 steps)",
@@ -123,6 +137,18 @@ def main() -> None:
                  f"max abs(theta) {worst:.4f}" + ("" if x0 is None else
                                                f"; x0 = {np.array2string(x0, precision=4)}")))
     print(rows[-1])
+    if x0 is not None:
+        # Exact rational replay (the policy routed exactly, A, B and the forces read as the
+        # verifier reads them): a genuine violation, not a rounding artefact.
+        loop = PiecewiseSearch(as_policy(model), A, B, forces, INIT[:, 0], INIT[:, 1],
+                               ANGLE, BOUND)
+        exact_step = loop.replay_exact(x0, 200)
+        rows.append(("  exact rational replay of that initial state",
+                     "no violation" if exact_step is None else
+                     f"breaks the bound at step {exact_step}",
+                     "so bounded safety is false from this horizon on, and no inductive "
+                     "invariant containing the initial box lies inside abs(theta) <= 0.1"))
+        print(rows[-1])
 
     box = inductive_invariant(model, A, B, forces, INIT, ANGLE, BOUND, init_box=INIT)
     rows.append(("inductive invariant: the initial box", f"{box.status} ({box.kind})",
@@ -151,6 +177,19 @@ def main() -> None:
         f"{platform.machine()}.",
         "",
         *table,
+        "",
+        "Bounded safety is decided over the closed loop's affine pieces "
+        "(`sklearn_qbsp.verify.paths`): convex sets of initial states sharing an action "
+        "sequence, split only where the action changes, each bounded by a certified dual "
+        "bound. Their number grows exponentially with the horizon, which sets the longest "
+        "horizon within the time limit; the SMT encoding (`method=\"smt\"`) decides the same "
+        "question by case splits over every leaf of every step.",
+        "",
+        "No unbounded proof can exist: an inductive invariant inside |theta| <= 0.1 that "
+        "contains the initial box would keep every trajectory from the box safe forever, and "
+        "the sampled initial state above breaks the bound at the step the exact rational "
+        "replay reports (the same closed loop the verifier reads). The template search "
+        "accordingly finds no invariant: some state leaves every candidate it checks.",
         "",
     ])
     RESULTS.write_text(text)
