@@ -10,7 +10,8 @@ It reads ``<results>/<suite>.json`` and ``<results>/<suite>.md`` of every suite 
 * replaces the text between ``<!-- benchmarks:start -->`` and ``<!-- benchmarks:end -->`` in
   ``README.md`` with each suite's headline tables, their notes and the run stamp;
 * writes ``docs/_generated/benchmarks.inc`` (every table of every suite, in reStructuredText,
-  included by ``docs/benchmarks.rst``) and copies the suites' PNG plots next to it.
+  included by ``docs/benchmarks.rst``) and copies the suites' PNG plots
+  (``<suite>_*.png``) next to it.
 
 Nothing in the tables is typed by hand: they are the sections of the suites' Markdown files.
 A suite picks its headline sections with ``data["headline"]`` (a list of section titles) in
@@ -46,9 +47,8 @@ TITLES = {
     "verify": "Formal verification",
     "influence": "Influence",
 }
-#: PNG plots published with the docs (and linked from the README), per suite.
-FIGURES = {"gameplay": ("gameplay_leaves.png",), "speed": ("speed_throughput.png",),
-           "regression": ("regression_r2.png",)}
+#: PNG plots shown first, per suite; every other ``<suite>_*.png`` follows in name order.
+FIGURES = {"gameplay": ("gameplay_leaves.png",)}
 START, END = "<!-- benchmarks:start -->", "<!-- benchmarks:end -->"
 README = REPO_ROOT / "README.md"
 DOCS_GENERATED = REPO_ROOT / "docs" / "_generated"
@@ -81,7 +81,14 @@ def load_suite(results: Path, suite: str) -> dict[str, Any] | None:
         headline = sections[:1]
     return {"suite": suite, "stamp": payload.get("stamp") or {}, "sections": sections,
             "headline": headline or sections[:1],
-            "figures": [f for f in FIGURES.get(suite, ()) if (results / f).is_file()]}
+            "figures": _figures(results, suite)}
+
+
+def _figures(results: Path, suite: str) -> list[str]:
+    """The suite's PNG files in ``results``: those of :data:`FIGURES` first, then the rest."""
+    found = sorted(p.name for p in results.glob(f"{suite}_*.png"))
+    first = [f for f in FIGURES.get(suite, ()) if f in found]
+    return first + [f for f in found if f not in first]
 
 
 def stamp_sentence(st: dict[str, Any]) -> str:

@@ -273,23 +273,27 @@ def tables(data: dict[str, Any]) -> dict[str, str]:
 
 def r2_figure(data: dict[str, Any]):
     """Grouped bars of the mean held-out R^2 per dataset and model, with the spread."""
-    fig, ax = new_figure(figsize=(11, 4.5))
+    import matplotlib
+
+    fig, ax = new_figure(figsize=(12, 4.5))
     names = list(DATASETS)
     models = list(MODELS)
     width = 0.8 / len(models)
+    colors = matplotlib.colormaps["tab20"].colors
     for i, model in enumerate(models):
         means = [data["summary"][ds][model]["r2"]["mean"] for ds in names]
         stds = [data["summary"][ds][model]["r2"]["std"] for ds in names]
         ax.bar(np.arange(len(names)) + (i - len(models) / 2 + 0.5) * width,
                [m if m is not None else 0.0 for m in means], width,
-               yerr=[s if s is not None else 0.0 for s in stds], label=MODELS[model])
+               yerr=[s if s is not None else 0.0 for s in stds], label=MODELS[model],
+               color=colors[i % len(colors)], error_kw={"lw": 0.8})
     ax.set_xticks(np.arange(len(names)))
     ax.set_xticklabels(names)
     ax.set_ylabel("held-out R^2")
     lows = [data["summary"][ds][m]["r2"]["mean"] for ds in names for m in models]
     ax.set_ylim(max(min(v for v in lows if v is not None) - 0.05, -0.2), 1.0)
     ax.set_title("Held-out R^2, mean ± std over folds and seeds")
-    ax.legend(fontsize=7, ncol=3, loc="lower left")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     return fig
 
 
