@@ -154,6 +154,9 @@ class Context:
     extra_stamp : dict
         Suite-specific stamp entries (e.g. a peer's version found at run time), merged into
         :func:`stamp`.
+    envs : tuple of str or None
+        ``--envs``: restrict the suites that loop over environments to these (None: each
+        suite's own list).
     """
 
     quick: bool = False
@@ -162,6 +165,11 @@ class Context:
     started: float = field(default_factory=time.perf_counter)
     digest: str = field(default_factory=source_digest)
     extra_stamp: dict[str, Any] = field(default_factory=dict)
+    envs: tuple[str, ...] | None = None
+
+    def pick_envs(self, envs) -> tuple[str, ...]:
+        """The environments of ``envs`` that ``--envs`` selects, in ``envs``' order."""
+        return tuple(e for e in envs if self.envs is None or e in self.envs)
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
@@ -169,11 +177,12 @@ class Context:
 
     @classmethod
     def make(cls, quick: bool = False, seeds: tuple[int, ...] | None = None,
-             out: Path | str | None = None) -> Context:
+             out: Path | str | None = None, envs: tuple[str, ...] | None = None) -> Context:
         """A context with the defaults filled in (``--quick`` implies the seed ``(0,)``)."""
         if seeds is None:
             seeds = QUICK_SEEDS if quick else DEFAULT_SEEDS
-        return cls(quick=quick, seeds=tuple(seeds), out=Path(out) if out else DEFAULT_OUT)
+        return cls(quick=quick, seeds=tuple(seeds), out=Path(out) if out else DEFAULT_OUT,
+                   envs=tuple(envs) if envs else None)
 
     def fresh(self) -> Context:
         """A copy with a new start time and no extra stamp entries (one per suite)."""

@@ -120,6 +120,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help="small sizes and one seed: a smoke test, not figures to quote")
     parser.add_argument("--seeds", type=int, nargs="+", default=None,
                         help="seeds (default 0 1 2; 0 with --quick)")
+    parser.add_argument("--envs", nargs="+", default=None,
+                        help="only these environments in the suites that loop over them")
     parser.add_argument("--out", type=Path, default=None,
                         help=f"results directory (default {DEFAULT_OUT}); README and docs are "
                              "published only from the default")
@@ -133,9 +135,10 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = parse_args(argv)
     os.environ.setdefault("MPLBACKEND", "Agg")
-    ctx = Context.make(quick=args.quick, seeds=args.seeds, out=args.out)
+    ctx = Context.make(quick=args.quick, seeds=args.seeds, out=args.out, envs=args.envs)
     names = SUITES if "all" in args.suite else tuple(dict.fromkeys(args.suite))
-    log(f"suites {', '.join(names)}; quick={ctx.quick}; seeds={ctx.seeds}; out={ctx.out}")
+    log(f"suites {', '.join(names)}; quick={ctx.quick}; seeds={ctx.seeds}; envs={ctx.envs}; "
+        f"out={ctx.out}")
     start = time.perf_counter()
     results = {name: run_suite(name, ctx) for name in names}
     total = time.perf_counter() - start

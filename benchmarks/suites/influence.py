@@ -154,7 +154,8 @@ def _figure(per_env: dict[str, list[dict]]):
 def run(ctx: Context) -> dict:
     envs = {"CartPole-v1": None} if ctx.quick else FULL_ENVS
     per_env: dict[str, list[dict]] = {}
-    for env_id, n_seeds in envs.items():
+    for env_id in ctx.pick_envs(envs):
+        n_seeds = envs[env_id]
         for seed in ctx.seeds[:n_seeds]:
             per_env.setdefault(env_id, []).append(_cached(env_id, seed, ctx))
     tables, summaries = {}, {}
