@@ -11,6 +11,7 @@ model's greedy action is the oracle's, and the fit time.
 
 from __future__ import annotations
 
+import os
 import time
 from typing import Any
 
@@ -43,8 +44,29 @@ QUOTED = "quoted, thesis; its own DQN so different Q scale"
 
 
 def sizes(ctx: Context) -> dict[str, Any]:
-    """The sizes of this run (:data:`QUICK` or :data:`FULL`)."""
-    return dict(QUICK if ctx.quick else FULL)
+    """The sizes of this run (:data:`QUICK` or :data:`FULL`); the environment variable
+    ``BENCH_FIDELITY_ENVS`` (comma-separated ids) restricts a full run's environments."""
+    size = dict(QUICK if ctx.quick else FULL)
+    chosen = os.environ.get("BENCH_FIDELITY_ENVS")
+    if chosen and not ctx.quick:
+        size["envs"] = tuple(e for e in ENVS if e in chosen.split(","))
+    return size
+
+
+#: Q-BSP students fitted in this process, by (environment, seed, sizes): the M5P leaf
+#: matching and :func:`train_models` (and the gameplay suite) share one fit.
+_QBSP_FITS: dict[tuple, QBSP] = {}
+
+
+def fit_qbsp(env_id: str, seed: int, size: dict[str, Any]) -> QBSP:
+    """The Q-BSP student streamed on the transitions of ``(env_id, seed)`` (fitted once)."""
+    key = (env_id, seed, size["n_train"], size["n_test"], size["batch"])
+    if key not in _QBSP_FITS:
+        data = transitions(env_id, seed, size["n_train"], size["n_test"])
+        _QBSP_FITS[key] = QBSP(seed, size["batch"]).fit(data.S_train, data.Q_train)
+        log(f"{env_id} seed {seed}: Q-BSP fitted, {_QBSP_FITS[key].n_leaves} leaves, "
+            f"{_QBSP_FITS[key].fit_seconds:.1f} s")
+    return _QBSP_FITS[key]
 
 
 def match_m5p(env_id: str, size: dict[str, Any], target: float, seed: int) -> dict:
@@ -96,7 +118,7 @@ def train_models(env_id: str, seed: int, size: dict[str, Any], m5p_m: int | None
     data : benchmarks.data.Transitions
     """
     data = transitions(env_id, seed, size["n_train"], size["n_test"])
-    qbsp = QBSP(seed, size["batch"]).fit(data.S_train, data.Q_train)
+    qbsp = fit_qbsp(env_id, seed, size)
     models: list[Peer] = [qbsp]
     unavailable: dict[str, str] = {}
     for peer in fidelity_peers(qbsp.n_leaves, seed, m5p_m, include):
@@ -126,9 +148,8 @@ def run(ctx: Context) -> dict:
         for seed in ctx.seeds:
             log(f"fidelity: {env_id} seed {seed}")
             if m5p_m is None and size["match_m5p"] and weka_version() is not None:
-                d = transitions(env_id, seed, size["n_train"], size["n_test"])
-                target = QBSP(seed, size["batch"]).fit(d.S_train, d.Q_train).n_leaves / \
-                    d.n_actions
+                qbsp = fit_qbsp(env_id, seed, size)
+                target = qbsp.n_leaves / qbsp.n_actions
                 matched[env_id] = {"seed": seed, **match_m5p(env_id, size, target, seed)}
                 m5p_m = matched[env_id]["min_instances"]
             models, missing, data = train_models(env_id, seed, size, m5p_m)
@@ -250,7 +271,11 @@ def notes(size: dict[str, Any], ctx: Context, data: dict[str, Any]) -> str:
         "measured rows, only in their ordering and leaf counts.",
         "- Mean ± sample std over seeds " + ", ".join(map(str, ctx.seeds)) + ".",
     ]
+    skipped = [e for e in ENVS if e not in size["envs"]]
     if ctx.quick:
         lines.append("- **Quick run**: CartPole only, small sizes, one seed; the figures only "
                      "check that the suite works.")
+    elif skipped:
+        lines.append(f"- Not measured in this run: {', '.join(skipped)} (environments "
+                     "restricted with `BENCH_FIDELITY_ENVS`).")
     return "\n".join(lines) + "\n"

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from .._common import Context, log, markdown_table, mean_std, new_figure, summary
-from ..data import ENVS
+from ..data import ENVS, one_torch_thread
 from ..peers import QBSP, TreePolicy, viper, weka_version
 from . import fidelity
 
@@ -78,7 +78,16 @@ def _record(rows: dict, name: str, result: dict[str, Any], leaves: int | None,
 
 
 def run(ctx: Context) -> dict:
-    """Distil, train, play every model on every environment and seed; save tables and plot."""
+    """Distil, train, play every model on every environment and seed; save tables and plot.
+
+    Torch runs on one thread for the whole suite (:func:`benchmarks.data.one_torch_thread`):
+    the oracle answers one state at a time while ``distill`` and VIPER play.
+    """
+    with one_torch_thread():
+        return _run(ctx)
+
+
+def _run(ctx: Context) -> dict:
     from sklearn_qbsp.dueling import DuelingQBSPRegressor
     from sklearn_qbsp.rl.distill import distill
     from sklearn_qbsp.rl.oracle import load_oracle
@@ -86,7 +95,7 @@ def run(ctx: Context) -> dict:
     size = dict(QUICK if ctx.quick else FULL)
     ctx.extra_stamp["weka"] = weka_version()
     envs: dict[str, Any] = {}
-    for env_id in size["envs"]:
+    for env_id in ctx.pick_envs(size["envs"]):
         seeds = ctx.seeds[:1] if env_id in size["single_seed"] else ctx.seeds
         rows: dict[str, dict] = {}
         sweeps: dict[str, list] = {"CART": [], "VIPER": [], "Q-BSP": []}
@@ -117,9 +126,8 @@ def run(ctx: Context) -> dict:
                     int(tree.get_n_leaves()), {"viper_seconds": seconds, "history": vhist})
             if m5p_m is None and size["m5p_matched"] and weka_version() is not None:
                 fsize = size["fidelity"]
-                d = fidelity.transitions(env_id, seed, fsize["n_train"], fsize["n_test"])
-                target = QBSP(seed, fsize["batch"]).fit(d.S_train, d.Q_train).n_leaves / \
-                    d.n_actions
+                qbsp = fidelity.fit_qbsp(env_id, seed, fsize)
+                target = qbsp.n_leaves / qbsp.n_actions
                 m5p_m = fidelity.match_m5p(env_id, fsize, target, seed)["min_instances"]
             models, missing, data = fidelity.train_models(env_id, seed, size["fidelity"], m5p_m)
             unavailable.update(missing)
