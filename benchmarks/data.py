@@ -11,10 +11,8 @@ transitions and a second run does not replay them.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import os
-from collections.abc import Iterator
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -47,26 +45,6 @@ class Transitions:
     def __iter__(self):
         """Unpacks as ``S_train, Q_train, S_test, Q_test``."""
         return iter((self.S_train, self.Q_train, self.S_test, self.Q_test))
-
-
-@contextlib.contextmanager
-def one_torch_thread() -> Iterator[None]:
-    """Run the block with torch on one intra-op thread, then restore the previous count.
-
-    The oracle is queried one state at a time while it plays; on the shared 2-core machine,
-    2,000 CartPole steps took 44-62 s with torch's default 2 threads and 1.9 s with one.
-    """
-    try:
-        import torch
-    except ImportError:
-        yield
-        return
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
 
 
 def oracle_digest(env_id: str) -> str:
@@ -112,11 +90,10 @@ def transitions(env_id: str, seed: int, n_train: int = 30_000, n_test: int = 10_
 
     stream = RolloutStream(env_id, load_oracle(env_id), seed=seed)
     total, S, Q = n_train + n_test, [], []
-    with one_torch_thread():
-        while sum(len(s) for s in S) < total:
-            b = stream.batch(min(_CHUNK, total - sum(len(s) for s in S)))
-            S.append(b.S)
-            Q.append(b.Q)
+    while sum(len(s) for s in S) < total:
+        b = stream.batch(min(_CHUNK, total - sum(len(s) for s in S)))
+        S.append(b.S)
+        Q.append(b.Q)
     S_all, Q_all = np.concatenate(S), np.concatenate(Q)
     data = Transitions(env_id, seed, S_all[:n_train], Q_all[:n_train], S_all[n_train:],
                        Q_all[n_train:])

@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 from sklearn.tree import DecisionTreeClassifier, DecisionTreeRegressor
 
-from .data import CACHE_DIR, one_torch_thread
+from .data import CACHE_DIR
 
 #: Weka jars tried in order when ``WEKA_JAR`` is not set (Debian's package first).
 WEKA_JARS = ("/usr/share/java/weka.jar", "/usr/share/weka/weka.jar",
@@ -608,13 +608,6 @@ def viper(env_id: str, oracle=None, max_leaf_nodes: int = 32, iterations: int = 
     history : list of dict
         Only with ``return_history=True``.
     """
-    with one_torch_thread():
-        return _viper(env_id, oracle, max_leaf_nodes, iterations, batch_size, seed,
-                      eval_episodes, max_episode_steps, return_history)
-
-
-def _viper(env_id, oracle, max_leaf_nodes, iterations, batch_size, seed, eval_episodes,
-           max_episode_steps, return_history):
     from sklearn_qbsp.rl.evaluate import evaluate_policy
     from sklearn_qbsp.rl.oracle import as_oracle
     from sklearn_qbsp.rl.rollouts import RolloutStream

@@ -149,3 +149,18 @@ def test_evaluate_policy_rejects_bad_environments_and_policies():
         evaluate_policy("Foo-v0", lambda X: X, n_episodes=1)
     with pytest.raises(ValueError, match=r"shape \(1, 3\) for 1 states; CartPole-v1 needs"):
         evaluate_policy("CartPole-v1", _ConstantRegressor(0, 3), n_episodes=1)
+
+
+def test_small_batches_run_on_one_torch_thread_and_restore_the_count():
+    seen = []
+
+    class Probe(torch.nn.Module):
+        def forward(self, x):
+            seen.append(torch.get_num_threads())
+            return torch.zeros(len(x), 2)
+
+    oracle = TorchOracle(Probe(), obs_dim=3, n_actions=2)
+    torch.set_num_threads(2)
+    oracle(np.zeros((1, 3)))
+    oracle(np.zeros((4096, 3)))
+    assert seen == [1, 2] and torch.get_num_threads() == 2

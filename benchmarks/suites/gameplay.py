@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from .._common import Context, log, markdown_table, mean_std, new_figure, summary
-from ..data import ENVS, one_torch_thread
+from ..data import ENVS
 from ..peers import QBSP, TreePolicy, viper, weka_version
 from . import fidelity
 
@@ -78,16 +78,7 @@ def _record(rows: dict, name: str, result: dict[str, Any], leaves: int | None,
 
 
 def run(ctx: Context) -> dict:
-    """Distil, train, play every model on every environment and seed; save tables and plot.
-
-    Torch runs on one thread for the whole suite (:func:`benchmarks.data.one_torch_thread`):
-    the oracle answers one state at a time while ``distill`` and VIPER play.
-    """
-    with one_torch_thread():
-        return _run(ctx)
-
-
-def _run(ctx: Context) -> dict:
+    """Distil, train, play every model on every environment and seed; save tables and plot."""
     from sklearn_qbsp.dueling import DuelingQBSPRegressor
     from sklearn_qbsp.rl.distill import distill
     from sklearn_qbsp.rl.oracle import load_oracle

@@ -10,6 +10,8 @@ evaluation record). It holds only tensors and Python builtins, so it loads with
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from importlib import resources
 from pathlib import Path
 
@@ -21,6 +23,29 @@ from .dqn import QNetwork
 FORMAT = 1
 SHIPPED = ("CartPole-v1", "MountainCar-v0", "Acrobot-v1")
 _KEYS = ("format", "env_id", "obs_dim", "n_actions", "hidden", "state_dict", "train")
+
+
+#: Below this many states a forward pass runs on one intra-op thread.
+SMALL_BATCH = 1024
+
+
+@contextmanager
+def _threads_for(n_rows: int) -> Iterator[None]:
+    """One torch thread for a small batch, then the previous count.
+
+    While an environment is played the oracle sees one or a few states per call: too little
+    work to split, and torch's worker threads then spin-wait on each other. On a busy 2-core
+    machine that made 2,000 CartPole steps take 44-62 s instead of 1.9 s.
+    """
+    previous = torch.get_num_threads()
+    if n_rows >= SMALL_BATCH or previous == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 class TorchOracle:
@@ -109,7 +134,7 @@ class TorchOracle:
                              + ("" if X.ndim in (1, 2) else f" (array of shape {X.shape})"))
         param = next(self.network.parameters(), None)
         dtype = torch.float32 if param is None else param.dtype
-        with torch.no_grad():
+        with torch.no_grad(), _threads_for(len(X2)):
             Q = self.network(torch.as_tensor(X2, dtype=dtype)).cpu().numpy()
         Q = Q.astype(np.float64)
         return Q[0] if single else Q
