@@ -11,7 +11,6 @@ model's greedy action is the oracle's, and the fit time.
 
 from __future__ import annotations
 
-import os
 import time
 from typing import Any
 
@@ -22,7 +21,10 @@ from ..data import ENVS, transitions
 from ..peers import M5P, QBSP, Peer, PeerUnavailable, fidelity_peers, weka_version
 
 #: Sizes of a full and of a ``--quick`` run.
-FULL = {"envs": ENVS, "n_train": 30_000, "n_test": 10_000, "batch": 5000, "match_m5p": True}
+#: ``single_seed`` environments use the first seed only: Acrobot's six features give 15 pairs,
+#: and its student's ``partial_fit`` takes minutes per batch (see the suite's notes).
+FULL = {"envs": ENVS, "n_train": 30_000, "n_test": 10_000, "batch": 5000, "match_m5p": True,
+        "single_seed": ("Acrobot-v1",)}
 QUICK = {"envs": ("CartPole-v1",), "n_train": 5_000, "n_test": 2_000, "batch": 2500,
          "match_m5p": False}
 
@@ -44,12 +46,10 @@ QUOTED = "quoted, thesis; its own DQN so different Q scale"
 
 
 def sizes(ctx: Context) -> dict[str, Any]:
-    """The sizes of this run (:data:`QUICK` or :data:`FULL`); the environment variable
-    ``BENCH_FIDELITY_ENVS`` (comma-separated ids) restricts a full run's environments."""
+    """The sizes of this run (:data:`QUICK` or :data:`FULL`), its environments restricted by
+    ``--envs``."""
     size = dict(QUICK if ctx.quick else FULL)
-    chosen = os.environ.get("BENCH_FIDELITY_ENVS")
-    if chosen and not ctx.quick:
-        size["envs"] = tuple(e for e in ENVS if e in chosen.split(","))
+    size["envs"] = ctx.pick_envs(size["envs"])
     return size
 
 
@@ -145,7 +145,7 @@ def run(ctx: Context) -> dict:
         rows: dict[str, dict[str, list]] = {}
         unavailable: dict[str, str] = {}
         m5p_m = None
-        for seed in ctx.seeds:
+        for seed in ctx.seeds[:1] if env_id in size.get("single_seed", ()) else ctx.seeds:
             log(f"fidelity: {env_id} seed {seed}")
             if m5p_m is None and size["match_m5p"] and weka_version() is not None:
                 qbsp = fit_qbsp(env_id, seed, size)
@@ -269,7 +269,9 @@ def notes(size: dict[str, Any], ctx: Context, data: dict[str, Any]) -> str:
         "Q-values is the oracle's.",
         f"- Thesis rows are {QUOTED}: they cannot be compared number for number with the "
         "measured rows, only in their ordering and leaf counts.",
-        "- Mean ± sample std over seeds " + ", ".join(map(str, ctx.seeds)) + ".",
+        "- Mean ± sample std over seeds " + ", ".join(map(str, ctx.seeds))
+        + "".join(f"; {e}: seed {ctx.seeds[0]} only (its student is slow to stream)"
+                  for e in size.get("single_seed", ()) if e in size["envs"]) + ".",
     ]
     skipped = [e for e in ENVS if e not in size["envs"]]
     if ctx.quick:
@@ -277,5 +279,5 @@ def notes(size: dict[str, Any], ctx: Context, data: dict[str, Any]) -> str:
                      "check that the suite works.")
     elif skipped:
         lines.append(f"- Not measured in this run: {', '.join(skipped)} (environments "
-                     "restricted with `BENCH_FIDELITY_ENVS`).")
+                     "restricted with `--envs`).")
     return "\n".join(lines) + "\n"

@@ -83,7 +83,7 @@ def _policies(seed: int, quick: bool):
     for leaves in ((8,) if quick else (8, student.get_n_leaves())):
         tree = viper(ENV, max_leaf_nodes=leaves, iterations=iterations, batch_size=batch,
                      eval_episodes=episodes, seed=seed)
-        yield f"VIPER ({leaves} leaves)", tree, tree.get_n_leaves()
+        yield f"VIPER (max_leaf_nodes={leaves})", tree, tree.get_n_leaves()
 
 
 def _figure(rows: list[dict], limit: float):
