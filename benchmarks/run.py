@@ -91,21 +91,37 @@ def _failure(name: str, exc: BaseException, start: float) -> dict[str, Any]:
 
 def write_summary(ctx: Context, suites: dict[str, dict[str, Any]], total: float,
                   argv: list[str]) -> None:
-    """Write ``run.json`` and ``run.md``: each suite's status and wall time, and the total."""
+    """Write ``run.json`` and ``run.md``: each suite's status and wall time, and the total.
+
+    Suites run separately into the same directory accumulate: every suite keeps the entry of
+    its latest run, with that run's command, so the table states the time of each result file
+    present.
+    """
     ctx.out.mkdir(parents=True, exist_ok=True)
     st = stamp(ctx)
     st["run_seconds"] = round(total, 2)
-    payload = {"stamp": st, "data": {"argv": argv, "suites": suites,
+    command = f"python -m benchmarks.run {' '.join(argv)}"
+    path = ctx.out / "run.json"
+    latest: dict[str, Any] = {}
+    if path.is_file():
+        try:
+            latest = json.loads(path.read_text())["data"]["suites"]
+        except (ValueError, KeyError, TypeError):
+            latest = {}
+    for name, entry in suites.items():
+        latest[name] = {**entry, "command": command, "finished": st.get("date_utc")}
+    payload = {"stamp": st, "data": {"argv": argv, "suites": latest,
                                      "total_seconds": round(total, 2)}}
-    (ctx.out / "run.json").write_text(json.dumps(to_jsonable(payload), indent=2) + "\n")
-    rows = [[name, e["status"], round(e["seconds"], 1), e.get("error", "")]
-            for name, e in suites.items()]
-    rows.append(["total", "", round(total, 1), ""])
+    path.write_text(json.dumps(to_jsonable(payload), indent=2) + "\n")
+    rows = [[name, e["status"], round(e["seconds"], 1), e.get("command", ""),
+             e.get("error", "")] for name, e in latest.items()]
+    rows.append(["sum of the latest runs", "", round(sum(e["seconds"] for e in latest.values()),
+                                                     1), "", ""])
     md = ["# Benchmark run", "", *stamp_lines(st), "",
-          f"Command: `python -m benchmarks.run {' '.join(argv)}`", "",
-          markdown_table(["Suite", "Status", "Wall time (s)", "Error"], rows)]
-    for name, e in suites.items():
-        if e["status"] == "failed":
+          f"Last command: `{command}` ({round(total, 1)} s)", "",
+          markdown_table(["Suite", "Status", "Wall time (s)", "Command", "Error"], rows)]
+    for name, e in latest.items():
+        if e["status"] == "failed" and "traceback" in e:
             md += [f"## {name} failed", "", "```", *e["traceback"], "```", ""]
     (ctx.out / "run.md").write_text("\n".join(md))
 
