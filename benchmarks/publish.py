@@ -35,8 +35,11 @@ from ._common import DEFAULT_OUT, REPO_ROOT, log
 ORDER = ("fidelity", "gameplay", "speed", "regression", "verify", "influence")
 #: Section titles of the Markdown file shown in the README, per suite (prefix match).
 HEADLINES = {
+    "fidelity": ("Fidelity on", "Where Q-BSP does not beat a peer"),
+    "gameplay": ("Average return per episode",),
     "speed": ("Throughput and accuracy", "Ratios against a peer"),
     "regression": ("Held-out R^2",),
+    "verify": ("Verification time",),
 }
 #: Titles of the suites' sections in the README and the docs.
 TITLES = {
