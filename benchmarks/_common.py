@@ -420,3 +420,14 @@ def new_figure(*args: Any, **kwargs: Any):
     import matplotlib.pyplot as plt
 
     return plt.subplots(*args, **kwargs)
+
+
+def n_leaves_of(model: Any) -> int | None:
+    """Leaves of a fitted model (summed over a forest's trees), None when it does not say."""
+    if hasattr(model, "get_n_leaves"):
+        return int(model.get_n_leaves())
+    if hasattr(model, "estimators_"):
+        return int(sum(e.get_n_leaves() for e in model.estimators_))
+    if hasattr(model, "n_leaves"):
+        return int(model.n_leaves)
+    return None

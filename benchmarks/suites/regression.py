@@ -32,7 +32,7 @@ from sklearn import datasets
 from sklearn.metrics import mean_squared_error, r2_score
 from sklearn.model_selection import KFold
 
-from .._common import Context, log, markdown_table, mean_std, new_figure, summary
+from .._common import Context, log, markdown_table, mean_std, n_leaves_of, new_figure, summary
 
 
 @dataclass(frozen=True)
@@ -155,15 +155,6 @@ def make_model(name: str, seed: int, leaves: dict[str, int]) -> Any:
     if name == "amf":
         return AMFModel(seed)
     raise ValueError(f"unknown model {name!r}")
-
-
-def n_leaves_of(model: Any) -> int | None:
-    """Leaves of a fitted model (summed over a forest's trees); None for AMF."""
-    if hasattr(model, "get_n_leaves"):
-        return int(model.get_n_leaves())
-    if hasattr(model, "estimators_"):
-        return int(sum(e.get_n_leaves() for e in model.estimators_))
-    return None
 
 
 def warm_up() -> None:

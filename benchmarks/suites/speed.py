@@ -51,7 +51,16 @@ from typing import Any
 import numpy as np
 from sklearn.metrics import mean_absolute_error, mean_squared_error, r2_score
 
-from .._common import REPO_ROOT, Context, log, markdown_table, mean_std, new_figure, summary
+from .._common import (
+    REPO_ROOT,
+    Context,
+    log,
+    markdown_table,
+    mean_std,
+    n_leaves_of,
+    new_figure,
+    summary,
+)
 
 #: Features of the stream.
 N_FEATURES = 4
@@ -243,17 +252,6 @@ def make_model(name: str, seed: int, n_leaves: int | None = None) -> Any:
 
         return forest.AMFRegressor(seed=seed)
     raise ValueError(f"unknown model {name!r}")
-
-
-def n_leaves_of(model: Any) -> int | None:
-    """Leaves of a fitted model (summed over a forest's trees), None when it does not say."""
-    if hasattr(model, "get_n_leaves"):
-        return int(model.get_n_leaves())
-    if hasattr(model, "estimators_"):
-        return int(sum(e.get_n_leaves() for e in model.estimators_))
-    if hasattr(model, "n_leaves"):
-        return int(model.n_leaves)
-    return None
 
 
 def warm_up(name: str) -> None:
