@@ -26,8 +26,8 @@ from sklearn_qbsp.verify import (
     bounded_safety,
     cartpole_linear,
     find_invariant,
-    greedy_actions,
     inductive_invariant,
+    sampled_violation,
     simulate,
 )
 from sklearn_qbsp.verify.paths import PiecewiseSearch
@@ -61,20 +61,6 @@ def nonlinear_replay(x0: np.ndarray, model, steps: int) -> float:
         env.step(action)
         worst = max(worst, abs(float(env.state[ANGLE])))
     return worst
-
-
-def sampled_violation(model, A, B, forces, n: int = 100_000, steps: int = 200, seed: int = 0):
-    """First step at which one of ``n`` sampled initial states breaks the bound (None if none
-    does within ``steps``), the largest |theta| seen, and that initial state."""
-    X0 = np.random.default_rng(seed).uniform(INIT[:, 0], INIT[:, 1], size=(n, 4))
-    X, worst = X0.copy(), 0.0
-    for step in range(1, steps + 1):
-        X = X @ A.T + np.outer(forces[greedy_actions(model, X)], B)
-        worst = max(worst, float(np.abs(X[:, ANGLE]).max()))
-        broken = np.flatnonzero(np.abs(X[:, ANGLE]) > BOUND)
-        if broken.size:
-            return step, worst, X0[broken[0]]
-    return None, worst, None
 
 
 def main() -> None:
@@ -131,7 +117,7 @@ def main() -> None:
     rows.append(("  growth of the pieces", f"x{rate:.3f} per step over the last 10",
                  "exponential: the cost of every exact enumeration of the action sequences"))
 
-    step, worst, x0 = sampled_violation(model, A, B, forces)
+    step, worst, x0 = sampled_violation(model, A, B, forces, INIT, ANGLE, BOUND)
     rows.append(("sampled rollouts (100,000 initial states, 200 steps)",
                  "no violation" if step is None else f"first violation at step {step}",
                  f"max abs(theta) {worst:.4f}" + ("" if x0 is None else

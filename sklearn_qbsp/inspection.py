@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.stats import kendalltau, rankdata, spearmanr
+from sklearn.base import is_classifier
 from sklearn.inspection import permutation_importance
 from sklearn.utils.validation import check_array, check_is_fitted
 
@@ -32,17 +33,27 @@ METHOD_LABELS = {
 }
 
 
-def greedy_actions(estimator, X) -> np.ndarray:
-    """The greedy action of a fitted Q-model on each state.
+def action_scores(estimator, X) -> np.ndarray:
+    """What a fitted Q-model ranks its actions by, as an (n_samples, n_outputs) array.
 
-    The argmax of ``predict_advantage`` for a dueling model (its action does not depend on the
-    value tree), of ``predict`` otherwise; ties go to the lowest action, as in
-    :func:`numpy.argmax`.
+    ``predict_advantage`` for a dueling model (its action does not depend on the value tree),
+    ``predict`` otherwise.
     """
     scores = (estimator.predict_advantage(X) if hasattr(estimator, "predict_advantage")
               else estimator.predict(X))
-    scores = np.asarray(scores)
-    if scores.ndim != 2:
+    return np.asarray(scores).reshape(len(X), -1)
+
+
+def greedy_actions(estimator, X) -> np.ndarray:
+    """The greedy action of a fitted Q-model (or an action classifier) on each state.
+
+    The argmax of :func:`action_scores`, ties to the lowest action as in :func:`numpy.argmax`;
+    a classifier's ``predict`` (its classes are the actions).
+    """
+    if is_classifier(estimator):
+        return np.asarray(estimator.predict(X)).astype(np.int64)
+    scores = action_scores(estimator, X)
+    if scores.shape[1] < 2:
         raise ValueError("greedy actions need a model with one output per action "
                          f"(predictions of shape (n, n_actions)), got shape {scores.shape}")
     return scores.argmax(axis=1)

@@ -20,6 +20,7 @@ from sklearn.utils.validation import check_is_fitted
 
 from ._tree import FlatTree
 from .export import _checked_names, _node_labels, _tree_blocks
+from .inspection import action_scores
 from .tree import QBSPRegressor
 
 #: Cells (and cell halves) smaller than this share of the plot rectangle are dropped: they are
@@ -248,13 +249,6 @@ def _partition_trees(model) -> list[tuple[QBSPRegressor, FlatTree]]:
     return [(regressor, tree) for regressor in regressors for tree in regressor.trees_]
 
 
-def _scores(model, X: np.ndarray) -> np.ndarray:
-    """What the plot colours: advantages of a dueling model, predictions otherwise, as
-    (n, n_outputs)."""
-    scores = model.predict_advantage(X) if hasattr(model, "advantage_") else model.predict(X)
-    return np.asarray(scores).reshape(len(X), -1)
-
-
 def _default_ranges(regressor: QBSPRegressor, features: tuple[int, int]):
     """The bounding box of the training data on ``features`` (its hull in the first tree's
     root), widened by 5% on each side."""
@@ -351,7 +345,7 @@ def plot_partition(model, features: tuple[int, int] = (0, 1),
     polygons = [poly for _, poly in cells]
     states = np.tile(point, (len(cells), 1))
     states[:, features] = [_polygon_centroid(poly) for poly in polygons]
-    scores = _scores(model, states)
+    scores = action_scores(model, states)
     cell_ax = axes[0]
     if n_outputs == 1:
         collection = PolyCollection(polygons, array=scores[:, 0], cmap="viridis")
@@ -369,7 +363,7 @@ def plot_partition(model, features: tuple[int, int] = (0, 1),
     if oracle is not None:
         grid = _grid(point, features, ranges, resolution)
         oracle_action = np.asarray(oracle(grid)).reshape(len(grid), -1).argmax(axis=1)
-        agreement = float((_scores(model, grid).argmax(axis=1) == oracle_action).mean())
+        agreement = float((action_scores(model, grid).argmax(axis=1) == oracle_action).mean())
         axes[1].imshow(oracle_action.reshape(resolution, resolution), origin="lower",
                        extent=(*ranges[0], *ranges[1]), cmap=cmap, vmin=-0.5,
                        vmax=n_outputs - 0.5, alpha=0.8, aspect="auto", interpolation="nearest")

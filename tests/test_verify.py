@@ -18,6 +18,7 @@ from sklearn_qbsp.verify import (  # noqa: E402
     find_invariant,
     greedy_actions,
     inductive_invariant,
+    sampled_violation,
     simulate,
     verification_time_curve,
 )
@@ -350,3 +351,16 @@ def test_find_invariant_on_a_contraction():
                             2, 0.1, timeout=60)
     assert search.found and search.result.status == "proved"
     assert search.H.shape[0] == 32  # the octagon template in four coordinates
+
+
+def test_sampled_violation_returns_a_replayable_initial_state():
+    rng = np.random.default_rng(4)
+    X = rng.uniform(-0.1, 0.1, size=(300, 4))
+    Q = np.column_stack((np.zeros(300), 1.0 + 0.1 * X[:, 0]))  # always push right
+    model = QBSPRegressor(max_leaf_nodes=2, random_state=0).fit(X, Q)
+    A, B, forces = cartpole_linear()
+    step, worst, x0 = sampled_violation(model, A, B, forces, INIT, 2, 0.1, n_samples=500,
+                                        steps=100, seed=0)
+    assert step is not None and worst > 0.1 and np.all(np.abs(x0) <= 0.05)
+    states, _ = simulate(model, A, B, forces, x0, step)
+    assert abs(states[step, 2]) > 0.1 and np.all(np.abs(states[1:step, 2]) <= 0.1)

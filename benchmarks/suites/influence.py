@@ -25,12 +25,12 @@ import numpy as np
 
 from sklearn_qbsp.cli import names
 from sklearn_qbsp.inspection import METHOD_LABELS
-from sklearn_qbsp.rl.distill import default_student
 from sklearn_qbsp.rl.influence import policy_influence
 from sklearn_qbsp.rl.oracle import load_oracle
 
 from .._common import Context, log, markdown_table, mean_std
 from ..data import CACHE_DIR, transitions
+from .fidelity import fit_qbsp
 
 #: Thesis tables 4.8 and 4.9 as published: feature -> (GI, MDA, IG), each (rank, relative).
 THESIS = {
@@ -71,9 +71,8 @@ def _one(env_id: str, seed: int, quick: bool) -> dict:
     n_train, n_test = (10_000, 2_000) if quick else (30_000, 10_000)
     data = transitions(env_id, seed, n_train, n_test)
     oracle = load_oracle(env_id)
-    student = default_student(data.n_actions, seed)
-    for start in range(0, n_train, BATCH):
-        student.partial_fit(data.S_train[start:start + BATCH], data.Q_train[start:start + BATCH])
+    size = {"n_train": n_train, "n_test": n_test, "batch": BATCH}
+    student = fit_qbsp(env_id, seed, size).model_
     features, _ = names(env_id, data.S_train.shape[1], data.n_actions)
     began = time.perf_counter()
     influence = policy_influence(student, oracle, data.S_test, feature_names=features,

@@ -25,7 +25,7 @@ from sklearn.tree import DecisionTreeClassifier
 
 from sklearn_qbsp.rl.distill import distill
 from sklearn_qbsp.rl.evaluate import evaluate_policy
-from sklearn_qbsp.verify import as_policy, bounded_safety, cartpole_linear, greedy_actions
+from sklearn_qbsp.verify import as_policy, bounded_safety, cartpole_linear, sampled_violation
 
 from .._common import Context, log, markdown_table, mean_std
 from ..peers import TreePolicy, viper
@@ -39,16 +39,6 @@ QUOTED = [
     ["QBSP tree (thesis, quoted)", "45", "8 steps proved in about 492 s", "", "", ""],
     ["VIPER (paper, quoted)", "3 nodes", "10 steps proved in 1.5 s", "", "", ""],
 ]
-
-
-def sampled_violation(policy, A, B, forces, n: int, steps: int, seed: int) -> int | None:
-    """First step at which one of ``n`` uniformly sampled initial states breaks the bound."""
-    X = np.random.default_rng(seed).uniform(INIT[:, 0], INIT[:, 1], size=(n, 4))
-    for step in range(1, steps + 1):
-        X = X @ A.T + np.outer(forces[greedy_actions(policy, X)], B)
-        if np.any(np.abs(X[:, ANGLE]) > BOUND):
-            return step
-    return None
 
 
 def _measure(name: str, model, leaves: int, seed: int, limit: float, quick: bool) -> dict:
@@ -68,8 +58,9 @@ def _measure(name: str, model, leaves: int, seed: int, limit: float, quick: bool
         "proved_horizon": reached, "cumulative_seconds": cumulative,
         "horizon10_seconds": cumulative[9] if reached >= 10 else None,
         "violation_step": result.violation_step,
-        "sampled_violation": sampled_violation(policy, A, B, forces, 20_000 if quick else
-                                               100_000, MAX_HORIZON, seed),
+        "sampled_violation": sampled_violation(
+            policy, A, B, forces, INIT, ANGLE, BOUND, n_samples=20_000 if quick else 100_000,
+            steps=MAX_HORIZON, seed=seed)[0],
         "return": mean_return, "seconds": result.time,
     }
 

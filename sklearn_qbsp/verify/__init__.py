@@ -13,7 +13,7 @@ loop's affine pieces (:mod:`sklearn_qbsp.verify.paths`), or by one Z3 encoding
 Euler step.
 """
 
-from .dynamics import ReachBounds, cartpole_linear, simulate
+from .dynamics import ReachBounds, cartpole_linear, sampled_violation, simulate
 from .encode import PolicyEncoder, StepEncoding
 from .policy import LinearTree, TreePolicy, as_policy, greedy_actions
 from .safety import (
@@ -42,6 +42,7 @@ __all__ = [
     "find_invariant",
     "greedy_actions",
     "inductive_invariant",
+    "sampled_violation",
     "simulate",
     "template_directions",
     "verification_time_curve",

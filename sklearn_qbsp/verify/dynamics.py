@@ -94,6 +94,58 @@ def simulate(policy, A, B, action_forces, x0, horizon: int) -> tuple[np.ndarray,
     return np.array(states), np.array(actions, dtype=np.int64)
 
 
+def sampled_violation(policy, A, B, action_forces, init_box, angle_index: int, bound: float,
+                      *, n_samples: int = 100_000, steps: int = 200, seed: int = 0
+                      ) -> tuple[int | None, float, np.ndarray | None]:
+    """Search a violation by simulation: the closed loop from uniformly sampled initial states.
+
+    A quick falsifier beside :func:`~sklearn_qbsp.verify.bounded_safety`: all samples step in
+    lockstep through ``x_{t+1} = A x_t + B * action_forces[pi(x_t)]``, the policy acting by
+    :func:`~sklearn_qbsp.verify.greedy_actions`.
+
+    Parameters
+    ----------
+    policy : TreePolicy or fitted model
+        The controller.
+    A, B, action_forces
+        The dynamics, as in :func:`simulate`.
+    init_box : array-like of shape (n_features, 2)
+        ``[low, high]`` of every coordinate of the initial states.
+    angle_index : int
+        The bounded coordinate.
+    bound : float
+        The safe range is ``[-bound, bound]``.
+    n_samples : int, default=100_000
+        Initial states drawn.
+    steps : int, default=200
+        Steps simulated at most.
+    seed : int, default=0
+        Seeds the draw.
+
+    Returns
+    -------
+    step : int or None
+        The first step at which some sample leaves the safe range (None if none does).
+    worst : float
+        The largest ``|x[angle_index]|`` seen up to that step.
+    initial_state : ndarray of shape (n_features,) or None
+        A sample that leaves at ``step``.
+    """
+    A, B = np.asarray(A, dtype=np.float64), np.asarray(B, dtype=np.float64)
+    forces = np.asarray(action_forces, dtype=np.float64)
+    box = np.asarray(init_box, dtype=np.float64)
+    X0 = np.random.default_rng(seed).uniform(box[:, 0], box[:, 1], size=(n_samples, len(box)))
+    X, worst = X0.copy(), 0.0
+    for step in range(1, steps + 1):
+        X = X @ A.T + np.outer(forces[greedy_actions(policy, X)], B)
+        angle = np.abs(X[:, angle_index])
+        worst = max(worst, float(angle.max()))
+        broken = np.flatnonzero(angle > bound)
+        if broken.size:
+            return step, worst, X0[broken[0]]
+    return None, worst, None
+
+
 class ReachBounds:
     """Sound boxes around the states reachable from a box, one step at a time.
 

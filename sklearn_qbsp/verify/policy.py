@@ -13,12 +13,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from sklearn.base import is_classifier
 from sklearn.tree import DecisionTreeClassifier, DecisionTreeRegressor
 from sklearn.utils.validation import check_is_fitted
 
 from ..dueling import DuelingQBSPRegressor
 from ..forest import QBSPForestRegressor
+from ..inspection import greedy_actions as _model_greedy_actions
 from ..tree import QBSPRegressor
 
 
@@ -322,8 +322,4 @@ def greedy_actions(model, X) -> np.ndarray:
     X = np.atleast_2d(np.asarray(X, dtype=np.float64))
     if isinstance(model, TreePolicy):
         return model.act(X)
-    if isinstance(model, DuelingQBSPRegressor):
-        return model.predict_advantage(X).argmax(axis=1)
-    if is_classifier(model):
-        return np.asarray(model.predict(X)).astype(np.int64)
-    return np.asarray(model.predict(X)).reshape(X.shape[0], -1).argmax(axis=1)
+    return _model_greedy_actions(model, X)
