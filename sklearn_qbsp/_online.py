@@ -1,19 +1,71 @@
-"""Streaming support for partial_fit: hull extension of a fitted tree and the bounded memory.
+"""The learner behind ``fit`` and ``partial_fit``: extension, exact statistics, an unbiased
+memory and the SMC refresh (SPEC sections 5 and 6).
 
-The memory of a tree is a weighted point set that stands in for the stream seen so far: per
-leaf, a weighted sample of at most ``reservoir_size`` points whose weights add up to the leaf's
-total weight, plus the points on the leaf's hulls with weight zero, which carry the geometry
-(so a refreshed tree's hulls still cover every point ever seen) but no statistics.
+State kept between batches, per output tree:
+
+- the fitted tree, whose node statistics (weighted count, sum and sum of squares of the
+  standardised target) are updated exactly as every point descends, and a flag per node saying
+  whether they are exact sums over the whole stream (nodes made by a refresh hold estimates);
+- a bounded memory: per leaf, a sample of at most ``reservoir_size`` points drawn with
+  probability proportional to weight (systematic sampling) and weighted by Horvitz-Thompson,
+  so weighted sums over it are unbiased for the stream's, plus the points on the leaf's hulls
+  with weight zero (they carry the geometry, not statistics);
+
+and, shared by the outputs, every point that arrived since the last refresh (``pending``).
+
+A batch is taken in by extension alone (Mondrian-style, exact, cost linear in the batch). A
+refresh regrows the trees by conditional SMC on memory + pending points with the extended tree
+as reference, and runs when the pending points are at least as many as the memory holds
+(``refresh_every="auto"``), so that its cost, linear in memory + pending, is paid for by the
+points it takes in. Nodes of the refreshed tree whose cells are cells of the extended tree
+keep the exact statistics and hulls; only regrown cells get estimates from the memory.
 """
 
 from __future__ import annotations
 
+import copy
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import nullcontext
 from dataclasses import dataclass, replace
 
 import numpy as np
+from joblib import cpu_count
 
-from ._tree import FlatTree, Particle, TreeData
+from ._smc import conditional_smc, stage_limits
+from ._tree import FlatTree, Particle, TreeData, presort
 from .kernels import online as K
+from .kernels.cut import route
+from .kernels.stats import leaf_sse
+
+#: InvGamma shape of the noise prior (SPEC 4).
+NOISE_SHAPE = 1.5
+#: Floor on the residual variance, standardised units (a target fitted exactly by a line).
+MIN_SIGMA2 = 1e-6
+#: ``refresh_every="auto"`` refreshes once the pending points are this many times the memory,
+#: or :data:`MOVED_REFRESH_RATIO` times once extension has inserted cuts (the data moved).
+AUTO_REFRESH_RATIO = 2.0
+MOVED_REFRESH_RATIO = 0.5
+
+
+@dataclass(frozen=True)
+class Settings:
+    """The sampler's and the memory's settings, as the estimator's parameters give them."""
+
+    n_particles: int
+    n_stages: int
+    budget: float | str | None
+    budget_scale: float
+    max_leaf_nodes: int | None
+    min_split: float
+    n_candidates: int
+    n_bins: int
+    n_sweeps: int
+    selection: str
+    rank_weight: float
+    reservoir_size: int
+    refresh_every: int | str
+    n_threads: int | None
+    regrow_stages: int
 
 
 @dataclass
@@ -41,6 +93,50 @@ class Memory:
         return self.w.shape[0]
 
 
+def augmented(XT: np.ndarray) -> np.ndarray:
+    """Feature rows as the kernels take them: a single feature is paired with a zero row."""
+    if XT.shape[0] == 1:
+        XT = np.vstack((XT, np.zeros_like(XT)))
+    return np.ascontiguousarray(XT)
+
+
+def pps_sample(w: np.ndarray, size: int,
+               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A sample of ``size`` of the positive-weight points, with Horvitz-Thompson weights.
+
+    Inclusion probabilities are ``pi_i = min(1, c w_i)`` with ``c`` such that they add up to
+    ``size``; the sample is systematic over a random order, so each point is in it with
+    probability exactly ``pi_i`` and the sample has exactly ``size`` points. Weighting a kept
+    point by ``w_i / pi_i`` makes every weighted sum over the sample an unbiased estimate of the
+    sum over all points, and the total weight exact.
+
+    Returns
+    -------
+    idx : ndarray of int
+        Indices into ``w`` of the kept points.
+    weights : ndarray
+        Their Horvitz-Thompson weights.
+    """
+    positive = np.flatnonzero(w > 0)
+    if positive.shape[0] <= size:
+        return positive, w[positive]
+    wp = w[positive]
+    certain = np.zeros(wp.shape[0], dtype=bool)
+    while True:
+        pi = (size - certain.sum()) * wp / wp[~certain].sum()
+        newly = ~certain & (pi >= 1.0)
+        if not newly.any():
+            break
+        certain |= newly
+    pi[certain] = 1.0
+    order = rng.permutation(wp.shape[0])
+    upper = np.cumsum(pi[order])
+    lower = upper - pi[order]
+    start = rng.random()
+    chosen = order[np.floor(upper - start) > np.floor(lower - start)]
+    return positive[chosen], wp[chosen] / pi[chosen]
+
+
 def _parents(left, right):
     parent = np.full(left.shape[0], -1, dtype=np.int64)
     internal = np.flatnonzero(left >= 0)
@@ -49,31 +145,45 @@ def _parents(left, right):
     return parent
 
 
-def extend_tree(tree: FlatTree, XT, y, w, pair_i, pair_j, seed: int) -> FlatTree:
-    """The tree extended to the new points (scaled rows ``XT``, standardised ``y``)."""
-    n_pairs = pair_i.shape[0]
+def extend_tree(tree: FlatTree, exact: np.ndarray, inserted: np.ndarray, XT, y, w, pair_i,
+                pair_j, seed: int) -> tuple[FlatTree, np.ndarray, np.ndarray]:
+    """The tree extended to the new points (scaled rows ``XT``, standardised ``y``).
+
+    Points inside every hull on their path are taken in by a fast kernel; the others by the
+    full extension (:func:`sklearn_qbsp.kernels.online.extend`).
+
+    ``exact`` flags the nodes whose statistics are exact sums over the stream, ``inserted``
+    the parents that extension made; the flags of the extended tree are returned with it. A
+    new leaf holds only its new point and a new parent holds what its old child held, so
+    both inherit exactness.
+    """
+    stats = tree.stats.copy()
+    absorbed = np.empty(XT.shape[1], dtype=bool)
+    K.absorb_interior(XT, y, w, pair_i, pair_j, tree.left, tree.pair, tree.cut, stats,
+                      tree.hull_offsets, tree.hull_vertices, absorbed)
+    tree = replace(tree, stats=stats)
+    if absorbed.all():
+        return tree, exact, inserted
+    outside = ~absorbed
+    XT, y, w = np.ascontiguousarray(XT[:, outside]), y[outside], w[outside]
+    n = tree.n_nodes
     spare_nodes = 64
     v_max = max(32, 2 * int(np.diff(tree.hull_offsets, axis=1).max()))
     while True:
-        cap = tree.n_nodes + spare_nodes
+        cap = n + spare_nodes
         left = np.full(cap, -1, dtype=np.int64)
         right = np.full(cap, -1, dtype=np.int64)
-        parent = np.full(cap, -1, dtype=np.int64)
         pair = np.full(cap, -1, dtype=np.int64)
         cut = np.zeros((cap, 3))
         times = np.zeros((cap, 2))
         stats = np.zeros((cap, 3))
-        hv = np.zeros((cap, n_pairs, v_max, 2))
-        hn = np.zeros((cap, n_pairs), dtype=np.int64)
-        n = tree.n_nodes
         left[:n], right[:n], pair[:n] = tree.left, tree.right, tree.pair
-        parent[:n] = _parents(tree.left, tree.right)
+        parent = _parents(left, right)
         cut[:n], times[:n], stats[:n] = tree.cut, tree.times, tree.stats
-        for k in range(n):
-            for p in range(n_pairs):
-                verts = tree.hull(k, p)
-                hv[k, p, :len(verts)] = verts
-                hn[k, p] = len(verts)
+        # Only the first hn[k, p] vertices of a hull are ever read.
+        hv = np.empty((cap, tree.hull_offsets.shape[1] - 1, v_max, 2))
+        hn = np.zeros((cap, hv.shape[1]), dtype=np.int64)
+        K.unpack_hulls(tree.hull_offsets, tree.hull_vertices, hv, hn)
         n_nodes, status = K.extend(XT, y, w, pair_i, pair_j, left, right, parent, pair, cut,
                                    times, stats, hv, hn, n, tree.clock, seed)
         if status == K.OK:
@@ -82,8 +192,21 @@ def extend_tree(tree: FlatTree, XT, y, w, pair_i, pair_j, seed: int) -> FlatTree
             spare_nodes *= 4
         else:
             v_max *= 2
-    order = _birth_order(left[:n_nodes], right[:n_nodes], times[:n_nodes, 0])
-    return _renumbered(tree, order, left, right, pair, cut, times, stats, hv, hn)
+    flags = np.empty(n_nodes, dtype=bool)
+    flags[:n] = exact
+    made = np.zeros(n_nodes, dtype=bool)
+    made[:n] = inserted
+    made[n::2] = True
+    for new_parent in range(n, n_nodes, 2):
+        kept = left[new_parent] if left[new_parent] != new_parent + 1 else right[new_parent]
+        flags[new_parent] = flags[kept]
+        flags[new_parent + 1] = True
+    if n_nodes == n:
+        order = np.arange(n)
+    else:
+        order = _birth_order(left[:n_nodes], right[:n_nodes], times[:n_nodes, 0])
+    return (_renumbered(tree, order, left, right, pair, cut, times, stats, hv, hn),
+            flags[order], made[order])
 
 
 def _birth_order(left, right, birth) -> np.ndarray:
@@ -97,49 +220,298 @@ def _birth_order(left, right, birth) -> np.ndarray:
     return np.lexsort((side, birth))
 
 
+def _offsets(hn: np.ndarray) -> np.ndarray:
+    """``hull_offsets`` of a :class:`FlatTree` from per-(node, pair) vertex counts."""
+    n_nodes, n_pairs = hn.shape
+    starts = np.concatenate(([0], np.cumsum(hn.ravel())))
+    offsets = np.empty((n_nodes, n_pairs + 1), dtype=np.int64)
+    offsets[:, :n_pairs] = starts[:-1].reshape(n_nodes, n_pairs)
+    offsets[:, n_pairs] = starts[n_pairs::n_pairs]
+    return offsets
+
+
 def _renumbered(tree, order, left, right, pair, cut, times, stats, hv, hn) -> FlatTree:
     new_id = np.empty(order.shape[0], dtype=np.int64)
     new_id[order] = np.arange(order.shape[0])
     old_left = left[order]
     old_right = right[order]
-    counts = hn[order].ravel()
-    offsets = np.concatenate(([0], np.cumsum(counts)))
-    mask = np.arange(hv.shape[2])[None, :] < counts[:, None]
-    vertices = hv[order].reshape(-1, hv.shape[2], 2)[mask]
-    n_pairs = hv.shape[1]
-    hull_offsets = np.empty((order.shape[0], n_pairs + 1), dtype=np.int64)
-    hull_offsets[:, :n_pairs] = offsets[:-1].reshape(order.shape[0], n_pairs)
-    hull_offsets[:, n_pairs] = offsets[n_pairs::n_pairs]
+    offsets, vertices = K.pack_hulls(hv, hn, order)
     return replace(
         tree, left=np.where(old_left >= 0, new_id[np.maximum(old_left, 0)], -1),
         right=np.where(old_right >= 0, new_id[np.maximum(old_right, 0)], -1),
-        pair=pair[order].copy(), cut=cut[order].copy(), times=times[order].copy(),
-        stats=stats[order].copy(), hull_offsets=hull_offsets, hull_vertices=vertices)
+        pair=pair[order], cut=cut[order], times=times[order], stats=stats[order],
+        hull_offsets=offsets, hull_vertices=vertices)
+
+
+def matching_nodes(new: FlatTree, old: FlatTree) -> np.ndarray:
+    """For every node of ``new``, the node of ``old`` with the same cell, or -1.
+
+    Both trees are in birth order (parents before children). Roots match; the children of
+    matched internal nodes with the same cut match in turn.
+    """
+    match = np.full(new.n_nodes, -1, dtype=np.int64)
+    match[0] = 0
+    for k in range(new.n_nodes):
+        o = match[k]
+        if o < 0 or new.left[k] < 0 or old.left[o] < 0:
+            continue
+        if new.pair[k] == old.pair[o] and np.array_equal(new.cut[k], old.cut[o]):
+            match[new.left[k]] = old.left[o]
+            match[new.right[k]] = old.right[o]
+    return match
+
+
+def with_exact_cells(new: FlatTree, old: FlatTree,
+                     old_exact: np.ndarray) -> tuple[FlatTree, np.ndarray]:
+    """``new`` with the statistics and hulls of ``old`` wherever a cell is the same.
+
+    ``new`` was scored on the memory, so its statistics and hulls are the memory's; where it
+    kept a cell of ``old`` (the extended tree), that cell's exact statistics and exact hulls
+    replace them. Returns the tree and its exactness flags.
+    """
+    match = matching_nodes(new, old)
+    kept = match >= 0
+    stats = new.stats.copy()
+    stats[kept] = old.stats[match[kept]]
+    exact = np.zeros(new.n_nodes, dtype=bool)
+    exact[kept] = old_exact[match[kept]]
+    n_pairs = new.hull_offsets.shape[1] - 1
+    pieces = []
+    counts = np.empty((new.n_nodes, n_pairs), dtype=np.int64)
+    for k in range(new.n_nodes):
+        source, node = (old, match[k]) if kept[k] else (new, k)
+        for p in range(n_pairs):
+            verts = source.hull(node, p)
+            pieces.append(verts)
+            counts[k, p] = verts.shape[0]
+    return replace(new, stats=stats, hull_offsets=_offsets(counts),
+                   hull_vertices=np.concatenate(pieces)), exact
 
 
 def leaf_memory(part: Particle, data: TreeData, reservoir_size: int,
                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Which of ``data``'s points to keep after a refresh, and their new weights.
 
-    Per leaf: a sample drawn without replacement with probability proportional to weight
-    (Efraimidis-Spirakis keys), reweighted to keep the leaf's total weight, and the points on
-    the leaf's hulls (weight zero unless sampled).
+    Per leaf: a :func:`pps_sample` of ``reservoir_size`` points with Horvitz-Thompson weights,
+    and the points on the leaf's hulls (weight zero unless sampled).
     """
     offsets, idx = part.hulls(data)
     n_pairs = data.n_pairs
-    keep = []
-    weights = []
+    keep, weights = [], []
     for k in np.flatnonzero(part.left[:part.n_nodes] < 0):
         points = part.perm[0, part.seg[k, 0]:part.seg[k, 1]]
-        weighted = points[data.w[points] > 0]
-        new_w = dict.fromkeys(np.unique(idx[offsets[k, 0]:offsets[k, n_pairs]]).tolist(), 0.0)
-        if weighted.shape[0] > reservoir_size:
-            keys = rng.random(weighted.shape[0]) ** (1.0 / data.w[weighted])
-            chosen = weighted[np.argsort(-keys)[:reservoir_size]]
-            new_w.update(dict.fromkeys(chosen.tolist(),
-                                       data.w[weighted].sum() / reservoir_size))
-        else:
-            new_w.update(zip(weighted.tolist(), data.w[weighted].tolist(), strict=True))
-        keep.extend(new_w.keys())
-        weights.extend(new_w.values())
-    return np.asarray(keep, dtype=np.int64), np.asarray(weights, dtype=np.float64)
+        sampled, ht = pps_sample(data.w[points], reservoir_size, rng)
+        chosen = points[sampled]
+        hull = np.setdiff1d(idx[offsets[k, 0]:offsets[k, n_pairs]], chosen)
+        keep.extend((chosen, hull))
+        weights.extend((ht, np.zeros(hull.shape[0])))
+    return np.concatenate(keep).astype(np.int64), np.concatenate(weights)
+
+
+def scaled_leaves(tree: FlatTree, XT: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """Leaves reached by the scaled (augmented) feature rows ``XT``."""
+    leaf = np.empty(XT.shape[1], dtype=np.int64)
+    route(np.ascontiguousarray(XT.T), np.column_stack((tree.left, pairs[
+        np.maximum(tree.pair, 0)])), tree.cut, leaf)
+    return leaf
+
+
+class OnlineLearner:
+    """Trees, memories and pending points of one estimator between batches.
+
+    :meth:`update` never changes the learner it is called on: it returns the learner after
+    the batch, so a failure anywhere leaves the estimator's state as it was.
+
+    Parameters
+    ----------
+    settings : Settings
+        The sampler's settings.
+    pairs : ndarray of shape (n_pairs, 2)
+        Feature pairs the cuts use (indices into the augmented feature rows).
+    n_features : int
+        Features of the data (not augmented).
+    y_center, y_scale : ndarray of shape (n_outputs,)
+        The target standardisation; the ranking term compares outputs in original units.
+    prior_var, noise_scale, sigma2 : ndarray of shape (n_outputs,)
+        Leaf-mean prior variance, InvGamma scale of the noise prior and the starting noise
+        variance of each output, standardised units.
+    rng : numpy.random.Generator
+        Source of every random draw.
+    """
+
+    def __init__(self, settings: Settings, pairs: np.ndarray, n_features: int,
+                 y_center: np.ndarray, y_scale: np.ndarray, prior_var: np.ndarray,
+                 noise_scale: np.ndarray, sigma2: np.ndarray, rng: np.random.Generator):
+        n_outputs = y_center.shape[0]
+        self.settings = settings
+        self.pairs = pairs
+        self.pair_i = pairs[:, 0].copy()
+        self.pair_j = pairs[:, 1].copy()
+        self.n_features = n_features
+        self.y_center, self.y_scale = y_center, y_scale
+        self.prior_var, self.noise_scale = prior_var, noise_scale
+        self.sigma2 = sigma2.copy()
+        self.rng = rng
+        self.trees: list[FlatTree | None] = [None] * n_outputs
+        self.exact: list[np.ndarray | None] = [None] * n_outputs
+        self.inserted: list[np.ndarray | None] = [None] * n_outputs
+        self.memories = [Memory.empty(n_features, n_outputs) for _ in range(n_outputs)]
+        self.pending = Memory.empty(n_features, n_outputs)
+        self.n_seen = 0.0
+        self.n_batches = 0
+        self.n_refreshes = 0
+
+    @property
+    def n_outputs(self) -> int:
+        return len(self.trees)
+
+    def budget(self) -> float | None:
+        """The process' lifetime ``tau`` now (it grows with the weight seen for ``"grow"``)."""
+        s = self.settings
+        if s.budget == "grow":
+            return s.budget_scale * self.n_seen ** (1.0 / (self.n_features + 1))
+        return s.budget
+
+    def update(self, XT: np.ndarray, Y: np.ndarray, w: np.ndarray,
+               refresh: bool = False) -> OnlineLearner:
+        """The learner after a batch of scaled feature rows ``XT`` and standardised ``Y``.
+
+        The trees are extended to the batch and the batch joins the pending points; a
+        refresh follows when ``refresh`` is set, when there is no tree yet, or when
+        :meth:`refresh_due` says so.
+        """
+        new = copy.copy(self)
+        new.sigma2 = self.sigma2.copy()
+        new.trees, new.exact, new.inserted, new.memories = (
+            list(self.trees), list(self.exact), list(self.inserted), list(self.memories))
+        # The generator is shared with the new learner; a failure puts its state back.
+        saved = self.rng.bit_generator.state
+        try:
+            new._take(XT, Y, w)
+            if refresh or new.trees[0] is None or new.refresh_due():
+                new._refresh()
+        except BaseException:
+            self.rng.bit_generator.state = saved
+            raise
+        return new
+
+    def refresh_due(self) -> bool:
+        """Whether the points that arrived since the last refresh warrant one.
+
+        ``refresh_every="auto"``: when they are :data:`AUTO_REFRESH_RATIO` times as many as the
+        largest memory holds (:data:`MOVED_REFRESH_RATIO` times once extension inserted cuts,
+        which is the sign that the data moved), so a refresh (linear in memory + pending)
+        costs a bounded amount per point taken in.
+        An integer ``k``: on every ``k``-th batch.
+        """
+        every = self.settings.refresh_every
+        if every == "auto":
+            moved = any(f is not None and f.any() for f in self.inserted)
+            ratio = MOVED_REFRESH_RATIO if moved else AUTO_REFRESH_RATIO
+            return self.pending.n_points >= ratio * max(m.n_points for m in self.memories)
+        return self.n_batches % every == 0
+
+    def _take(self, XT, Y, w) -> None:
+        XT_aug = augmented(XT)
+        for j, tree in enumerate(self.trees):
+            if tree is not None:
+                self.trees[j], self.exact[j], self.inserted[j] = extend_tree(
+                    tree, self.exact[j], self.inserted[j], XT_aug, Y[:, j].copy(), w,
+                    self.pair_i, self.pair_j, int(self.rng.integers(2**31 - 1)))
+        self.pending = self.pending.with_batch(XT, Y, w)
+        self.n_seen += float(w.sum())
+        self.n_batches += 1
+
+    def _tree_data(self, points: Memory, j: int) -> TreeData:
+        s = self.settings
+        XT = augmented(points.XT)
+        perm, rank = presort(XT, self.pair_i, self.pair_j)
+        budget = self.budget()
+        return TreeData(XT, self.pair_i, self.pair_j, points.Y[:, j].copy(), points.w, perm,
+                        rank, np.inf if budget is None else float(budget), s.min_split,
+                        s.n_candidates, s.n_bins, float(self.sigma2[j]),
+                        float(self.prior_var[j]), self.n_features)
+
+    def _refresh(self) -> None:
+        """Regrow every tree on its memory + the pending points, extended tree as reference."""
+        s = self.settings
+        stages = stage_limits(self.budget(), s.max_leaf_nodes, s.n_stages)
+        points = [m.with_batch(self.pending.XT, self.pending.Y, self.pending.w)
+                  for m in self.memories]
+        extended, exact = list(self.trees), list(self.exact)
+        reference: list[Particle | None] = [None] * self.n_outputs
+        n_threads = cpu_count() if s.n_threads is None else s.n_threads
+        with ThreadPoolExecutor(n_threads) if n_threads > 1 else nullcontext() as pool:
+            for sweep in range(s.n_sweeps):
+                for j in range(self.n_outputs):
+                    data = self._tree_data(points[j], j)
+                    if extended[j] is not None and reference[j] is None:
+                        tree = extended[j]
+                        reference[j] = Particle.from_tree(data, tree.left, tree.right,
+                                                          tree.pair, tree.cut, tree.times,
+                                                          tree.clock)
+                    self._set_ranking(data, points[j], j)
+                    part = conditional_smc(data, stages, s.n_particles, self.rng,
+                                           reference=reference[j], pool=pool,
+                                           selection=s.selection,
+                                           kept_stages=max(s.n_stages - s.regrow_stages, 0),
+                                           kept_cuts=self._unchanged_cuts(j))
+                    reference[j] = part
+                    tree = FlatTree.from_particle(part, data)
+                    if extended[j] is not None:
+                        tree, self.exact[j] = with_exact_cells(tree, extended[j], exact[j])
+                    else:
+                        # Fitted on every point there is: the statistics are exact.
+                        self.exact[j] = np.ones(tree.n_nodes, dtype=bool)
+                    self.inserted[j] = np.zeros(tree.n_nodes, dtype=bool)
+                    self.sigma2[j] = self._gibbs_sigma2(tree, j)
+                    self.trees[j] = replace(tree, sigma2=float(self.sigma2[j]))
+                    if sweep == s.n_sweeps - 1:
+                        data.sigma2 = float(self.sigma2[j])
+                        self.memories[j] = points[j].subset(
+                            *leaf_memory(part, data, s.reservoir_size, self.rng))
+        self.pending = Memory.empty(self.n_features, self.n_outputs)
+        self.n_refreshes += 1
+
+    def _unchanged_cuts(self, j: int) -> int | None:
+        """Cuts of tree ``j``, in birth order, before the first one extension inserted since
+        the last refresh (None if it inserted none): the part of the tree the new data left
+        as it was, which a refresh may keep."""
+        tree, inserted = self.trees[j], self.inserted[j]
+        if tree is None or inserted is None:
+            return None
+        made = np.flatnonzero(inserted & (tree.left >= 0))
+        return int((tree.left[made].min() - 1) // 2) if made.size else None
+
+    def _set_ranking(self, data: TreeData, points: Memory, j: int) -> None:
+        """Per-sample thresholds that decide whether tree ``j``'s value keeps the argmax.
+
+        The other outputs are valued by their current trees (their means before any tree).
+        """
+        s = self.settings
+        if self.n_outputs < 2 or s.rank_weight == 0:
+            return
+        Y = self.y_center + self.y_scale * points.Y
+        fitted = np.tile(self.y_center, (points.n_points, 1))
+        for z, tree in enumerate(self.trees):
+            if tree is not None and z != j:
+                fitted[:, z] = self.y_center[z] + self.y_scale[z] * \
+                    tree.node_mean()[scaled_leaves(tree, data.XT, self.pairs)]
+        target = Y.argmax(axis=1)
+        others = np.delete(fitted, j, axis=1)
+        other_idx = np.delete(np.arange(self.n_outputs), j)
+        best_other = others.max(axis=1)
+        mode = np.where(target == j, 1, -1).astype(np.int8)
+        target_value = fitted[np.arange(len(target)), target]
+        others_keep_target = other_idx[others.argmax(axis=1)] == target
+        thr = np.where(target == j, best_other, target_value)
+        mode[(target != j) & ~others_keep_target] = 0
+        data.rank_thr = (thr - self.y_center[j]) / self.y_scale[j]
+        data.rank_mode = mode
+        data.rank_cost = s.rank_weight * data.w
+
+    def _gibbs_sigma2(self, tree: FlatTree, j: int) -> float:
+        """Draw the noise variance from InvGamma(1.5 + N / 2, lambda + SSE / 2)."""
+        sse, total = leaf_sse(tree.stats, tree.left < 0)
+        rate = self.noise_scale[j] + sse / 2.0
+        return max(float(rate / self.rng.gamma(NOISE_SHAPE + total / 2.0)), MIN_SIGMA2)

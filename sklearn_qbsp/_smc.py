@@ -69,8 +69,16 @@ def _normalised(log_w: np.ndarray) -> np.ndarray:
 
 def conditional_smc(data: TreeData, stages: Sequence[tuple[float, float]], n_particles: int,
                     rng: np.random.Generator, reference: Particle | None = None,
-                    pool: ThreadPoolExecutor | None = None, selection: str = "map") -> Particle:
+                    pool: ThreadPoolExecutor | None = None, selection: str = "map",
+                    kept_stages: int = 0, kept_cuts: int | None = None) -> Particle:
     """Sample a tree with ``n_particles`` free particles (plus ``reference`` if given).
+
+    With a reference and ``kept_stages > 0`` the particles start from the reference's tree
+    at the end of stage ``kept_stages`` (its cuts up to then are kept, and with them their
+    cells) and regrow only the later stages; the shared prefix has the same weight in every
+    particle, so it cancels. This is how a refresh costs what the late stages cost.
+    ``kept_cuts`` caps the kept prefix at that many of the reference's cuts (a refresh
+    regrows from the first cut that the new data changed).
 
     Resampling is multinomial and happens when the effective sample size falls below half
     the number of particles. With ``selection="weight"`` this is conditional SMC as specified:
@@ -91,10 +99,21 @@ def conditional_smc(data: TreeData, stages: Sequence[tuple[float, float]], n_par
 
     ref = _Reference(reference, data, stages, seed()) if reference is not None else None
     conditional = ref is not None and selection == "weight"
-    particles = each(lambda s: Particle.root(data, s), [seed() for _ in range(n_particles)])
+    kept_stages = kept_stages if ref is not None else 0
+    if kept_stages > 0 and kept_cuts is not None:
+        kept_stages = min(kept_stages, sum(c <= kept_cuts for c in ref.n_cuts))
+    if kept_stages > 0:
+        # Copies share the truncated reference's candidates until their next cut, as
+        # resampled copies do.
+        start = ref.at_stage(data, kept_stages - 1, seed())
+        particles = [start] + [start.copy() for _ in range(n_particles - 1)]
+    else:
+        particles = each(lambda s: Particle.root(data, s), [seed() for _ in range(n_particles)])
     n_total = n_particles + conditional
     log_w = np.zeros(n_total)
     for stage, (t_lim, l_lim) in enumerate(stages):
+        if stage < kept_stages:
+            continue
         jobs = [(part, t_lim, l_lim, seed()) for part in particles]
         log_w[:n_particles] += each(lambda job: job[0].grow(data, *job[1:]), jobs)
         if conditional:

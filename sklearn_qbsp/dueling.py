@@ -14,7 +14,8 @@ from .tree import QBSPRegressor
 
 #: Parameters handed to both the value and the advantage regressors.
 _SHARED = ("n_particles", "n_stages", "min_samples_split", "n_candidates", "n_bins",
-           "n_sweeps", "prior_k", "selection", "reservoir_size", "refresh_every", "n_threads")
+           "n_sweeps", "prior_k", "selection", "reservoir_size", "refresh_every",
+           "regrow_stages", "n_threads")
 
 
 class DuelingQBSPRegressor(RegressorMixin, BaseEstimator):
@@ -38,7 +39,7 @@ class DuelingQBSPRegressor(RegressorMixin, BaseEstimator):
     random_state : int or None, default=None
         Seeds both regressors.
     n_particles, n_stages, min_samples_split, n_candidates, n_bins, n_sweeps, prior_k, \
-selection, reservoir_size, refresh_every, n_threads
+selection, reservoir_size, refresh_every, regrow_stages, n_threads
         Passed to both :class:`QBSPRegressor` instances.
 
     Attributes
@@ -61,8 +62,8 @@ selection, reservoir_size, refresh_every, n_threads
 
     def __init__(self, value_leaves=22, advantage_leaves=22, *, rank_weight=1.0, n_particles=20,
                  n_stages=8, min_samples_split=2, n_candidates=8, n_bins=32, n_sweeps=1,
-                 prior_k=2.0, selection="map", reservoir_size=128, refresh_every=1,
-                 n_threads=None, random_state=None):
+                 prior_k=2.0, selection="map", reservoir_size=128, refresh_every="auto",
+                 regrow_stages=2, n_threads=None, random_state=None):
         self.value_leaves = value_leaves
         self.advantage_leaves = advantage_leaves
         self.rank_weight = rank_weight
@@ -76,6 +77,7 @@ selection, reservoir_size, refresh_every, n_threads
         self.selection = selection
         self.reservoir_size = reservoir_size
         self.refresh_every = refresh_every
+        self.regrow_stages = regrow_stages
         self.n_threads = n_threads
         self.random_state = random_state
 

@@ -16,7 +16,8 @@ from .tree import QBSPRegressor
 #: Parameters handed to every tree of the forest.
 _TREE_PARAMS = ("n_particles", "n_stages", "budget", "budget_scale", "max_leaf_nodes",
                 "min_samples_split", "rank_weight", "n_candidates", "n_bins", "n_sweeps",
-                "prior_k", "selection", "reservoir_size", "refresh_every")
+                "prior_k", "selection", "reservoir_size", "refresh_every",
+                "regrow_stages")
 
 
 def _fit_tree(tree: QBSPRegressor, X, y, sample_weight, partial: bool) -> QBSPRegressor:
@@ -49,7 +50,7 @@ class QBSPForestRegressor(RegressorMixin, BaseEstimator):
         Seeds every tree; the forest does not depend on ``n_jobs`` or the backend.
     n_particles, n_stages, budget, budget_scale, max_leaf_nodes, min_samples_split, \
 rank_weight, n_candidates, n_bins, n_sweeps, prior_k, selection, reservoir_size, \
-refresh_every
+refresh_every, regrow_stages
         Passed to every :class:`QBSPRegressor`.
 
     Attributes
@@ -74,8 +75,8 @@ refresh_every
     def __init__(self, n_estimators=10, *, combine="mean", n_backfit_sweeps=2, n_jobs=None,
                  n_particles=20, n_stages=8, budget=None, budget_scale=1.0, max_leaf_nodes=32,
                  min_samples_split=2, rank_weight=1.0, n_candidates=8, n_bins=32, n_sweeps=1,
-                 prior_k=2.0, selection="map", reservoir_size=128, refresh_every=1,
-                 random_state=None):
+                 prior_k=2.0, selection="map", reservoir_size=128, refresh_every="auto",
+                 regrow_stages=2, random_state=None):
         self.n_estimators = n_estimators
         self.combine = combine
         self.n_backfit_sweeps = n_backfit_sweeps
@@ -94,6 +95,7 @@ refresh_every
         self.selection = selection
         self.reservoir_size = reservoir_size
         self.refresh_every = refresh_every
+        self.regrow_stages = regrow_stages
         self.random_state = random_state
 
     def __sklearn_tags__(self):

@@ -2,31 +2,24 @@
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
-from contextlib import nullcontext
 from itertools import combinations
 from numbers import Integral, Real
 
 import numpy as np
-from joblib import cpu_count
 from scipy.special import gammainccinv
 from sklearn.base import BaseEstimator, RegressorMixin, _fit_context
 from sklearn.utils import check_random_state
 from sklearn.utils._param_validation import Interval, StrOptions
 from sklearn.utils.validation import _check_sample_weight, check_is_fitted, validate_data
 
-from ._online import Memory, extend_tree, leaf_memory
-from ._smc import conditional_smc, stage_limits
-from ._tree import FlatTree, Particle, TreeData, presort
+from ._online import MIN_SIGMA2, NOISE_SHAPE, OnlineLearner, Settings, augmented
+from ._tree import FlatTree
 from .kernels.cut import route
-from .kernels.stats import leaf_sse
 
-#: InvGamma shape of the noise prior (SPEC 4).
-_NOISE_SHAPE = 1.5
 #: Quantile of the noise prior placed at the least-squares residual variance.
 _NOISE_QUANTILE = 0.9
-#: Floor on the residual variance, standardised units (a target fitted exactly by a line).
-_MIN_SIGMA2 = 1e-6
+#: Attributes frozen at the first batch that every later batch is scaled with.
+_FROZEN = ("x_center_", "x_scale_", "y_center_", "y_scale_")
 
 
 class QBSPRegressor(RegressorMixin, BaseEstimator):
@@ -80,11 +73,25 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         that a draw follows them rather than the trees' fit; on a drifting stream ``"map"``
         halved the gap to a batch fit (see the docs).
     reservoir_size : int, default=128
-        Weighted points each leaf keeps for later ``partial_fit`` calls (besides the points on
-        its hulls, which carry the geometry but no weight).
-    refresh_every : int, default=1
-        ``partial_fit`` resamples the trees on every ``refresh_every``-th batch; in between it
-        only extends them and merges the batch into their memory, which is much faster.
+        Points each leaf keeps in memory for later refreshes: a sample drawn with
+        probability proportional to weight and weighted by Horvitz-Thompson, so that its
+        weighted sums are unbiased for the stream's (besides the points on the leaf's hulls,
+        which carry the geometry but no weight).
+    refresh_every : "auto" or int, default="auto"
+        When ``partial_fit`` resamples the trees. Between refreshes a batch only extends them
+        (exact statistics, cost linear in the batch) and waits in memory. ``"auto"`` refreshes
+        once the points that arrived since the last refresh are twice as many as the memory
+        holds (half as many once extension inserted cuts, the sign that the data moved), so
+        a refresh, whose cost is linear in memory plus new points, costs a bounded amount
+        per point; an integer ``k`` refreshes on every ``k``-th batch.
+    regrow_stages : int, default=2
+        Stages a refresh regrows: the particles start from the current tree truncated
+        ``n_stages - regrow_stages`` stages in (earlier if extension inserted a cut before
+        that point), so the cells above keep their exact statistics and only the late cuts
+        are resampled on the memory. ``n_stages`` or more
+        regrows the whole tree; then every leaf's statistics become estimates from the
+        memory, which is what made a long stationary stream worse than its first batch
+        (see the docs).
     n_threads : int or None, default=None
         Threads the particles grow in (the kernels release the GIL). None uses every CPU,
         as scikit-learn's histogram gradient boosting does. The fitted model does not depend
@@ -136,7 +143,8 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         "prior_k": [Interval(Real, 0, None, closed="neither")],
         "selection": [StrOptions({"map", "weight"})],
         "reservoir_size": [Interval(Integral, 1, None, closed="left")],
-        "refresh_every": [Interval(Integral, 1, None, closed="left")],
+        "refresh_every": [Interval(Integral, 1, None, closed="left"), StrOptions({"auto"})],
+        "regrow_stages": [Interval(Integral, 1, None, closed="left")],
         "n_threads": [Interval(Integral, 1, None, closed="left"), None],
         "random_state": ["random_state"],
     }
@@ -144,7 +152,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     def __init__(self, *, n_particles=20, n_stages=8, budget=None, budget_scale=1.0,
                  max_leaf_nodes=32, min_samples_split=2, rank_weight=1.0, n_candidates=8,
                  n_bins=32, n_sweeps=1, prior_k=2.0, selection="map", reservoir_size=128,
-                 refresh_every=1, n_threads=None, random_state=None):
+                 refresh_every="auto", regrow_stages=2, n_threads=None, random_state=None):
         self.n_particles = n_particles
         self.n_stages = n_stages
         self.budget = budget
@@ -159,6 +167,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         self.selection = selection
         self.reservoir_size = reservoir_size
         self.refresh_every = refresh_every
+        self.regrow_stages = regrow_stages
         self.n_threads = n_threads
         self.random_state = random_state
 
@@ -186,20 +195,21 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
             The fitted estimator.
         """
         X, Y, w = self._validate_batch(X, y, sample_weight, first=True)
-        self._start(X, Y, w)
-        self._learn(X, Y, w)
+        self._learn(X, Y, w, self._start(X, Y, w), refresh=True)
         return self
 
     @_fit_context(prefer_skip_nested_validation=True)
     def partial_fit(self, X, y, sample_weight=None):
         """Update the trees with a batch of a stream.
 
-        The first call sets the feature scaling, the target standardisation and the priors;
-        later calls extend each tree to the batch (new parent cuts that separate points
-        outside the hulls, at rates given by the perimeter gains) and then refresh it by
-        conditional SMC on the batch together with the tree's memory, with the current tree as
-        reference. Memory stays bounded: per leaf, ``reservoir_size`` weighted points plus the
-        points on its hulls.
+        The first call sets the feature scaling, the target standardisation and the priors,
+        and fits the trees. Later calls extend each tree to the batch (new parent cuts that
+        separate points outside the hulls, at rates given by the perimeter gains; every node
+        on a point's path updates its statistics exactly) and, when a refresh is due (see
+        ``refresh_every``), resample the trees by conditional SMC on the memory plus the
+        points that arrived since the last refresh, with the current trees as reference.
+        Cells a refresh keeps keep their exact statistics. Memory stays bounded: per leaf,
+        ``reservoir_size`` weighted points plus the points on its hulls.
 
         Parameters
         ----------
@@ -217,9 +227,9 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         """
         first = not hasattr(self, "trees_")
         X, Y, w = self._validate_batch(X, y, sample_weight, first=first)
-        if first:
-            self._start(X, Y, w)
-        self._learn(X, Y, w)
+        state = self._start(X, Y, w) if first else {"_learner": self._learner, **{
+            name: getattr(self, name) for name in _FROZEN}}
+        self._learn(X, Y, w, state)
         return self
 
     def _validate_batch(self, X, y, sample_weight, first: bool):
@@ -232,116 +242,67 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         if not first and Y.shape[1] != self.n_outputs_:
             raise ValueError(f"y has {Y.shape[1]} outputs but {type(self).__name__} was fitted "
                              f"with {self.n_outputs_}.")
-        w = _check_sample_weight(sample_weight, X, dtype=np.float64, ensure_non_negative=True)
         if first:
             self._y_1d = y.ndim == 1
+        if sample_weight is None:
+            return X, Y, np.ones(X.shape[0])
+        w = _check_sample_weight(sample_weight, X, dtype=np.float64, ensure_non_negative=True)
         keep = w > 0
         return X[keep], Y[keep], w[keep]
 
-    def _start(self, X, Y, w) -> None:
-        """Freeze the scaling, the pairs and the priors on the first data."""
-        self.n_outputs_ = Y.shape[1]
-        self._rng = np.random.default_rng(
-            check_random_state(self.random_state).randint(2**31 - 1))
-        self._set_scalers(X, Y, w)
-        XT = self._scaled_features(X)
-        self.feature_pairs_ = np.array(list(combinations(range(XT.shape[0]), 2)), dtype=np.int64)
-        self._prior_var, sigma2_hat = self._priors(XT, (Y - self.y_center_) / self.y_scale_, w)
-        self._noise_scale = sigma2_hat * gammainccinv(_NOISE_SHAPE, _NOISE_QUANTILE)
-        self.sigma2_ = sigma2_hat.copy()
-        self.n_seen_ = 0.0
-        self.n_batches_ = 0
-        self._memories = [Memory.empty(self.n_features_in_, self.n_outputs_)
-                          for _ in range(self.n_outputs_)]
-        self.trees_: list[FlatTree | None] = [None] * self.n_outputs_
+    def _start(self, X, Y, w) -> dict:
+        """The scaling, the pairs, the priors and an empty learner, frozen on the first data.
+
+        Returned as attributes to set, so that a first batch that fails leaves no trace.
+        """
+        rng = np.random.default_rng(check_random_state(self.random_state).randint(2**31 - 1))
+        state = {"n_outputs_": Y.shape[1], **self._scalers(X, Y, w)}
+        XT = augmented(((X - state["x_center_"]) / state["x_scale_"]).T)
+        pairs = np.array(list(combinations(range(XT.shape[0]), 2)), dtype=np.int64)
+        prior_var, sigma2_hat = self._priors(
+            XT, (Y - state["y_center_"]) / state["y_scale_"], w)
+        settings = Settings(
+            n_particles=self.n_particles, n_stages=self.n_stages, budget=self.budget,
+            budget_scale=self.budget_scale, max_leaf_nodes=self.max_leaf_nodes,
+            min_split=float(self.min_samples_split), n_candidates=self.n_candidates,
+            n_bins=self.n_bins, n_sweeps=self.n_sweeps, selection=self.selection,
+            rank_weight=self.rank_weight, reservoir_size=self.reservoir_size,
+            refresh_every=self.refresh_every, n_threads=self.n_threads,
+            regrow_stages=self.regrow_stages)
+        state["feature_pairs_"] = pairs
+        state["_learner"] = OnlineLearner(
+            settings, pairs, X.shape[1], state["y_center_"], state["y_scale_"], prior_var,
+            sigma2_hat * gammainccinv(NOISE_SHAPE, _NOISE_QUANTILE), sigma2_hat, rng)
+        return state
 
     def _budget(self) -> float | None:
-        if self.budget == "grow":
-            return self.budget_scale * self.n_seen_ ** (1.0 / (self.n_features_in_ + 1))
-        return self.budget
+        return self._learner.budget()
 
-    def _learn(self, X, Y, w) -> None:
-        """Extend every output tree to the batch, merge the batch into its memory and, when a
-        refresh is due, resample the tree on that memory."""
-        rng = self._rng
-        XT_batch = ((X - self.x_center_) / self.x_scale_).T
-        Ys_batch = (Y - self.y_center_) / self.y_scale_
-        pair_i, pair_j = self.feature_pairs_[:, 0].copy(), self.feature_pairs_[:, 1].copy()
-        extended = [None if tree is None else extend_tree(
-            tree, self._augmented(XT_batch), Ys_batch[:, j].copy(), w, pair_i, pair_j,
-            int(rng.integers(2**31 - 1))) for j, tree in enumerate(self.trees_)]
-        self.n_seen_ += w.sum()
-        self.n_batches_ += 1
-        refresh = extended[0] is None or self.n_batches_ % self.refresh_every == 0
-        budget = self._budget()
-        tau = np.inf if budget is None else float(budget)
-
-        def tree_data(memory: Memory, j: int) -> TreeData:
-            XT = self._augmented(memory.XT)
-            perm, rank = presort(XT, pair_i, pair_j)
-            return TreeData(XT, pair_i, pair_j, memory.Y[:, j].copy(), memory.w, perm, rank,
-                            tau, float(self.min_samples_split), self.n_candidates, self.n_bins,
-                            float(self.sigma2_[j]), float(self._prior_var[j]),
-                            self.n_features_in_)
-
-        def on_tree(memory: Memory, j: int, tree: FlatTree) -> tuple[Particle, TreeData]:
-            data = tree_data(memory, j)
-            return Particle.from_tree(data, tree.left, tree.right, tree.pair, tree.cut,
-                                      tree.times, tree.clock), data
-
-        memories = []
-        for j, tree in enumerate(extended):
-            merged = self._memories[j].with_batch(XT_batch, Ys_batch, w)
-            if tree is None:
-                memories.append(merged)
-                continue
-            part, data = on_tree(merged, j, tree)
-            memories.append(merged.subset(*leaf_memory(part, data, self.reservoir_size, rng)))
-            self.trees_[j] = FlatTree.from_particle(part, data)
-        self._memories = memories
-        if not refresh:
-            return
-        stages = stage_limits(budget, self.max_leaf_nodes, self.n_stages)
-        particles: list[Particle | None] = [
-            None if tree is None else on_tree(memories[j], j, tree)[0]
-            for j, tree in enumerate(extended)]
-        n_threads = cpu_count() if self.n_threads is None else self.n_threads
-        with ThreadPoolExecutor(n_threads) if n_threads > 1 else nullcontext() as pool:
-            for _ in range(self.n_sweeps):
-                for j in range(self.n_outputs_):
-                    data = tree_data(memories[j], j)
-                    self._set_ranking(data, memories[j], j)
-                    particles[j] = conditional_smc(data, stages, self.n_particles, rng,
-                                                   reference=particles[j], pool=pool,
-                                                   selection=self.selection)
-                    self.sigma2_[j] = self._gibbs_sigma2(particles[j], j, rng)
-                    data.sigma2 = float(self.sigma2_[j])
-                    self.trees_[j] = FlatTree.from_particle(particles[j], data)
-                    if _ == self.n_sweeps - 1:
-                        self._memories[j] = memories[j].subset(
-                            *leaf_memory(particles[j], data, self.reservoir_size, rng))
-
-    def _set_scalers(self, X, Y, w) -> None:
-        total = w.sum()
-        self.x_center_ = w @ X / total
-        scale = np.sqrt(w @ (X - self.x_center_) ** 2 / total)
-        self.x_scale_ = np.where(scale > 1e-12 * np.maximum(1.0, np.abs(self.x_center_)),
-                                 scale, 1.0)
-        self.y_center_ = w @ Y / total
-        scale = np.sqrt(w @ (Y - self.y_center_) ** 2 / total)
-        self.y_scale_ = np.where(scale > 1e-12 * np.maximum(1.0, np.abs(self.y_center_)),
-                                 scale, 1.0)
-
-    def _scaled_features(self, X) -> np.ndarray:
-        """Scaled features as rows, augmented (see :meth:`_augmented`)."""
-        return self._augmented(((X - self.x_center_) / self.x_scale_).T)
+    def _learn(self, X, Y, w, state: dict, refresh: bool = False) -> None:
+        """Hand the scaled batch to the learner; set the new state only once it succeeded."""
+        XT = ((X - state["x_center_"]) / state["x_scale_"]).T
+        Ys = (Y - state["y_center_"]) / state["y_scale_"]
+        learner = state["_learner"].update(XT, Ys, w, refresh=refresh)
+        for name, value in state.items():
+            setattr(self, name, value)
+        self._learner = learner
+        self.trees_ = list(learner.trees)
+        self.sigma2_ = learner.sigma2.copy()
+        self.n_seen_ = learner.n_seen
+        self.n_batches_ = learner.n_batches
 
     @staticmethod
-    def _augmented(XT) -> np.ndarray:
-        """Feature rows as the kernels take them: one feature is paired with a zero row."""
-        if XT.shape[0] == 1:
-            XT = np.vstack((XT, np.zeros_like(XT)))
-        return np.ascontiguousarray(XT)
+    def _scalers(X, Y, w) -> dict:
+        """Weighted mean and standard deviation of every feature and output."""
+        total = w.sum()
+        state = {}
+        for name, Z in (("x", X), ("y", Y)):
+            center = w @ Z / total
+            scale = np.sqrt(w @ (Z - center) ** 2 / total)
+            state[f"{name}_center_"] = center
+            state[f"{name}_scale_"] = np.where(
+                scale > 1e-12 * np.maximum(1.0, np.abs(center)), scale, 1.0)
+        return state
 
     def _priors(self, XT, Ys, w):
         """Leaf-mean prior variance (BART's rule) and least-squares residual variance."""
@@ -350,48 +311,8 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         design = np.column_stack((np.ones(XT.shape[1]), XT.T)) * np.sqrt(w)[:, None]
         coef, *_ = np.linalg.lstsq(design, Ys * np.sqrt(w)[:, None], rcond=None)
         resid = Ys * np.sqrt(w)[:, None] - design @ coef
-        sigma2_hat = np.maximum((resid**2).sum(axis=0) / w.sum(), _MIN_SIGMA2)
+        sigma2_hat = np.maximum((resid**2).sum(axis=0) / w.sum(), MIN_SIGMA2)
         return prior_sd**2, sigma2_hat
-
-    def _set_ranking(self, data: TreeData, memory: Memory, j: int) -> None:
-        """Per-sample thresholds that decide whether tree ``j``'s value keeps the argmax.
-
-        The other outputs are valued by their current trees (their means before any tree).
-        """
-        if self.n_outputs_ < 2 or self.rank_weight == 0:
-            return
-        Y = self.y_center_ + self.y_scale_ * memory.Y
-        fitted = np.tile(self.y_center_, (memory.n_points, 1))
-        for z, tree in enumerate(self.trees_):
-            if tree is not None and z != j:
-                fitted[:, z] = self.y_center_[z] + self.y_scale_[z] * \
-                    tree.node_mean()[self._scaled_leaves(tree, data.XT)]
-        target = Y.argmax(axis=1)
-        others = np.delete(fitted, j, axis=1)
-        other_idx = np.delete(np.arange(self.n_outputs_), j)
-        best_other = others.max(axis=1)
-        mode = np.where(target == j, 1, -1).astype(np.int8)
-        target_value = fitted[np.arange(len(target)), target]
-        others_keep_target = other_idx[others.argmax(axis=1)] == target
-        thr = np.where(target == j, best_other, target_value)
-        mode[(target != j) & ~others_keep_target] = 0
-        data.rank_thr = (thr - self.y_center_[j]) / self.y_scale_[j]
-        data.rank_mode = mode
-        data.rank_cost = self.rank_weight * data.w
-
-    def _scaled_leaves(self, tree: FlatTree, XT) -> np.ndarray:
-        """Leaves reached by the scaled (augmented) feature rows ``XT``."""
-        leaf = np.empty(XT.shape[1], dtype=np.int64)
-        route(np.ascontiguousarray(XT.T), np.column_stack((tree.left, self.feature_pairs_[
-            np.maximum(tree.pair, 0)])), tree.cut, leaf)
-        return leaf
-
-    def _gibbs_sigma2(self, part: Particle, j: int, rng: np.random.Generator) -> float:
-        """Draw the noise variance from InvGamma(1.5 + N / 2, lambda + SSE / 2)."""
-        n = part.n_nodes
-        sse, total = leaf_sse(part.stats[:n], part.left[:n] < 0)
-        rate = self._noise_scale[j] + sse / 2.0
-        return max(float(rate / rng.gamma(_NOISE_SHAPE + total / 2.0)), _MIN_SIGMA2)
 
     def _routing(self, tree: FlatTree):
         """The tree's cuts in original feature units, for :func:`route` on raw ``X``."""

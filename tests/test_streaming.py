@@ -64,7 +64,7 @@ def test_memory_and_pickle_stay_bounded():
     for i, (X, y) in enumerate(_stream(0, 24, 2000, drift=2.0), start=1):
         model.partial_fit(X, y)
         if i in (4, 24):
-            sizes[i] = (model._memories[0].n_points, len(pickle.dumps(model)))
+            sizes[i] = (model._learner.memories[0].n_points, len(pickle.dumps(model)))
     # Per leaf: the reservoir plus the points on its hulls (at most a few dozen per pair).
     tree = model.trees_[0]
     hull_points = np.diff(tree.hull_offsets[tree.left < 0], axis=1).sum()
@@ -107,14 +107,14 @@ def test_bad_batch_raises_and_leaves_the_model_unchanged(X, y, error):
     model = QBSPRegressor(max_leaf_nodes=8, random_state=0).partial_fit(X0, y0)
     before = model.predict(X1)
     arrays = _arrays(model)
-    memory = model._memories[0].w.copy()
+    memory = model._learner.memories[0].w.copy()
     with pytest.raises(ValueError, match=error):
         model.partial_fit(X, y)
     np.testing.assert_array_equal(model.predict(X1), before)
     for old, new in zip(arrays, _arrays(model), strict=True):
         for u, v in zip(old, new, strict=True):
             np.testing.assert_array_equal(u, v)
-    np.testing.assert_array_equal(model._memories[0].w, memory)
+    np.testing.assert_array_equal(model._learner.memories[0].w, memory)
     # And it still learns from the next good batch.
     model.partial_fit(X1, y1)
 
@@ -130,8 +130,13 @@ def test_extension_keeps_every_node_consistent():
     new = np.vstack([rng.uniform(0, 1, size=(200, 2)), rng.uniform(3, 4, size=(200, 2))])
     scaled = (np.vstack([X, new]) - model.x_center_) / model.x_scale_
     pairs = model.feature_pairs_
-    tree = extend_tree(model.trees_[0], np.ascontiguousarray(scaled[1000:].T),
-                       np.zeros(400), np.ones(400), pairs[:, 0].copy(), pairs[:, 1].copy(), 1)
+    n = model.trees_[0].n_nodes
+    tree, exact, inserted = extend_tree(
+        model.trees_[0], np.ones(n, dtype=bool), np.zeros(n, dtype=bool),
+        np.ascontiguousarray(scaled[1000:].T), np.zeros(400), np.ones(400), pairs[:, 0].copy(),
+        pairs[:, 1].copy(), 1)
+    assert exact.all()
+    assert inserted.sum() == (tree.n_nodes - n) // 2
     assert tree.n_nodes > model.trees_[0].n_nodes
     assert np.all(tree.right[tree.left >= 0] == tree.left[tree.left >= 0] + 1)
     node = np.zeros(len(scaled), dtype=int)

@@ -61,6 +61,86 @@ def _range(vx, vy, nv, ct, st):
 
 
 @njit(cache=True, nogil=True)
+def unpack_hulls(offsets, vertices, hv, hn):
+    """Packed hulls (a fitted tree's ``hull_offsets``/``hull_vertices``) into ``hv``/``hn``."""
+    for k in range(offsets.shape[0]):
+        for p in range(offsets.shape[1] - 1):
+            a = offsets[k, p]
+            m = offsets[k, p + 1] - a
+            hn[k, p] = m
+            for v in range(m):
+                hv[k, p, v, 0] = vertices[a + v, 0]
+                hv[k, p, v, 1] = vertices[a + v, 1]
+
+
+@njit(cache=True, nogil=True)
+def pack_hulls(hv, hn, order):
+    """The hulls of nodes ``order`` packed as a fitted tree holds them: ``(offsets, vertices)``."""
+    n_pairs = hn.shape[1]
+    offsets = np.empty((order.shape[0], n_pairs + 1), dtype=np.int64)
+    total = 0
+    for a in range(order.shape[0]):
+        for p in range(n_pairs):
+            offsets[a, p] = total
+            total += hn[order[a], p]
+        offsets[a, n_pairs] = total
+    vertices = np.empty((total, 2))
+    for a in range(order.shape[0]):
+        for p in range(n_pairs):
+            start = offsets[a, p]
+            for v in range(hn[order[a], p]):
+                vertices[start + v, 0] = hv[order[a], p, v, 0]
+                vertices[start + v, 1] = hv[order[a], p, v, 1]
+    return offsets, vertices
+
+
+@njit(cache=True, nogil=True)
+def absorb_interior(XT, y, w, pair_i, pair_j, left, pair, cut, stats, hull_offsets,
+                    hull_vertices, absorbed):
+    """Take in the points that lie inside their leaf's hulls; flag them in ``absorbed``.
+
+    A node's hulls contain its children's, so such a point lies inside every hull on its
+    path: it changes no hull and makes no cut (its extension gains are all zero), and
+    extending the tree to it only adds it to the statistics of the nodes on its path. It also
+    stays on the same side of any parent inserted later for another point, since that cut
+    leaves the node's old hulls whole on one side. So these points may be taken in first, and
+    only the others need the full :func:`extend`. ``hull_offsets``/``hull_vertices`` are a
+    fitted tree's packed hulls.
+    """
+    n_pairs = pair_i.shape[0]
+    for r in range(XT.shape[1]):
+        k = 0
+        while left[k] >= 0:
+            p = pair[k]
+            if XT[pair_i[p], r] * cut[k, 0] + XT[pair_j[p], r] * cut[k, 1] <= cut[k, 2]:
+                k = left[k]
+            else:
+                k = left[k] + 1
+        absorbed[r] = True
+        for p in range(n_pairs):
+            a = hull_offsets[k, p]
+            b = hull_offsets[k, p + 1]
+            if not _inside(hull_vertices[a:b, 0], hull_vertices[a:b, 1], b - a,
+                           XT[pair_i[p], r], XT[pair_j[p], r]):
+                absorbed[r] = False
+                break
+        if not absorbed[r]:
+            continue
+        k = 0
+        while True:
+            stats[k, 0] += w[r]
+            stats[k, 1] += w[r] * y[r]
+            stats[k, 2] += w[r] * y[r] * y[r]
+            if left[k] < 0:
+                break
+            p = pair[k]
+            if XT[pair_i[p], r] * cut[k, 0] + XT[pair_j[p], r] * cut[k, 1] <= cut[k, 2]:
+                k = left[k]
+            else:
+                k = left[k] + 1
+
+
+@njit(cache=True, nogil=True)
 def extend(XT, y, w, pair_i, pair_j, left, right, parent, pair, cut, times, stats, hv, hn,
            n_nodes, clock, seed):
     """Extend the tree to the points ``XT[:, r]`` one at a time, in order.
