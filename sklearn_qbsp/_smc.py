@@ -37,12 +37,8 @@ class _Reference:
         self.particle = particle
         offsets, idx = particle.hulls(data)
         n_cuts = (particle.n_nodes - 1) // 2
-        p = particle
-        self.cut_log_w = reference_log_weights(
-            data.XT, data.pair_i, data.pair_j, data.y, data.w, data.rank_thr, data.rank_mode,
-            data.rank_cost, p.perm, p.seg, p.left, p.right, p.pair, p.cut, p.stats, offsets, idx,
-            n_cuts, data.n_candidates, data.n_bins, data.min_split, data.sigma2, data.prior_var,
-            data.n_real, seed)
+        self.cut_log_w = reference_log_weights(data.points, data.ranking, data.settings,
+                                               particle.tree, offsets, idx, n_cuts, seed)
         times = particle.cut_times()
         self.n_cuts = [min(int(np.searchsorted(times, t_lim, side="right")), int(l_lim - 1)
                        if np.isfinite(l_lim) else n_cuts) for t_lim, l_lim in stages]

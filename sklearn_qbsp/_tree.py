@@ -9,10 +9,12 @@ jitted loop.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from operator import attrgetter
 
 import numpy as np
 
 from .kernels import grow as K
+from .kernels._arrays import Candidates, Points, Ranking, Settings, TreeArrays
 from .kernels.stats import posterior_mean, posterior_var
 
 _INITIAL_CAPACITY = 63
@@ -44,6 +46,26 @@ class TreeData:
     def n_pairs(self) -> int:
         return self.pair_i.shape[0]
 
+    # The kernels' bundles are built on each access: the estimator sets the ranking arrays and
+    # sigma2 after construction.
+    @property
+    def points(self) -> Points:
+        """The scaled data, as the kernels take it."""
+        return Points(self.XT, self.pair_i, self.pair_j, self.y, self.w)
+
+    @property
+    def ranking(self) -> Ranking:
+        """The ranking-term arrays (empty when ranking is off)."""
+        return Ranking(self.rank_thr, self.rank_mode, self.rank_cost)
+
+    @property
+    def settings(self) -> Settings:
+        """The sampler's scalar settings."""
+        # Fixed scalar types, so that every call matches one compiled (and cached) signature.
+        return Settings(float(self.tau), float(self.min_split), float(self.sigma2),
+                        float(self.prior_var), int(self.n_bins), int(self.n_candidates),
+                        int(self.n_real))
+
 
 def presort(XT: np.ndarray, pair_i: np.ndarray, pair_j: np.ndarray):
     """Per pair, the lexicographic order of the points and each point's rank in it."""
@@ -57,27 +79,24 @@ def presort(XT: np.ndarray, pair_i: np.ndarray, pair_j: np.ndarray):
 
 
 class Particle:
-    """A tree of the budgeted process together with its partition of the data."""
+    """A tree of the budgeted process together with its partition of the data.
 
-    _ARRAYS = ("perm", "seg", "left", "right", "pair", "cut", "times", "perim", "stats",
-               "cand_pair", "cand_dir", "cand_lohi", "cand_logz", "zbar")
+    The kernels' arrays are held as two bundles, ``tree`` (:class:`TreeArrays`) and ``cand``
+    (:class:`Candidates`); the tree's arrays also read as attributes (``part.left``, ...).
+    """
 
     def __init__(self, perm, capacity, n_pairs, n_candidates):
-        self.perm = perm
-        self.seg = np.zeros((capacity, 2), dtype=np.int64)
-        self.left = np.full(capacity, -1, dtype=np.int64)
-        self.right = np.full(capacity, -1, dtype=np.int64)
-        self.pair = np.full(capacity, -1, dtype=np.int64)
-        self.cut = np.zeros((capacity, 3))
-        self.times = np.zeros((capacity, 2))
-        self.perim = np.zeros((capacity, n_pairs))
-        self.stats = np.zeros((capacity, 3))
-        # Each leaf's proposal candidates (see sklearn_qbsp.kernels.grow).
-        self.cand_pair = np.zeros((capacity, n_candidates), dtype=np.int64)
-        self.cand_dir = np.zeros((capacity, n_candidates, 2))
-        self.cand_lohi = np.zeros((capacity, n_candidates, 2))
-        self.cand_logz = np.zeros((capacity, n_candidates))
-        self.zbar = np.zeros(capacity)
+        self.tree = TreeArrays(
+            perm=perm,
+            seg=np.zeros((capacity, 2), dtype=np.int64),
+            left=np.full(capacity, -1, dtype=np.int64),
+            right=np.full(capacity, -1, dtype=np.int64),
+            pair=np.full(capacity, -1, dtype=np.int64),
+            cut=np.zeros((capacity, 3)),
+            times=np.zeros((capacity, 2)),
+            perim=np.zeros((capacity, n_pairs)),
+            stats=np.zeros((capacity, 3)))
+        self.cand = K.new_candidates(capacity, n_candidates)
         self.n_nodes = 1
         self.n_leaves = 1
         self.clock = 0.0
@@ -87,7 +106,7 @@ class Particle:
         part = cls(data.sorted_perm.copy(), _INITIAL_CAPACITY, data.n_pairs, data.n_candidates)
         n = data.XT.shape[1]
         part.seg[0] = (0, n)
-        part.stats[0] = K._segment_stats(part.perm[0], 0, n, data.y, data.w)
+        part.stats[0] = K._segment_stats(data.points, part.perm[0], 0, n)
         part.times[0] = (0.0, np.inf)
         part.prepare_leaves(data, seed)
         return part
@@ -105,46 +124,41 @@ class Particle:
         part.n_nodes = n_nodes
         part.n_leaves = int((left < 0).sum())
         part.clock = clock
-        K.partition_tree(data.XT, data.pair_i, data.pair_j, data.y, data.w, part.perm,
-                         part.seg, part.left, part.right, part.pair, part.cut, part.stats,
-                         n_nodes)
-        K.hull_perimeters(data.XT, data.pair_i, data.pair_j, *part.hulls(data), part.perim)
+        K.partition_tree(data.points, part.tree, n_nodes)
+        K.hull_perimeters(data.points, *part.hulls(data), part.perim)
         return part
 
     def prepare_leaves(self, data: TreeData, seed: int) -> None:
         """Perimeters and fresh proposal candidates for every leaf."""
-        K.prepare_leaves(data.XT, data.pair_i, data.pair_j, data.y, data.w, self.perm, self.seg,
-                         self.left, self.perim, self.stats, self.cand_pair, self.cand_dir,
-                         self.cand_lohi, self.cand_logz, self.zbar, self.n_nodes, data.sigma2,
-                         data.prior_var, data.n_bins, data.n_real, seed)
+        K.prepare_leaves(data.points, data.settings, self.tree, self.cand, self.n_nodes, seed)
 
     def copy(self) -> Particle:
         new = object.__new__(Particle)
-        for name in self._ARRAYS:
-            setattr(new, name, getattr(self, name).copy())
+        new.tree = TreeArrays(*(arr.copy() for arr in self.tree))
+        new.cand = Candidates(*(arr.copy() for arr in self.cand))
         new.n_nodes, new.n_leaves, new.clock = self.n_nodes, self.n_leaves, self.clock
         return new
 
     def _grow_capacity(self) -> None:
-        old = self.left.shape[0]
-        extra = old + 1
-        for name in self._ARRAYS[1:]:
-            arr = getattr(self, name)
-            pad_value = -1 if name in ("left", "right", "pair") else 0
-            pad = np.full((extra, *arr.shape[1:]), pad_value, dtype=arr.dtype)
-            setattr(self, name, np.concatenate((arr, pad)))
+        """Double the node capacity (plus one); the points' permutations keep their size."""
+        extra = self.left.shape[0] + 1
+
+        def padded(arr: np.ndarray, value: int) -> np.ndarray:
+            pad = np.full((extra, *arr.shape[1:]), value, dtype=arr.dtype)
+            return np.concatenate((arr, pad))
+
+        self.tree = self.tree._replace(**{
+            name: padded(getattr(self.tree, name), -1 if name in ("left", "right", "pair") else 0)
+            for name in TreeArrays._fields if name != "perm"})
+        self.cand = Candidates(*(padded(arr, 0) for arr in self.cand))
 
     def grow(self, data: TreeData, time_limit: float, leaf_limit: float, seed: int) -> float:
         """Make the cuts of one stage; returns the stage's incremental log weight."""
         log_w = 0.0
         while True:
             self.n_nodes, self.n_leaves, inc, self.clock, status = K.grow(
-                data.XT, data.pair_i, data.pair_j, data.y, data.w, data.rank_thr,
-                data.rank_mode, data.rank_cost, self.perm, self.seg, self.left, self.right,
-                self.pair, self.cut, self.times, self.perim, self.stats, self.cand_pair,
-                self.cand_dir, self.cand_lohi, self.cand_logz, self.zbar, self.n_nodes,
-                self.n_leaves, self.clock, time_limit, leaf_limit, data.tau, data.min_split,
-                data.sigma2, data.prior_var, data.n_bins, data.n_real, seed)
+                data.points, data.ranking, data.settings, self.tree, self.cand, self.n_nodes,
+                self.n_leaves, self.clock, time_limit, leaf_limit, seed)
             log_w += inc
             if status != K.NEED_CAPACITY:
                 return log_w
@@ -152,8 +166,7 @@ class Particle:
             seed = -1
 
     def hulls(self, data: TreeData):
-        return K.node_hulls(data.XT, data.pair_i, data.pair_j, self.perm, self.seg, self.left,
-                            self.right, self.n_nodes)
+        return K.node_hulls(data.points, self.tree, self.n_nodes)
 
     def truncated(self, data: TreeData, n_cuts: int, clock: float, seed: int) -> Particle:
         """Copy holding only the first ``n_cuts`` cuts, at time ``clock``, with fresh candidates
@@ -168,7 +181,7 @@ class Particle:
         new.n_nodes = n_nodes
         new.n_leaves = n_cuts + 1
         new.clock = clock
-        K.resort_leaves(new.perm, data.sorted_rank, new.seg, new.left, n_nodes)
+        K.resort_leaves(new.tree, data.sorted_rank, n_nodes)
         new.prepare_leaves(data, seed)
         return new
 
@@ -188,6 +201,13 @@ class Particle:
         for k in np.flatnonzero(is_leaf):
             out[self.perm[0, self.seg[k, 0]:self.seg[k, 1]]] = means[k]
         return out
+
+
+# The tree's arrays read as attributes of the particle (other modules read part.left, ...).
+for _name in TreeArrays._fields:
+    setattr(Particle, _name, property(attrgetter(f"tree.{_name}"),
+                                      doc=f"The tree's ``{_name}`` array."))
+del _name
 
 
 @dataclass

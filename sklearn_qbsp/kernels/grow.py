@@ -1,6 +1,7 @@
 """The budgeted BSP process on data, grown top-down one cut at a time.
 
-A particle is a set of flat arrays with room for ``capacity`` nodes; node ids are given in order
+A particle is a tree and its candidates (the bundles of flat arrays in
+:mod:`sklearn_qbsp.kernels._arrays`) with room for ``capacity`` nodes; node ids are given in order
 of birth, so the tree truncated at any time is a prefix of the arrays. Points live in one
 permutation per feature pair (``perm[p]``), presorted lexicographically on that pair; a node owns
 the segment ``seg[k, 0]:seg[k, 1]`` of every permutation, and a cut stably partitions the segment,
@@ -31,6 +32,7 @@ capacity resumes without changing the result).
 import numpy as np
 from numba import njit
 
+from ._arrays import Candidates, Scratch
 from .cut import sample_direction, stable_partition
 from .hull import lexsort_indices, monotone_chain, perimeter
 from .stats import posterior_mean, split_log_ratio
@@ -77,7 +79,10 @@ def _choose(log_p):
 
 
 @njit(cache=True, nogil=True)
-def _segment_stats(perm0, start, end, y, w):
+def _segment_stats(points, perm0, start, end):
+    """Weighted ``(n, sum y, sum y^2)`` of the points ``perm0[start:end]``."""
+    y = points.y
+    w = points.w
     n = 0.0
     s = 0.0
     q = 0.0
@@ -90,18 +95,18 @@ def _segment_stats(perm0, start, end, y, w):
 
 
 @njit(cache=True, nogil=True)
-def node_perimeters(XT, pair_i, pair_j, perm, start, end, hull_buf, out):
+def node_perimeters(points, perm, start, end, hull_buf, out):
     """Perimeter of the node's hull on every pair (its segments must be sorted)."""
-    for p in range(pair_i.shape[0]):
-        xs = XT[pair_i[p]]
-        ys = XT[pair_j[p]]
+    for p in range(points.pair_i.shape[0]):
+        xs = points.XT[points.pair_i[p]]
+        ys = points.XT[points.pair_j[p]]
         nv = monotone_chain(xs, ys, perm[p], start, end, hull_buf)
         out[p] = perimeter(xs, ys, hull_buf, nv)
 
 
 @njit(cache=True, nogil=True)
-def _candidate(xs, ys, verts, nv, ct, st, perm0, start, end, y, w, n_tot, s_tot,
-               sigma2, prior_var, log_rt, refine):
+def _candidate(points, settings, xs, ys, verts, nv, ct, st, perm0, start, end, n_tot, s_tot,
+               log_rt, refine):
     """Project the node's hull on ``(ct, st)`` and bin its points; fills ``log_rt`` and returns
     ``(lo, hi, log Z)``."""
     lo = np.inf
@@ -110,13 +115,13 @@ def _candidate(xs, ys, verts, nv, ct, st, perm0, start, end, y, w, n_tot, s_tot,
         v = xs[verts[a]] * ct + ys[verts[a]] * st
         lo = min(lo, v)
         hi = max(hi, v)
-    return lo, hi, _candidate_bins(xs, ys, lo, hi, ct, st, perm0, start, end, y, w, n_tot,
-                                   s_tot, sigma2, prior_var, log_rt, refine)
+    return lo, hi, _candidate_bins(points, settings, xs, ys, lo, hi, ct, st, perm0, start, end,
+                                   n_tot, s_tot, log_rt, refine)
 
 
 @njit(cache=True, nogil=True)
-def _candidate_bins(xs, ys, lo, hi, ct, st, perm0, start, end, y, w, n_tot, s_tot, sigma2,
-                    prior_var, log_rt, refine):
+def _candidate_bins(points, settings, xs, ys, lo, hi, ct, st, perm0, start, end, n_tot, s_tot,
+                    log_rt, refine):
     """Log ratio ``log_rt[b]`` of offsets in each of ``len(log_rt)`` equal bins of ``[lo, hi]``
     and ``log Z``, its mean.
 
@@ -124,6 +129,8 @@ def _candidate_bins(xs, ys, lo, hi, ct, st, perm0, start, end, y, w, n_tot, s_to
     best bins get their exact mean ratio instead, since a boundary that falls between two
     edges is what makes candidates differ.
     """
+    y = points.y
+    w = points.w
     n_bins = log_rt.shape[0]
     if not hi - lo > 1e-12 * max(1.0, abs(lo), abs(hi)):
         return -np.inf
@@ -156,7 +163,8 @@ def _candidate_bins(xs, ys, lo, hi, ct, st, perm0, start, end, y, w, n_tot, s_to
         if kl == 0 or kl == m:
             edge = 0.0
         else:
-            edge = split_log_ratio(nl, sl, max(n_tot - nl, 0.0), s_tot - sl, sigma2, prior_var)
+            edge = split_log_ratio(nl, sl, max(n_tot - nl, 0.0), s_tot - sl, settings.sigma2,
+                                   settings.prior_var)
         log_rt[b] = max(prev_edge, edge)
         prev_edge = edge
     if refine:
@@ -174,8 +182,8 @@ def _candidate_bins(xs, ys, lo, hi, ct, st, perm0, start, end, y, w, n_tot, s_to
                     ss[a] = w[p] * y[p]
                     a += 1
             e_lo, e_hi = _bin_edges(lo, hi, b, n_bins)
-            log_rt[b] = _bin_pieces(vs, ws, ss, cnt[:b].sum(), sm[:b].sum(), pts[:b].sum(), m,
-                                    e_lo, e_hi, n_tot, s_tot, sigma2, prior_var)[2]
+            log_rt[b] = _bin_pieces(settings, vs, ws, ss, cnt[:b].sum(), sm[:b].sum(),
+                                    pts[:b].sum(), m, e_lo, e_hi, n_tot, s_tot)[2]
     return _logsumexp(log_rt) - np.log(n_bins)
 
 
@@ -186,7 +194,7 @@ def _bin_edges(lo, hi, b, n_bins):
 
 
 @njit(cache=True, nogil=True)
-def _bin_pieces(vs, ws, ss, nl, sl, kl, n_pts, e_lo, e_hi, n_tot, s_tot, sigma2, prior_var):
+def _bin_pieces(settings, vs, ws, ss, nl, sl, kl, n_pts, e_lo, e_hi, n_tot, s_tot):
     """The exact likelihood ratio of offsets inside one bin, constant between consecutive
     projections.
 
@@ -214,14 +222,16 @@ def _bin_pieces(vs, ws, ss, nl, sl, kl, n_pts, e_lo, e_hi, n_tot, s_tot, sigma2,
             log_terms[a] = -np.inf
         else:
             log_terms[a] = np.log(length) + split_log_ratio(
-                nl, sl, max(n_tot - nl, 0.0), s_tot - sl, sigma2, prior_var)
+                nl, sl, max(n_tot - nl, 0.0), s_tot - sl, settings.sigma2, settings.prior_var)
     return log_terms, bounds, _logsumexp(log_terms) - np.log(e_hi - e_lo)
 
 
 @njit(cache=True, nogil=True)
-def _bin_offsets(xs, ys, ct, st, perm0, start, end, y, w, lo, hi, b, n_bins, n_tot, s_tot,
-                 sigma2, prior_var):
+def _bin_offsets(points, settings, xs, ys, ct, st, perm0, start, end, lo, hi, b, n_bins, n_tot,
+                 s_tot):
     """:func:`_bin_pieces` of bin ``b`` of the projections on ``(ct, st)``."""
+    y = points.y
+    w = points.w
     scale = n_bins / (hi - lo)
     v_buf = np.empty(end - start)
     w_buf = np.empty(end - start)
@@ -244,30 +254,33 @@ def _bin_offsets(xs, ys, ct, st, perm0, start, end, y, w, lo, hi, b, n_bins, n_t
             s_buf[m] = w[p] * y[p]
             m += 1
     e_lo, e_hi = _bin_edges(lo, hi, b, n_bins)
-    return _bin_pieces(v_buf[:m], w_buf[:m], s_buf[:m], nl, sl, kl, end - start, e_lo, e_hi,
-                       n_tot, s_tot, sigma2, prior_var)
+    return _bin_pieces(settings, v_buf[:m], w_buf[:m], s_buf[:m], nl, sl, kl, end - start, e_lo,
+                       e_hi, n_tot, s_tot)
 
 
 @njit(cache=True, nogil=True)
-def _rank_delta(perm0, start, end, go_left, mean_parent, mean_left, mean_right,
-                rank_thr, rank_mode, rank_cost):
-    """Change in the weighted count of greedy-action disagreements caused by a split."""
+def _log_rank(ranking, settings, perm0, start, end, go_left, parent, left, right):
+    """Ranking term of a split: minus the change in the weighted count of greedy-action
+    disagreements, from the ``stats`` rows of the parent and its two children."""
+    mean_parent = posterior_mean(parent[0], parent[1], settings.sigma2, settings.prior_var)
+    mean_left = posterior_mean(left[0], left[1], settings.sigma2, settings.prior_var)
+    mean_right = posterior_mean(right[0], right[1], settings.sigma2, settings.prior_var)
     delta = 0.0
     for pos in range(start, end):
         p = perm0[pos]
-        mode = rank_mode[p]
+        mode = ranking.mode[p]
         if mode == 0:
             continue
         new = mean_left if go_left[p] else mean_right
         if mode > 0:
-            old_ok = mean_parent > rank_thr[p]
-            new_ok = new > rank_thr[p]
+            old_ok = mean_parent > ranking.thr[p]
+            new_ok = new > ranking.thr[p]
         else:
-            old_ok = mean_parent < rank_thr[p]
-            new_ok = new < rank_thr[p]
+            old_ok = mean_parent < ranking.thr[p]
+            new_ok = new < ranking.thr[p]
         if old_ok != new_ok:
-            delta += rank_cost[p] if old_ok else -rank_cost[p]
-    return delta
+            delta += ranking.cost[p] if old_ok else -ranking.cost[p]
+    return -delta
 
 
 @njit(cache=True, nogil=True)
@@ -334,27 +347,54 @@ def _slot_axis(c, n_real, axis_offset, n_cand):
 
 
 @njit(cache=True, nogil=True)
-def _draw_candidates(XT, pair_i, pair_j, perm, start, end, perim_k, hull_nv, hull_vs,
-                     y, w, n_tot, s_tot, sigma2, prior_var, informed, n_real, axis_offset,
-                     cand_pair, cand_dir, cand_lo, cand_hi, log_z, log_rt, skip):
-    """Fill every candidate slot but ``skip`` with a direction from its proposal.
+def new_candidates(capacity, n_candidates):
+    """Zeroed :class:`Candidates` for ``capacity`` nodes of ``n_candidates`` slots each."""
+    return Candidates(np.zeros((capacity, n_candidates), dtype=np.int64),
+                      np.zeros((capacity, n_candidates, 2)),
+                      np.zeros((capacity, n_candidates, 2)),
+                      np.zeros((capacity, n_candidates)), np.zeros(capacity))
+
+
+@njit(cache=True, nogil=True)
+def _scratch(points, settings):
+    """Work buffers for the candidates of one node at a time."""
+    n_pairs = points.pair_i.shape[0]
+    return Scratch(np.empty((n_pairs, points.XT.shape[1] + 1), dtype=np.int64),
+                   np.empty(n_pairs, dtype=np.int64),
+                   np.empty((settings.n_candidates, settings.n_bins)))
+
+
+@njit(cache=True, nogil=True)
+def _node_candidates(points, settings, tree, k, perim_k, cand, axis_offset, scratch, skip):
+    """Fill every candidate slot of node ``k`` but ``skip`` (which the caller filled) with a
+    direction from its proposal, and set the node's log mean ratio ``cand.zbar[k]``.
 
     A process slot draws from the process (pair ``P_p / PE``, direction ``w(t) / P_p``). An axis
-    slot for feature ``f`` (only when ``informed``) cuts ``f`` alone, up to a tilt of at most
+    slot for feature ``f`` (only when informed) cuts ``f`` alone, up to a tilt of at most
     ``AXIS_HALF_WIDTH``, with probability ``AXIS_MIX`` and draws from the process otherwise, so
     that its proposal covers the process. Slots are independent given ``axis_offset``, so the
-    multiple-try weights stay exact; ``log_z`` carries each slot's ``log p / q``.
+    multiple-try weights stay exact; ``cand.logz`` carries each slot's ``log p / q``.
+    ``perim_k`` is the node's perimeter on every pair and ``scratch.hull_nv[p] < 0`` marks hulls
+    still to compute from the (sorted) segment.
     """
-    n_cand = log_z.shape[0]
+    pair_i = points.pair_i
+    pair_j = points.pair_j
+    hull_vs, hull_nv, log_rt = scratch
+    perm = tree.perm
+    start = tree.seg[k, 0]
+    end = tree.seg[k, 1]
+    n_cand = settings.n_candidates
+    informed = n_cand > 1
+    log_z = cand.logz[k]
     for c in range(n_cand):
         if c == skip:
             continue
-        f = _slot_axis(c, n_real, axis_offset, n_cand) if informed else -1
+        f = _slot_axis(c, settings.n_real, axis_offset, n_cand) if informed else -1
         axis_cut = f >= 0 and np.random.random() < AXIS_MIX \
             and _feature_perimeter(perim_k, pair_i, pair_j, f) > 0.0
         p = _draw_pair(perim_k, pair_i, pair_j, f if axis_cut else -1)
-        xs = XT[pair_i[p]]
-        ys = XT[pair_j[p]]
+        xs = points.XT[pair_i[p]]
+        ys = points.XT[pair_j[p]]
         if hull_nv[p] < 0:
             hull_nv[p] = monotone_chain(xs, ys, perm[p], start, end, hull_vs[p])
         if axis_cut:
@@ -363,113 +403,92 @@ def _draw_candidates(XT, pair_i, pair_j, perm, start, end, perim_k, hull_nv, hul
         else:
             t = sample_direction(xs, ys, hull_vs[p], hull_nv[p], np.random.random(),
                                  np.random.random())
-        cand_pair[c] = p
-        cand_dir[c, 0] = np.cos(t)
-        cand_dir[c, 1] = np.sin(t)
-        cand_lo[c], cand_hi[c], log_z[c] = _candidate(
-            xs, ys, hull_vs[p], hull_nv[p], cand_dir[c, 0], cand_dir[c, 1], perm[0], start, end,
-            y, w, n_tot, s_tot, sigma2, prior_var, log_rt[c], informed)
+        ct = np.cos(t)
+        st = np.sin(t)
+        lo, hi, log_z[c] = _candidate(points, settings, xs, ys, hull_vs[p], hull_nv[p], ct, st,
+                                      perm[0], start, end, tree.stats[k, 0], tree.stats[k, 1],
+                                      log_rt[c], informed)
         if log_z[c] > -np.inf and f >= 0:
-            log_z[c] += _log_prior_ratio(cand_hi[c] - cand_lo[c], perim_k, pair_i, pair_j, p, t,
-                                         f)
+            log_z[c] += _log_prior_ratio(hi - lo, perim_k, pair_i, pair_j, p, t, f)
+        cand.pair[k, c] = p
+        cand.dir[k, c, 0] = ct
+        cand.dir[k, c, 1] = st
+        cand.lohi[k, c, 0] = lo
+        cand.lohi[k, c, 1] = hi
+    cand.zbar[k] = _logsumexp(log_z) - np.log(n_cand)
 
 
 @njit(cache=True, nogil=True)
-def _node_candidates(XT, pair_i, pair_j, perm, start, end, perim_k, n_tot, s_tot, y, w,
-                     sigma2, prior_var, informed, n_real, axis_offset, hull_vs, hull_nv,
-                     cand_pair, cand_dir, cand_lohi, cand_logz, log_rt, skip):
-    """Draw the candidates of one node (all slots but ``skip``, which the caller filled);
-    returns the node's log mean ratio ``zbar``.
-
-    ``hull_nv[p] < 0`` marks hulls still to compute from the (sorted) segment.
-    """
-    n_cand = cand_logz.shape[0]
-    lo = cand_lohi[:, 0].copy()
-    hi = cand_lohi[:, 1].copy()
-    _draw_candidates(XT, pair_i, pair_j, perm, start, end, perim_k, hull_nv, hull_vs, y, w,
-                     n_tot, s_tot, sigma2, prior_var, informed, n_real, axis_offset, cand_pair,
-                     cand_dir, lo, hi, cand_logz, log_rt, skip)
-    cand_lohi[:, 0] = lo
-    cand_lohi[:, 1] = hi
-    return _logsumexp(cand_logz) - np.log(n_cand)
+def _new_leaf(points, settings, tree, k, cand, scratch):
+    """Perimeters and fresh candidates of leaf ``k`` (its segments must be sorted)."""
+    node_perimeters(points, tree.perm, tree.seg[k, 0], tree.seg[k, 1], scratch.hull_vs[0],
+                    tree.perim[k])
+    scratch.hull_nv[:] = -1
+    _node_candidates(points, settings, tree, k, tree.perim[k], cand,
+                     int(np.random.random() * settings.n_real), scratch, -1)
 
 
 @njit(cache=True, nogil=True)
-def _eligible(k, left, seg, stats, perim, zbar, min_split):
-    return (left[k] < 0 and seg[k, 1] - seg[k, 0] >= 2 and stats[k, 0] >= min_split
-            and perim[k].sum() > 0.0 and zbar[k] > -np.inf)
+def _eligible(tree, zbar, k, min_split):
+    return (tree.left[k] < 0 and tree.seg[k, 1] - tree.seg[k, 0] >= 2
+            and tree.stats[k, 0] >= min_split and tree.perim[k].sum() > 0.0
+            and zbar[k] > -np.inf)
 
 
 @njit(cache=True, nogil=True)
-def _offset_terms(xs, ys, ct, st, perm0, start, end, y, w, lo, hi, n_tot, s_tot, sigma2,
-                  prior_var, log_rt, b, informed):
+def _offset_terms(points, settings, xs, ys, ct, st, perm0, start, end, lo, hi, n_tot, s_tot,
+                  log_rt, b, informed):
     """Pieces of the offset proposal inside bin ``b`` (see :func:`_bin_offsets`); without
     refinement the bin is one piece of uniform density."""
     if informed:
-        return _bin_offsets(xs, ys, ct, st, perm0, start, end, y, w, lo, hi, b,
-                            log_rt.shape[0], n_tot, s_tot, sigma2, prior_var)
+        return _bin_offsets(points, settings, xs, ys, ct, st, perm0, start, end, lo, hi, b,
+                            log_rt.shape[0], n_tot, s_tot)
     e_lo, e_hi = _bin_edges(lo, hi, b, log_rt.shape[0])
     return np.zeros(1), np.array([e_lo, e_hi]), np.nan
 
 
 @njit(cache=True, nogil=True)
-def prepare_leaves(XT, pair_i, pair_j, y, w, perm, seg, left, perim, stats, cand_pair,
-                   cand_dir, cand_lohi, cand_logz, zbar, n_nodes, sigma2, prior_var, n_bins,
-                   n_real, seed):
+def prepare_leaves(points, settings, tree, cand, n_nodes, seed):
     """Perimeters and fresh candidates for every leaf (their segments must be sorted)."""
     np.random.seed(seed)
-    n = XT.shape[1]
-    n_pairs = pair_i.shape[0]
-    hull_vs = np.empty((n_pairs, n + 1), dtype=np.int64)
-    hull_nv = np.empty(n_pairs, dtype=np.int64)
-    log_rt = np.empty((cand_logz.shape[1], n_bins))
-    informed = cand_logz.shape[1] > 1
+    scratch = _scratch(points, settings)
     for k in range(n_nodes):
-        if left[k] >= 0:
-            continue
-        node_perimeters(XT, pair_i, pair_j, perm, seg[k, 0], seg[k, 1], hull_vs[0], perim[k])
-        hull_nv[:] = -1
-        zbar[k] = _node_candidates(XT, pair_i, pair_j, perm, seg[k, 0], seg[k, 1], perim[k],
-                                   stats[k, 0], stats[k, 1], y, w, sigma2, prior_var, informed,
-                                   n_real, int(np.random.random() * n_real), hull_vs, hull_nv,
-                                   cand_pair[k], cand_dir[k], cand_lohi[k], cand_logz[k],
-                                   log_rt, -1)
+        if tree.left[k] < 0:
+            _new_leaf(points, settings, tree, k, cand, scratch)
 
 
 @njit(cache=True, nogil=True)
-def grow(XT, pair_i, pair_j, y, w, rank_thr, rank_mode, rank_cost, perm, seg, left, right,
-         pair, cut, times, perim, stats, cand_pair, cand_dir, cand_lohi, cand_logz, zbar,
-         n_nodes, n_leaves, clock, time_limit, leaf_limit, tau, min_split, sigma2, prior_var,
-         n_bins, n_real, seed):
-    """Make the particle's cuts until the clock passes ``min(time_limit, tau)`` or it has
-    ``leaf_limit`` leaves.
+def grow(points, ranking, settings, tree, cand, n_nodes, n_leaves, clock, time_limit,
+         leaf_limit, seed):
+    """Make the particle's cuts until the clock passes ``min(time_limit, settings.tau)`` or it
+    has ``leaf_limit`` leaves.
 
     Returns ``(n_nodes, n_leaves, log_weight_increment, clock, status)``; ``status`` is
     ``NEED_CAPACITY`` when the arrays are full (grow them and call again with ``seed=-1``).
     """
     if seed >= 0:
         np.random.seed(seed)
+    perm, seg, left, right, pair, cut, times, perim, stats = tree
+    XT = points.XT
     n = XT.shape[1]
-    n_pairs = pair_i.shape[0]
-    n_cand = cand_logz.shape[1]
-    informed = n_cand > 1
-    use_rank = rank_cost.shape[0] == n
+    n_pairs = points.pair_i.shape[0]
+    informed = settings.n_candidates > 1
+    use_rank = ranking.cost.shape[0] == n
     go_left = np.zeros(n, dtype=np.bool_)
     buf = np.empty(n, dtype=perm.dtype)
-    hull_vs = np.empty((n_pairs, n + 1), dtype=np.int64)
-    hull_nv = np.empty(n_pairs, dtype=np.int64)
-    log_rt = np.empty((n_cand, n_bins))
+    scratch = _scratch(points, settings)
+    log_rt = scratch.log_rt
     log_p = np.empty(left.shape[0])
-    limit = min(time_limit, tau)
+    limit = min(time_limit, settings.tau)
     log_w = 0.0
     while n_leaves < leaf_limit:
         total = 0.0
         for k in range(n_nodes):
             log_p[k] = -np.inf
-            if _eligible(k, left, seg, stats, perim, zbar, min_split):
+            if _eligible(tree, cand.zbar, k, settings.min_split):
                 rate = perim[k].sum()
                 total += rate
-                log_p[k] = np.log(rate) + zbar[k]
+                log_p[k] = np.log(rate) + cand.zbar[k]
         if total == 0.0:
             break
         if n_nodes + 2 > left.shape[0]:
@@ -481,26 +500,26 @@ def grow(XT, pair_i, pair_j, y, w, rank_thr, rank_mode, rank_cost, perm, seg, le
             break
         log_leaf = _logsumexp(log_p[:n_nodes]) - np.log(total)
         k = _choose(log_p[:n_nodes])
-        c = _choose(cand_logz[k])
+        c = _choose(cand.logz[k])
         start = seg[k, 0]
         end = seg[k, 1]
         n_tot = stats[k, 0]
         s_tot = stats[k, 1]
-        p = cand_pair[k, c]
-        xs = XT[pair_i[p]]
-        ys = XT[pair_j[p]]
-        ct = cand_dir[k, c, 0]
-        st = cand_dir[k, c, 1]
-        lo = cand_lohi[k, c, 0]
-        hi = cand_lohi[k, c, 1]
-        _candidate_bins(xs, ys, lo, hi, ct, st, perm[0], start, end, y, w, n_tot, s_tot,
-                        sigma2, prior_var, log_rt[0], informed)
+        p = cand.pair[k, c]
+        xs = XT[points.pair_i[p]]
+        ys = XT[points.pair_j[p]]
+        ct = cand.dir[k, c, 0]
+        st = cand.dir[k, c, 1]
+        lo = cand.lohi[k, c, 0]
+        hi = cand.lohi[k, c, 1]
+        _candidate_bins(points, settings, xs, ys, lo, hi, ct, st, perm[0], start, end, n_tot,
+                        s_tot, log_rt[0], informed)
         b = _choose(log_rt[0])
         log_terms, bounds, log_offset = _offset_terms(
-            xs, ys, ct, st, perm[0], start, end, y, w, lo, hi, n_tot, s_tot, sigma2, prior_var,
+            points, settings, xs, ys, ct, st, perm[0], start, end, lo, hi, n_tot, s_tot,
             log_rt[0], b, informed)
         if log_offset == -np.inf:
-            zbar[k] = -np.inf
+            cand.zbar[k] = -np.inf
             continue
         a = _choose(log_terms)
         u = bounds[a] + np.random.random() * (bounds[a + 1] - bounds[a])
@@ -510,41 +529,31 @@ def grow(XT, pair_i, pair_j, y, w, rank_thr, rank_mode, rank_cost, perm, seg, le
             go_left[pt] = xs[pt] * ct + ys[pt] * st <= u
             n_left_pts += go_left[pt]
         if n_left_pts == 0 or n_left_pts == end - start:
-            zbar[k] = -np.inf  # a cut lost to rounding: the leaf stays a leaf
+            cand.zbar[k] = -np.inf  # a cut lost to rounding: the leaf stays a leaf
             continue
         for q in range(n_pairs):
             stable_partition(perm[q], start, end, go_left, buf)
         mid = start + n_left_pts
         kl = n_nodes
         kr = n_nodes + 1
-        stats[kl, 0], stats[kl, 1], stats[kl, 2] = _segment_stats(perm[0], start, mid, y, w)
+        stats[kl, 0], stats[kl, 1], stats[kl, 2] = _segment_stats(points, perm[0], start, mid)
         stats[kr, 0] = stats[k, 0] - stats[kl, 0]
         stats[kr, 1] = stats[k, 1] - stats[kl, 1]
         stats[kr, 2] = stats[k, 2] - stats[kl, 2]
         if not informed:
             log_offset = split_log_ratio(stats[kl, 0], stats[kl, 1], stats[kr, 0],
-                                         stats[kr, 1], sigma2, prior_var)
+                                         stats[kr, 1], settings.sigma2, settings.prior_var)
         log_rank = 0.0
         if use_rank:
-            log_rank = -_rank_delta(
-                perm[0], start, end, go_left, posterior_mean(n_tot, s_tot, sigma2, prior_var),
-                posterior_mean(stats[kl, 0], stats[kl, 1], sigma2, prior_var),
-                posterior_mean(stats[kr, 0], stats[kr, 1], sigma2, prior_var),
-                rank_thr, rank_mode, rank_cost)
+            log_rank = _log_rank(ranking, settings, perm[0], start, end, go_left, stats[k],
+                                 stats[kl], stats[kr])
         log_w += log_leaf + log_offset + log_rank - log_rt[0, b]
         seg[kl, 0] = start
         seg[kl, 1] = mid
         seg[kr, 0] = mid
         seg[kr, 1] = end
         for child in (kl, kr):
-            node_perimeters(XT, pair_i, pair_j, perm, seg[child, 0], seg[child, 1], hull_vs[0],
-                            perim[child])
-            hull_nv[:] = -1
-            zbar[child] = _node_candidates(
-                XT, pair_i, pair_j, perm, seg[child, 0], seg[child, 1], perim[child],
-                stats[child, 0], stats[child, 1], y, w, sigma2, prior_var, informed, n_real,
-                int(np.random.random() * n_real), hull_vs, hull_nv, cand_pair[child],
-                cand_dir[child], cand_lohi[child], cand_logz[child], log_rt, -1)
+            _new_leaf(points, settings, tree, child, cand, scratch)
             left[child] = -1
             right[child] = -1
             pair[child] = -1
@@ -564,31 +573,38 @@ def grow(XT, pair_i, pair_j, y, w, rank_thr, rank_mode, rank_cost, perm, seg, le
 
 
 @njit(cache=True, nogil=True)
-def reference_log_weights(XT, pair_i, pair_j, y, w, rank_thr, rank_mode, rank_cost, perm,
-                          seg, left, right, pair, cut, stats, hull_offsets, hull_idx, n_cuts,
-                          n_candidates, n_bins, min_split, sigma2, prior_var, n_real, seed):
+def reference_log_weights(points, ranking, settings, tree, hull_offsets, hull_idx, n_cuts,
+                          seed):
     """Incremental log weight of each cut of a reference tree under the sampler's proposal.
 
     Every node gets candidates as it would in :func:`grow`, except that a node the reference
     cuts holds that cut in one slot (the conditional multiple-try construction). Cut ``j`` is
-    the one that created nodes ``2j + 1`` and ``2j + 2``; ``hull_idx`` holds each node's hull.
+    the one that created nodes ``2j + 1`` and ``2j + 2``; ``hull_idx`` holds each node's hull
+    (see :func:`node_hulls`). Only the tree's ``perm, seg, left, right, pair, cut, stats`` are
+    read: perimeters come from the hulls.
     """
     np.random.seed(seed)
+    XT = points.XT
+    pair_i = points.pair_i
+    pair_j = points.pair_j
+    perm = tree.perm
+    seg = tree.seg
+    left = tree.left
+    right = tree.right
+    cut = tree.cut
+    stats = tree.stats
     n = XT.shape[1]
     n_pairs = pair_i.shape[0]
     n_nodes = 2 * n_cuts + 1
-    informed = n_candidates > 1
-    use_rank = rank_cost.shape[0] == n
+    n_cand = settings.n_candidates
+    n_bins = settings.n_bins
+    informed = n_cand > 1
+    use_rank = ranking.cost.shape[0] == n
     go_left = np.zeros(n, dtype=np.bool_)
-    hull_vs = np.empty((n_pairs, n + 1), dtype=np.int64)
-    hull_nv = np.empty(n_pairs, dtype=np.int64)
-    cand_pair = np.empty(n_candidates, dtype=np.int64)
-    cand_dir = np.empty((n_candidates, 2))
-    cand_lohi = np.empty((n_candidates, 2))
-    cand_logz = np.empty(n_candidates)
-    log_rt = np.empty((n_candidates, n_bins))
+    scratch = _scratch(points, settings)
+    hull_vs, hull_nv, log_rt = scratch
+    cand = new_candidates(n_nodes, n_cand)
     perim = np.zeros((n_nodes, n_pairs))
-    zbar = np.empty(n_nodes)
     cut_step = np.full(n_nodes, n_cuts + 1, dtype=np.int64)
     log_corr = np.zeros(n_cuts)
     for k in range(n_nodes):
@@ -602,62 +618,55 @@ def reference_log_weights(XT, pair_i, pair_j, y, w, rank_thr, rank_mode, rank_co
         end = seg[k, 1]
         n_tot = stats[k, 0]
         s_tot = stats[k, 1]
-        axis_offset = int(np.random.random() * n_real)
+        axis_offset = int(np.random.random() * settings.n_real)
         # The reference cut takes a uniformly chosen slot, as in the extended target.
-        slot = int(np.random.random() * n_candidates) if left[k] >= 0 else -1
-        p = max(pair[k], 0)
+        slot = int(np.random.random() * n_cand) if left[k] >= 0 else -1
+        p = max(tree.pair[k], 0)
         xs = XT[pair_i[p]]
         ys = XT[pair_j[p]]
         if slot >= 0:
-            cand_pair[slot] = p
-            cand_dir[slot, 0] = cut[k, 0]
-            cand_dir[slot, 1] = cut[k, 1]
-            lo, hi, cand_logz[slot] = _candidate(xs, ys, hull_vs[p], hull_nv[p], cut[k, 0],
-                                                 cut[k, 1], perm[0], start, end, y, w, n_tot,
-                                                 s_tot, sigma2, prior_var, log_rt[slot],
-                                                 informed)
-            cand_lohi[slot, 0] = lo
-            cand_lohi[slot, 1] = hi
-            f = _slot_axis(slot, n_real, axis_offset, n_candidates) if informed else -1
-            if cand_logz[slot] > -np.inf and f >= 0:
+            cand.pair[k, slot] = p
+            cand.dir[k, slot, 0] = cut[k, 0]
+            cand.dir[k, slot, 1] = cut[k, 1]
+            lo, hi, cand.logz[k, slot] = _candidate(
+                points, settings, xs, ys, hull_vs[p], hull_nv[p], cut[k, 0], cut[k, 1], perm[0],
+                start, end, n_tot, s_tot, log_rt[slot], informed)
+            cand.lohi[k, slot, 0] = lo
+            cand.lohi[k, slot, 1] = hi
+            f = _slot_axis(slot, settings.n_real, axis_offset, n_cand) if informed else -1
+            if cand.logz[k, slot] > -np.inf and f >= 0:
                 t = np.arctan2(cut[k, 1], cut[k, 0]) % np.pi
-                cand_logz[slot] += _log_prior_ratio(hi - lo, perim[k], pair_i, pair_j, p, t, f)
-        zbar[k] = _node_candidates(XT, pair_i, pair_j, perm, start, end, perim[k], n_tot,
-                                   s_tot, y, w, sigma2, prior_var, informed, n_real,
-                                   axis_offset, hull_vs, hull_nv, cand_pair, cand_dir,
-                                   cand_lohi, cand_logz, log_rt, slot)
+                cand.logz[k, slot] += _log_prior_ratio(hi - lo, perim[k], pair_i, pair_j, p, t,
+                                                       f)
+        _node_candidates(points, settings, tree, k, perim[k], cand, axis_offset, scratch, slot)
         if slot < 0:
             continue
         j = (left[k] - 1) // 2
         cut_step[k] = j
-        lo = cand_lohi[slot, 0]
-        hi = cand_lohi[slot, 1]
+        lo = cand.lohi[k, slot, 0]
+        hi = cand.lohi[k, slot, 1]
         if not hi > lo:
             log_corr[j] = -np.inf
             continue
-        _candidate_bins(xs, ys, lo, hi, cut[k, 0], cut[k, 1], perm[0], start, end, y, w, n_tot,
-                        s_tot, sigma2, prior_var, log_rt[0], informed)
+        _candidate_bins(points, settings, xs, ys, lo, hi, cut[k, 0], cut[k, 1], perm[0], start,
+                        end, n_tot, s_tot, log_rt[0], informed)
         b = min(max(int((cut[k, 2] - lo) / (hi - lo) * n_bins), 0), n_bins - 1)
         kl = left[k]
         kr = right[k]
         if informed:
-            log_offset = _bin_offsets(xs, ys, cut[k, 0], cut[k, 1], perm[0], start, end, y, w,
-                                      lo, hi, b, n_bins, n_tot, s_tot, sigma2,
-                                      prior_var)[2]
+            log_offset = _bin_offsets(points, settings, xs, ys, cut[k, 0], cut[k, 1], perm[0],
+                                      start, end, lo, hi, b, n_bins, n_tot, s_tot)[2]
         else:
             log_offset = split_log_ratio(stats[kl, 0], stats[kl, 1], stats[kr, 0],
-                                         stats[kr, 1], sigma2, prior_var)
+                                         stats[kr, 1], settings.sigma2, settings.prior_var)
         log_rank = 0.0
         if use_rank:
             for pos in range(seg[kl, 0], seg[kl, 1]):
                 go_left[perm[0, pos]] = True
             for pos in range(seg[kr, 0], seg[kr, 1]):
                 go_left[perm[0, pos]] = False
-            log_rank = -_rank_delta(
-                perm[0], start, end, go_left, posterior_mean(n_tot, s_tot, sigma2, prior_var),
-                posterior_mean(stats[kl, 0], stats[kl, 1], sigma2, prior_var),
-                posterior_mean(stats[kr, 0], stats[kr, 1], sigma2, prior_var),
-                rank_thr, rank_mode, rank_cost)
+            log_rank = _log_rank(ranking, settings, perm[0], start, end, go_left, stats[k],
+                                 stats[kl], stats[kr])
         log_corr[j] = log_offset + log_rank - log_rt[0, b]
     out = np.empty(n_cuts)
     log_p = np.empty(n_nodes)
@@ -665,31 +674,36 @@ def reference_log_weights(XT, pair_i, pair_j, y, w, rank_thr, rank_mode, rank_co
         total = 0.0
         for k in range(2 * j + 1):
             log_p[k] = -np.inf
-            if cut_step[k] >= j and seg[k, 1] - seg[k, 0] >= 2 and stats[k, 0] >= min_split \
-                    and perim[k].sum() > 0.0 and zbar[k] > -np.inf:
+            if cut_step[k] >= j and seg[k, 1] - seg[k, 0] >= 2 \
+                    and stats[k, 0] >= settings.min_split and perim[k].sum() > 0.0 \
+                    and cand.zbar[k] > -np.inf:
                 total += perim[k].sum()
-                log_p[k] = np.log(perim[k].sum()) + zbar[k]
+                log_p[k] = np.log(perim[k].sum()) + cand.zbar[k]
         out[j] = _logsumexp(log_p[:2 * j + 1]) - np.log(total) + log_corr[j]
     return out
 
+
 @njit(cache=True, nogil=True)
-def node_hulls(XT, pair_i, pair_j, perm, seg, left, right, n_nodes):
+def node_hulls(points, tree, n_nodes):
     """Hull vertex indices of every node on every pair, children merged into parents.
 
     Leaves' segments must be sorted. Returns ``(offsets, idx)``: node ``k``'s hull on pair ``p``
     is ``idx[offsets[k, p]:offsets[k, p + 1]]`` (offsets has ``n_pairs + 1`` columns, and
     ``offsets[k, n_pairs] == offsets[k + 1, 0]``).
     """
-    n_pairs = pair_i.shape[0]
-    n = XT.shape[1]
+    n_pairs = points.pair_i.shape[0]
+    n = points.XT.shape[1]
+    left = tree.left
+    right = tree.right
     per_node = [np.empty(0, dtype=np.int64) for _ in range(n_nodes * n_pairs)]
     hull_buf = np.empty(n + 1, dtype=np.int64)
     for k in range(n_nodes - 1, -1, -1):
         for p in range(n_pairs):
-            xs = XT[pair_i[p]]
-            ys = XT[pair_j[p]]
+            xs = points.XT[points.pair_i[p]]
+            ys = points.XT[points.pair_j[p]]
             if left[k] < 0:
-                nv = monotone_chain(xs, ys, perm[p], seg[k, 0], seg[k, 1], hull_buf)
+                nv = monotone_chain(xs, ys, tree.perm[p], tree.seg[k, 0], tree.seg[k, 1],
+                                    hull_buf)
                 per_node[k * n_pairs + p] = hull_buf[:nv].copy()
             else:
                 a = per_node[left[k] * n_pairs + p]
@@ -715,61 +729,67 @@ def node_hulls(XT, pair_i, pair_j, perm, seg, left, right, n_nodes):
 
 
 @njit(cache=True, nogil=True)
-def hull_perimeters(XT, pair_i, pair_j, offsets, idx, out):
+def hull_perimeters(points, offsets, idx, out):
     """Perimeter of every node's hull on every pair, from :func:`node_hulls`' output."""
     for k in range(offsets.shape[0]):
-        for p in range(pair_i.shape[0]):
+        for p in range(points.pair_i.shape[0]):
             verts = idx[offsets[k, p]:offsets[k, p + 1]]
-            out[k, p] = perimeter(XT[pair_i[p]], XT[pair_j[p]], verts, verts.shape[0])
+            out[k, p] = perimeter(points.XT[points.pair_i[p]], points.XT[points.pair_j[p]],
+                                  verts, verts.shape[0])
 
 
 @njit(cache=True, nogil=True)
-def partition_tree(XT, pair_i, pair_j, y, w, perm, seg, left, right, pair, cut, stats,
-                   n_nodes):
-    """Route the data down an existing tree: fill every node's segment and statistics.
+def partition_tree(points, tree, n_nodes):
+    """Route the data down an existing tree: fill every node's segment and statistics from its
+    ``left, right, pair, cut``.
 
     The root's segments must be sorted; stable partitions keep every leaf's sorted.
     """
-    n = XT.shape[1]
+    perm = tree.perm
+    seg = tree.seg
+    cut = tree.cut
+    stats = tree.stats
+    n = points.XT.shape[1]
     go_left = np.zeros(n, dtype=np.bool_)
     buf = np.empty(n, dtype=perm.dtype)
     seg[0, 0] = 0
     seg[0, 1] = n
-    stats[0, 0], stats[0, 1], stats[0, 2] = _segment_stats(perm[0], 0, n, y, w)
+    stats[0, 0], stats[0, 1], stats[0, 2] = _segment_stats(points, perm[0], 0, n)
     for k in range(n_nodes):
-        if left[k] < 0:
+        if tree.left[k] < 0:
             continue
         start = seg[k, 0]
         end = seg[k, 1]
-        xs = XT[pair_i[pair[k]]]
-        ys = XT[pair_j[pair[k]]]
+        xs = points.XT[points.pair_i[tree.pair[k]]]
+        ys = points.XT[points.pair_j[tree.pair[k]]]
         n_left = 0
         for pos in range(start, end):
             pt = perm[0, pos]
             go_left[pt] = xs[pt] * cut[k, 0] + ys[pt] * cut[k, 1] <= cut[k, 2]
             n_left += go_left[pt]
-        for q in range(pair_i.shape[0]):
+        for q in range(perm.shape[0]):
             stable_partition(perm[q], start, end, go_left, buf)
-        kl = left[k]
-        kr = right[k]
+        kl = tree.left[k]
+        kr = tree.right[k]
         seg[kl, 0] = start
         seg[kl, 1] = start + n_left
         seg[kr, 0] = start + n_left
         seg[kr, 1] = end
-        stats[kl, 0], stats[kl, 1], stats[kl, 2] = _segment_stats(perm[0], start, start + n_left,
-                                                                  y, w)
-        stats[kr, 0], stats[kr, 1], stats[kr, 2] = _segment_stats(perm[0], start + n_left, end,
-                                                                  y, w)
+        stats[kl, 0], stats[kl, 1], stats[kl, 2] = _segment_stats(points, perm[0], start,
+                                                                  start + n_left)
+        stats[kr, 0], stats[kr, 1], stats[kr, 2] = _segment_stats(points, perm[0],
+                                                                  start + n_left, end)
 
 
 @njit(cache=True, nogil=True)
-def resort_leaves(perm, rank, seg, left, n_nodes):
+def resort_leaves(tree, rank, n_nodes):
     """Sort every leaf's segment of every permutation by the presorted rank of its points."""
+    perm = tree.perm
     for k in range(n_nodes):
-        if left[k] >= 0:
+        if tree.left[k] >= 0:
             continue
-        start = seg[k, 0]
-        end = seg[k, 1]
+        start = tree.seg[k, 0]
+        end = tree.seg[k, 1]
         for p in range(perm.shape[0]):
             part = perm[p, start:end].copy()
             keys = np.empty(end - start, dtype=rank.dtype)
