@@ -31,14 +31,22 @@ def stage_limits(budget: float | None, max_leaf_nodes: int | None,
 
 
 class _Reference:
-    """The current tree as the conditional particle: its stage prefixes and their weights."""
+    """The current tree as the conditional particle: its stage prefixes and, when ``weighted``,
+    their weights.
 
-    def __init__(self, particle: Particle, data: TreeData, stages, seed: int):
+    Only conditional SMC (``selection="weight"``) weighs the reference's path; the weights
+    cost a candidate pass over the whole tree, so without ``weighted`` they are not computed
+    (``cut_log_w`` is None).
+    """
+
+    def __init__(self, particle: Particle, data: TreeData, stages, seed: int, weighted: bool):
         self.particle = particle
-        offsets, idx = particle.hulls(data)
         n_cuts = (particle.n_nodes - 1) // 2
-        self.cut_log_w = reference_log_weights(data.points, data.ranking, data.settings,
-                                               particle.tree, offsets, idx, n_cuts, seed)
+        self.cut_log_w = None
+        if weighted:
+            offsets, idx = particle.hulls(data)
+            self.cut_log_w = reference_log_weights(data.points, data.ranking, data.settings,
+                                                   particle.tree, offsets, idx, n_cuts, seed)
         times = particle.cut_times()
         self.n_cuts = [min(int(np.searchsorted(times, t_lim, side="right")), int(l_lim - 1)
                        if np.isfinite(l_lim) else n_cuts) for t_lim, l_lim in stages]
@@ -85,8 +93,11 @@ def conditional_smc(data: TreeData, stages: Sequence[tuple[float, float]], n_par
     def each(fn, items):
         return list(pool.map(fn, items)) if pool is not None else [fn(i) for i in items]
 
-    ref = _Reference(reference, data, stages, seed()) if reference is not None else None
-    conditional = ref is not None and selection == "weight"
+    conditional = reference is not None and selection == "weight"
+    # The reference's seed is drawn whether or not its weights are computed, so that the
+    # random stream, and so the result, does not depend on it.
+    ref = _Reference(reference, data, stages, seed(), conditional) if reference is not None \
+        else None
     particles = each(lambda s: Particle.root(data, s), [seed() for _ in range(n_particles)])
     n_total = n_particles + conditional
     log_w = np.zeros(n_total)
