@@ -116,9 +116,18 @@ def log_target(part: Particle, data: TreeData) -> float:
     """Log of the sampler's target at a particle's tree: process prior, marginal likelihood
     and ranking term, up to a constant.
 
-    In leaf-count or time order, the process proposes each cut with density
-    ``(PE_k / sum PE)(P_p / PE_k)(w(t) / P_p)(1 / w(t)) = 1 / sum PE`` over (leaf, pair, t, u),
-    so the prior is ``-sum_j log(sum PE before cut j)``.
+    Each cut has density ``(PE_k / sum PE)(P_p / PE_k)(w(t) / P_p)(1 / w(t)) = 1 / sum PE``
+    over (leaf, pair, t, u) given that a cut happens, where ``sum PE`` is the total rate of
+    the leaves that can be cut (at least two points, weight ``min_split``, positive rate).
+
+    With a budget (``data.tau`` finite) the cut times are part of the tree, and the prior is
+    the density of the history (cut times and cuts) w.r.t. dt and (leaf, pair, t, u): each
+    cut contributes its rate ``sum PE`` times the ``1 / sum PE`` above, i.e. 1, and the waits
+    contribute ``exp(-integral_0^T sum PE(t) dt)``, with ``T = part.clock``: the budget for a
+    particle that ran to it, the last cut time when the leaf cap stopped it (SPEC section 3).
+    Without a budget (leaf-count stages) the times are not part of the target: the process
+    stopped at ``max_leaf_nodes`` leaves on an unbounded clock has the jump-chain density of
+    the cut order, ``-sum_j log(sum PE before cut j)``.
     """
     n = part.n_nodes
     rate = part.perim[:n].sum(axis=1)
@@ -127,10 +136,14 @@ def log_target(part: Particle, data: TreeData) -> float:
     eligible = (size >= 2) & (part.stats[:n, 0] >= data.min_split) & (rate > 0)
     n_cuts = (n - 1) // 2
     cut_step = np.where(left >= 0, (left - 1) // 2, n_cuts + 1)
-    log_prior = 0.0
-    for j in range(n_cuts):
-        live = eligible[:2 * j + 1] & (cut_step[:2 * j + 1] >= j)
-        log_prior -= np.log(rate[:2 * j + 1][live].sum())
+    # total[j]: rate of the cuttable leaves just before cut j (j = n_cuts: after the last cut).
+    total = np.array([rate[:2 * j + 1][eligible[:2 * j + 1] & (cut_step[:2 * j + 1] >= j)].sum()
+                      for j in range(n_cuts + 1)])
+    if np.isfinite(data.tau):
+        waits = np.diff(np.concatenate(([0.0], part.cut_times(), [part.clock])))
+        log_prior = -float(total @ waits)
+    else:
+        log_prior = -float(np.log(total[:n_cuts]).sum())
     leaf = left < 0
     n_l, s_l, q_l = part.stats[:n][leaf].T
     log_lik = float(np.sum(leaf_log_marginal(n_l, s_l, q_l, data.sigma2, data.prior_var)))
