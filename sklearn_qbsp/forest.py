@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from numbers import Integral
 
 import numpy as np
@@ -23,6 +24,16 @@ def _fit_tree(tree: QBSPRegressor, X, y, sample_weight, partial: bool) -> QBSPRe
     return tree.partial_fit(X, y, sample_weight) if partial else tree.fit(X, y, sample_weight)
 
 
+def _summed_prediction(trees: list[QBSPRegressor], n_outputs: int, X) -> np.ndarray:
+    """The fitted ``trees``' summed prediction at raw ``X``, shape ``(n_samples, n_outputs)``;
+    a tree not fitted yet contributes 0, as in backfitting."""
+    total = np.zeros((X.shape[0], n_outputs))
+    for tree in trees:
+        if hasattr(tree, "trees_"):
+            total += tree.predict(X).reshape(total.shape)
+    return total
+
+
 class QBSPForestRegressor(RegressorMixin, BaseEstimator):
     """A forest of Q-BSP trees, ``n_estimators`` per output.
 
@@ -31,7 +42,12 @@ class QBSPForestRegressor(RegressorMixin, BaseEstimator):
     through joblib, so ``with joblib.parallel_backend("dask"):`` fits them on a Dask cluster.
     With ``combine="sum"`` the forest is a BART-style sum of trees fitted by Bayesian
     backfitting: each tree is refitted in turn to the residual of the others, with leaf priors
-    shrunk by ``sqrt(n_estimators)``; this is sequential.
+    shrunk by ``sqrt(n_estimators)``; this is sequential. With two or more outputs the greedy
+    action is the argmax of the summed prediction, so each tree's ranking term scores the
+    forest's total: the other trees' sum is added to the residual targets and to the tree's
+    values before the argmax is taken. In ``partial_fit`` the memory of earlier batches holds
+    residuals against the other trees as they were then; the total there is that residual
+    plus the other trees' current sum.
 
     Parameters
     ----------
@@ -176,7 +192,14 @@ refresh_every
         # A stream sees each batch once: one backfitting round per partial_fit.
         for _ in range(1 if partial else self.n_backfit_sweeps):
             for i, tree in enumerate(self.estimators_):
-                _fit_tree(tree, X, y - (total - fitted[i]), sample_weight, partial)
+                # The tree fits a residual, but the greedy action is the argmax of the total:
+                # its ranking term adds the other trees' sum back (QBSPRegressor._set_ranking).
+                tree._rank_offset = functools.partial(_summed_prediction, self.estimators_[:i]
+                                                      + self.estimators_[i + 1:], self.n_outputs_)
+                try:
+                    _fit_tree(tree, X, y - (total - fitted[i]), sample_weight, partial)
+                finally:
+                    del tree._rank_offset
                 new = tree.predict(X)
                 total += new - fitted[i]
                 fitted[i] = new

@@ -122,6 +122,10 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     4
     """
 
+    #: Set by a sum forest while it fits this tree (see :meth:`_set_ranking`): raw ``X`` to
+    #: the other trees' summed predictions, shape ``(n_samples, n_outputs)``, original units.
+    _rank_offset = None
+
     _parameter_constraints: dict = {
         "n_particles": [Interval(Integral, 1, None, closed="left")],
         "n_stages": [Interval(Integral, 1, None, closed="left")],
@@ -357,14 +361,20 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         """Per-sample thresholds that decide whether tree ``j``'s value keeps the argmax.
 
         The other outputs are valued by their current trees (their means before any tree).
+        In a sum forest this tree fits the residual of the others, and the greedy action is
+        the argmax of the forest's total; ``_rank_offset`` then adds the other trees' sum to
+        targets and values alike, and the thresholds are moved back into this tree's units.
         """
         if self.n_outputs_ < 2 or self.rank_weight == 0:
             return
         Y = self.y_center_ + self.y_scale_ * memory.Y
-        fitted = np.tile(self.y_center_, (memory.n_points, 1))
+        offset = np.zeros_like(Y) if self._rank_offset is None else \
+            self._rank_offset(memory.XT.T * self.x_scale_ + self.x_center_)
+        Y = Y + offset
+        fitted = self.y_center_ + offset
         for z, tree in enumerate(self.trees_):
             if tree is not None and z != j:
-                fitted[:, z] = self.y_center_[z] + self.y_scale_[z] * \
+                fitted[:, z] += self.y_scale_[z] * \
                     tree.node_mean()[self._scaled_leaves(tree, data.XT)]
         target = Y.argmax(axis=1)
         others = np.delete(fitted, j, axis=1)
@@ -375,7 +385,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         others_keep_target = other_idx[others.argmax(axis=1)] == target
         thr = np.where(target == j, best_other, target_value)
         mode[(target != j) & ~others_keep_target] = 0
-        data.rank_thr = (thr - self.y_center_[j]) / self.y_scale_[j]
+        data.rank_thr = (thr - offset[:, j] - self.y_center_[j]) / self.y_scale_[j]
         data.rank_mode = mode
         data.rank_cost = self.rank_weight * data.w
 

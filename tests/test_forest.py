@@ -7,6 +7,7 @@ from sklearn.model_selection import GridSearchCV, cross_val_score
 from sklearn.multioutput import MultiOutputRegressor
 
 from sklearn_qbsp import QBSPForestRegressor, QBSPRegressor
+from sklearn_qbsp.kernels.cut import route
 
 
 def _data(seed, n, noise=0.3):
@@ -121,3 +122,55 @@ def test_forest_partial_fit_and_bad_batches():
     np.testing.assert_array_equal(forest.predict(X), before)
     forest.partial_fit(X[1000:], y[1000:])
     assert not np.array_equal(forest.predict(X), before)
+
+
+def _output_values(tree, X):
+    """Each output's current prediction by ``tree``, its target mean where it has no tree yet
+    (routed on raw ``X`` as ``predict`` does, not in scaled units as the sampler does)."""
+    values = np.tile(tree.y_center_, (len(X), 1))
+    for z, flat in enumerate(tree.trees_):
+        if flat is not None:
+            feat, coef, threshold = tree._routing(flat)
+            leaf = np.empty(len(X), dtype=np.int64)
+            route(X, np.column_stack((flat.left, feat)), np.column_stack((coef, threshold)), leaf)
+            values[:, z] = tree.y_center_[z] + tree.y_scale_[z] * flat.node_mean()[leaf]
+    return values
+
+
+def test_sum_forest_ranks_the_total_q(monkeypatch):
+    """Every tree of a sum forest gets the ranking thresholds of the forest's total: with
+    ``O`` the other trees' sum and ``Q = O + this tree's values``, output ``j`` keeps the
+    target's argmax where it is ``j`` when ``O_j + v > max_{z != j} Q_z``, and elsewhere when
+    ``O_j + v < Q_target``, the other outputs already ranking the target first."""
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(300, 2))
+    Y = np.column_stack([np.sin(X[:, 0]), np.cos(X[:, 1]), 0.5 * X[:, 0] * X[:, 1]])
+    Y += 0.1 * rng.normal(size=Y.shape)
+    forest = QBSPForestRegressor(3, combine="sum", n_backfit_sweeps=2, max_leaf_nodes=6,
+                                 n_particles=4, n_stages=3, random_state=0)
+    set_ranking = QBSPRegressor._set_ranking
+    checked = []
+
+    def spy(tree, data, memory, j):
+        set_ranking(tree, data, memory, j)
+        others = [t for t in forest.estimators_ if t is not tree and hasattr(t, "trees_")]
+        offset = sum((t.predict(X) for t in others), np.zeros_like(Y))
+        q = offset + _output_values(tree, X)
+        q_others = np.delete(q, j, axis=1)
+        other_idx = np.delete(np.arange(Y.shape[1]), j)
+        target = Y.argmax(axis=1)
+        mode = np.where(target == j, 1, -1)
+        mode[(target != j) & (other_idx[q_others.argmax(axis=1)] != target)] = 0
+        thr = np.where(target == j, q_others.max(axis=1), q[np.arange(len(X)), target])
+        thr = (thr - offset[:, j] - tree.y_center_[j]) / tree.y_scale_[j]
+        np.testing.assert_array_equal(data.rank_mode, mode)
+        np.testing.assert_allclose(data.rank_thr[mode != 0], thr[mode != 0], rtol=1e-9,
+                                   atol=1e-9)
+        checked.append(np.abs(offset).max() > 0)
+
+    monkeypatch.setattr(QBSPRegressor, "_set_ranking", spy)
+    forest.fit(X, Y)
+    # 3 trees x 2 sweeps x 3 outputs, all but the very first tree's with a nonzero offset.
+    assert len(checked) == 18 and sum(checked) == 15
+    assert not any(hasattr(t, "_rank_offset") and t._rank_offset is not None
+                   for t in forest.estimators_)
