@@ -70,7 +70,7 @@ def _normalised(log_w: np.ndarray) -> np.ndarray:
 def conditional_smc(data: TreeData, stages: Sequence[tuple[float, float]], n_particles: int,
                     rng: np.random.Generator, reference: Particle | None = None,
                     pool: ThreadPoolExecutor | None = None, selection: str = "map") -> Particle:
-    """Sample a tree with ``n_particles`` free particles (plus ``reference`` if given).
+    """A tree from ``n_particles`` free particles (plus ``reference`` if given).
 
     Resampling is multinomial and happens when the effective sample size falls below half
     the number of particles. With ``selection="weight"`` this is conditional SMC as specified:

@@ -37,9 +37,12 @@ def _summed_prediction(trees: list[QBSPRegressor], n_outputs: int, X) -> np.ndar
 class QBSPForestRegressor(RegressorMixin, BaseEstimator):
     """A forest of Q-BSP trees, ``n_estimators`` per output.
 
-    With ``combine="mean"`` the trees are independent posterior draws and the forest predicts
-    their average, as online BSP forests and Mondrian forests do; they are fitted in parallel
-    through joblib, so ``with joblib.parallel_backend("dask"):`` fits them on a Dask cluster.
+    With ``combine="mean"`` the trees are fitted independently, each with its own seed, and
+    the forest predicts their average, as online BSP forests and Mondrian forests do: with
+    ``selection="weight"`` they are independent posterior draws, with the default ``"map"``
+    the results of independent MAP searches (see :class:`QBSPRegressor`). They are fitted in
+    parallel through joblib, so ``with joblib.parallel_backend("dask"):`` fits them on a Dask
+    cluster.
     With ``combine="sum"`` the forest is a BART-style sum of trees fitted by Bayesian
     backfitting: each tree is refitted in turn to the residual of the others, with leaf priors
     shrunk by ``sqrt(n_estimators)``; this is sequential. With two or more outputs the greedy

@@ -32,10 +32,14 @@ _MIN_SIGMA2 = 1e-6
 class QBSPRegressor(RegressorMixin, BaseEstimator):
     """Bayesian binary-space-partitioning tree regressor with oblique cuts.
 
-    Each output gets one tree whose cuts are lines in a pair of features. Trees are sampled
-    from the posterior of the budgeted BSP process by an ordered conditional sequential Monte
-    Carlo sampler; with several outputs, a ranking term makes the trees agree with the
-    target's argmax over outputs (the greedy action, when the outputs are Q-values).
+    Each output gets one tree whose cuts are lines in a pair of features. An ordered
+    conditional sequential Monte Carlo sampler targets the posterior over trees of the BSP
+    process given the data; with several outputs, a ranking term in that target makes the
+    trees agree with the target's argmax over outputs (the greedy action, when the outputs are
+    Q-values). With the default ``selection="map"`` the fitted tree is the final particle, or
+    reference, of highest target density: a stochastic MAP search over the particles, not a
+    sample from the posterior. ``selection="weight"`` returns a posterior draw, by conditional
+    SMC as specified.
 
     Parameters
     ----------
@@ -74,8 +78,9 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         ``range(y) / std(y) / (2 k)`` in standardised units.
     selection : {"map", "weight"}, default="map"
         How the tree is taken from the final particles: ``"map"`` the one with the highest
-        target density (process prior times marginal likelihood times ranking term);
-        ``"weight"`` a draw in proportion to the SMC weights. The multiple-try weights are
+        target density (process prior times marginal likelihood times ranking term), a
+        stochastic MAP search and not a posterior sample; ``"weight"`` a draw in proportion
+        to the SMC weights, a posterior draw by conditional SMC. The multiple-try weights are
         exact but, with thousands of points, so peaked and so driven by one-step lookahead
         that a draw follows them rather than the trees' fit; on a drifting stream ``"map"``
         halved the gap to a batch fit (see the docs).
@@ -173,7 +178,11 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
 
     @_fit_context(prefer_skip_nested_validation=True)
     def fit(self, X, y, sample_weight=None):
-        """Sample one tree per output from the posterior given ``(X, y)``.
+        """Fit one tree per output to ``(X, y)``.
+
+        With ``selection="map"`` each tree is the sampler's final particle of highest target
+        density (a stochastic MAP search, not a posterior sample); with
+        ``selection="weight"`` it is a posterior draw by conditional SMC.
 
         Parameters
         ----------
