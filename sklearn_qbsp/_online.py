@@ -24,6 +24,7 @@ keep the exact statistics and hulls; only regrown cells get estimates from the m
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import nullcontext
 from dataclasses import dataclass, replace
@@ -372,13 +373,14 @@ class OnlineLearner:
             return s.budget_scale * self.n_seen ** (1.0 / (self.n_features + 1))
         return s.budget
 
-    def update(self, XT: np.ndarray, Y: np.ndarray, w: np.ndarray,
-               refresh: bool = False) -> OnlineLearner:
+    def update(self, XT: np.ndarray, Y: np.ndarray, w: np.ndarray, refresh: bool = False,
+               rank_offset: Callable[[np.ndarray], np.ndarray] | None = None) -> OnlineLearner:
         """The learner after a batch of scaled feature rows ``XT`` and standardised ``Y``.
 
         The trees are extended to the batch and the batch joins the pending points; a
         refresh follows when ``refresh`` is set, when there is no tree yet, or when
-        :meth:`refresh_due` says so.
+        :meth:`refresh_due` says so. ``rank_offset`` is for sum forests (see
+        :meth:`_set_ranking`); it is used by this call only, never kept.
         """
         new = copy.copy(self)
         new.sigma2 = self.sigma2.copy()
@@ -389,7 +391,7 @@ class OnlineLearner:
         try:
             new._take(XT, Y, w)
             if refresh or new.trees[0] is None or new.refresh_due():
-                new._refresh()
+                new._refresh(rank_offset)
         except BaseException:
             self.rng.bit_generator.state = saved
             raise
@@ -432,7 +434,7 @@ class OnlineLearner:
                         s.n_candidates, s.n_bins, float(self.sigma2[j]),
                         float(self.prior_var[j]), self.n_features)
 
-    def _refresh(self) -> None:
+    def _refresh(self, rank_offset: Callable[[np.ndarray], np.ndarray] | None) -> None:
         """Regrow every tree on its memory + the pending points, extended tree as reference."""
         s = self.settings
         stages = stage_limits(self.budget(), s.max_leaf_nodes, s.n_stages)
@@ -450,7 +452,7 @@ class OnlineLearner:
                         reference[j] = Particle.from_tree(data, tree.left, tree.right,
                                                           tree.pair, tree.cut, tree.times,
                                                           tree.clock)
-                    self._set_ranking(data, points[j], j)
+                    self._set_ranking(data, points[j], j, rank_offset)
                     part = conditional_smc(data, stages, s.n_particles, self.rng,
                                            reference=reference[j], pool=pool,
                                            selection=s.selection,
@@ -483,19 +485,26 @@ class OnlineLearner:
         made = np.flatnonzero(inserted & (tree.left >= 0))
         return int((tree.left[made].min() - 1) // 2) if made.size else None
 
-    def _set_ranking(self, data: TreeData, points: Memory, j: int) -> None:
+    def _set_ranking(self, data: TreeData, points: Memory, j: int,
+                     rank_offset: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         """Per-sample thresholds that decide whether tree ``j``'s value keeps the argmax.
 
         The other outputs are valued by their current trees (their means before any tree).
+        In a sum forest this tree fits the residual of the others, and the greedy action is
+        the argmax of the forest's total; ``rank_offset`` (scaled feature rows to the other
+        trees' summed predictions, original units) then adds the other trees' sum to targets
+        and values alike, and the thresholds are moved back into this tree's units.
         """
         s = self.settings
         if self.n_outputs < 2 or s.rank_weight == 0:
             return
         Y = self.y_center + self.y_scale * points.Y
-        fitted = np.tile(self.y_center, (points.n_points, 1))
+        offset = np.zeros_like(Y) if rank_offset is None else rank_offset(points.XT)
+        Y = Y + offset
+        fitted = self.y_center + offset
         for z, tree in enumerate(self.trees):
             if tree is not None and z != j:
-                fitted[:, z] = self.y_center[z] + self.y_scale[z] * \
+                fitted[:, z] += self.y_scale[z] * \
                     tree.node_mean()[scaled_leaves(tree, data.XT, self.pairs)]
         target = Y.argmax(axis=1)
         others = np.delete(fitted, j, axis=1)
@@ -506,7 +515,7 @@ class OnlineLearner:
         others_keep_target = other_idx[others.argmax(axis=1)] == target
         thr = np.where(target == j, best_other, target_value)
         mode[(target != j) & ~others_keep_target] = 0
-        data.rank_thr = (thr - self.y_center[j]) / self.y_scale[j]
+        data.rank_thr = (thr - offset[:, j] - self.y_center[j]) / self.y_scale[j]
         data.rank_mode = mode
         data.rank_cost = s.rank_weight * data.w
 

@@ -25,10 +25,14 @@ _FROZEN = ("x_center_", "x_scale_", "y_center_", "y_scale_")
 class QBSPRegressor(RegressorMixin, BaseEstimator):
     """Bayesian binary-space-partitioning tree regressor with oblique cuts.
 
-    Each output gets one tree whose cuts are lines in a pair of features. Trees are sampled
-    from the posterior of the budgeted BSP process by an ordered conditional sequential Monte
-    Carlo sampler; with several outputs, a ranking term makes the trees agree with the
-    target's argmax over outputs (the greedy action, when the outputs are Q-values).
+    Each output gets one tree whose cuts are lines in a pair of features. An ordered
+    conditional sequential Monte Carlo sampler targets the posterior over trees of the BSP
+    process given the data; with several outputs, a ranking term in that target makes the
+    trees agree with the target's argmax over outputs (the greedy action, when the outputs are
+    Q-values). With the default ``selection="map"`` the fitted tree is the final particle, or
+    reference, of highest target density: a stochastic MAP search over the particles, not a
+    sample from the posterior. ``selection="weight"`` returns a posterior draw, by conditional
+    SMC as specified.
 
     Parameters
     ----------
@@ -67,8 +71,9 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         ``range(y) / std(y) / (2 k)`` in standardised units.
     selection : {"map", "weight"}, default="map"
         How the tree is taken from the final particles: ``"map"`` the one with the highest
-        target density (process prior times marginal likelihood times ranking term);
-        ``"weight"`` a draw in proportion to the SMC weights. The multiple-try weights are
+        target density (process prior times marginal likelihood times ranking term), a
+        stochastic MAP search and not a posterior sample; ``"weight"`` a draw in proportion
+        to the SMC weights, a posterior draw by conditional SMC. The multiple-try weights are
         exact but, with thousands of points, so peaked and so driven by one-step lookahead
         that a draw follows them rather than the trees' fit; on a drifting stream ``"map"``
         halved the gap to a batch fit (see the docs).
@@ -129,6 +134,10 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     4
     """
 
+    #: Set by a sum forest while it fits this tree (see ``OnlineLearner._set_ranking``): raw
+    #: ``X`` to the other trees' summed predictions, ``(n_samples, n_outputs)``, original units.
+    _rank_offset = None
+
     _parameter_constraints: dict = {
         "n_particles": [Interval(Integral, 1, None, closed="left")],
         "n_stages": [Interval(Integral, 1, None, closed="left")],
@@ -178,7 +187,11 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
 
     @_fit_context(prefer_skip_nested_validation=True)
     def fit(self, X, y, sample_weight=None):
-        """Sample one tree per output from the posterior given ``(X, y)``.
+        """Fit one tree per output to ``(X, y)``.
+
+        With ``selection="map"`` each tree is the sampler's final particle of highest target
+        density (a stochastic MAP search, not a posterior sample); with
+        ``selection="weight"`` it is a posterior draw by conditional SMC.
 
         Parameters
         ----------
@@ -282,7 +295,11 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         """Hand the scaled batch to the learner; set the new state only once it succeeded."""
         XT = ((X - state["x_center_"]) / state["x_scale_"]).T
         Ys = (Y - state["y_center_"]) / state["y_scale_"]
-        learner = state["_learner"].update(XT, Ys, w, refresh=refresh)
+        offset = None
+        if self._rank_offset is not None:
+            def offset(XT_memory, center=state["x_center_"], scale=state["x_scale_"]):
+                return self._rank_offset(XT_memory.T * scale + center)
+        learner = state["_learner"].update(XT, Ys, w, refresh=refresh, rank_offset=offset)
         for name, value in state.items():
             setattr(self, name, value)
         self._learner = learner

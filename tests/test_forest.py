@@ -7,6 +7,9 @@ from sklearn.model_selection import GridSearchCV, cross_val_score
 from sklearn.multioutput import MultiOutputRegressor
 
 from sklearn_qbsp import QBSPForestRegressor, QBSPRegressor
+from sklearn_qbsp import forest as forest_module
+from sklearn_qbsp._online import OnlineLearner
+from sklearn_qbsp.kernels.cut import route
 
 
 def _data(seed, n, noise=0.3):
@@ -121,3 +124,63 @@ def test_forest_partial_fit_and_bad_batches():
     np.testing.assert_array_equal(forest.predict(X), before)
     forest.partial_fit(X[1000:], y[1000:])
     assert not np.array_equal(forest.predict(X), before)
+
+
+def _output_values(learner, X):
+    """Each output's value by the learner's current trees, its target mean where it has no
+    tree yet, with ``X`` standardised here (as the estimator does on its first batch)."""
+    scaled = (X - X.mean(axis=0)) / X.std(axis=0)
+    values = np.tile(learner.y_center, (len(X), 1))
+    for z, flat in enumerate(learner.trees):
+        if flat is not None:
+            feat = learner.pairs[np.maximum(flat.pair, 0)]
+            leaf = np.empty(len(X), dtype=np.int64)
+            route(scaled, np.column_stack((flat.left, feat)), flat.cut, leaf)
+            values[:, z] = learner.y_center[z] + learner.y_scale[z] * flat.node_mean()[leaf]
+    return values
+
+
+def test_sum_forest_ranks_the_total_q(monkeypatch):
+    """Every tree of a sum forest gets the ranking thresholds of the forest's total: with
+    ``O`` the other trees' sum and ``Q = O + this tree's values``, output ``j`` keeps the
+    target's argmax where it is ``j`` when ``O_j + v > max_{z != j} Q_z``, and elsewhere when
+    ``O_j + v < Q_target``, the other outputs already ranking the target first."""
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(300, 2))
+    Y = np.column_stack([np.sin(X[:, 0]), np.cos(X[:, 1]), 0.5 * X[:, 0] * X[:, 1]])
+    Y += 0.1 * rng.normal(size=Y.shape)
+    forest = QBSPForestRegressor(3, combine="sum", n_backfit_sweeps=2, max_leaf_nodes=6,
+                                 n_particles=4, n_stages=3, random_state=0)
+    set_ranking = OnlineLearner._set_ranking
+    fit_tree = forest_module._fit_tree
+    checked, fitting = [], []
+
+    def spy_fit(tree, *args):
+        fitting.append(tree)
+        return fit_tree(tree, *args)
+
+    def spy(learner, data, points, j, rank_offset=None):
+        set_ranking(learner, data, points, j, rank_offset)
+        tree = fitting[-1]
+        others = [t for t in forest.estimators_ if t is not tree and hasattr(t, "trees_")]
+        offset = sum((t.predict(X) for t in others), np.zeros_like(Y))
+        q = offset + _output_values(learner, X)
+        q_others = np.delete(q, j, axis=1)
+        other_idx = np.delete(np.arange(Y.shape[1]), j)
+        target = Y.argmax(axis=1)
+        mode = np.where(target == j, 1, -1)
+        mode[(target != j) & (other_idx[q_others.argmax(axis=1)] != target)] = 0
+        thr = np.where(target == j, q_others.max(axis=1), q[np.arange(len(X)), target])
+        thr = (thr - offset[:, j] - learner.y_center[j]) / learner.y_scale[j]
+        np.testing.assert_array_equal(data.rank_mode, mode)
+        np.testing.assert_allclose(data.rank_thr[mode != 0], thr[mode != 0], rtol=1e-9,
+                                   atol=1e-9)
+        checked.append(np.abs(offset).max() > 0)
+
+    monkeypatch.setattr(OnlineLearner, "_set_ranking", spy)
+    monkeypatch.setattr(forest_module, "_fit_tree", spy_fit)
+    forest.fit(X, Y)
+    # 3 trees x 2 sweeps x 3 outputs, all but the very first tree's with a nonzero offset.
+    assert len(checked) == 18 and sum(checked) == 15
+    assert not any(hasattr(t, "_rank_offset") and t._rank_offset is not None
+                   for t in forest.estimators_)
