@@ -8,6 +8,9 @@ with one :meth:`Context.save` call, which writes
   for every entry of ``tables``;
 * ``<out>/<suite>_<key>.png`` for every matplotlib figure of ``figures`` (closed afterwards).
 
+Memory figures come from :func:`run_json_worker` (a fresh interpreter per run, so nothing the
+parent allocated counts) calling :func:`measure_peak_rss` around the work to measure.
+
 The stamp names the package version and source digest, the git commit (and whether the
 checkout had uncommitted changes), the versions of the scientific stack and of the peers that
 are installed, the machine (processor model and count, no host name), the seeds, the quick
@@ -18,15 +21,18 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import gc
 import hashlib
 import json
 import math
 import os
 import platform
 import re
+import resource
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -431,3 +437,103 @@ def n_leaves_of(model: Any) -> int | None:
     if hasattr(model, "n_leaves"):
         return int(model.n_leaves)
     return None
+
+
+# ------------------------------------------------------------------------------------ memory
+
+def _status_kib(name: str) -> int | None:
+    """A ``kB`` field of ``/proc/self/status`` (``VmRSS``, ``VmHWM``), None off Linux."""
+    status = Path("/proc/self/status")
+    if not status.is_file():
+        return None
+    for line in status.read_text().splitlines():
+        if line.startswith(name + ":"):
+            return int(line.split()[1])
+    return None
+
+
+def _reset_peak_rss() -> bool:
+    """Reset the kernel's peak-RSS mark (``VmHWM``) to the current RSS; False if impossible."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        return False
+    return _status_kib("VmHWM") is not None
+
+
+def _maxrss_bytes() -> int:
+    """``getrusage`` peak RSS of this process in bytes (KiB on Linux, bytes on macOS)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak if platform.system() == "Darwin" else peak * 1024
+
+
+def measure_peak_rss(work: Callable[[], Any]) -> dict[str, Any]:
+    """Call ``work()`` and measure how far this process's resident memory grows meanwhile.
+
+    After a garbage collection the baseline RSS is read and the kernel's peak-RSS mark is reset
+    to it (``/proc/self/clear_refs``), so the peak is that of ``work`` alone, not of whatever
+    ran before in the process (imports, warm-ups, data drawn beforehand). Without the reset the
+    ``getrusage`` peak of the whole process is used, which can only under-state the growth.
+    Meant for a fresh interpreter (:func:`run_json_worker`): the parent's heap would otherwise
+    hide growth that reuses memory it freed.
+
+    Parameters
+    ----------
+    work : callable
+        What to measure; its return value is discarded.
+
+    Returns
+    -------
+    figures : dict
+        ``seconds`` (of ``work``), ``baseline_rss_bytes``, ``peak_rss_bytes``,
+        ``peak_growth_bytes`` (peak - baseline, at least 0), ``end_growth_bytes`` (RSS after
+        ``work`` - baseline) and ``peak_method`` (which peak was read).
+    """
+    import psutil
+
+    process = psutil.Process()
+    gc.collect()
+    baseline = process.memory_info().rss
+    reset = _reset_peak_rss()
+    start = time.perf_counter()
+    work()
+    seconds = time.perf_counter() - start
+    hwm = _status_kib("VmHWM") if reset else None
+    peak = hwm * 1024 if hwm is not None else _maxrss_bytes()
+    return {"seconds": seconds, "baseline_rss_bytes": baseline, "peak_rss_bytes": peak,
+            "peak_growth_bytes": max(peak - baseline, 0),
+            "end_growth_bytes": process.memory_info().rss - baseline,
+            "peak_method": "VmHWM after clear_refs reset" if reset
+            else "getrusage ru_maxrss (lower bound on growth)"}
+
+
+def run_json_worker(module: str, args: list[str], timeout_s: float) -> dict[str, Any]:
+    """Run ``python -m <module> <args>`` in a fresh interpreter and parse the JSON it prints.
+
+    The interpreter starts in the repository root, so it imports this checkout's packages.
+
+    Parameters
+    ----------
+    module : str
+        Module whose ``__main__`` prints one JSON object as its last line of standard output.
+    args : list of str
+        Its command-line arguments.
+    timeout_s : float
+        Seconds before the worker is killed.
+
+    Returns
+    -------
+    result : dict
+        The parsed object; or, when the worker times out or exits non-zero, ``command``,
+        ``error`` and the tail of its standard error as ``traceback``.
+    """
+    cmd = [sys.executable, "-m", module, *args]
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False,
+                              timeout=timeout_s, cwd=REPO_ROOT)
+    except subprocess.TimeoutExpired:
+        return {"command": " ".join(cmd), "error": f"timed out after {timeout_s:.0f} s"}
+    if proc.returncode != 0:
+        return {"command": " ".join(cmd), "error": f"exit code {proc.returncode}",
+                "traceback": proc.stderr.splitlines()[-8:]}
+    return json.loads(proc.stdout.strip().splitlines()[-1])

@@ -30,13 +30,10 @@ mean ± standard deviation over the seeds. Sections 5 and 6 run once (first seed
 from __future__ import annotations
 
 import argparse
-import gc
 import json
 import math
 import os
 import pickle
-import platform
-import resource
 import statistics
 import subprocess
 import sys
@@ -45,20 +42,21 @@ import time
 import traceback
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 from sklearn.metrics import mean_absolute_error, mean_squared_error, r2_score
 
 from .._common import (
-    REPO_ROOT,
     Context,
     log,
     markdown_table,
     mean_std,
+    measure_peak_rss,
     n_leaves_of,
     new_figure,
+    run_json_worker,
+    source_digest,
     summary,
 )
 
@@ -383,103 +381,50 @@ def bench_m5p(X: np.ndarray, y: np.ndarray, X_test: np.ndarray,
 
 # ------------------------------------------------------------------------------------ memory
 
-def _status_kib(field: str) -> int | None:
-    """A ``kB`` field of ``/proc/self/status`` (``VmRSS``, ``VmHWM``), None off Linux."""
-    status = Path("/proc/self/status")
-    if not status.is_file():
-        return None
-    for line in status.read_text().splitlines():
-        if line.startswith(field + ":"):
-            return int(line.split()[1])
-    return None
-
-
-def _reset_peak_rss() -> bool:
-    """Reset the kernel's peak-RSS mark (``VmHWM``) to the current RSS; False if impossible."""
-    try:
-        Path("/proc/self/clear_refs").write_text("5")
-    except OSError:
-        return False
-    return _status_kib("VmHWM") is not None
-
-
-def _maxrss_bytes() -> int:
-    """``getrusage`` peak RSS of this process in bytes (KiB on Linux, bytes on macOS)."""
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return peak if platform.system() == "Darwin" else peak * 1024
-
-
 def memory_worker(name: str, mode: str, n_samples: int, batch_size: int,
                   seed: int) -> dict[str, Any]:
     """Fit or stream ``n_samples`` into a fresh model in this process and measure its memory.
 
-    Meant for a fresh interpreter (:func:`bench_memory`). After the imports (and the warm-up
-    of a Q-BSP model on a tiny separate model) the baseline RSS is read and the kernel's
-    peak-RSS mark is reset to it (``/proc/self/clear_refs``). ``mode="stream"`` then draws the
-    stream batch by batch and learns it (``partial_fit`` per batch, or dict conversion and
-    ``learn_one`` per sample): the growth includes the model and one batch. ``mode="fit"``
-    draws the whole stream before the baseline and fits it at once: the growth is the fit's
-    working memory and the model. Without the reset the ``getrusage`` peak is used, which can
-    only under-state the growth.
+    Meant for a fresh interpreter (:func:`bench_memory`). The imports and the warm-up of a
+    Q-BSP model (on a tiny separate model) come before :func:`measure_peak_rss` takes its
+    baseline. ``mode="stream"`` then draws the stream batch by batch and learns it
+    (``partial_fit`` per batch, or dict conversion and ``learn_one`` per sample): the growth
+    includes the model and one batch. ``mode="fit"`` draws the whole stream before the
+    baseline and fits it at once: the growth is the fit's working memory and the model.
     """
-    import psutil
-
-    from .._common import source_digest
-
-    process = psutil.Process()
     spec = MODELS[name]
     if spec.kind == "qbsp":
         warm_up(name)
     model = make_model(name, seed, 32 if name == "cart_leaves" else None)
-    data = None
     if mode == "fit":
         data = list(stream_batches(n_samples, batch_size, seed + MEMORY_OFFSET))
         X = np.vstack([b[0] for b in data])
         y = np.concatenate([b[1] for b in data])
         del data
-    gc.collect()
-    baseline = process.memory_info().rss
-    reset = _reset_peak_rss()
-    start = time.perf_counter()
-    if mode == "fit":
-        model.fit(X, y)
-    else:
+
+    def learn() -> None:
+        if mode == "fit":
+            model.fit(X, y)
+            return
         for Xb, yb in stream_batches(n_samples, batch_size, seed + MEMORY_OFFSET):
             if spec.kind == "river":
                 for row, value in zip(river_inputs(name, Xb), yb.tolist(), strict=True):
                     model.learn_one(row, value)
             else:
                 model.partial_fit(Xb, yb)
-    seconds = time.perf_counter() - start
-    hwm = _status_kib("VmHWM") if reset else None
-    peak = hwm * 1024 if hwm is not None else _maxrss_bytes()
-    end_rss = process.memory_info().rss
-    return {"model": name, "mode": mode, "n_samples": n_samples, "seconds": seconds,
-            "baseline_rss_bytes": baseline, "peak_rss_bytes": peak,
-            "peak_growth_bytes": max(peak - baseline, 0), "end_growth_bytes": end_rss - baseline,
-            "peak_method": "VmHWM after clear_refs reset" if reset
-            else "getrusage ru_maxrss (lower bound on growth)",
+
+    return {"model": name, "mode": mode, "n_samples": n_samples, **measure_peak_rss(learn),
             "pickle_bytes": len(pickle.dumps(model)), "source_sha256": source_digest()}
 
 
 def _run_worker(name: str, mode: str, n_samples: int, batch_size: int, seed: int,
                 timeout_s: float) -> dict[str, Any]:
     """Run :func:`memory_worker` in a fresh interpreter; failures come back as ``error``."""
-    cmd = [sys.executable, "-m", "benchmarks.suites.speed", "--memory-worker", name,
-           "--mode", mode, "--n", str(n_samples), "--batch-size", str(batch_size),
-           "--seed", str(seed)]
     log(f"speed memory: {name} {mode} {n_samples:,}")
-    try:
-        proc = subprocess.run(cmd, capture_output=True, text=True, check=False,
-                              timeout=timeout_s, cwd=REPO_ROOT)
-    except subprocess.TimeoutExpired:
-        return {"model": name, "mode": mode, "n_samples": n_samples,
-                "command": " ".join(cmd), "error": f"timed out after {timeout_s:.0f} s"}
-    if proc.returncode != 0:
-        return {"model": name, "mode": mode, "n_samples": n_samples, "command": " ".join(cmd),
-                "error": f"exit code {proc.returncode}",
-                "traceback": proc.stderr.splitlines()[-8:]}
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    args = ["--memory-worker", name, "--mode", mode, "--n", str(n_samples),
+            "--batch-size", str(batch_size), "--seed", str(seed)]
+    return {"model": name, "mode": mode, "n_samples": n_samples,
+            **run_json_worker("benchmarks.suites.speed", args, timeout_s)}
 
 
 def bench_memory(sizes: Sizes, seed: int, first: dict[str, Any]) -> dict[str, Any]:
