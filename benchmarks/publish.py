@@ -32,12 +32,13 @@ from typing import Any
 from ._common import DEFAULT_OUT, REPO_ROOT, log
 
 #: Suites in the order they are published.
-ORDER = ("fidelity", "gameplay", "speed", "regression", "verify", "influence")
+ORDER = ("fidelity", "gameplay", "speed", "stream", "regression", "verify", "influence")
 #: Section titles of the Markdown file shown in the README, per suite (prefix match).
 HEADLINES = {
     "fidelity": ("Fidelity on", "Where Q-BSP does not beat a peer"),
     "gameplay": ("Average return per episode",),
     "speed": ("Throughput and accuracy", "Ratios against a peer"),
+    "stream": ("Targets of the online learner",),
     "regression": ("Held-out R^2",),
     "verify": ("Verification time",),
 }
@@ -46,6 +47,7 @@ TITLES = {
     "fidelity": "Fidelity to the oracle",
     "gameplay": "Gameplay",
     "speed": "Speed",
+    "stream": "Streaming (partial_fit)",
     "regression": "General regression",
     "verify": "Formal verification",
     "influence": "Influence",

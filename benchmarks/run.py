@@ -30,7 +30,7 @@ from typing import Any
 from ._common import DEFAULT_OUT, Context, log, markdown_table, stamp, stamp_lines, to_jsonable
 
 #: Every suite, in the order ``--suite all`` runs them.
-SUITES = ("fidelity", "gameplay", "influence", "speed", "verify", "regression")
+SUITES = ("fidelity", "gameplay", "influence", "speed", "stream", "verify", "regression")
 #: Lines of a failing suite's traceback kept in ``run.json`` / ``run.md``.
 TRACEBACK_LINES = 12
 

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import types
@@ -150,3 +151,64 @@ def test_publish_without_results_keeps_markers(tmp_path):
     assert publish.publish(tmp_path / "none", readme, tmp_path / "gen") == []
     text = readme.read_text()
     assert publish.START in text and publish.END in text and "No benchmark results" in text
+
+
+def test_stream_suite_is_run_and_published():
+    assert "stream" in run.SUITES and "stream" in publish.ORDER
+
+
+def test_stream_ratios_and_call_stats():
+    from benchmarks.suites import stream
+
+    assert stream.ratio(3.0, 2.0) == 1.5
+    assert stream.ratio(None, 2.0) is None and stream.ratio(1.0, 0.0) is None
+    # first two mean 1.5, last two mean 3.5
+    assert stream.window_ratio([1.0, 2.0, 9.0, 3.0, 4.0], 2) == pytest.approx(3.5 / 1.5)
+    assert stream.window_ratio([1.0, 2.0, 3.0], 2) is None  # the windows would overlap
+    stats = stream.call_stats([0.1, 0.3, 0.1, 0.5])
+    assert stats["n_calls"] == 4 and stats["total_s"] == pytest.approx(1.0)
+    assert stats["rows_per_s"] == pytest.approx(4.0)
+    assert stats["median_call_s"] == pytest.approx(0.2) and stats["slowest_call_s"] == 0.5
+
+
+def _stream_seed(seed, mae_last, cost_ratio, speedup, pickle_ratio):
+    """A per-seed result of the stream suite with the given figures (2 quality batches)."""
+    calls = {"n_calls": 10, "total_s": 1.0, "rows_per_s": 10.0, "median_call_s": 0.1,
+             "slowest_call_s": 0.2}
+    run_ = {"n_samples": 0, "peak_growth_bytes": 2**20, "pickle_bytes": 1000, "n_leaves": 32}
+    return {"seed": seed,
+            "quality": {"mae_curve": [0.2, mae_last], "leaves_curve": [32, 32], "fit_mae": 0.2,
+                        "fit_n_leaves": 32, "river_mae": 0.25,
+                        "last_over_first": mae_last / 0.2, "last_over_fit": mae_last / 0.2,
+                        "last_over_river": mae_last / 0.25},
+            "cost": {"batch_seconds": [1.0] * 4, "first_window_mean_s": 1.0,
+                     "last_window_mean_s": cost_ratio, "last_over_first": cost_ratio,
+                     "n_leaves": 32},
+            "one_row": {"qbsp": calls, "sgd": calls, "qbsp_over_sgd": speedup},
+            "memory": {"short": run_, "long": run_, "pickle_ratio": pickle_ratio,
+                       "peak_growth_ratio": 1.0}}
+
+
+def test_stream_targets_met_only_when_every_seed_meets_them():
+    from benchmarks.suites import stream
+
+    sizes = dataclasses.replace(stream.QUICK, quality_batches=2, cost_batches=4,
+                                cost_window=2)
+    per_seed = [_stream_seed(0, 0.2, 1.2, 2.0, 1.0), _stream_seed(1, 0.21, 1.4, 0.5, 1.0)]
+    rows = {(r["section"], r["key"]): r for r in stream.target_rows(per_seed, sizes)}
+    assert len(rows) == len(stream.TARGETS)
+    assert rows["quality", "last_over_first"]["per_seed"] == [1.0, pytest.approx(1.05)]
+    assert not rows["quality", "last_over_first"]["met"]  # seed 1 got worse
+    assert rows["cost", "last_over_first"]["mean"] == pytest.approx(1.3)
+    assert not rows["cost", "last_over_first"]["met"]  # mean on target, seed 1 above it
+    assert not rows["one_row", "qbsp_over_sgd"]["met"]  # an at-least target
+    assert rows["memory", "pickle_ratio"]["met"]
+    assert rows["one_row", "qbsp_over_sgd"]["target"] == ">= 1"
+    assert "last 2 / the first 2" in rows["cost", "last_over_first"]["figure"]
+
+    data = {"sizes": dataclasses.asdict(sizes), "per_seed": per_seed,
+            "targets": stream.target_rows(per_seed, sizes)}
+    tables = stream.tables(data)
+    assert next(iter(tables)) == publish.HEADLINES["stream"][0]
+    assert "| Held-out MAE, last batch / first batch | 1.025 ± 0.03536 | <= 1 | no |" in (
+        tables["Targets of the online learner"])
