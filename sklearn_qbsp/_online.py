@@ -31,6 +31,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 from joblib import cpu_count
+from scipy.special import gammainccinv
 
 from ._smc import conditional_smc, stage_limits
 from ._tree import FlatTree, Particle, TreeData, presort
@@ -40,12 +41,17 @@ from .kernels.stats import leaf_sse
 
 #: InvGamma shape of the noise prior (SPEC 4).
 NOISE_SHAPE = 1.5
+#: Quantile of the noise prior placed at the least-squares residual variance.
+NOISE_QUANTILE = 0.9
 #: Floor on the residual variance, standardised units (a target fitted exactly by a line).
 MIN_SIGMA2 = 1e-6
 #: ``refresh_every="auto"`` refreshes once the pending points are this many times the memory,
 #: or :data:`MOVED_REFRESH_RATIO` times once extension has inserted cuts (the data moved).
 AUTO_REFRESH_RATIO = 2.0
 MOVED_REFRESH_RATIO = 0.5
+#: An inserted cut means the data moved when both its sides took in at least this fraction of
+#: a leaf's share of the pending weight (the boundary slivers of a stationary stream do not).
+MOVED_SHARE = 1.0 / 32.0
 
 
 @dataclass(frozen=True)
@@ -67,6 +73,7 @@ class Settings:
     refresh_every: int | str
     n_threads: int | None
     regrow_stages: int
+    prior_k: float
 
 
 @dataclass
@@ -99,6 +106,22 @@ def augmented(XT: np.ndarray) -> np.ndarray:
     if XT.shape[0] == 1:
         XT = np.vstack((XT, np.zeros_like(XT)))
     return np.ascontiguousarray(XT)
+
+
+def data_priors(XT: np.ndarray, Ys: np.ndarray, w: np.ndarray,
+                prior_k: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Priors of every output from weighted data (augmented scaled rows ``XT``, standardised
+    ``Ys``): the leaf-mean prior variance (BART's rule, ``(range / 2k)^2``), the InvGamma scale
+    of the noise prior (its 0.9 quantile at the least-squares residual variance) and that
+    residual variance."""
+    span = Ys.max(axis=0) - Ys.min(axis=0)
+    prior_sd = np.maximum(span, 1e-12) / (2.0 * prior_k)
+    root_w = np.sqrt(w)[:, None]
+    design = np.column_stack((np.ones(XT.shape[1]), XT.T)) * root_w
+    coef, *_ = np.linalg.lstsq(design, Ys * root_w, rcond=None)
+    resid = Ys * root_w - design @ coef
+    sigma2_hat = np.maximum((resid**2).sum(axis=0) / w.sum(), MIN_SIGMA2)
+    return prior_sd**2, sigma2_hat * gammainccinv(NOISE_SHAPE, NOISE_QUANTILE), sigma2_hat
 
 
 def pps_sample(w: np.ndarray, size: int,
@@ -408,7 +431,7 @@ class OnlineLearner:
         """
         every = self.settings.refresh_every
         if every == "auto":
-            moved = any(f is not None and f.any() for f in self.inserted)
+            moved = any(self._unchanged_cuts(j) is not None for j in range(self.n_outputs))
             ratio = MOVED_REFRESH_RATIO if moved else AUTO_REFRESH_RATIO
             return self.pending.n_points >= ratio * max(m.n_points for m in self.memories)
         return self.n_batches % every == 0
@@ -441,6 +464,13 @@ class OnlineLearner:
         points = [m.with_batch(self.pending.XT, self.pending.Y, self.pending.w)
                   for m in self.memories]
         extended, exact = list(self.trees), list(self.exact)
+        # The priors follow the data seen so far (memory + pending), so that a first batch of
+        # one row, or of a constant target, does not freeze them.
+        self.prior_var, self.noise_scale = self.prior_var.copy(), self.noise_scale.copy()
+        for j in range(self.n_outputs):
+            prior_var, noise_scale, _ = data_priors(augmented(points[j].XT), points[j].Y,
+                                                    points[j].w, s.prior_k)
+            self.prior_var[j], self.noise_scale[j] = prior_var[j], noise_scale[j]
         reference: list[Particle | None] = [None] * self.n_outputs
         n_threads = cpu_count() if s.n_threads is None else s.n_threads
         with ThreadPoolExecutor(n_threads) if n_threads > 1 else nullcontext() as pool:
@@ -476,13 +506,19 @@ class OnlineLearner:
         self.n_refreshes += 1
 
     def _unchanged_cuts(self, j: int) -> int | None:
-        """Cuts of tree ``j``, in birth order, before the first one extension inserted since
-        the last refresh (None if it inserted none): the part of the tree the new data left
-        as it was, which a refresh may keep."""
+        """Cuts of tree ``j``, in birth order, before the first one that extension inserted
+        since the last refresh and whose sides both took in :data:`MOVED_SHARE` of a leaf's
+        share of the pending weight (None if there is none): the part of the tree the new
+        data left as it was, which a refresh may keep. Slivers that extension cuts off at the
+        hulls' edges, as it does on any stationary stream, do not count; a region the stream
+        moved into does."""
         tree, inserted = self.trees[j], self.inserted[j]
         if tree is None or inserted is None:
             return None
+        share = MOVED_SHARE * self.pending.w.sum() / tree.n_leaves
         made = np.flatnonzero(inserted & (tree.left >= 0))
+        made = made[np.minimum(tree.stats[tree.left[made], 0],
+                               tree.stats[tree.right[made], 0]) >= share]
         return int((tree.left[made].min() - 1) // 2) if made.size else None
 
     def _set_ranking(self, data: TreeData, points: Memory, j: int,

@@ -6,18 +6,15 @@ from itertools import combinations
 from numbers import Integral, Real
 
 import numpy as np
-from scipy.special import gammainccinv
 from sklearn.base import BaseEstimator, RegressorMixin, _fit_context
 from sklearn.utils import check_random_state
 from sklearn.utils._param_validation import Interval, StrOptions
 from sklearn.utils.validation import _check_sample_weight, check_is_fitted, validate_data
 
-from ._online import MIN_SIGMA2, NOISE_SHAPE, OnlineLearner, Settings, augmented
+from ._online import OnlineLearner, Settings, augmented, data_priors
 from ._tree import FlatTree
 from .kernels.cut import route
 
-#: Quantile of the noise prior placed at the least-squares residual variance.
-_NOISE_QUANTILE = 0.9
 #: Attributes frozen at the first batch that every later batch is scaled with.
 _FROZEN = ("x_center_", "x_scale_", "y_center_", "y_scale_")
 
@@ -272,20 +269,20 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         state = {"n_outputs_": Y.shape[1], **self._scalers(X, Y, w)}
         XT = augmented(((X - state["x_center_"]) / state["x_scale_"]).T)
         pairs = np.array(list(combinations(range(XT.shape[0]), 2)), dtype=np.int64)
-        prior_var, sigma2_hat = self._priors(
-            XT, (Y - state["y_center_"]) / state["y_scale_"], w)
+        prior_var, noise_scale, sigma2_hat = data_priors(
+            XT, (Y - state["y_center_"]) / state["y_scale_"], w, self.prior_k)
         settings = Settings(
             n_particles=self.n_particles, n_stages=self.n_stages, budget=self.budget,
             budget_scale=self.budget_scale, max_leaf_nodes=self.max_leaf_nodes,
             min_split=float(self.min_samples_split), n_candidates=self.n_candidates,
             n_bins=self.n_bins, n_sweeps=self.n_sweeps, selection=self.selection,
             rank_weight=self.rank_weight, reservoir_size=self.reservoir_size,
-            refresh_every=self.refresh_every, n_threads=self.n_threads,
+            refresh_every=self.refresh_every, n_threads=self.n_threads, prior_k=self.prior_k,
             regrow_stages=self.regrow_stages)
         state["feature_pairs_"] = pairs
         state["_learner"] = OnlineLearner(
             settings, pairs, X.shape[1], state["y_center_"], state["y_scale_"], prior_var,
-            sigma2_hat * gammainccinv(NOISE_SHAPE, _NOISE_QUANTILE), sigma2_hat, rng)
+            noise_scale, sigma2_hat, rng)
         return state
 
     def _budget(self) -> float | None:
@@ -320,16 +317,6 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
             state[f"{name}_scale_"] = np.where(
                 scale > 1e-12 * np.maximum(1.0, np.abs(center)), scale, 1.0)
         return state
-
-    def _priors(self, XT, Ys, w):
-        """Leaf-mean prior variance (BART's rule) and least-squares residual variance."""
-        span = Ys.max(axis=0) - Ys.min(axis=0)
-        prior_sd = np.maximum(span, 1e-12) / (2.0 * self.prior_k)
-        design = np.column_stack((np.ones(XT.shape[1]), XT.T)) * np.sqrt(w)[:, None]
-        coef, *_ = np.linalg.lstsq(design, Ys * np.sqrt(w)[:, None], rcond=None)
-        resid = Ys * np.sqrt(w)[:, None] - design @ coef
-        sigma2_hat = np.maximum((resid**2).sum(axis=0) / w.sum(), MIN_SIGMA2)
-        return prior_sd**2, sigma2_hat
 
     def _routing(self, tree: FlatTree):
         """The tree's cuts in original feature units, for :func:`route` on raw ``X``."""

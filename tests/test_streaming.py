@@ -77,7 +77,8 @@ def test_memory_and_pickle_stay_bounded():
 def test_points_far_outside_get_their_own_cells():
     rng = np.random.default_rng(0)
     X = rng.uniform(0, 1, size=(2000, 2))
-    model = QBSPRegressor(max_leaf_nodes=8, random_state=0).fit(X, X[:, 0])
+    # A refresh on this batch (the default waits for more data, see test_online.py).
+    model = QBSPRegressor(max_leaf_nodes=8, refresh_every=1, random_state=0).fit(X, X[:, 0])
     far = rng.uniform(9, 10, size=(500, 2))
     model.partial_fit(far, np.full(500, 5.0))
     assert model.predict(far) == pytest.approx(np.full(500, 5.0), abs=0.05)
