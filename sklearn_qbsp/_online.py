@@ -313,8 +313,9 @@ def with_exact_cells(new: FlatTree, old: FlatTree,
 
 
 def leaf_memory(part: Particle, data: TreeData, reservoir_size: int,
-                rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Which of ``data``'s points to keep after a refresh, and their new weights.
+                rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Which of ``data``'s points to keep after a refresh, their new weights, and whether any
+    leaf had more than ``reservoir_size`` weighted points (so that some were dropped).
 
     Per leaf: a :func:`pps_sample` of ``reservoir_size`` points with Horvitz-Thompson weights,
     and the points on the leaf's hulls (weight zero unless sampled).
@@ -322,14 +323,16 @@ def leaf_memory(part: Particle, data: TreeData, reservoir_size: int,
     offsets, idx = part.hulls(data)
     n_pairs = data.n_pairs
     keep, weights = [], []
+    dropped = False
     for k in np.flatnonzero(part.left[:part.n_nodes] < 0):
         points = part.perm[0, part.seg[k, 0]:part.seg[k, 1]]
+        dropped |= int((data.w[points] > 0).sum()) > reservoir_size
         sampled, ht = pps_sample(data.w[points], reservoir_size, rng)
         chosen = points[sampled]
         hull = np.setdiff1d(idx[offsets[k, 0]:offsets[k, n_pairs]], chosen)
         keep.extend((chosen, hull))
         weights.extend((ht, np.zeros(hull.shape[0])))
-    return np.concatenate(keep).astype(np.int64), np.concatenate(weights)
+    return np.concatenate(keep).astype(np.int64), np.concatenate(weights), dropped
 
 
 def scaled_leaves(tree: FlatTree, XT: np.ndarray, pairs: np.ndarray) -> np.ndarray:
@@ -384,6 +387,8 @@ class OnlineLearner:
         self.n_seen = 0.0
         self.n_batches = 0
         self.n_refreshes = 0
+        # Whether the memory still holds every point seen, at its own weight.
+        self.complete = True
 
     @property
     def n_outputs(self) -> int:
@@ -472,6 +477,9 @@ class OnlineLearner:
                                                     points[j].w, s.prior_k)
             self.prior_var[j], self.noise_scale[j] = prior_var[j], noise_scale[j]
         reference: list[Particle | None] = [None] * self.n_outputs
+        # While the memory holds every point, regrowing the whole tree loses no exactness.
+        kept_stages = 0 if self.complete else max(s.n_stages - s.regrow_stages, 0)
+        complete = self.complete
         n_threads = cpu_count() if s.n_threads is None else s.n_threads
         with ThreadPoolExecutor(n_threads) if n_threads > 1 else nullcontext() as pool:
             for sweep in range(s.n_sweeps):
@@ -486,11 +494,11 @@ class OnlineLearner:
                     part = conditional_smc(data, stages, s.n_particles, self.rng,
                                            reference=reference[j], pool=pool,
                                            selection=s.selection,
-                                           kept_stages=max(s.n_stages - s.regrow_stages, 0),
+                                           kept_stages=kept_stages,
                                            kept_cuts=self._unchanged_cuts(j))
                     reference[j] = part
                     tree = FlatTree.from_particle(part, data)
-                    if extended[j] is not None:
+                    if extended[j] is not None and not self.complete:
                         tree, self.exact[j] = with_exact_cells(tree, extended[j], exact[j])
                     else:
                         # Fitted on every point there is: the statistics are exact.
@@ -500,9 +508,12 @@ class OnlineLearner:
                     self.trees[j] = replace(tree, sigma2=float(self.sigma2[j]))
                     if sweep == s.n_sweeps - 1:
                         data.sigma2 = float(self.sigma2[j])
-                        self.memories[j] = points[j].subset(
-                            *leaf_memory(part, data, s.reservoir_size, self.rng))
+                        keep, weights, dropped = leaf_memory(part, data, s.reservoir_size,
+                                                             self.rng)
+                        self.memories[j] = points[j].subset(keep, weights)
+                        complete &= not dropped
         self.pending = Memory.empty(self.n_features, self.n_outputs)
+        self.complete = complete
         self.n_refreshes += 1
 
     def _unchanged_cuts(self, j: int) -> int | None:

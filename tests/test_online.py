@@ -135,11 +135,16 @@ def test_one_row_batches_are_extension_only_until_a_refresh_is_due():
     assert model.trees_[0].stats[0, 0] == pytest.approx(1200)
 
 
-def test_a_stream_that_starts_with_one_row_learns_like_one_batch():
+@pytest.mark.parametrize("first", ["one row", "constant"])
+def test_a_stream_that_starts_with_one_row_or_a_constant_batch_learns_like_one_batch(first):
     X, y = _batches(2, 1, 2000)[0]
+    if first == "constant":
+        y = y.copy()
+        y[:50] = 1.0
+    step = 1 if first == "one row" else 50
     model = QBSPRegressor(random_state=0)
-    for i in range(2000):
-        model.partial_fit(X[i:i + 1], y[i:i + 1])
+    for i in range(0, 2000, step):
+        model.partial_fit(X[i:i + step], y[i:i + step])
     X_test = np.random.default_rng(9).uniform(-1, 1, size=(5000, 4))
     batch = QBSPRegressor(random_state=0).fit(X, y)
     streamed_r2 = r2_score(_target(X_test), model.predict(X_test))
