@@ -36,6 +36,7 @@ from scipy.special import gammainccinv
 from ._smc import conditional_smc, stage_limits
 from ._tree import FlatTree, Particle, TreeData, presort
 from .kernels import online as K
+from .kernels._arrays import DenseTree, PackedTree, Points
 from .kernels.cut import route
 from .kernels.stats import leaf_sse
 
@@ -183,8 +184,9 @@ def extend_tree(tree: FlatTree, exact: np.ndarray, inserted: np.ndarray, XT, y, 
     """
     stats = tree.stats.copy()
     absorbed = np.empty(XT.shape[1], dtype=bool)
-    K.absorb_interior(XT, y, w, pair_i, pair_j, tree.left, tree.pair, tree.cut, stats,
-                      tree.hull_offsets, tree.hull_vertices, absorbed)
+    K.absorb_interior(Points(XT, pair_i, pair_j, y, w),
+                      PackedTree(tree.left, tree.pair, tree.cut, stats, tree.hull_offsets,
+                                 tree.hull_vertices), absorbed)
     tree = replace(tree, stats=stats)
     if absorbed.all():
         return tree, exact, inserted
@@ -208,8 +210,9 @@ def extend_tree(tree: FlatTree, exact: np.ndarray, inserted: np.ndarray, XT, y, 
         hv = np.empty((cap, tree.hull_offsets.shape[1] - 1, v_max, 2))
         hn = np.zeros((cap, hv.shape[1]), dtype=np.int64)
         K.unpack_hulls(tree.hull_offsets, tree.hull_vertices, hv, hn)
-        n_nodes, status = K.extend(XT, y, w, pair_i, pair_j, left, right, parent, pair, cut,
-                                   times, stats, hv, hn, n, tree.clock, seed)
+        n_nodes, status = K.extend(
+            Points(XT, pair_i, pair_j, y, w),
+            DenseTree(left, right, parent, pair, cut, times, stats, hv, hn), n, tree.clock, seed)
         if status == K.OK:
             break
         if status == K.NEED_NODES:

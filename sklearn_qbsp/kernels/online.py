@@ -11,6 +11,7 @@ the point and it goes on into the child on its side of the cut.
 import numpy as np
 from numba import njit
 
+from ._arrays import NewHulls
 from .cut import sample_direction
 from .hull import hull_of_points, perimeter
 
@@ -95,8 +96,7 @@ def pack_hulls(hv, hn, order):
 
 
 @njit(cache=True, nogil=True)
-def absorb_interior(XT, y, w, pair_i, pair_j, left, pair, cut, stats, hull_offsets,
-                    hull_vertices, absorbed):
+def absorb_interior(points, tree, absorbed):
     """Take in the points that lie inside their leaf's hulls; flag them in ``absorbed``.
 
     A node's hulls contain its children's, so such a point lies inside every hull on its
@@ -104,9 +104,12 @@ def absorb_interior(XT, y, w, pair_i, pair_j, left, pair, cut, stats, hull_offse
     extending the tree to it only adds it to the statistics of the nodes on its path. It also
     stays on the same side of any parent inserted later for another point, since that cut
     leaves the node's old hulls whole on one side. So these points may be taken in first, and
-    only the others need the full :func:`extend`. ``hull_offsets``/``hull_vertices`` are a
-    fitted tree's packed hulls.
+    only the others need the full :func:`extend`. ``points`` is a
+    :data:`~sklearn_qbsp.kernels._arrays.Points`, ``tree`` a
+    :data:`~sklearn_qbsp.kernels._arrays.PackedTree` whose statistics are updated in place.
     """
+    XT, pair_i, pair_j, y, w = points
+    left, pair, cut, stats, hull_offsets, hull_vertices = tree
     n_pairs = pair_i.shape[0]
     for r in range(XT.shape[1]):
         k = 0
@@ -141,15 +144,18 @@ def absorb_interior(XT, y, w, pair_i, pair_j, left, pair, cut, stats, hull_offse
 
 
 @njit(cache=True, nogil=True)
-def extend(XT, y, w, pair_i, pair_j, left, right, parent, pair, cut, times, stats, hv, hn,
-           n_nodes, clock, seed):
+def extend(points, tree, n_nodes, clock, seed):
     """Extend the tree to the points ``XT[:, r]`` one at a time, in order.
 
     Node 0 must be the root; a parent inserted above the root becomes the new root (the caller
     renumbers nodes by birth, which puts it back at 0). Returns ``(n_nodes, status)``; on
     ``NEED_NODES`` or ``NEED_VERTICES`` the arrays were too small and are left half-updated:
     call again on a fresh copy with more room and the same seed, which reproduces the result.
+    ``points`` is a :data:`~sklearn_qbsp.kernels._arrays.Points` (the new points), ``tree`` a
+    :data:`~sklearn_qbsp.kernels._arrays.DenseTree` updated in place.
     """
+    XT, pair_i, pair_j, y, w = points
+    left, right, _, pair, cut, times, stats, hv, hn = tree
     np.random.seed(seed)
     n_pairs = pair_i.shape[0]
     v_max = hv.shape[2]
@@ -183,8 +189,8 @@ def extend(XT, y, w, pair_i, pair_j, left, right, parent, pair, cut, times, stat
                 if t_new < limit:
                     if n_nodes + 2 > left.shape[0]:
                         return n_nodes, NEED_NODES
-                    if _insert(XT, y, w, r, k, t_new, gain, total, mx, my, mn, pair_i, pair_j,
-                               left, right, parent, pair, cut, times, stats, hv, hn, n_nodes):
+                    if _insert(points, tree, r, k, t_new, gain, total, NewHulls(mx, my, mn),
+                               n_nodes):
                         if k == root:
                             root = n_nodes
                         n_nodes += 2
@@ -208,10 +214,14 @@ def extend(XT, y, w, pair_i, pair_j, left, right, parent, pair, cut, times, stat
 
 
 @njit(cache=True, nogil=True)
-def _insert(XT, y, w, r, k, t_new, gain, total, mx, my, mn, pair_i, pair_j, left, right,
-            parent, pair, cut, times, stats, hv, hn, n_nodes):
+def _insert(points, tree, r, k, t_new, gain, total, new_hulls, n_nodes):
     """Insert a parent above ``k`` at ``t_new`` whose cut separates point ``r`` from ``k``'s
-    block, with a new leaf for the point; returns False if no direction was found."""
+    block, with a new leaf for the point; returns False if no direction was found.
+    ``new_hulls`` are node ``k``'s hulls with the point (a
+    :data:`~sklearn_qbsp.kernels._arrays.NewHulls`)."""
+    XT, pair_i, pair_j, y, w = points
+    left, right, parent, pair, cut, times, stats, hv, hn = tree
+    mx, my, mn = new_hulls
     target = np.random.random() * total
     p = gain.shape[0] - 1
     acc = 0.0
