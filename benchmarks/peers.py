@@ -13,7 +13,7 @@ learners get one model per action, all trained on the same transitions.
   sample at a time;
 * :class:`AMF` - River's ``AMFRegressor`` (aggregated Mondrian forest), features scaled to
   [0, 1] with the training minimum and maximum, streamed;
-* :class:`QBSP` - :func:`sklearn_qbsp.rl.distill.default_student` fed with ``partial_fit``
+* :class:`QBSP` - :func:`sklearn_qbsp.rl.distillation.default_student` fed with ``partial_fit``
   in batches of 5,000 (the thesis' protocol).
 
 :func:`viper` is VIPER (Bastani et al., 2018): DAgger with Q-gap-weighted resampling into a
@@ -479,7 +479,7 @@ class AMF(_RiverPeer):
 
 
 class QBSP(Peer):
-    """:func:`sklearn_qbsp.rl.distill.default_student` streamed with ``partial_fit``.
+    """:func:`sklearn_qbsp.rl.distillation.default_student` streamed with ``partial_fit``.
 
     Parameters
     ----------
@@ -498,7 +498,7 @@ class QBSP(Peer):
         self.seed, self.batch, self.estimator = seed, batch, estimator
 
     def fit(self, S, Q):
-        from sklearn_qbsp.rl.distill import default_student
+        from sklearn_qbsp.rl.distillation import default_student
 
         self.n_actions = Q.shape[1]
         self.model_ = default_student(self.n_actions, self.seed) if self.estimator is None \
@@ -585,7 +585,7 @@ def viper(env_id: str, oracle=None, max_leaf_nodes: int = 32, iterations: int = 
         A gymnasium environment with Box observations and Discrete actions.
     oracle : str, callable, torch module or None, default=None
         The teacher (None: the shipped oracle of ``env_id``), as in
-        :func:`sklearn_qbsp.rl.distill.distill`.
+        :func:`sklearn_qbsp.rl.distill`.
     max_leaf_nodes : int, default=32
         Leaf budget of the tree.
     iterations : int, default=8
@@ -608,8 +608,8 @@ def viper(env_id: str, oracle=None, max_leaf_nodes: int = 32, iterations: int = 
     history : list of dict
         Only with ``return_history=True``.
     """
+    from sklearn_qbsp.rl import as_oracle
     from sklearn_qbsp.rl.evaluate import evaluate_policy
-    from sklearn_qbsp.rl.oracle import as_oracle
     from sklearn_qbsp.rl.rollouts import RolloutStream
 
     teacher = as_oracle(env_id if oracle is None else oracle)

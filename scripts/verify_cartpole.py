@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import z3
 
-from sklearn_qbsp.rl.distill import distill
+from sklearn_qbsp.rl import distill
 from sklearn_qbsp.verify import (
     as_policy,
     bounded_safety,

@@ -32,7 +32,7 @@ def _distill(args) -> None:
     import joblib
 
     from .export import export_text
-    from .rl.distill import distill
+    from .rl import distill
     from .rl.evaluate import evaluate_policy
     from .rl.oracle import load_oracle
 

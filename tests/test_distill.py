@@ -8,7 +8,7 @@ pytest.importorskip("gymnasium")
 
 from sklearn_qbsp import DuelingQBSPRegressor, QBSPRegressor
 from sklearn_qbsp.cli import main
-from sklearn_qbsp.rl.distill import default_student, distill, q_gap_weights
+from sklearn_qbsp.rl.distillation import default_student, distill, q_gap_weights
 from sklearn_qbsp.rl.oracle import load_oracle
 from sklearn_qbsp.rl.rollouts import RolloutStream
 

@@ -2,7 +2,7 @@
 (thesis table 4.7), and APER against leaves.
 
 Per environment and seed: the shipped DQN oracle; Q-BSP distilled with
-:func:`sklearn_qbsp.rl.distill.distill` (DAgger, the package's defaults, best iterate chosen
+:func:`sklearn_qbsp.rl.distill` (DAgger, the package's defaults, best iterate chosen
 on its own evaluation seeds); VIPER (:func:`benchmarks.peers.viper`) at Q-BSP's leaf count;
 and the Q-function peers of the fidelity suite (trained on the same oracle transitions,
 :func:`benchmarks.suites.fidelity.train_models`) played greedily on their Q-hat. Every model
@@ -80,8 +80,7 @@ def _record(rows: dict, name: str, result: dict[str, Any], leaves: int | None,
 def run(ctx: Context) -> dict:
     """Distil, train, play every model on every environment and seed; save tables and plot."""
     from sklearn_qbsp.dueling import DuelingQBSPRegressor
-    from sklearn_qbsp.rl.distill import distill
-    from sklearn_qbsp.rl.oracle import load_oracle
+    from sklearn_qbsp.rl import distill, load_oracle
 
     size = dict(QUICK if ctx.quick else FULL)
     ctx.extra_stamp["weka"] = weka_version()

@@ -25,7 +25,7 @@ import numpy as np
 
 from sklearn_qbsp.cli import names
 from sklearn_qbsp.inspection import METHOD_LABELS
-from sklearn_qbsp.rl.influence import policy_influence
+from sklearn_qbsp.rl import policy_influence
 from sklearn_qbsp.rl.oracle import load_oracle
 
 from .._common import Context, log, markdown_table, mean_std

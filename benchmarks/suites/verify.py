@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 from sklearn.tree import DecisionTreeClassifier
 
-from sklearn_qbsp.rl.distill import distill
+from sklearn_qbsp.rl import distill
 from sklearn_qbsp.rl.evaluate import evaluate_policy
 from sklearn_qbsp.verify import as_policy, bounded_safety, cartpole_linear, sampled_violation
 
