@@ -44,7 +44,7 @@ def action_scores(estimator, X) -> np.ndarray:
     return np.asarray(scores).reshape(len(X), -1)
 
 
-def greedy_actions(estimator, X) -> np.ndarray:
+def estimator_greedy_actions(estimator, X) -> np.ndarray:
     """The greedy action of a fitted Q-model (or an action classifier) on each state.
 
     The argmax of :func:`action_scores`, ties to the lowest action as in :func:`numpy.argmax`;
@@ -74,7 +74,7 @@ def action_agreement_score(estimator, X, Q) -> float:
 
     A scorer (``scorer(estimator, X, y)``, greater is better).
     """
-    return float(np.mean(greedy_actions(estimator, X) == np.asarray(Q).argmax(axis=1)))
+    return float(np.mean(estimator_greedy_actions(estimator, X) == np.asarray(Q).argmax(axis=1)))
 
 
 def _relative(values: np.ndarray) -> np.ndarray:

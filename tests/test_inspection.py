@@ -9,8 +9,8 @@ import torch
 from sklearn_qbsp import DuelingQBSPRegressor, QBSPRegressor
 from sklearn_qbsp.inspection import (
     action_agreement_score,
+    estimator_greedy_actions,
     feature_influence,
-    greedy_actions,
     q_fidelity_score,
 )
 from sklearn_qbsp.rl.influence import integrated_gradients, policy_influence
@@ -63,7 +63,7 @@ def test_dueling_impurity_comes_from_the_trees_that_act():
     Q = Q + 5.0 * X[:, [2]]  # a value term in x2 that no action depends on
     model = DuelingQBSPRegressor(8, 8, n_particles=4, random_state=0).fit(X, Q)
     influence = feature_influence(model, X, Q, n_repeats=2, random_state=0)
-    assert np.array_equal(greedy_actions(model, X), model.predict_advantage(X).argmax(1))
+    assert np.array_equal(estimator_greedy_actions(model, X), model.predict_advantage(X).argmax(1))
     assert influence.ranks["impurity"][2] == 3
     assert influence.ranks["permutation_fidelity"][2] == 1  # the Q-values do depend on it
 

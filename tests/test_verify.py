@@ -16,8 +16,8 @@ from sklearn_qbsp.verify import (  # noqa: E402
     bounded_safety,
     cartpole_linear,
     find_invariant,
-    greedy_actions,
     inductive_invariant,
+    policy_greedy_actions,
     sampled_violation,
     simulate,
     verification_time_curve,
@@ -69,7 +69,7 @@ def test_encoding_takes_the_models_action(models, name):
     model = models[name]
     policy = as_policy(model)
     states = _states(1, 500)
-    expected = greedy_actions(model, states)
+    expected = policy_greedy_actions(model, states)
     assert 0.2 < expected.mean() < 0.8  # both actions occur
     np.testing.assert_array_equal(policy.act(states), expected)
     encoder = PolicyEncoder(policy)
@@ -103,7 +103,7 @@ def test_pruning_to_a_box_keeps_the_action(models, name):
         step = encoder.encode(x, center - half, center + half, f"b{b}")
         kept.append(step.n_leaves)
         states = center + half * rng.uniform(-1, 1, size=(10, 4))
-        expected = greedy_actions(model, states)
+        expected = policy_greedy_actions(model, states)
         solver = z3.Solver()
         solver.add(*step.constraints)
         for state, a in zip(states, expected, strict=True):
@@ -222,7 +222,7 @@ def test_sklearn_trees_take_the_models_action():
         policy = as_policy(model)
         assert len(policy.trees) == 1
         states = np.vstack((_states(9, 2000), _threshold_states(model)))
-        expected = greedy_actions(model, states)
+        expected = policy_greedy_actions(model, states)
         if hasattr(model, "classes_"):
             np.testing.assert_array_equal(expected, model.predict(states))
         else:

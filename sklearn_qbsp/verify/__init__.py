@@ -15,7 +15,7 @@ Euler step.
 
 from .dynamics import ReachBounds, cartpole_linear, sampled_violation, simulate
 from .encode import PolicyEncoder, StepEncoding
-from .policy import LinearTree, TreePolicy, as_policy, greedy_actions
+from .policy import LinearTree, TreePolicy, as_policy, policy_greedy_actions
 from .safety import (
     InvariantResult,
     InvariantSearch,
@@ -40,8 +40,8 @@ __all__ = [
     "bounded_safety",
     "cartpole_linear",
     "find_invariant",
-    "greedy_actions",
     "inductive_invariant",
+    "policy_greedy_actions",
     "sampled_violation",
     "simulate",
     "template_directions",

@@ -7,7 +7,7 @@ from fractions import Fraction
 
 import numpy as np
 
-from .policy import greedy_actions
+from .policy import policy_greedy_actions
 
 #: Relative padding of float interval bounds, far above their rounding error.
 _PAD = 1e-9
@@ -66,7 +66,7 @@ def simulate(policy, A, B, action_forces, x0, horizon: int) -> tuple[np.ndarray,
     Parameters
     ----------
     policy : TreePolicy or fitted regressor
-        Acts through :func:`~sklearn_qbsp.verify.greedy_actions`, that is through the model's
+        Acts through :func:`~sklearn_qbsp.verify.policy_greedy_actions`, that is through the model's
         own ``predict``.
     A : array-like of shape (n_features, n_features)
     B : array-like of shape (n_features,)
@@ -88,7 +88,7 @@ def simulate(policy, A, B, action_forces, x0, horizon: int) -> tuple[np.ndarray,
     states = [np.asarray(x0, dtype=np.float64)]
     actions = []
     for _ in range(horizon):
-        a = int(greedy_actions(policy, states[-1][None])[0])
+        a = int(policy_greedy_actions(policy, states[-1][None])[0])
         actions.append(a)
         states.append(A @ states[-1] + B * forces[a])
     return np.array(states), np.array(actions, dtype=np.int64)
@@ -101,7 +101,7 @@ def sampled_violation(policy, A, B, action_forces, init_box, angle_index: int, b
 
     A quick falsifier beside :func:`~sklearn_qbsp.verify.bounded_safety`: all samples step in
     lockstep through ``x_{t+1} = A x_t + B * action_forces[pi(x_t)]``, the policy acting by
-    :func:`~sklearn_qbsp.verify.greedy_actions`.
+    :func:`~sklearn_qbsp.verify.policy_greedy_actions`.
 
     Parameters
     ----------
@@ -137,7 +137,7 @@ def sampled_violation(policy, A, B, action_forces, init_box, angle_index: int, b
     X0 = np.random.default_rng(seed).uniform(box[:, 0], box[:, 1], size=(n_samples, len(box)))
     X, worst = X0.copy(), 0.0
     for step in range(1, steps + 1):
-        X = X @ A.T + np.outer(forces[greedy_actions(policy, X)], B)
+        X = X @ A.T + np.outer(forces[policy_greedy_actions(policy, X)], B)
         angle = np.abs(X[:, angle_index])
         worst = max(worst, float(angle.max()))
         broken = np.flatnonzero(angle > bound)

@@ -18,7 +18,7 @@ from sklearn.utils.validation import check_is_fitted
 
 from ..dueling import DuelingQBSPRegressor
 from ..forest import QBSPForestRegressor
-from ..inspection import greedy_actions as _model_greedy_actions
+from ..inspection import estimator_greedy_actions
 from ..tree import QBSPRegressor
 
 
@@ -188,7 +188,7 @@ DecisionTreeClassifier or DecisionTreeRegressor
     Returns
     -------
     policy : TreePolicy
-        Takes the action ``greedy_actions(model, X)`` takes, reading the model's float cut
+        Takes the action ``policy_greedy_actions(model, X)`` takes, reading the model's float cut
         coefficients and leaf values as exact numbers. A scikit-learn tree compares
         ``float32(x_j) <= threshold`` (it casts the states to float32); each threshold is
         replaced by the float64 that makes ``x_j <= threshold'`` the same test on every
@@ -302,16 +302,14 @@ def _check_actions(n_outputs: int) -> None:
                          f"{n_outputs}")
 
 
-def greedy_actions(model, X) -> np.ndarray:
-    """The action a model takes in every row of ``X``, computed by the model itself.
+def policy_greedy_actions(policy, X) -> np.ndarray:
+    """The action a tree policy or a fitted model takes in every row of ``X``.
 
     Parameters
     ----------
-    model : TreePolicy, fitted regressor or fitted classifier
-        A :class:`TreePolicy` acts by :meth:`TreePolicy.act`; a
-        :class:`~sklearn_qbsp.DuelingQBSPRegressor` by the argmax of ``predict_advantage``;
-        a classifier by ``predict`` (its classes are the actions); any other regressor by
-        the argmax of ``predict``.
+    policy : TreePolicy, fitted regressor or fitted classifier
+        A :class:`TreePolicy` acts by :meth:`TreePolicy.act`; a model acts by itself, through
+        :func:`~sklearn_qbsp.inspection.estimator_greedy_actions`.
     X : array-like of shape (n_samples, n_features)
         States.
 
@@ -320,6 +318,6 @@ def greedy_actions(model, X) -> np.ndarray:
     actions : ndarray of shape (n_samples,)
     """
     X = np.atleast_2d(np.asarray(X, dtype=np.float64))
-    if isinstance(model, TreePolicy):
-        return model.act(X)
-    return _model_greedy_actions(model, X)
+    if isinstance(policy, TreePolicy):
+        return policy.act(X)
+    return estimator_greedy_actions(policy, X)
