@@ -26,7 +26,8 @@ class DuelingQBSPRegressor(RegressorMixin, BaseEstimator):
     dueling network, this estimator fits one tree to the state value ``V = mean_a Q`` and the
     advantages ``A = Q - V`` separately: with two actions a single tree fits the gap
     ``Q_0 - Q_1``; with more, one tree per action fits ``A_a`` (with the ranking term across
-    them). The greedy action is the argmax of the advantage trees alone.
+    them). The greedy action is the argmax of the advantage trees alone. A single action is
+    accepted: its advantage is zero and the value tree is the model.
 
     Parameters
     ----------
@@ -88,6 +89,7 @@ selection, reservoir_size, refresh_every, regrow_stages, n_threads
         return tags
 
     def _targets(self, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        # One action is a Markov reward process: V = Q and the advantage tree fits zeros.
         value = Q.mean(axis=1)
         if Q.shape[1] == 2:
             return value, Q[:, 0] - Q[:, 1]
@@ -96,9 +98,9 @@ selection, reservoir_size, refresh_every, regrow_stages, n_threads
     def _validate(self, X, Q, first: bool):
         X, Q = validate_data(self, X, Q, reset=first, multi_output=True, y_numeric=True,
                              dtype=np.float64)
-        if Q.ndim != 2 or Q.shape[1] < 2:
-            raise ValueError("DuelingQBSPRegressor needs Q-values of at least two actions, "
-                             f"got y of shape {Q.shape}")
+        if Q.ndim != 2:
+            raise ValueError("DuelingQBSPRegressor needs Q-values of shape (n_samples, "
+                             f"n_actions), got y of shape {Q.shape}")
         if not first and Q.shape[1] != self.n_outputs_:
             raise ValueError(f"y has {Q.shape[1]} actions but DuelingQBSPRegressor was fitted "
                              f"with {self.n_outputs_}.")
@@ -205,6 +207,25 @@ selection, reservoir_size, refresh_every, regrow_stages, n_threads
         if self.n_outputs_ == 2:
             adv_std = np.column_stack((adv_std, adv_std)) / 2
         return q, np.sqrt(value_std[:, None] ** 2 + adv_std**2)
+
+    def apply(self, X) -> np.ndarray:
+        """Index of the leaf each sample reaches in the value tree and in the advantage trees.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features)
+            States.
+
+        Returns
+        -------
+        leaves : ndarray of shape (n_samples, 1 + n_advantage_trees)
+            Column 0 indexes the nodes of ``value_``'s tree, the others those of
+            ``advantage_``'s trees in order: one column (the gap ``Q_0 - Q_1``) with two
+            actions, one per action otherwise.
+        """
+        check_is_fitted(self)
+        X = validate_data(self, X, reset=False, dtype=np.float64)
+        return np.column_stack((self.value_.apply(X), self.advantage_.apply(X)))
 
     def get_n_leaves(self) -> int:
         """Leaves of the value and advantage trees together."""

@@ -47,7 +47,11 @@ def test_dueling_regressor_keeps_the_greedy_action_where_per_action_trees_lose_i
     assert agreement(dueling) > 0.9 > 0.6 > agreement(per_action)
     mean, std = dueling.predict(X_test, return_std=True)
     assert mean.shape == std.shape == Q_test.shape and np.all(std > 0)
-    with pytest.raises(ValueError, match="at least two actions"):
+    leaves = dueling.apply(X_test)
+    assert leaves.shape == (len(X_test), 2)
+    np.testing.assert_array_equal(leaves[:, 0], dueling.value_.apply(X_test))
+    np.testing.assert_array_equal(leaves[:, 1], dueling.advantage_.apply(X_test))
+    with pytest.raises(ValueError, match=r"shape \(n_samples, n_actions\)"):
         DuelingQBSPRegressor().fit(X, Q[:, 0])
 
 

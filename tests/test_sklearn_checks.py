@@ -2,7 +2,7 @@
 
 from sklearn.utils.estimator_checks import parametrize_with_checks
 
-from sklearn_qbsp import QBSPForestRegressor, QBSPRegressor
+from sklearn_qbsp import DuelingQBSPRegressor, QBSPForestRegressor, QBSPRegressor
 
 SUM_FOREST = QBSPForestRegressor(n_estimators=3, combine="sum", n_particles=5, random_state=0)
 
@@ -23,6 +23,8 @@ def _expected_failures(estimator):
     QBSPRegressor(),
     QBSPForestRegressor(n_estimators=3, n_particles=5, random_state=0),
     SUM_FOREST,
+    # Multi-output only: the checks fit it Q-values of one action, shape (n, 1).
+    DuelingQBSPRegressor(n_particles=5, random_state=0),
 ], expected_failed_checks=_expected_failures)
 def test_sklearn_compatible(estimator, check):
     check(estimator)
