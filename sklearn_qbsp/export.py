@@ -26,25 +26,62 @@ def oblique_rule(model, tree, node: int, feature_names) -> tuple[list[tuple[floa
     return terms, float(t)
 
 
-def _format_rule(terms, threshold, decimals: int) -> str:
-    if len(terms) == 1:
-        coef, name = terms[0]
-        op = "<=" if coef > 0 else ">="
-        return f"{name} {op} {threshold / coef:.{decimals}f}"
-    parts = []
-    for a, (coef, name) in enumerate(terms):
-        sign = "-" if coef < 0 else ("+" if a else "")
-        sep = " " if a else ""
-        parts.append(f"{sep}{sign}{' ' if a else ''}{abs(coef):.{decimals}f}*{name}")
-    return f"{''.join(parts)} <= {threshold:.{decimals}f}"
+def _format_rule(terms, threshold: float, digits: int) -> tuple[str, str]:
+    """A cut as the rule its left rows satisfy and the rule its right rows satisfy.
+
+    The rule is divided by its largest coefficient, so it reads ``x <= t`` with a correction
+    ``+ b*y`` of ``|b| <= 1``; dividing by a negative coefficient turns ``<=`` into ``>=``.
+    Numbers keep ``digits`` significant digits, so a small coefficient prints as what it is.
+    """
+    lead = max(range(len(terms)), key=lambda i: abs(terms[i][0]))
+    scale, name = terms[lead]
+    ratios = [(coef / scale, other) for i, (coef, other) in enumerate(terms) if i != lead]
+    others = "".join(f" {'-' if ratio < 0 else '+'} {abs(ratio):.{digits}g}*{other}"
+                     for ratio, other in ratios)
+    # Adding 0.0 turns a threshold of -0.0 into 0.0, which prints without the sign.
+    bound = f"{threshold / scale + 0.0:.{digits}g}"
+    satisfied, violated = ("<=", ">") if scale > 0 else (">=", "<")
+    return (f"{name}{others} {satisfied} {bound}", f"{name}{others} {violated} {bound}")
 
 
-def export_text(model, feature_names=None, output_names=None, decimals: int = 3) -> str:
+def _node_texts(regressor: QBSPRegressor, j: int, feature_names,
+                digits: int) -> list[tuple[str, str]]:
+    """Text of every node of output tree ``j``: an internal node's rules for its left and
+    right rows (:func:`_format_rule`), a leaf's ``value: v`` and its weight.
+
+    A leaf's weight reads ``samples: n`` when every leaf of the tree holds an integer weight
+    (unit or repeat-count sample weights) and ``weight: w`` otherwise.
+    """
+    tree = regressor.trees_[j]
+    names = [*feature_names, "1"]
+    values = regressor.y_center_[j] + regressor.y_scale_[j] * tree.node_mean()
+    weights = tree.stats[:, 0]
+    counted = np.array_equal(weights, np.round(weights))
+    return [(f"value: {values[k]:.{digits}g}",
+             f"samples: {weights[k]:.0f}" if counted else f"weight: {weights[k]:.{digits}g}")
+            if tree.left[k] < 0 else
+            _format_rule(*oblique_rule(regressor, tree, k, names), digits)
+            for k in range(tree.n_nodes)]
+
+
+def _feature_names(model, feature_names) -> list[str]:
+    """``feature_names``, else the model's ``feature_names_in_``, else ``x0, x1, ...``."""
+    if feature_names is None:
+        feature_names = getattr(model, "feature_names_in_", None)
+    return _checked_names(feature_names, model.n_features_in_, "x{}", "feature_names",
+                          "features")
+
+
+def export_text(model, feature_names=None, output_names=None, digits: int = 4) -> str:
     """Text rendering of every output tree of a fitted model, cuts in original units.
 
-    Each cut reads ``a*x1 + b*x2 <= t`` with ``a^2 + b^2 = 1`` (a cut on a single feature reads
-    ``x1 <= t``); the left branch holds the rows that satisfy it. Leaves show the posterior
-    mean and the weighted number of training samples.
+    Every internal node prints two branch lines in the style of
+    :func:`sklearn.tree.export_text`: the rule of its left rows, then, after the left
+    subtree, the rule of its right rows. A cut reads ``x1 + b*x2 <= t`` (or ``>=``) with
+    ``|b| <= 1``, ``x1`` the feature of the larger coefficient, and a cut on one feature
+    ``x1 <= t``; a term whose coefficient is exactly zero is left out. Leaves show the
+    posterior mean and the weight of their training rows: ``samples: n`` when every leaf
+    of the tree holds an integer weight, ``weight: w`` otherwise.
 
     Parameters
     ----------
@@ -52,70 +89,74 @@ def export_text(model, feature_names=None, output_names=None, decimals: int = 3)
         A fitted model. A dueling model prints its value tree, then its advantage trees; a
         forest prints one block per tree (and per output).
     feature_names : sequence of str, default=None
-        Names of the features; ``x0, x1, ...`` when omitted.
+        Names of the features; the model's ``feature_names_in_`` (a fit on a pandas
+        DataFrame) when omitted, else ``x0, x1, ...``.
     output_names : sequence of str, default=None
         Names of the outputs, one block each; ``output 0, ...`` when omitted.
-    decimals : int, default=3
-        Digits after the decimal point.
+    digits : int, default=4
+        Significant digits of every printed number.
 
     Returns
     -------
     text : str
-        The rules, one line per node.
+        The rules, one line per branch and leaf.
     """
     check_is_fitted(model)
+    feature_names = _feature_names(model, feature_names)
     if hasattr(model, "value_"):
-        return _export_dueling(model, feature_names, output_names, decimals)
+        return _export_dueling(model, feature_names, output_names, digits)
     if hasattr(model, "estimators_"):
-        return _export_forest(model, feature_names, output_names, decimals)
-    feature_names = _checked_names(feature_names, model.n_features_in_, "x{}", "feature_names",
-                           "features")
+        return _export_forest(model, feature_names, output_names, digits)
     output_names = _checked_names(output_names, model.n_outputs_, "output {}", "output_names",
-                          "outputs")
-    names = [*feature_names, "1"]
+                                  "outputs")
     lines = []
-    for j, tree in enumerate(model.trees_):
+    for j in range(model.n_outputs_):
         if model.n_outputs_ > 1:
             lines.append(f"{output_names[j]}:")
-        values = model.y_center_[j] + model.y_scale_[j] * tree.node_mean()
-        stack = [(0, 0, "")]
+        tree = model.trees_[j]
+        texts = _node_texts(model, j, feature_names, digits)
+        # Pending lines and nodes, last first: a right branch's line waits for the left
+        # subtree, as in scikit-learn's export_text.
+        stack: list[tuple[int, int] | str] = [(0, 0)]
         while stack:
-            node, depth, prefix = stack.pop()
-            pad = "|   " * depth
-            if tree.left[node] < 0:
-                lines.append(f"{pad}{prefix}value: {values[node]:.{decimals}f} "
-                             f"(samples: {tree.stats[node, 0]:.6g})")
+            item = stack.pop()
+            if isinstance(item, str):
+                lines.append(item)
                 continue
-            terms, thr = oblique_rule(model, tree, node, names)
-            rule = _format_rule(terms, thr, decimals)
-            lines.append(f"{pad}{prefix}{rule}")
-            stack.append((tree.right[node], depth + 1, "else: "))
-            stack.append((tree.left[node], depth + 1, ""))
+            node, depth = item
+            pad = "|   " * depth + "|--- "
+            first, second = texts[node]
+            if tree.left[node] < 0:
+                lines.append(f"{pad}{first} ({second})")
+                continue
+            lines.append(f"{pad}{first}")
+            stack += [(tree.right[node], depth + 1), f"{pad}{second}",
+                      (tree.left[node], depth + 1)]
     return "\n".join(lines) + "\n"
 
 
-def _export_dueling(model, feature_names, output_names, decimals: int) -> str:
+def _export_dueling(model, feature_names, output_names, digits: int) -> str:
     """Value tree, then advantage trees: ``Q(s, a) = V(s) + A(s, a)``."""
     n_actions = model.n_outputs_
     output_names = _checked_names(output_names, n_actions, "action {}", "output_names", "actions")
     text = ["Q(s, a) = V(s) + A(s, a); the greedy action maximises A.\n",
-            "V (state value):\n", export_text(model.value_, feature_names, decimals=decimals)]
+            "V (state value):\n", export_text(model.value_, feature_names, digits=digits)]
     if n_actions == 2:
         text += [f"{output_names[0]} - {output_names[1]} (the Q gap; A = +/- gap / 2):\n",
-                 export_text(model.advantage_, feature_names, decimals=decimals)]
+                 export_text(model.advantage_, feature_names, digits=digits)]
     else:
         text.append(export_text(model.advantage_, feature_names,
-                                [f"A({name})" for name in output_names], decimals))
+                                [f"A({name})" for name in output_names], digits))
     return "".join(text)
 
 
-def _export_forest(model, feature_names, output_names, decimals: int) -> str:
+def _export_forest(model, feature_names, output_names, digits: int) -> str:
     """One block per tree of a forest, each holding one block per output."""
     n = len(model.estimators_)
     combined = "their mean" if model.combine == "mean" else "their sum"
     text = [f"{n} trees per output; the prediction is {combined}.\n"]
     for i, tree in enumerate(model.estimators_):
-        block = export_text(tree, feature_names, output_names, decimals)
+        block = export_text(tree, feature_names, output_names, digits)
         text += [f"tree {i}:\n", *(f"    {line}\n" for line in block.splitlines())]
     return "".join(text)
 
@@ -165,16 +206,12 @@ def _tree_blocks(model, output_names=None) -> list[tuple[str, QBSPRegressor, int
     return [(name, model, j) for j, name in enumerate(names)]
 
 
-def _node_labels(regressor: QBSPRegressor, j: int, feature_names, decimals: int) -> list[str]:
-    """Text of every node of output tree ``j``: the cut of an internal node as
-    :func:`export_text` prints it, ``value: v`` and ``samples: n`` lines for a leaf."""
-    tree = regressor.trees_[j]
-    names = [*feature_names, "1"]
-    values = regressor.y_center_[j] + regressor.y_scale_[j] * tree.node_mean()
-    return [f"value: {values[k]:.{decimals}f}\nsamples: {tree.stats[k, 0]:.6g}"
-            if tree.left[k] < 0 else
-            _format_rule(*oblique_rule(regressor, tree, k, names), decimals)
-            for k in range(tree.n_nodes)]
+def _node_labels(regressor: QBSPRegressor, j: int, feature_names, digits: int) -> list[str]:
+    """Label of every node of output tree ``j``: an internal node's cut as the rule of its
+    left rows, a leaf's value and weight on two lines (see :func:`export_text`)."""
+    return [f"{first}\n{second}" if regressor.trees_[j].left[k] < 0 else first
+            for k, (first, second) in enumerate(_node_texts(regressor, j, feature_names,
+                                                            digits))]
 
 
 def _dot_string(text: str) -> str:
@@ -183,13 +220,13 @@ def _dot_string(text: str) -> str:
     return f'"{escaped}"'
 
 
-def export_graphviz(model, feature_names=None, output_names=None, decimals: int = 3) -> str:
+def export_graphviz(model, feature_names=None, output_names=None, digits: int = 4) -> str:
     """DOT source of every tree of a fitted model, for Graphviz.
 
     Each tree is one cluster of the digraph: internal nodes show their cut as
     :func:`export_text` prints it, with the edge to the rows that satisfy it labelled
-    ``yes`` and the other ``no``; leaves show the posterior mean and the weighted number of
-    training samples. Render with ``dot -Tpng tree.dot -o tree.png``, or
+    ``yes`` and the other ``no``; leaves show the posterior mean and the weight of their
+    training rows. Render with ``dot -Tpng tree.dot -o tree.png``, or
     ``graphviz.Source(text)``.
 
     Parameters
@@ -198,11 +235,12 @@ def export_graphviz(model, feature_names=None, output_names=None, decimals: int 
         A fitted model; a dueling model gets a cluster for its value tree and one per
         advantage tree, a forest one per tree and output.
     feature_names : sequence of str, default=None
-        Names of the features; ``x0, x1, ...`` when omitted.
+        Names of the features; the model's ``feature_names_in_`` when omitted, else
+        ``x0, x1, ...``.
     output_names : sequence of str, default=None
         Names of the outputs (actions, for a dueling model), used in the cluster titles.
-    decimals : int, default=3
-        Digits after the decimal point.
+    digits : int, default=4
+        Significant digits of every printed number.
 
     Returns
     -------
@@ -210,8 +248,7 @@ def export_graphviz(model, feature_names=None, output_names=None, decimals: int 
         The DOT source of one ``digraph``.
     """
     blocks = _tree_blocks(model, output_names)
-    feature_names = _checked_names(feature_names, model.n_features_in_, "x{}",
-                                   "feature_names", "features")
+    feature_names = _feature_names(model, feature_names)
     lines = ["digraph QBSP {",
              '    graph [fontname="Helvetica"];',
              '    node [shape=box, style="rounded,filled", fillcolor=white, '
@@ -220,7 +257,7 @@ def export_graphviz(model, feature_names=None, output_names=None, decimals: int 
     for b, (title, regressor, j) in enumerate(blocks):
         tree = regressor.trees_[j]
         lines += [f"    subgraph cluster_{b} {{", f"        label={_dot_string(title)};"]
-        for k, label in enumerate(_node_labels(regressor, j, feature_names, decimals)):
+        for k, label in enumerate(_node_labels(regressor, j, feature_names, digits)):
             fill = ', fillcolor="#dbe9f6"' if tree.left[k] < 0 else ""
             lines.append(f"        t{b}_n{k} [label={_dot_string(label)}{fill}];")
         for k in np.flatnonzero(tree.left >= 0):

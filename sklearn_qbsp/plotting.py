@@ -19,7 +19,7 @@ from matplotlib.patches import Patch
 from sklearn.utils.validation import check_is_fitted
 
 from ._tree import FlatTree
-from .export import _checked_names, _node_labels, _tree_blocks
+from .export import _checked_names, _feature_names, _node_labels, _tree_blocks
 from .inspection import action_scores
 from .tree import QBSPRegressor
 
@@ -32,14 +32,14 @@ _ACTION_COLORS = ("#0072B2", "#E69F00", "#009E73", "#CC79A7", "#56B4E9", "#D55E0
 
 
 def plot_tree(model, output: int = 0, feature_names=None, ax: Axes | None = None, *,
-              output_names=None, decimals: int = 3) -> Axes:
+              output_names=None, digits: int = 4) -> Axes:
     """Draw one tree of a fitted model as boxes and arrows.
 
     Leaves are spread evenly in their left-to-right order and each internal node sits above
     the middle of its children, one row per depth. Internal nodes show their cut as
     :func:`~sklearn_qbsp.export_text` prints it (broken over lines), the arrow to the rows
-    that satisfy it labelled ``yes``; leaves show the posterior mean and the weighted number
-    of training samples, shaded by the mean.
+    that satisfy it labelled ``yes``; leaves show the posterior mean and the weight of their
+    training rows, shaded by the mean.
 
     Parameters
     ----------
@@ -50,13 +50,14 @@ def plot_tree(model, output: int = 0, feature_names=None, ax: Axes | None = None
         trees of a regressor; the value tree (0) then the advantage trees of a dueling
         model; the trees of each forest estimator in turn, one per output.
     feature_names : sequence of str, default=None
-        Names of the features; ``x0, x1, ...`` when omitted.
+        Names of the features; the model's ``feature_names_in_`` when omitted, else
+        ``x0, x1, ...``.
     ax : matplotlib Axes, default=None
         Where to draw; a new figure sized to the tree when omitted.
     output_names : sequence of str, default=None
         Names of the outputs (actions, for a dueling model), for the title.
-    decimals : int, default=3
-        Digits after the decimal point.
+    digits : int, default=4
+        Significant digits of every printed number.
 
     Returns
     -------
@@ -66,13 +67,12 @@ def plot_tree(model, output: int = 0, feature_names=None, ax: Axes | None = None
     blocks = _tree_blocks(model, output_names)
     if not 0 <= output < len(blocks):
         raise ValueError(f"output must be in [0, {len(blocks)}), got {output}.")
-    feature_names = _checked_names(feature_names, model.n_features_in_, "x{}",
-                                   "feature_names", "features")
+    feature_names = _feature_names(model, feature_names)
     title, regressor, j = blocks[output]
     tree = regressor.trees_[j]
     x, depth = _tree_layout(tree)
     labels = [re.sub(r" (\+|-|<=|>=) ", r"\n\1 ", label)
-              for label in _node_labels(regressor, j, feature_names, decimals)]
+              for label in _node_labels(regressor, j, feature_names, digits)]
     n_leaves, max_depth = tree.n_leaves, int(depth.max())
     if ax is None:
         _, ax = plt.subplots(figsize=(max(6.0, 1.3 * n_leaves), 1.0 + 1.1 * (max_depth + 1)),

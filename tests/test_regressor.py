@@ -168,7 +168,7 @@ def test_single_feature_cuts_are_thresholds():
     y = (X[:, 0] > 6.0).astype(float)
     model = QBSPRegressor(max_leaf_nodes=2, random_state=0).fit(X, y)
     text = export_text(model, feature_names=["speed"])
-    match = re.match(r"speed (<=|>=) (-?[\d.]+)", text)
+    match = re.match(r"\|--- speed (<=|>=) (-?[\d.]+)", text)
     assert match is not None, text
     assert float(match.group(2)) == pytest.approx(6.0, abs=0.1)
     assert model.feature_importances_ == pytest.approx([1.0])
