@@ -97,7 +97,9 @@ def test_viper_returns_a_tree_that_plays():
     q = policy.predict(np.zeros((3, 4)))
     assert q.shape == (3, 2) and (q.sum(axis=1) == 1).all()
     mean, _ = evaluate_policy("CartPole-v1", policy, n_episodes=3, seed=123)
-    assert mean > 20
+    # Measured: 250 (std 63 over the 3 episodes). A uniformly random policy averages 21
+    # (std 10 over 50 episodes), so three of its episodes do not average 100.
+    assert mean > 100
 
 
 def test_transitions_are_consecutive_and_cached(tmp_path, monkeypatch):

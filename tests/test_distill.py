@@ -20,8 +20,8 @@ def test_rollouts_are_reproducible_and_labelled_by_the_oracle():
     np.testing.assert_array_equal(a.S, b.S)
     np.testing.assert_allclose(a.Q, oracle(a.S))
     assert a.S.shape == (600, 4) and a.Q.shape == (600, 2)
-    # The shipped oracle balances the pole for the whole first episode.
-    assert b.returns == [] or b.returns[0] == 500.0
+    # The shipped oracle balances the pole for the whole first episode, which ends in the batch.
+    assert b.returns[:1] == [500.0]
     # A student that always pushes left fails fast: many short episodes in the batch.
     left = RolloutStream("CartPole-v1", oracle, seed=3).batch(
         600, student=lambda s: np.tile([1.0, 0.0], (len(s), 1)), beta=0.0)
@@ -71,7 +71,9 @@ def test_distill_short_run_records_history():
                              eval_episodes=2, progress=False, seed=0)
     assert [h["iteration"] for h in history] == [0, 1]
     assert history[0]["acting"] == "oracle" and history[1]["acting"] == "dagger"
-    assert all(h["leaves"] <= 44 and 0 <= h["agreement"] <= 1 for h in history)
+    # Measured: the student takes the oracle's action on 0.75 then 0.81 of the 500 held-out
+    # states (a standard error of about 0.02; a constant action agrees on about half).
+    assert all(h["leaves"] <= 44 and h["agreement"] > 0.65 for h in history)
     assert model.predict(np.zeros((3, 4))).shape == (3, 2)
     with pytest.raises(ValueError, match="acting"):
         distill("CartPole-v1", acting="random", progress=False)
@@ -93,9 +95,10 @@ def test_qbsp_command_end_to_end(tmp_path, capsys):
     assert "IG (oracle, greedy Q)" in out and "Spearman" in out
     for suffix in ("rules.txt", "influence.md", "influence.json", "tree.png", "partition.png"):
         assert (tmp_path / f"CartPole-v1.{suffix}").stat().st_size > 0
+    # Two steps from |theta| <= 0.05 cannot tip the pole past 0.1 rad: a proof, exit status 0.
     status = main(["verify", str(model), "--horizon", "2", "--timeout", "120"])
     out = capsys.readouterr().out
-    assert (status, out.split("\n")[1].split()[0]) in ((0, "proved"), (1, "counterexample"))
+    assert status == 0 and out.split("\n")[1].startswith("proved in "), out
 
 
 def test_qbsp_verify_names_the_missing_dynamics(tmp_path, capsys):

@@ -77,10 +77,12 @@ def test_dask_backend_on_a_local_cluster_equals_the_sequential_fit():
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                                   dashboard_address=None) as cluster, \
             distributed.Client(cluster) as client:
-        with joblib.parallel_backend("dask"):
+        with joblib.parallel_backend("dask"), distributed.get_task_stream(client) as tasks:
             forest = make().fit(X, y)
-        # The trees really ran on the workers.
-        assert len(client.scheduler_info()["workers"]) == 2
+        # The trees really ran on the workers: the scheduler recorded the fit's tasks there.
+        workers = set(client.scheduler_info()["workers"])
+        ran_on = {task["worker"] for task in tasks.data}
+        assert tasks.data and ran_on <= workers, (ran_on, workers)
     np.testing.assert_array_equal(forest.predict(X), sequential)
 
 

@@ -116,8 +116,12 @@ def test_bad_batch_raises_and_leaves_the_model_unchanged(X, y, error):
         for u, v in zip(old, new, strict=True):
             np.testing.assert_array_equal(u, v)
     np.testing.assert_array_equal(model._learner.memories[0].w, memory)
-    # And it still learns from the next good batch.
+    # And it still learns from the next good batch, exactly as if the bad one never came.
     model.partial_fit(X1, y1)
+    reference = QBSPRegressor(max_leaf_nodes=8, random_state=0).partial_fit(X0, y0)
+    np.testing.assert_array_equal(model.predict(X1), reference.partial_fit(X1, y1).predict(X1))
+    assert model.n_seen_ == 2000
+    assert np.mean((model.predict(X1) - y1) ** 2) < np.mean((before - y1) ** 2)
 
 
 def test_extension_keeps_every_node_consistent():

@@ -1,5 +1,6 @@
 """sklearn_qbsp.verify: exact Z3 encodings of tree policies and safety of a linear closed loop."""
 
+import time
 from fractions import Fraction
 
 import numpy as np
@@ -305,11 +306,20 @@ def test_pieces_agree_with_smt(models):
 
 def test_verification_time_curve():
     A, B, forces = cartpole_linear()
-    curve = verification_time_curve(TreePolicy.linear_switch(GAIN), A, B, forces, INIT, 2,
-                                    0.1, [3, 10, 6])
+    policy = TreePolicy.linear_switch(GAIN)
+    start = time.perf_counter()
+    curve = verification_time_curve(policy, A, B, forces, INIT, 2, 0.1, [3, 10, 6])
+    elapsed = time.perf_counter() - start
     assert [(h, status) for h, status, _ in curve] == [(3, "proved"), (10, "proved"),
                                                        (6, "proved")]
-    assert curve[0][2] <= curve[2][2] <= curve[1][2]
+    # Seconds, within the wall-clock time of the one search that produced all of them.
+    assert all(0 < seconds <= elapsed for *_, seconds in curve)
+    # Timing the first h steps of the longest search stands for a search to horizon h only
+    # because that search is the same: the same pieces at every step.
+    longest = bounded_safety(policy, A, B, forces, INIT, 2, 0.1, 10)
+    shorter = bounded_safety(policy, A, B, forces, INIT, 2, 0.1, 6)
+    assert len(longest.step_pieces) == 10
+    assert shorter.status == "proved" and shorter.step_pieces == longest.step_pieces[:6]
     bad = verification_time_curve(TreePolicy.constant(0, 2, 4), A, B, forces, INIT, 2, 0.1,
                                   [1, 30])
     assert bad[0][1] == "proved" and bad[1][1] == "counterexample"
