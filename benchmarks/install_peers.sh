@@ -2,7 +2,8 @@
 # Installs the benchmark peers that sklearn-qbsp never depends on:
 #   - Weka (M5P) with a Java runtime and compiler (Debian/Ubuntu: the `weka` package and a
 #     JDK; the JDK's javac compiles the small helper in benchmarks/peers.py on first use),
-#   - River (HoeffdingTreeRegressor, AMFRegressor) from PyPI.
+#   - the package's `bench` extra from PyPI: River (HoeffdingTreeRegressor, AMFRegressor) and
+#     matplotlib (the suites' plots).
 # Idempotent: installed pieces are detected and skipped. Run from anywhere:
 #   bash benchmarks/install_peers.sh
 set -euo pipefail
@@ -41,13 +42,7 @@ else
     fi
 fi
 
-if "$PYTHON" -c "import river" 2>/dev/null; then
-    echo "river is already installed ($("$PYTHON" -c 'import river; print(river.__version__)'))"
-else
-    "$PYTHON" -m pip install river
-fi
-# matplotlib draws the gameplay suite's plot.
-"$PYTHON" -c "import matplotlib" 2>/dev/null || "$PYTHON" -m pip install matplotlib
+"$PYTHON" -m pip install -e ".[bench]"
 
 "$PYTHON" - <<'PY'
 from benchmarks.peers import weka_jar, weka_version

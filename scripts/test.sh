@@ -1,7 +1,6 @@
 #!/usr/bin/env bash
-# The project's test command: install with the test and docs extras, lint, run the
-# default test suite (tests marked `slow` are excluded by pyproject's addopts), and
-# build the documentation with warnings treated as errors.
+# The project's test command: install with the test, docs and rl extras, lint, run the
+# whole test suite, and build the documentation with warnings treated as errors.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
