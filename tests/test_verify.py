@@ -1,5 +1,6 @@
 """sklearn_qbsp.verify: exact Z3 encodings of tree policies and safety of a linear closed loop."""
 
+import time
 from fractions import Fraction
 
 import numpy as np
@@ -16,8 +17,8 @@ from sklearn_qbsp.verify import (  # noqa: E402
     bounded_safety,
     cartpole_linear,
     find_invariant,
-    greedy_actions,
     inductive_invariant,
+    policy_greedy_actions,
     sampled_violation,
     simulate,
     verification_time_curve,
@@ -69,7 +70,7 @@ def test_encoding_takes_the_models_action(models, name):
     model = models[name]
     policy = as_policy(model)
     states = _states(1, 500)
-    expected = greedy_actions(model, states)
+    expected = policy_greedy_actions(model, states)
     assert 0.2 < expected.mean() < 0.8  # both actions occur
     np.testing.assert_array_equal(policy.act(states), expected)
     encoder = PolicyEncoder(policy)
@@ -103,7 +104,7 @@ def test_pruning_to_a_box_keeps_the_action(models, name):
         step = encoder.encode(x, center - half, center + half, f"b{b}")
         kept.append(step.n_leaves)
         states = center + half * rng.uniform(-1, 1, size=(10, 4))
-        expected = greedy_actions(model, states)
+        expected = policy_greedy_actions(model, states)
         solver = z3.Solver()
         solver.add(*step.constraints)
         for state, a in zip(states, expected, strict=True):
@@ -222,7 +223,7 @@ def test_sklearn_trees_take_the_models_action():
         policy = as_policy(model)
         assert len(policy.trees) == 1
         states = np.vstack((_states(9, 2000), _threshold_states(model)))
-        expected = greedy_actions(model, states)
+        expected = policy_greedy_actions(model, states)
         if hasattr(model, "classes_"):
             np.testing.assert_array_equal(expected, model.predict(states))
         else:
@@ -305,11 +306,20 @@ def test_pieces_agree_with_smt(models):
 
 def test_verification_time_curve():
     A, B, forces = cartpole_linear()
-    curve = verification_time_curve(TreePolicy.linear_switch(GAIN), A, B, forces, INIT, 2,
-                                    0.1, [3, 10, 6])
+    policy = TreePolicy.linear_switch(GAIN)
+    start = time.perf_counter()
+    curve = verification_time_curve(policy, A, B, forces, INIT, 2, 0.1, [3, 10, 6])
+    elapsed = time.perf_counter() - start
     assert [(h, status) for h, status, _ in curve] == [(3, "proved"), (10, "proved"),
                                                        (6, "proved")]
-    assert curve[0][2] <= curve[2][2] <= curve[1][2]
+    # Seconds, within the wall-clock time of the one search that produced all of them.
+    assert all(0 < seconds <= elapsed for *_, seconds in curve)
+    # Timing the first h steps of the longest search stands for a search to horizon h only
+    # because that search is the same: the same pieces at every step.
+    longest = bounded_safety(policy, A, B, forces, INIT, 2, 0.1, 10)
+    shorter = bounded_safety(policy, A, B, forces, INIT, 2, 0.1, 6)
+    assert len(longest.step_pieces) == 10
+    assert shorter.status == "proved" and shorter.step_pieces == longest.step_pieces[:6]
     bad = verification_time_curve(TreePolicy.constant(0, 2, 4), A, B, forces, INIT, 2, 0.1,
                                   [1, 30])
     assert bad[0][1] == "proved" and bad[1][1] == "counterexample"
