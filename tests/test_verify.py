@@ -191,6 +191,40 @@ def test_timeout_gives_unknown(method):
     assert result.status == "unknown" and result.proved_horizon < 300
 
 
+@pytest.mark.parametrize(("change", "message"), [
+    ({"horizon": 0}, "horizon must be an integer >= 1"),
+    ({"horizon": -1}, "horizon must be an integer >= 1"),
+    ({"horizon": 2.5}, "horizon must be an integer >= 1"),
+    ({"bound": np.nan}, "bound must be a finite number > 0"),
+    ({"bound": np.inf}, "bound must be a finite number > 0"),
+    ({"bound": 0.0}, "bound must be a finite number > 0"),
+    ({"angle_index": 4}, "angle_index must be a coordinate 0..3"),
+    ({"init_box": [[-0.05, 0.05]] * 3 + [[-np.inf, 0.05]]}, "initial box must be finite"),
+    ({"init_box": [[-0.05, 0.05]] * 3 + [[np.nan, 0.05]]}, "low <= high"),
+    ({"init_box": [[0.05, -0.05]] * 4}, "low <= high"),
+])
+def test_bounded_safety_rejects_properties_that_ask_nothing(change, message):
+    # A horizon of 0 or -1 used to come back "proved", vacuously.
+    A, B, forces = cartpole_linear()
+    args = {"init_box": INIT, "angle_index": 2, "bound": 0.1, "horizon": 5, **change}
+    for method in ("pieces", "smt"):
+        with pytest.raises(ValueError, match=message):
+            bounded_safety(TreePolicy.linear_switch(GAIN), A, B, forces, method=method, **args)
+
+
+def test_invariants_reject_a_bound_that_is_not_finite():
+    A, B, forces = cartpole_linear()
+    policy = TreePolicy.linear_switch(GAIN)
+    with pytest.raises(ValueError, match="bound must be a finite number > 0"):
+        inductive_invariant(policy, A, B, forces, INIT, 2, np.nan)
+    with pytest.raises(ValueError, match="bound must be a finite number > 0"):
+        find_invariant(policy, A, B, forces, INIT, 2, np.inf)
+    # An invariant candidate may still be unbounded in some coordinates.
+    free = np.array([[-np.inf, np.inf]] * 2 + [[-0.1, 0.1]] * 2)
+    assert inductive_invariant(policy, A, B, forces, free, 2, 0.1).status in (
+        "proved", "counterexample")
+
+
 def _sklearn_trees():
     from sklearn.tree import DecisionTreeClassifier, DecisionTreeRegressor
 

@@ -17,6 +17,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from fractions import Fraction
+from numbers import Integral
 
 import numpy as np
 import z3
@@ -95,11 +96,33 @@ class SafetyResult:
         return np.cumsum(self.step_times)
 
 
-def _box(box, d: int) -> tuple[np.ndarray, np.ndarray]:
+def _box(box, d: int, *, finite: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """``low`` and ``high`` of a box; infinite bounds only where ``finite`` is False (an
+    invariant candidate may be unbounded, a set of initial states may not)."""
     box = np.asarray(box, dtype=np.float64)
-    if box.shape != (d, 2) or np.any(box[:, 0] > box[:, 1]):
-        raise ValueError(f"a box is an array of shape ({d}, 2) of [low, high] rows")
+    # NaN compares False, so "not low <= high" also refuses it.
+    if box.shape != (d, 2) or not np.all(box[:, 0] <= box[:, 1]):
+        raise ValueError(f"a box is an array of shape ({d}, 2) of [low, high] rows with "
+                         "low <= high")
+    if finite and not np.isfinite(box).all():
+        raise ValueError(f"the initial box must be finite, got {box.tolist()}")
     return box[:, 0].copy(), box[:, 1].copy()
+
+
+def _check_property(policy: TreePolicy, angle_index: int, bound: float,
+                    horizon: int | None = None) -> None:
+    """The bounded coordinate, the bound and the horizon of a safety property, checked.
+
+    A horizon below 1 asks nothing and would be "proved" vacuously; a NaN or infinite bound
+    would make every comparison with it meaningless.
+    """
+    if not isinstance(angle_index, Integral) or not 0 <= angle_index < policy.n_features:
+        raise ValueError(f"angle_index must be a coordinate 0..{policy.n_features - 1}, got "
+                         f"{angle_index!r}")
+    if not (math.isfinite(bound) and bound > 0):
+        raise ValueError(f"bound must be a finite number > 0, got {bound!r}")
+    if horizon is not None and (not isinstance(horizon, Integral) or horizon < 1):
+        raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
 
 
 def _problem(policy, A, B, action_forces):
@@ -181,7 +204,7 @@ def bounded_safety(policy, A, B, action_forces, init_box, angle_index: int, boun
     bound : float
         The safe range is ``[-bound, bound]``.
     horizon : int
-        Steps to prove.
+        Steps to prove, at least 1.
     timeout : float, default=60.0
         Seconds for the whole call; the result is ``"unknown"`` when they run out.
     method : {"pieces", "smt"}, default="pieces"
@@ -196,6 +219,13 @@ def bounded_safety(policy, A, B, action_forces, init_box, angle_index: int, boun
     -------
     result : SafetyResult
 
+    Raises
+    ------
+    ValueError
+        For a horizon below 1, a bound that is not a finite positive number, an
+        ``angle_index`` that is not a coordinate, an initial box that is not finite with
+        ``low <= high`` in every row, or dynamics of the wrong shapes.
+
     Notes
     -----
     The dynamics, the initial box and the bound are read by
@@ -205,6 +235,7 @@ def bounded_safety(policy, A, B, action_forces, init_box, angle_index: int, boun
     """
     start = time.perf_counter()
     policy, A, B, forces = _problem(policy, A, B, action_forces)
+    _check_property(policy, angle_index, bound, horizon)
     lo, hi = _box(init_box, policy.n_features)
     if method == "pieces":
         return _pieces_safety(policy, A, B, forces, lo, hi, angle_index, bound, horizon,
@@ -415,7 +446,7 @@ def _polytope(region, d: int) -> tuple[np.ndarray, np.ndarray]:
         if H.ndim != 2 or H.shape[1] != d or h.shape != (H.shape[0],):
             raise ValueError(f"a polytope is (H, h) with H of shape (n, {d}) and h of (n,)")
         return H, h
-    lo, hi = _box(region, d)
+    lo, hi = _box(region, d, finite=False)
     eye = np.eye(d)
     finite_hi, finite_lo = np.isfinite(hi), np.isfinite(lo)
     return (np.vstack((eye[finite_hi], -eye[finite_lo])),
@@ -496,6 +527,7 @@ def inductive_invariant(policy, A, B, action_forces, box, angle_index: int, boun
     """
     start = time.perf_counter()
     policy, A, B, forces = _problem(policy, A, B, action_forces)
+    _check_property(policy, angle_index, bound)
     d = policy.n_features
     H, h = _polytope(box, d)
     ms = max(1, int(timeout * 1000))
@@ -694,6 +726,7 @@ def find_invariant(policy, A, B, action_forces, init_box, angle_index: int, boun
     start = time.perf_counter()
     deadline = start + timeout
     policy, A, B, forces = _problem(policy, A, B, action_forces)
+    _check_property(policy, angle_index, bound)
     lo, hi = _box(init_box, policy.n_features)
     if directions is None:
         H = template_directions(np.maximum((hi - lo) / 2, 1e-12), dims, n_angles)
