@@ -147,7 +147,8 @@ def test_evaluate_policy_rejects_bad_environments_and_policies():
         evaluate_policy("Pendulum-v1", lambda X: np.zeros((len(X), 1)), n_episodes=1)
     with pytest.raises(ValueError, match="unknown environment 'Foo-v0'"):
         evaluate_policy("Foo-v0", lambda X: X, n_episodes=1)
-    with pytest.raises(ValueError, match=r"shape \(1, 3\) for 1 states; CartPole-v1 needs"):
+    with pytest.raises(ValueError,
+                       match=r"shape \(1, 3\) for 1 states; CartPole-v1 has 2 actions"):
         evaluate_policy("CartPole-v1", _ConstantRegressor(0, 3), n_episodes=1)
 
 
@@ -164,3 +165,75 @@ def test_small_batches_run_on_one_torch_thread_and_restore_the_count():
     oracle(np.zeros((1, 3)))
     oracle(np.zeros((4096, 3)))
     assert seen == [1, 2] and torch.get_num_threads() == 2
+
+
+class _Untrainable:
+    """A student that fails the test if distill gets as far as training it."""
+
+    def partial_fit(self, X, y, sample_weight=None):
+        raise AssertionError("the student was trained on a broken oracle's output")
+
+
+def _cartpole_q(S):
+    return np.column_stack((S[:, 2], -S[:, 2]))
+
+
+@pytest.mark.parametrize(("oracle", "message"), [
+    (lambda S: np.column_stack((_cartpole_q(S), S[:, 0])),
+     r"oracle <lambda> returned Q-values of shape \(1, 3\) for 1 states; CartPole-v1 has 2 "
+     r"actions"),
+    (lambda S: S[:, 0], r"oracle <lambda> returned Q-values of shape \(1,\)"),
+    (lambda S: np.full((len(S), 2), np.nan), "oracle <lambda> returned a Q-value of nan"),
+    (lambda S: np.column_stack((np.full(len(S), 1e300), np.zeros(len(S)))),
+     r"oracle <lambda> returned a Q-value of 1e\+300"),
+])
+def test_distill_names_a_broken_oracle_before_training(oracle, message):
+    from sklearn_qbsp.rl.distill import distill
+
+    with pytest.raises(ValueError, match=message):
+        distill("CartPole-v1", oracle, _Untrainable(), iterations=1, batch_size=50,
+                test_size=50, eval_episodes=0, progress=False)
+
+
+def test_a_torch_oracle_for_another_environment_is_named():
+    from sklearn_qbsp.rl.distill import distill
+
+    three = TorchOracle.from_module(torch.nn.Linear(4, 3))
+    with pytest.raises(ValueError, match=r"oracle TorchOracle\(.*n_actions=3\) returned .*"
+                                         r"CartPole-v1 has 2 actions"):
+        distill("CartPole-v1", three, _Untrainable(), iterations=1, batch_size=50,
+                test_size=50, eval_episodes=0, progress=False)
+
+
+def test_evaluate_policy_refuses_nan_q_values():
+    # Every argmax of NaN is action 0, so this used to return a return.
+    with pytest.raises(ValueError, match=r"policy .*<lambda> returned a Q-value of nan"):
+        evaluate_policy("CartPole-v1", lambda S: np.full((len(S), 2), np.nan), n_episodes=2)
+    with pytest.raises(ValueError, match=r"policy _ConstantRegressor\.predict returned"):
+        evaluate_policy("CartPole-v1", _ConstantRegressor(0, 3), n_episodes=1)
+
+
+def test_parameter_shapes_are_those_of_the_network():
+    net = QNetwork(5, 3, (7, 6))
+    assert QNetwork.parameter_shapes(5, 3, (7, 6)) == {
+        k: tuple(v.shape) for k, v in net.state_dict().items()}
+
+
+@pytest.mark.parametrize(("header", "message"), [
+    ({"hidden": [10**9]}, r"hidden=\[1000000000\]: weights layers\.0\.bias"),
+    ({"hidden": [8, 10**9]}, "network does not match"),
+    ({"obs_dim": 10**9}, "network does not match obs_dim=1000000000"),
+    ({"hidden": [-8]}, "must be positive integers"),
+    ({"hidden": "8"}, "must be positive integers"),
+    ({"n_actions": True}, "must be positive integers"),
+])
+def test_oracle_header_is_checked_against_the_weights_before_allocating(tmp_path, header,
+                                                                        message):
+    path = tmp_path / "huge.pt"
+    save_oracle(QNetwork(4, 2, (8,)), path, "CartPole-v1", {})
+    data = torch.load(path, weights_only=True)
+    data.update(header)
+    torch.save(data, path)
+    # Building the network first would ask for 4 * 10**9 * 8 bytes and more.
+    with pytest.raises(ValueError, match=message):
+        load_oracle(path)

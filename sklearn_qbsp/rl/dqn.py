@@ -73,6 +73,22 @@ class QNetwork(nn.Module):
         layers.append(nn.Linear(widths[-1], self.n_actions))
         self.layers = nn.Sequential(*layers)
 
+    @staticmethod
+    def parameter_shapes(obs_dim: int, n_actions: int,
+                         hidden: Sequence[int]) -> dict[str, tuple[int, ...]]:
+        """The ``state_dict`` keys and tensor shapes of a network, without building it.
+
+        Lets an oracle file's header be checked against its weights before a network of
+        that size is allocated.
+        """
+        widths = (obs_dim, *hidden, n_actions)
+        shapes = {}
+        # Sequential numbers the Linear layers 0, 2, 4, ...: a ReLU sits between each pair.
+        for i, (n_in, n_out) in enumerate(itertools.pairwise(widths)):
+            shapes[f"layers.{2 * i}.weight"] = (n_out, n_in)
+            shapes[f"layers.{2 * i}.bias"] = (n_out,)
+        return shapes
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Q-values of shape (n, n_actions) for states of shape (n, obs_dim)."""
         return self.layers(x)

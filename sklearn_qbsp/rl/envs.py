@@ -1,8 +1,64 @@
-"""Gymnasium environments the distillation can use: Box observations, Discrete actions."""
+"""Gymnasium environments the distillation can use (Box observations, Discrete actions), and
+the check of a Q-function's output against them."""
 
 from __future__ import annotations
 
 import gymnasium as gym
+import numpy as np
+
+#: Largest magnitude of a Q-value a student is trained on. The estimators standardise their
+#: targets by summing squared deviations over a batch; below this bound those sums stay finite
+#: for any batch that fits in memory (1e100 squared is 1e200, far from the float64 limit of
+#: 1.8e308), while values beyond it (1e300) would make the student predict NaN. No reward
+#: scale comes near it, so a larger Q-value is a broken oracle.
+MAX_ABS_Q = 1e100
+
+
+def q_function_name(q_function) -> str:
+    """How errors name a Q-function: a function's or method's qualified name
+    (``"MyNet.predict"``), else the object's repr (an oracle's names its environment)."""
+    name = getattr(q_function, "__qualname__", None)
+    return name if isinstance(name, str) else repr(q_function)
+
+
+def checked_q_values(Q, n_states: int, n_actions: int, source: str, env_id: str) -> np.ndarray:
+    """A Q-function's output, checked to be finite Q-values of every action of ``env_id``.
+
+    Parameters
+    ----------
+    Q : array-like
+        What the Q-function returned for ``n_states`` states.
+    n_states : int
+        Number of states it was given.
+    n_actions : int
+        The environment's number of actions.
+    source : str
+        Names the Q-function in errors (``"oracle TorchOracle(...)"``, ``"policy"``).
+    env_id : str
+        Names the environment in errors.
+
+    Returns
+    -------
+    Q : ndarray of shape (n_states, n_actions), float64
+
+    Raises
+    ------
+    ValueError
+        For another shape, or a NaN, infinite or larger than ``MAX_ABS_Q`` Q-value.
+    """
+    Q = np.asarray(Q, dtype=np.float64)
+    if Q.shape != (n_states, n_actions):
+        raise ValueError(f"{source} returned Q-values of shape {Q.shape} for {n_states} "
+                         f"states; {env_id} has {n_actions} actions, so it needs "
+                         f"({n_states}, {n_actions})")
+    bad = ~(np.abs(Q) <= MAX_ABS_Q)  # NaN compares False, so it counts as bad
+    if bad.any():
+        row, col = np.argwhere(bad)[0]
+        raise ValueError(f"{source} returned a Q-value of {float(Q[row, col])!r} (action "
+                         f"{col}; {int(bad.any(axis=1).sum())} of {n_states} states had such "
+                         f"values) on {env_id}; Q-values must be finite and at most "
+                         f"{MAX_ABS_Q:g} in magnitude")
+    return Q
 
 
 def make_env(env_id: str, max_episode_steps: int | None = None) -> gym.Env:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .envs import make_env
+from .envs import checked_q_values, make_env, q_function_name
 
 
 def _q_function(policy):
@@ -58,11 +58,14 @@ def evaluate_policy(env_id: str, policy, n_episodes: int = 100, seed: int = 0,
     ------
     ValueError
         For an unknown environment, one that does not have Box observations and Discrete
-        actions, or a policy whose Q-values do not have shape (n, n_actions).
+        actions, or a policy whose Q-values do not have shape (n, n_actions) or are NaN,
+        infinite or huge (see :func:`~sklearn_qbsp.rl.envs.checked_q_values`): a return
+        played on such values would mean nothing.
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
     q_function = _q_function(policy)
+    source = f"policy {q_function_name(q_function)}"
     envs = [make_env(env_id, max_episode_steps) for _ in range(n_episodes)]
     n_actions = int(envs[0].action_space.n)
     states = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)])
@@ -71,10 +74,8 @@ def evaluate_policy(env_id: str, policy, n_episodes: int = 100, seed: int = 0,
     running = np.ones(n_episodes, dtype=bool)
     while running.any():
         idx = np.flatnonzero(running)
-        q_values = np.asarray(q_function(states[idx]), dtype=np.float64)
-        if q_values.shape != (idx.size, n_actions):
-            raise ValueError(f"policy returned Q-values of shape {q_values.shape} for "
-                             f"{idx.size} states; {env_id} needs ({idx.size}, {n_actions})")
+        q_values = checked_q_values(q_function(states[idx]), idx.size, n_actions, source,
+                                    env_id)
         for i, action in zip(idx, q_values.argmax(axis=1), strict=True):
             state, reward, terminated, truncated, _ = envs[i].step(int(action))
             states[i] = state

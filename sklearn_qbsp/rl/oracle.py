@@ -248,6 +248,33 @@ def _read(path: Path) -> dict:
     return data
 
 
+def _check_architecture(data: dict, path) -> None:
+    """Check the header's sizes against the weights' shapes, before any network is built.
+
+    The header alone decides the size of the network :func:`load_oracle` allocates, so a
+    header claiming hidden widths of 10**9 would otherwise ask for terabytes of memory.
+    """
+    sizes = [data["obs_dim"], data["n_actions"]]
+    hidden = data["hidden"]
+    if not isinstance(hidden, list | tuple) or not all(
+            isinstance(n, int) and not isinstance(n, bool) and n >= 1
+            for n in [*sizes, *hidden]):
+        raise ValueError(f"oracle file {path} is not a sklearn-qbsp oracle (obs_dim, "
+                         "n_actions and hidden must be positive integers, got "
+                         f"{sizes[0]!r}, {sizes[1]!r}, {hidden!r})")
+    expected = QNetwork.parameter_shapes(*sizes, hidden)
+    weights = data["state_dict"]
+    found = ({k: tuple(v.shape) for k, v in weights.items() if isinstance(v, torch.Tensor)}
+             if isinstance(weights, dict) else {})
+    if found != expected or len(found) != len(weights):
+        wrong = sorted(k for k in expected.keys() | found.keys()
+                       if expected.get(k) != found.get(k))
+        raise ValueError(f"oracle file {path} is not a sklearn-qbsp oracle (network does "
+                         f"not match obs_dim={sizes[0]}, n_actions={sizes[1]}, "
+                         f"hidden={list(hidden)}: weights {', '.join(wrong[:3]) or 'state_dict'}"
+                         " have other shapes)")
+
+
 def load_oracle(env_id_or_path: str | os.PathLike) -> TorchOracle:
     """Load a shipped oracle by environment id, or an oracle file by path.
 
@@ -282,13 +309,9 @@ def load_oracle(env_id_or_path: str | os.PathLike) -> TorchOracle:
         data = _read(path)
     else:
         raise ValueError(f"no shipped oracle for {name!r}; shipped: {', '.join(SHIPPED)}")
-    try:
-        net = QNetwork(data["obs_dim"], data["n_actions"], data["hidden"])
-        net.load_state_dict(data["state_dict"])
-    except (TypeError, ValueError, RuntimeError) as exc:
-        raise ValueError(f"oracle file {path} is not a sklearn-qbsp oracle (network does "
-                         f"not match obs_dim={data['obs_dim']}, n_actions={data['n_actions']}, "
-                         f"hidden={data['hidden']}: {_first_line(exc)})") from None
+    _check_architecture(data, path)
+    net = QNetwork(data["obs_dim"], data["n_actions"], data["hidden"])
+    net.load_state_dict(data["state_dict"])
     net.eval()
     return TorchOracle(net, env_id=data["env_id"], obs_dim=data["obs_dim"],
                        n_actions=data["n_actions"], train_info=data["train"])

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .envs import make_env
+from .envs import checked_q_values, make_env, q_function_name
 
 QFunction = Callable[[np.ndarray], np.ndarray]
 
@@ -40,7 +40,9 @@ class RolloutStream:
     env_id : str
         A gymnasium environment with Box observations and Discrete actions.
     oracle : callable
-        Maps (n, d) states to (n, m) Q-values; labels every state.
+        Maps (n, d) states to (n, m) Q-values; labels every state. Every output is checked
+        (:func:`~sklearn_qbsp.rl.envs.checked_q_values`): a ValueError naming the oracle
+        reports a wrong shape or action count and NaN, infinite or huge Q-values.
     seed : int, default=0
         Seeds the environment's resets and the mixture's coin flips.
     max_episode_steps : int or None, default=None
@@ -50,6 +52,7 @@ class RolloutStream:
     def __init__(self, env_id: str, oracle: QFunction, *, seed: int = 0,
                  max_episode_steps: int | None = None):
         self.env = make_env(env_id, max_episode_steps)
+        self.env_id = env_id
         self.oracle = oracle
         self.rng = np.random.default_rng(seed)
         self._episode_seed = seed
@@ -64,9 +67,9 @@ class RolloutStream:
         for t in range(size):
             states[t] = self._state
             if student is None or self.rng.random() < beta:
-                action = int(np.argmax(self.oracle(self._state[None, :])[0]))
+                action = int(np.argmax(self._q("oracle", self.oracle, self._state[None, :])))
             else:
-                action = int(np.argmax(student(self._state[None, :])[0]))
+                action = int(np.argmax(self._q("student", student, self._state[None, :])))
             self._state, reward, terminated, truncated, _ = self.env.step(action)
             self._return += float(reward)
             if terminated or truncated:
@@ -74,7 +77,13 @@ class RolloutStream:
                 self._return = 0.0
                 self._episode_seed += 1
                 self._state, _ = self.env.reset(seed=self._episode_seed)
-        return Batch(states, np.asarray(self.oracle(states), dtype=np.float64), returns)
+        return Batch(states, self._q("oracle", self.oracle, states), returns)
+
+    def _q(self, role: str, q_function: QFunction, states: np.ndarray) -> np.ndarray:
+        """The checked Q-values of ``states``, so that a broken oracle is named before a
+        student learns from (or acts on) its output."""
+        return checked_q_values(q_function(states), len(states), int(self.env.action_space.n),
+                                f"{role} {q_function_name(q_function)}", self.env_id)
 
     def batches(self, size: int) -> Iterator[Batch]:
         """Oracle-driven batches of ``size`` consecutive transitions, forever."""
