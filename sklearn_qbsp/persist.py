@@ -135,9 +135,10 @@ def load(path: str | os.PathLike, *, return_info: bool = False):
     try:
         archive = np.load(name, allow_pickle=False)
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
-        # numpy's own message on a pickle suggests unpickling it, which is what this avoids.
-        why = "it holds pickled data, which is never unpickled here" if "pickle" in str(exc) \
-            else _first_line(exc)
+        # numpy says this of every file that is neither .npz nor .npy, and suggests
+        # unpickling it, which is what this loader exists to avoid.
+        why = "it is not an .npz archive (pickles are never unpickled here)" \
+            if "pickle" in str(exc) else _first_line(exc)
         raise ValueError(f"{name} is not a sklearn-qbsp model file (.npz): {why}") from None
     if not isinstance(archive, np.lib.npyio.NpzFile):
         raise ValueError(f"{name} is a single .npy array, not a sklearn-qbsp model file")

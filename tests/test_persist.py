@@ -176,7 +176,7 @@ def test_files_that_are_not_archives_are_refused_without_unpickling(tmp_path):
 
     evil = tmp_path / "evil.joblib"
     evil.write_bytes(pickle.dumps(Payload()))
-    with pytest.raises(ValueError, match=r"not a sklearn-qbsp model file .*pickled data"):
+    with pytest.raises(ValueError, match=r"not a sklearn-qbsp model file .*never unpickled"):
         persist.load(evil)
     assert not marker.exists()
     text = tmp_path / "text.npz"
