@@ -9,30 +9,13 @@ from pathlib import Path
 
 import numpy as np
 
-#: Feature and action names of the environments the package ships oracles for.
-NAMES = {
-    "CartPole-v1": (["cart_position", "cart_velocity", "pole_angle", "pole_angular_velocity"],
-                    ["push_left", "push_right"]),
-    "MountainCar-v0": (["position", "velocity"],
-                       ["accelerate_left", "no_accelerate", "accelerate_right"]),
-    "Acrobot-v1": (["cos_theta1", "sin_theta1", "cos_theta2", "sin_theta2", "theta1_dot",
-                    "theta2_dot"], ["torque_-1", "torque_0", "torque_+1"]),
-}
-
-
-def names(env_id: str, n_features: int, n_actions: int) -> tuple[list[str], list[str]]:
-    """Feature and action names for ``env_id`` (generic ones for other environments)."""
-    features, actions = NAMES.get(env_id, ([], []))
-    if len(features) != n_features or len(actions) != n_actions:
-        return [f"s{i}" for i in range(n_features)], [f"action_{a}" for a in range(n_actions)]
-    return features, actions
-
 
 def _distill(args) -> None:
     import joblib
 
     from .export import export_text
     from .rl.distill import distill
+    from .rl.envs import env_names
     from .rl.evaluate import evaluate_policy
     from .rl.oracle import load_oracle
 
@@ -57,7 +40,7 @@ def _distill(args) -> None:
     path = out / f"{args.env}.joblib"
     joblib.dump({"env_id": args.env, "oracle": args.oracle or args.env, "model": model,
                  "history": history}, path)
-    features, actions = names(args.env, model.n_features_in_, model.n_outputs_)
+    features, actions = env_names(args.env, model.n_features_in_, model.n_outputs_)
     rules = out / f"{args.env}.rules.txt"
     rules.write_text(export_text(model, feature_names=features, output_names=actions))
     print(f"saved {path} and {rules}")
@@ -88,10 +71,11 @@ def _evaluate(args) -> None:
 
 def _rules(args) -> None:
     from .export import export_text
+    from .rl.envs import env_names
 
     saved = _load(args.model)
     model = saved["model"]
-    features, actions = names(saved["env_id"], model.n_features_in_, model.n_outputs_)
+    features, actions = env_names(saved["env_id"], model.n_features_in_, model.n_outputs_)
     print(export_text(model, feature_names=features, output_names=actions), end="")
 
 
@@ -109,6 +93,7 @@ def _explain(args) -> None:
 
     from .export import export_text
     from .plotting import plot_partition, plot_tree
+    from .rl.envs import env_names
     from .rl.influence import policy_influence
     from .rl.oracle import load_oracle
     from .rl.rollouts import RolloutStream
@@ -116,7 +101,7 @@ def _explain(args) -> None:
     saved = _load(args.model)
     env_id, model = saved["env_id"], saved["model"]
     oracle = load_oracle(saved.get("oracle", env_id))
-    features, actions = names(env_id, model.n_features_in_, model.n_outputs_)
+    features, actions = env_names(env_id, model.n_features_in_, model.n_outputs_)
     out = Path(args.out) if args.out else Path(args.model).parent
     out.mkdir(parents=True, exist_ok=True)
     stem = out / env_id

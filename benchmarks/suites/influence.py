@@ -23,8 +23,8 @@ import time
 
 import numpy as np
 
-from sklearn_qbsp.cli import names
 from sklearn_qbsp.inspection import METHOD_LABELS
+from sklearn_qbsp.rl.envs import env_names
 from sklearn_qbsp.rl.influence import policy_influence
 from sklearn_qbsp.rl.oracle import load_oracle
 
@@ -73,7 +73,7 @@ def _one(env_id: str, seed: int, quick: bool) -> dict:
     oracle = load_oracle(env_id)
     size = {"n_train": n_train, "n_test": n_test, "batch": BATCH}
     student = fit_qbsp(env_id, seed, size).model_
-    features, _ = names(env_id, data.S_train.shape[1], data.n_actions)
+    features, _ = env_names(env_id, data.S_train.shape[1], data.n_actions)
     began = time.perf_counter()
     influence = policy_influence(student, oracle, data.S_test, feature_names=features,
                                  n_repeats=3 if quick else 10, random_state=seed)

@@ -1,10 +1,20 @@
-"""Gymnasium environments the distillation can use (Box observations, Discrete actions), and
-the check of a Q-function's output against them."""
+"""Gymnasium environments the distillation can use (Box observations, Discrete actions), the
+names of their features and actions, and the check of a Q-function's output against them."""
 
 from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
+
+#: Feature and action names of the environments the package ships oracles for.
+ENV_NAMES = {
+    "CartPole-v1": (["cart_position", "cart_velocity", "pole_angle", "pole_angular_velocity"],
+                    ["push_left", "push_right"]),
+    "MountainCar-v0": (["position", "velocity"],
+                       ["accelerate_left", "no_accelerate", "accelerate_right"]),
+    "Acrobot-v1": (["cos_theta1", "sin_theta1", "cos_theta2", "sin_theta2", "theta1_dot",
+                    "theta2_dot"], ["torque_-1", "torque_0", "torque_+1"]),
+}
 
 #: Largest magnitude of a Q-value a student is trained on. The estimators standardise their
 #: targets by summing squared deviations over a batch; below this bound those sums stay finite
@@ -12,6 +22,27 @@ import numpy as np
 #: 1.8e308), while values beyond it (1e300) would make the student predict NaN. No reward
 #: scale comes near it, so a larger Q-value is a broken oracle.
 MAX_ABS_Q = 1e100
+
+
+def env_names(env_id: str, n_features: int, n_actions: int) -> tuple[list[str], list[str]]:
+    """Feature and action names for ``env_id``.
+
+    Parameters
+    ----------
+    env_id : str
+        An environment id; ``ENV_NAMES`` has the names of the shipped ones.
+    n_features, n_actions : int
+        The model's counts; generic names (``s0``, ``action_0``, ...) are returned when they
+        do not match the known names or the environment is not known.
+
+    Returns
+    -------
+    features, actions : list of str
+    """
+    features, actions = ENV_NAMES.get(env_id, ([], []))
+    if len(features) != n_features or len(actions) != n_actions:
+        return [f"s{i}" for i in range(n_features)], [f"action_{a}" for a in range(n_actions)]
+    return list(features), list(actions)
 
 
 def q_function_name(q_function) -> str:
