@@ -1,25 +1,88 @@
-"""The ``qbsp`` command: distil a shipped oracle, then evaluate, read, explain and verify the
-saved student."""
+"""The qbsp command: distil a shipped DQN oracle into Q-BSP trees, then evaluate, read,
+explain and verify the saved student.
+
+Exit statuses: 0 success (for verify: proved), 1 verify found a counterexample, 2 usage or
+input error (bad option, unreadable or foreign model file, missing extra), 3 verify ran out
+of time (unknown), 70 internal error: a traceback follows, and it is a bug to report, not a
+verdict on the model.
+"""
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
+import textwrap
+import traceback
+import zipfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
+from . import __version__
+
+EXIT_OK = 0
+EXIT_COUNTEREXAMPLE = 1
+EXIT_USAGE = 2
+EXIT_UNKNOWN = 3
+#: EX_SOFTWARE of sysexits.h; distinct from every verdict, so a crash never reads as one.
+EXIT_CRASH = 70
+
+#: ``qbsp verify``'s status for each result of :func:`~sklearn_qbsp.verify.bounded_safety`.
+_VERIFY_STATUS = {"proved": EXIT_OK, "counterexample": EXIT_COUNTEREXAMPLE,
+                  "unknown": EXIT_UNKNOWN}
+
+#: The extra that brings each optional package the commands import.
+_EXTRAS = {"z3": "verify", "captum": "explain", "matplotlib": "explain", "gymnasium": "rl",
+           "torch": "rl", "tqdm": "rl"}
+
+_PICKLE_WARNING = ("loading a pickle can run any code the file names, so only pass it for "
+                   "files from a source you trust")
+
+
+class UsageError(Exception):
+    """A problem with the command line or its input, reported in one line (status 2)."""
+
+
+@contextmanager
+def _user_input() -> Iterator[None]:
+    """Report the ValueError of a call that validates the user's input as a usage error.
+
+    Only around such calls: a ValueError anywhere else is a bug and gets a crash report.
+    """
+    try:
+        yield
+    except ValueError as exc:
+        raise UsageError(str(exc)) from exc
+
+
+def _check_env(env_id: str):
+    """The environment ``env_id``, or a usage error saying why it cannot be distilled."""
+    from .rl.envs import make_env
+
+    with _user_input():
+        return make_env(env_id)
+
 
 def _distill(args) -> None:
-    import joblib
-
+    from . import persist
     from .export import export_text
     from .rl.distill import distill
-    from .rl.envs import env_names
+    from .rl.envs import checked_q_values, env_names
     from .rl.evaluate import evaluate_policy
     from .rl.oracle import load_oracle
 
-    oracle = load_oracle(args.oracle or args.env)
+    source = args.oracle or args.env
+    env = _check_env(args.env)
+    with _user_input():
+        oracle = load_oracle(source)
+        # One state first, so that an oracle for another environment is a usage error
+        # rather than a failure deep inside the first batch.
+        checked_q_values(oracle(env.reset(seed=args.seed)[0][None, :]), 1,
+                         int(env.action_space.n), f"oracle {source}", args.env)
+    env.close()
     model, history = distill(args.env, oracle, iterations=args.iterations,
                              batch_size=args.batch_size, eval_episodes=args.eval_episodes,
                              max_episode_steps=args.max_steps, seed=args.seed)
@@ -37,33 +100,74 @@ def _distill(args) -> None:
           f"with {model.get_n_leaves()} leaves, oracle {teacher[0]:.2f} ± {teacher[1]:.2f}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    path = out / f"{args.env}.joblib"
-    joblib.dump({"env_id": args.env, "oracle": args.oracle or args.env, "model": model,
-                 "history": history}, path)
+    path = out / f"{args.env}.npz"
     features, actions = env_names(args.env, model.n_features_in_, model.n_outputs_)
+    persist.save(model, path, info={"env_id": args.env, "oracle": source,
+                                    "feature_names": features, "action_names": actions,
+                                    "history": history})
     rules = out / f"{args.env}.rules.txt"
     rules.write_text(export_text(model, feature_names=features, output_names=actions))
     print(f"saved {path} and {rules}")
 
 
-def _load(path: str) -> dict:
-    import joblib
+def _load(path: str, trust_pickle: bool) -> dict:
+    """What ``qbsp distill`` saved in ``path``: ``env_id``, ``model``, names and history.
 
-    if not Path(path).is_file():
-        raise ValueError(f"no such model file: {path}")
-    try:
-        saved = joblib.load(path)
-    except Exception as exc:  # any unpickling failure means the same thing to the user
-        raise ValueError(f"{path} is not a model saved by 'qbsp distill' ({exc})") from exc
-    if not isinstance(saved, dict) or not {"env_id", "model"} <= saved.keys():
-        raise ValueError(f"{path} is not a model saved by 'qbsp distill'")
+    An ``.npz`` file is read by :func:`sklearn_qbsp.persist.load`, which runs no code; a
+    joblib file (what ``qbsp distill`` wrote before) is unpickled only with ``trust_pickle``.
+    """
+    from . import persist
+
+    file = Path(path)
+    if not file.is_file():
+        raise UsageError(f"no such model file: {path}")
+    archive = zipfile.is_zipfile(file)
+    if trust_pickle and not archive:
+        import joblib
+
+        try:
+            saved = joblib.load(file)
+        except Exception as exc:  # any unpickling failure means the same thing to the user
+            raise UsageError(f"{path} is not a model saved by 'qbsp distill' "
+                             f"({type(exc).__name__}: {exc})") from exc
+        if not isinstance(saved, dict) or "model" not in saved:
+            raise UsageError(f"{path} is not a model saved by 'qbsp distill'")
+    else:
+        try:
+            model, info = persist.load(file, return_info=True)
+        except ValueError as exc:
+            hint = "" if archive else ("; if it is a joblib file of an older 'qbsp distill', "
+                                       f"pass --trust-pickle to read it: {_PICKLE_WARNING}")
+            raise UsageError(f"{exc}{hint}") from exc
+        saved = {**info, "model": model}
+    model = saved["model"]
+    if type(model) not in persist.ESTIMATORS.values():
+        raise UsageError(f"{path} holds a {type(model).__name__}, not one of "
+                         f"{', '.join(persist.ESTIMATORS)}")
+    if not isinstance(saved.get("env_id"), str):
+        raise UsageError(f"{path} holds a {type(model).__name__} but no environment id; "
+                         "save it with sklearn_qbsp.persist.save(model, path, "
+                         "info={'env_id': ...})")
     return saved
+
+
+def _names(saved: dict) -> tuple[list[str], list[str]]:
+    """The feature and action names of a saved student: its own, or its environment's."""
+    model = saved["model"]
+    features, actions = saved.get("feature_names"), saved.get("action_names")
+    if isinstance(features, list) and isinstance(actions, list) \
+            and len(features) == model.n_features_in_ and len(actions) == model.n_outputs_:
+        return [str(f) for f in features], [str(a) for a in actions]
+    from .rl.envs import env_names
+
+    return env_names(saved["env_id"], model.n_features_in_, model.n_outputs_)
 
 
 def _evaluate(args) -> None:
     from .rl.evaluate import evaluate_policy
 
-    saved = _load(args.model)
+    saved = _load(args.model, args.trust_pickle)
+    _check_env(saved["env_id"]).close()
     mean, std = evaluate_policy(saved["env_id"], saved["model"], n_episodes=args.episodes,
                                 seed=args.seed, max_episode_steps=args.max_steps)
     print(f"{saved['env_id']}: {mean:.2f} ± {std:.2f} over {args.episodes} episodes")
@@ -71,16 +175,10 @@ def _evaluate(args) -> None:
 
 def _rules(args) -> None:
     from .export import export_text
-    from .rl.envs import env_names
 
-    saved = _load(args.model)
-    model = saved["model"]
-    features, actions = env_names(saved["env_id"], model.n_features_in_, model.n_outputs_)
-    print(export_text(model, feature_names=features, output_names=actions), end="")
-
-
-#: The extra that brings each optional module the commands import.
-_EXTRAS = {"z3": "verify", "captum": "explain", "matplotlib": "explain"}
+    saved = _load(args.model, args.trust_pickle)
+    features, actions = _names(saved)
+    print(export_text(saved["model"], feature_names=features, output_names=actions), end="")
 
 
 def _explain(args) -> None:
@@ -93,15 +191,16 @@ def _explain(args) -> None:
 
     from .export import export_text
     from .plotting import plot_partition, plot_tree
-    from .rl.envs import env_names
     from .rl.influence import policy_influence
     from .rl.oracle import load_oracle
     from .rl.rollouts import RolloutStream
 
-    saved = _load(args.model)
+    saved = _load(args.model, args.trust_pickle)
     env_id, model = saved["env_id"], saved["model"]
-    oracle = load_oracle(saved.get("oracle", env_id))
-    features, actions = env_names(env_id, model.n_features_in_, model.n_outputs_)
+    _check_env(env_id).close()
+    with _user_input():
+        oracle = load_oracle(saved.get("oracle", env_id))
+    features, actions = _names(saved)
     out = Path(args.out) if args.out else Path(args.model).parent
     out.mkdir(parents=True, exist_ok=True)
     stem = out / env_id
@@ -135,17 +234,31 @@ def _explain(args) -> None:
           f"(features {features[pair[0]]} and {features[pair[1]]}, the others at their means)")
 
 
+def _check_verify_args(args) -> None:
+    """The property's numbers, checked here so that a bad one is a usage error."""
+    if args.horizon < 1:
+        raise UsageError(f"--horizon must be >= 1, got {args.horizon}")
+    for option, value, zero_ok in (("--bound", args.bound, False),
+                                   ("--init", args.init, True),
+                                   ("--timeout", args.timeout, False)):
+        if not (math.isfinite(value) and (value >= 0 if zero_ok else value > 0)):
+            raise UsageError(f"{option} must be a finite number {'>= 0' if zero_ok else '> 0'}"
+                             f", got {value}")
+
+
 def _verify(args) -> int:
     from .verify import bounded_safety, cartpole_linear, find_invariant
 
-    saved = _load(args.model)
+    _check_verify_args(args)
+    saved = _load(args.model, args.trust_pickle)
     env_id, model = saved["env_id"], saved["model"]
     if env_id != "CartPole-v1":
-        raise ValueError(f"no linearised dynamics preset for {env_id!r} (only CartPole-v1); "
+        raise UsageError(f"no linearised dynamics preset for {env_id!r} (only CartPole-v1); "
                          "verify from Python with sklearn_qbsp.verify.bounded_safety(policy, "
                          "A, B, action_forces, ...) and your own A, B")
-    if args.horizon < 1 or args.bound <= 0 or args.init < 0:
-        raise ValueError("--horizon must be >= 1, --bound > 0 and --init >= 0")
+    if (model.n_features_in_, model.n_outputs_) != (4, 2):
+        raise UsageError(f"{args.model} holds a model of {model.n_features_in_} features and "
+                         f"{model.n_outputs_} outputs; a CartPole-v1 student has 4 and 2")
     A, B, forces = cartpole_linear()
     box = np.array([[-args.init, args.init]] * 4)
     print(f"{env_id}, {model.get_n_leaves()} leaves: |pole_angle| <= {args.bound} for "
@@ -164,70 +277,160 @@ def _verify(args) -> int:
         search = find_invariant(model, A, B, forces, box, 2, args.bound, timeout=args.timeout)
         print(f"inductive invariant: {'found' if search.found else 'not found'} "
               f"({search.iterations} iterations, {search.time:.1f} s; {search.history[-1]})")
-    return 0 if result.status == "proved" else 1
+    return _VERIFY_STATUS[result.status]
+
+
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter,
+                     argparse.RawDescriptionHelpFormatter):
+    """Every option's default shown; descriptions (wrapped by :func:`_wrap`) and epilogs
+    laid out as written, so that the exit status table keeps its lines."""
+
+
+def _wrap(text: str) -> str:
+    return textwrap.fill(text, 79)
+
+
+_VERIFY_EPILOG = """\
+exit status:
+  0   proved: no initial state breaks the bound up to the horizon
+  1   counterexample: an initial state that breaks it (printed) was found
+  2   usage or input error: a bad option, an unreadable model file, not a CartPole student
+  3   unknown: the time-out ran out before a proof or a counterexample
+  70  internal error: the traceback printed is a bug to report, not a verdict
+--invariant only adds a report; the status is that of the bounded proof."""
+
+_TOP_EPILOG = """\
+exit status: 0 success, 2 usage or input error, 70 internal error (a traceback follows);
+verify has its own statuses (qbsp verify --help)."""
+
+
+def _model_arguments(sub: argparse.ArgumentParser) -> None:
+    """The MODEL file and the flag that allows reading a pickle, shared by the readers."""
+    sub.add_argument("model", metavar="MODEL",
+                     help="a model file written by 'qbsp distill' (.npz)")
+    sub.add_argument("--trust-pickle", action="store_true",
+                     help="also read a joblib/pickle file, as older versions of 'qbsp "
+                     f"distill' wrote; {_PICKLE_WARNING}")
 
 
 def parser() -> argparse.ArgumentParser:
-    """The command-line interface of ``qbsp``."""
-    top = argparse.ArgumentParser(prog="qbsp", description=__doc__)
-    sub = top.add_subparsers(dest="command", required=True)
-    d = sub.add_parser("distill", help="distil a DQN oracle into Q-BSP trees")
-    d.add_argument("env", nargs="?", default="CartPole-v1")
-    d.add_argument("--oracle", help="oracle file (default: the shipped one for ENV)")
-    d.add_argument("--iterations", type=int, default=8)
-    d.add_argument("--batch-size", type=int, default=5000)
+    """The command-line interface of ``qbsp``.
+
+    Returns
+    -------
+    parser : argparse.ArgumentParser
+    """
+    top = argparse.ArgumentParser(
+        prog="qbsp", formatter_class=_HelpFormatter, epilog=_TOP_EPILOG,
+        description=_wrap("Distil a DQN oracle into Q-BSP trees, then evaluate, read, "
+                          "explain and verify the saved student."))
+    top.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = top.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                             help="what to do; 'qbsp COMMAND --help' shows its options")
+
+    def command(name: str, summary: str, run, **kwargs) -> argparse.ArgumentParser:
+        description = _wrap(kwargs.pop("description", summary))
+        p = sub.add_parser(name, help=summary, description=description,
+                           formatter_class=_HelpFormatter, **kwargs)
+        p.set_defaults(run=run)
+        return p
+
+    d = command("distill", "distil a DQN oracle into Q-BSP trees", _distill,
+                description="Distil a DQN oracle into Q-BSP trees by playing ENV; save the "
+                "student to OUT/ENV.npz and its rules to OUT/ENV.rules.txt.")
+    d.add_argument("env", nargs="?", default="CartPole-v1", metavar="ENV",
+                   help="gymnasium environment id")
+    d.add_argument("--oracle", default=None,
+                   help="oracle file (.pt); none: the shipped oracle of ENV")
+    d.add_argument("--iterations", type=int, default=8, help="batches to collect and learn")
+    d.add_argument("--batch-size", type=int, default=5000, help="steps per batch")
     d.add_argument("--eval-episodes", type=int, default=20,
                    help="episodes per iteration to pick the best iterate")
     d.add_argument("--episodes", type=int, default=100, help="episodes of the final table")
-    d.add_argument("--max-steps", type=int, default=None, help="episode cap")
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--out", default="qbsp-output")
-    d.set_defaults(run=_distill)
-    e = sub.add_parser("evaluate", help="play a saved student")
-    e.add_argument("model")
-    e.add_argument("--episodes", type=int, default=100)
-    e.add_argument("--max-steps", type=int, default=None)
-    e.add_argument("--seed", type=int, default=0)
-    e.set_defaults(run=_evaluate)
-    r = sub.add_parser("rules", help="print a saved student's rules")
-    r.add_argument("model")
-    r.set_defaults(run=_rules)
-    x = sub.add_parser("explain", help="rules, feature influence and pictures of a saved student")
-    x.add_argument("model")
-    x.add_argument("--out", default=None, help="directory of the files (default: the model's)")
+    d.add_argument("--max-steps", type=int, default=None,
+                   help="episode cap; none: the environment's own")
+    d.add_argument("--seed", type=int, default=0, help="seeds the rollouts and the student")
+    d.add_argument("--out", default="qbsp-output", help="directory of the saved files")
+
+    e = command("evaluate", "play a saved student", _evaluate)
+    _model_arguments(e)
+    e.add_argument("--episodes", type=int, default=100, help="episodes to play")
+    e.add_argument("--max-steps", type=int, default=None,
+                   help="episode cap; none: the environment's own")
+    e.add_argument("--seed", type=int, default=0, help="episode i starts from seed + i")
+
+    r = command("rules", "print a saved student's rules", _rules)
+    _model_arguments(r)
+
+    x = command("explain", "rules, feature influence and pictures of a saved student",
+                _explain)
+    _model_arguments(x)
+    x.add_argument("--out", default=None, help="directory of the files; none: MODEL's")
     x.add_argument("--states", type=int, default=5000,
                    help="oracle transitions the influence is measured on")
     x.add_argument("--repeats", type=int, default=10, help="permutations per feature")
     x.add_argument("--seed", type=int, default=1, help="seeds the transitions and permutations")
-    x.set_defaults(run=_explain)
-    v = sub.add_parser("verify", help="prove a saved CartPole student safe with Z3",
-                       description="Prove |pole angle| <= BOUND at every step up to HORIZON "
-                       "from every initial state in [-INIT, INIT]^4 on CartPole's linearised "
-                       "dynamics. Exit status 0: proved; 1: counterexample or unknown.")
-    v.add_argument("model")
-    v.add_argument("--horizon", type=int, default=10)
-    v.add_argument("--bound", type=float, default=0.1, help="pole angle bound in rad")
-    v.add_argument("--init", type=float, default=0.05, help="half-width of the initial box")
-    v.add_argument("--timeout", type=float, default=600.0, help="seconds for the proof")
+
+    v = command("verify", "prove a saved CartPole student safe, or find a counterexample",
+                _verify, epilog=_VERIFY_EPILOG,
+                description="Prove |pole_angle| <= BOUND at every step up to HORIZON from "
+                "every initial state in [-INIT, INIT]^4 on CartPole's dynamics linearised "
+                "about the upright equilibrium, by splitting the initial box into pieces "
+                "that share an action sequence (sklearn_qbsp.verify.bounded_safety).")
+    _model_arguments(v)
+    v.add_argument("--horizon", type=int, default=10, help="steps to prove (>= 1)")
+    v.add_argument("--bound", type=float, default=0.1, help="pole angle bound in rad (> 0)")
+    v.add_argument("--init", type=float, default=0.05,
+                   help="half-width of the initial box (>= 0)")
+    v.add_argument("--timeout", type=float, default=600.0,
+                   help="seconds for the proof (> 0); then the result is unknown")
     v.add_argument("--invariant", action="store_true",
                    help="also search an inductive invariant (a proof for every horizon)")
-    v.set_defaults(run=_verify)
     return top
 
 
+def _missing_extra(exc: ModuleNotFoundError) -> str | None:
+    """The extra that brings the module ``exc`` reports missing, if it is one of theirs."""
+    return _EXTRAS.get((exc.name or "").split(".")[0])
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run ``qbsp`` with ``argv`` (default: the command line).
+
+    Parameters
+    ----------
+    argv : list of str or None, default=None
+        The arguments after ``qbsp``.
+
+    Returns
+    -------
+    status : int
+        The exit status: 0, 1 or 3 as the command's result, 2 for a usage or input error
+        (one line on stderr), 70 for an internal error (a traceback on stderr).
+    """
     args = parser().parse_args(argv)
     try:
-        status = args.run(args)
-    except ValueError as exc:
+        return args.run(args) or EXIT_OK
+    except UsageError as exc:
         print(f"qbsp: error: {exc}", file=sys.stderr)
-        return 2
-    except ImportError as exc:
-        extra = _EXTRAS.get(exc.name, "rl")
-        print(f"qbsp: error: {exc.name or exc} is missing; install the {extra} extra: "
+        return EXIT_USAGE
+    except ModuleNotFoundError as exc:
+        extra = _missing_extra(exc)
+        if extra is None:
+            return _crash()
+        print(f"qbsp: error: {exc.name} is missing; install the {extra} extra: "
               f"pip install 'sklearn-qbsp[{extra}]'", file=sys.stderr)
-        return 2
-    return status or 0
+        return EXIT_USAGE
+    except Exception:
+        return _crash()
+
+
+def _crash() -> int:
+    traceback.print_exc()
+    print(f"qbsp: internal error (exit status {EXIT_CRASH}): the traceback above is a bug or "
+          "an unexpected condition, not a verdict on the model; please report it",
+          file=sys.stderr)
+    return EXIT_CRASH
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@ import pytest
 pytest.importorskip("torch")
 pytest.importorskip("gymnasium")
 
-from sklearn_qbsp import DuelingQBSPRegressor, QBSPRegressor
+from sklearn_qbsp import DuelingQBSPRegressor, QBSPRegressor, persist
 from sklearn_qbsp.cli import main
 from sklearn_qbsp.rl.distill import default_student, distill, q_gap_weights
 from sklearn_qbsp.rl.oracle import load_oracle
@@ -78,8 +78,12 @@ def test_qbsp_command_end_to_end(tmp_path, capsys):
                  "--eval-episodes", "2", "--episodes", "3", "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "student" in out and "oracle" in out and "MAE" in out
-    model = tmp_path / "CartPole-v1.joblib"
+    model = tmp_path / "CartPole-v1.npz"
     assert model.is_file() and (tmp_path / "CartPole-v1.rules.txt").is_file()
+    student, info = persist.load(model, return_info=True)
+    assert isinstance(student, DuelingQBSPRegressor)
+    assert info["env_id"] == info["oracle"] == "CartPole-v1"
+    assert info["action_names"] == ["push_left", "push_right"] and len(info["history"]) == 2
     assert main(["evaluate", str(model), "--episodes", "2"]) == 0
     assert "CartPole-v1:" in capsys.readouterr().out
     assert main(["rules", str(model)]) == 0
@@ -94,22 +98,12 @@ def test_qbsp_command_end_to_end(tmp_path, capsys):
     assert (status, out.split("\n")[1].split()[0]) in ((0, "proved"), (1, "counterexample"))
 
 
-def test_qbsp_verify_names_the_missing_dynamics(tmp_path, capsys):
-    import joblib
-
-    from sklearn_qbsp import QBSPRegressor
-
-    X = np.random.default_rng(0).normal(size=(50, 2))
-    model = QBSPRegressor(n_particles=2, max_leaf_nodes=2).fit(X, np.c_[X[:, 0], -X[:, 0]])
-    path = tmp_path / "mc.joblib"
-    joblib.dump({"env_id": "MountainCar-v0", "model": model}, path)
-    assert main(["verify", str(path)]) == 2
-    assert "no linearised dynamics preset for 'MountainCar-v0'" in capsys.readouterr().err
-
-
 @pytest.mark.parametrize(("argv", "message"), [
-    (["distill", "Foo-v0"], "no shipped oracle"),
-    (["evaluate", "missing.joblib"], "no such model file"),
+    (["distill", "Foo-v0"], "unknown environment 'Foo-v0'"),
+    (["distill", "MountainCar-v0", "--oracle", "CartPole-v1"],
+     "oracle for CartPole-v1 expects 4 observations, got 2"),
+    (["distill", "Acrobot-v1", "--oracle", "missing.pt"], "oracle file missing.pt does not exist"),
+    (["evaluate", "missing.npz"], "no such model file"),
 ])
 def test_qbsp_command_errors_are_one_line(argv, message, capsys):
     assert main(argv) == 2
@@ -118,7 +112,20 @@ def test_qbsp_command_errors_are_one_line(argv, message, capsys):
 
 
 def test_qbsp_rejects_a_file_that_is_not_a_model(tmp_path, capsys):
-    bogus = tmp_path / "bogus.joblib"
+    bogus = tmp_path / "bogus.npz"
     bogus.write_text("not a model")
     assert main(["rules", str(bogus)]) == 2
+    assert "is not a sklearn-qbsp model file (.npz)" in capsys.readouterr().err
+    assert main(["rules", str(bogus), "--trust-pickle"]) == 2
     assert "is not a model saved by 'qbsp distill'" in capsys.readouterr().err
+
+
+def test_qbsp_distill_names_an_oracle_for_another_action_count(tmp_path, capsys):
+    from sklearn_qbsp.rl.dqn import QNetwork
+    from sklearn_qbsp.rl.oracle import save_oracle
+
+    path = tmp_path / "three.pt"
+    save_oracle(QNetwork(4, 3, (8,)), path, "CartPole-v1", {})
+    assert main(["distill", "CartPole-v1", "--oracle", str(path), "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"oracle {path} returned Q-values of shape (1, 3)" in err
