@@ -162,7 +162,7 @@ def _encode_estimator(est, arrays: dict) -> dict:
     params = est.get_params(deep=False)
     attributes = {k: v for k, v in vars(est).items() if k not in params}
     return {"type": "estimator", "class": type(est).__name__,
-            "params": {k: _encode(v, arrays, f"{k}") for k, v in params.items()},
+            "params": {k: _encode(v, arrays, k) for k, v in params.items()},
             "attributes": {k: _encode(v, arrays, k) for k, v in attributes.items()}}
 
 
@@ -469,9 +469,10 @@ def _check_learner(learner, est: QBSPRegressor) -> None:
     d, m = est.n_features_in_, est.n_outputs_
     if type(getattr(learner, "settings", None)) is not Settings:
         raise ValueError("the learner's settings are not a Settings")
-    for name in ("pairs", "pair_i", "pair_j"):
-        _array(learner, name, np.int64, est.feature_pairs_[:, 0].shape if name != "pairs"
-               else est.feature_pairs_.shape)
+    n_pairs = len(est.feature_pairs_)
+    _array(learner, "pairs", np.int64, (n_pairs, 2))
+    for name in ("pair_i", "pair_j"):
+        _array(learner, name, np.int64, (n_pairs,))
     if not (np.array_equal(learner.pairs, est.feature_pairs_)
             and np.array_equal(learner.pair_i, learner.pairs[:, 0])
             and np.array_equal(learner.pair_j, learner.pairs[:, 1])):
