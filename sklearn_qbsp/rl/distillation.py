@@ -40,10 +40,20 @@ def default_student(n_actions: int, seed: int = 0) -> DuelingQBSPRegressor:
     Measured on CartPole-v1 with the shipped oracle, 44 leaves, 6 batches of 5,000: per-action
     trees agreed with the oracle's action on 0.73-0.78 of held-out states and played 80-260;
     value and advantage trees agreed on 0.75-0.92 and played 330-500.
+
+    Unlike a stream's defaults, the student regrows its whole trees on every batch
+    (``refresh_every=1``, ``regrow_stages=n_stages``): DAgger moves the state distribution
+    with every iterate, so the cuts chosen on the oracle's own states in the first batch are
+    not the ones later states need, and :func:`distill` keeps the best iterate, which needs
+    iterates that differ. Chosen on development seeds 10 and 11 of CartPole-v1 (the gameplay
+    suite reports seeds 0-2): with the stream defaults the iterates stopped changing after
+    four batches and the chosen ones played 469 and 334 over 30 held-out episodes, with whole
+    regrowths 499 and 500.
     """
     n_trees = 2 if n_actions == 2 else n_actions + 1
     leaves = round(LEAVES_PER_ACTION * n_actions / n_trees)
-    return DuelingQBSPRegressor(leaves, leaves, random_state=seed)
+    student = DuelingQBSPRegressor(leaves, leaves, random_state=seed, refresh_every=1)
+    return student.set_params(regrow_stages=student.n_stages)
 
 
 def q_gap_weights(Q: np.ndarray) -> np.ndarray:
