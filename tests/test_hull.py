@@ -6,12 +6,19 @@ fewer than three distinct points or collinear inputs; those degenerate cases are
 their closed forms (one vertex and perimeter 0; two end points and perimeter 2 x length).
 """
 
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.spatial import ConvexHull
 
-from sklearn_qbsp.kernels import convex_hull_2d, hull_perimeter
+from sklearn_qbsp.kernels import MAX_COORDINATE, convex_hull_2d, hull_perimeter
 from sklearn_qbsp.kernels.hull import monotone_chain
+from sklearn_qbsp.kernels.online import _hull_with, _inside
 
 
 def _from_lexmin(coords):
@@ -225,3 +232,106 @@ def test_monotone_chain_on_presorted_segment(order_dtype, seed):
         assert np.all(out[room:] == -7)  # wrote nothing past the documented room
         np.testing.assert_array_equal(out[:nv], subset[convex_hull_2d(points[subset])])
         np.testing.assert_array_equal(points[out[:nv]], _qhull(points[subset])[0])
+
+
+# Magnitudes from 1e-300 to 1e300. Qhull's default tolerances fail on tiny inputs (its initial
+# simplex looks flat against absolute round-off), so the reference runs with 'QbB', which scales
+# the input to the unit box first; its vertices are reported in the input's indices.
+SCALES = [1e-300, 1e-200, 1e-100, 1e-13, 1e13, 1e100, 1e200, 1e300]
+SCALED_CLOUDS = [("uniform", 10, 0), ("gaussian", 20, 1), ("circle", 25, 2),  # unfiltered
+                 ("uniform", 1000, 0), ("uniform", 20000, 1), ("gaussian", 50, 2),
+                 ("gaussian", 5000, 0), ("circle", 300, 1)]
+
+
+def _perimeter_of(coords):
+    """Reference perimeter of a closed polygon: correctly rounded edges summed exactly."""
+    edges = np.hypot(*(np.roll(coords, -1, axis=0) - coords).T)
+    return math.fsum(edges)
+
+
+def _perimeter_rtol(nv):
+    """Bound on the relative gap between :func:`hull_perimeter` and :func:`_perimeter_of`.
+
+    An edge is ``hypot`` of two correctly rounded differences: relative error at most 2u
+    (u = eps / 2) for the differences and 1u for ``hypot``, 3u in all, in both functions. The
+    reference then sums exactly; the kernel sums ``nv`` positive terms left to right, adding at
+    most ``(nv - 1) u``. So the gap is at most ``(nv + 5) u``; the test allows twice that.
+    """
+    return (nv + 5) * np.finfo(float).eps
+
+
+@pytest.mark.parametrize("scale", SCALES)
+@pytest.mark.parametrize(("kind", "n", "seed"), SCALED_CLOUDS)
+def test_matches_qhull_at_any_magnitude(kind, n, seed, scale):
+    points = _cloud(kind, n, seed) * scale
+    verts = convex_hull_2d(points)
+    qhull = ConvexHull(points, qhull_options="QbB")
+    np.testing.assert_array_equal(np.sort(verts), np.sort(qhull.vertices))
+    _assert_strictly_ccw(points[verts] / scale)
+    reference = _perimeter_of(points[qhull.vertices])
+    np.testing.assert_allclose(hull_perimeter(points), reference,
+                               rtol=_perimeter_rtol(verts.shape[0]))
+
+
+@pytest.mark.parametrize("exponent", [-990, -500, -60, 60, 500, 1000])
+@pytest.mark.parametrize("n", [20, 500])
+@pytest.mark.parametrize("kind", ["uniform", "small_grid", "disc_grid", "circle"])
+def test_power_of_two_scale_changes_nothing(kind, n, exponent):
+    """The orientation tests scale by a power of two, so ``2**e * points`` (exact) gives the
+    very same vertices as ``points``, grids with their collinear edges included."""
+    points = _cloud(kind, n, 3)
+    scaled = points * 2.0**exponent
+    np.testing.assert_array_equal(convex_hull_2d(scaled), convex_hull_2d(points))
+    assert hull_perimeter(scaled) == hull_perimeter(points) * 2.0**exponent
+
+
+def test_huge_coordinates_do_not_write_out_of_bounds():
+    """Issue 11: at 1e200 the unscaled cross products were inf - inf = NaN, the chain never
+    popped and wrote 32 "vertices" of 31 points past its buffer."""
+    points = np.random.default_rng(0).normal(size=(31, 2)) * 1e200
+    verts = convex_hull_2d(points)
+    assert verts.shape[0] <= 31
+    qhull = ConvexHull(points, qhull_options="QbB")
+    np.testing.assert_array_equal(np.sort(verts), np.sort(qhull.vertices))
+    xs = np.ascontiguousarray(points[:, 0])
+    ys = np.ascontiguousarray(points[:, 1])
+    order = np.lexsort((ys, xs))
+    out = np.full(31 + 1 + 8, -7, dtype=np.int64)
+    nv = monotone_chain(xs, ys, order, 0, 31, out)
+    assert np.all(out[32:] == -7)
+    np.testing.assert_array_equal(out[:nv], verts)
+
+
+@pytest.mark.parametrize("scale", [1e-300, 1.0, 1e300])
+def test_online_hull_kernels_at_any_magnitude(scale):
+    """The extension kernel's point-in-hull test and hull update at extreme magnitudes."""
+    square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]) * scale
+    vx, vy = square[:, 0].copy(), square[:, 1].copy()
+    assert _inside(vx, vy, 4, 0.5 * scale, 0.25 * scale)
+    assert _inside(vx, vy, 4, scale, 0.5 * scale)  # on an edge
+    assert not _inside(vx, vy, 4, 1.5 * scale, 0.5 * scale)
+    out_x, out_y = np.empty(5), np.empty(5)
+    nv = _hull_with(vx, vy, 4, 2.0 * scale, 0.5 * scale, out_x, out_y)
+    np.testing.assert_array_equal(np.column_stack((out_x[:nv], out_y[:nv])) / scale,
+                                  [[0, 0], [1, 0], [2, 0.5], [1, 1], [0, 1]])
+
+
+@pytest.mark.parametrize("value", [2.0**1020, -1e308, np.finfo(float).max])
+@pytest.mark.parametrize("func", [convex_hull_2d, hull_perimeter])
+def test_refuses_coordinates_past_the_limit(func, value):
+    with pytest.raises(ValueError, match="magnitudes at most"):
+        func(np.array([[0.0, 0.0], [value, 1.0], [1.0, 1.0]]))
+    func(np.array([[0.0, 0.0], [MAX_COORDINATE, 1.0], [1.0, -MAX_COORDINATE]]))
+
+
+def test_kernels_stay_in_bounds_under_numba_boundscheck(tmp_path):
+    """Every hull test again in a fresh process with NUMBA_BOUNDSCHECK=1, where an index out of
+    bounds raises IndexError instead of corrupting memory. numba reads the variable at import
+    and caches compiled code without the checks, hence a fresh process and cache directory."""
+    env = {**os.environ, "NUMBA_BOUNDSCHECK": "1", "NUMBA_CACHE_DIR": str(tmp_path)}
+    result = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", __file__,
+         "-k", "not boundscheck"],
+        cwd=Path(__file__).resolve().parents[1], env=env, capture_output=True, text=True,
+        timeout=900)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]

@@ -2,19 +2,51 @@
 
 Every kernel works on index arrays into coordinate columns ``xs`` and ``ys`` so that the tree
 builder can run them on a node's segment of a presorted permutation without copying points.
+
+Orientation tests multiply every coordinate by a power of two that brings the largest magnitude
+of the hull's points into ``[0.5, 1)`` before taking differences and products. The scaling is
+exact (short of subnormal results), so the tests decide the same on ``c * points`` as on
+``points`` when ``c`` is a power of two, and the cross products can neither overflow (to
+``inf - inf = NaN``, which never pops the chain) nor underflow to zero on tiny coordinates.
+Where the scaling could change no decision (magnitudes within ``2**+-250``) it is skipped.
+The tests stay floating point: points within rounding of a line may be kept as vertices.
 """
+
+import math
 
 import numpy as np
 from numba import njit
 
 
 @njit(cache=True, nogil=True)
-def _cross(ox, oy, ax, ay, bx, by):
-    return (ax - ox) * (by - oy) - (ay - oy) * (bx - ox)
+def unit_scale(largest):
+    """The power of two that maps ``largest`` (a maximum of magnitudes) into ``[0.5, 1)``.
+
+    Returns 1 for 0 (all points at the origin) and for non-finite input, which the callers'
+    validation refuses before any kernel runs.
+    """
+    if largest == 0.0 or not np.isfinite(largest):
+        return 1.0
+    return math.ldexp(1.0, -math.frexp(largest)[1])
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _cross(ox, oy, ax, ay, bx, by, s):
+    """Orientation of ``(o, a, b)`` on coordinates scaled by ``s`` (see the module notes)."""
+    ox *= s
+    oy *= s
+    return (ax * s - ox) * (by * s - oy) - (ay * s - oy) * (bx * s - ox)
 
 
 #: Below this many points the interior filter of :func:`monotone_chain` does not pay.
 _FILTER_MIN_POINTS = 32
+#: Largest magnitudes for which the orientation tests run unscaled. Coordinates up to 2**250
+#: keep cross products below 2**503, far from overflow; and a power-of-two scaling changes a
+#: product only if it over- or underflows, which from 2**-250 up needs both of its
+#: differences below about 2**-260 of the largest coordinate, so unscaled tests decide
+#: exactly as scaled ones would on any hull that is not a sliver at the limit of precision.
+_UNSCALED_MIN = 2.0**-250
+_UNSCALED_MAX = 2.0**250
 
 
 @njit(cache=True, nogil=True)
@@ -28,11 +60,22 @@ def monotone_chain(xs, ys, order, start, end, out):
 
     Large inputs first drop the points strictly inside the quadrilateral of the four extreme
     points (Akl-Toussaint), which keeps the order and the hull but leaves the chain few points.
+
+    The orientation tests run on coordinates scaled by :func:`unit_scale`, and the chain
+    never holds more than ``end - start`` points before its closing one, so it writes at most
+    ``end - start + 1`` entries whatever rounding does.
     """
-    if end - start < _FILTER_MIN_POINTS:
-        return _chain(xs, ys, order, start, end, out)
     west = order[start]
     east = order[end - 1]
+    # Sorted by x: the end points hold the largest |x|.
+    largest = max(abs(xs[west]), abs(xs[east]))
+    if end - start < _FILTER_MIN_POINTS:
+        for pos in range(start, end):
+            largest = max(largest, abs(ys[order[pos]]))
+        if _UNSCALED_MIN <= largest <= _UNSCALED_MAX:
+            # Scaling would change no decision; the literal 1 compiles the multiplications out.
+            return _chain(xs, ys, order, start, end, out, 1.0)
+        return _chain(xs, ys, order, start, end, out, unit_scale(largest))
     south = west
     north = west
     for pos in range(start, end):
@@ -41,25 +84,43 @@ def monotone_chain(xs, ys, order, start, end, out):
             south = p
         if ys[p] > ys[north]:
             north = p
+    largest = max(largest, abs(ys[south]), abs(ys[north]))
+    if _UNSCALED_MIN <= largest <= _UNSCALED_MAX:
+        return _filtered(xs, ys, order, start, end, out, west, east, south, north, 1.0)
+    return _filtered(xs, ys, order, start, end, out, west, east, south, north,
+                     unit_scale(largest))
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _filtered(xs, ys, order, start, end, out, west, east, south, north, s):
+    """The chain on the points outside the extreme points' quadrilateral (orientation scale
+    ``s``)."""
     kept = np.empty(end - start, dtype=order.dtype)
     n_kept = 0
     for pos in range(start, end):
         p = order[pos]
         px = xs[p]
         py = ys[p]
-        inside = (_cross(xs[west], ys[west], xs[south], ys[south], px, py) > 0.0
-                  and _cross(xs[south], ys[south], xs[east], ys[east], px, py) > 0.0
-                  and _cross(xs[east], ys[east], xs[north], ys[north], px, py) > 0.0
-                  and _cross(xs[north], ys[north], xs[west], ys[west], px, py) > 0.0)
+        inside = (_cross(xs[west], ys[west], xs[south], ys[south], px, py, s) > 0.0
+                  and _cross(xs[south], ys[south], xs[east], ys[east], px, py, s) > 0.0
+                  and _cross(xs[east], ys[east], xs[north], ys[north], px, py, s) > 0.0
+                  and _cross(xs[north], ys[north], xs[west], ys[west], px, py, s) > 0.0)
         if not inside:
             kept[n_kept] = p
             n_kept += 1
-    return _chain(xs, ys, kept, 0, n_kept, out)
+    return _chain(xs, ys, kept, 0, n_kept, out, s)
 
 
-@njit(cache=True, nogil=True)
-def _chain(xs, ys, order, start, end, out):
-    """Andrew's monotone chain proper (see :func:`monotone_chain`)."""
+@njit(cache=True, nogil=True, inline="always")
+def _chain(xs, ys, order, start, end, out, s):
+    """Andrew's monotone chain proper (see :func:`monotone_chain`), orientation scale ``s``.
+
+    Before each push of the upper chain the stack holds distinct points, so with consistent
+    orientation tests it has at most ``end - start`` entries; popping whenever it has more
+    (which exact tests never trigger) bounds the writes to ``out[:end - start + 1]`` even if
+    rounding made the tests inconsistent.
+    """
+    room = end - start
     k = 0
     prev = -1
     for pos in range(start, end):
@@ -68,7 +129,7 @@ def _chain(xs, ys, order, start, end, out):
             continue
         prev = p
         while k >= 2 and _cross(xs[out[k - 2]], ys[out[k - 2]], xs[out[k - 1]],
-                                ys[out[k - 1]], xs[p], ys[p]) <= 0.0:
+                                ys[out[k - 1]], xs[p], ys[p], s) <= 0.0:
             k -= 1
         out[k] = p
         k += 1
@@ -81,8 +142,9 @@ def _chain(xs, ys, order, start, end, out):
         if prev >= 0 and xs[p] == xs[prev] and ys[p] == ys[prev]:
             continue
         prev = p
-        while k >= lower and _cross(xs[out[k - 2]], ys[out[k - 2]], xs[out[k - 1]],
-                                    ys[out[k - 1]], xs[p], ys[p]) <= 0.0:
+        while k >= lower and (k > room or _cross(xs[out[k - 2]], ys[out[k - 2]],
+                                                 xs[out[k - 1]], ys[out[k - 1]], xs[p],
+                                                 ys[p], s) <= 0.0):
             k -= 1
         out[k] = p
         k += 1

@@ -12,7 +12,7 @@ import numpy as np
 from numba import njit
 
 from .cut import sample_direction
-from .hull import hull_of_points, perimeter
+from .hull import hull_of_points, perimeter, unit_scale
 
 OK = 0
 NEED_NODES = 1
@@ -39,12 +39,25 @@ def _hull_with(vx, vy, nv, px, py, out_x, out_y):
 
 @njit(cache=True, nogil=True)
 def _inside(vx, vy, nv, px, py):
-    """Whether the point lies in the closed convex polygon ``(vx, vy)[:nv]`` (CCW)."""
+    """Whether the point lies in the closed convex polygon ``(vx, vy)[:nv]`` (CCW).
+
+    The side tests run on coordinates scaled by a power of two, as the hull kernels' do (see
+    :mod:`.hull`), so that a product of differences neither overflows to NaN (which would
+    call every point inside) nor underflows to zero.
+    """
     if nv < 3:
         return False
+    largest = max(abs(px), abs(py))
+    for a in range(nv):
+        largest = max(largest, abs(vx[a]), abs(vy[a]))
+    s = unit_scale(largest)
+    px *= s
+    py *= s
     for a in range(nv):
         b = (a + 1) % nv
-        if (vx[b] - vx[a]) * (py - vy[a]) - (vy[b] - vy[a]) * (px - vx[a]) < 0.0:
+        ax = vx[a] * s
+        ay = vy[a] * s
+        if (vx[b] * s - ax) * (py - ay) - (vy[b] * s - ay) * (px - ax) < 0.0:
             return False
     return True
 
