@@ -16,7 +16,11 @@ from ._tree import FlatTree
 from .kernels.cut import route
 
 #: Attributes frozen at the first batch that every later batch is scaled with.
-_FROZEN = ("x_center_", "x_scale_", "y_center_", "y_scale_")
+_FROZEN = ("x_center_", "x_scale_", "y_center_", "y_scale_", "weight_unit_")
+#: A column whose standard deviation is at most this fraction of its largest magnitude is
+#: constant: a relative test, so ``c * x`` is constant exactly when ``x`` is, and far above the
+#: few ulps of spread that rounding leaves on a truly constant column.
+CONSTANT_SPREAD = 1e-12
 
 
 class QBSPRegressor(RegressorMixin, BaseEstimator):
@@ -50,7 +54,8 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     max_leaf_nodes : int or None, default=32
         Leaves per output tree at most. Required when ``budget`` is None.
     min_samples_split : float, default=2
-        Smallest total sample weight a leaf needs to be cut (with unit weights, a count).
+        Smallest total sample weight a leaf needs to be cut, in units of ``weight_unit_``
+        (with unit or integer weights, a count).
     rank_weight : float, default=1.0
         Weight ``alpha`` of the ranking term: a tree's target is multiplied by
         ``exp(-alpha * sum_i w_i * [argmax disagrees with the target's argmax on sample i])``.
@@ -116,6 +121,9 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         The frozen feature scaling ``(x - center) / scale``.
     y_center_, y_scale_ : ndarray of shape (n_outputs,)
         The frozen target standardisation.
+    weight_unit_ : float
+        The smallest positive sample weight of the first batch (1 without weights). Weights
+        are divided by it, so it counts as one observation; see ``fit``.
     sigma2_ : ndarray of shape (n_outputs,)
         Noise variance of each output, standardised units.
 
@@ -197,7 +205,10 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         y : array-like of shape (n_samples,) or (n_samples, n_outputs)
             Targets; one tree is fitted per column.
         sample_weight : array-like of shape (n_samples,), default=None
-            Non-negative weights; an integer weight acts as that many copies of the sample.
+            Non-negative weights, counted in units of the smallest positive one
+            (``weight_unit_``): scaling every weight by the same factor changes nothing, and
+            integer weights with a 1 among them act as that many copies of each sample. The
+            counts enter the leaf model, the noise prior and ``min_samples_split``.
 
         Returns
         -------
@@ -228,7 +239,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         y : array-like of shape (n_samples,) or (n_samples, n_outputs)
             Its targets, with the output count of the first batch.
         sample_weight : array-like of shape (n_samples,), default=None
-            Non-negative weights.
+            Non-negative weights, in units of the first batch's ``weight_unit_``.
 
         Returns
         -------
@@ -255,10 +266,13 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         if first:
             self._y_1d = y.ndim == 1
         if sample_weight is None:
-            return X, Y, np.ones(X.shape[0])
-        w = _check_sample_weight(sample_weight, X, dtype=np.float64, ensure_non_negative=True)
-        keep = w > 0
-        return X[keep], Y[keep], w[keep]
+            w = np.ones(X.shape[0])
+        else:
+            w = _check_sample_weight(sample_weight, X, dtype=np.float64,
+                                     ensure_non_negative=True)
+            keep = w > 0
+            X, Y, w = X[keep], Y[keep], w[keep]
+        return X, Y, w
 
     def _start(self, X, Y, w) -> dict:
         """The scaling, the pairs, the priors and an empty learner, frozen on the first data.
@@ -266,11 +280,13 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         Returned as attributes to set, so that a first batch that fails leaves no trace.
         """
         rng = np.random.default_rng(check_random_state(self.random_state).randint(2**31 - 1))
-        state = {"n_outputs_": Y.shape[1], **self._scalers(X, Y, w)}
-        XT = augmented(((X - state["x_center_"]) / state["x_scale_"]).T)
+        unit = float(w.min())
+        w = w / unit
+        state = {"n_outputs_": Y.shape[1], "weight_unit_": unit, **self._scalers(X, Y, w)}
+        XT, Ys = self._standardised(X, Y, state)
+        XT = augmented(XT)
         pairs = np.array(list(combinations(range(XT.shape[0]), 2)), dtype=np.int64)
-        prior_var, noise_scale, sigma2_hat = data_priors(
-            XT, (Y - state["y_center_"]) / state["y_scale_"], w, self.prior_k)
+        prior_var, noise_scale, sigma2_hat = data_priors(XT, Ys, w, self.prior_k)
         settings = Settings(
             n_particles=self.n_particles, n_stages=self.n_stages, budget=self.budget,
             budget_scale=self.budget_scale, max_leaf_nodes=self.max_leaf_nodes,
@@ -290,8 +306,8 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
 
     def _learn(self, X, Y, w, state: dict, refresh: bool = False) -> None:
         """Hand the scaled batch to the learner; set the new state only once it succeeded."""
-        XT = ((X - state["x_center_"]) / state["x_scale_"]).T
-        Ys = (Y - state["y_center_"]) / state["y_scale_"]
+        w = w / state["weight_unit_"]
+        XT, Ys = self._standardised(X, Y, state)
         offset = None
         if self._rank_offset is not None:
             def offset(XT_memory, center=state["x_center_"], scale=state["x_scale_"]):
@@ -307,16 +323,33 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
 
     @staticmethod
     def _scalers(X, Y, w) -> dict:
-        """Weighted mean and standard deviation of every feature and output."""
+        """Weighted mean and standard deviation of every feature and output.
+
+        The moments are taken of each column divided by the power of two just above its
+        largest magnitude (an exact division), then scaled back, so that squares neither
+        overflow (``|x|`` above 1e154) nor underflow (standard deviations below 1e-154). A
+        column is constant when its standard deviation is at most :data:`CONSTANT_SPREAD` of
+        its largest magnitude; it is then scaled by that magnitude (1 for a column of zeros),
+        so that ``c * x`` is scaled as ``x`` is, times ``c``.
+        """
         total = w.sum()
         state = {}
         for name, Z in (("x", X), ("y", Y)):
-            center = w @ Z / total
-            scale = np.sqrt(w @ (Z - center) ** 2 / total)
-            state[f"{name}_center_"] = center
-            state[f"{name}_scale_"] = np.where(
-                scale > 1e-12 * np.maximum(1.0, np.abs(center)), scale, 1.0)
+            largest = np.abs(Z).max(axis=0)
+            power = np.ldexp(1.0, np.frexp(largest)[1])
+            center = w @ (Z / power) / total
+            spread = np.sqrt(w @ (Z / power - center) ** 2 / total) * power
+            state[f"{name}_center_"] = center * power
+            state[f"{name}_scale_"] = np.where(spread > CONSTANT_SPREAD * largest, spread,
+                                               np.where(largest > 0, largest, 1.0))
         return state
+
+    @staticmethod
+    def _standardised(X, Y, state: dict) -> tuple[np.ndarray, np.ndarray]:
+        """Feature rows and targets in the frozen units of ``state``."""
+        XT = ((X - state["x_center_"]) / state["x_scale_"]).T
+        Ys = (Y - state["y_center_"]) / state["y_scale_"]
+        return XT, Ys
 
     def _routing(self, tree: FlatTree):
         """The tree's cuts in original feature units, for :func:`route` on raw ``X``."""

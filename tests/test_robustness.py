@@ -1,0 +1,142 @@
+"""Issue 11, items 1-2: the estimator at extreme scales of X, y and sample weights.
+
+A fit on ``c * y`` predicts ``c`` times the fit on ``y``, a fit on ``c * X`` predicts on
+``c * X`` what the fit on ``X`` predicts on ``X`` (its cuts' coefficients divided by ``c``),
+and scaling all weights changes nothing.
+"""
+
+import numpy as np
+import pytest
+
+from sklearn_qbsp import QBSPRegressor
+from sklearn_qbsp.tree import CONSTANT_SPREAD
+
+SCALES = [1e-200, 1e-100, 1e-13, 1e100, 1e200]
+#: Scaling changes the standardised data by rounding only (a few ulps), which moves leaf means
+#: and cut offsets by as much but changes no discrete choice of the sampler.
+RTOL = 1e-9
+
+
+def _data(n=300, seed=0):
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-1.0, 1.0, size=(n, 3))
+    y = np.sin(3.0 * X[:, 0]) + X[:, 1] * X[:, 2] + 0.1 * rng.normal(size=n)
+    return X, y
+
+
+def _model(**params):
+    return QBSPRegressor(max_leaf_nodes=8, n_particles=5, n_stages=4, random_state=0,
+                         n_threads=1, **params)
+
+
+@pytest.mark.parametrize("c", SCALES)
+def test_target_scale(c):
+    X, y = _data()
+    reference = _model().fit(X, y)
+    scaled = _model().fit(X, c * y)
+    for tree, tree_c in zip(reference.trees_, scaled.trees_, strict=True):
+        np.testing.assert_array_equal(tree.left, tree_c.left)
+    np.testing.assert_allclose(scaled.predict(X), c * reference.predict(X), rtol=RTOL)
+    _, std = reference.predict(X, return_std=True)
+    _, std_c = scaled.predict(X, return_std=True)
+    np.testing.assert_allclose(std_c, c * std, rtol=RTOL)
+
+
+@pytest.mark.parametrize("c", SCALES)
+def test_feature_scale(c):
+    X, y = _data()
+    reference = _model().fit(X, y)
+    scaled = _model().fit(c * X, y)
+    np.testing.assert_allclose(scaled.x_scale_, c * reference.x_scale_, rtol=RTOL)
+    np.testing.assert_allclose(scaled.predict(c * X), reference.predict(X), rtol=RTOL)
+    tree, tree_c = reference.trees_[0], scaled.trees_[0]
+    np.testing.assert_array_equal(tree.left, tree_c.left)
+    # Same cuts in scaled units; in original units the coefficients carry 1 / c.
+    np.testing.assert_allclose(tree_c.cut, tree.cut, rtol=RTOL, atol=1e-12)
+    _, coef, threshold = reference._routing(tree)
+    _, coef_c, threshold_c = scaled._routing(tree_c)
+    np.testing.assert_allclose(coef_c * c, coef, rtol=RTOL, atol=1e-12)
+    np.testing.assert_allclose(threshold_c, threshold, rtol=RTOL, atol=1e-12)
+
+
+@pytest.mark.parametrize("c", SCALES)
+def test_weight_scale(c):
+    """Weights count in units of the smallest positive one, so a common factor is no change."""
+    X, y = _data()
+    w = np.random.default_rng(1).integers(1, 4, size=y.shape[0]).astype(float)
+    reference = _model().fit(X, y, sample_weight=w)
+    scaled = _model().fit(X, y, sample_weight=c * w)
+    assert scaled.weight_unit_ == pytest.approx(c)
+    np.testing.assert_allclose(scaled.predict(X), reference.predict(X), rtol=RTOL)
+    assert scaled.n_seen_ == pytest.approx(w.sum(), rel=1e-12)
+
+
+@pytest.mark.parametrize("c", [1e-200, 1e200])
+def test_streamed_scale(c):
+    """Later batches are scaled with the first batch's frozen units: the same invariance."""
+    X, y = _data(400)
+    reference, scaled = _model(refresh_every=2), _model(refresh_every=2)
+    for rows in np.array_split(np.arange(400), 4):
+        reference.partial_fit(X[rows], y[rows])
+        scaled.partial_fit(c * X[rows], c * y[rows])
+    np.testing.assert_allclose(scaled.predict(c * X), c * reference.predict(X), rtol=RTOL)
+
+
+def test_huge_target_fit_is_finite():
+    """Issue 11: ``fit(X, y * 1e200)`` predicted NaN (the variance overflowed)."""
+    X, y = _data()
+    model = _model().fit(X, y * 1e200)
+    assert np.isfinite(model.y_scale_).all()
+    assert np.isfinite(model.predict(X)).all()
+    assert model.get_n_leaves() == 8
+
+
+def test_huge_features_fit():
+    """Issue 11: ``|X|`` above 1e154 gave ``x_scale_ = inf`` and a single leaf."""
+    X, y = _data()
+    model = _model().fit(X * 1e160, y)
+    assert np.isfinite(model.x_scale_).all()
+    assert model.get_n_leaves() == 8
+    np.testing.assert_allclose(model.predict(X * 1e160), _model().fit(X, y).predict(X),
+                               rtol=RTOL)
+
+
+def test_tiny_target_spread_is_not_constant():
+    """Issue 11: y with standard deviation under 1e-12 was fitted as a constant (R^2 0)."""
+    X, y = _data()
+    model = _model().fit(X, y * 1e-13)
+    assert model.y_scale_[0] == pytest.approx(1e-13 * np.std(y), rel=1e-12)
+    assert model.score(X, y * 1e-13) == pytest.approx(_model().fit(X, y).score(X, y),
+                                                      rel=1e-9)
+
+
+@pytest.mark.parametrize("value", [0.0, 3.0, -2e-200, 7e250])
+def test_constant_columns(value):
+    """A constant column (relative spread below CONSTANT_SPREAD) is scaled by its magnitude:
+    it takes no part in the cuts and its target is predicted exactly."""
+    X, y = _data()
+    X[:, 1] = value
+    model = _model().fit(X, np.full(y.shape[0], value))
+    assert model.x_scale_[1] == (abs(value) if value else 1.0)
+    np.testing.assert_allclose(model.predict(X), value, rtol=1e-12)
+    noisy = value * (1.0 + CONSTANT_SPREAD / 10 * np.random.default_rng(0).normal(size=300))
+    assert _model().fit(X, noisy).y_scale_[0] == (np.abs(noisy).max() if value else 1.0)
+
+
+def test_huge_weights_fit_like_unit_weights():
+    """Issue 11: weights of 1e200 (all equal) gave one leaf; they now count as ones."""
+    X, y = _data()
+    reference = _model().fit(X, y)
+    model = _model().fit(X, y, sample_weight=np.full(y.shape[0], 1e200))
+    assert model.get_n_leaves() == reference.get_n_leaves() == 8
+    np.testing.assert_allclose(model.predict(X), reference.predict(X), rtol=RTOL)
+
+
+def test_integer_weights_are_repetitions():
+    """With a 1 among them, integer weights act exactly as repeated rows."""
+    X, y = _data(100)
+    w = np.random.default_rng(2).integers(0, 4, size=100)
+    w[0] = 1
+    weighted = _model().fit(X, y, sample_weight=w)
+    repeated = _model().fit(np.repeat(X, w, axis=0), np.repeat(y, w))
+    np.testing.assert_allclose(weighted.predict(X), repeated.predict(X), rtol=1e-7)
