@@ -21,6 +21,19 @@ _FROZEN = ("x_center_", "x_scale_", "y_center_", "y_scale_", "weight_unit_")
 #: constant: a relative test, so ``c * x`` is constant exactly when ``x`` is, and far above the
 #: few ulps of spread that rounding leaves on a truly constant column.
 CONSTANT_SPREAD = 1e-12
+#: Largest magnitude of a scaled feature or standardised target, and largest total weight in
+#: units of ``weight_unit_``, that a batch may bring. Within them every sum of weighted squares
+#: and every product the kernels form (cross products, projections, ``S^2`` in the leaf model)
+#: stays below about 1e200, far from overflow; past them the frozen scaling cannot represent
+#: the batch, which is refused.
+MAX_STANDARDISED = 1e50
+MAX_TOTAL_WEIGHT = 1e50
+
+
+def _finite(tree: FlatTree) -> bool:
+    """Whether every statistic and leaf value of the tree, and its noise variance, is finite."""
+    return bool(np.isfinite(tree.stats).all() and np.isfinite(tree.node_mean()).all()
+                and np.isfinite(tree.node_var()).all() and np.isfinite(tree.sigma2))
 
 
 class QBSPRegressor(RegressorMixin, BaseEstimator):
@@ -214,6 +227,13 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         -------
         self : QBSPRegressor
             The fitted estimator.
+
+        Raises
+        ------
+        ValueError
+            If the data cannot be represented after scaling (the weights' total exceeds
+            ``MAX_TOTAL_WEIGHT`` times their smallest value) or the fitted leaf values are
+            not finite.
         """
         X, Y, w = self._validate_batch(X, y, sample_weight, first=True)
         self._learn(X, Y, w, self._start(X, Y, w), refresh=True)
@@ -245,6 +265,14 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         -------
         self : QBSPRegressor
             The updated estimator. A batch that fails validation leaves it unchanged.
+
+        Raises
+        ------
+        ValueError
+            If the batch lies too far outside the frozen scaling to be represented: a scaled
+            feature or standardised target above ``MAX_STANDARDISED`` in magnitude, or a
+            total weight above ``MAX_TOTAL_WEIGHT`` weight units; or if taking it in would
+            make a leaf value non-finite. The estimator is then left unchanged.
         """
         first = not hasattr(self, "trees_")
         X, Y, w = self._validate_batch(X, y, sample_weight, first=first)
@@ -272,6 +300,10 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
                                      ensure_non_negative=True)
             keep = w > 0
             X, Y, w = X[keep], Y[keep], w[keep]
+        if not first:
+            # Callers validate a batch this way before any model changes, so check here too.
+            self._counts(w, self.weight_unit_, self._learner.n_seen)
+            self._standardised(X, Y, {name: getattr(self, name) for name in _FROZEN})
         return X, Y, w
 
     def _start(self, X, Y, w) -> dict:
@@ -281,7 +313,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         """
         rng = np.random.default_rng(check_random_state(self.random_state).randint(2**31 - 1))
         unit = float(w.min())
-        w = w / unit
+        w = self._counts(w, unit, 0.0)
         state = {"n_outputs_": Y.shape[1], "weight_unit_": unit, **self._scalers(X, Y, w)}
         XT, Ys = self._standardised(X, Y, state)
         XT = augmented(XT)
@@ -305,14 +337,22 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         return self._learner.budget()
 
     def _learn(self, X, Y, w, state: dict, refresh: bool = False) -> None:
-        """Hand the scaled batch to the learner; set the new state only once it succeeded."""
-        w = w / state["weight_unit_"]
+        """Hand the scaled batch to the learner; set the new state only once it succeeded
+        and its trees' leaf values are finite."""
+        w = self._counts(w, state["weight_unit_"], state["_learner"].n_seen)
         XT, Ys = self._standardised(X, Y, state)
         offset = None
         if self._rank_offset is not None:
             def offset(XT_memory, center=state["x_center_"], scale=state["x_scale_"]):
                 return self._rank_offset(XT_memory.T * scale + center)
+        rng = state["_learner"].rng
+        saved = rng.bit_generator.state
         learner = state["_learner"].update(XT, Ys, w, refresh=refresh, rank_offset=offset)
+        if not all(_finite(tree) for tree in learner.trees):
+            rng.bit_generator.state = saved
+            raise ValueError("This batch would make the model's leaf values non-finite (its "
+                             "targets are too large for the frozen standardisation); the "
+                             "model is unchanged.")
         for name, value in state.items():
             setattr(self, name, value)
         self._learner = learner
@@ -320,6 +360,22 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         self.sigma2_ = learner.sigma2.copy()
         self.n_seen_ = learner.n_seen
         self.n_batches_ = learner.n_batches
+
+    @staticmethod
+    def _counts(w, unit: float, n_seen: float) -> np.ndarray:
+        """Sample weights in units of ``unit``, the first batch's smallest positive weight.
+
+        Raises a ValueError, before anything has changed, if the stream's total would then
+        exceed :data:`MAX_TOTAL_WEIGHT`: such counts cannot be represented.
+        """
+        with np.errstate(over="ignore"):
+            counts = w / unit
+        if not n_seen + counts.sum() <= MAX_TOTAL_WEIGHT:
+            raise ValueError(
+                f"sample_weight sums to more than {MAX_TOTAL_WEIGHT:.0e} times the smallest "
+                "positive weight of the first batch (weight_unit_); weights are counted in "
+                "that unit and such counts cannot be represented.")
+        return counts
 
     @staticmethod
     def _scalers(X, Y, w) -> dict:
@@ -346,9 +402,20 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
 
     @staticmethod
     def _standardised(X, Y, state: dict) -> tuple[np.ndarray, np.ndarray]:
-        """Feature rows and targets in the frozen units of ``state``."""
-        XT = ((X - state["x_center_"]) / state["x_scale_"]).T
-        Ys = (Y - state["y_center_"]) / state["y_scale_"]
+        """Feature rows and targets in the frozen units of ``state``.
+
+        Raises a ValueError, before anything has changed, if a value exceeds
+        :data:`MAX_STANDARDISED` in magnitude: the frozen scaling cannot represent it.
+        """
+        with np.errstate(over="ignore"):
+            XT = ((X - state["x_center_"]) / state["x_scale_"]).T
+            Ys = (Y - state["y_center_"]) / state["y_scale_"]
+        for what, Z in (("X", XT), ("y", Ys)):
+            if Z.size and not np.abs(Z).max() <= MAX_STANDARDISED:
+                raise ValueError(
+                    f"{what} has values {np.abs(Z).max():.3g} standard deviations from the "
+                    f"first batch's mean; the frozen scaling supports at most "
+                    f"{MAX_STANDARDISED:.0e}.")
         return XT, Ys
 
     def _routing(self, tree: FlatTree):

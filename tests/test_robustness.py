@@ -2,14 +2,17 @@
 
 A fit on ``c * y`` predicts ``c`` times the fit on ``y``, a fit on ``c * X`` predicts on
 ``c * X`` what the fit on ``X`` predicts on ``X`` (its cuts' coefficients divided by ``c``),
-and scaling all weights changes nothing.
+and scaling all weights changes nothing; batches the frozen scaling cannot represent, or that
+would make a leaf value non-finite, are refused with the model left as it was.
 """
+
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from sklearn_qbsp import QBSPRegressor
-from sklearn_qbsp.tree import CONSTANT_SPREAD
+from sklearn_qbsp import QBSPForestRegressor, QBSPRegressor
+from sklearn_qbsp.tree import CONSTANT_SPREAD, MAX_STANDARDISED, MAX_TOTAL_WEIGHT
 
 SCALES = [1e-200, 1e-100, 1e-13, 1e100, 1e200]
 #: Scaling changes the standardised data by rounding only (a few ulps), which moves leaf means
@@ -27,6 +30,18 @@ def _data(n=300, seed=0):
 def _model(**params):
     return QBSPRegressor(max_leaf_nodes=8, n_particles=5, n_stages=4, random_state=0,
                          n_threads=1, **params)
+
+
+def _state(model):
+    """Everything a refused batch must leave as it was."""
+    X, _ = _data(50, seed=9)
+    return (model.predict(X).copy(), model.n_batches_, model.n_seen_, model.get_n_leaves(),
+            model._learner.rng.bit_generator.state)
+
+
+def _assert_same_state(before, after):
+    np.testing.assert_array_equal(before[0], after[0])
+    assert before[1:] == after[1:]
 
 
 @pytest.mark.parametrize("c", SCALES)
@@ -140,3 +155,85 @@ def test_integer_weights_are_repetitions():
     weighted = _model().fit(X, y, sample_weight=w)
     repeated = _model().fit(np.repeat(X, w, axis=0), np.repeat(y, w))
     np.testing.assert_allclose(weighted.predict(X), repeated.predict(X), rtol=1e-7)
+
+
+def test_weights_beyond_the_count_limit_are_refused():
+    X, y = _data()
+    w = np.ones(y.shape[0])
+    w[0] = 1e-60  # the weight unit: every other row would count as 1e60 observations
+    with pytest.raises(ValueError, match="weight_unit_"):
+        _model().fit(X, y, sample_weight=w)
+    model = _model().partial_fit(X, y)
+    before = _state(model)
+    with pytest.raises(ValueError, match="weight_unit_"):
+        model.partial_fit(X[:10], y[:10], sample_weight=np.full(10, MAX_TOTAL_WEIGHT))
+    _assert_same_state(before, _state(model))
+
+
+def test_partial_fit_of_huge_features_is_refused():
+    """Issue 11: a 50-row batch scaled by 1e200 after a normal first batch aborted the process
+    (hull buffer overrun) or raised ZeroDivisionError; it is now refused before any kernel."""
+    X, y = _data()
+    model = _model().partial_fit(X, y)
+    before = _state(model)
+    with pytest.raises(ValueError, match=r"X has values .* standard deviations"):
+        model.partial_fit(X[:50] * 1e200, y[:50])
+    _assert_same_state(before, _state(model))
+    # The refused batch left no trace: the next batch gives what it gives on a fresh stream.
+    model.partial_fit(X[50:100], y[50:100])
+    np.testing.assert_array_equal(
+        model.predict(X), _model().partial_fit(X, y).partial_fit(X[50:100], y[50:100])
+        .predict(X))
+
+
+def test_partial_fit_of_huge_targets_is_refused():
+    """Issue 11: a batch with y scaled by 1e300 was accepted and the model predicted NaN for
+    ever after."""
+    X, y = _data()
+    model = _model().partial_fit(X, y)
+    before = _state(model)
+    with pytest.raises(ValueError, match=r"y has values .* standard deviations"):
+        model.partial_fit(X[:50], y[:50] * 1e300)
+    _assert_same_state(before, _state(model))
+    # Within MAX_STANDARDISED the batch is taken in and every prediction stays finite.
+    model.partial_fit(X[:50], y[:50] * MAX_STANDARDISED / 10)
+    assert np.isfinite(model.predict(X)).all()
+
+
+def test_non_finite_leaf_values_are_refused(monkeypatch):
+    """The last line of defence: a learner whose new trees hold a non-finite leaf value is
+    never swapped in."""
+    from sklearn_qbsp._online import OnlineLearner
+
+    X, y = _data()
+    model = _model().partial_fit(X, y)
+    before = _state(model)
+    update = OnlineLearner.update
+
+    def poisoned(self, *args, **kwargs):
+        new = update(self, *args, **kwargs)
+        stats = new.trees[0].stats.copy()
+        stats[-1, 1] = np.inf
+        new.trees[0] = replace(new.trees[0], stats=stats)
+        return new
+
+    monkeypatch.setattr(OnlineLearner, "update", poisoned)
+    with pytest.raises(ValueError, match="non-finite"):
+        model.partial_fit(X[:50], y[:50])
+    _assert_same_state(before, _state(model))
+    with pytest.raises(ValueError, match="non-finite"):
+        _model().fit(X, y)
+
+
+@pytest.mark.parametrize("combine", ["mean", "sum"])
+def test_forest_refuses_before_any_tree_changes(combine):
+    """A forest validates a batch against its first tree's frozen scaling before any tree
+    learns, so a refused batch leaves every tree as it was."""
+    X, y = _data()
+    forest = QBSPForestRegressor(n_estimators=2, combine=combine, max_leaf_nodes=8,
+                                 n_particles=5, n_stages=4, random_state=0).partial_fit(X, y)
+    before = [_state(tree) for tree in forest.estimators_]
+    with pytest.raises(ValueError, match="standard deviations"):
+        forest.partial_fit(X[:50], y[:50] * 1e300)
+    for state, tree in zip(before, forest.estimators_, strict=True):
+        _assert_same_state(state, _state(tree))
