@@ -16,7 +16,24 @@ from ._tree import FlatTree
 from .kernels.cut import route
 
 #: Attributes frozen at the first batch that every later batch is scaled with.
-_FROZEN = ("x_center_", "x_scale_", "y_center_", "y_scale_")
+_FROZEN = ("x_center_", "x_scale_", "y_center_", "y_scale_", "weight_unit_")
+#: A column whose standard deviation is at most this fraction of its largest magnitude is
+#: constant: a relative test, so ``c * x`` is constant exactly when ``x`` is, and far above the
+#: few ulps of spread that rounding leaves on a truly constant column.
+CONSTANT_SPREAD = 1e-12
+#: Largest magnitude of a scaled feature or standardised target, and largest total weight in
+#: units of ``weight_unit_``, that a batch may bring. Within them every sum of weighted squares
+#: and every product the kernels form (cross products, projections, ``S^2`` in the leaf model)
+#: stays below about 1e200, far from overflow; past them the frozen scaling cannot represent
+#: the batch, which is refused.
+MAX_STANDARDISED = 1e50
+MAX_TOTAL_WEIGHT = 1e50
+
+
+def _finite(tree: FlatTree) -> bool:
+    """Whether every statistic and leaf value of the tree, and its noise variance, is finite."""
+    return bool(np.isfinite(tree.stats).all() and np.isfinite(tree.node_mean()).all()
+                and np.isfinite(tree.node_var()).all() and np.isfinite(tree.sigma2))
 
 
 class QBSPRegressor(RegressorMixin, BaseEstimator):
@@ -50,7 +67,8 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     max_leaf_nodes : int or None, default=32
         Leaves per output tree at most. Required when ``budget`` is None.
     min_samples_split : float, default=2
-        Smallest total sample weight a leaf needs to be cut (with unit weights, a count).
+        Smallest total sample weight a leaf needs to be cut, in units of ``weight_unit_``
+        (with unit or integer weights, a count).
     rank_weight : float, default=1.0
         Weight ``alpha`` of the ranking term: a tree's target is multiplied by
         ``exp(-alpha * sum_i w_i * [argmax disagrees with the target's argmax on sample i])``.
@@ -116,6 +134,9 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         The frozen feature scaling ``(x - center) / scale``.
     y_center_, y_scale_ : ndarray of shape (n_outputs,)
         The frozen target standardisation.
+    weight_unit_ : float
+        The smallest positive sample weight of the first batch (1 without weights). Weights
+        are divided by it, so it counts as one observation; see ``fit``.
     sigma2_ : ndarray of shape (n_outputs,)
         Noise variance of each output, standardised units.
 
@@ -197,12 +218,22 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         y : array-like of shape (n_samples,) or (n_samples, n_outputs)
             Targets; one tree is fitted per column.
         sample_weight : array-like of shape (n_samples,), default=None
-            Non-negative weights; an integer weight acts as that many copies of the sample.
+            Non-negative weights, counted in units of the smallest positive one
+            (``weight_unit_``): scaling every weight by the same factor changes nothing, and
+            integer weights with a 1 among them act as that many copies of each sample. The
+            counts enter the leaf model, the noise prior and ``min_samples_split``.
 
         Returns
         -------
         self : QBSPRegressor
             The fitted estimator.
+
+        Raises
+        ------
+        ValueError
+            If the data cannot be represented after scaling (the weights' total exceeds
+            ``MAX_TOTAL_WEIGHT`` times their smallest value) or the fitted leaf values are
+            not finite.
         """
         X, Y, w = self._validate_batch(X, y, sample_weight, first=True)
         self._learn(X, Y, w, self._start(X, Y, w), refresh=True)
@@ -228,12 +259,20 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         y : array-like of shape (n_samples,) or (n_samples, n_outputs)
             Its targets, with the output count of the first batch.
         sample_weight : array-like of shape (n_samples,), default=None
-            Non-negative weights.
+            Non-negative weights, in units of the first batch's ``weight_unit_``.
 
         Returns
         -------
         self : QBSPRegressor
             The updated estimator. A batch that fails validation leaves it unchanged.
+
+        Raises
+        ------
+        ValueError
+            If the batch lies too far outside the frozen scaling to be represented: a scaled
+            feature or standardised target above ``MAX_STANDARDISED`` in magnitude, or a
+            total weight above ``MAX_TOTAL_WEIGHT`` weight units; or if taking it in would
+            make a leaf value non-finite. The estimator is then left unchanged.
         """
         first = not hasattr(self, "trees_")
         X, Y, w = self._validate_batch(X, y, sample_weight, first=first)
@@ -255,10 +294,17 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         if first:
             self._y_1d = y.ndim == 1
         if sample_weight is None:
-            return X, Y, np.ones(X.shape[0])
-        w = _check_sample_weight(sample_weight, X, dtype=np.float64, ensure_non_negative=True)
-        keep = w > 0
-        return X[keep], Y[keep], w[keep]
+            w = np.ones(X.shape[0])
+        else:
+            w = _check_sample_weight(sample_weight, X, dtype=np.float64,
+                                     ensure_non_negative=True)
+            keep = w > 0
+            X, Y, w = X[keep], Y[keep], w[keep]
+        if not first:
+            # Callers validate a batch this way before any model changes, so check here too.
+            self._counts(w, self.weight_unit_, self._learner.n_seen)
+            self._standardised(X, Y, {name: getattr(self, name) for name in _FROZEN})
+        return X, Y, w
 
     def _start(self, X, Y, w) -> dict:
         """The scaling, the pairs, the priors and an empty learner, frozen on the first data.
@@ -266,11 +312,13 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         Returned as attributes to set, so that a first batch that fails leaves no trace.
         """
         rng = np.random.default_rng(check_random_state(self.random_state).randint(2**31 - 1))
-        state = {"n_outputs_": Y.shape[1], **self._scalers(X, Y, w)}
-        XT = augmented(((X - state["x_center_"]) / state["x_scale_"]).T)
+        unit = float(w.min())
+        w = self._counts(w, unit, 0.0)
+        state = {"n_outputs_": Y.shape[1], "weight_unit_": unit, **self._scalers(X, Y, w)}
+        XT, Ys = self._standardised(X, Y, state)
+        XT = augmented(XT)
         pairs = np.array(list(combinations(range(XT.shape[0]), 2)), dtype=np.int64)
-        prior_var, noise_scale, sigma2_hat = data_priors(
-            XT, (Y - state["y_center_"]) / state["y_scale_"], w, self.prior_k)
+        prior_var, noise_scale, sigma2_hat = data_priors(XT, Ys, w, self.prior_k)
         settings = Settings(
             n_particles=self.n_particles, n_stages=self.n_stages, budget=self.budget,
             budget_scale=self.budget_scale, max_leaf_nodes=self.max_leaf_nodes,
@@ -289,14 +337,22 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         return self._learner.budget()
 
     def _learn(self, X, Y, w, state: dict, refresh: bool = False) -> None:
-        """Hand the scaled batch to the learner; set the new state only once it succeeded."""
-        XT = ((X - state["x_center_"]) / state["x_scale_"]).T
-        Ys = (Y - state["y_center_"]) / state["y_scale_"]
+        """Hand the scaled batch to the learner; set the new state only once it succeeded
+        and its trees' leaf values are finite."""
+        w = self._counts(w, state["weight_unit_"], state["_learner"].n_seen)
+        XT, Ys = self._standardised(X, Y, state)
         offset = None
         if self._rank_offset is not None:
             def offset(XT_memory, center=state["x_center_"], scale=state["x_scale_"]):
                 return self._rank_offset(XT_memory.T * scale + center)
+        rng = state["_learner"].rng
+        saved = rng.bit_generator.state
         learner = state["_learner"].update(XT, Ys, w, refresh=refresh, rank_offset=offset)
+        if not all(_finite(tree) for tree in learner.trees):
+            rng.bit_generator.state = saved
+            raise ValueError("This batch would make the model's leaf values non-finite (its "
+                             "targets are too large for the frozen standardisation); the "
+                             "model is unchanged.")
         for name, value in state.items():
             setattr(self, name, value)
         self._learner = learner
@@ -306,17 +362,61 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         self.n_batches_ = learner.n_batches
 
     @staticmethod
+    def _counts(w, unit: float, n_seen: float) -> np.ndarray:
+        """Sample weights in units of ``unit``, the first batch's smallest positive weight.
+
+        Raises a ValueError, before anything has changed, if the stream's total would then
+        exceed :data:`MAX_TOTAL_WEIGHT`: such counts cannot be represented.
+        """
+        with np.errstate(over="ignore"):
+            counts = w / unit
+        if not n_seen + counts.sum() <= MAX_TOTAL_WEIGHT:
+            raise ValueError(
+                f"sample_weight sums to more than {MAX_TOTAL_WEIGHT:.0e} times the smallest "
+                "positive weight of the first batch (weight_unit_); weights are counted in "
+                "that unit and such counts cannot be represented.")
+        return counts
+
+    @staticmethod
     def _scalers(X, Y, w) -> dict:
-        """Weighted mean and standard deviation of every feature and output."""
+        """Weighted mean and standard deviation of every feature and output.
+
+        The moments are taken of each column divided by the power of two just above its
+        largest magnitude (an exact division), then scaled back, so that squares neither
+        overflow (``|x|`` above 1e154) nor underflow (standard deviations below 1e-154). A
+        column is constant when its standard deviation is at most :data:`CONSTANT_SPREAD` of
+        its largest magnitude; it is then scaled by that magnitude (1 for a column of zeros),
+        so that ``c * x`` is scaled as ``x`` is, times ``c``.
+        """
         total = w.sum()
         state = {}
         for name, Z in (("x", X), ("y", Y)):
-            center = w @ Z / total
-            scale = np.sqrt(w @ (Z - center) ** 2 / total)
-            state[f"{name}_center_"] = center
-            state[f"{name}_scale_"] = np.where(
-                scale > 1e-12 * np.maximum(1.0, np.abs(center)), scale, 1.0)
+            largest = np.abs(Z).max(axis=0)
+            power = np.ldexp(1.0, np.frexp(largest)[1])
+            center = w @ (Z / power) / total
+            spread = np.sqrt(w @ (Z / power - center) ** 2 / total) * power
+            state[f"{name}_center_"] = center * power
+            state[f"{name}_scale_"] = np.where(spread > CONSTANT_SPREAD * largest, spread,
+                                               np.where(largest > 0, largest, 1.0))
         return state
+
+    @staticmethod
+    def _standardised(X, Y, state: dict) -> tuple[np.ndarray, np.ndarray]:
+        """Feature rows and targets in the frozen units of ``state``.
+
+        Raises a ValueError, before anything has changed, if a value exceeds
+        :data:`MAX_STANDARDISED` in magnitude: the frozen scaling cannot represent it.
+        """
+        with np.errstate(over="ignore"):
+            XT = ((X - state["x_center_"]) / state["x_scale_"]).T
+            Ys = (Y - state["y_center_"]) / state["y_scale_"]
+        for what, Z in (("X", XT), ("y", Ys)):
+            if Z.size and not np.abs(Z).max() <= MAX_STANDARDISED:
+                raise ValueError(
+                    f"{what} has values {np.abs(Z).max():.3g} standard deviations from the "
+                    f"first batch's mean; the frozen scaling supports at most "
+                    f"{MAX_STANDARDISED:.0e}.")
+        return XT, Ys
 
     def _routing(self, tree: FlatTree):
         """The tree's cuts in original feature units, for :func:`route` on raw ``X``."""
