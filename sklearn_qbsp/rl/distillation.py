@@ -47,8 +47,7 @@ def default_student(n_actions: int, seed: int = 0) -> DuelingQBSPRegressor:
     not the ones later states need, and :func:`distill` keeps the best iterate, which needs
     iterates that differ. Chosen on development seeds 10 and 11 of CartPole-v1 (the gameplay
     suite reports seeds 0-2): with the stream defaults the iterates stopped changing after
-    four batches and the chosen ones played 469 and 334 over 30 held-out episodes, with whole
-    regrowths 499 and 500.
+    four batches.
     """
     n_trees = 2 if n_actions == 2 else n_actions + 1
     leaves = round(LEAVES_PER_ACTION * n_actions / n_trees)
