@@ -55,7 +55,8 @@ def _node_texts(regressor: QBSPRegressor, j: int, feature_names,
     tree = regressor.trees_[j]
     names = [*feature_names, "1"]
     values = regressor.y_center_[j] + regressor.y_scale_[j] * tree.node_mean()
-    weights = tree.stats[:, 0]
+    # The trees count weight in units of the first batch's smallest weight; print the user's.
+    weights = tree.stats[:, 0] * regressor.weight_unit_
     counted = np.array_equal(weights, np.round(weights))
     return [(f"value: {values[k]:.{digits}g}",
              f"samples: {weights[k]:.0f}" if counted else f"weight: {weights[k]:.{digits}g}")
