@@ -90,8 +90,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         stochastic MAP search and not a posterior sample; ``"weight"`` a draw in proportion
         to the SMC weights, a posterior draw by conditional SMC. The multiple-try weights are
         exact but, with thousands of points, so peaked and so driven by one-step lookahead
-        that a draw follows them rather than the trees' fit; on a drifting stream ``"map"``
-        halved the gap to a batch fit (see the docs).
+        that a draw follows them rather than the trees' fit (see the docs).
     reservoir_size : int, default=128
         Points each leaf keeps in memory for later refreshes: a sample drawn with
         probability proportional to weight and weighted by Horvitz-Thompson, so that its
