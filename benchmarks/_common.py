@@ -42,8 +42,12 @@ import numpy as np
 
 #: The repository root (the parent of ``benchmarks/``).
 REPO_ROOT = Path(__file__).resolve().parent.parent
-#: Where results go unless ``--out`` says otherwise; only runs writing here are published.
+#: Where a full run's results go unless ``--out`` says otherwise; only runs writing here are
+#: published.
 DEFAULT_OUT = REPO_ROOT / "benchmarks" / "results"
+#: Where a ``--quick`` run's results go unless ``--out`` says otherwise (git-ignored): smoke-test
+#: figures must never replace the published ones.
+QUICK_OUT = REPO_ROOT / "benchmarks" / "results-quick"
 #: Seeds of a full run and of a ``--quick`` run.
 DEFAULT_SEEDS = (0, 1, 2)
 QUICK_SEEDS = (0,)
@@ -151,7 +155,8 @@ class Context:
     seeds : tuple of int
         Seeds to repeat every measurement over (default ``(0, 1, 2)``; ``--quick``: ``(0,)``).
     out : Path
-        Results directory (default ``benchmarks/results``).
+        Results directory (:meth:`make`'s default: ``benchmarks/results``, or
+        ``benchmarks/results-quick`` for a quick run).
     started : float
         :func:`time.perf_counter` when the suite started; ``run_seconds`` of the stamp counts
         from it.
@@ -184,10 +189,16 @@ class Context:
     @classmethod
     def make(cls, quick: bool = False, seeds: tuple[int, ...] | None = None,
              out: Path | str | None = None, envs: tuple[str, ...] | None = None) -> Context:
-        """A context with the defaults filled in (``--quick`` implies the seed ``(0,)``)."""
+        """A context with the defaults filled in.
+
+        ``--quick`` implies the seed ``(0,)`` and the results directory :data:`QUICK_OUT`;
+        an explicit ``out`` is kept either way.
+        """
         if seeds is None:
             seeds = QUICK_SEEDS if quick else DEFAULT_SEEDS
-        return cls(quick=quick, seeds=tuple(seeds), out=Path(out) if out else DEFAULT_OUT,
+        if not out:
+            out = QUICK_OUT if quick else DEFAULT_OUT
+        return cls(quick=quick, seeds=tuple(seeds), out=Path(out),
                    envs=tuple(envs) if envs else None)
 
     def fresh(self) -> Context:

@@ -10,9 +10,12 @@ Each suite is the module ``benchmarks.suites.<name>``, imported only when it run
 function ``run(ctx)`` that saves its results through :meth:`benchmarks._common.Context.save`.
 A suite that fails (or whose module does not exist) is reported and the others still run; the
 exit code is non-zero if any did. Every run writes ``run.json`` and ``run.md`` (status and wall
-time of each suite, and the total) to the results directory. A complete non-quick ``all`` run
-into the default directory then calls :mod:`benchmarks.publish`, which rewrites the README's
-benchmark block and the generated docs page; ``--out`` elsewhere never touches them.
+time of each suite, and the total) to the results directory: ``--out``, else
+``benchmarks/results`` for a full run and the git-ignored ``benchmarks/results-quick`` for a
+``--quick`` one, so that smoke-test figures never replace the published ones. A complete
+non-quick ``all`` run into ``benchmarks/results`` then calls :mod:`benchmarks.publish`, which
+rewrites the README's benchmark block and the generated docs page; ``--out`` elsewhere never
+touches them.
 """
 
 from __future__ import annotations
@@ -27,7 +30,16 @@ import traceback
 from pathlib import Path
 from typing import Any
 
-from ._common import DEFAULT_OUT, Context, log, markdown_table, stamp, stamp_lines, to_jsonable
+from ._common import (
+    DEFAULT_OUT,
+    QUICK_OUT,
+    Context,
+    log,
+    markdown_table,
+    stamp,
+    stamp_lines,
+    to_jsonable,
+)
 
 #: Every suite, in the order ``--suite all`` runs them.
 SUITES = ("fidelity", "gameplay", "influence", "speed", "stream", "verify", "regression")
@@ -139,8 +151,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--envs", nargs="+", default=None,
                         help="only these environments in the suites that loop over them")
     parser.add_argument("--out", type=Path, default=None,
-                        help=f"results directory (default {DEFAULT_OUT}); README and docs are "
-                             "published only from the default")
+                        help=f"results directory (default {DEFAULT_OUT}, with --quick "
+                             f"{QUICK_OUT}); README and docs are published only from "
+                             f"{DEFAULT_OUT}")
     parser.add_argument("--no-publish", action="store_true",
                         help="do not publish after a full 'all' run")
     return parser.parse_args(argv)
@@ -155,12 +168,15 @@ def main(argv: list[str] | None = None) -> int:
     names = SUITES if "all" in args.suite else tuple(dict.fromkeys(args.suite))
     log(f"suites {', '.join(names)}; quick={ctx.quick}; seeds={ctx.seeds}; envs={ctx.envs}; "
         f"out={ctx.out}")
+    if ctx.quick and args.out is None:
+        log(f"quick run: results go to {ctx.out}, not to the published {DEFAULT_OUT}")
     start = time.perf_counter()
     results = {name: run_suite(name, ctx) for name in names}
     total = time.perf_counter() - start
     write_summary(ctx, results, total, argv)
     bad = [n for n, e in results.items() if e["status"] != "ok"]
-    log(f"done in {total:.1f} s; " + (f"not ok: {', '.join(bad)}" if bad else "all ok"))
+    log(f"done in {total:.1f} s; " + (f"not ok: {', '.join(bad)}" if bad else "all ok")
+        + f"; results in {ctx.out}")
     default_out = ctx.out.resolve() == DEFAULT_OUT.resolve()
     if "all" in args.suite and not ctx.quick and default_out and not args.no_publish:
         from . import publish

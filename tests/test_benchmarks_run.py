@@ -25,6 +25,8 @@ def test_context_defaults(tmp_path):
     assert Context.make(quick=True).seeds == (0,)
     assert Context.make(seeds=[4, 5], out=tmp_path).seeds == (4, 5)
     assert Context.make().out == _common.DEFAULT_OUT
+    assert Context.make(quick=True).out == _common.QUICK_OUT != _common.DEFAULT_OUT
+    assert Context.make(quick=True, out=tmp_path).out == tmp_path
 
 
 def test_save_writes_json_md_png_with_stamp(ctx):
@@ -114,6 +116,23 @@ def test_run_single_ok_suite_exits_zero(monkeypatch, tmp_path):
     monkeypatch.setattr(run, "SUITES", ("fake_ok",))
     assert run.main(["--suite", "fake_ok", "--out", str(tmp_path), "--seeds", "3"]) == 0
     assert json.loads((tmp_path / "run.json").read_text())["stamp"]["seeds"] == [3]
+
+
+def test_quick_runs_never_write_the_published_results(monkeypatch, tmp_path):
+    published, quick, explicit = tmp_path / "results", tmp_path / "quick", tmp_path / "mine"
+    monkeypatch.setattr(_common, "DEFAULT_OUT", published)
+    monkeypatch.setattr(run, "DEFAULT_OUT", published)
+    monkeypatch.setattr(_common, "QUICK_OUT", quick)
+    _fake_suite(monkeypatch, "fake_ok", lambda ctx: ctx.save("fake_ok", {}, {}))
+    monkeypatch.setattr(run, "SUITES", ("fake_ok",))
+
+    assert run.main(["--suite", "all", "--quick"]) == 0
+    assert (quick / "fake_ok.json").is_file() and (quick / "run.json").is_file()
+    assert not published.exists()
+    assert run.main(["--suite", "all", "--quick", "--out", str(explicit)]) == 0
+    assert (explicit / "fake_ok.json").is_file() and not published.exists()
+    assert run.main(["--suite", "fake_ok"]) == 0  # a full run writes the published directory
+    assert not json.loads((published / "fake_ok.json").read_text())["stamp"]["quick"]
 
 
 def test_import_error_inside_a_suite_is_a_failure(monkeypatch, tmp_path):
