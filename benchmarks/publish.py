@@ -8,7 +8,8 @@ It reads ``<results>/<suite>.json`` and ``<results>/<suite>.md`` of every suite 
 (missing suites are skipped) and
 
 * replaces the text between ``<!-- benchmarks:start -->`` and ``<!-- benchmarks:end -->`` in
-  ``README.md`` with each suite's headline tables, their notes and the run stamp;
+  ``README.md`` with each suite's headline tables, their notes and the suite's stamp, then the
+  wall time of each suite's latest run and their sum (from ``<results>/run.json``);
 * writes ``docs/_generated/benchmarks.inc`` (every table of every suite, in reStructuredText,
   included by ``docs/benchmarks.rst``) and copies the suites' PNG plots
   (``<suite>_*.png``) next to it.
@@ -30,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from ._common import DEFAULT_OUT, REPO_ROOT, log
+from .run import latest_runs_table
 
 #: Suites in the order they are published.
 ORDER = ("fidelity", "gameplay", "speed", "stream", "regression", "verify", "influence")
@@ -124,10 +126,9 @@ def readme_block(suites: list[dict[str, Any]], run: dict[str, Any] | None) -> st
         for fig in s["figures"]:
             lines += [f"![{fig}](benchmarks/results/{fig})", ""]
     if run:
-        times = ", ".join(f"{name} {e['seconds']:.0f} s" for name, e in
-                          run["data"]["suites"].items() if e.get("status") == "ok")
-        lines += [f"Last run (`python -m benchmarks.run {' '.join(run['data']['argv'])}`): "
-                  f"{times}; total {run['data']['total_seconds']:.0f} s.", ""]
+        lines += ["**Wall time of each suite's latest run** (from `benchmarks/results/run.json`; "
+                  "the suites may come from separate invocations)", "",
+                  latest_runs_table(run["data"]["suites"]), ""]
     return "\n".join(lines)
 
 

@@ -125,17 +125,35 @@ def write_summary(ctx: Context, suites: dict[str, dict[str, Any]], total: float,
     payload = {"stamp": st, "data": {"argv": argv, "suites": latest,
                                      "total_seconds": round(total, 2)}}
     path.write_text(json.dumps(to_jsonable(payload), indent=2) + "\n")
-    rows = [[name, e["status"], round(e["seconds"], 1), e.get("command", ""),
-             e.get("error", "")] for name, e in latest.items()]
-    rows.append(["sum of the latest runs", "", round(sum(e["seconds"] for e in latest.values()),
-                                                     1), "", ""])
     md = ["# Benchmark run", "", *stamp_lines(st), "",
-          f"Last command: `{command}` ({round(total, 1)} s)", "",
-          markdown_table(["Suite", "Status", "Wall time (s)", "Command", "Error"], rows)]
+          f"Last command: `{command}` ({round(total, 1)} s)", "", latest_runs_table(latest)]
     for name, e in latest.items():
         if e["status"] == "failed" and "traceback" in e:
             md += [f"## {name} failed", "", "```", *e["traceback"], "```", ""]
     (ctx.out / "run.md").write_text("\n".join(md))
+
+
+def latest_runs_table(suites: dict[str, dict[str, Any]]) -> str:
+    """The Markdown table of each suite's latest run, and the sum of their wall times.
+
+    Parameters
+    ----------
+    suites : dict
+        ``run.json``'s ``data["suites"]``: per suite, the entry of its latest run.
+
+    Returns
+    -------
+    table : str
+        Status, wall time, finishing date, command and error of each suite. The last row sums
+        the wall times: the suites may come from separate invocations, so this is the time of
+        every result present, not of one run (``run.json``'s ``total_seconds``).
+    """
+    rows = [[name, e["status"], round(e["seconds"], 1), e.get("finished", ""),
+             e.get("command", ""), e.get("error", "")] for name, e in suites.items()]
+    rows.append(["sum of the latest runs", "",
+                 round(sum(e["seconds"] for e in suites.values()), 1), "", "", ""])
+    return markdown_table(["Suite", "Status", "Wall time (s)", "Finished (UTC)", "Command",
+                           "Error"], rows)
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:

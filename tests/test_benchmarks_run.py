@@ -164,6 +164,27 @@ def test_publish_replaces_readme_block_and_writes_docs(ctx, tmp_path):
     assert "n_leaves\\_" in inc
 
 
+def test_published_total_sums_each_suites_latest_run(ctx, tmp_path):
+    run.write_summary(ctx, {"fake_a": {"status": "ok", "seconds": 100.0}}, 100.0,
+                      ["--suite", "fake_a"])
+    run.write_summary(ctx, {"fake_b": {"status": "ok", "seconds": 20.0}}, 20.0,
+                      ["--suite", "fake_b"])
+    summary = json.loads((ctx.out / "run.json").read_text())["data"]
+    assert summary["total_seconds"] == 20.0  # the last invocation only
+    readme = tmp_path / "README.md"
+    readme.write_text(f"{publish.START}\n{publish.END}\n")
+    publish.publish(ctx.out, readme, tmp_path / "gen")
+
+    text = readme.read_text()
+    assert "| sum of the latest runs |  | 120 |" in text
+    for name in ("fake_a", "fake_b"):
+        entry = summary["suites"][name]
+        assert f"| {name} | ok |" in text and entry["finished"] in text
+        assert entry["command"] == f"python -m benchmarks.run --suite {name}"
+    assert text.count("sum of the latest runs") == 1
+    assert "| sum of the latest runs |  | 120 |" in (ctx.out / "run.md").read_text()
+
+
 def test_publish_without_results_keeps_markers(tmp_path):
     readme = tmp_path / "README.md"
     readme.write_text(f"{publish.START}\n{publish.END}\n")
