@@ -158,7 +158,11 @@ def test_publish_replaces_readme_block_and_writes_docs(ctx, tmp_path):
     assert "old" not in text and text.startswith("intro\n") and text.endswith("rest\n")
     assert "### General regression" in text and "| QBSP `fit` | 0.9 ± 0.1 |" in text
     assert "Other" not in text  # only the headline section goes to the README
+    source = ("Tables from `benchmarks/results/regression.md`, stamp from "
+              "`benchmarks/results/regression.json`: ")
+    assert source in text
     inc = (docs / "benchmarks.inc").read_text()
+    assert source.replace("`", "``") in inc
     assert ".. csv-table:: Held-out R^2" in inc and ".. csv-table:: Other" in inc
     assert '"QBSP ``fit``","0.9 ± 0.1"' in inc
     assert "n_leaves\\_" in inc
