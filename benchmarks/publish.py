@@ -15,6 +15,9 @@ It reads ``<results>/<suite>.json`` and ``<results>/<suite>.md`` of every suite 
   (``<suite>_*.png``) next to it.
 
 Nothing in the tables is typed by hand: they are the sections of the suites' Markdown files.
+Each suite's section, and the log, say whether it was measured on the current package source
+(its stamp's ``sklearn_qbsp_source_sha256`` equals :func:`benchmarks._common.source_digest`),
+so results left stale by a change of the package are published as such, not silently.
 A suite picks its headline sections with ``data["headline"]`` (a list of section titles) in
 its JSON; otherwise :data:`HEADLINES` decides, and failing that its first section is used.
 """
@@ -30,7 +33,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from ._common import DEFAULT_OUT, REPO_ROOT, log
+from ._common import DEFAULT_OUT, REPO_ROOT, log, source_digest
 from .run import latest_runs_table
 
 #: Suites in the order they are published.
@@ -72,8 +75,24 @@ def parse_sections(markdown: str) -> list[tuple[str, str]]:
     return [(title, "\n".join(body).strip("\n")) for title, body in sections]
 
 
-def load_suite(results: Path, suite: str) -> dict[str, Any] | None:
-    """A suite's stamp, data, Markdown sections and chosen headline, or None if absent."""
+def load_suite(results: Path, suite: str, digest: str) -> dict[str, Any] | None:
+    """A suite's stamp, Markdown sections, headline, figures and freshness, or None if absent.
+
+    Parameters
+    ----------
+    results : Path
+        Results directory.
+    suite : str
+        Suite name.
+    digest : str
+        :func:`benchmarks._common.source_digest` of the package source being published.
+
+    Returns
+    -------
+    suite : dict or None
+        ``suite``, ``stamp``, ``sections``, ``headline``, ``figures`` and ``current``: whether
+        the stamp's source digest is ``digest`` (None when the stamp has none).
+    """
     json_path, md_path = results / f"{suite}.json", results / f"{suite}.md"
     if not json_path.is_file() or not md_path.is_file():
         return None
@@ -86,9 +105,12 @@ def load_suite(results: Path, suite: str) -> dict[str, Any] | None:
         headline = [s for s in sections if any(s[0].startswith(w) for w in wanted)]
     else:
         headline = sections[:1]
-    return {"suite": suite, "stamp": payload.get("stamp") or {}, "sections": sections,
+    st = payload.get("stamp") or {}
+    measured = st.get("sklearn_qbsp_source_sha256")
+    return {"suite": suite, "stamp": st, "sections": sections,
             "headline": headline or sections[:1],
-            "figures": _figures(results, suite)}
+            "figures": _figures(results, suite),
+            "current": None if measured is None else measured == digest}
 
 
 def _figures(results: Path, suite: str) -> list[str]:
@@ -110,11 +132,21 @@ def stamp_sentence(st: dict[str, Any]) -> str:
             f"{st.get('date_utc')}; suite run time {st.get('run_seconds')} s.{quick}")
 
 
+def freshness(current: bool | None) -> str:
+    """Whether a suite was measured on the package source being published, as a phrase."""
+    if current is None:
+        return "unknown (its stamp has no source digest)"
+    return "yes" if current else "no: the package changed since, these results may be stale"
+
+
 def source_sentence(s: dict[str, Any]) -> str:
-    """The files a suite's published tables and stamp are read from, then its stamp sentence."""
-    name = s["suite"]
+    """The files a suite's published tables and stamp are read from, its stamp sentence, and
+    whether it was measured on the current package source."""
+    name, fresh = s["suite"], freshness(s["current"])
     return (f"Tables from `benchmarks/results/{name}.md`, stamp from "
-            f"`benchmarks/results/{name}.json`: {stamp_sentence(s['stamp'])}")
+            f"`benchmarks/results/{name}.json`: {stamp_sentence(s['stamp'])} "
+            f"Measured on the current package source (checked when published): "
+            f"{fresh if s['current'] is not False else f'**{fresh}**'}.")
 
 
 def readme_block(suites: list[dict[str, Any]], run: dict[str, Any] | None) -> str:
@@ -227,7 +259,11 @@ def publish(results: Path = DEFAULT_OUT, readme: Path = README,
     suites : list of str
         The suites that had results.
     """
-    suites = [s for name in ORDER if (s := load_suite(results, name)) is not None]
+    digest = source_digest()
+    suites = [s for name in ORDER if (s := load_suite(results, name, digest)) is not None]
+    for s in suites:
+        log(f"{s['suite']}: measured on the current package source: "
+            f"{freshness(s['current'])}")
     run_path = results / "run.json"
     run = json.loads(run_path.read_text()) if run_path.is_file() else None
     readme.write_text(replace_block(readme.read_text(), readme_block(suites, run)))

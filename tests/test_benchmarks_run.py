@@ -189,6 +189,26 @@ def test_published_total_sums_each_suites_latest_run(ctx, tmp_path):
     assert "| sum of the latest runs |  | 120 |" in (ctx.out / "run.md").read_text()
 
 
+def test_publish_says_whether_results_are_stale(ctx, tmp_path, capsys):
+    ctx.save("regression", {}, {"Held-out R^2": markdown_table(["a"], [[1]])})
+    ctx.save("verify", {}, {"Verification time": markdown_table(["a"], [[1]])})
+    path = ctx.out / "verify.json"
+    payload = json.loads(path.read_text())
+    payload["stamp"]["sklearn_qbsp_source_sha256"] = "0" * 64  # measured on another source
+    path.write_text(json.dumps(payload))
+    readme = tmp_path / "README.md"
+    readme.write_text(f"{publish.START}\n{publish.END}\n")
+    publish.publish(ctx.out, readme, tmp_path / "gen")
+
+    regression, verify = readme.read_text().split("### Formal verification")
+    fresh = "Measured on the current package source (checked when published): "
+    assert fresh + "yes." in regression
+    assert fresh + "**no: the package changed since, these results may be stale**." in verify
+    err = capsys.readouterr().err
+    assert "regression: measured on the current package source: yes" in err
+    assert "verify: measured on the current package source: no" in err
+
+
 def test_publish_without_results_keeps_markers(tmp_path):
     readme = tmp_path / "README.md"
     readme.write_text(f"{publish.START}\n{publish.END}\n")
