@@ -36,8 +36,10 @@ from typing import Any
 from ._common import DEFAULT_OUT, REPO_ROOT, log, source_digest
 from .run import latest_runs_table
 
-#: Suites in the order they are published.
-ORDER = ("fidelity", "gameplay", "speed", "stream", "regression", "verify", "influence")
+#: Suites in the order they are published (``cartpole_proof``: :mod:`benchmarks.cartpole_proof`,
+#: stamped like a suite but run on its own).
+ORDER = ("fidelity", "gameplay", "speed", "stream", "regression", "verify", "cartpole_proof",
+         "influence")
 #: Section titles of the Markdown file shown in the README, per suite (prefix match).
 HEADLINES = {
     "fidelity": ("Fidelity on", "Where Q-BSP does not beat a peer"),
@@ -55,6 +57,7 @@ TITLES = {
     "stream": "Streaming (partial_fit)",
     "regression": "General regression",
     "verify": "Formal verification",
+    "cartpole_proof": "Formal verification of one CartPole student",
     "influence": "Influence",
 }
 #: PNG plots shown first, per suite; every other ``<suite>_*.png`` follows in name order.

@@ -209,6 +209,26 @@ def test_publish_says_whether_results_are_stale(ctx, tmp_path, capsys):
     assert "verify: measured on the current package source: no" in err
 
 
+def test_cartpole_proof_is_stamped_and_published(tmp_path):
+    for extra in ("z3", "torch", "gymnasium"):
+        pytest.importorskip(extra)
+    from benchmarks import cartpole_proof
+
+    ctx = Context.make(seeds=(cartpole_proof.SEED,), out=tmp_path / "results")
+    rows = [("distilled student", "44 leaves", "1 s"), ("  pieces alive per step", "3, 3", "")]
+    cartpole_proof.save(ctx, rows)
+    payload = json.loads((ctx.out / "cartpole_proof.json").read_text())
+    assert payload["stamp"]["seeds"] == [0] and payload["stamp"]["versions"]["z3"]
+    assert payload["data"]["checks"][1] == {"check": "pieces alive per step",
+                                            "result": "3, 3", "figures": ""}
+    readme = tmp_path / "README.md"
+    readme.write_text(f"{publish.START}\n{publish.END}\n")
+    assert publish.publish(ctx.out, readme, tmp_path / "gen") == ["cartpole_proof"]
+    text = readme.read_text()
+    assert "Tables from `benchmarks/results/cartpole_proof.md`" in text
+    assert "| pieces alive per step | 3, 3 |  |" in text and cartpole_proof.NOTES[:40] in text
+
+
 def test_publish_without_results_keeps_markers(tmp_path):
     readme = tmp_path / "README.md"
     readme.write_text(f"{publish.START}\n{publish.END}\n")

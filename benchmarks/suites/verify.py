@@ -4,7 +4,7 @@ The property is VIPER's: from every initial state in [-0.05, 0.05]^4 the pole an
 within 0.1 rad at every step, on CartPole's Euler step linearised about the upright
 equilibrium (:func:`sklearn_qbsp.verify.cartpole_linear`). For every seed the suite distils
 the package's default CartPole student (``distill(..., iterations=6)``, 44 leaves, as
-``scripts/verify_cartpole.py`` does) and fits VIPER's decision-tree policy
+:mod:`benchmarks.cartpole_proof` does) and fits VIPER's decision-tree policy
 (:func:`benchmarks.peers.viper`) at a small and at the student's leaf count, then proves
 horizon after horizon with one incremental :func:`~sklearn_qbsp.verify.bounded_safety` call
 limited to :data:`TIME_LIMIT` seconds. Reported per policy: the time to prove horizon 10, the

@@ -2,23 +2,28 @@
 
 The property is VIPER's: from every initial state in [-0.05, 0.05]^4, |theta| <= 0.1 rad at
 every step up to the horizon, under x' = A x + B u (CartPole's Euler step linearised about the
-upright equilibrium, u = +-10 N). The script proves horizon 10 with both methods of
-bounded_safety (the affine pieces, the default, and the former SMT encoding), finds the longest
-horizon proved within 60 s (the horizons 10, 20, 30, ... of one level-by-level run), replays the
-first sampled violation exactly, tries inductive invariants, prints a table and writes it to
-sklearn_qbsp/verify/RESULTS.md.
+upright equilibrium, u = +-10 N). For one student (seed 0) this proves horizon 10 with both
+methods of bounded_safety (the affine pieces, the default, and the former SMT encoding), finds
+the longest horizon proved within 60 s (the horizons 10, 20, 30, ... of one level-by-level
+run), replays the first sampled violation exactly and tries inductive invariants; the ``verify``
+suite measures the horizons over several seeds and against VIPER, this the other checks.
 
-Needs the rl and verify extras. Run: python scripts/verify_cartpole.py
+The table goes through :meth:`benchmarks._common.Context.save`, stamped like a suite's, to
+``benchmarks/results/cartpole_proof.json`` and ``.md`` (or ``--out``), which
+:mod:`benchmarks.publish` publishes. It takes about 15 minutes on two cores and is no suite of
+``benchmarks.run`` (it has no quick size). Needs the rl and verify extras. Run from the
+repository root::
+
+    python -m benchmarks.cartpole_proof
 """
 
 from __future__ import annotations
 
-import platform
+import argparse
 import time
 from pathlib import Path
 
 import numpy as np
-import z3
 
 from sklearn_qbsp.rl import distill
 from sklearn_qbsp.verify import (
@@ -32,11 +37,33 @@ from sklearn_qbsp.verify import (
 )
 from sklearn_qbsp.verify.paths import PiecewiseSearch
 
+from ._common import Context, markdown_table
+
 INIT = np.array([[-0.05, 0.05]] * 4)
 ANGLE, BOUND = 2, 0.1
 HORIZON_LIMIT = 60.0
 MAX_HORIZON = 500
-RESULTS = Path(__file__).resolve().parents[1] / "sklearn_qbsp" / "verify" / "RESULTS.md"
+SEED = 0
+#: Title of the one section of ``cartpole_proof.md``.
+TITLE = "Proofs on the linearised CartPole"
+DESCRIPTION = (
+    f"The default student of `distill(\"CartPole-v1\", iterations=6, seed={SEED})` on the "
+    "linearised CartPole (`cartpole_linear()`), initial box [-0.05, 0.05]^4, |theta| <= 0.1 "
+    "rad at every step."
+)
+NOTES = (
+    "Bounded safety is decided over the closed loop's affine pieces "
+    "(`sklearn_qbsp.verify.paths`): convex sets of initial states sharing an action "
+    "sequence, split only where the action changes, each bounded by a certified dual "
+    "bound. Their number grows exponentially with the horizon, which sets the longest "
+    "horizon within the time limit; the SMT encoding (`method=\"smt\"`) decides the same "
+    "question by case splits over every leaf of every step.\n\n"
+    "No unbounded proof can exist when the exact rational replay confirms a sampled "
+    "violation: an inductive invariant inside |theta| <= 0.1 that contains the initial box "
+    "would keep every trajectory from the box safe forever, and that initial state breaks the "
+    "bound at the step the replay reports (the same closed loop the verifier reads), so the "
+    "template search can find none either."
+)
 
 
 def describe(result) -> str:
@@ -63,10 +90,40 @@ def nonlinear_replay(x0: np.ndarray, model, steps: int) -> float:
     return worst
 
 
-def main() -> None:
+def save(ctx: Context, rows: list[tuple[str, str, str]]) -> dict[str, Path]:
+    """Write the checks through :meth:`~benchmarks._common.Context.save` as ``cartpole_proof``.
+
+    Parameters
+    ----------
+    ctx : Context
+        The run (its stamp records Z3's version, the machine and the seed).
+    rows : list of (str, str, str)
+        Check, result and figures of every check, in order.
+
+    Returns
+    -------
+    paths : dict of str to Path
+        The JSON and Markdown files written.
+    """
+    cells = [[check.strip(), result, figures] for check, result, figures in rows]
+    data = {"property": {"init_box": INIT.tolist(), "angle_index": ANGLE, "bound": BOUND,
+                         "horizon_time_limit_s": HORIZON_LIMIT, "max_horizon": MAX_HORIZON},
+            "checks": [{"check": check, "result": result, "figures": figures}
+                       for check, result, figures in cells]}
+    table = markdown_table(["check", "result", "figures"], cells)
+    return ctx.save("cartpole_proof", data, {TITLE: f"{DESCRIPTION}\n\n{table}\n{NOTES}\n"})
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run every check and save the table (``--out``: the results directory)."""
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.cartpole_proof",
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=None,
+                        help="results directory (default benchmarks/results)")
+    ctx = Context.make(seeds=(SEED,), out=parser.parse_args(argv).out)
     rows: list[tuple[str, str, str]] = []
     start = time.perf_counter()
-    model, history = distill("CartPole-v1", iterations=6, progress=False, seed=0)
+    model, history = distill("CartPole-v1", iterations=6, progress=False, seed=SEED)
     best = max(history, key=lambda h: (h["mean_return"], h["agreement"]))
     leaves = model.get_n_leaves()
     assert leaves <= 45, leaves
@@ -151,35 +208,7 @@ def main() -> None:
         rows.append(("  last state that leaves", np.array2string(x, precision=4),
                      f"to {np.array2string(states[1], precision=4)}"))
 
-    table = ["| check | result | figures |", "| --- | --- | --- |"]
-    table += [f"| {a.strip()} | {b} | {c} |" for a, b, c in rows]
-    text = "\n".join([
-        "# CartPole verification results",
-        "",
-        "Written by `scripts/verify_cartpole.py`: the default student of "
-        "`distill(\"CartPole-v1\", iterations=6, seed=0)` on the linearised CartPole "
-        "(`cartpole_linear()`), initial box [-0.05, 0.05]^4, |theta| <= 0.1 rad at every step. "
-        f"Z3 {z3.get_version_string()}, Python {platform.python_version()}, "
-        f"{platform.machine()}.",
-        "",
-        *table,
-        "",
-        "Bounded safety is decided over the closed loop's affine pieces "
-        "(`sklearn_qbsp.verify.paths`): convex sets of initial states sharing an action "
-        "sequence, split only where the action changes, each bounded by a certified dual "
-        "bound. Their number grows exponentially with the horizon, which sets the longest "
-        "horizon within the time limit; the SMT encoding (`method=\"smt\"`) decides the same "
-        "question by case splits over every leaf of every step.",
-        "",
-        "No unbounded proof can exist: an inductive invariant inside |theta| <= 0.1 that "
-        "contains the initial box would keep every trajectory from the box safe forever, and "
-        "the sampled initial state above breaks the bound at the step the exact rational "
-        "replay reports (the same closed loop the verifier reads). The template search "
-        "accordingly finds no invariant: some state leaves every candidate it checks.",
-        "",
-    ])
-    RESULTS.write_text(text)
-    print("\n".join(table))
+    save(ctx, rows)
 
 
 if __name__ == "__main__":
