@@ -38,6 +38,7 @@ import json
 import os
 import re
 import zipfile
+import zlib
 
 import numpy as np
 from sklearn.utils.validation import check_is_fitted
@@ -134,7 +135,7 @@ def load(path: str | os.PathLike, *, return_info: bool = False):
         raise ValueError(f"no such model file: {name}")
     try:
         archive = np.load(name, allow_pickle=False)
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+    except _READ_ERRORS as exc:
         # numpy says this of every file that is neither .npz nor .npy, and suggests
         # unpickling it, which is what this loader exists to avoid.
         why = "it is not an .npz archive (pickles are never unpickled here)" \
@@ -148,6 +149,11 @@ def load(path: str | os.PathLike, *, return_info: bool = False):
         except RecursionError:
             raise ValueError(f"{name}: nesting too deep") from None
     return (model, info) if return_info else model
+
+
+#: What reading a damaged archive raises: zipfile's and numpy's own errors, and zlib's for a
+#: corrupted compressed entry.
+_READ_ERRORS = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error)
 
 
 def _first_line(exc: BaseException) -> str:
@@ -270,7 +276,7 @@ class _Decoder:
             raise self.error(f"missing array entry {key!r}")
         try:
             array = self.archive[key]
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        except _READ_ERRORS as exc:
             raise self.error(f"entry {key!r}: {_first_line(exc)}") from None
         self.used.add(key)
         return array

@@ -77,7 +77,11 @@ def checked_q_values(Q, n_states: int, n_actions: int, source: str, env_id: str)
     ValueError
         For another shape, or a NaN, infinite or larger than ``MAX_ABS_Q`` Q-value.
     """
-    Q = np.asarray(Q, dtype=np.float64)
+    try:
+        Q = np.asarray(Q, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{source} returned something that is not an array of numbers on "
+                         f"{env_id}: {type(Q).__name__} ({exc})") from None
     if Q.shape != (n_states, n_actions):
         raise ValueError(f"{source} returned Q-values of shape {Q.shape} for {n_states} "
                          f"states; {env_id} has {n_actions} actions, so it needs "
