@@ -67,6 +67,8 @@ def _check_env(env_id: str):
 
 
 def _distill(args) -> None:
+    _check_at_least(args, iterations=1, batch_size=1, eval_episodes=0, episodes=1, max_steps=1,
+                    seed=0)
     from . import persist
     from .export import export_text
     from .rl import distill
@@ -164,6 +166,7 @@ def _names(saved: dict) -> tuple[list[str], list[str]]:
 
 
 def _evaluate(args) -> None:
+    _check_at_least(args, episodes=1, max_steps=1, seed=0)
     from .rl.evaluate import evaluate_policy
 
     saved = _load(args.model, args.trust_pickle)
@@ -182,6 +185,7 @@ def _rules(args) -> None:
 
 
 def _explain(args) -> None:
+    _check_at_least(args, states=1, repeats=1, seed=0)
     import json
 
     import matplotlib
@@ -236,8 +240,7 @@ def _explain(args) -> None:
 
 def _check_verify_args(args) -> None:
     """The property's numbers, checked here so that a bad one is a usage error."""
-    if args.horizon < 1:
-        raise UsageError(f"--horizon must be >= 1, got {args.horizon}")
+    _check_at_least(args, horizon=1)
     for option, value, zero_ok in (("--bound", args.bound, False),
                                    ("--init", args.init, True),
                                    ("--timeout", args.timeout, False)):
@@ -302,6 +305,15 @@ exit status:
 _TOP_EPILOG = """\
 exit status: 0 success, 2 usage or input error, 70 internal error (a traceback follows);
 verify has its own statuses (qbsp verify --help)."""
+
+
+def _check_at_least(args, **least: int) -> None:
+    """Integer options of at least the given values (None: not given), checked here so that a
+    bad one is a one-line usage error before the command does anything."""
+    for name, low in least.items():
+        value = getattr(args, name)
+        if value is not None and value < low:
+            raise UsageError(f"--{name.replace('_', '-')} must be >= {low}, got {value}")
 
 
 def _model_arguments(sub: argparse.ArgumentParser) -> None:
@@ -369,7 +381,8 @@ def parser() -> argparse.ArgumentParser:
     x.add_argument("--states", type=int, default=5000,
                    help="oracle transitions the influence is measured on")
     x.add_argument("--repeats", type=int, default=10, help="permutations per feature")
-    x.add_argument("--seed", type=int, default=1, help="seeds the transitions and permutations")
+    x.add_argument("--seed", type=int, default=1,
+                   help="seeds the transitions and permutations")
 
     v = command("verify", "prove a saved CartPole student safe, or find a counterexample",
                 _verify, epilog=_VERIFY_EPILOG,

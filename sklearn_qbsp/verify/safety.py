@@ -313,9 +313,11 @@ def _pieces_safety(policy, A, B, forces, lo, hi, angle_index: int, bound: float,
             result.step_pieces.append(len(search.frontier))
             continue
         result.status = "counterexample"
-        exact_step = search.replay_exact(x0, horizon)
+        # The piece found breaks the bound at step t: replaying further than t would only
+        # cost time (a horizon of 10^9 would run for hours past the timeout).
+        exact_step = search.replay_exact(x0, t)
         initial = np.array([float(v) for v in x0])
-        traj, acts = simulate(policy, A, B, forces, initial, horizon)
+        traj, acts = simulate(policy, A, B, forces, initial, t)
         broken = np.flatnonzero(np.abs(traj[1:, angle_index]) > bound)
         stop = int(broken[0]) + 1 if broken.size else (exact_step or t)
         result.replayed = bool(broken.size)
