@@ -10,7 +10,7 @@ from sklearn.utils import check_random_state
 from sklearn.utils._param_validation import Interval
 from sklearn.utils.validation import check_is_fitted, validate_data
 
-from .tree import QBSPRegressor
+from .tree import QBSPRegressor, undone_on_failure
 
 #: Parameters handed to both the value and the advantage regressors.
 _SHARED = ("n_particles", "n_stages", "min_samples_split", "n_candidates", "n_bins",
@@ -160,16 +160,17 @@ selection, reservoir_size, refresh_every, regrow_stages, n_threads
             The updated estimator; a batch that fails validation leaves it unchanged.
         """
         first = not hasattr(self, "value_")
-        X, Q = self._validate(X, y, first=first)
-        value, advantage = self._targets(Q)
-        if first:
-            self.n_outputs_ = Q.shape[1]
-            self._new()
-        else:
-            self.value_._validate_batch(X, value, sample_weight, first=False)
-            self.advantage_._validate_batch(X, advantage, sample_weight, first=False)
-        self.value_.partial_fit(X, value, sample_weight)
-        self.advantage_.partial_fit(X, advantage, sample_weight)
+        with undone_on_failure(self, first):
+            X, Q = self._validate(X, y, first=first)
+            value, advantage = self._targets(Q)
+            if first:
+                self.n_outputs_ = Q.shape[1]
+                self._new()
+            else:
+                self.value_._validate_batch(X, value, sample_weight, first=False)
+                self.advantage_._validate_batch(X, advantage, sample_weight, first=False)
+            self.value_.partial_fit(X, value, sample_weight)
+            self.advantage_.partial_fit(X, advantage, sample_weight)
         return self
 
     def predict_advantage(self, X) -> np.ndarray:
@@ -206,7 +207,8 @@ selection, reservoir_size, refresh_every, regrow_stages, n_threads
         _, adv_std = self.advantage_.predict(X, return_std=True)
         if self.n_outputs_ == 2:
             adv_std = np.column_stack((adv_std, adv_std)) / 2
-        return q, np.sqrt(value_std[:, None] ** 2 + adv_std**2)
+        # hypot, not sqrt of squares: standard deviations above 1e154 would overflow.
+        return q, np.hypot(value_std[:, None], adv_std)
 
     def apply(self, X) -> np.ndarray:
         """Index of the leaf each sample reaches in the value tree and in the advantage trees.

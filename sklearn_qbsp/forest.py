@@ -12,13 +12,20 @@ from sklearn.utils import check_random_state
 from sklearn.utils._param_validation import Interval, StrOptions
 from sklearn.utils.validation import check_is_fitted, validate_data
 
-from .tree import QBSPRegressor
+from .tree import QBSPRegressor, undone_on_failure
 
 #: Parameters handed to every tree of the forest.
 _TREE_PARAMS = ("n_particles", "n_stages", "budget", "budget_scale", "max_leaf_nodes",
                 "min_samples_split", "rank_weight", "n_candidates", "n_bins", "n_sweeps",
                 "prior_k", "selection", "reservoir_size", "refresh_every",
                 "regrow_stages")
+
+
+def _unit(*parts: np.ndarray) -> np.ndarray:
+    """Per sample and output, the largest magnitude over the trees of ``parts`` (1 where all
+    are zero): the unit a variance is summed in so that its squares cannot overflow."""
+    unit = np.max([np.abs(part).max(axis=0) for part in parts], axis=0)
+    return np.where(unit > 0, unit, 1.0)
 
 
 def _fit_tree(tree: QBSPRegressor, X, y, sample_weight, partial: bool) -> QBSPRegressor:
@@ -174,14 +181,15 @@ refresh_every, regrow_stages
             The updated forest. A batch that fails validation leaves it unchanged.
         """
         first = not hasattr(self, "estimators_")
-        X, y = validate_data(self, X, y, reset=first, multi_output=True, y_numeric=True,
-                             dtype=np.float64)
-        if first:
-            self.estimators_ = self._new_trees()
-        else:
-            # Validate against the trees before any of them changes.
-            self.estimators_[0]._validate_batch(X, y, sample_weight, first=False)
-        self._learn(X, y, sample_weight, partial=True)
+        with undone_on_failure(self, first):
+            X, y = validate_data(self, X, y, reset=first, multi_output=True, y_numeric=True,
+                                 dtype=np.float64)
+            if first:
+                self.estimators_ = self._new_trees()
+            else:
+                # Validate against the trees before any of them changes.
+                self.estimators_[0]._validate_batch(X, y, sample_weight, first=False)
+            self._learn(X, y, sample_weight, partial=True)
         return self
 
     def _learn(self, X, y, sample_weight, partial: bool) -> None:
@@ -237,15 +245,20 @@ refresh_every, regrow_stages
             mean = means.mean(axis=0)
             if not return_std:
                 return mean
-            second = (stds**2 + means**2).mean(axis=0)
-            return mean, np.sqrt(np.maximum(second - mean**2, 0.0))
+            # The mixture's variance, mean(std^2) + mean((mean_i - mean)^2), taken in units of
+            # the largest term so that standard deviations above 1e154 do not overflow.
+            spread = means - mean
+            unit = _unit(stds, spread)
+            return mean, unit * np.sqrt(((stds / unit) ** 2 + (spread / unit) ** 2).mean(axis=0))
         mean = means.sum(axis=0)
         if not return_std:
             return mean
-        noise = np.array([tree.sigma2_ * tree.y_scale_**2 for tree in self.estimators_])
-        noise = noise[:, None, 0] if means.ndim == 2 else noise[:, None, :]
-        leaf_var = np.maximum(stds**2 - noise, 0.0).sum(axis=0)
-        return mean, np.sqrt(noise.mean(axis=0) + leaf_var)
+        noise = np.array([np.sqrt(tree.sigma2_) * tree.y_scale_ for tree in self.estimators_])
+        noise = np.broadcast_to(noise[:, None, 0] if means.ndim == 2 else noise[:, None, :],
+                                stds.shape)
+        unit = _unit(stds, noise)
+        leaf_var = np.maximum((stds / unit) ** 2 - (noise / unit) ** 2, 0.0).sum(axis=0)
+        return mean, unit * np.sqrt(((noise / unit) ** 2).mean(axis=0) + leaf_var)
 
     def apply(self, X):
         """Leaf index of every sample in every tree.

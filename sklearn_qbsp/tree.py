@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from itertools import combinations
 from numbers import Integral, Real
 
@@ -34,6 +36,24 @@ def _finite(tree: FlatTree) -> bool:
     """Whether every statistic and leaf value of the tree, and its noise variance, is finite."""
     return bool(np.isfinite(tree.stats).all() and np.isfinite(tree.node_mean()).all()
                 and np.isfinite(tree.node_var()).all() and np.isfinite(tree.sigma2))
+
+
+@contextmanager
+def undone_on_failure(estimator: BaseEstimator, active: bool) -> Iterator[None]:
+    """Put ``estimator``'s attributes back as they were if the block fails (when ``active``).
+
+    For a first ``partial_fit``, which sets the scaling, the feature count and the trees: a
+    first batch that is refused must leave no attribute that makes the model look fitted.
+    Later batches need no such copy, as the learner's update is built aside.
+    """
+    before = dict(vars(estimator)) if active else None
+    try:
+        yield
+    except BaseException:
+        if active:
+            vars(estimator).clear()
+            vars(estimator).update(before)
+        raise
 
 
 class QBSPRegressor(RegressorMixin, BaseEstimator):
@@ -274,10 +294,11 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
             make a leaf value non-finite. The estimator is then left unchanged.
         """
         first = not hasattr(self, "trees_")
-        X, Y, w = self._validate_batch(X, y, sample_weight, first=first)
-        state = self._start(X, Y, w) if first else {"_learner": self._learner, **{
-            name: getattr(self, name) for name in _FROZEN}}
-        self._learn(X, Y, w, state)
+        with undone_on_failure(self, first):
+            X, Y, w = self._validate_batch(X, y, sample_weight, first=first)
+            state = self._start(X, Y, w) if first else {"_learner": self._learner, **{
+                name: getattr(self, name) for name in _FROZEN}}
+            self._learn(X, Y, w, state)
         return self
 
     def _validate_batch(self, X, y, sample_weight, first: bool):
