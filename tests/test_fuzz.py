@@ -5,7 +5,7 @@ Every property allows two outcomes only: a clean refusal (``ValueError`` or ``Ty
 with a message; status 2 for the CLI) or success with finite results. Inputs are generated
 by hypothesis under the profiles of ``tests/conftest.py``; ``TRIED`` counts them per target
 and ``PROBLEMS`` counts what went wrong, and the last test prints both in one line. Crashes
-found while writing the suite are kept as strict xfail reproducers at the end.
+found while writing the suite are kept as regression tests at the end.
 """
 
 import contextlib
@@ -13,14 +13,13 @@ import io
 import json
 import math
 import pickle
-import zlib
 from collections import Counter
 from functools import cache
 from importlib import resources
 
 import numpy as np
 import pytest
-from hypothesis import assume, given
+from hypothesis import given
 from hypothesis import strategies as st
 from scipy.spatial import ConvexHull, QhullError
 
@@ -116,19 +115,10 @@ def batches(draw, n_features, n_outputs, spoil=None):
     return X, (y[:, 0] if n_outputs == 0 else y), w
 
 
-#: Targets beyond this make the return_std of a forest (NaN) or a dueling model (inf) non-finite
-#: (squares of the trees' outputs overflow): a known bug with its xfail reproducer below, so
-#: the properties check only their means there and go on fuzzing the rest.
-STD_OVERFLOW = 1e150
-
-
 def _check_predictions(model, X, y=None):
     mean = model.predict(X)
     mean_std, std = model.predict(X, return_std=True)
     np.testing.assert_array_equal(mean, mean_std)
-    if isinstance(model, QBSPForestRegressor | DuelingQBSPRegressor) and y is not None \
-            and np.abs(y).max() > STD_OVERFLOW:
-        std = np.zeros_like(std)
     _assert_finite(mean, std)
     assert np.all(std >= 0)
 
@@ -182,12 +172,7 @@ def test_partial_fit_refuses_without_a_trace(kind, stream):
         for X, y, w in stream:
             before = pickle.dumps(model)
             if _refused(lambda m=model, X=X, y=y, w=w: m.partial_fit(X, y, sample_weight=w)):
-                # A fresh model keeps traces of a refused first batch: a known bug with its
-                # xfail reproducer below; a fitted one must stay bit for bit as it was.
-                assert not seen or pickle.dumps(model) == before, \
-                    "a refused batch changed the model"
-                if not seen:
-                    model = _estimator(kind)  # a forest would crash on the half-set model
+                assert pickle.dumps(model) == before, "a refused batch changed the model"
                 continue
             seen.append(X)
             targets.append(np.ravel(y))
@@ -394,10 +379,7 @@ def test_tampered_model_files_are_refused_cleanly(kind, data, workdir):
     path = workdir / f"tampered-{kind}.npz"
     path.write_bytes(_tampered(_saved(kind, workdir), data, workdir))
     with _target("tampered model file"):
-        # zlib.error is a known escape, with its xfail reproducer below.
-        refused = _refused(lambda: persist.load(path), (ValueError, zlib.error))
-        if isinstance(refused, zlib.error):
-            return
+        refused = _refused(lambda: persist.load(path), (ValueError,))
         if refused is None:
             # Tampering that load accepts (a flipped timestamp, an equal value) must leave
             # a model that still predicts.
@@ -625,17 +607,15 @@ def command_lines(draw, files):
                                                        else NUMBERS))
         real = file == "student" and not any(_bad_number(o, v) for o, v in options.items())
         if real:
-            # A valid command proves for real: keep it short (huge horizons with a counter-
-            # example run past the timeout: see the xfail reproducer below).
+            # A valid command proves for real: keep it short (a huge horizon keeps to its
+            # timeout: test_verify_huge_horizon_keeps_to_the_timeout).
             options.update({"--horizon": draw(st.sampled_from(["1", "3"])), "--timeout": "2"})
     elif command == "evaluate":
         for option in ("--episodes", "--max-steps", "--seed"):
             if draw(st.booleans()):
                 options[option] = draw(st.sampled_from(COUNTS))
         if file == "student":
-            # Counts the CLI does not check yet crash (the xfail reproducers below); and a
-            # valid command plays for real, so it plays a little.
-            assume(not any(v in ("0", "-1") for v in options.values()))
+            # A valid command plays for real, so it plays a little.
             if options.get("--episodes", "") not in ("abc", "1.5", ""):
                 options["--episodes"] = "2"
             if options.get("--max-steps", "") not in ("abc", "1.5", ""):
@@ -685,9 +665,6 @@ def _student(tmp_path):
     return str(_cli_files(tmp_path)["student"])
 
 
-@pytest.mark.xfail(strict=True, reason="qbsp evaluate passes --episodes, --max-steps and "
-                   "--seed unchecked to evaluate_policy and gymnasium; their errors are "
-                   "internal-error crash reports (status 70), not usage errors")
 @pytest.mark.parametrize("option", ["--episodes=0", "--episodes=-1", "--max-steps=0",
                                     "--seed=-1"])
 def test_evaluate_refuses_bad_counts_as_usage_errors(option, tmp_path):
@@ -695,9 +672,6 @@ def test_evaluate_refuses_bad_counts_as_usage_errors(option, tmp_path):
     assert status == EXIT_USAGE, err
 
 
-@pytest.mark.xfail(strict=True, reason="after a counterexample, bounded_safety replays it "
-                   "with simulate() over the whole horizon whatever the timeout: --horizon "
-                   "1000000000 --timeout 1 runs for hours and fills memory")
 def test_verify_huge_horizon_keeps_to_the_timeout(tmp_path):
     import subprocess
     import sys
@@ -712,10 +686,6 @@ def test_verify_huge_horizon_keeps_to_the_timeout(tmp_path):
     assert done.returncode in (1, 3), done.stderr
 
 
-@pytest.mark.xfail(strict=True, reason="partial_fit on a fresh model sets attributes before "
-                   "the batch is refused: QBSPRegressor n_features_in_ and _y_1d (all weights "
-                   "zero), DuelingQBSPRegressor also value_ and advantage_ (advantage "
-                   "targets overflow), so the next call takes the model as fitted")
 @pytest.mark.parametrize(("kind", "X", "y", "w"), [
     ("tree", np.zeros((1, 1)), np.zeros(1), np.zeros(1)),
     ("dueling", np.ones((3, 2)), np.array([[1e308, -1e308]] * 3), None)])
@@ -727,9 +697,6 @@ def test_refused_first_batch_leaves_no_trace(kind, X, y, w):
     assert pickle.dumps(model) == before
 
 
-@pytest.mark.xfail(strict=True, reason="checked_q_values converts with np.asarray before "
-                   "naming the source, so a Q-function returning strings, ragged lists or "
-                   "dicts gets numpy's error, which does not name the oracle")
 @pytest.mark.parametrize("output", ["abc", [[1.0, 2.0], [3.0]], {"q": 1}])
 def test_non_numeric_oracle_output_is_named(output):
     RolloutStream = _rl()[2]
@@ -741,18 +708,12 @@ def test_non_numeric_oracle_output_is_named(output):
         RolloutStream("CartPole-v1", oracle).batch(1)
 
 
-@pytest.mark.xfail(strict=True, reason="the return_std of QBSPForestRegressor (NaN) and "
-                   "DuelingQBSPRegressor (inf) squares the trees' outputs, which overflows for "
-                   "targets above about 1e154; QBSPRegressor's own std stays finite")
 @pytest.mark.parametrize("kind", ["forest", "dueling"])
 def test_std_of_huge_targets_is_finite(kind):
     model = _estimator(kind).fit(np.zeros((1, 1)), [[1e300]])
     assert np.isfinite(model.predict(np.zeros((1, 1)), return_std=True)[1]).all()
 
 
-@pytest.mark.xfail(strict=True, reason="persist.load lets zlib.error out of a corrupted "
-                   "compressed entry (numpy's NpzFile raises it, and the loader catches only "
-                   "OSError, ValueError, EOFError and BadZipFile)")
 def test_every_byte_flip_of_a_model_file_is_a_value_error(tmp_path):
     model, _ = _fitted("tree")
     path = tmp_path / "model.npz"
@@ -766,9 +727,6 @@ def test_every_byte_flip_of_a_model_file_is_a_value_error(tmp_path):
             persist.load(path)
 
 
-@pytest.mark.xfail(strict=True, reason="a QBSPForestRegressor whose first partial_fit was "
-                   "refused (all weights zero) crashes on the next batch with AttributeError: "
-                   "its trees were created but never fitted")
 def test_forest_continues_after_a_refused_first_batch():
     forest = _estimator("forest")
     with pytest.raises(ValueError):
