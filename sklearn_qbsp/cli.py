@@ -66,6 +66,19 @@ def _check_env(env_id: str):
         return make_env(env_id)
 
 
+def _check_student(saved: dict, path: str) -> None:
+    """A usage error unless the saved model takes the states and gives the Q-values of its
+    environment (its feature and output counts)."""
+    env = _check_env(saved["env_id"])
+    n_states, n_actions = int(np.prod(env.observation_space.shape)), int(env.action_space.n)
+    env.close()
+    model = saved["model"]
+    if (model.n_features_in_, model.n_outputs_) != (n_states, n_actions):
+        raise UsageError(f"{path} holds a model of {model.n_features_in_} features and "
+                         f"{model.n_outputs_} outputs; a {saved['env_id']} student has "
+                         f"{n_states} and {n_actions}")
+
+
 def _distill(args) -> None:
     _check_at_least(args, iterations=1, batch_size=1, eval_episodes=0, episodes=1, max_steps=1,
                     seed=0)
@@ -170,7 +183,7 @@ def _evaluate(args) -> None:
     from .rl.evaluate import evaluate_policy
 
     saved = _load(args.model, args.trust_pickle)
-    _check_env(saved["env_id"]).close()
+    _check_student(saved, args.model)
     mean, std = evaluate_policy(saved["env_id"], saved["model"], n_episodes=args.episodes,
                                 seed=args.seed, max_episode_steps=args.max_steps)
     print(f"{saved['env_id']}: {mean:.2f} ± {std:.2f} over {args.episodes} episodes")
@@ -201,7 +214,7 @@ def _explain(args) -> None:
 
     saved = _load(args.model, args.trust_pickle)
     env_id, model = saved["env_id"], saved["model"]
-    _check_env(env_id).close()
+    _check_student(saved, args.model)
     with _user_input():
         oracle = load_oracle(saved.get("oracle", env_id))
     features, actions = _names(saved)

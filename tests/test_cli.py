@@ -191,3 +191,16 @@ def test_help_is_plain_text_and_shows_every_default():
     for status in ("0   proved", "1   counterexample", "2   usage", "3   unknown", "70  internal"):
         assert status in verify
     assert "--trust-pickle" in verify and "run any code" in verify
+
+
+@pytest.mark.parametrize("command", ["evaluate", "explain"])
+def test_a_model_that_does_not_fit_its_environment_is_a_usage_error(tmp_path, capsys, command):
+    # Found by the fuzz suite: evaluate played the 4-feature states into a 3-feature model
+    # and crashed with status 70.
+    pytest.importorskip("gymnasium")
+    X = np.random.default_rng(0).normal(size=(60, 3))
+    model = QBSPRegressor(n_particles=2, max_leaf_nodes=2).fit(X, np.c_[X[:, 0], -X[:, 0]])
+    path = tmp_path / "three.npz"
+    persist.save(model, path, info={"env_id": "CartPole-v1"})
+    assert main([command, str(path)]) == 2
+    _one_line_error(capsys, "3 features and 2 outputs; a CartPole-v1 student has 4 and 2")
