@@ -3,7 +3,7 @@
 Fidelity to the oracle
 ----------------------
 
-From ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at 0494b363fd + uncommitted changes; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0, 1, 2; 2026-12-14T22:55:09+00:00; suite run time 80.02 s.
+Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at 0494b363fd + uncommitted changes; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0, 1, 2; 2026-12-14T22:55:09+00:00; suite run time 80.02 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 Fidelity on CartPole-v1
 ~~~~~~~~~~~~~~~~~~~~~~~
@@ -97,7 +97,7 @@ Notes
 Gameplay
 --------
 
-From ``benchmarks/results/gameplay.json``: sklearn-qbsp 0.1.0 at 0494b363fd + uncommitted changes; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0, 1, 2; 2026-12-14T22:53:49+00:00; suite run time 2720.43 s.
+Tables from ``benchmarks/results/gameplay.md``, stamp from ``benchmarks/results/gameplay.json``: sklearn-qbsp 0.1.0 at e6ddafddfc + uncommitted changes; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0, 1, 2; 2026-12-15T22:25:03+00:00; suite run time 347.02 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/gameplay_leaves.png
    :alt: gameplay_leaves.png
@@ -108,19 +108,18 @@ Average return per episode (APER)
 .. csv-table:: Average return per episode (APER)
    :header-rows: 1
 
-   "Model","CartPole-v1 APER (3 seed(s))","CartPole-v1 APER @ 200-step cap","CartPole-v1 leaves","MountainCar-v0 APER (3 seed(s))","MountainCar-v0 leaves","Acrobot-v1 APER (1 seed(s))","Acrobot-v1 leaves"
-   "DQN oracle (shipped)","500.00 ± 0.00","200.00 ± 0.00","","-100.28 ± 1.34","","-76.37",""
-   "Q-BSP (distill, DAgger)","496.61 ± 4.45","200.00 ± 0.00","44 ± 0","-118.43 ± 7.49","64 ± 0","-80.80","64"
-   "VIPER (DAgger, Q-weighted)","474.82 ± 35.07","192.34 ± 13.04","22 ± 16","-101.06 ± 2.10","35 ± 17","-78.97","64"
-   "Q-BSP (streamed on oracle transitions)","482.14 ± 10.53","200.00 ± 0.00","44 ± 0","-122.87 ± 7.48","64 ± 0","-106.60","64"
-   "CART @ Q-BSP leaves","149.07 ± 30.07","134.42 ± 22.17","44 ± 0","-183.90 ± 1.50","63 ± 0","-500.00","63"
-   "CART (unrestricted)","417.20 ± 34.28","194.40 ± 3.60","59942 ± 5","-100.80 ± 1.40","89727 ± 1","-118.17","89998"
-   "M5P (Weka defaults, M=4)","403.50 ± 17.58","186.24 ± 1.54","351 ± 14","-110.28 ± 0.40","247 ± 1","-203.25","2404"
-   "M5P (M=220)","484.09 ± 5.85","199.62 ± 0.47","55 ± 8","n/a","n/a","n/a","n/a"
-   "HTR (River, model leaves)","72.57 ± 31.70","71.97 ± 31.19","189 ± 16","-182.67 ± 15.14","257 ± 17","-500.00","236"
-   "AMF (River, 10 trees)","449.57 ± 15.66","193.95 ± 1.93","600000 ± 0","-100.31 ± 1.47","900000 ± 0","-78.58","900000"
-   "M5P (M=506)","n/a","n/a","n/a","-160.99 ± 13.67","75 ± 1","n/a","n/a"
-   "M5P (M=1681)","n/a","n/a","n/a","n/a","n/a","-500.00","58"
+   "Model","CartPole-v1 APER (3 seed(s))","CartPole-v1 APER @ 200-step cap","CartPole-v1 leaves","MountainCar-v0 APER (3 seed(s))","MountainCar-v0 leaves"
+   "DQN oracle (shipped)","500.00 ± 0.00","200.00 ± 0.00","","-100.28 ± 1.34",""
+   "Q-BSP (distill, DAgger)","497.48 ± 2.91","200.00 ± 0.00","44 ± 0","-127.79 ± 5.30","64 ± 0"
+   "VIPER (DAgger, Q-weighted)","474.82 ± 35.07","192.34 ± 13.04","22 ± 16","-101.06 ± 2.10","35 ± 17"
+   "Q-BSP (streamed on oracle transitions)","483.02 ± 16.19","199.99 ± 0.01","44 ± 0","-116.76 ± 12.06","64 ± 0"
+   "CART @ Q-BSP leaves","149.07 ± 30.07","134.42 ± 22.17","44 ± 0","-183.90 ± 1.50","63 ± 0"
+   "CART (unrestricted)","417.20 ± 34.28","194.40 ± 3.60","59942 ± 5","-100.80 ± 1.40","89727 ± 1"
+   "M5P (Weka defaults, M=4)","403.50 ± 17.58","186.24 ± 1.54","351 ± 14","-110.28 ± 0.40","247 ± 1"
+   "M5P (M=220)","484.09 ± 5.85","199.62 ± 0.47","55 ± 8","n/a","n/a"
+   "HTR (River, model leaves)","72.57 ± 31.70","71.97 ± 31.19","189 ± 16","-182.67 ± 15.14","257 ± 17"
+   "AMF (River, 10 trees)","449.57 ± 15.66","193.95 ± 1.93","600000 ± 0","-100.31 ± 1.47","900000 ± 0"
+   "M5P (M=506)","n/a","n/a","n/a","-160.99 ± 13.67","75 ± 1"
 
 
 Thesis table 4.7 (quoted)
@@ -142,14 +141,13 @@ Notes
 - APER: mean return over 100 greedy episodes per seed (episode seeds 10,000,000 + 1,000 seed + k, used by no model to pick an iterate); mean ± sample std over the seeds' APERs. Per-episode standard deviations are in the JSON. Episode caps are gymnasium's (CartPole-v1: 500); CartPole is also played at the thesis' 200-step cap, the cap of its table 4.7.
 - Q-BSP (distill): ``distill(env_id, seed=seed)``: 8 DAgger iterations of 5,000 steps, the best iterate by return over 20 episodes of its own seeds. VIPER: 8 iterations of 5,000 steps (the first played by the oracle, the others by the previous tree), resampled with probability proportional to max_a Q - min_a Q, ``DecisionTreeClassifier(max_leaf_nodes=<Q-BSP's leaves>)``, best iterate by return over 20 episodes of its own seeds.
 - The other rows are the fidelity suite's models (trained on 30,000 oracle transitions, no DAgger) played greedily on their predicted Q-values. Leaves are summed over per-action models (AMF: over all trees of all forests).
-- Acrobot-v1: first seed only (distillation takes about 20 minutes per seed on 2 cores).
 - Leaf sweeps (plot only, first seed): CART at total budgets 8, 16, 32, 64, 128, 256, 1024; VIPER at 8, 128 leaves on CartPole-v1, MountainCar-v0; Q-BSP distilled with smaller value+advantage trees on CartPole-v1.
 
 
 Speed
 -----
 
-From ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at 1ac973b65b + uncommitted changes; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0, 1, 2; 2026-12-14T21:39:03+00:00; suite run time 1416.57 s.
+Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at e6ddafddfc + uncommitted changes; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0, 1, 2; 2026-12-15T22:26:25+00:00; suite run time 579.73 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/speed_throughput.png
    :alt: speed_throughput.png
@@ -161,15 +159,15 @@ Throughput and accuracy, every model on the same stream
    :header-rows: 1
 
    "Model","Fit 50,000x4 (s)","partial_fit / learn_one (samples/s)","Predict (rows/s)","R^2 after fit","R^2 after stream","Leaves"
-   "QBSPRegressor","7.108 ± 2.094","8,057 ± 919","15,434,923 ± 3,086,761","0.7243 ± 0.0207","0.6518 ± 0.0087","32 ± 0"
-   "QBSPRegressor n_threads=1","5.738 ± 1.370","9,389 ± 3,076","19,031,430 ± 10,036,145","0.7243 ± 0.0207","0.6518 ± 0.0087","32 ± 0"
-   "QBSPForestRegressor (4 trees)","24.038 ± 7.065","1,910 ± 194","3,052,531 ± 598,259","0.7978 ± 0.0094","0.8032 ± 0.0066","128 ± 0"
-   "CART (unrestricted)","0.670 ± 0.156","","1,220,440 ± 323,221","0.8734 ± 0.0062","","50,000 ± 0"
-   "CART (Q-BSP's leaves)","0.275 ± 0.043","","11,316,706 ± 821,987","0.4841 ± 0.0085","","32 ± 0"
-   "RandomForest (10 trees, n_jobs=1)","3.677 ± 0.436","","189,298 ± 37,519","0.9431 ± 0.0023","","316,059 ± 455"
-   "River HoeffdingTree (model leaves)","","9,334 ± 2,108","85,425 ± 14,390","","0.5481 ± 0.0354","132 ± 8"
-   "River AMF (10 trees)","","7,636 ± 1,637","9,970 ± 2,881","","0.8953 ± 0.0043","n/a"
-   "Weka M5P (defaults)","149.626 ± 17.971","","14,350 ± 6,604","0.9335 ± 0.0013","","737 ± 13"
+   "QBSPRegressor","2.044 ± 0.112","42,331 ± 8,118","26,232,828 ± 8,896,835","0.7243 ± 0.0207","0.6339 ± 0.0354","32 ± 0"
+   "QBSPRegressor n_threads=1","2.777 ± 0.678","41,504 ± 2,124","35,967,995 ± 1,625,341","0.7243 ± 0.0207","0.6339 ± 0.0354","32 ± 0"
+   "QBSPForestRegressor (4 trees)","9.021 ± 0.309","11,430 ± 661","5,946,799 ± 2,498,715","0.7978 ± 0.0094","0.7592 ± 0.0345","128 ± 0"
+   "CART (unrestricted)","0.290 ± 0.086","","3,217,153 ± 719,336","0.8734 ± 0.0062","","50,000 ± 0"
+   "CART (Q-BSP's leaves)","0.112 ± 0.020","","25,433,663 ± 228,702","0.4841 ± 0.0085","","32 ± 0"
+   "RandomForest (10 trees, n_jobs=1)","1.757 ± 0.373","","397,662 ± 104,209","0.9431 ± 0.0023","","316,059 ± 455"
+   "River HoeffdingTree (model leaves)","","22,777 ± 6,155","184,711 ± 18,856","","0.5481 ± 0.0354","132 ± 8"
+   "River AMF (10 trees)","","17,433 ± 4,747","30,961 ± 7,584","","0.8953 ± 0.0043","n/a"
+   "Weka M5P (defaults)","80.853 ± 9.359","","25,098 ± 3,963","0.9335 ± 0.0013","","737 ± 13"
 
 
 Mean ± standard deviation over 3 seed(s). Predict: 1,000,000 rows for the numpy models, ``predict_one`` on the 10,000 held-out rows for River, and those rows piped to a JVM for M5P (whose fit time is the model building inside the JVM, JVM start-up excluded). River's learn_one figures exclude the conversion of numpy rows to dicts (timed apart in the JSON). R^2 on 10,000 noiseless held-out rows over the whole drift; the best achievable (E[y \| x]) is 0.9668.
@@ -182,21 +180,21 @@ Ratios against a peer measured in the same run
    :header-rows: 1
 
    "Model","Peer (same run)","Figure","Model / peer"
-   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","1.96 ± 0.68"
-   "QBSPRegressor n_threads=1","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","1.57 ± 0.40"
-   "QBSPRegressor","CART (Q-BSP's leaves)","fit time; above 1: Q-BSP slower","27.18 ± 12.93"
-   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","6.56 ± 2.01"
-   "QBSPRegressor","Weka M5P (defaults)","fit time; above 1: Q-BSP slower","0.05 ± 0.01"
-   "QBSPRegressor","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","0.88 ± 0.15"
-   "QBSPRegressor","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","1.09 ± 0.30"
-   "QBSPRegressor n_threads=1","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","0.99 ± 0.10"
-   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","0.26 ± 0.04"
-   "QBSPRegressor","CART (Q-BSP's leaves)","predict rows/s; above 1: Q-BSP faster","1.36 ± 0.19"
-   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","predict rows/s; above 1: Q-BSP faster","16.88 ± 6.01"
+   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","1.19 ± 0.19"
+   "QBSPRegressor n_threads=1","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","1.57 ± 0.05"
+   "QBSPRegressor","CART (Q-BSP's leaves)","fit time; above 1: Q-BSP slower","18.50 ± 2.11"
+   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","5.29 ± 1.11"
+   "QBSPRegressor","Weka M5P (defaults)","fit time; above 1: Q-BSP slower","0.03 ± 0.00"
+   "QBSPRegressor","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","2.01 ± 0.87"
+   "QBSPRegressor","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","2.63 ± 1.13"
+   "QBSPRegressor n_threads=1","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","1.91 ± 0.51"
+   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","0.69 ± 0.19"
+   "QBSPRegressor","CART (Q-BSP's leaves)","predict rows/s; above 1: Q-BSP faster","1.03 ± 0.36"
+   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","predict rows/s; above 1: Q-BSP faster","14.55 ± 3.82"
    "QBSPRegressor","CART (Q-BSP's leaves)","held-out R^2 after fit; above 1: Q-BSP better","1.50 ± 0.06"
    "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","held-out R^2 after fit; above 1: Q-BSP better","0.77 ± 0.02"
-   "QBSPRegressor","River HoeffdingTree (model leaves)","held-out R^2 after the stream; above 1: Q-BSP better","1.19 ± 0.07"
-   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","held-out R^2 after the stream; above 1: Q-BSP better","0.90 ± 0.01"
+   "QBSPRegressor","River HoeffdingTree (model leaves)","held-out R^2 after the stream; above 1: Q-BSP better","1.16 ± 0.08"
+   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","held-out R^2 after the stream; above 1: Q-BSP better","0.85 ± 0.03"
 
 
 Peak memory (fresh interpreter per run, first seed)
@@ -206,18 +204,18 @@ Peak memory (fresh interpreter per run, first seed)
    :header-rows: 1
 
    "Model","Run","Samples","Peak RSS growth (MiB)","Pickle (bytes)","Note"
-   "QBSPRegressor","stream","50,000","5.7","269,975",""
-   "QBSPRegressor","fit","50,000","55.9","367,942",""
-   "QBSPForestRegressor (4 trees)","stream","50,000","6.0","887,670",""
-   "QBSPForestRegressor (4 trees)","fit","50,000","62.0","1,453,533",""
-   "CART (unrestricted)","fit","50,000","9.7","7,201,007",""
+   "QBSPRegressor","stream","50,000","15.0","308,158",""
+   "QBSPRegressor","fit","50,000","60.0","369,376",""
+   "QBSPForestRegressor (4 trees)","stream","50,000","19.3","2,306,348",""
+   "QBSPForestRegressor (4 trees)","fit","50,000","67.2","1,454,498",""
+   "CART (unrestricted)","fit","50,000","9.8","7,201,007",""
    "RandomForest (10 trees, n_jobs=1)","fit","50,000","44.4","45,525,489",""
-   "River HoeffdingTree (model leaves)","stream","50,000","6.8","980,472",""
-   "River AMF (10 trees)","stream","50,000","189.3","136,043,369",""
-   "QBSPRegressor","stream (long)","1,000,000","8.2","301,748",""
-   "River HoeffdingTree (model leaves)","stream (long)","1,000,000","122.2","12,189,777",""
-   "QBSPRegressor","long / short (1,000,000 / 50,000)","","1.45","1.12","ratio"
-   "River HoeffdingTree (model leaves)","long / short (1,000,000 / 50,000)","","18.10","12.43","ratio"
+   "River HoeffdingTree (model leaves)","stream","50,000","6.9","980,472",""
+   "River AMF (10 trees)","stream","50,000","189.4","136,043,369",""
+   "QBSPRegressor","stream (long)","1,000,000","22.0","272,115",""
+   "River HoeffdingTree (model leaves)","stream (long)","1,000,000","122.1","12,189,777",""
+   "QBSPRegressor","long / short (1,000,000 / 50,000)","","1.46","0.88","ratio"
+   "River HoeffdingTree (model leaves)","long / short (1,000,000 / 50,000)","","17.79","12.43","ratio"
 
 
 First-call latency
@@ -227,15 +225,110 @@ First-call latency
    :header-rows: 1
 
    "Figure (fresh interpreter)","QBSPRegressor","CART","qbsp / CART"
-   "Import, median of 3 warm runs (s)","3.300","2.751","1.2"
-   "First fit+predict, cold numba cache (s)","50.568","0.016","3093.1"
-   "First fit+predict, warm cache, median of 3 (s)","0.553","0.016","35.2"
+   "Import, median of 3 warm runs (s)","1.797","1.732","1.0"
+   "First fit+predict, cold numba cache (s)","35.943","0.023","1585.2"
+   "First fit+predict, warm cache, median of 3 (s)","0.428","0.010","42.0"
+
+
+Streaming (partial_fit)
+-----------------------
+
+Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at e6ddafddfc; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0, 1, 2; 2026-12-15T22:19:13+00:00; suite run time 148.73 s. Measured on the current package source (checked when published): yes.
+
+.. image:: _generated/stream_cost.png
+   :alt: stream_cost.png
+
+Targets of the online learner
+~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
+
+.. csv-table:: Targets of the online learner
+   :header-rows: 1
+
+   "Figure","Value","Target","Met"
+   "Held-out MAE, last batch / first batch","0.9767 ± 0.01768","<= 1","yes"
+   "Held-out MAE, last batch / fit on the whole stream (same leaves)","1.038 ± 0.04725","<= 1.03","no"
+   "Seconds per partial_fit batch, mean of the last 20 / the first 20","0.9077 ± 0.2449","<= 1.3","yes"
+   "One-row partial_fit rows/s, Q-BSP / SGDRegressor","0.8523 ± 0.03845",">= 1","no"
+   "Pickle size, 1,000,000 / 20,000 samples streamed","0.8501 ± 0.04426","<= 1.5","yes"
+   "Peak RSS growth, 1,000,000 / 20,000 samples streamed","1.927 ± 0.1451","<= 1.5","no"
+
+
+Mean ± standard deviation over 3 seed(s); met: every seed meets the target. Each ratio is taken per seed between figures of the same run.
+
+
+Held-out MAE along the stream
+~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
+
+.. csv-table:: Held-out MAE along the stream
+   :header-rows: 1
+
+   "Model","Samples seen","Held-out MAE","Leaves"
+   "partial_fit, after batch 1","5,000","0.2365 ± 0.0106","32 ± 0"
+   "partial_fit, after batch 2","10,000","0.2352 ± 0.0110","33 ± 1"
+   "partial_fit, after batch 3","15,000","0.2315 ± 0.0089","32 ± 0"
+   "partial_fit, after batch 4","20,000","0.2313 ± 0.0090","32 ± 0"
+   "partial_fit, after batch 5","25,000","0.2326 ± 0.0088","32 ± 0"
+   "partial_fit, after batch 6","30,000","0.2315 ± 0.0080","32 ± 0"
+   "partial_fit, after batch 7","35,000","0.2314 ± 0.0080","32 ± 0"
+   "partial_fit, after batch 8","40,000","0.2309 ± 0.0065","32 ± 0"
+   "fit on the whole stream, the streamed tree's leaves","40,000","0.2227 ± 0.0100","32 ± 0"
+   "River HoeffdingTreeRegressor (model leaves), learn_one","40,000","0.1837 ± 0.0186",""
+
+
+MAE on 20,000 noise-free held-out rows (the noise of the stream has standard deviation 0.3). Q-BSP last batch / River: 1.268 ± 0.166.
+
+
+Seconds per partial_fit batch
+~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
+
+.. csv-table:: Seconds per partial_fit batch
+   :header-rows: 1
+
+   "Figure","Value"
+   "Mean seconds per batch, first 20","0.0899 ± 0.0135"
+   "Mean seconds per batch, last 20","0.0795 ± 0.0126"
+   "Last / first","0.908 ± 0.245"
+   "Total seconds","16.1 ± 0.5"
+   "Leaves at the end","32 ± 0"
+
+
+200 partial_fit calls of 5,000 rows, after an untimed warm-up that compiles the kernels.
+
+
+One row at a time
+~~~~~~~~~~~~~~~~~
+
+.. csv-table:: One row at a time
+   :header-rows: 1
+
+   "Model","One-row calls","Rows/s","Median call (ms)","Slowest call (ms)"
+   "QBSPRegressor.partial_fit","5,000 ± 0","2,024 ± 620","0.372 ± 0.085","127.470 ± 54.698"
+   "SGDRegressor.partial_fit","5,000 ± 0","2,398 ± 810","0.325 ± 0.017","8.119 ± 5.575"
+   "Q-BSP / SGDRegressor","","0.852 ± 0.0384","",""
+
+
+After a first partial_fit of 1,000 rows (untimed), 5,000 one-row calls; rows/s counts every call, refreshes included.
+
+
+Memory (fresh interpreter per run)
+~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
+
+.. csv-table:: Memory (fresh interpreter per run)
+   :header-rows: 1
+
+   "Stream","Peak RSS growth (MiB)","Pickle (bytes)","Leaves","Note"
+   "20,000 samples","14.5 ± 1.1","591,435 ± 4,084","32 ± 0",""
+   "1,000,000 samples","27.8 ± 0.3","502,771 ± 25,321","32 ± 0",""
+   "long / short","1.927 ± 0.145","0.850 ± 0.044","","ratio"
+
+
+A fresh model streams the rows in batches of 5,000, each run in a fresh interpreter after the imports and a warm-up; growth = the kernel's peak-RSS mark minus the RSS before streaming.
 
 
 General regression
 ------------------
 
-From ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at f75af766a4 + uncommitted changes; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0, 1, 2; 2026-12-14T21:43:23+00:00; suite run time 260.21 s.
+Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at e6ddafddfc + uncommitted changes; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0, 1, 2; 2026-12-15T22:36:11+00:00; suite run time 120.25 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/regression_r2.png
    :alt: regression_r2.png
@@ -310,17 +403,17 @@ Fit time (s)
    :header-rows: 1
 
    "Model","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (8 leaves)","0.099 ± 0.036","0.310 ± 0.067","0.109 ± 0.027","0.102 ± 0.053","0.197 ± 0.065","0.106 ± 0.055"
-   "QBSPRegressor (default, 32 leaves)","0.207 ± 0.056","0.581 ± 0.102","0.196 ± 0.059","0.186 ± 0.078","0.360 ± 0.099","0.188 ± 0.044"
-   "QBSPRegressor (64 leaves)","0.351 ± 0.104","0.656 ± 0.155","0.258 ± 0.060","0.286 ± 0.119","0.579 ± 0.132","0.275 ± 0.031"
-   "QBSPForestRegressor (default, 10 trees)","2.089 ± 0.721","5.955 ± 1.308","1.971 ± 0.572","1.913 ± 0.496","3.841 ± 0.746","1.735 ± 0.191"
-   "CART (leaves of QBSP 8)","0.006 ± 0.003","0.007 ± 0.004","0.005 ± 0.005","0.003 ± 0.003","0.008 ± 0.007","0.004 ± 0.002"
-   "CART (leaves of QBSP 32)","0.002 ± 0.002","0.007 ± 0.003","0.005 ± 0.002","0.005 ± 0.003","0.008 ± 0.004","0.005 ± 0.004"
-   "CART (leaves of QBSP 64)","0.004 ± 0.003","0.010 ± 0.009","0.005 ± 0.003","0.004 ± 0.002","0.007 ± 0.004","0.007 ± 0.003"
-   "CART (unrestricted)","0.005 ± 0.003","0.011 ± 0.003","0.008 ± 0.004","0.008 ± 0.002","0.011 ± 0.005","0.011 ± 0.004"
-   "RandomForest (100 trees)","0.265 ± 0.112","0.751 ± 0.176","0.512 ± 0.147","0.464 ± 0.148","0.658 ± 0.108","0.473 ± 0.076"
-   "ExtraTrees (100 trees)","0.170 ± 0.048","0.450 ± 0.092","0.285 ± 0.086","0.285 ± 0.109","0.357 ± 0.072","0.269 ± 0.029"
-   "River AMF (10 trees, one pass)","0.014 ± 0.005","0.081 ± 0.037","0.053 ± 0.030","0.052 ± 0.023","0.061 ± 0.035","0.048 ± 0.011"
+   "QBSPRegressor (8 leaves)","0.049 ± 0.005","0.152 ± 0.016","0.044 ± 0.005","0.049 ± 0.008","0.117 ± 0.011","0.048 ± 0.005"
+   "QBSPRegressor (default, 32 leaves)","0.092 ± 0.012","0.235 ± 0.025","0.080 ± 0.009","0.081 ± 0.009","0.196 ± 0.024","0.085 ± 0.017"
+   "QBSPRegressor (64 leaves)","0.138 ± 0.017","0.301 ± 0.030","0.118 ± 0.015","0.121 ± 0.011","0.266 ± 0.040","0.120 ± 0.016"
+   "QBSPForestRegressor (default, 10 trees)","0.906 ± 0.093","2.323 ± 0.141","0.795 ± 0.088","0.790 ± 0.095","1.869 ± 0.164","0.819 ± 0.081"
+   "CART (leaves of QBSP 8)","0.001 ± 0.000","0.004 ± 0.000","0.002 ± 0.000","0.002 ± 0.000","0.003 ± 0.001","0.002 ± 0.000"
+   "CART (leaves of QBSP 32)","0.001 ± 0.000","0.004 ± 0.001","0.002 ± 0.000","0.002 ± 0.000","0.004 ± 0.000","0.003 ± 0.000"
+   "CART (leaves of QBSP 64)","0.001 ± 0.000","0.005 ± 0.001","0.002 ± 0.000","0.002 ± 0.000","0.004 ± 0.000","0.003 ± 0.000"
+   "CART (unrestricted)","0.002 ± 0.000","0.007 ± 0.001","0.003 ± 0.000","0.004 ± 0.001","0.006 ± 0.001","0.004 ± 0.001"
+   "RandomForest (100 trees)","0.146 ± 0.022","0.405 ± 0.047","0.226 ± 0.017","0.274 ± 0.049","0.383 ± 0.055","0.291 ± 0.037"
+   "ExtraTrees (100 trees)","0.092 ± 0.012","0.246 ± 0.033","0.152 ± 0.017","0.162 ± 0.028","0.234 ± 0.025","0.170 ± 0.008"
+   "River AMF (10 trees, one pass)","0.018 ± 0.029","0.033 ± 0.003","0.020 ± 0.004","0.024 ± 0.005","0.035 ± 0.006","0.026 ± 0.001"
 
 
 Fit time against a peer on the same fold (model / peer; above 1: model slower)
@@ -330,17 +423,17 @@ Fit time against a peer on the same fold (model / peer; above 1: model slower)
    :header-rows: 1
 
    "Model","Peer","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","135.5 ± 49.4","99.4 ± 37.6","57.2 ± 34.2","58.9 ± 43.7","55.9 ± 24.8","56.6 ± 36.1"
-   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.9 ± 0.3","0.8 ± 0.2","0.4 ± 0.1","0.4 ± 0.1","0.5 ± 0.1","0.4 ± 0.1"
-   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","26.3 ± 22.7","56.7 ± 28.7","43.1 ± 25.2","48.5 ± 37.1","41.0 ± 28.0","28.0 ± 13.0"
-   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","171.0 ± 106.0","98.0 ± 50.8","67.1 ± 34.7","96.1 ± 52.6","95.6 ± 37.4","50.7 ± 34.4"
-   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","8.3 ± 1.9","8.0 ± 1.1","4.0 ± 0.9","4.3 ± 1.1","5.9 ± 1.2","3.7 ± 0.4"
+   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","69.5 ± 14.2","54.4 ± 7.8","43.0 ± 4.3","39.8 ± 6.1","53.2 ± 6.9","32.3 ± 3.8"
+   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.6 ± 0.1","0.6 ± 0.1","0.4 ± 0.0","0.3 ± 0.1","0.5 ± 0.1","0.3 ± 0.0"
+   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","36.4 ± 7.9","42.4 ± 7.9","25.7 ± 3.8","25.4 ± 5.3","35.8 ± 5.6","22.6 ± 2.1"
+   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","95.1 ± 21.2","63.7 ± 11.4","60.5 ± 8.2","53.8 ± 9.6","65.3 ± 8.8","42.3 ± 3.6"
+   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","6.3 ± 1.3","5.8 ± 0.6","3.5 ± 0.4","2.9 ± 0.4","4.9 ± 0.4","2.8 ± 0.2"
 
 
 Formal verification
 -------------------
 
-From ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at 3e59d67f14; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0, 1, 2; 2026-12-14T22:17:53+00:00; suite run time 562.59 s.
+Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at e6ddafddfc + uncommitted changes; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0, 1, 2; 2026-12-15T22:34:07+00:00; suite run time 538.58 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/verify_horizon.png
    :alt: verify_horizon.png
@@ -352,17 +445,55 @@ Verification time, 3 seeds (values per seed)
    :header-rows: 1
 
    "policy","leaves","horizon 10","longest horizon within 60 s","first sampled violation (step)","return (real CartPole)"
-   "QBSP (default student)","44 ± 0","3/3 proved, 0.12 ± 0.06 s","45 (time limit); 40 (time limit); 42 (time limit)","137, 149, 131","496.8 ± 4.4"
-   "VIPER (max_leaf_nodes=8)","8 ± 0","3/3 proved, 0.10 ± 0.01 s","58 (time limit); counterexample at step 21; counterexample at step 57","88, 21, 61","455.0 ± 48.3"
-   "VIPER (max_leaf_nodes=44)","22 ± 16","2/3 proved, 0.51 ± 0.25 s","35 (time limit); 38 (time limit); counterexample at step 8","198, none in 200, 8","457.0 ± 38.5"
+   "QBSP (default student)","44 ± 0","3/3 proved, 0.08 ± 0.03 s","56 (time limit); 39 (time limit); 35 (time limit)","134, none in 200, 142","497.4 ± 2.2"
+   "VIPER (max_leaf_nodes=8)","8 ± 0","3/3 proved, 0.11 ± 0.08 s","59 (time limit); counterexample at step 21; counterexample at step 57","88, 21, 61","455.0 ± 48.3"
+   "VIPER (max_leaf_nodes=44)","22 ± 16","2/3 proved, 0.32 ± 0.06 s","35 (time limit); 40 (time limit); counterexample at step 8","198, none in 200, 8","457.0 ± 38.5"
    "QBSP tree (thesis, quoted)","45","8 steps proved in about 492 s","","",""
    "VIPER (paper, quoted)","3 nodes","10 steps proved in 1.5 s","","",""
+
+
+Formal verification of one CartPole student
+-------------------------------------------
+
+Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at e6ddafddfc + uncommitted changes; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0; 2026-12-15T22:29:33+00:00; suite run time 180.94 s. Measured on the current package source (checked when published): yes.
+
+Proofs on the linearised CartPole
+~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
+
+The default student of ``distill("CartPole-v1", iterations=6, seed=0)`` on the linearised CartPole (``cartpole_linear()``), initial box [-0.05, 0.05]^4, \|theta\| <= 0.1 rad at every step.
+
+.. csv-table:: Proofs on the linearised CartPole
+   :header-rows: 1
+
+   "check","result","figures"
+   "distilled student","44 leaves (22 in the advantage tree that acts)","15 s; return 500.0, agreement 0.808"
+   "bounded safety, horizon 10 (pieces, the default)","proved","0.05 s"
+   "cumulative time per horizon (s)","1: 0.002, 2: 0.003, 3: 0.005, 4: 0.006, 5: 0.010, 6: 0.013, 7: 0.024, 8: 0.029, 9: 0.040, 10: 0.048","level by level"
+   "pieces alive per step","4, 4, 9, 9, 18, 18, 32, 32, 55, 55","convex sets of initial states with one action sequence"
+   "bounded safety, horizon 10 (method=""smt"", the former default)","proved","45.61 s, same machine"
+   "bounded safety, horizon 10","proved","0.04 s (cumulative); 55 pieces"
+   "bounded safety, horizon 20","proved","0.43 s (cumulative); 327 pieces"
+   "bounded safety, horizon 30","proved","2.01 s (cumulative); 1134 pieces"
+   "bounded safety, horizon 40","proved","8.53 s (cumulative); 3830 pieces"
+   "bounded safety, horizon 50","proved","29.14 s (cumulative); 12709 pieces"
+   "longest horizon proved within 60 s","unknown (timeout) after proving 56 steps","56 steps, 60.04 s; longest multiple of 10: 50"
+   "growth of the pieces","x1.106 per step over the last 10","exponential: the cost of every exact enumeration of the action sequences"
+   "sampled rollouts (100,000 initial states, 200 steps)","first violation at step 134","max abs(theta) 0.1010; x0 = [ 0.0142  0.0463 -0.0494  0.0397]"
+   "exact rational replay of that initial state","breaks the bound at step 134","so bounded safety is false from this horizon on, and no inductive invariant containing the initial box lies inside abs(theta) <= 0.1"
+   "inductive invariant: the initial box","counterexample (leaves)","0.08 s"
+   "invariant search, octagon template (32 faces)","not found (iteration 40: candidate counterexample (leaves); the one-step image leaves the safe set)","40 iterations, 57 s"
+   "last state that leaves","[-2.1966  0.3954  0.1     0.1962]","to [-2.1887  0.5891  0.1039 -0.0649]"
+
+
+Bounded safety is decided over the closed loop's affine pieces (``sklearn_qbsp.verify.paths``): convex sets of initial states sharing an action sequence, split only where the action changes, each bounded by a certified dual bound. Their number grows exponentially with the horizon, which sets the longest horizon within the time limit; the SMT encoding (``method="smt"``) decides the same question by case splits over every leaf of every step.
+
+No unbounded proof can exist when the exact rational replay confirms a sampled violation: an inductive invariant inside \|theta\| <= 0.1 that contains the initial box would keep every trajectory from the box safe forever, and that initial state breaks the bound at the step the replay reports (the same closed loop the verifier reads), so the template search can find none either.
 
 
 Influence
 ---------
 
-From ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at c2cb150fac + uncommitted changes; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0, 1, 2; 2026-12-14T21:59:07+00:00; suite run time 2.94 s.
+Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at e6ddafddfc + uncommitted changes; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0, 1, 2; 2026-12-15T22:36:15+00:00; suite run time 0.5 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/influence_bars.png
    :alt: influence_bars.png
@@ -374,10 +505,10 @@ CartPole-v1: rank (relative importance, mean ± std over 3 seeds), student with 
    :header-rows: 1
 
    "feature","GI (tree impurity)","MDA (Q-fidelity)","MDA (action agreement)","IG (oracle, greedy Q)","IG (oracle, action gap)","thesis GI (quoted)","thesis MDA (quoted)","thesis IG (quoted)"
-   "cart_position","2 (0.035 ± 0.033)","1 (0.468 ± 0.150)","4 (0.009 ± 0.002)","3 (0.257 ± 0.001)","4 (0.072 ± 0.006)","2 (0.231)","1 (0.339)","1 (0.490)"
-   "cart_velocity","3 (0.018 ± 0.002)","3 (0.200 ± 0.097)","3 (0.067 ± 0.109)","2 (0.352 ± 0.003)","2 (0.196 ± 0.000)","3 (0.209)","3 (0.244)","3 (0.170)"
-   "pole_angle","4 (0.014 ± 0.006)","4 (0.045 ± 0.024)","2 (0.237 ± 0.070)","4 (0.014 ± 0.001)","3 (0.103 ± 0.006)","4 (0.106)","4 (0.123)","4 (0.060)"
-   "pole_angular_velocity","1 (0.933 ± 0.039)","2 (0.287 ± 0.070)","1 (0.686 ± 0.169)","1 (0.378 ± 0.005)","1 (0.629 ± 0.012)","1 (0.455)","2 (0.295)","2 (0.280)"
+   "cart_position","3 (0.019 ± 0.016)","1 (0.480 ± 0.086)","4 (0.005 ± 0.004)","3 (0.257 ± 0.001)","4 (0.072 ± 0.006)","2 (0.231)","1 (0.339)","1 (0.490)"
+   "cart_velocity","2 (0.063 ± 0.066)","3 (0.212 ± 0.037)","3 (0.032 ± 0.040)","2 (0.352 ± 0.003)","2 (0.196 ± 0.000)","3 (0.209)","3 (0.244)","3 (0.170)"
+   "pole_angle","4 (0.009 ± 0.002)","4 (0.028 ± 0.013)","2 (0.252 ± 0.008)","4 (0.014 ± 0.001)","3 (0.103 ± 0.006)","4 (0.106)","4 (0.123)","4 (0.060)"
+   "pole_angular_velocity","1 (0.909 ± 0.054)","2 (0.280 ± 0.045)","1 (0.710 ± 0.032)","1 (0.378 ± 0.005)","1 (0.629 ± 0.012)","1 (0.455)","2 (0.295)","2 (0.280)"
 
 
 MountainCar-v0: rank (relative importance, mean ± std over 3 seeds), student with 64 ± 0 leaves
@@ -387,8 +518,8 @@ MountainCar-v0: rank (relative importance, mean ± std over 3 seeds), student wi
    :header-rows: 1
 
    "feature","GI (tree impurity)","MDA (Q-fidelity)","MDA (action agreement)","IG (oracle, greedy Q)","IG (oracle, action gap)","thesis GI (quoted)","thesis MDA (quoted)","thesis IG (quoted)"
-   "position","2 (0.407 ± 0.030)","2 (0.434 ± 0.012)","2 (0.252 ± 0.017)","1 (0.515 ± 0.000)","2 (0.373 ± 0.001)","1 (0.784)","1 (0.521)","1 (0.530)"
-   "velocity","1 (0.593 ± 0.030)","1 (0.566 ± 0.012)","1 (0.748 ± 0.017)","2 (0.485 ± 0.000)","1 (0.627 ± 0.001)","2 (0.216)","2 (0.479)","2 (0.470)"
+   "position","2 (0.391 ± 0.027)","2 (0.452 ± 0.031)","2 (0.263 ± 0.006)","1 (0.515 ± 0.000)","2 (0.373 ± 0.001)","1 (0.784)","1 (0.521)","1 (0.530)"
+   "velocity","1 (0.609 ± 0.027)","1 (0.548 ± 0.031)","1 (0.737 ± 0.006)","2 (0.485 ± 0.000)","1 (0.627 ± 0.001)","2 (0.216)","2 (0.479)","2 (0.470)"
 
 
 Rank agreement, tree against network
@@ -398,12 +529,12 @@ Rank agreement, tree against network
    :header-rows: 1
 
    "environment","tree","network","Spearman rho","same top feature","same order"
-   "CartPole-v1","GI (tree impurity)","IG (oracle, greedy Q)","0.87 ± 0.12","3/3","1/3"
-   "CartPole-v1","GI (tree impurity)","IG (oracle, action gap)","0.53 ± 0.23","3/3","0/3"
-   "CartPole-v1","MDA (Q-fidelity)","IG (oracle, greedy Q)","0.53 ± 0.23","1/3","0/3"
-   "CartPole-v1","MDA (Q-fidelity)","IG (oracle, action gap)","0.00 ± 0.35","1/3","0/3"
-   "CartPole-v1","MDA (action agreement)","IG (oracle, greedy Q)","0.27 ± 0.12","3/3","0/3"
-   "CartPole-v1","MDA (action agreement)","IG (oracle, action gap)","0.53 ± 0.23","3/3","0/3"
+   "CartPole-v1","GI (tree impurity)","IG (oracle, greedy Q)","0.73 ± 0.31","3/3","1/3"
+   "CartPole-v1","GI (tree impurity)","IG (oracle, action gap)","0.67 ± 0.42","3/3","1/3"
+   "CartPole-v1","MDA (Q-fidelity)","IG (oracle, greedy Q)","0.40 ± 0.00","0/3","0/3"
+   "CartPole-v1","MDA (Q-fidelity)","IG (oracle, action gap)","-0.20 ± 0.00","0/3","0/3"
+   "CartPole-v1","MDA (action agreement)","IG (oracle, greedy Q)","0.33 ± 0.12","3/3","0/3"
+   "CartPole-v1","MDA (action agreement)","IG (oracle, action gap)","0.67 ± 0.23","3/3","0/3"
    "MountainCar-v0","GI (tree impurity)","IG (oracle, greedy Q)","-1.00 ± 0.00","0/3","0/3"
    "MountainCar-v0","GI (tree impurity)","IG (oracle, action gap)","1.00 ± 0.00","3/3","3/3"
    "MountainCar-v0","MDA (Q-fidelity)","IG (oracle, greedy Q)","-1.00 ± 0.00","0/3","0/3"
