@@ -345,17 +345,22 @@ def _odd_array(data, array):
     return array[:0]
 
 
+def _damaged_bytes(original: bytes, how: str, data) -> bytes:
+    """``original`` with one to four bytes flipped, or cut short."""
+    if how == "truncate":
+        return original[:data.draw(st.integers(0, len(original) - 1))]
+    raw = bytearray(original)
+    for _ in range(data.draw(st.integers(1, 4))):
+        raw[data.draw(st.integers(0, len(raw) - 1))] ^= data.draw(st.integers(1, 255))
+    return bytes(raw)
+
+
 def _tampered(original, data, workdir):
     """A tampered model file: bytes flipped, cut short, or its JSON or arrays rewritten."""
     how = data.draw(st.sampled_from(["flip", "truncate", "json", "array", "extra"]),
                     label="tamper")
-    if how == "flip":
-        raw = bytearray(original)
-        for _ in range(data.draw(st.integers(1, 4))):
-            raw[data.draw(st.integers(0, len(raw) - 1))] ^= data.draw(st.integers(1, 255))
-        return bytes(raw)
-    if how == "truncate":
-        return original[:data.draw(st.integers(0, len(original) - 1))]
+    if how in ("flip", "truncate"):
+        return _damaged_bytes(original, how, data)
     with np.load(io.BytesIO(original), allow_pickle=False) as archive:
         arrays = {key: archive[key] for key in archive.files}
     meta = json.loads(arrays["__metadata__"].tobytes())
@@ -449,13 +454,8 @@ def _tampered_oracle(data):
     original = _shipped_oracle_bytes()
     how = data.draw(st.sampled_from(["flip", "truncate", "header", "delete", "weights"]),
                     label="tamper")
-    if how == "flip":
-        raw = bytearray(original)
-        for _ in range(data.draw(st.integers(1, 4))):
-            raw[data.draw(st.integers(0, len(raw) - 1))] ^= data.draw(st.integers(1, 255))
-        return bytes(raw)
-    if how == "truncate":
-        return original[:data.draw(st.integers(0, len(original) - 1))]
+    if how in ("flip", "truncate"):
+        return _damaged_bytes(original, how, data)
     content = torch.load(io.BytesIO(original), weights_only=True)
     if how == "header":
         key = data.draw(st.sampled_from(["format", "obs_dim", "n_actions", "hidden", "env_id"]))
