@@ -1,4 +1,5 @@
-"""Hypothesis profiles of the fuzz suite (tests/test_fuzz.py).
+"""Hypothesis profiles of the fuzz suite (tests/test_fuzz.py), and the code payload that the
+model-file tests must never run.
 
 Both are derandomized, so that every run tries the same inputs and a failure is reproducible
 without a seed database; ``deadline=None`` because the first call of a numba kernel in a
@@ -9,6 +10,7 @@ process compiles or loads it from cache, which no per-example deadline would all
 
 import os
 
+import pytest
 from hypothesis import HealthCheck, settings
 
 _COMMON = {"derandomize": True, "deadline": None, "database": None,
@@ -23,3 +25,20 @@ def pytest_configure(config):
     if profile is None:
         profile = "long" if (config.getoption("markexpr") or "").strip() == "fuzz" else "fast"
     settings.load_profile(profile)
+
+
+class _CodePayload:
+    """Unpickling this creates the marker file: proof that a loader ran the file's code."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return exec, (f"open({self.marker!r}, 'w').write('ran')",)
+
+
+@pytest.fixture(scope="session")
+def code_payload():
+    """The payload class: ``code_payload(marker)`` pickles to a file that, when loaded, creates
+    ``marker``. Session-scoped so hypothesis tests can use it."""
+    return _CodePayload

@@ -44,15 +44,11 @@ def test_rules_reads_the_npz_format(student, capsys):
     assert "push_left" in capsys.readouterr().out
 
 
-def test_a_pickle_is_refused_without_trust_pickle_and_never_runs(tmp_path, capsys):
+def test_a_pickle_is_refused_without_trust_pickle_and_never_runs(tmp_path, capsys,
+                                                                 code_payload):
     marker = tmp_path / "ran"
-
-    class Payload:
-        def __reduce__(self):
-            return exec, (f"open({str(marker)!r}, 'w').write('pwned')",)
-
     evil = tmp_path / "CartPole-v1.joblib"
-    evil.write_bytes(pickle.dumps(Payload()))
+    evil.write_bytes(pickle.dumps(code_payload(marker)))
     for command in ("rules", "evaluate", "explain", "verify"):
         assert main([command, str(evil)]) == 2
         _one_line_error(capsys, "not a sklearn-qbsp model file (.npz)", "--trust-pickle")

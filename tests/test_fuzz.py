@@ -393,23 +393,13 @@ def test_tampered_model_files_are_refused_cleanly(kind, data, workdir):
             assert str(path) in str(refused)
 
 
-class _Payload:
-    """Unpickling this creates the marker file: proof that a loader ran the file's code."""
-
-    def __init__(self, marker):
-        self.marker = str(marker)
-
-    def __reduce__(self):
-        return exec, (f"open({self.marker!r}, 'w').write('ran')",)
-
-
 @given(wrapper=st.sampled_from(["pickle", "npz object array", "npy", "joblib"]))
-def test_files_with_code_are_refused_and_never_run(wrapper, workdir):
+def test_files_with_code_are_refused_and_never_run(wrapper, workdir, code_payload):
     import joblib
 
     marker = workdir / "ran"
     path = workdir / "payload.npz"
-    payload = _Payload(marker)
+    payload = code_payload(marker)
     if wrapper == "pickle":
         path.write_bytes(pickle.dumps(payload))
     elif wrapper == "joblib":
@@ -554,7 +544,7 @@ def test_broken_oracle_outputs_are_named(bad_at, shape, value, size, where):
 
 
 @cache
-def _cli_files(directory):
+def _cli_files(directory, code_payload):
     """Model arguments: a valid CartPole student and files that are not one."""
     three_features = _fitted("tree")[0]
     rng = np.random.default_rng(4)
@@ -573,7 +563,7 @@ def _cli_files(directory):
     files["empty"].write_bytes(b"")
     np.savez(files["arrays"], a=np.zeros(3), __metadata__=np.zeros(2))
     files["oracle"].write_bytes(_shipped_oracle_bytes())
-    files["pickle"].write_bytes(pickle.dumps(_Payload(directory / "cli-ran")))
+    files["pickle"].write_bytes(pickle.dumps(code_payload(directory / "cli-ran")))
     return files
 
 
@@ -639,10 +629,10 @@ def _run_cli(argv):
 
 @pytest.mark.filterwarnings("ignore")
 @given(data=st.data())
-def test_cli_user_errors_exit_2_in_one_line(data, workdir):
+def test_cli_user_errors_exit_2_in_one_line(data, workdir, code_payload):
     pytest.importorskip("z3")
     _rl()
-    files = _cli_files(workdir)
+    files = _cli_files(workdir, code_payload)
     argv = data.draw(command_lines(files), label="argv")
     with _target("CLI"):
         status, err = _run_cli(argv)
@@ -661,25 +651,25 @@ def test_cli_user_errors_exit_2_in_one_line(data, workdir):
 # ------------------------------------------------------------------------------ reproducers
 
 
-def _student(tmp_path):
-    return str(_cli_files(tmp_path)["student"])
+def _student(tmp_path, code_payload):
+    return str(_cli_files(tmp_path, code_payload)["student"])
 
 
 @pytest.mark.parametrize("option", ["--episodes=0", "--episodes=-1", "--max-steps=0",
                                     "--seed=-1"])
-def test_evaluate_refuses_bad_counts_as_usage_errors(option, tmp_path):
-    status, err = _run_cli(["evaluate", _student(tmp_path), "--episodes=1", option])
+def test_evaluate_refuses_bad_counts_as_usage_errors(option, tmp_path, code_payload):
+    status, err = _run_cli(["evaluate", _student(tmp_path, code_payload), "--episodes=1", option])
     assert status == EXIT_USAGE, err
 
 
-def test_verify_huge_horizon_keeps_to_the_timeout(tmp_path):
+def test_verify_huge_horizon_keeps_to_the_timeout(tmp_path, code_payload):
     import subprocess
     import sys
 
     script = ("import sys; from sklearn_qbsp.cli import main; "
               "sys.exit(main(['verify', sys.argv[1], '--horizon=1000000000', '--timeout=1']))")
     try:
-        done = subprocess.run([sys.executable, "-c", script, _student(tmp_path)],
+        done = subprocess.run([sys.executable, "-c", script, _student(tmp_path, code_payload)],
                               capture_output=True, timeout=12)
     except subprocess.TimeoutExpired:
         pytest.fail("qbsp verify ran past its 1 s timeout by more than 10 s")

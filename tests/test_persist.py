@@ -167,15 +167,10 @@ def test_tampered_files_give_a_clear_error(models, tmp_path, edit, message):
     assert message in str(info.value) and "\n" not in str(info.value)
 
 
-def test_files_that_are_not_archives_are_refused_without_unpickling(tmp_path):
+def test_files_that_are_not_archives_are_refused_without_unpickling(tmp_path, code_payload):
     marker = tmp_path / "ran"
-
-    class Payload:
-        def __reduce__(self):
-            return exec, (f"open({str(marker)!r}, 'w').write('pwned')",)
-
     evil = tmp_path / "evil.joblib"
-    evil.write_bytes(pickle.dumps(Payload()))
+    evil.write_bytes(pickle.dumps(code_payload(marker)))
     with pytest.raises(ValueError, match=r"not a sklearn-qbsp model file .*never unpickled"):
         persist.load(evil)
     assert not marker.exists()
