@@ -3,7 +3,7 @@
 Fidelity to the oracle
 ----------------------
 
-Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at 0494b363fd + uncommitted changes; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0, 1, 2; 2026-12-14T22:55:09+00:00; suite run time 80.02 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at eaad390b6e + uncommitted changes; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0, 1, 2; 2026-12-15T22:44:00+00:00; suite run time 60.87 s. Measured on the current package source (checked when published): yes.
 
 Fidelity on CartPole-v1
 ~~~~~~~~~~~~~~~~~~~~~~~
@@ -12,13 +12,13 @@ Fidelity on CartPole-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","0.077 ± 0.001","0.112 ± 0.005","44 ± 0","0.913 ± 0.038","3.22 ± 0.34","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.748 ± 0.005","0.15 ± 0.01","measured, 3 seed(s)"
-   "CART (unrestricted)","0.019 ± 0.002","0.042 ± 0.003","59942 ± 5","0.881 ± 0.005","0.37 ± 0.08","measured, 3 seed(s)"
-   "M5P (Weka defaults, M=4)","0.012 ± 0.001","0.027 ± 0.003","351 ± 14","0.915 ± 0.003","286.53 ± 208.97","measured, 3 seed(s)"
-   "M5P (M=220)","0.026 ± 0.002","0.065 ± 0.002","55 ± 8","0.854 ± 0.035","174.63 ± 89.67","measured, 3 seed(s)"
-   "HTR (River, model leaves)","0.193 ± 0.111","0.285 ± 0.114","189 ± 16","0.678 ± 0.042","1.33 ± 0.13","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.005","600000 ± 0","0.904 ± 0.003","2.81 ± 0.36","measured, 3 seed(s)"
+   "Q-BSP (default student)","0.077 ± 0.004","0.111 ± 0.005","44 ± 0","0.934 ± 0.010","3.05 ± 0.42","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.748 ± 0.005","0.13 ± 0.00","measured, 3 seed(s)"
+   "CART (unrestricted)","0.019 ± 0.002","0.042 ± 0.003","59942 ± 5","0.881 ± 0.005","0.28 ± 0.00","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4)","0.012 ± 0.001","0.027 ± 0.003","351 ± 14","0.915 ± 0.003","167.07 ± 75.73","measured, 3 seed(s)"
+   "M5P (M=220)","0.026 ± 0.002","0.065 ± 0.002","55 ± 8","0.854 ± 0.035","153.41 ± 77.21","measured, 3 seed(s)"
+   "HTR (River, model leaves)","0.193 ± 0.111","0.285 ± 0.114","189 ± 16","0.678 ± 0.042","1.15 ± 0.07","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.005","600000 ± 0","0.904 ± 0.003","2.09 ± 0.16","measured, 3 seed(s)"
    "FIMT-DD","32.744","62.862","2195","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","14.230","43.847","416","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","2.222","3.700","45","","","quoted, thesis; its own DQN so different Q scale"
@@ -31,32 +31,16 @@ Fidelity on MountainCar-v0
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","1.198 ± 0.014","1.605 ± 0.004","64 ± 0","0.925 ± 0.005","2.92 ± 0.42","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.12 ± 0.01","measured, 3 seed(s)"
-   "CART (unrestricted)","0.014 ± 0.000","0.071 ± 0.001","89727 ± 1","0.995 ± 0.000","0.29 ± 0.04","measured, 3 seed(s)"
-   "M5P (Weka defaults, M=4)","0.219 ± 0.001","0.313 ± 0.002","247 ± 1","0.895 ± 0.005","133.47 ± 33.80","measured, 3 seed(s)"
-   "M5P (M=506)","0.437 ± 0.005","0.632 ± 0.007","75 ± 1","0.847 ± 0.014","122.32 ± 20.10","measured, 3 seed(s)"
-   "HTR (River, model leaves)","4.314 ± 0.045","6.304 ± 0.093","257 ± 17","0.755 ± 0.018","2.11 ± 0.01","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","4.71 ± 0.95","measured, 3 seed(s)"
+   "Q-BSP (default student)","1.151 ± 0.024","1.544 ± 0.028","64 ± 0","0.941 ± 0.006","2.74 ± 0.78","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.08 ± 0.00","measured, 3 seed(s)"
+   "CART (unrestricted)","0.014 ± 0.000","0.071 ± 0.001","89727 ± 1","0.995 ± 0.000","0.18 ± 0.00","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4)","0.219 ± 0.001","0.313 ± 0.002","247 ± 1","0.895 ± 0.005","76.50 ± 28.49","measured, 3 seed(s)"
+   "M5P (M=506)","0.437 ± 0.005","0.632 ± 0.007","75 ± 1","0.847 ± 0.014","66.99 ± 2.64","measured, 3 seed(s)"
+   "HTR (River, model leaves)","4.314 ± 0.045","6.304 ± 0.093","257 ± 17","0.755 ± 0.018","1.29 ± 0.10","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","3.30 ± 0.74","measured, 3 seed(s)"
    "FIMT-DD","3.735","5.002","1021","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","0.475","1.015","453","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","0.461","0.984","68","","","quoted, thesis; its own DQN so different Q scale"
-
-
-Fidelity on Acrobot-v1
-~~~~~~~~~~~~~~~~~~~~~~
-
-.. csv-table:: Fidelity on Acrobot-v1
-   :header-rows: 1
-
-   "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","4.291","5.796","64","0.853","666.57","measured, 1 seed(s)"
-   "CART @ Q-BSP leaves","4.161","5.798","63","0.571","0.27","measured, 1 seed(s)"
-   "CART (unrestricted)","0.774","2.259","89998","0.834","0.64","measured, 1 seed(s)"
-   "M5P (Weka defaults, M=4)","1.182","2.517","2404","0.661","129.56","measured, 1 seed(s)"
-   "M5P (M=1681)","3.815","5.714","58","0.396","135.55","measured, 1 seed(s)"
-   "HTR (River, model leaves)","2.711","4.692","236","0.559","6.44","measured, 1 seed(s)"
-   "AMF (River, 10 trees)","0.694","1.596","900000","0.955","8.23","measured, 1 seed(s)"
 
 
 Where Q-BSP does not beat a peer
@@ -66,20 +50,14 @@ Where Q-BSP does not beat a peer
    :header-rows: 1
 
    "Environment","Peer better than Q-BSP","On","At matched or fewer leaves (<= 1.1x)","Leaves (peer vs Q-BSP)","MAE (peer vs Q-BSP)","RMSE (peer vs Q-BSP)"
-   "Acrobot-v1","CART @ Q-BSP leaves","MAE","yes","63 vs 64","4.161 vs 4.291","5.798 vs 5.796"
-   "Acrobot-v1","M5P (M=1681)","MAE and RMSE","yes","58 vs 64","3.815 vs 4.291","5.714 vs 5.796"
-   "Acrobot-v1","CART (unrestricted)","MAE and RMSE","no","89998 vs 64","0.774 vs 4.291","2.259 vs 5.796"
-   "Acrobot-v1","M5P (Weka defaults, M=4)","MAE and RMSE","no","2404 vs 64","1.182 vs 4.291","2.517 vs 5.796"
-   "Acrobot-v1","HTR (River, model leaves)","MAE and RMSE","no","236 vs 64","2.711 vs 4.291","4.692 vs 5.796"
-   "Acrobot-v1","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.694 vs 4.291","1.596 vs 5.796"
-   "CartPole-v1","CART (unrestricted)","MAE and RMSE","no","59942 vs 44","0.019 vs 0.077","0.042 vs 0.112"
-   "CartPole-v1","M5P (Weka defaults, M=4)","MAE and RMSE","no","351 vs 44","0.012 vs 0.077","0.027 vs 0.112"
-   "CartPole-v1","M5P (M=220)","MAE and RMSE","no","55 vs 44","0.026 vs 0.077","0.065 vs 0.112"
-   "CartPole-v1","AMF (River, 10 trees)","MAE and RMSE","no","600000 vs 44","0.036 vs 0.077","0.056 vs 0.112"
-   "MountainCar-v0","CART (unrestricted)","MAE and RMSE","no","89727 vs 64","0.014 vs 1.198","0.071 vs 1.605"
-   "MountainCar-v0","M5P (Weka defaults, M=4)","MAE and RMSE","no","247 vs 64","0.219 vs 1.198","0.313 vs 1.605"
-   "MountainCar-v0","M5P (M=506)","MAE and RMSE","no","75 vs 64","0.437 vs 1.198","0.632 vs 1.605"
-   "MountainCar-v0","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.046 vs 1.198","0.064 vs 1.605"
+   "CartPole-v1","CART (unrestricted)","MAE and RMSE","no","59942 vs 44","0.019 vs 0.077","0.042 vs 0.111"
+   "CartPole-v1","M5P (Weka defaults, M=4)","MAE and RMSE","no","351 vs 44","0.012 vs 0.077","0.027 vs 0.111"
+   "CartPole-v1","M5P (M=220)","MAE and RMSE","no","55 vs 44","0.026 vs 0.077","0.065 vs 0.111"
+   "CartPole-v1","AMF (River, 10 trees)","MAE and RMSE","no","600000 vs 44","0.036 vs 0.077","0.056 vs 0.111"
+   "MountainCar-v0","CART (unrestricted)","MAE and RMSE","no","89727 vs 64","0.014 vs 1.151","0.071 vs 1.544"
+   "MountainCar-v0","M5P (Weka defaults, M=4)","MAE and RMSE","no","247 vs 64","0.219 vs 1.151","0.313 vs 1.544"
+   "MountainCar-v0","M5P (M=506)","MAE and RMSE","no","75 vs 64","0.437 vs 1.151","0.632 vs 1.544"
+   "MountainCar-v0","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.046 vs 1.151","0.064 vs 1.544"
 
 
 Notes
@@ -87,11 +65,12 @@ Notes
 
 - Data: 30,000 consecutive transitions of the shipped oracle playing (episodes seeded from the run seed) train every model; the next 10,000 test it. Q is the oracle's Q-values of every action; MAE and RMSE are over all (state, action) pairs.
 - Q-BSP: ``default_student`` (value and advantage trees), ``partial_fit`` in batches of 5,000. CART @ Q-BSP leaves: one ``DecisionTreeRegressor`` per action with Q-BSP's leaf count split evenly. CART (unrestricted): scikit-learn's defaults.
-- M5P: Weka's M5P, one per action, Weka's defaults (pruned, smoothed model tree, -M 4) and a leaf-matching minimum leaf size (CartPole-v1 -M 220, MountainCar-v0 -M 506, Acrobot-v1 -M 1681; chosen on the first seed's action-0 training data by leaf count, never by test error). Leaves = rules; each leaf holds a linear model, so an M5P leaf carries more than a constant Q-BSP or CART leaf. Fit time = model building inside the JVM.
+- M5P: Weka's M5P, one per action, Weka's defaults (pruned, smoothed model tree, -M 4) and a leaf-matching minimum leaf size (CartPole-v1 -M 220, MountainCar-v0 -M 506; chosen on the first seed's action-0 training data by leaf count, never by test error). Leaves = rules; each leaf holds a linear model, so an M5P leaf carries more than a constant Q-BSP or CART leaf. Fit time = model building inside the JVM.
 - HTR: River ``HoeffdingTreeRegressor(leaf_prediction="model")``, one per action, streamed one transition at a time (River's defaults otherwise). AMF: River ``AMFRegressor`` (10 Mondrian trees, features min-max scaled on the training set), one per action; its leaves are summed over all trees of all actions' forests (the JSON has per-tree counts); Mondrian trees keep splitting, so its leaf count is of the order of the stream length per tree.
 - Greedy-action agreement: share of test states where the argmax of the model's Q-values is the oracle's.
 - Thesis rows are quoted, thesis; its own DQN so different Q scale: they cannot be compared number for number with the measured rows, only in their ordering and leaf counts.
-- Mean ± sample std over seeds 0, 1, 2; Acrobot-v1: seed 0 only (its student is slow to stream).
+- Mean ± sample std over seeds 0, 1, 2.
+- Not measured in this run: Acrobot-v1 (environments restricted with ``--envs``).
 
 
 Gameplay
