@@ -38,14 +38,15 @@ from .run import latest_runs_table
 
 #: Suites in the order they are published (``cartpole_proof``: :mod:`benchmarks.cartpole_proof`,
 #: stamped like a suite but run on its own).
-ORDER = ("fidelity", "gameplay", "speed", "stream", "regression", "verify", "cartpole_proof",
-         "influence")
+ORDER = ("fidelity", "gameplay", "speed", "stream", "scale", "regression", "verify",
+         "cartpole_proof", "influence")
 #: Section titles of the Markdown file shown in the README, per suite (prefix match).
 HEADLINES = {
     "fidelity": ("Fidelity on", "Where Q-BSP does not beat a peer"),
     "gameplay": ("Average return per episode",),
     "speed": ("Throughput and accuracy", "Ratios against a peer"),
     "stream": ("Targets of the online learner",),
+    "scale": ("Targets and ratios of the scale suite",),
     "regression": ("Held-out R^2",),
     "verify": ("Verification time",),
 }
@@ -55,6 +56,7 @@ TITLES = {
     "gameplay": "Gameplay",
     "speed": "Speed",
     "stream": "Streaming (partial_fit)",
+    "scale": "Scaling (curved stream, high dimension, Acrobot distillation)",
     "regression": "General regression",
     "verify": "Formal verification",
     "cartpole_proof": "Formal verification of one CartPole student",
