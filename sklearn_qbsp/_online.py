@@ -6,19 +6,22 @@ State kept between batches, per output tree:
 - the fitted tree, whose node statistics (weighted count, sum and sum of squares of the
   standardised target) are updated exactly as every point descends, and a flag per node saying
   whether they are exact sums over the whole stream (nodes made by a refresh hold estimates);
+  its nodes' bounded hulls (``K`` support values per pair, :mod:`.kernels.polygon`) contain
+  every point of the stream that reached them;
 - a bounded memory: per leaf, a sample of at most ``reservoir_size`` points drawn with
   probability proportional to weight (systematic sampling) and weighted by Horvitz-Thompson,
-  so weighted sums over it are unbiased for the stream's, plus the points on the leaf's hulls
-  with weight zero (they carry the geometry, not statistics);
+  so weighted sums over it are unbiased for the stream's: leaves x ``reservoir_size`` points
+  at most, whatever the features and the geometry of the stream;
 
 and, shared by the outputs, every point that arrived since the last refresh (``pending``).
 
-A batch is taken in by extension alone (Mondrian-style, exact, cost linear in the batch). A
+A batch is taken in by extension alone (Mondrian-style on the bounded hulls, exact statistics,
+cost linear in the batch and in ``K`` per node and pair). A
 refresh regrows the trees by conditional SMC on memory + pending points with the extended tree
 as reference, and runs when the pending points are at least as many as the memory holds
 (``refresh_every="auto"``), so that its cost, linear in memory + pending, is paid for by the
 points it takes in. Nodes of the refreshed tree whose cells are cells of the extended tree
-keep the exact statistics and hulls; only regrown cells get estimates from the memory.
+keep the exact statistics and bounded hulls; only regrown cells get estimates from the memory.
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ from ._tree import FlatTree, Particle, TreeData, presort
 from .kernels import online as K
 from .kernels._arrays import DenseTree, PackedTree, Points
 from .kernels.cut import route
+from .kernels.polygon import clipped
 from .kernels.stats import leaf_sse
 
 #: InvGamma shape of the noise prior (SPEC 4).
@@ -174,7 +178,7 @@ def extend_tree(tree: FlatTree, exact: np.ndarray, inserted: np.ndarray, XT, y, 
                 pair_j, seed: int) -> tuple[FlatTree, np.ndarray, np.ndarray]:
     """The tree extended to the new points (scaled rows ``XT``, standardised ``y``).
 
-    Points inside every hull on their path are taken in by a fast kernel; the others by the
+    Points inside every bounded hull on their path are taken in by a fast kernel; the others by the
     full extension (:func:`sklearn_qbsp.kernels.online.extend`).
 
     ``exact`` flags the nodes whose statistics are exact sums over the stream, ``inserted``
@@ -185,8 +189,7 @@ def extend_tree(tree: FlatTree, exact: np.ndarray, inserted: np.ndarray, XT, y, 
     stats = tree.stats.copy()
     absorbed = np.empty(XT.shape[1], dtype=bool)
     K.absorb_interior(Points(XT, pair_i, pair_j, y, w),
-                      PackedTree(tree.left, tree.pair, tree.cut, stats, tree.hull_offsets,
-                                 tree.hull_vertices), absorbed)
+                      PackedTree(tree.left, tree.pair, tree.cut, stats, tree.supports), absorbed)
     tree = replace(tree, stats=stats)
     if absorbed.all():
         return tree, exact, inserted
@@ -194,7 +197,6 @@ def extend_tree(tree: FlatTree, exact: np.ndarray, inserted: np.ndarray, XT, y, 
     XT, y, w = np.ascontiguousarray(XT[:, outside]), y[outside], w[outside]
     n = tree.n_nodes
     spare_nodes = 64
-    v_max = max(32, 2 * int(np.diff(tree.hull_offsets, axis=1).max()))
     while True:
         cap = n + spare_nodes
         left = np.full(cap, -1, dtype=np.int64)
@@ -203,36 +205,40 @@ def extend_tree(tree: FlatTree, exact: np.ndarray, inserted: np.ndarray, XT, y, 
         cut = np.zeros((cap, 3))
         times = np.zeros((cap, 2))
         stats = np.zeros((cap, 3))
+        supports = np.empty((cap, *tree.supports.shape[1:]))
         left[:n], right[:n], pair[:n] = tree.left, tree.right, tree.pair
         parent = _parents(left, right)
         cut[:n], times[:n], stats[:n] = tree.cut, tree.times, tree.stats
-        # Only the first hn[k, p] vertices of a hull are ever read.
-        hv = np.empty((cap, tree.hull_offsets.shape[1] - 1, v_max, 2))
-        hn = np.zeros((cap, hv.shape[1]), dtype=np.int64)
-        K.unpack_hulls(tree.hull_offsets, tree.hull_vertices, hv, hn)
+        supports[:n] = tree.supports
         n_nodes, status = K.extend(
             Points(XT, pair_i, pair_j, y, w),
-            DenseTree(left, right, parent, pair, cut, times, stats, hv, hn), n, tree.clock, seed)
+            DenseTree(left, right, parent, pair, cut, times, stats, supports), n, tree.clock,
+            seed)
         if status == K.OK:
             break
-        if status == K.NEED_NODES:
-            spare_nodes *= 4
-        else:
-            v_max *= 2
-    flags = np.empty(n_nodes, dtype=bool)
+        spare_nodes *= 4
+    flags = np.ones(n_nodes, dtype=bool)  # new leaves hold exactly their point
     flags[:n] = exact
     made = np.zeros(n_nodes, dtype=bool)
     made[:n] = inserted
     made[n::2] = True
+
+    def kept_child(node: int) -> int:
+        return left[node] if left[node] != node + 1 else right[node]
+
     for new_parent in range(n, n_nodes, 2):
-        kept = left[new_parent] if left[new_parent] != new_parent + 1 else right[new_parent]
-        flags[new_parent] = flags[kept]
-        flags[new_parent + 1] = True
+        # A new parent holds what the node it was inserted above held (plus exact points), so
+        # it inherits that node's flag. A later insertion above that node sits between them,
+        # so follow the kept children down past other new parents.
+        below = kept_child(new_parent)
+        while below >= n and (below - n) % 2 == 0:
+            below = kept_child(below)
+        flags[new_parent] = flags[below]
     if n_nodes == n:
         order = np.arange(n)
     else:
         order = _birth_order(left[:n_nodes], right[:n_nodes], times[:n_nodes, 0])
-    return (_renumbered(tree, order, left, right, pair, cut, times, stats, hv, hn),
+    return (_renumbered(tree, order, left, right, pair, cut, times, stats, supports),
             flags[order], made[order])
 
 
@@ -247,27 +253,16 @@ def _birth_order(left, right, birth) -> np.ndarray:
     return np.lexsort((side, birth))
 
 
-def _offsets(hn: np.ndarray) -> np.ndarray:
-    """``hull_offsets`` of a :class:`FlatTree` from per-(node, pair) vertex counts."""
-    n_nodes, n_pairs = hn.shape
-    starts = np.concatenate(([0], np.cumsum(hn.ravel())))
-    offsets = np.empty((n_nodes, n_pairs + 1), dtype=np.int64)
-    offsets[:, :n_pairs] = starts[:-1].reshape(n_nodes, n_pairs)
-    offsets[:, n_pairs] = starts[n_pairs::n_pairs]
-    return offsets
-
-
-def _renumbered(tree, order, left, right, pair, cut, times, stats, hv, hn) -> FlatTree:
+def _renumbered(tree, order, left, right, pair, cut, times, stats, supports) -> FlatTree:
     new_id = np.empty(order.shape[0], dtype=np.int64)
     new_id[order] = np.arange(order.shape[0])
     old_left = left[order]
     old_right = right[order]
-    offsets, vertices = K.pack_hulls(hv, hn, order)
     return replace(
         tree, left=np.where(old_left >= 0, new_id[np.maximum(old_left, 0)], -1),
         right=np.where(old_right >= 0, new_id[np.maximum(old_right, 0)], -1),
         pair=pair[order], cut=cut[order], times=times[order], stats=stats[order],
-        hull_offsets=offsets, hull_vertices=vertices)
+        supports=supports[order])
 
 
 def matching_nodes(new: FlatTree, old: FlatTree) -> np.ndarray:
@@ -290,11 +285,14 @@ def matching_nodes(new: FlatTree, old: FlatTree) -> np.ndarray:
 
 def with_exact_cells(new: FlatTree, old: FlatTree,
                      old_exact: np.ndarray) -> tuple[FlatTree, np.ndarray]:
-    """``new`` with the statistics and hulls of ``old`` wherever a cell is the same.
+    """``new`` with the statistics and bounded hulls of ``old`` wherever a cell is the same.
 
-    ``new`` was scored on the memory, so its statistics and hulls are the memory's; where it
-    kept a cell of ``old`` (the extended tree), that cell's exact statistics and exact hulls
-    replace them. Returns the tree and its exactness flags.
+    ``new`` was scored on the memory, so its statistics and polygons are the memory's; where
+    it kept a cell of ``old`` (the extended tree), that cell's exact statistics and its
+    polygons, which contain every point of the stream that reached it, replace them. A
+    regrown cell's polygons are its parent's, cut by the parent's cut on that cut's pair: they
+    contain the stream's points in the cell too, where the memory's polygons would leave out
+    all but the sampled ones. Returns the tree and its exactness flags.
     """
     match = matching_nodes(new, old)
     kept = match >= 0
@@ -302,17 +300,16 @@ def with_exact_cells(new: FlatTree, old: FlatTree,
     stats[kept] = old.stats[match[kept]]
     exact = np.zeros(new.n_nodes, dtype=bool)
     exact[kept] = old_exact[match[kept]]
-    n_pairs = new.hull_offsets.shape[1] - 1
-    pieces = []
-    counts = np.empty((new.n_nodes, n_pairs), dtype=np.int64)
-    for k in range(new.n_nodes):
-        source, node = (old, match[k]) if kept[k] else (new, k)
-        for p in range(n_pairs):
-            verts = source.hull(node, p)
-            pieces.append(verts)
-            counts[k, p] = verts.shape[0]
-    return replace(new, stats=stats, hull_offsets=_offsets(counts),
-                   hull_vertices=np.concatenate(pieces)), exact
+    supports = new.supports.copy()
+    supports[kept] = old.supports[match[kept]]
+    parent = _parents(new.left, new.right)
+    for k in np.flatnonzero(~kept):
+        up = parent[k]
+        supports[k] = supports[up]
+        p = new.pair[up]
+        clipped(supports[up, p], new.cut[up, 0], new.cut[up, 1], new.cut[up, 2],
+                new.left[up] == k, supports[k, p])
+    return replace(new, stats=stats, supports=supports), exact
 
 
 def leaf_memory(part: Particle, data: TreeData, reservoir_size: int,
@@ -320,21 +317,19 @@ def leaf_memory(part: Particle, data: TreeData, reservoir_size: int,
     """Which of ``data``'s points to keep after a refresh, their new weights, and whether any
     leaf had more than ``reservoir_size`` weighted points (so that some were dropped).
 
-    Per leaf: a :func:`pps_sample` of ``reservoir_size`` points with Horvitz-Thompson weights,
-    and the points on the leaf's hulls (weight zero unless sampled).
+    Per leaf: a :func:`pps_sample` of ``reservoir_size`` points with Horvitz-Thompson
+    weights, so the memory holds at most leaves x ``reservoir_size`` points whatever the
+    number of features and the geometry of the stream (the cells' extents live on in the
+    tree's bounded hulls, not in the memory).
     """
-    offsets, idx = part.hulls(data)
-    n_pairs = data.n_pairs
     keep, weights = [], []
     dropped = False
     for k in np.flatnonzero(part.left[:part.n_nodes] < 0):
         points = part.perm[0, part.seg[k, 0]:part.seg[k, 1]]
         dropped |= int((data.w[points] > 0).sum()) > reservoir_size
         sampled, ht = pps_sample(data.w[points], reservoir_size, rng)
-        chosen = points[sampled]
-        hull = np.setdiff1d(idx[offsets[k, 0]:offsets[k, n_pairs]], chosen)
-        keep.extend((chosen, hull))
-        weights.extend((ht, np.zeros(hull.shape[0])))
+        keep.append(points[sampled])
+        weights.append(ht)
     return np.concatenate(keep).astype(np.int64), np.concatenate(weights), dropped
 
 

@@ -15,6 +15,8 @@ import numpy as np
 
 from .kernels import grow as K
 from .kernels._arrays import Candidates, Points, Ranking, Settings, TreeArrays
+from .kernels.polygon import N_DIRECTIONS
+from .kernels.polygon import vertices as polygon_vertices
 from .kernels.stats import posterior_mean, posterior_var
 
 _INITIAL_CAPACITY = 63
@@ -217,8 +219,9 @@ class FlatTree:
     Node ``k`` is a leaf when ``left[k] < 0``; otherwise points with
     ``x[feature[pair[k], 0]] * cut[k, 0] + x[feature[pair[k], 1]] * cut[k, 1] <= cut[k, 2]`` go
     to ``left[k]``. ``times[k]`` holds the birth and cut times, ``stats[k]`` the weighted
-    ``(n, sum y, sum y^2)`` of standardised targets, and the hull of node ``k`` on pair ``p`` is
-    ``hull_vertices[hull_offsets[k, p]:hull_offsets[k, p + 1]]`` (scaled coordinates).
+    ``(n, sum y, sum y^2)`` of standardised targets, and ``supports[k, p]`` node ``k``'s bounded
+    hull on pair ``p`` (support values in scaled coordinates, :mod:`sklearn_qbsp.kernels.polygon`),
+    an outer polygon of at most ``K`` vertices that contains the points of the node.
     """
 
     left: np.ndarray
@@ -227,8 +230,7 @@ class FlatTree:
     cut: np.ndarray
     times: np.ndarray
     stats: np.ndarray
-    hull_offsets: np.ndarray
-    hull_vertices: np.ndarray
+    supports: np.ndarray
     sigma2: float
     prior_var: float
     clock: float  # time of the process the tree stands at (its last cut, or the budget)
@@ -236,15 +238,12 @@ class FlatTree:
     @classmethod
     def from_particle(cls, part: Particle, data: TreeData) -> FlatTree:
         n = part.n_nodes
-        offsets, idx = part.hulls(data)
-        counts = np.diff(offsets, axis=1).ravel()
-        pair_of_vertex = np.repeat(np.tile(np.arange(data.n_pairs), n), counts)
-        vertices = np.column_stack((data.XT[data.pair_i[pair_of_vertex], idx],
-                                    data.XT[data.pair_j[pair_of_vertex], idx]))
+        supports = np.empty((n, data.n_pairs, N_DIRECTIONS))
+        K.node_supports(data.points, part.tree, n, supports)
         return cls(left=part.left[:n].copy(), right=part.right[:n].copy(),
                    pair=part.pair[:n].copy(), cut=part.cut[:n].copy(),
                    times=part.times[:n].copy(), stats=part.stats[:n].copy(),
-                   hull_offsets=offsets, hull_vertices=vertices, sigma2=float(data.sigma2),
+                   supports=supports, sigma2=float(data.sigma2),
                    prior_var=float(data.prior_var), clock=float(part.clock))
 
     @property
@@ -271,5 +270,12 @@ class FlatTree:
         return posterior_var(self.stats[:, 0], self.sigma2, self.prior_var)
 
     def hull(self, node: int, pair: int) -> np.ndarray:
-        a, b = self.hull_offsets[node, pair], self.hull_offsets[node, pair + 1]
-        return self.hull_vertices[a:b]
+        """Vertices (counter-clockwise, scaled coordinates) of node ``node``'s bounded hull on
+        pair ``pair``, shape (n_vertices, 2), without repeats."""
+        vx = np.empty(N_DIRECTIONS)
+        vy = np.empty(N_DIRECTIONS)
+        polygon_vertices(self.supports[node, pair], vx, vy)
+        verts = np.column_stack((vx, vy))
+        step = np.abs(verts - np.roll(verts, 1, axis=0)).max(axis=1)
+        distinct = step > 1e-12 * max(1.0, float(np.abs(verts).max()))
+        return verts[distinct] if distinct.any() else verts[:1]

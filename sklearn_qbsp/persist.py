@@ -6,11 +6,12 @@ archive that :func:`load` reads with ``numpy.load(path, allow_pickle=False)``: t
 classes ever instantiated are the package's estimators and their internal state classes,
 looked up by name in a fixed table, and numpy's random generators.
 
-The archive (format version 1) holds:
+The archive (format version 2; version 1 files, whose trees held exact hulls, are refused
+with a message naming the versions) holds:
 
 ``__metadata__``
     A uint8 array, the UTF-8 text of a JSON object with the keys ``format``
-    (``"sklearn-qbsp-model"``), ``format_version`` (1), ``package_version``, ``class`` (the
+    (``"sklearn-qbsp-model"``), ``format_version`` (2), ``package_version``, ``class`` (the
     estimator's class name), ``params`` (its constructor parameters, ``get_params(deep=False)``),
     ``attributes`` (its fitted state, by attribute name) and ``info`` (JSON the caller
     attached; ``qbsp distill`` records the environment, the oracle, the feature and action
@@ -48,10 +49,11 @@ from ._online import Memory, OnlineLearner, Settings
 from ._tree import FlatTree
 from .dueling import DuelingQBSPRegressor
 from .forest import QBSPForestRegressor
+from .kernels.polygon import N_DIRECTIONS
 from .tree import QBSPRegressor
 
 FORMAT = "sklearn-qbsp-model"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 _METADATA = "__metadata__"
 
 #: The estimators a file may hold, by the class name written in it.
@@ -450,8 +452,7 @@ def _check_tree(tree, n_pairs: int) -> None:
     pair = _array(tree, "pair", np.int64, (n,))
     for name, width in (("cut", 3), ("times", 2), ("stats", 3)):
         _array(tree, name, np.float64, (n, width))
-    offsets = _array(tree, "hull_offsets", np.int64, (n, n_pairs + 1))
-    vertices = _array(tree, "hull_vertices", np.float64, (None, 2))
+    supports = _array(tree, "supports", np.float64, (n, n_pairs, N_DIRECTIONS))
     internal = left >= 0
     if n == 0 or not np.array_equal(internal, right >= 0):
         raise ValueError("a tree's left and right children disagree on which nodes are leaves")
@@ -462,9 +463,8 @@ def _check_tree(tree, n_pairs: int) -> None:
         raise ValueError("a tree's children are not a tree rooted at node 0")
     if np.any((pair[internal] < 0) | (pair[internal] >= n_pairs)):
         raise ValueError(f"a tree's cut uses a pair outside 0..{n_pairs - 1}")
-    if np.any(np.diff(offsets, axis=1) < 0) or offsets.min() < 0 \
-            or offsets.max() > vertices.shape[0]:
-        raise ValueError("a tree's hull offsets do not index its hull vertices")
+    if not np.isfinite(supports).all():
+        raise ValueError("a tree's bounded hulls (supports) are not all finite")
     for name in ("sigma2", "prior_var", "clock"):
         _need(tree, name, float)
 

@@ -250,16 +250,22 @@ def _partition_trees(model) -> list[tuple[QBSPRegressor, FlatTree]]:
 
 
 def _default_ranges(regressor: QBSPRegressor, features: tuple[int, int]):
-    """The bounding box of the training data on ``features`` (its hull in the first tree's
-    root), widened by 5% on each side."""
-    pair = int(np.flatnonzero((regressor.feature_pairs_ == sorted(features)).all(axis=1))[0])
-    hull = regressor.trees_[0].hull(0, pair)
-    if features[0] > features[1]:
-        hull = hull[:, ::-1]
-    hull = regressor.x_center_[list(features)] + regressor.x_scale_[list(features)] * hull
-    lo, hi = hull.min(axis=0), hull.max(axis=0)
-    pad = 0.05 * (hi - lo)
-    return [(float(a), float(b)) for a, b in zip(lo - pad, hi + pad, strict=True)]
+    """The range of the training data on each of ``features`` (read off the first tree's root
+    hull on a pair that holds the feature: its bounded hull's extent on an axis is the data's),
+    widened by 5% on each side."""
+    ranges = []
+    for f in features:
+        holders = np.argwhere(regressor.feature_pairs_ == f)
+        if holders.size == 0:
+            raise ValueError(f"feature {f} is in none of the model's feature pairs (see "
+                             "max_pairs); pass ranges= for it")
+        pair, side = holders[0]
+        coord = regressor.trees_[0].hull(0, int(pair))[:, side]
+        lo = regressor.x_center_[f] + regressor.x_scale_[f] * coord.min()
+        hi = regressor.x_center_[f] + regressor.x_scale_[f] * coord.max()
+        pad = 0.05 * (hi - lo)
+        ranges.append((float(lo - pad), float(hi + pad)))
+    return ranges
 
 
 def plot_partition(model, features: tuple[int, int] = (0, 1),

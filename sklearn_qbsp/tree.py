@@ -85,7 +85,11 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     budget_scale : float, default=1.0
         The constant ``c`` of the growing budget.
     max_leaf_nodes : int or None, default=32
-        Leaves per output tree at most. Required when ``budget`` is None.
+        Leaves per output tree at most after ``fit`` and after every refresh of
+        ``partial_fit``. Between refreshes, extension may give points outside a node's hulls
+        cells of their own (a stream that moves needs them), so a streamed tree can hold a
+        few more until the next refresh regrows it within the cap. Required when ``budget``
+        is None.
     min_samples_split : float, default=2
         Smallest total sample weight a leaf needs to be cut, in units of ``weight_unit_``
         (with unit or integer weights, a count).
@@ -114,8 +118,8 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     reservoir_size : int, default=128
         Points each leaf keeps in memory for later refreshes: a sample drawn with
         probability proportional to weight and weighted by Horvitz-Thompson, so that its
-        weighted sums are unbiased for the stream's (besides the points on the leaf's hulls,
-        which carry the geometry but no weight).
+        weighted sums are unbiased for the stream's. The memory holds at most leaves x
+        ``reservoir_size`` points, whatever the number of features and the geometry.
     refresh_every : "auto" or int, default="auto"
         When ``partial_fit`` resamples the trees. Between refreshes a batch only extends them
         (exact statistics, cost linear in the batch) and waits in memory. ``"auto"`` refreshes
@@ -264,12 +268,14 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
 
         The first call sets the feature scaling, the target standardisation and the priors,
         and fits the trees. Later calls extend each tree to the batch (new parent cuts that
-        separate points outside the hulls, at rates given by the perimeter gains; every node
-        on a point's path updates its statistics exactly) and, when a refresh is due (see
+        separate points outside the nodes' bounded hulls, at rates given by the perimeter
+        gains; every node on a point's path updates its statistics exactly) and, when a refresh
+        is due (see
         ``refresh_every``), resample the trees by conditional SMC on the memory plus the
         points that arrived since the last refresh, with the current trees as reference.
         Cells a refresh keeps keep their exact statistics. Memory stays bounded: per leaf,
-        ``reservoir_size`` weighted points plus the points on its hulls.
+        ``reservoir_size`` weighted points, and per node and pair ``K`` support values
+        (:mod:`sklearn_qbsp.kernels.polygon`).
 
         Parameters
         ----------

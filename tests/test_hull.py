@@ -18,7 +18,6 @@ from scipy.spatial import ConvexHull
 
 from sklearn_qbsp.kernels import MAX_COORDINATE, convex_hull_2d, hull_perimeter
 from sklearn_qbsp.kernels.hull import monotone_chain
-from sklearn_qbsp.kernels.online import _hull_with, _inside
 
 
 def _from_lexmin(coords):
@@ -300,20 +299,6 @@ def test_huge_coordinates_do_not_write_out_of_bounds():
     nv = monotone_chain(xs, ys, order, 0, 31, out)
     assert np.all(out[32:] == -7)
     np.testing.assert_array_equal(out[:nv], verts)
-
-
-@pytest.mark.parametrize("scale", [1e-300, 1.0, 1e300])
-def test_online_hull_kernels_at_any_magnitude(scale):
-    """The extension kernel's point-in-hull test and hull update at extreme magnitudes."""
-    square = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]]) * scale
-    vx, vy = square[:, 0].copy(), square[:, 1].copy()
-    assert _inside(vx, vy, 4, 0.5 * scale, 0.25 * scale)
-    assert _inside(vx, vy, 4, scale, 0.5 * scale)  # on an edge
-    assert not _inside(vx, vy, 4, 1.5 * scale, 0.5 * scale)
-    out_x, out_y = np.empty(5), np.empty(5)
-    nv = _hull_with(vx, vy, 4, 2.0 * scale, 0.5 * scale, out_x, out_y)
-    np.testing.assert_array_equal(np.column_stack((out_x[:nv], out_y[:nv])) / scale,
-                                  [[0, 0], [1, 0], [2, 0.5], [1, 1], [0, 1]])
 
 
 @pytest.mark.parametrize("value", [2.0**1020, -1e308, np.finfo(float).max])

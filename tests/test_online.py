@@ -142,11 +142,16 @@ def test_a_stream_that_starts_with_one_row_or_a_constant_batch_learns_like_one_b
         y = y.copy()
         y[:50] = 1.0
     step = 1 if first == "one row" else 50
-    model = QBSPRegressor(random_state=0)
-    for i in range(0, 2000, step):
-        model.partial_fit(X[i:i + step], y[i:i + step])
     X_test = np.random.default_rng(9).uniform(-1, 1, size=(5000, 4))
-    batch = QBSPRegressor(random_state=0).fit(X, y)
-    streamed_r2 = r2_score(_target(X_test), model.predict(X_test))
-    batch_r2 = r2_score(_target(X_test), batch.predict(X_test))
-    assert streamed_r2 >= 0.95 * batch_r2
+    ratios = []
+    # The ratio's spread between seeds is about 0.03 (seeds 0-3 measured 0.94-1.03 for the
+    # constant start, before and after bounded hulls), so one seed against 0.95 is a coin
+    # flip; the mean of three has a third of the variance.
+    for seed in range(3):
+        model = QBSPRegressor(random_state=seed)
+        for i in range(0, 2000, step):
+            model.partial_fit(X[i:i + step], y[i:i + step])
+        batch = QBSPRegressor(random_state=seed).fit(X, y)
+        ratios.append(r2_score(_target(X_test), model.predict(X_test))
+                      / r2_score(_target(X_test), batch.predict(X_test)))
+    assert np.mean(ratios) >= 0.95

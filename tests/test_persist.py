@@ -70,7 +70,7 @@ def test_file_is_plain_arrays_and_json(models, tmp_path):
         meta = json.loads(archive["__metadata__"].tobytes())
         assert all(archive[key].dtype != object for key in archive.files)
     assert (meta["format"], meta["format_version"], meta["class"]) == (
-        "sklearn-qbsp-model", 1, "DuelingQBSPRegressor")
+        "sklearn-qbsp-model", 2, "DuelingQBSPRegressor")
     assert meta["params"]["value_leaves"] == 4 and meta["package_version"]
     assert {"value_", "advantage_", "n_outputs_", "n_features_in_"} <= meta["attributes"].keys()
 

@@ -142,11 +142,15 @@ def test_cuts_on_held_features_send_the_whole_slice_one_way():
     model = QBSPRegressor(max_leaf_nodes=4, random_state=0).fit(X, (X[:, 2] + X[:, 3] > 0) * 1.0)
     feat, coef, threshold = model._routing(model.trees_[0])
     assert list(feat[0]) == [2, 3]
-    # Hold the root exactly on its cut line (x3 = 0): rows on it go left, as in apply.
-    on_line = [x for x in threshold[0] / coef[0, 0] + np.arange(-8, 9) * np.spacing(
-        threshold[0] / coef[0, 0]) if threshold[0] - coef[0, 0] * x == 0]
+    # Hold the root exactly on its cut line: rows on it go left, as in apply. A point whose
+    # projection rounds to the threshold exactly is searched for near the line's x3 = 0 end
+    # (with coefficients above 1 no x2 alone may hit it).
+    (c2, c3), t = coef[0], threshold[0]
+    on_line = [(x2, x3) for x2 in t / c2 + np.arange(-64, 65) * np.spacing(t / c2)
+               for x3 in (t - c2 * x2) / c3 + np.arange(-8, 9) * np.spacing(1e-300 + abs(
+                   (t - c2 * x2) / c3)) if x2 * c2 + x3 * c3 == t]
     assert on_line
-    for held in ([0.5, 0.5], [on_line[0], 0.0]):
+    for held in ([0.5, 0.5], list(on_line[0])):
         point = np.array([0.0, 0.0, *held])
         cells, _ = slice_cells(model, (0, 1), point, [(-1, 1), (-1, 1)])
         assert sum(_polygon_area(poly) for _, poly in cells) == pytest.approx(4.0, abs=1e-9)

@@ -8,6 +8,7 @@ from sklearn.metrics import mean_absolute_error
 
 from sklearn_qbsp import QBSPRegressor
 from sklearn_qbsp.kernels import hull_perimeter
+from sklearn_qbsp.kernels.polygon import DIR_COS, DIR_SIN, PERIMETER_BOUND, perimeter
 
 
 def _target(X):
@@ -25,7 +26,7 @@ def _stream(seed, n_batches, size, drift):
 
 
 def _arrays(model):
-    return [(t.left, t.right, t.pair, t.cut, t.stats, t.hull_vertices) for t in model.trees_]
+    return [(t.left, t.right, t.pair, t.cut, t.stats, t.supports) for t in model.trees_]
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -43,12 +44,21 @@ def test_drifting_stream_matches_a_batch_fit_and_hulls_cover_it(seed):
     # Three seeds measured 0.296/0.292/0.286 streamed against 0.314/0.302/0.285 in batch; a
     # tree refreshed on the latest batch alone scores about 0.6 on the whole range.
     assert streamed_mae < 1.15 * batch_mae
-    # The root's hulls are exactly those of every point ever seen.
+    # The root's bounded hulls are those of every point ever seen.
     scaled = (X_all - streamed.x_center_) / streamed.x_scale_
     tree = streamed.trees_[0]
     for p, (i, j) in enumerate(streamed.feature_pairs_):
-        assert hull_perimeter(tree.hull(0, p)) == pytest.approx(
-            hull_perimeter(scaled[:, [i, j]]), rel=1e-12)
+        _assert_bounds(tree.supports[0, p], scaled[:, [i, j]])
+
+
+def _assert_bounds(supports, points):
+    """The bounded hull ``supports`` is that of ``points``: each support value is attained by
+    a point (so it is no larger than it must be) and the perimeter is within the stated
+    bound of the exact hull's."""
+    proj = points @ np.vstack((DIR_COS, DIR_SIN))
+    np.testing.assert_allclose(supports, proj.max(axis=0), rtol=0, atol=1e-12)
+    exact = hull_perimeter(points)
+    assert exact * (1 - 1e-12) <= perimeter(supports) <= PERIMETER_BOUND * exact
 
 
 def test_first_partial_fit_is_fit():
@@ -65,10 +75,9 @@ def test_memory_and_pickle_stay_bounded():
         model.partial_fit(X, y)
         if i in (4, 24):
             sizes[i] = (model._learner.memories[0].n_points, len(pickle.dumps(model)))
-    # Per leaf: the reservoir plus the points on its hulls (at most a few dozen per pair).
+    # Per leaf: the reservoir, nothing more.
     tree = model.trees_[0]
-    hull_points = np.diff(tree.hull_offsets[tree.left < 0], axis=1).sum()
-    assert sizes[24][0] <= tree.n_leaves * 64 + hull_points
+    assert sizes[24][0] <= tree.n_leaves * 64
     # Six times the data, at most 1.5 times the memory and the pickle.
     assert sizes[24][0] < 1.5 * sizes[4][0]
     assert sizes[24][1] < 1.5 * sizes[4][1]
@@ -125,8 +134,8 @@ def test_bad_batch_raises_and_leaves_the_model_unchanged(X, y, error):
 
 
 def test_extension_keeps_every_node_consistent():
-    # After extension alone, each node holds exactly the points routed through it, and each
-    # node's hull contains them: a far batch makes parents above the root.
+    # After extension alone, each node holds exactly the points routed through it, and the
+    # root's bounded hull is that of all of them: a far batch makes parents above the root.
     from sklearn_qbsp._online import extend_tree
 
     rng = np.random.default_rng(0)
@@ -155,4 +164,4 @@ def test_extension_keeps_every_node_consistent():
                 + scaled[active, pairs[tree.pair[k], 1]] * tree.cut[k, 1])
         node[active] = tree.left[k] + (proj > tree.cut[k, 2])
     np.testing.assert_array_equal(tree.stats[:, 0], counts)
-    assert hull_perimeter(tree.hull(0, 0)) == pytest.approx(hull_perimeter(scaled), rel=1e-12)
+    _assert_bounds(tree.supports[0, 0], scaled)

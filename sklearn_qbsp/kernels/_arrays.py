@@ -48,18 +48,13 @@ Scratch = namedtuple("Scratch", ["hull_vs", "hull_nv", "log_rt"])
 
 #: A fitted tree as :class:`sklearn_qbsp._tree.FlatTree` holds it, for the kernels that route
 #: points through it: children ``left`` (the right child is ``left + 1``), cut pair ``pair``,
-#: cut ``(cos, sin, offset)`` in ``cut``, ``(n, sum y, sum y^2)`` in ``stats`` and the packed
-#: hulls, node ``k``'s on pair ``p`` being ``hull_vertices[hull_offsets[k, p]:hull_offsets[k,
-#: p + 1]]``.
-PackedTree = namedtuple("PackedTree",
-                        ["left", "pair", "cut", "stats", "hull_offsets", "hull_vertices"])
+#: cut ``(cos, sin, offset)`` in ``cut``, ``(n, sum y, sum y^2)`` in ``stats`` and every node's
+#: bounded hull on every pair, ``supports`` (n_nodes, n_pairs, K) (see
+#: :mod:`sklearn_qbsp.kernels.polygon`).
+PackedTree = namedtuple("PackedTree", ["left", "pair", "cut", "stats", "supports"])
 
 #: A tree being extended, with room for ``capacity`` nodes: ``left, right, parent, pair``
 #: (capacity,), ``cut`` (capacity, 3), birth and cut ``times`` (capacity, 2), ``stats``
-#: (capacity, 3), and the hulls ``hv[k, p, :hn[k, p]]`` (capacity, n_pairs, v_max, 2).
+#: (capacity, 3), and the bounded hulls ``supports`` (capacity, n_pairs, K).
 DenseTree = namedtuple("DenseTree",
-                       ["left", "right", "parent", "pair", "cut", "times", "stats", "hv", "hn"])
-
-#: The hulls of one node on every pair after a point joins them: ``x, y`` (n_pairs, v_max + 1)
-#: and vertex counts ``n`` (n_pairs,; -1 where the point was already inside).
-NewHulls = namedtuple("NewHulls", ["x", "y", "n"])
+                       ["left", "right", "parent", "pair", "cut", "times", "stats", "supports"])

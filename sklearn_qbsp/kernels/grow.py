@@ -35,6 +35,7 @@ from numba import njit
 from ._arrays import Candidates, Scratch
 from .cut import sample_direction, stable_partition
 from .hull import lexsort_indices, monotone_chain, perimeter
+from .polygon import supports_of
 from .stats import posterior_mean, split_log_ratio
 
 OK = 0
@@ -726,6 +727,19 @@ def node_hulls(points, tree, n_nodes):
             v = per_node[k * n_pairs + p]
             idx[a:a + v.shape[0]] = v
     return offsets, idx
+
+
+@njit(cache=True, nogil=True)
+def node_supports(points, tree, n_nodes, out):
+    """Bounded hull (support values, :mod:`.polygon`) of every node on every pair into ``out``
+    (n_nodes, n_pairs, K): from the points for a leaf, the children's maximum for a parent."""
+    for k in range(n_nodes - 1, -1, -1):
+        for p in range(points.pair_i.shape[0]):
+            if tree.left[k] < 0:
+                supports_of(points.XT[points.pair_i[p]], points.XT[points.pair_j[p]],
+                            tree.perm[0], tree.seg[k, 0], tree.seg[k, 1], out[k, p])
+            else:
+                out[k, p] = np.maximum(out[tree.left[k], p], out[tree.right[k], p])
 
 
 @njit(cache=True, nogil=True)
