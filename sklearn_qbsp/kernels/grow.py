@@ -12,9 +12,10 @@ The process: with leaf rates ``PE_k`` (sums of hull perimeters) the next cut com
 probability ``P_p / PE_k``, in a direction with density ``w(t) / P_p`` and at a uniform offset.
 The sampler keeps the wait from the process and proposes the rest with importance weights:
 
-- each leaf holds ``n_candidates`` directions drawn at its birth (from the process, or near the
-  pair's axes with probability ``AXIS_MIX``), each Rao-Blackwellised over the offset with a
-  binned likelihood ratio ``rt``; ``zbar`` is their mean ratio;
+- each leaf holds ``n_candidates`` directions drawn at its birth (from the process, near the
+  axis of a feature drawn from the leaf's screening with probability ``AXIS_MIX``, or on a pair
+  of screened features, see :func:`_node_candidates`), each Rao-Blackwellised over the offset
+  with a binned likelihood ratio ``rt``; ``zbar`` is their mean ratio;
 - the leaf is chosen with probability proportional to ``PE_k * zbar_k``, a candidate in
   proportion to its ratio, a bin in proportion to ``rt``, and the offset inside the bin in
   proportion to the exact ratio;
@@ -46,6 +47,14 @@ NEED_CAPACITY = 1
 AXIS_MIX = 0.99
 #: Half-width (radians) of the axis component of the direction proposal.
 AXIS_HALF_WIDTH = 0.001
+#: Share of an axis slot's feature choice spread evenly over the features (the rest follows
+#: the node's screening, see ``_screen``), so that every feature stays on offer.
+UNIFORM_SHARE = 0.2
+#: Probability that a process slot draws its pair from the screening's pairs ``rho`` rather
+#: than in proportion to perimeter.
+PAIR_MIX = 0.5
+#: Equal bins of a node's range on a feature for the screening's axis splits.
+SCREEN_BINS = 32
 
 
 @njit(cache=True, nogil=True)
@@ -295,26 +304,138 @@ def _feature_perimeter(perim_k, pair_i, pair_j, f):
 
 
 @njit(cache=True, nogil=True)
-def _log_prior_ratio(width_t, perim_k, pair_i, pair_j, p, t, f):
-    """``log p / q`` of direction ``t`` on pair ``p`` for a slot whose axis feature is ``f``.
+def _draw(probs):
+    """Index drawn with probability ``probs`` (which sum to one)."""
+    target = np.random.random()
+    acc = 0.0
+    last = -1
+    for a in range(probs.shape[0]):
+        if probs[a] > 0.0:
+            last = a
+            acc += probs[a]
+            if target < acc:
+                return a
+    return last
 
-    The process draws ``(p, t)`` with density ``w_p(t) / PE``; the slot's proposal is
-    ``q = (1 - AXIS_MIX) p + AXIS_MIX A_f`` where ``A_f`` picks a pair containing ``f`` in
-    proportion to its perimeter and ``t`` uniformly within ``AXIS_HALF_WIDTH`` of the
-    direction that cuts ``f`` alone.
+
+@njit(cache=True, nogil=True)
+def _screen(points, settings, perm0, start, end, stats_k, perim_k, pi, rho):
+    """The informed parts of a node's proposal: over features ``pi``, over pairs ``rho``.
+
+    ``pi[f]`` is ``1 - UNIFORM_SHARE`` shared in proportion to the best axis split's
+    between-sides sum of squares on feature ``f`` (over ``SCREEN_BINS`` equal bins of the
+    node's range, as a share of the node's sum of squares rounded down to 9 digits) plus
+    ``UNIFORM_SHARE`` shared equally, over the features whose pairs have a positive perimeter
+    (0 for the others). ``rho[p]`` is proportional to ``pi[i] pi[j]``
+    over the pairs of positive perimeter: the pairs of two features that each explain the
+    target. Both are functions of the node's data only, so the slots stay independent draws
+    and the multiple-try weights exact.
     """
-    prior = width_t / perim_k.sum()
-    axis = 0.0
-    if pair_i[p] == f:
-        near = min(t, np.pi - t) < AXIS_HALF_WIDTH
-    elif pair_j[p] == f:
-        near = abs(t - 0.5 * np.pi) < AXIS_HALF_WIDTH
-    else:
-        near = False
-    if near:
-        axis = perim_k[p] / _feature_perimeter(perim_k, pair_i, pair_j, f) \
-            / (2.0 * AXIS_HALF_WIDTH)
-    return np.log(prior) - np.log((1.0 - AXIS_MIX) * prior + AXIS_MIX * axis)
+    n_real = settings.n_real
+    y = points.y
+    w = points.w
+    mean = stats_k[1] / stats_k[0] if stats_k[0] > 0 else 0.0
+    sst = stats_k[2] - stats_k[1] * mean if stats_k[0] > 0 else 0.0
+    if not sst > 1e-9 * stats_k[2]:
+        sst = 0.0  # a constant target, up to rounding
+    cnt = np.empty(SCREEN_BINS)
+    sm = np.empty(SCREEN_BINS)
+    pts = np.empty(SCREEN_BINS, dtype=np.int64)
+    gain_total = 0.0
+    n_open = 0
+    for f in range(n_real):
+        pi[f] = 0.0
+        if _feature_perimeter(perim_k, points.pair_i, points.pair_j, f) <= 0.0:
+            continue
+        n_open += 1
+        xs = points.XT[f]
+        lo = np.inf
+        hi = -np.inf
+        for pos in range(start, end):
+            v = xs[perm0[pos]]
+            lo = min(lo, v)
+            hi = max(hi, v)
+        if not hi > lo:
+            continue
+        cnt[:] = 0.0
+        sm[:] = 0.0
+        pts[:] = 0
+        scale = SCREEN_BINS / (hi - lo)
+        for pos in range(start, end):
+            q = perm0[pos]
+            b = min(int((xs[q] - lo) * scale), SCREEN_BINS - 1)
+            cnt[b] += w[q]
+            sm[b] += w[q] * (y[q] - mean)
+            pts[b] += 1
+        nl = 0.0
+        sl = 0.0
+        kl = 0
+        best = 0.0
+        for b in range(SCREEN_BINS - 1):
+            nl += cnt[b]
+            sl += sm[b]
+            kl += pts[b]
+            # Sides are empty by their point counts: the weights' rounding would leave a
+            # hair of weight on an empty side and a huge score.
+            if 0 < kl < end - start and nl > 0.0:
+                best = max(best, sl * sl / nl + sl * sl / max(stats_k[0] - nl, 1e-300))
+        # On the node's sum of squares, to 9 digits: a node whose target is constant has
+        # gains of pure rounding, which must not steer the proposal (nor differ between a
+        # weight and that many repeated rows).
+        pi[f] = np.floor(best / sst * 1e9) / 1e9 if sst > 0.0 else 0.0
+        gain_total += pi[f]
+    for f in range(n_real):
+        open_f = _feature_perimeter(perim_k, points.pair_i, points.pair_j, f) > 0.0
+        if not open_f:
+            continue
+        share = pi[f] / gain_total if gain_total > 0.0 else 1.0 / n_open
+        pi[f] = (1.0 - UNIFORM_SHARE) * share + UNIFORM_SHARE / n_open
+    rho_total = 0.0
+    for p in range(rho.shape[0]):
+        i = points.pair_i[p]
+        j = points.pair_j[p]
+        rho[p] = 0.0
+        if perim_k[p] > 0.0 and i < n_real and j < n_real:
+            rho[p] = pi[i] * pi[j]
+        rho_total += rho[p]
+    if rho_total > 0.0:
+        rho /= rho_total
+
+
+@njit(cache=True, nogil=True)
+def _axis_feature(pair_i, pair_j, p, t):
+    """The feature that direction ``t`` on pair ``p`` cuts alone (within
+    ``AXIS_HALF_WIDTH``), or -1."""
+    if min(t, np.pi - t) < AXIS_HALF_WIDTH:
+        return pair_i[p]
+    if abs(t - 0.5 * np.pi) < AXIS_HALF_WIDTH:
+        return pair_j[p]
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def _log_slot_ratio(width_t, perim_k, pair_i, pair_j, p, t, axis_slot, pi, rho):
+    """``log p / q`` of direction ``t`` on pair ``p`` for a candidate slot.
+
+    The process draws ``(p, t)`` with density ``w_p(t) / PE``. An axis slot's proposal is
+    ``q = (1 - AXIS_MIX) p + AXIS_MIX sum_f pi_f A_f``, where ``A_f`` picks a pair containing
+    ``f`` in proportion to its perimeter and ``t`` uniformly within ``AXIS_HALF_WIDTH`` of the
+    direction that cuts ``f`` alone; a process slot's is ``q = ((1 - PAIR_MIX) P_p / PE +
+    PAIR_MIX rho_p) w_p(t) / P_p`` (``rho`` all zero: the process itself).
+    """
+    total = perim_k.sum()
+    prior = width_t / total
+    if axis_slot:
+        axis = 0.0
+        f = _axis_feature(pair_i, pair_j, p, t)
+        if f >= 0 and f < pi.shape[0] and pi[f] > 0.0:
+            axis = pi[f] * perim_k[p] / _feature_perimeter(perim_k, pair_i, pair_j, f) \
+                / (2.0 * AXIS_HALF_WIDTH)
+        return np.log(prior) - np.log((1.0 - AXIS_MIX) * prior + AXIS_MIX * axis)
+    if rho.sum() <= 0.0:
+        return 0.0
+    pair_prior = perim_k[p] / total
+    return np.log(pair_prior) - np.log((1.0 - PAIR_MIX) * pair_prior + PAIR_MIX * rho[p])
 
 
 @njit(cache=True, nogil=True)
@@ -336,18 +457,6 @@ def _draw_pair(perim_k, pair_i, pair_j, f):
 
 
 @njit(cache=True, nogil=True)
-def _slot_axis(c, n_real, axis_offset, n_cand):
-    """Axis feature of candidate slot ``c``, or -1 for a slot that draws from the process.
-
-    The first ``n_cand // 2`` slots are axis slots, their features rotated by the node's random
-    ``axis_offset`` so that every feature is on offer across nodes.
-    """
-    if c < n_cand // 2:
-        return (c + axis_offset) % n_real
-    return -1
-
-
-@njit(cache=True, nogil=True)
 def new_candidates(capacity, n_candidates):
     """Zeroed :class:`Candidates` for ``capacity`` nodes of ``n_candidates`` slots each."""
     return Candidates(np.zeros((capacity, n_candidates), dtype=np.int64),
@@ -366,17 +475,32 @@ def _scratch(points, settings):
 
 
 @njit(cache=True, nogil=True)
-def _node_candidates(points, settings, tree, k, perim_k, cand, axis_offset, scratch, skip):
+def _node_screen(points, settings, tree, k, perim_k):
+    """Node ``k``'s screening ``(pi, rho)`` (see :func:`_screen`; zeros when not informed)."""
+    pi = np.zeros(settings.n_real)
+    rho = np.zeros(perim_k.shape[0])
+    if settings.n_candidates > 1:
+        _screen(points, settings, tree.perm[0], tree.seg[k, 0], tree.seg[k, 1], tree.stats[k],
+                perim_k, pi, rho)
+    return pi, rho
+
+
+@njit(cache=True, nogil=True)
+def _node_candidates(points, settings, tree, k, perim_k, pi, rho, cand, scratch, skip):
     """Fill every candidate slot of node ``k`` but ``skip`` (which the caller filled) with a
     direction from its proposal, and set the node's log mean ratio ``cand.zbar[k]``.
 
-    A process slot draws from the process (pair ``P_p / PE``, direction ``w(t) / P_p``). An axis
-    slot for feature ``f`` (only when informed) cuts ``f`` alone, up to a tilt of at most
-    ``AXIS_HALF_WIDTH``, with probability ``AXIS_MIX`` and draws from the process otherwise, so
-    that its proposal covers the process. Slots are independent given ``axis_offset``, so the
-    multiple-try weights stay exact; ``cand.logz`` carries each slot's ``log p / q``.
-    ``perim_k`` is the node's perimeter on every pair and ``scratch.hull_nv[p] < 0`` marks hulls
-    still to compute from the (sorted) segment.
+    Without ``informed`` proposals (one candidate) a slot draws from the process (pair
+    ``P_p / PE``, direction ``w(t) / P_p``). Informed, the first ``n_candidates // 2`` slots
+    are axis slots: a feature ``f`` drawn from the node's screening ``pi`` (see
+    :func:`_screen`) is cut alone, up to a tilt of at most ``AXIS_HALF_WIDTH``, with
+    probability ``AXIS_MIX``; the other slots draw their pair from the screening's pairs
+    ``rho`` with probability ``PAIR_MIX`` and in proportion to perimeter otherwise, and their
+    direction from the process. Every proposal covers the process; slots are independent
+    draws, so the multiple-try weights stay exact, and ``cand.logz`` carries each slot's
+    ``log p / q``. ``perim_k`` is the node's perimeter on every pair, ``pi, rho`` its
+    screening (:func:`_node_screen`) and ``scratch.hull_nv[p] < 0`` marks hulls still to
+    compute from the (sorted) segment.
     """
     pair_i = points.pair_i
     pair_j = points.pair_j
@@ -390,10 +514,16 @@ def _node_candidates(points, settings, tree, k, perim_k, cand, axis_offset, scra
     for c in range(n_cand):
         if c == skip:
             continue
-        f = _slot_axis(c, settings.n_real, axis_offset, n_cand) if informed else -1
-        axis_cut = f >= 0 and np.random.random() < AXIS_MIX \
-            and _feature_perimeter(perim_k, pair_i, pair_j, f) > 0.0
-        p = _draw_pair(perim_k, pair_i, pair_j, f if axis_cut else -1)
+        axis_slot = informed and c < n_cand // 2
+        f = _draw(pi) if axis_slot else -1
+        axis_cut = f >= 0 and np.random.random() < AXIS_MIX
+        if axis_cut:
+            p = _draw_pair(perim_k, pair_i, pair_j, f)
+        elif not axis_slot and informed and rho.sum() > 0.0 \
+                and np.random.random() < PAIR_MIX:
+            p = _draw(rho)
+        else:
+            p = _draw_pair(perim_k, pair_i, pair_j, -1)
         xs = points.XT[pair_i[p]]
         ys = points.XT[pair_j[p]]
         if hull_nv[p] < 0:
@@ -409,8 +539,9 @@ def _node_candidates(points, settings, tree, k, perim_k, cand, axis_offset, scra
         lo, hi, log_z[c] = _candidate(points, settings, xs, ys, hull_vs[p], hull_nv[p], ct, st,
                                       perm[0], start, end, tree.stats[k, 0], tree.stats[k, 1],
                                       log_rt[c], informed)
-        if log_z[c] > -np.inf and f >= 0:
-            log_z[c] += _log_prior_ratio(hi - lo, perim_k, pair_i, pair_j, p, t, f)
+        if log_z[c] > -np.inf and informed:
+            log_z[c] += _log_slot_ratio(hi - lo, perim_k, pair_i, pair_j, p, t, axis_slot, pi,
+                                        rho)
         cand.pair[k, c] = p
         cand.dir[k, c, 0] = ct
         cand.dir[k, c, 1] = st
@@ -425,8 +556,8 @@ def _new_leaf(points, settings, tree, k, cand, scratch):
     node_perimeters(points, tree.perm, tree.seg[k, 0], tree.seg[k, 1], scratch.hull_vs[0],
                     tree.perim[k])
     scratch.hull_nv[:] = -1
-    _node_candidates(points, settings, tree, k, tree.perim[k], cand,
-                     int(np.random.random() * settings.n_real), scratch, -1)
+    pi, rho = _node_screen(points, settings, tree, k, tree.perim[k])
+    _node_candidates(points, settings, tree, k, tree.perim[k], pi, rho, cand, scratch, -1)
 
 
 @njit(cache=True, nogil=True)
@@ -619,7 +750,7 @@ def reference_log_weights(points, ranking, settings, tree, hull_offsets, hull_id
         end = seg[k, 1]
         n_tot = stats[k, 0]
         s_tot = stats[k, 1]
-        axis_offset = int(np.random.random() * settings.n_real)
+        pi, rho = _node_screen(points, settings, tree, k, perim[k])
         # The reference cut takes a uniformly chosen slot, as in the extended target.
         slot = int(np.random.random() * n_cand) if left[k] >= 0 else -1
         p = max(tree.pair[k], 0)
@@ -634,12 +765,11 @@ def reference_log_weights(points, ranking, settings, tree, hull_offsets, hull_id
                 start, end, n_tot, s_tot, log_rt[slot], informed)
             cand.lohi[k, slot, 0] = lo
             cand.lohi[k, slot, 1] = hi
-            f = _slot_axis(slot, settings.n_real, axis_offset, n_cand) if informed else -1
-            if cand.logz[k, slot] > -np.inf and f >= 0:
+            if cand.logz[k, slot] > -np.inf and informed:
                 t = np.arctan2(cut[k, 1], cut[k, 0]) % np.pi
-                cand.logz[k, slot] += _log_prior_ratio(hi - lo, perim[k], pair_i, pair_j, p, t,
-                                                       f)
-        _node_candidates(points, settings, tree, k, perim[k], cand, axis_offset, scratch, slot)
+                cand.logz[k, slot] += _log_slot_ratio(hi - lo, perim[k], pair_i, pair_j, p, t,
+                                                      slot < n_cand // 2, pi, rho)
+        _node_candidates(points, settings, tree, k, perim[k], pi, rho, cand, scratch, slot)
         if slot < 0:
             continue
         j = (left[k] - 1) // 2
