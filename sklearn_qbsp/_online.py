@@ -451,14 +451,20 @@ class OnlineLearner:
         self.n_batches += 1
 
     def _tree_data(self, points: Memory, j: int) -> TreeData:
+        """Output ``j``'s sampler data on ``points``: only the feature rows that the pairs use
+        (with ``max_pairs`` a tree cuts in a few of many features), the pairs renumbered into
+        them, so the tree's pair indices still index :attr:`pairs`."""
         s = self.settings
-        XT = augmented(points.XT)
-        perm, rank = presort(XT, self.pair_i, self.pair_j)
+        used, local = np.unique(self.pairs, return_inverse=True)
+        local = local.reshape(self.pairs.shape)
+        XT = np.ascontiguousarray(augmented(points.XT)[used])
+        pair_i, pair_j = local[:, 0].copy(), local[:, 1].copy()
+        perm, rank = presort(XT, pair_i, pair_j)
         budget = self.budget()
-        return TreeData(XT, self.pair_i, self.pair_j, points.Y[:, j].copy(), points.w, perm,
-                        rank, np.inf if budget is None else float(budget), s.min_split,
+        return TreeData(XT, pair_i, pair_j, points.Y[:, j].copy(), points.w, perm, rank,
+                        np.inf if budget is None else float(budget), s.min_split,
                         s.n_candidates, s.n_bins, float(self.sigma2[j]),
-                        float(self.prior_var[j]), self.n_features)
+                        float(self.prior_var[j]), int((used < self.n_features).sum()))
 
     def _refresh(self, rank_offset: Callable[[np.ndarray], np.ndarray] | None) -> None:
         """Regrow every tree on its memory + the pending points, extended tree as reference."""
@@ -550,7 +556,7 @@ class OnlineLearner:
         for z, tree in enumerate(self.trees):
             if tree is not None and z != j:
                 fitted[:, z] += self.y_scale[z] * \
-                    tree.node_mean()[scaled_leaves(tree, data.XT, self.pairs)]
+                    tree.node_mean()[scaled_leaves(tree, augmented(points.XT), self.pairs)]
         target = Y.argmax(axis=1)
         others = np.delete(fitted, j, axis=1)
         other_idx = np.delete(np.arange(self.n_outputs), j)

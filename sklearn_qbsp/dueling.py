@@ -15,7 +15,7 @@ from .tree import QBSPRegressor, undone_on_failure
 #: Parameters handed to both the value and the advantage regressors.
 _SHARED = ("n_particles", "n_stages", "min_samples_split", "n_candidates", "n_bins",
            "n_sweeps", "prior_k", "selection", "reservoir_size", "refresh_every",
-           "regrow_stages", "n_threads")
+           "regrow_stages", "max_pairs", "n_threads")
 
 
 class DuelingQBSPRegressor(RegressorMixin, BaseEstimator):
@@ -40,7 +40,7 @@ class DuelingQBSPRegressor(RegressorMixin, BaseEstimator):
     random_state : int or None, default=None
         Seeds both regressors.
     n_particles, n_stages, min_samples_split, n_candidates, n_bins, n_sweeps, prior_k, \
-selection, reservoir_size, refresh_every, regrow_stages, n_threads
+selection, reservoir_size, refresh_every, regrow_stages, max_pairs, n_threads
         Passed to both :class:`QBSPRegressor` instances.
 
     Attributes
@@ -64,7 +64,7 @@ selection, reservoir_size, refresh_every, regrow_stages, n_threads
     def __init__(self, value_leaves=22, advantage_leaves=22, *, rank_weight=1.0, n_particles=20,
                  n_stages=8, min_samples_split=2, n_candidates=8, n_bins=32, n_sweeps=1,
                  prior_k=2.0, selection="map", reservoir_size=128, refresh_every="auto",
-                 regrow_stages=2, n_threads=None, random_state=None):
+                 regrow_stages=2, max_pairs="auto", n_threads=None, random_state=None):
         self.value_leaves = value_leaves
         self.advantage_leaves = advantage_leaves
         self.rank_weight = rank_weight
@@ -79,6 +79,7 @@ selection, reservoir_size, refresh_every, regrow_stages, n_threads
         self.reservoir_size = reservoir_size
         self.refresh_every = refresh_every
         self.regrow_stages = regrow_stages
+        self.max_pairs = max_pairs
         self.n_threads = n_threads
         self.random_state = random_state
 

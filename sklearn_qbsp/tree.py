@@ -4,16 +4,16 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
-from itertools import combinations
 from numbers import Integral, Real
 
 import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin, _fit_context
 from sklearn.utils import check_random_state
-from sklearn.utils._param_validation import Interval, StrOptions
+from sklearn.utils._param_validation import Interval, RealNotInt, StrOptions
 from sklearn.utils.validation import _check_sample_weight, check_is_fitted, validate_data
 
 from ._online import OnlineLearner, Settings, augmented, data_priors
+from ._pairs import draw_pairs
 from ._tree import FlatTree
 from .kernels.cut import route
 
@@ -135,6 +135,14 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         regrows the whole tree; then every leaf's statistics become estimates from the
         memory, which is what made a long stationary stream worse than its first batch
         (see the docs).
+    max_pairs : int, float, "auto", "sqrt" or None, default="auto"
+        Feature pairs the cuts may use, out of all ``d (d - 1) / 2``, chosen on the first
+        batch: an int is a count, a float a fraction, ``"sqrt"`` the square root of the
+        number of pairs, None every pair, and ``"auto"`` every pair up to 45 (10 features)
+        and 45 beyond. Half of a choice are the pairs of the features that best explain the
+        target by one axis split, the other half a uniform draw from the rest
+        (:mod:`sklearn_qbsp._pairs`); ``feature_pairs_`` holds them. The sampler's memory and
+        time grow with the pairs, not with ``d``.
     n_threads : int or None, default=None
         Threads the particles grow in (the kernels release the GIL). None uses every CPU,
         as scikit-learn's histogram gradient boosting does. The fitted model does not depend
@@ -151,8 +159,8 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     n_features_in_ : int
         Number of features seen in ``fit``.
     feature_pairs_ : ndarray of shape (n_pairs, 2)
-        Feature indices of every pair the cuts can use; with one feature the second index is
-        ``n_features_in_``, a constant zero feature.
+        Feature indices of every pair the cuts can use (see ``max_pairs``); with one feature
+        the second index is ``n_features_in_``, a constant zero feature.
     x_center_, x_scale_ : ndarray of shape (n_features,)
         The frozen feature scaling ``(x - center) / scale``.
     y_center_, y_scale_ : ndarray of shape (n_outputs,)
@@ -195,6 +203,9 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         "reservoir_size": [Interval(Integral, 1, None, closed="left")],
         "refresh_every": [Interval(Integral, 1, None, closed="left"), StrOptions({"auto"})],
         "regrow_stages": [Interval(Integral, 1, None, closed="left")],
+        "max_pairs": [Interval(Integral, 1, None, closed="left"),
+                      Interval(RealNotInt, 0, 1, closed="right"), StrOptions({"auto", "sqrt"}),
+                      None],
         "n_threads": [Interval(Integral, 1, None, closed="left"), None],
         "random_state": ["random_state"],
     }
@@ -202,7 +213,8 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     def __init__(self, *, n_particles=20, n_stages=8, budget=None, budget_scale=1.0,
                  max_leaf_nodes=32, min_samples_split=2, rank_weight=1.0, n_candidates=8,
                  n_bins=32, n_sweeps=1, prior_k=2.0, selection="map", reservoir_size=128,
-                 refresh_every="auto", regrow_stages=2, n_threads=None, random_state=None):
+                 refresh_every="auto", regrow_stages=2, max_pairs="auto", n_threads=None,
+                 random_state=None):
         self.n_particles = n_particles
         self.n_stages = n_stages
         self.budget = budget
@@ -218,6 +230,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         self.reservoir_size = reservoir_size
         self.refresh_every = refresh_every
         self.regrow_stages = regrow_stages
+        self.max_pairs = max_pairs
         self.n_threads = n_threads
         self.random_state = random_state
 
@@ -343,7 +356,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         state = {"n_outputs_": Y.shape[1], "weight_unit_": unit, **self._scalers(X, Y, w)}
         XT, Ys = self._standardised(X, Y, state)
         XT = augmented(XT)
-        pairs = np.array(list(combinations(range(XT.shape[0]), 2)), dtype=np.int64)
+        pairs = draw_pairs(XT, Ys, w, self.max_pairs, rng)
         prior_var, noise_scale, sigma2_hat = data_priors(XT, Ys, w, self.prior_k)
         settings = Settings(
             n_particles=self.n_particles, n_stages=self.n_stages, budget=self.budget,
