@@ -21,6 +21,7 @@ extensions = [
     "sphinx.ext.autosummary",
     "sphinx.ext.mathjax",
     "numpydoc",
+    "sphinx_gallery.gen_gallery",
 ]
 
 templates_path = ["_templates"]
@@ -32,6 +33,26 @@ autosummary_generate = True
 numpydoc_show_class_members = False
 
 exclude_patterns = ["_build"]
+
+# The gallery: every ``examples/plot_*.py`` script is run during the build and rendered with
+# its printed output and figures into ``auto_examples/`` (generated, git-ignored), with
+# links from the code to the API pages of ``sklearn_qbsp``.
+sphinx_gallery_conf = {
+    "examples_dirs": "../examples",
+    "gallery_dirs": "auto_examples",
+    "filename_pattern": r"/plot_",
+    "doc_module": ("sklearn_qbsp",),
+    # The scripts are named in reading order (simple problems first, distillation last).
+    "within_subsection_order": "FileNameSortKey",
+    # Run every example on every build, even when its source is unchanged since the last
+    # one: an example whose output is kept from an earlier build would hide a change of the
+    # package that breaks it or changes its pictures.
+    "run_stale_examples": True,
+    # One zip of every script and notebook is of little use for a handful of examples; each
+    # page still offers its own script and notebook.
+    "download_all_examples": False,
+    "remove_config_comments": True,
+}
 
 html_theme = "pydata_sphinx_theme"
 html_title = "sklearn-qbsp"
