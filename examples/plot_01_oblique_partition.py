@@ -80,6 +80,7 @@ axes[1].legend(loc="lower left")
 plt.show()
 
 # %%
-# The first Q-BSP cut alone follows the slanted line, and the others refine the band along
-# it; CART spends its leaves on a staircase. The comparison at several leaf counts, with a
-# forest, is in :ref:`sphx_glr_auto_examples_plot_04_forest_tree_cart.py`.
+# The Q-BSP cuts lie along the slanted line, so the tree's cells follow the boundary; CART's
+# cells are rectangles, and with four of them its staircase has few steps. The comparison at
+# several leaf counts, with a forest, is in
+# :ref:`sphx_glr_auto_examples_plot_04_forest_tree_cart.py`.

@@ -65,9 +65,10 @@ for how in errors:
 
 # %%
 # The first ``partial_fit`` is a ``fit`` on the first batch, so the two curves start at the
-# same point. After that, each ``partial_fit`` costs about as much as the batch it reads,
-# while each refit reads the whole stream so far: the refits' total time grows with the
-# square of the stream's length. The wall times above come from this build's machine.
+# same point. After that, a ``partial_fit`` costs in proportion to the batch it reads (its
+# refreshes included, on average), while each refit reads the whole stream so far: the
+# refits' total time grows with the square of the stream's length. The wall times above
+# come from this build's machine.
 fig, ax = plt.subplots(figsize=(7.5, 4.2), layout="constrained")
 ax.plot(seen, errors["partial_fit"], "o-", label="one tree, partial_fit on each batch")
 ax.plot(seen, errors["fit"], "s--", label="a new tree, fit on every row so far")

@@ -82,7 +82,8 @@ axes[0].legend()
 plt.show()
 
 # %%
-# Per tree, the Q-BSP tree's oblique cuts follow both structures with fewer leaves than
-# CART's thresholds, and averaging the forest's differently cut trees smooths its
-# predictions further. Per leaf of the whole model, the right panel shows what the forest's
-# gain costs in size: compare the forest with the single tree that holds as many leaves.
+# The left panel shows what oblique cuts buy at a fixed tree size (the Q-BSP tree against
+# CART) and what averaging differently cut trees adds to them (the forest against the
+# tree). The right panel shows what the forest's gain costs in size: compare the forest with
+# the single tree that holds about as many leaves. A forest suits prediction; a model to
+# read or to verify is better a single tree.

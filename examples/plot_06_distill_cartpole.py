@@ -60,10 +60,11 @@ print(export_text(student.advantage_, feature_names=features))
 # The action map
 # --------------
 # CartPole has four state features, so a picture is a 2-D slice: the two features the acting
-# tree's cuts use most (its impurity importances) vary along the axes and the other two are
-# held at their training means. :func:`~sklearn_qbsp.plot_partition` draws the student's
-# exact cells coloured by its greedy action, the oracle's greedy action on a grid beside
-# them, and the share of the grid where they agree in the title.
+# tree's cuts use most (its impurity importances) vary along the axes, and the other two are
+# held at the student's training means (the default of ``plot_partition``).
+# :func:`~sklearn_qbsp.plot_partition` draws the student's exact cells coloured by its greedy
+# action, the oracle's greedy action on a grid beside them, and the share of the grid where
+# they agree in the title.
 top_two = np.sort(np.argsort(-student.feature_importances_)[:2])
 plot_partition(student, features=tuple(int(f) for f in top_two), oracle=oracle,
                feature_names=features, action_names=actions)
