@@ -1,4 +1,5 @@
-"""Peers of Q-BSP for the fidelity and gameplay suites, behind one interface.
+"""Peers of Q-BSP, behind one interface: the fidelity and gameplay suites' Q-functions, and
+the River and Weka learners of every suite.
 
 Every Q-function peer is a :class:`Peer`: ``fit(S, Q)`` on states (n, d) and the oracle's
 Q-values (n, n_actions), ``predict(S) -> (n, n_actions)`` Q-hat, ``n_leaves`` (the total over
@@ -12,7 +13,7 @@ learners get one model per action, all trained on the same transitions.
 * :class:`HTR` - River's ``HoeffdingTreeRegressor(leaf_prediction="model")``, streamed one
   sample at a time;
 * :class:`AMF` - River's ``AMFRegressor`` (aggregated Mondrian forest), features scaled to
-  [0, 1] with the training minimum and maximum, streamed;
+  [0, 1] with the training minimum and maximum (or a fixed range), streamed;
 * :class:`QBSP` - :func:`sklearn_qbsp.rl.distillation.default_student` fed with ``partial_fit``
   in batches of 5,000 (the thesis' protocol).
 
@@ -20,6 +21,10 @@ learners get one model per action, all trained on the same transitions.
 :class:`sklearn.tree.DecisionTreeClassifier`; it has no Q-values, so it only plays
 (:class:`TreePolicy` turns its actions into one-hot "Q-values" for
 :func:`sklearn_qbsp.rl.evaluate_policy`).
+
+The River peers also learn a stream batch by batch (``partial_fit``, conversion to River's
+dicts timed apart), and :class:`SingleOutput` makes any peer a ``fit(X, y)`` regressor: the
+speed, stream and regression suites take their River and Weka models from here.
 
 The peers the package never depends on (Weka, River) are installed by
 ``benchmarks/install_peers.sh``.
@@ -87,6 +92,35 @@ class Peer:
 
     def close(self) -> None:
         """Release external resources (a Java process, temporary files)."""
+
+
+class SingleOutput:
+    """A peer as a single-output regressor, ``fit(X, y)`` and ``predict(X) -> (n,)``, for the
+    suites that benchmark regressors rather than Q-functions.
+
+    Parameters
+    ----------
+    peer : Peer
+        Fitted on ``y`` as a one-action Q.
+    """
+
+    def __init__(self, peer: Peer) -> None:
+        self.peer = peer
+
+    def fit(self, X: np.ndarray, y: np.ndarray) -> SingleOutput:
+        """Fit the peer on the targets ``y`` of shape (n,)."""
+        self.peer.fit(np.asarray(X, dtype=np.float64),
+                      np.asarray(y, dtype=np.float64).reshape(-1, 1))
+        return self
+
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        """Predictions of shape (n,)."""
+        return self.peer.predict(X)[:, 0]
+
+    @property
+    def n_leaves(self) -> int:
+        """The peer's leaves."""
+        return self.peer.n_leaves
 
 
 # --------------------------------------------------------------------------------------------
@@ -374,37 +408,75 @@ def _river():
     return forest, tree
 
 
-def _dicts(S: np.ndarray) -> list[dict[str, float]]:
-    names = [f"x{j}" for j in range(S.shape[1])]
-    return [dict(zip(names, row, strict=True)) for row in S.tolist()]
+def river_rows(X: np.ndarray) -> list[dict[str, float]]:
+    """River feature dicts ``{"x0": ..., "x1": ...}`` of the rows of ``X``."""
+    names = [f"x{j}" for j in range(X.shape[1])]
+    return [dict(zip(names, row, strict=True)) for row in X.tolist()]
 
 
 class _RiverPeer(Peer):
-    """One River regressor per action, streamed in the order of the transitions."""
+    """One River regressor per action, streamed in the order of the transitions.
+
+    ``fit`` starts afresh; ``partial_fit`` goes on from what was learnt, so a stream can be
+    fed batch by batch. ``fit_seconds`` sums only the ``learn_one`` calls and
+    ``convert_seconds`` the conversion of numpy rows to River's dicts, both over every call
+    since the models were made.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.models_: list = []
+        self.convert_seconds = float("nan")
 
     def _make(self):
         raise NotImplementedError
 
-    def _inputs(self, S: np.ndarray) -> np.ndarray:
-        return S
+    def _count(self) -> None:
+        raise NotImplementedError
 
-    def fit(self, S, Q):
+    def _new(self, S: np.ndarray, Q: np.ndarray, whole: bool) -> None:
+        """Fresh models for the columns of ``Q``; ``whole``: ``S`` is the whole training set."""
         self.n_actions = Q.shape[1]
         self.models_ = [self._make() for _ in range(self.n_actions)]
-        rows = _dicts(self._inputs(S))
-        targets = Q.tolist()
+        self.fit_seconds = self.convert_seconds = 0.0
+
+    def inputs(self, S: np.ndarray) -> list[dict[str, float]]:
+        """The rows of ``S`` as the dicts ``learn_one`` and ``predict_one`` take."""
+        return river_rows(S)
+
+    def fit(self, S, Q):
+        self._new(S, Q, whole=True)
+        return self._learn(S, Q)
+
+    def partial_fit(self, S: np.ndarray, Q: np.ndarray) -> _RiverPeer:
+        """Learn the rows of ``(S, Q)`` one at a time after those already learnt."""
+        if not self.models_:
+            self._new(S, Q, whole=False)
+        return self._learn(S, Q)
+
+    def _learn(self, S: np.ndarray, Q: np.ndarray) -> _RiverPeer:
         start = time.perf_counter()
-        for x, q in zip(rows, targets, strict=True):
-            for model, value in zip(self.models_, q, strict=True):
+        rows = self.inputs(S)
+        columns = [Q[:, a].tolist() for a in range(self.n_actions)]
+        converted = time.perf_counter()
+        # Model by model rather than row by row: the models are independent, and the inner
+        # loop is then the bare learn_one loop the speed suite times against Q-BSP.
+        for model, values in zip(self.models_, columns, strict=True):
+            for x, value in zip(rows, values, strict=True):
                 model.learn_one(x, value)
-        self.fit_seconds = time.perf_counter() - start
+        self.fit_seconds += time.perf_counter() - converted
+        self.convert_seconds += converted - start
         self._count()
         return self
 
+    def predict_inputs(self, rows: list[dict[str, float]]) -> np.ndarray:
+        """Predictions (n, n_actions) for rows already converted by :meth:`inputs`."""
+        pred = np.array([[m.predict_one(x) for x in rows] for m in self.models_],
+                        dtype=np.float64)
+        return pred.reshape(self.n_actions, len(rows)).T
+
     def predict(self, S):
-        rows = _dicts(self._inputs(np.atleast_2d(np.asarray(S, dtype=np.float64))))
-        return np.array([[m.predict_one(x) for m in self.models_] for x in rows],
-                        dtype=np.float64).reshape(len(rows), self.n_actions)
+        return self.predict_inputs(self.inputs(np.atleast_2d(np.asarray(S, dtype=np.float64))))
 
 
 class HTR(_RiverPeer):
@@ -426,8 +498,8 @@ class HTR(_RiverPeer):
 
 
 class AMF(_RiverPeer):
-    """River's ``AMFRegressor`` per action, on features scaled to [0, 1] with the training
-    minimum and maximum (test values outside are clipped).
+    """River's ``AMFRegressor`` per action, on features mapped to [0, 1] (values outside the
+    range are clipped), since AMF assumes features in [0, 1].
 
     Parameters
     ----------
@@ -435,14 +507,20 @@ class AMF(_RiverPeer):
         Mondrian trees per forest (River's default).
     seed : int, default=0
         The forests' seed.
+    feature_range : (float, float) or None, default=None
+        The bounds mapped to 0 and 1, the same for every feature: for a stream whose range is
+        not known before it is learnt (``partial_fit`` needs them). None: each feature's
+        minimum and maximum over the training set given to ``fit``.
     """
 
     name = "AMF (River, 10 trees)"
 
-    def __init__(self, n_estimators: int = 10, seed: int = 0) -> None:
+    def __init__(self, n_estimators: int = 10, seed: int = 0,
+                 feature_range: tuple[float, float] | None = None) -> None:
         super().__init__()
         self.n_estimators = n_estimators
         self.seed = seed
+        self.feature_range = feature_range
         if n_estimators != 10:
             self.name = f"AMF (River, {n_estimators} trees)"
 
@@ -450,13 +528,20 @@ class AMF(_RiverPeer):
         forest, _ = _river()
         return forest.AMFRegressor(n_estimators=self.n_estimators, seed=self.seed)
 
-    def fit(self, S, Q):
-        self.low_, high = S.min(axis=0), S.max(axis=0)
-        self.span_ = np.where(high > self.low_, high - self.low_, 1.0)
-        return super().fit(S, Q)
+    def _new(self, S, Q, whole):
+        if self.feature_range is not None:
+            low, high = (np.full(S.shape[1], float(v)) for v in self.feature_range)
+        elif whole:
+            low, high = S.min(axis=0), S.max(axis=0)
+        else:
+            raise ValueError("AMF.partial_fit needs feature_range: the first batch's range "
+                             "is not the stream's")
+        self.low_ = low
+        self.span_ = np.where(high > low, high - low, 1.0)
+        super()._new(S, Q, whole)
 
-    def _inputs(self, S):
-        return np.clip((S - self.low_) / self.span_, 0.0, 1.0)
+    def inputs(self, S):
+        return river_rows(np.clip((S - self.low_) / self.span_, 0.0, 1.0))
 
     def _count(self):
         per_tree = []
@@ -465,8 +550,10 @@ class AMF(_RiverPeer):
             per_tree.append([None if n is None else (int(n) + 1) // 2 for n in nodes])
         known = [n for trees in per_tree for n in trees if n is not None]
         self.n_leaves = int(sum(known))
+        scaling = ("features min-max scaled on the training set" if self.feature_range is None
+                   else f"features mapped from {list(self.feature_range)} to [0, 1]")
         self.info = {"options": f"n_estimators={self.n_estimators}, seed={self.seed}, River "
-                     "defaults otherwise; features min-max scaled on the training set",
+                     f"defaults otherwise; {scaling}",
                      "n_estimators": self.n_estimators,
                      "leaves_per_tree_per_action": per_tree,
                      "mean_leaves_per_tree": float(np.mean(known)) if known else None,

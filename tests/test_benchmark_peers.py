@@ -77,7 +77,32 @@ def test_river_wrappers_stream_and_predict():
     assert len(per_tree) == 2 and all(len(t) == 3 for t in per_tree)
     assert amf.n_leaves == sum(sum(t) for t in per_tree)
     # scaling uses the training range and clips outside it
-    assert amf._inputs(np.array([[1e6, -1e6]])).tolist() == [[1.0, 0.0]]
+    assert amf.inputs(np.array([[1e6, -1e6]])) == [{"x0": 1.0, "x1": 0.0}]
+
+
+def test_river_peers_stream_in_batches_as_fit_does():
+    pytest.importorskip("river")
+    S, Q = _toy(300)
+    whole = peers.HTR().fit(S, Q)
+    batched = peers.HTR()
+    for lo in range(0, len(S), 100):
+        batched.partial_fit(S[lo:lo + 100], Q[lo:lo + 100])
+    np.testing.assert_array_equal(batched.predict(S), whole.predict(S))
+    assert batched.fit_seconds > 0 and batched.convert_seconds > 0
+    # partial_fit cannot know the stream's range from its first batch: it needs fixed bounds
+    with pytest.raises(ValueError, match="feature_range"):
+        peers.AMF(n_estimators=2).partial_fit(S, Q)
+    fixed = peers.AMF(n_estimators=2, feature_range=(-4.0, 4.0)).partial_fit(S, Q)
+    assert fixed.inputs(np.array([[0.0, 8.0]])) == [{"x0": 0.5, "x1": 1.0}]
+    assert fixed.predict(S[:5]).shape == (5, 2)
+
+
+def test_single_output_fits_a_peer_on_one_target():
+    S, Q = _toy()
+    model = peers.SingleOutput(peers.CART(8, seed=0)).fit(S, Q[:, 0])
+    assert model.predict(S).shape == (len(S),) and model.n_leaves == 8
+    np.testing.assert_array_equal(
+        model.predict(S), peers.CART(8, seed=0).fit(S, Q[:, :1]).predict(S)[:, 0])
 
 
 def test_viper_returns_a_tree_that_plays():

@@ -33,6 +33,7 @@ from sklearn.metrics import mean_squared_error, r2_score
 from sklearn.model_selection import KFold
 
 from .._common import Context, log, markdown_table, mean_std, n_leaves_of, new_figure, summary
+from ..peers import AMF, SingleOutput
 
 
 @dataclass(frozen=True)
@@ -103,35 +104,6 @@ MODELS = {
 QBSP_LEAVES = {"qbsp_8": 8, "qbsp": 32, "qbsp_64": 64}
 
 
-class AMFModel:
-    """River's ``AMFRegressor`` behind ``fit`` / ``predict``: one pass of ``learn_one``.
-
-    Features are mapped to [0, 1] with the training rows' minimum and maximum (test values
-    outside are clipped), since AMF assumes features in [0, 1].
-    """
-
-    def __init__(self, seed: int) -> None:
-        self.seed = seed
-
-    def _dicts(self, X: np.ndarray) -> list[dict[str, float]]:
-        Z = np.clip((X - self.low_) / self.span_, 0.0, 1.0)
-        return [{f"x{j}": v for j, v in enumerate(row)} for row in Z.tolist()]
-
-    def fit(self, X: np.ndarray, y: np.ndarray) -> AMFModel:
-        from river import forest
-
-        self.low_ = X.min(axis=0)
-        span = X.max(axis=0) - self.low_
-        self.span_ = np.where(span > 0, span, 1.0)
-        self.model_ = forest.AMFRegressor(seed=self.seed)
-        for row, value in zip(self._dicts(X), y.tolist(), strict=True):
-            self.model_.learn_one(row, value)
-        return self
-
-    def predict(self, X: np.ndarray) -> np.ndarray:
-        return np.array([self.model_.predict_one(row) for row in self._dicts(X)])
-
-
 def make_model(name: str, seed: int, leaves: dict[str, int]) -> Any:
     """A fresh model ``name`` (a key of :data:`MODELS`); ``leaves`` holds the Q-BSP leaves."""
     from sklearn.ensemble import ExtraTreesRegressor, RandomForestRegressor
@@ -153,7 +125,7 @@ def make_model(name: str, seed: int, leaves: dict[str, int]) -> Any:
     if name == "et":
         return ExtraTreesRegressor(n_estimators=100, n_jobs=1, random_state=seed)
     if name == "amf":
-        return AMFModel(seed)
+        return SingleOutput(AMF(seed=seed))
     raise ValueError(f"unknown model {name!r}")
 
 

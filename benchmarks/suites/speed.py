@@ -59,6 +59,7 @@ from .._common import (
     source_digest,
     summary,
 )
+from ..peers import AMF, HTR, M5P, weka_version
 
 #: Features of the stream.
 N_FEATURES = 4
@@ -69,8 +70,6 @@ NOISE = 0.1
 #: Fixed feature range mapped to [0, 1] for AMF: the drift range widened by 4 standard
 #: deviations on each side (values outside are clipped; about 6e-5 of them).
 AMF_LOW, AMF_HIGH = -4.0, MU_END + 4.0
-#: Feature names of the River dicts.
-FEATURE_NAMES = tuple(f"x{j}" for j in range(N_FEATURES))
 #: Offsets added to the seed for the held-out rows, the predict rows, the warm-up stream and
 #: the memory streams (the training stream uses the seed itself).
 TEST_OFFSET, PREDICT_OFFSET, WARMUP_OFFSET, MEMORY_OFFSET = 1000, 2000, 3000, 4000
@@ -175,13 +174,6 @@ def bayes_prediction(X: np.ndarray, n_grid: int = 601) -> np.ndarray:
     return np.sin(2.0 * X[:, 0] + X[:, 1]) + 0.5 * p_step + 0.3 * X[:, 3]
 
 
-def river_inputs(name: str, X: np.ndarray) -> list[dict[str, float]]:
-    """River feature dicts of the rows of ``X``; for AMF first mapped to [0, 1] and clipped."""
-    if name == "amf":
-        X = np.clip((X - AMF_LOW) / (AMF_HIGH - AMF_LOW), 0.0, 1.0)
-    return [dict(zip(FEATURE_NAMES, row, strict=True)) for row in X.tolist()]
-
-
 def accuracy(y_true: np.ndarray, y_pred: np.ndarray) -> dict[str, float]:
     """MAE, RMSE and :math:`R^2`."""
     return {"mae": float(mean_absolute_error(y_true, y_pred)),
@@ -201,8 +193,9 @@ class Model:
         Name in the tables.
     kind : str
         ``"qbsp"`` (``fit``, ``partial_fit``, ``predict``), ``"batch"`` (``fit``, ``predict``),
-        ``"river"`` (``learn_one``, ``predict_one``) or ``"weka"`` (M5P through
-        :mod:`benchmarks.peers`: fit time inside the JVM, predictions piped to a JVM).
+        ``"river"`` (the River peers of :mod:`benchmarks.peers`: ``learn_one`` through their
+        ``partial_fit``, ``predict_one``) or ``"weka"`` (:class:`benchmarks.peers.M5P`: fit
+        time inside the JVM, predictions piped to a JVM).
     """
 
     label: str
@@ -223,7 +216,11 @@ MODELS = {
 
 
 def make_model(name: str, seed: int, n_leaves: int | None = None) -> Any:
-    """A fresh model ``name`` (a key of :data:`MODELS`) seeded with ``seed``."""
+    """A fresh model ``name`` (a key of :data:`MODELS`) seeded with ``seed``.
+
+    The River and Weka models are the fidelity suite's peers (:mod:`benchmarks.peers`), each
+    fitted as a single-output learner (a one-action Q).
+    """
     if name in ("qbsp", "qbsp_1_thread", "qbsp_forest"):
         from sklearn_qbsp import QBSPForestRegressor, QBSPRegressor
 
@@ -242,13 +239,12 @@ def make_model(name: str, seed: int, n_leaves: int | None = None) -> Any:
 
         return RandomForestRegressor(n_estimators=RF_ESTIMATORS, n_jobs=1, random_state=seed)
     if name == "htr":
-        from river import tree
-
-        return tree.HoeffdingTreeRegressor(leaf_prediction="model")
+        return HTR()
     if name == "amf":
-        from river import forest
-
-        return forest.AMFRegressor(seed=seed)
+        return AMF(seed=seed, feature_range=(AMF_LOW, AMF_HIGH))
+    if name == "m5p":
+        # no model cache: the suite times the fit
+        return M5P(cache=False)
     raise ValueError(f"unknown model {name!r}")
 
 
@@ -327,21 +323,15 @@ def bench_seed(seed: int, sizes: Sizes) -> dict[str, Any]:
                              stream_n_leaves=n_leaves_of(model),
                              stream_accuracy=accuracy(y_test, model.predict(X_test)))
             if spec.kind == "weka":
-                entry.update(bench_m5p(X_all, y_all, X_test, y_test))
+                entry.update(bench_m5p(make_model(name, seed), X_all, y_all, X_test, y_test))
             if spec.kind == "river":
                 model = make_model(name, seed)
-                convert_s = learn_s = 0.0
                 for Xb, yb in batches:
-                    t0 = time.perf_counter()
-                    rows, values = river_inputs(name, Xb), yb.tolist()
-                    t1 = time.perf_counter()
-                    for row, value in zip(rows, values, strict=True):
-                        model.learn_one(row, value)
-                    convert_s += t1 - t0
-                    learn_s += time.perf_counter() - t1
-                rows = river_inputs(name, X_test)
-                pred_s, pred = _timed(lambda model=model, rows=rows: np.array(
-                    [model.predict_one(r) for r in rows]))
+                    model.partial_fit(Xb, yb[:, None])
+                learn_s, convert_s = model.fit_seconds, model.convert_seconds
+                rows = model.inputs(X_test)
+                pred_s, pred = _timed(lambda model=model, rows=rows:
+                                      model.predict_inputs(rows)[:, 0])
                 entry.update(stream_s=learn_s, stream_samples_per_s=n / learn_s,
                              convert_s=convert_s,
                              stream_samples_per_s_with_conversion=n / (learn_s + convert_s),
@@ -355,18 +345,15 @@ def bench_seed(seed: int, sizes: Sizes) -> dict[str, Any]:
     return out
 
 
-def bench_m5p(X: np.ndarray, y: np.ndarray, X_test: np.ndarray,
+def bench_m5p(model: M5P, X: np.ndarray, y: np.ndarray, X_test: np.ndarray,
               y_test: np.ndarray) -> dict[str, Any]:
-    """Weka's M5P (defaults) through :class:`benchmarks.peers.M5P`, without its model cache.
+    """Weka's M5P ``model`` (defaults, without its model cache) fitted and timed, then closed.
 
     ``fit_s`` is the model building inside the JVM (what the peer reports; JVM start-up and
     the ARFF file excluded), ``fit_wall_s`` the whole call. Predictions go through a JVM
     server over a pipe: one untimed call on a few rows starts it, then the held-out rows are
     timed, so ``predict_rows_per_s`` includes the text round trip.
     """
-    from ..peers import M5P, weka_version
-
-    model = M5P(cache=False)
     try:
         wall, _ = _timed(lambda: model.fit(X, y[:, None]))
         model.predict(X_test[:10])
@@ -388,13 +375,18 @@ def memory_worker(name: str, mode: str, n_samples: int, batch_size: int,
     Meant for a fresh interpreter (:func:`bench_memory`). The imports and the warm-up of a
     Q-BSP model (on a tiny separate model) come before :func:`measure_peak_rss` takes its
     baseline. ``mode="stream"`` then draws the stream batch by batch and learns it
-    (``partial_fit`` per batch, or dict conversion and ``learn_one`` per sample): the growth
+    (``partial_fit`` per batch; for River, dict conversion and ``learn_one`` per sample inside
+    the peer's ``partial_fit``): the growth
     includes the model and one batch. ``mode="fit"`` draws the whole stream before the
     baseline and fits it at once: the growth is the fit's working memory and the model.
     """
     spec = MODELS[name]
     if spec.kind == "qbsp":
         warm_up(name)
+    if spec.kind == "river":
+        # The peer imports River with its first batch; imported here, before the baseline,
+        # the import does not count as the model's memory.
+        from river import forest, tree  # noqa: F401
     model = make_model(name, seed, 32 if name == "cart_leaves" else None)
     if mode == "fit":
         data = list(stream_batches(n_samples, batch_size, seed + MEMORY_OFFSET))
@@ -407,11 +399,7 @@ def memory_worker(name: str, mode: str, n_samples: int, batch_size: int,
             model.fit(X, y)
             return
         for Xb, yb in stream_batches(n_samples, batch_size, seed + MEMORY_OFFSET):
-            if spec.kind == "river":
-                for row, value in zip(river_inputs(name, Xb), yb.tolist(), strict=True):
-                    model.learn_one(row, value)
-            else:
-                model.partial_fit(Xb, yb)
+            model.partial_fit(Xb, yb[:, None] if spec.kind == "river" else yb)
 
     return {"model": name, "mode": mode, "n_samples": n_samples, **measure_peak_rss(learn),
             "pickle_bytes": len(pickle.dumps(model)), "source_sha256": source_digest()}

@@ -45,13 +45,12 @@ from .._common import (
     source_digest,
     summary,
 )
+from ..peers import HTR, SingleOutput
 
 #: Features of the stream.
 N_FEATURES = 4
 #: Standard deviation of the target noise on the stream (the held-out rows are noise-free).
 NOISE = 0.3
-#: Feature names of the River dicts.
-FEATURE_NAMES = tuple(f"x{j}" for j in range(N_FEATURES))
 #: Offsets added to the seed for the held-out rows, the one-row stream and the memory streams
 #: (the quality and cost streams use the seed itself); the warm-up has its own seed.
 TEST_OFFSET, ONE_ROW_OFFSET, MEMORY_OFFSET, WARMUP_SEED = 1000, 2000, 3000, 999_999
@@ -201,11 +200,6 @@ def warm_up() -> None:
     make_model(0).fit(batches[0][0], batches[0][1])
 
 
-def river_rows(X: np.ndarray) -> list[dict[str, float]]:
-    """River feature dicts of the rows of ``X``."""
-    return [dict(zip(FEATURE_NAMES, row, strict=True)) for row in X.tolist()]
-
-
 def mae(y_true: np.ndarray, y_pred: np.ndarray) -> float:
     """Mean absolute error."""
     return float(np.mean(np.abs(y_true - y_pred)))
@@ -251,8 +245,6 @@ def bench_quality(seed: int, sizes: Sizes) -> dict[str, Any]:
         ``HoeffdingTreeRegressor(leaf_prediction="model")`` after the same stream, and the
         ratios ``last_over_first``, ``last_over_fit`` and ``last_over_river``.
     """
-    from river import tree
-
     X_test, y_test = make_test(sizes.n_test, seed + TEST_OFFSET)
     batches = list(stream(sizes.quality_batches, sizes.quality_batch, seed))
     model = make_model(seed)
@@ -265,10 +257,8 @@ def bench_quality(seed: int, sizes: Sizes) -> dict[str, Any]:
     y_all = np.concatenate([b[1] for b in batches])
     fitted = make_model(seed, leaves[-1]).fit(X_all, y_all)
     fit_mae = mae(y_test, fitted.predict(X_test))
-    htr = tree.HoeffdingTreeRegressor(leaf_prediction="model")
-    for row, value in zip(river_rows(X_all), y_all.tolist(), strict=True):
-        htr.learn_one(row, value)
-    river_mae = mae(y_test, np.array([htr.predict_one(row) for row in river_rows(X_test)]))
+    htr = SingleOutput(HTR()).fit(X_all, y_all)
+    river_mae = mae(y_test, htr.predict(X_test))
     return {"mae_curve": curve, "leaves_curve": leaves, "fit_mae": fit_mae,
             "fit_n_leaves": n_leaves_of(fitted), "river_mae": river_mae,
             "last_over_first": ratio(curve[-1], curve[0]),
