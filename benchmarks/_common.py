@@ -439,6 +439,15 @@ def new_figure(*args: Any, **kwargs: Any):
     return plt.subplots(*args, **kwargs)
 
 
+def accuracy(y_true: np.ndarray, y_pred: np.ndarray) -> dict[str, float]:
+    """Held-out MAE, RMSE and :math:`R^2` of a regressor's predictions ``y_pred``."""
+    from sklearn.metrics import mean_absolute_error, mean_squared_error, r2_score
+
+    return {"mae": float(mean_absolute_error(y_true, y_pred)),
+            "rmse": float(math.sqrt(mean_squared_error(y_true, y_pred))),
+            "r2": float(r2_score(y_true, y_pred))}
+
+
 def n_leaves_of(model: Any) -> int | None:
     """Leaves of a fitted model (summed over a forest's trees), None when it does not say."""
     if hasattr(model, "get_n_leaves"):

@@ -16,6 +16,9 @@ from typing import Any
 
 import numpy as np
 
+# The package's own fidelity metrics, those distill reports, score every row alike.
+from sklearn_qbsp.rl.distillation import fidelity as q_fidelity
+
 from .._common import Context, log, markdown_table, mean_std, summary
 from ..data import ENVS, transitions
 from ..peers import M5P, QBSP, Peer, PeerUnavailable, fidelity_peers, weka_version
@@ -95,14 +98,6 @@ def match_m5p(env_id: str, size: dict[str, Any], target: float, seed: int) -> di
             "tried": {str(k): v for k, v in tried.items()}}
 
 
-def scores(model: Peer, S: np.ndarray, Q: np.ndarray) -> dict[str, float]:
-    """MAE, RMSE and greedy-action agreement of ``model`` on ``(S, Q)``."""
-    pred = np.asarray(model.predict(S), dtype=np.float64).reshape(Q.shape)
-    return {"mae": float(np.abs(pred - Q).mean()),
-            "rmse": float(np.sqrt(((pred - Q) ** 2).mean())),
-            "agreement": float((pred.argmax(axis=1) == Q.argmax(axis=1)).mean())}
-
-
 def train_models(env_id: str, seed: int, size: dict[str, Any], m5p_m: int | None = None,
                  include: tuple[str, ...] = ("cart", "cart_full", "m5p", "htr", "amf")
                  ) -> tuple[list[Peer], dict[str, str], Any]:
@@ -155,7 +150,7 @@ def run(ctx: Context) -> dict:
             models, missing, data = train_models(env_id, seed, size, m5p_m)
             unavailable.update(missing)
             for model in models:
-                s = scores(model, data.S_test, data.Q_test)
+                s = q_fidelity(model, data.S_test, data.Q_test)
                 row = rows.setdefault(model.name, {k: [] for k in
                                                    ("mae", "rmse", "agreement", "leaves",
                                                     "fit_seconds", "info")})

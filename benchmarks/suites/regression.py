@@ -20,7 +20,6 @@ measured on the same fold.
 
 from __future__ import annotations
 
-import math
 import time
 import traceback
 from collections.abc import Callable
@@ -29,10 +28,18 @@ from typing import Any
 
 import numpy as np
 from sklearn import datasets
-from sklearn.metrics import mean_squared_error, r2_score
 from sklearn.model_selection import KFold
 
-from .._common import Context, log, markdown_table, mean_std, n_leaves_of, new_figure, summary
+from .._common import (
+    Context,
+    accuracy,
+    log,
+    markdown_table,
+    mean_std,
+    n_leaves_of,
+    new_figure,
+    summary,
+)
 from ..peers import AMF, SingleOutput
 
 
@@ -153,10 +160,9 @@ def bench_fold(X_train: np.ndarray, y_train: np.ndarray, X_test: np.ndarray,
             start = time.perf_counter()
             model.fit(X_train, y_train)
             fit_s = time.perf_counter() - start
-            pred = model.predict(X_test)
-            out[name] = {"r2": float(r2_score(y_test, pred)),
-                         "rmse": float(math.sqrt(mean_squared_error(y_test, pred))),
-                         "n_leaves": n_leaves_of(model), "fit_s": fit_s}
+            acc = accuracy(y_test, model.predict(X_test))
+            out[name] = {"r2": acc["r2"], "rmse": acc["rmse"], "n_leaves": n_leaves_of(model),
+                         "fit_s": fit_s}
             if name in QBSP_LEAVES:
                 leaves[name] = out[name]["n_leaves"]
         except Exception as exc:  # reported in the results and the tables

@@ -45,10 +45,10 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
-from sklearn.metrics import mean_absolute_error, mean_squared_error, r2_score
 
 from .._common import (
     Context,
+    accuracy,
     log,
     markdown_table,
     mean_std,
@@ -172,13 +172,6 @@ def bayes_prediction(X: np.ndarray, n_grid: int = 601) -> np.ndarray:
     post /= post.sum(axis=1, keepdims=True)
     p_step = (post * (X[:, 2:3] > grid[None, :])).sum(axis=1)
     return np.sin(2.0 * X[:, 0] + X[:, 1]) + 0.5 * p_step + 0.3 * X[:, 3]
-
-
-def accuracy(y_true: np.ndarray, y_pred: np.ndarray) -> dict[str, float]:
-    """MAE, RMSE and :math:`R^2`."""
-    return {"mae": float(mean_absolute_error(y_true, y_pred)),
-            "rmse": float(math.sqrt(mean_squared_error(y_true, y_pred))),
-            "r2": float(r2_score(y_true, y_pred))}
 
 
 # ----------------------------------------------------------------------------------- models
