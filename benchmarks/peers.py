@@ -15,7 +15,9 @@ learners get one model per action, all trained on the same transitions.
 * :class:`AMF` - River's ``AMFRegressor`` (aggregated Mondrian forest), features scaled to
   [0, 1] with the training minimum and maximum (or a fixed range), streamed;
 * :class:`QBSP` - :func:`sklearn_qbsp.rl.distillation.default_student` fed with ``partial_fit``
-  in batches of 5,000 (the thesis' protocol).
+  in batches of 5,000 (the thesis' protocol);
+* :class:`ValueGap` - any of the per-action peers fitted instead on the Q-BSP student's
+  targets, the state value and the action gap (:func:`value_gap_targets`).
 
 :func:`viper` is VIPER (Bastani et al., 2018): DAgger with Q-gap-weighted resampling into a
 :class:`sklearn.tree.DecisionTreeClassifier`; it has no Q-values, so it only plays
@@ -603,28 +605,122 @@ class QBSP(Peer):
         return np.asarray(self.model_.predict(S), dtype=np.float64).reshape(len(S), -1)
 
 
+# --------------------------------------------------------------------------------------------
+# The Q-BSP student's targets
+
+
+def value_gap_targets(Q: np.ndarray) -> np.ndarray:
+    """The targets the Q-BSP student fits, as the columns of one array.
+
+    Column 0 is the state value ``V = mean_a Q``; then the gap ``Q_0 - Q_1`` (two actions) or
+    the advantages ``A_a = Q_a - V`` (one column per action otherwise). They are
+    :class:`sklearn_qbsp.DuelingQBSPRegressor`'s own targets, taken from it rather than
+    derived again, so a peer fitted on them differs from the student in the model only.
+
+    Parameters
+    ----------
+    Q : ndarray of shape (n, n_actions)
+        Q-values.
+
+    Returns
+    -------
+    targets : ndarray of shape (n, 2) for two actions, (n, 1 + n_actions) otherwise
+    """
+    from sklearn_qbsp import DuelingQBSPRegressor
+
+    value, advantage = DuelingQBSPRegressor()._targets(np.asarray(Q, dtype=np.float64))
+    return np.column_stack((value, advantage))
+
+
+def q_from_value_gap(targets: np.ndarray, n_actions: int) -> np.ndarray:
+    """Q-values from (predicted) columns of :func:`value_gap_targets`, composed as
+    :meth:`sklearn_qbsp.DuelingQBSPRegressor.predict` composes its trees' predictions.
+
+    Parameters
+    ----------
+    targets : ndarray of shape (n, 2) or (n, 1 + n_actions)
+        ``V`` and the gap, or ``V`` and the advantages.
+    n_actions : int
+        Actions of the Q-values.
+
+    Returns
+    -------
+    Q : ndarray of shape (n, n_actions)
+        ``V + gap / 2`` and ``V - gap / 2`` for two actions, ``V + A_a`` otherwise.
+    """
+    value, advantage = targets[:, :1], targets[:, 1:]
+    if n_actions == 2:
+        advantage = np.column_stack((advantage[:, 0] / 2, -advantage[:, 0] / 2))
+    return value + advantage
+
+
+class ValueGap(Peer):
+    """A peer fitted on the Q-BSP student's targets (``V`` and the action gap) instead of on
+    each action's Q, its predictions composed back into Q-values as the student's are.
+
+    The per-action peers and the Q-BSP student differ in two ways, the model and the
+    parameterisation of Q; fitting a peer on :func:`value_gap_targets` keeps its model and
+    takes the student's parameterisation, so the tables tell the two apart.
+
+    Parameters
+    ----------
+    peer : Peer
+        An unfitted peer with one model per target column (CART, M5P, HTR, AMF); a CART leaf
+        budget is then split across the columns as it is across actions, like the student's
+        across its value and advantage trees.
+    """
+
+    def __init__(self, peer: Peer) -> None:
+        super().__init__()
+        self.peer = peer
+        self.name = f"{peer.name} on (V, gap)"
+
+    def fit(self, S, Q):
+        self.n_actions = Q.shape[1]
+        self.peer.fit(S, value_gap_targets(Q))
+        self.n_leaves, self.fit_seconds = self.peer.n_leaves, self.peer.fit_seconds
+        self.info = {**self.peer.info,
+                     "targets": "columns V = mean_a Q, then Q_0 - Q_1 (two actions) or "
+                     "A_a = Q_a - V; the per-action figures are per column"}
+        return self
+
+    def predict(self, S):
+        return q_from_value_gap(self.peer.predict(S), self.n_actions)
+
+    def close(self):
+        self.peer.close()
+
+
 def fidelity_peers(qbsp_leaves: int, seed: int, m5p_matched: int | None = None,
-                   include: tuple[str, ...] = ("cart", "cart_full", "m5p", "htr", "amf")
-                   ) -> list[Peer]:
+                   include: tuple[str, ...] = ("cart", "cart_full", "m5p", "htr", "amf"),
+                   value_gap: bool = False) -> list[Peer]:
     """The Q-function peers of the fidelity suite, unfitted.
 
     ``qbsp_leaves`` is the Q-BSP student's leaf count (the CART budget); ``m5p_matched`` adds
-    an M5P at that ``-M`` next to the default one.
+    an M5P at that ``-M`` next to the default one; ``value_gap`` follows every peer with the
+    same peer fitted on the student's targets (:class:`ValueGap`).
     """
-    peers: list[Peer] = []
-    if "cart" in include:
-        peers.append(CART(qbsp_leaves, seed))
-    if "cart_full" in include:
-        peers.append(CART(None, seed))
-    if "m5p" in include:
-        peers.append(M5P())
-        if m5p_matched is not None and m5p_matched != 4:
-            peers.append(M5P(m5p_matched))
-    if "htr" in include:
-        peers.append(HTR())
-    if "amf" in include:
-        peers.append(AMF(seed=seed))
-    return peers
+    def made() -> list[Peer]:
+        peers: list[Peer] = []
+        if "cart" in include:
+            peers.append(CART(qbsp_leaves, seed))
+        if "cart_full" in include:
+            peers.append(CART(None, seed))
+        if "m5p" in include:
+            peers.append(M5P())
+            if m5p_matched is not None and m5p_matched != 4:
+                peers.append(M5P(m5p_matched))
+        if "htr" in include:
+            peers.append(HTR())
+        if "amf" in include:
+            peers.append(AMF(seed=seed))
+        return peers
+
+    if not value_gap:
+        return made()
+    # Side by side, each row on Q next to the same model on (V, gap).
+    return [peer for pair in zip(made(), made(), strict=True)
+            for peer in (pair[0], ValueGap(pair[1]))]
 
 
 # --------------------------------------------------------------------------------------------

@@ -143,3 +143,49 @@ def test_transitions_are_consecutive_and_cached(tmp_path, monkeypatch):
     # the test states continue the training stream (one longer draw, uncached, agrees)
     long = data.transitions("CartPole-v1", 0, n_train=80, n_test=1, cache=False)
     np.testing.assert_allclose(long.S_train[60:], S_test)
+
+
+def test_value_gap_targets_and_q_reconstruction_on_a_tiny_example():
+    # two actions: V = mean, gap = Q_0 - Q_1; Q_0 = V + gap / 2, Q_1 = V - gap / 2
+    Q2 = np.array([[3.0, 1.0], [0.0, 2.0]])
+    targets = peers.value_gap_targets(Q2)
+    np.testing.assert_array_equal(targets, [[2.0, 2.0], [1.0, -2.0]])
+    np.testing.assert_array_equal(peers.q_from_value_gap(targets, 2), Q2)
+    # three actions: V and the advantages A_a = Q_a - V; Q_a = V + A_a
+    Q3 = np.array([[3.0, 0.0, 6.0], [1.0, 1.0, 4.0]])
+    targets = peers.value_gap_targets(Q3)
+    np.testing.assert_array_equal(targets, [[3.0, 0.0, -3.0, 3.0], [2.0, -1.0, -1.0, 2.0]])
+    np.testing.assert_array_equal(peers.q_from_value_gap(targets, 3), Q3)
+
+
+def test_value_gap_peer_composes_q_as_the_dueling_student_does():
+    from sklearn_qbsp import DuelingQBSPRegressor
+
+    rng = np.random.default_rng(0)
+    S = rng.uniform(-1, 1, size=(60, 2))
+    for Q in (np.column_stack([S[:, 0], S[:, 0] + np.sign(S[:, 1])]),
+              np.column_stack([S[:, 0], -S[:, 1], S[:, 0] * S[:, 1]])):
+        n_actions = Q.shape[1]
+        # unrestricted CART memorises its targets: the peer returns the training Q exactly
+        peer = peers.ValueGap(peers.CART(None, seed=0)).fit(S, Q)
+        np.testing.assert_allclose(peer.predict(S), Q, atol=1e-12)
+        n_targets = 2 if n_actions == 2 else 1 + n_actions
+        assert len(peer.info["leaves_per_action"]) == n_targets
+        assert peer.n_leaves == sum(peer.info["leaves_per_action"])
+        assert peer.name == "CART (unrestricted) on (V, gap)"
+        # the student's own value and advantage trees, composed by the peers' function
+        student = DuelingQBSPRegressor(2, 2, n_particles=2, random_state=0).fit(S, Q)
+        trees = np.column_stack((student.value_.predict(S), student.advantage_.predict(S)))
+        np.testing.assert_allclose(peers.q_from_value_gap(trees, n_actions),
+                                   student.predict(S), rtol=0, atol=1e-12)
+
+
+def test_fidelity_peers_pair_each_peer_with_its_value_gap_twin():
+    names = [p.name for p in peers.fidelity_peers(44, 0, include=("cart", "htr"),
+                                                  value_gap=True)]
+    assert names == ["CART @ Q-BSP leaves", "CART @ Q-BSP leaves on (V, gap)",
+                     "HTR (River, model leaves)", "HTR (River, model leaves) on (V, gap)"]
+    S, Q = _toy()
+    # the leaf budget is split across V and the gap as it is across the two actions
+    cart = peers.ValueGap(peers.CART(10, seed=0)).fit(S, Q)
+    assert cart.info["leaves_per_action"] == [5, 5] and cart.n_leaves == 10

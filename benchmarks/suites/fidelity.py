@@ -4,9 +4,12 @@ Protocol (the thesis'): the shipped DQN oracle plays; its first ``n_train`` cons
 transitions train every model, the next ``n_test`` test it (:func:`benchmarks.data.transitions`).
 Q-BSP is the package's default student streamed through ``partial_fit`` in batches of 5,000;
 the peers (:mod:`benchmarks.peers`) get the same transitions, one model per action where they
-are single-output learners. Reported per environment, mean ± std over the seeds: MAE and RMSE
-of the Q-values, leaves (summed over per-action models), the share of test states where the
-model's greedy action is the oracle's, and the fit time.
+are single-output learners, and each again fitted on the student's own targets, the state
+value and the action gap (:class:`benchmarks.peers.ValueGap`), so that a row differs from
+Q-BSP either in the model or in the parameterisation of Q, not in both. Reported per
+environment, mean ± std over the seeds: MAE and RMSE of the Q-values, leaves (summed over
+per-action models), the share of test states where the model's greedy action is the
+oracle's, and the fit time.
 """
 
 from __future__ import annotations
@@ -99,15 +102,17 @@ def match_m5p(env_id: str, size: dict[str, Any], target: float, seed: int) -> di
 
 
 def train_models(env_id: str, seed: int, size: dict[str, Any], m5p_m: int | None = None,
-                 include: tuple[str, ...] = ("cart", "cart_full", "m5p", "htr", "amf")
-                 ) -> tuple[list[Peer], dict[str, str], Any]:
+                 include: tuple[str, ...] = ("cart", "cart_full", "m5p", "htr", "amf"),
+                 value_gap: bool = False) -> tuple[list[Peer], dict[str, str], Any]:
     """Q-BSP and the peers trained on the transitions of ``(env_id, seed)``.
+
+    ``value_gap`` adds every peer fitted on the student's (V, gap) targets beside it.
 
     Returns
     -------
     models : list of Peer
         Q-BSP first, then the peers of :func:`benchmarks.peers.fidelity_peers` that could run
-        (with an extra M5P at ``-M m5p_m`` when given).
+        (with an extra M5P at ``-M m5p_m`` when given, and the (V, gap) peers).
     unavailable : dict
         Peer name (or family) to the reason it did not run.
     data : benchmarks.data.Transitions
@@ -116,7 +121,7 @@ def train_models(env_id: str, seed: int, size: dict[str, Any], m5p_m: int | None
     qbsp = fit_qbsp(env_id, seed, size)
     models: list[Peer] = [qbsp]
     unavailable: dict[str, str] = {}
-    for peer in fidelity_peers(qbsp.n_leaves, seed, m5p_m, include):
+    for peer in fidelity_peers(qbsp.n_leaves, seed, m5p_m, include, value_gap):
         start = time.perf_counter()
         try:
             peer.fit(data.S_train, data.Q_train)
@@ -147,7 +152,7 @@ def run(ctx: Context) -> dict:
                 target = qbsp.n_leaves / qbsp.n_actions
                 matched[env_id] = {"seed": seed, **match_m5p(env_id, size, target, seed)}
                 m5p_m = matched[env_id]["min_instances"]
-            models, missing, data = train_models(env_id, seed, size, m5p_m)
+            models, missing, data = train_models(env_id, seed, size, m5p_m, value_gap=True)
             unavailable.update(missing)
             for model in models:
                 s = q_fidelity(model, data.S_test, data.Q_test)
@@ -260,6 +265,13 @@ def notes(size: dict[str, Any], ctx: Context, data: dict[str, Any]) -> str:
         "per action; its leaves are summed over all trees of all actions' forests (the JSON "
         "has per-tree counts); Mondrian trees keep splitting, so its leaf count is of the "
         "order of the stream length per tree.",
+        "- Rows \"on (V, gap)\": the peer above, fitted instead on the Q-BSP student's own "
+        "targets (those of `DuelingQBSPRegressor`): the state value V = mean_a Q and the gap "
+        "Q_0 - Q_1 (two actions) or the advantages A_a = Q_a - V (more actions), one model "
+        "per target; its Q-values are composed as the student's (V ± gap / 2, or V + A_a). "
+        "CART's leaf budget is split across those targets (the M5P -M is the same as above). "
+        "Against the row above only the target changes; against Q-BSP the model (and how it "
+        "learns), not the target.",
         "- Greedy-action agreement: share of test states where the argmax of the model's "
         "Q-values is the oracle's.",
         f"- Thesis rows are {QUOTED}: they cannot be compared number for number with the "
