@@ -1,4 +1,5 @@
-"""Peers of Q-BSP for the fidelity and gameplay suites, behind one interface.
+"""Peers of Q-BSP, behind one interface: the fidelity and gameplay suites' Q-functions, and
+the River and Weka learners of every suite.
 
 Every Q-function peer is a :class:`Peer`: ``fit(S, Q)`` on states (n, d) and the oracle's
 Q-values (n, n_actions), ``predict(S) -> (n, n_actions)`` Q-hat, ``n_leaves`` (the total over
@@ -12,14 +13,20 @@ learners get one model per action, all trained on the same transitions.
 * :class:`HTR` - River's ``HoeffdingTreeRegressor(leaf_prediction="model")``, streamed one
   sample at a time;
 * :class:`AMF` - River's ``AMFRegressor`` (aggregated Mondrian forest), features scaled to
-  [0, 1] with the training minimum and maximum, streamed;
+  [0, 1] with the training minimum and maximum (or a fixed range), streamed;
 * :class:`QBSP` - :func:`sklearn_qbsp.rl.distillation.default_student` fed with ``partial_fit``
-  in batches of 5,000 (the thesis' protocol).
+  in batches of 5,000 (the thesis' protocol);
+* :class:`ValueGap` - any of the per-action peers fitted instead on the Q-BSP student's
+  targets, the state value and the action gap (:func:`value_gap_targets`).
 
 :func:`viper` is VIPER (Bastani et al., 2018): DAgger with Q-gap-weighted resampling into a
 :class:`sklearn.tree.DecisionTreeClassifier`; it has no Q-values, so it only plays
 (:class:`TreePolicy` turns its actions into one-hot "Q-values" for
 :func:`sklearn_qbsp.rl.evaluate_policy`).
+
+The River peers also learn a stream batch by batch (``partial_fit``, conversion to River's
+dicts timed apart), and :class:`SingleOutput` makes any peer a ``fit(X, y)`` regressor: the
+speed, stream and regression suites take their River and Weka models from here.
 
 The peers the package never depends on (Weka, River) are installed by
 ``benchmarks/install_peers.sh``.
@@ -87,6 +94,35 @@ class Peer:
 
     def close(self) -> None:
         """Release external resources (a Java process, temporary files)."""
+
+
+class SingleOutput:
+    """A peer as a single-output regressor, ``fit(X, y)`` and ``predict(X) -> (n,)``, for the
+    suites that benchmark regressors rather than Q-functions.
+
+    Parameters
+    ----------
+    peer : Peer
+        Fitted on ``y`` as a one-action Q.
+    """
+
+    def __init__(self, peer: Peer) -> None:
+        self.peer = peer
+
+    def fit(self, X: np.ndarray, y: np.ndarray) -> SingleOutput:
+        """Fit the peer on the targets ``y`` of shape (n,)."""
+        self.peer.fit(np.asarray(X, dtype=np.float64),
+                      np.asarray(y, dtype=np.float64).reshape(-1, 1))
+        return self
+
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        """Predictions of shape (n,)."""
+        return self.peer.predict(X)[:, 0]
+
+    @property
+    def n_leaves(self) -> int:
+        """The peer's leaves."""
+        return self.peer.n_leaves
 
 
 # --------------------------------------------------------------------------------------------
@@ -374,37 +410,75 @@ def _river():
     return forest, tree
 
 
-def _dicts(S: np.ndarray) -> list[dict[str, float]]:
-    names = [f"x{j}" for j in range(S.shape[1])]
-    return [dict(zip(names, row, strict=True)) for row in S.tolist()]
+def river_rows(X: np.ndarray) -> list[dict[str, float]]:
+    """River feature dicts ``{"x0": ..., "x1": ...}`` of the rows of ``X``."""
+    names = [f"x{j}" for j in range(X.shape[1])]
+    return [dict(zip(names, row, strict=True)) for row in X.tolist()]
 
 
 class _RiverPeer(Peer):
-    """One River regressor per action, streamed in the order of the transitions."""
+    """One River regressor per action, streamed in the order of the transitions.
+
+    ``fit`` starts afresh; ``partial_fit`` goes on from what was learnt, so a stream can be
+    fed batch by batch. ``fit_seconds`` sums only the ``learn_one`` calls and
+    ``convert_seconds`` the conversion of numpy rows to River's dicts, both over every call
+    since the models were made.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.models_: list = []
+        self.convert_seconds = float("nan")
 
     def _make(self):
         raise NotImplementedError
 
-    def _inputs(self, S: np.ndarray) -> np.ndarray:
-        return S
+    def _count(self) -> None:
+        raise NotImplementedError
 
-    def fit(self, S, Q):
+    def _new(self, S: np.ndarray, Q: np.ndarray, whole: bool) -> None:
+        """Fresh models for the columns of ``Q``; ``whole``: ``S`` is the whole training set."""
         self.n_actions = Q.shape[1]
         self.models_ = [self._make() for _ in range(self.n_actions)]
-        rows = _dicts(self._inputs(S))
-        targets = Q.tolist()
+        self.fit_seconds = self.convert_seconds = 0.0
+
+    def inputs(self, S: np.ndarray) -> list[dict[str, float]]:
+        """The rows of ``S`` as the dicts ``learn_one`` and ``predict_one`` take."""
+        return river_rows(S)
+
+    def fit(self, S, Q):
+        self._new(S, Q, whole=True)
+        return self._learn(S, Q)
+
+    def partial_fit(self, S: np.ndarray, Q: np.ndarray) -> _RiverPeer:
+        """Learn the rows of ``(S, Q)`` one at a time after those already learnt."""
+        if not self.models_:
+            self._new(S, Q, whole=False)
+        return self._learn(S, Q)
+
+    def _learn(self, S: np.ndarray, Q: np.ndarray) -> _RiverPeer:
         start = time.perf_counter()
-        for x, q in zip(rows, targets, strict=True):
-            for model, value in zip(self.models_, q, strict=True):
+        rows = self.inputs(S)
+        columns = [Q[:, a].tolist() for a in range(self.n_actions)]
+        converted = time.perf_counter()
+        # Model by model rather than row by row: the models are independent, and the inner
+        # loop is then the bare learn_one loop the speed suite times against Q-BSP.
+        for model, values in zip(self.models_, columns, strict=True):
+            for x, value in zip(rows, values, strict=True):
                 model.learn_one(x, value)
-        self.fit_seconds = time.perf_counter() - start
+        self.fit_seconds += time.perf_counter() - converted
+        self.convert_seconds += converted - start
         self._count()
         return self
 
+    def predict_inputs(self, rows: list[dict[str, float]]) -> np.ndarray:
+        """Predictions (n, n_actions) for rows already converted by :meth:`inputs`."""
+        pred = np.array([[m.predict_one(x) for x in rows] for m in self.models_],
+                        dtype=np.float64)
+        return pred.reshape(self.n_actions, len(rows)).T
+
     def predict(self, S):
-        rows = _dicts(self._inputs(np.atleast_2d(np.asarray(S, dtype=np.float64))))
-        return np.array([[m.predict_one(x) for m in self.models_] for x in rows],
-                        dtype=np.float64).reshape(len(rows), self.n_actions)
+        return self.predict_inputs(self.inputs(np.atleast_2d(np.asarray(S, dtype=np.float64))))
 
 
 class HTR(_RiverPeer):
@@ -426,8 +500,8 @@ class HTR(_RiverPeer):
 
 
 class AMF(_RiverPeer):
-    """River's ``AMFRegressor`` per action, on features scaled to [0, 1] with the training
-    minimum and maximum (test values outside are clipped).
+    """River's ``AMFRegressor`` per action, on features mapped to [0, 1] (values outside the
+    range are clipped), since AMF assumes features in [0, 1].
 
     Parameters
     ----------
@@ -435,14 +509,20 @@ class AMF(_RiverPeer):
         Mondrian trees per forest (River's default).
     seed : int, default=0
         The forests' seed.
+    feature_range : (float, float) or None, default=None
+        The bounds mapped to 0 and 1, the same for every feature: for a stream whose range is
+        not known before it is learnt (``partial_fit`` needs them). None: each feature's
+        minimum and maximum over the training set given to ``fit``.
     """
 
     name = "AMF (River, 10 trees)"
 
-    def __init__(self, n_estimators: int = 10, seed: int = 0) -> None:
+    def __init__(self, n_estimators: int = 10, seed: int = 0,
+                 feature_range: tuple[float, float] | None = None) -> None:
         super().__init__()
         self.n_estimators = n_estimators
         self.seed = seed
+        self.feature_range = feature_range
         if n_estimators != 10:
             self.name = f"AMF (River, {n_estimators} trees)"
 
@@ -450,13 +530,20 @@ class AMF(_RiverPeer):
         forest, _ = _river()
         return forest.AMFRegressor(n_estimators=self.n_estimators, seed=self.seed)
 
-    def fit(self, S, Q):
-        self.low_, high = S.min(axis=0), S.max(axis=0)
-        self.span_ = np.where(high > self.low_, high - self.low_, 1.0)
-        return super().fit(S, Q)
+    def _new(self, S, Q, whole):
+        if self.feature_range is not None:
+            low, high = (np.full(S.shape[1], float(v)) for v in self.feature_range)
+        elif whole:
+            low, high = S.min(axis=0), S.max(axis=0)
+        else:
+            raise ValueError("AMF.partial_fit needs feature_range: the first batch's range "
+                             "is not the stream's")
+        self.low_ = low
+        self.span_ = np.where(high > low, high - low, 1.0)
+        super()._new(S, Q, whole)
 
-    def _inputs(self, S):
-        return np.clip((S - self.low_) / self.span_, 0.0, 1.0)
+    def inputs(self, S):
+        return river_rows(np.clip((S - self.low_) / self.span_, 0.0, 1.0))
 
     def _count(self):
         per_tree = []
@@ -465,8 +552,10 @@ class AMF(_RiverPeer):
             per_tree.append([None if n is None else (int(n) + 1) // 2 for n in nodes])
         known = [n for trees in per_tree for n in trees if n is not None]
         self.n_leaves = int(sum(known))
+        scaling = ("features min-max scaled on the training set" if self.feature_range is None
+                   else f"features mapped from {list(self.feature_range)} to [0, 1]")
         self.info = {"options": f"n_estimators={self.n_estimators}, seed={self.seed}, River "
-                     "defaults otherwise; features min-max scaled on the training set",
+                     f"defaults otherwise; {scaling}",
                      "n_estimators": self.n_estimators,
                      "leaves_per_tree_per_action": per_tree,
                      "mean_leaves_per_tree": float(np.mean(known)) if known else None,
@@ -516,28 +605,122 @@ class QBSP(Peer):
         return np.asarray(self.model_.predict(S), dtype=np.float64).reshape(len(S), -1)
 
 
+# --------------------------------------------------------------------------------------------
+# The Q-BSP student's targets
+
+
+def value_gap_targets(Q: np.ndarray) -> np.ndarray:
+    """The targets the Q-BSP student fits, as the columns of one array.
+
+    Column 0 is the state value ``V = mean_a Q``; then the gap ``Q_0 - Q_1`` (two actions) or
+    the advantages ``A_a = Q_a - V`` (one column per action otherwise). They are
+    :class:`sklearn_qbsp.DuelingQBSPRegressor`'s own targets, taken from it rather than
+    derived again, so a peer fitted on them differs from the student in the model only.
+
+    Parameters
+    ----------
+    Q : ndarray of shape (n, n_actions)
+        Q-values.
+
+    Returns
+    -------
+    targets : ndarray of shape (n, 2) for two actions, (n, 1 + n_actions) otherwise
+    """
+    from sklearn_qbsp import DuelingQBSPRegressor
+
+    value, advantage = DuelingQBSPRegressor()._targets(np.asarray(Q, dtype=np.float64))
+    return np.column_stack((value, advantage))
+
+
+def q_from_value_gap(targets: np.ndarray, n_actions: int) -> np.ndarray:
+    """Q-values from (predicted) columns of :func:`value_gap_targets`, composed as
+    :meth:`sklearn_qbsp.DuelingQBSPRegressor.predict` composes its trees' predictions.
+
+    Parameters
+    ----------
+    targets : ndarray of shape (n, 2) or (n, 1 + n_actions)
+        ``V`` and the gap, or ``V`` and the advantages.
+    n_actions : int
+        Actions of the Q-values.
+
+    Returns
+    -------
+    Q : ndarray of shape (n, n_actions)
+        ``V + gap / 2`` and ``V - gap / 2`` for two actions, ``V + A_a`` otherwise.
+    """
+    value, advantage = targets[:, :1], targets[:, 1:]
+    if n_actions == 2:
+        advantage = np.column_stack((advantage[:, 0] / 2, -advantage[:, 0] / 2))
+    return value + advantage
+
+
+class ValueGap(Peer):
+    """A peer fitted on the Q-BSP student's targets (``V`` and the action gap) instead of on
+    each action's Q, its predictions composed back into Q-values as the student's are.
+
+    The per-action peers and the Q-BSP student differ in two ways, the model and the
+    parameterisation of Q; fitting a peer on :func:`value_gap_targets` keeps its model and
+    takes the student's parameterisation, so the tables tell the two apart.
+
+    Parameters
+    ----------
+    peer : Peer
+        An unfitted peer with one model per target column (CART, M5P, HTR, AMF); a CART leaf
+        budget is then split across the columns as it is across actions, like the student's
+        across its value and advantage trees.
+    """
+
+    def __init__(self, peer: Peer) -> None:
+        super().__init__()
+        self.peer = peer
+        self.name = f"{peer.name} on (V, gap)"
+
+    def fit(self, S, Q):
+        self.n_actions = Q.shape[1]
+        self.peer.fit(S, value_gap_targets(Q))
+        self.n_leaves, self.fit_seconds = self.peer.n_leaves, self.peer.fit_seconds
+        self.info = {**self.peer.info,
+                     "targets": "columns V = mean_a Q, then Q_0 - Q_1 (two actions) or "
+                     "A_a = Q_a - V; the per-action figures are per column"}
+        return self
+
+    def predict(self, S):
+        return q_from_value_gap(self.peer.predict(S), self.n_actions)
+
+    def close(self):
+        self.peer.close()
+
+
 def fidelity_peers(qbsp_leaves: int, seed: int, m5p_matched: int | None = None,
-                   include: tuple[str, ...] = ("cart", "cart_full", "m5p", "htr", "amf")
-                   ) -> list[Peer]:
+                   include: tuple[str, ...] = ("cart", "cart_full", "m5p", "htr", "amf"),
+                   value_gap: bool = False) -> list[Peer]:
     """The Q-function peers of the fidelity suite, unfitted.
 
     ``qbsp_leaves`` is the Q-BSP student's leaf count (the CART budget); ``m5p_matched`` adds
-    an M5P at that ``-M`` next to the default one.
+    an M5P at that ``-M`` next to the default one; ``value_gap`` follows every peer with the
+    same peer fitted on the student's targets (:class:`ValueGap`).
     """
-    peers: list[Peer] = []
-    if "cart" in include:
-        peers.append(CART(qbsp_leaves, seed))
-    if "cart_full" in include:
-        peers.append(CART(None, seed))
-    if "m5p" in include:
-        peers.append(M5P())
-        if m5p_matched is not None and m5p_matched != 4:
-            peers.append(M5P(m5p_matched))
-    if "htr" in include:
-        peers.append(HTR())
-    if "amf" in include:
-        peers.append(AMF(seed=seed))
-    return peers
+    def made() -> list[Peer]:
+        peers: list[Peer] = []
+        if "cart" in include:
+            peers.append(CART(qbsp_leaves, seed))
+        if "cart_full" in include:
+            peers.append(CART(None, seed))
+        if "m5p" in include:
+            peers.append(M5P())
+            if m5p_matched is not None and m5p_matched != 4:
+                peers.append(M5P(m5p_matched))
+        if "htr" in include:
+            peers.append(HTR())
+        if "amf" in include:
+            peers.append(AMF(seed=seed))
+        return peers
+
+    if not value_gap:
+        return made()
+    # Side by side, each row on Q next to the same model on (V, gap).
+    return [peer for pair in zip(made(), made(), strict=True)
+            for peer in (pair[0], ValueGap(pair[1]))]
 
 
 # --------------------------------------------------------------------------------------------

@@ -77,7 +77,32 @@ def test_river_wrappers_stream_and_predict():
     assert len(per_tree) == 2 and all(len(t) == 3 for t in per_tree)
     assert amf.n_leaves == sum(sum(t) for t in per_tree)
     # scaling uses the training range and clips outside it
-    assert amf._inputs(np.array([[1e6, -1e6]])).tolist() == [[1.0, 0.0]]
+    assert amf.inputs(np.array([[1e6, -1e6]])) == [{"x0": 1.0, "x1": 0.0}]
+
+
+def test_river_peers_stream_in_batches_as_fit_does():
+    pytest.importorskip("river")
+    S, Q = _toy(300)
+    whole = peers.HTR().fit(S, Q)
+    batched = peers.HTR()
+    for lo in range(0, len(S), 100):
+        batched.partial_fit(S[lo:lo + 100], Q[lo:lo + 100])
+    np.testing.assert_array_equal(batched.predict(S), whole.predict(S))
+    assert batched.fit_seconds > 0 and batched.convert_seconds > 0
+    # partial_fit cannot know the stream's range from its first batch: it needs fixed bounds
+    with pytest.raises(ValueError, match="feature_range"):
+        peers.AMF(n_estimators=2).partial_fit(S, Q)
+    fixed = peers.AMF(n_estimators=2, feature_range=(-4.0, 4.0)).partial_fit(S, Q)
+    assert fixed.inputs(np.array([[0.0, 8.0]])) == [{"x0": 0.5, "x1": 1.0}]
+    assert fixed.predict(S[:5]).shape == (5, 2)
+
+
+def test_single_output_fits_a_peer_on_one_target():
+    S, Q = _toy()
+    model = peers.SingleOutput(peers.CART(8, seed=0)).fit(S, Q[:, 0])
+    assert model.predict(S).shape == (len(S),) and model.n_leaves == 8
+    np.testing.assert_array_equal(
+        model.predict(S), peers.CART(8, seed=0).fit(S, Q[:, :1]).predict(S)[:, 0])
 
 
 def test_viper_returns_a_tree_that_plays():
@@ -118,3 +143,49 @@ def test_transitions_are_consecutive_and_cached(tmp_path, monkeypatch):
     # the test states continue the training stream (one longer draw, uncached, agrees)
     long = data.transitions("CartPole-v1", 0, n_train=80, n_test=1, cache=False)
     np.testing.assert_allclose(long.S_train[60:], S_test)
+
+
+def test_value_gap_targets_and_q_reconstruction_on_a_tiny_example():
+    # two actions: V = mean, gap = Q_0 - Q_1; Q_0 = V + gap / 2, Q_1 = V - gap / 2
+    Q2 = np.array([[3.0, 1.0], [0.0, 2.0]])
+    targets = peers.value_gap_targets(Q2)
+    np.testing.assert_array_equal(targets, [[2.0, 2.0], [1.0, -2.0]])
+    np.testing.assert_array_equal(peers.q_from_value_gap(targets, 2), Q2)
+    # three actions: V and the advantages A_a = Q_a - V; Q_a = V + A_a
+    Q3 = np.array([[3.0, 0.0, 6.0], [1.0, 1.0, 4.0]])
+    targets = peers.value_gap_targets(Q3)
+    np.testing.assert_array_equal(targets, [[3.0, 0.0, -3.0, 3.0], [2.0, -1.0, -1.0, 2.0]])
+    np.testing.assert_array_equal(peers.q_from_value_gap(targets, 3), Q3)
+
+
+def test_value_gap_peer_composes_q_as_the_dueling_student_does():
+    from sklearn_qbsp import DuelingQBSPRegressor
+
+    rng = np.random.default_rng(0)
+    S = rng.uniform(-1, 1, size=(60, 2))
+    for Q in (np.column_stack([S[:, 0], S[:, 0] + np.sign(S[:, 1])]),
+              np.column_stack([S[:, 0], -S[:, 1], S[:, 0] * S[:, 1]])):
+        n_actions = Q.shape[1]
+        # unrestricted CART memorises its targets: the peer returns the training Q exactly
+        peer = peers.ValueGap(peers.CART(None, seed=0)).fit(S, Q)
+        np.testing.assert_allclose(peer.predict(S), Q, atol=1e-12)
+        n_targets = 2 if n_actions == 2 else 1 + n_actions
+        assert len(peer.info["leaves_per_action"]) == n_targets
+        assert peer.n_leaves == sum(peer.info["leaves_per_action"])
+        assert peer.name == "CART (unrestricted) on (V, gap)"
+        # the student's own value and advantage trees, composed by the peers' function
+        student = DuelingQBSPRegressor(2, 2, n_particles=2, random_state=0).fit(S, Q)
+        trees = np.column_stack((student.value_.predict(S), student.advantage_.predict(S)))
+        np.testing.assert_allclose(peers.q_from_value_gap(trees, n_actions),
+                                   student.predict(S), rtol=0, atol=1e-12)
+
+
+def test_fidelity_peers_pair_each_peer_with_its_value_gap_twin():
+    names = [p.name for p in peers.fidelity_peers(44, 0, include=("cart", "htr"),
+                                                  value_gap=True)]
+    assert names == ["CART @ Q-BSP leaves", "CART @ Q-BSP leaves on (V, gap)",
+                     "HTR (River, model leaves)", "HTR (River, model leaves) on (V, gap)"]
+    S, Q = _toy()
+    # the leaf budget is split across V and the gap as it is across the two actions
+    cart = peers.ValueGap(peers.CART(10, seed=0)).fit(S, Q)
+    assert cart.info["leaves_per_action"] == [5, 5] and cart.n_leaves == 10

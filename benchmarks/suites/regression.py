@@ -20,7 +20,6 @@ measured on the same fold.
 
 from __future__ import annotations
 
-import math
 import time
 import traceback
 from collections.abc import Callable
@@ -29,10 +28,19 @@ from typing import Any
 
 import numpy as np
 from sklearn import datasets
-from sklearn.metrics import mean_squared_error, r2_score
 from sklearn.model_selection import KFold
 
-from .._common import Context, log, markdown_table, mean_std, n_leaves_of, new_figure, summary
+from .._common import (
+    Context,
+    accuracy,
+    log,
+    markdown_table,
+    mean_std,
+    n_leaves_of,
+    new_figure,
+    summary,
+)
+from ..peers import AMF, SingleOutput
 
 
 @dataclass(frozen=True)
@@ -103,35 +111,6 @@ MODELS = {
 QBSP_LEAVES = {"qbsp_8": 8, "qbsp": 32, "qbsp_64": 64}
 
 
-class AMFModel:
-    """River's ``AMFRegressor`` behind ``fit`` / ``predict``: one pass of ``learn_one``.
-
-    Features are mapped to [0, 1] with the training rows' minimum and maximum (test values
-    outside are clipped), since AMF assumes features in [0, 1].
-    """
-
-    def __init__(self, seed: int) -> None:
-        self.seed = seed
-
-    def _dicts(self, X: np.ndarray) -> list[dict[str, float]]:
-        Z = np.clip((X - self.low_) / self.span_, 0.0, 1.0)
-        return [{f"x{j}": v for j, v in enumerate(row)} for row in Z.tolist()]
-
-    def fit(self, X: np.ndarray, y: np.ndarray) -> AMFModel:
-        from river import forest
-
-        self.low_ = X.min(axis=0)
-        span = X.max(axis=0) - self.low_
-        self.span_ = np.where(span > 0, span, 1.0)
-        self.model_ = forest.AMFRegressor(seed=self.seed)
-        for row, value in zip(self._dicts(X), y.tolist(), strict=True):
-            self.model_.learn_one(row, value)
-        return self
-
-    def predict(self, X: np.ndarray) -> np.ndarray:
-        return np.array([self.model_.predict_one(row) for row in self._dicts(X)])
-
-
 def make_model(name: str, seed: int, leaves: dict[str, int]) -> Any:
     """A fresh model ``name`` (a key of :data:`MODELS`); ``leaves`` holds the Q-BSP leaves."""
     from sklearn.ensemble import ExtraTreesRegressor, RandomForestRegressor
@@ -153,7 +132,7 @@ def make_model(name: str, seed: int, leaves: dict[str, int]) -> Any:
     if name == "et":
         return ExtraTreesRegressor(n_estimators=100, n_jobs=1, random_state=seed)
     if name == "amf":
-        return AMFModel(seed)
+        return SingleOutput(AMF(seed=seed))
     raise ValueError(f"unknown model {name!r}")
 
 
@@ -181,10 +160,9 @@ def bench_fold(X_train: np.ndarray, y_train: np.ndarray, X_test: np.ndarray,
             start = time.perf_counter()
             model.fit(X_train, y_train)
             fit_s = time.perf_counter() - start
-            pred = model.predict(X_test)
-            out[name] = {"r2": float(r2_score(y_test, pred)),
-                         "rmse": float(math.sqrt(mean_squared_error(y_test, pred))),
-                         "n_leaves": n_leaves_of(model), "fit_s": fit_s}
+            acc = accuracy(y_test, model.predict(X_test))
+            out[name] = {"r2": acc["r2"], "rmse": acc["rmse"], "n_leaves": n_leaves_of(model),
+                         "fit_s": fit_s}
             if name in QBSP_LEAVES:
                 leaves[name] = out[name]["n_leaves"]
         except Exception as exc:  # reported in the results and the tables
