@@ -27,10 +27,7 @@ from ..data import ENVS, transitions
 from ..peers import M5P, QBSP, Peer, PeerUnavailable, fidelity_peers, weka_version
 
 #: Sizes of a full and of a ``--quick`` run.
-#: ``single_seed`` environments use the first seed only: Acrobot's six features give 15 pairs,
-#: and its student's ``partial_fit`` takes minutes per batch (see the suite's notes).
-FULL = {"envs": ENVS, "n_train": 30_000, "n_test": 10_000, "batch": 5000, "match_m5p": True,
-        "single_seed": ("Acrobot-v1",)}
+FULL = {"envs": ENVS, "n_train": 30_000, "n_test": 10_000, "batch": 5000, "match_m5p": True}
 QUICK = {"envs": ("CartPole-v1",), "n_train": 5_000, "n_test": 2_000, "batch": 2500,
          "match_m5p": False}
 
@@ -145,7 +142,7 @@ def run(ctx: Context) -> dict:
         rows: dict[str, dict[str, list]] = {}
         unavailable: dict[str, str] = {}
         m5p_m = None
-        for seed in ctx.seeds[:1] if env_id in size.get("single_seed", ()) else ctx.seeds:
+        for seed in ctx.seeds:
             log(f"fidelity: {env_id} seed {seed}")
             if m5p_m is None and size["match_m5p"] and weka_version() is not None:
                 qbsp = fit_qbsp(env_id, seed, size)
@@ -276,9 +273,7 @@ def notes(size: dict[str, Any], ctx: Context, data: dict[str, Any]) -> str:
         "Q-values is the oracle's.",
         f"- Thesis rows are {QUOTED}: they cannot be compared number for number with the "
         "measured rows, only in their ordering and leaf counts.",
-        "- Mean ± sample std over seeds " + ", ".join(map(str, ctx.seeds))
-        + "".join(f"; {e}: seed {ctx.seeds[0]} only (its student is slow to stream)"
-                  for e in size.get("single_seed", ()) if e in size["envs"]) + ".",
+        "- Mean ± sample std over seeds " + ", ".join(map(str, ctx.seeds)) + ".",
     ]
     skipped = [e for e in ENVS if e not in size["envs"]]
     if ctx.quick:

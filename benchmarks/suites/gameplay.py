@@ -23,16 +23,15 @@ from ..peers import QBSP, TreePolicy, viper, weka_version
 from . import fidelity
 
 #: Sizes of a full and of a ``--quick`` run. ``distill`` and ``viper`` get ``iterations`` and
-#: ``batch`` (the package's defaults in full mode); ``single_seed`` environments use only the
-#: first seed (Acrobot's distillation takes about 20 minutes per seed on 2 busy cores).
+#: ``batch`` (the package's defaults in full mode).
 FULL = {"envs": ENVS, "episodes": 100, "iterations": 8, "batch": 5000, "test_size": 10_000,
-        "select_episodes": 20, "single_seed": ("Acrobot-v1",),
+        "select_episodes": 20,
         "fidelity": fidelity.FULL, "m5p_matched": True,
         "cart_sweep": (8, 16, 32, 64, 128, 256, 1024), "viper_sweep": (8, 128),
         "viper_sweep_envs": ("CartPole-v1", "MountainCar-v0"),
         "qbsp_sweep": {"CartPole-v1": ((4, 4), (8, 8))}}
 QUICK = {"envs": ("CartPole-v1",), "episodes": 10, "iterations": 2, "batch": 2000,
-         "test_size": 1000, "select_episodes": 5, "single_seed": (),
+         "test_size": 1000, "select_episodes": 5,
          "fidelity": fidelity.QUICK, "m5p_matched": False,
          "cart_sweep": (8, 32), "viper_sweep": (), "viper_sweep_envs": (), "qbsp_sweep": {}}
 #: Episode cap of the thesis' CartPole; CartPole is also evaluated at it.
@@ -86,12 +85,11 @@ def run(ctx: Context) -> dict:
     ctx.extra_stamp["weka"] = weka_version()
     envs: dict[str, Any] = {}
     for env_id in ctx.pick_envs(size["envs"]):
-        seeds = ctx.seeds[:1] if env_id in size["single_seed"] else ctx.seeds
         rows: dict[str, dict] = {}
         sweeps: dict[str, list] = {"CART": [], "VIPER": [], "Q-BSP": []}
         unavailable: dict[str, str] = {}
         m5p_m = None
-        for seed in seeds:
+        for seed in ctx.seeds:
             log(f"gameplay: {env_id} seed {seed}: oracle")
             _record(rows, ORACLE, play(env_id, load_oracle(env_id), size, seed), None)
             start = time.perf_counter()
@@ -130,10 +128,10 @@ def run(ctx: Context) -> dict:
                 _record(rows, name, play(env_id, model, size, seed), int(model.n_leaves),
                         {"fit_seconds": model.fit_seconds})
                 model.close()
-            if seed == seeds[0]:
+            if seed == ctx.seeds[0]:
                 sweeps.update(sweep(env_id, seed, size, data, n_actions,
                                     DuelingQBSPRegressor, distill))
-        envs[env_id] = {"seeds": list(seeds), "models": rows, "sweeps": sweeps,
+        envs[env_id] = {"seeds": list(ctx.seeds), "models": rows, "sweeps": sweeps,
                         "unavailable": unavailable,
                         "summary": {n: {k: summary(r[k]) for k in ("mean", "mean_cap200",
                                                                      "leaves")}
@@ -215,7 +213,6 @@ def thesis_table() -> str:
 
 def notes(size: dict[str, Any], envs: dict[str, Any], ctx: Context) -> str:
     """Protocol and caveats."""
-    single = [e for e in size["single_seed"] if e in envs]
     lines = [
         f"- APER: mean return over {size['episodes']} greedy episodes per seed (episode seeds "
         "10,000,000 + 1,000 seed + k, used by no model to pick an iterate); mean ± sample std "
@@ -234,9 +231,6 @@ def notes(size: dict[str, Any], envs: dict[str, Any], ctx: Context) -> str:
         "their predicted Q-values. Leaves are summed over per-action models (AMF: over all "
         "trees of all forests).",
     ]
-    if single:
-        lines.append(f"- {', '.join(single)}: first seed only (distillation takes about 20 "
-                     "minutes per seed on 2 cores).")
     if not ctx.quick:
         lines.append("- Leaf sweeps (plot only, first seed): CART at total budgets "
                      f"{', '.join(map(str, size['cart_sweep']))}; VIPER at "

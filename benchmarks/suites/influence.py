@@ -10,7 +10,7 @@ of the seed-averaged relative importance and the mean +- std over seeds; the the
 (GI, MDA, IG of its own DQN and QBSP forest) are quoted beside them. Rank agreement between
 tree and network is Spearman's rho per seed, averaged.
 
-Acrobot-v1 gets the first seed only (its student is several times slower to fit). Each
+Every environment gets every seed. Each
 environment and seed is cached in ``benchmarks/.cache`` under the package's source digest, so
 a stopped run resumes. Quick mode: CartPole-v1 only, 10,000 training and 2,000 test
 transitions, 3 permutations.
@@ -45,9 +45,8 @@ THESIS = {
         "velocity": ((2, 0.216), (2, 0.479), (2, 0.47)),
     },
 }
-#: Environments of a full run and how many of the run's seeds each gets: Acrobot's six
-#: features (15 pairs) make its student several times slower to fit, so it gets one seed.
-FULL_ENVS = {"CartPole-v1": None, "MountainCar-v0": None, "Acrobot-v1": 1}
+#: Environments of a full run and how many of the run's seeds each gets (None: all).
+FULL_ENVS = {"CartPole-v1": None, "MountainCar-v0": None, "Acrobot-v1": None}
 BATCH = 5000
 
 
