@@ -81,7 +81,7 @@ def _check_student(saved: dict, path: str) -> None:
 
 def _distill(args) -> None:
     _check_at_least(args, iterations=1, batch_size=1, eval_episodes=0, episodes=1, max_steps=1,
-                    seed=0)
+                    seed=0, n_envs=1)
     from . import persist
     from .export import export_text
     from .rl import distill
@@ -100,7 +100,8 @@ def _distill(args) -> None:
     env.close()
     model, history = distill(args.env, oracle, iterations=args.iterations,
                              batch_size=args.batch_size, eval_episodes=args.eval_episodes,
-                             max_episode_steps=args.max_steps, seed=args.seed)
+                             max_episode_steps=args.max_steps, seed=args.seed,
+                             **({} if args.n_envs is None else {"n_envs": args.n_envs}))
     print(f"\n{'iter':>4} {'acting':>7} {'samples':>8} {'MAE':>8} {'RMSE':>8} {'agree':>6} "
           f"{'leaves':>6} {'return':>14}")
     for h in history:
@@ -375,6 +376,9 @@ def parser() -> argparse.ArgumentParser:
     d.add_argument("--max-steps", type=int, default=None,
                    help="episode cap; none: the environment's own")
     d.add_argument("--seed", type=int, default=0, help="seeds the rollouts and the student")
+    d.add_argument("--n-envs", type=int, default=None,
+                   help="environments played at once by the rollouts and evaluations; none: "
+                   "the library's default")
     d.add_argument("--out", default="qbsp-output", help="directory of the saved files")
 
     e = command("evaluate", "play a saved student", _evaluate)

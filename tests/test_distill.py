@@ -9,8 +9,13 @@ pytest.importorskip("gymnasium")
 from sklearn_qbsp import DuelingQBSPRegressor, QBSPRegressor, persist
 from sklearn_qbsp.cli import main
 from sklearn_qbsp.rl.distillation import default_student, distill, q_gap_weights
+from sklearn_qbsp.rl.envs import make_env
 from sklearn_qbsp.rl.oracle import load_oracle
 from sklearn_qbsp.rl.rollouts import RolloutStream
+
+
+def _push_left(states):
+    return np.tile([1.0, 0.0], (len(states), 1))
 
 
 def test_rollouts_are_reproducible_and_labelled_by_the_oracle():
@@ -21,11 +26,58 @@ def test_rollouts_are_reproducible_and_labelled_by_the_oracle():
     np.testing.assert_allclose(a.Q, oracle(a.S))
     assert a.S.shape == (600, 4) and a.Q.shape == (600, 2)
     # The shipped oracle balances the pole for the whole first episode, which ends in the batch.
-    assert b.returns[:1] == [500.0]
+    assert RolloutStream("CartPole-v1", oracle, seed=3, n_envs=1).batch(600).returns[:1] \
+        == [500.0]
     # A student that always pushes left fails fast: many short episodes in the batch.
-    left = RolloutStream("CartPole-v1", oracle, seed=3).batch(
-        600, student=lambda s: np.tile([1.0, 0.0], (len(s), 1)), beta=0.0)
+    left = RolloutStream("CartPole-v1", oracle, seed=3).batch(600, student=_push_left, beta=0.0)
     assert len(left.returns) > 10 and max(left.returns) < 30
+    # Same seed, same calls: same batches, also with the DAgger mixture's coin flips.
+    mixed = [RolloutStream("CartPole-v1", oracle, seed=5, n_envs=4).batch(300, _push_left, 0.5)
+             for _ in range(2)]
+    np.testing.assert_array_equal(mixed[0].S, mixed[1].S)
+    assert mixed[0].returns == mixed[1].returns
+
+
+def test_one_environment_rolls_out_like_a_plain_loop():
+    """Episodes seeded seed, seed + 1, ...; the terminal state of an episode is not a
+    transition, and neither is the step a vector env would spend resetting it."""
+    oracle = load_oracle("CartPole-v1")
+    batch = RolloutStream("CartPole-v1", oracle, seed=3, n_envs=1).batch(
+        100, student=_push_left, beta=0.0)
+    env = make_env("CartPole-v1")
+    states, returns, episode = [], [], 0
+    state, _ = env.reset(seed=3)
+    while len(states) < 100:
+        states.append(state)
+        state, _, terminated, truncated, _ = env.step(0)
+        if terminated or truncated:
+            returns.append(float(len(states) - sum(returns)))
+            episode += 1
+            state, _ = env.reset(seed=3 + episode)
+    np.testing.assert_array_equal(batch.S, np.array(states, dtype=np.float64))
+    assert batch.returns == returns
+
+
+def test_vector_rollouts_record_no_terminal_state_and_do_not_depend_on_batch_cuts():
+    oracle = load_oracle("CartPole-v1")
+    left = RolloutStream("CartPole-v1", oracle, seed=0, n_envs=4).batch(
+        400, student=_push_left, beta=0.0)
+    # CartPole ends an episode when the pole passes 12 degrees: a recorded terminal state (or
+    # the repeat of one a next-step autoreset would give) lies beyond it.
+    assert np.abs(left.S[:, 2]).max() < 12 * np.pi / 180
+    # One reward per step: the finished episodes account for all but the running ones' steps.
+    assert 400 - 4 * 30 < sum(left.returns) <= 400 and len(left.returns) > 30
+    whole = RolloutStream("CartPole-v1", oracle, seed=0, n_envs=3).batch(400)
+    cut = RolloutStream("CartPole-v1", oracle, seed=0, n_envs=3)
+    parts = [cut.batch(250), cut.batch(150)]
+    np.testing.assert_array_equal(whole.S, np.vstack([p.S for p in parts]))
+    np.testing.assert_array_equal(whole.Q, np.vstack([p.Q for p in parts]))
+
+
+@pytest.mark.parametrize("n_envs", [0, -2, 2.5, True, "4"])
+def test_bad_n_envs_are_refused(n_envs):
+    with pytest.raises(ValueError, match="n_envs must be an integer >= 1"):
+        RolloutStream("CartPole-v1", load_oracle("CartPole-v1"), n_envs=n_envs)
 
 
 def test_dueling_regressor_keeps_the_greedy_action_where_per_action_trees_lose_it():

@@ -142,6 +142,32 @@ def test_evaluate_policy_accepts_regressors_and_callables():
     assert capped <= 200
 
 
+def _balance(states):
+    """A fixed policy (push the way the pole falls) whose CartPole episodes last 168 to 278
+    steps from seeds 11-17, so that they end at different steps of a vector env."""
+    push_right = states[:, 3] > 0
+    return np.column_stack([~push_right, push_right]).astype(float)
+
+
+def test_evaluate_policy_plays_each_episode_from_its_seed_for_any_n_envs():
+    returns = []
+    for episode in range(7):
+        env = gym.make("CartPole-v1", max_episode_steps=300)
+        state, _ = env.reset(seed=11 + episode)
+        done, total = False, 0.0
+        while not done:
+            state, reward, terminated, truncated, _ = env.step(int(_balance(state[None])[0, 1]))
+            total, done = total + reward, terminated or truncated
+        returns.append(total)
+    assert len(set(returns)) > 2
+    expected = (np.mean(returns), np.std(returns))
+    for n_envs in (1, 3, 7, 16):
+        assert evaluate_policy("CartPole-v1", _balance, n_episodes=7, seed=11,
+                               max_episode_steps=300, n_envs=n_envs) == pytest.approx(expected)
+    with pytest.raises(ValueError, match="n_envs must be an integer >= 1, got 0"):
+        evaluate_policy("CartPole-v1", _balance, n_episodes=2, n_envs=0)
+
+
 def test_evaluate_policy_rejects_bad_environments_and_policies():
     with pytest.raises(ValueError, match=r"Pendulum-v1 has Box actions; .*Discrete"):
         evaluate_policy("Pendulum-v1", lambda X: np.zeros((len(X), 1)), n_episodes=1)

@@ -10,7 +10,7 @@ import numpy as np
 from ..dueling import DuelingQBSPRegressor
 from .evaluate import evaluate_policy
 from .oracle import as_oracle
-from .rollouts import RolloutStream
+from .rollouts import N_ENVS, RolloutStream
 
 #: The default student's leaf budget per action: 2 x 22 = 44 for CartPole (the thesis' tree
 #: had 45) and 3 x 22 = 66 for MountainCar (thesis: 68), shared evenly by its trees.
@@ -76,7 +76,7 @@ def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
             batch_size: int = 5000, acting: str = "dagger", beta: float = 0.8,
             weight_by_gap: bool = True, test_size: int = 10_000, eval_episodes: int = 20,
             max_episode_steps: int | None = None, keep_best: bool = True, seed: int = 0,
-            progress: bool = True):
+            progress: bool = True, n_envs: int = N_ENVS):
     """Distil an oracle's Q-function into ``estimator`` by playing ``env_id``.
 
     Each iteration plays ``batch_size`` steps, labels every visited state with the oracle's
@@ -118,6 +118,10 @@ def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
         Seeds the rollouts, the evaluation episodes and the default student.
     progress : bool, default=True
         Show a progress bar (tqdm) with each iteration's figures.
+    n_envs : int, default=N_ENVS
+        Copies of the environment the rollouts and the evaluations play at once (see
+        :class:`~sklearn_qbsp.rl.rollouts.RolloutStream`); the evaluations' returns do not
+        depend on it, the batches do.
 
     Returns
     -------
@@ -129,10 +133,11 @@ def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
     if acting not in ("dagger", "oracle", "student"):
         raise ValueError(f"acting must be 'dagger', 'oracle' or 'student', got {acting!r}")
     teacher = as_oracle(env_id if oracle is None else oracle)
-    train = RolloutStream(env_id, teacher, seed=seed, max_episode_steps=max_episode_steps)
+    train = RolloutStream(env_id, teacher, seed=seed, max_episode_steps=max_episode_steps,
+                          n_envs=n_envs)
     test = RolloutStream(env_id, teacher, seed=seed + 1_000_000,
-                         max_episode_steps=max_episode_steps).batch(test_size)
-    student = default_student(int(train.env.action_space.n), seed) if estimator is None \
+                         max_episode_steps=max_episode_steps, n_envs=n_envs).batch(test_size)
+    student = default_student(train.n_actions, seed) if estimator is None \
         else estimator
     history: list[dict] = []
     best, best_key = student, None
@@ -147,7 +152,8 @@ def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
         scores = fidelity(student, test.S, test.Q)
         mean_ret, std_ret = (evaluate_policy(env_id, student, n_episodes=eval_episodes,
                                              seed=seed + 2_000_000,
-                                             max_episode_steps=max_episode_steps)
+                                             max_episode_steps=max_episode_steps,
+                                             n_envs=n_envs)
                              if eval_episodes else (np.nan, np.nan))
         record = Iteration(it, mode, (it + 1) * batch_size, scores["mae"], scores["rmse"],
                            scores["agreement"], int(student.get_n_leaves()), float(mean_ret),

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .envs import checked_q_values, make_env, q_function_name
+from .envs import checked_q_values, q_function_name
+from .rollouts import N_ENVS, SeededEpisodes, check_n_envs
 
 
 def _q_function(policy):
@@ -24,12 +25,15 @@ def _q_function(policy):
 
 
 def evaluate_policy(env_id: str, policy, n_episodes: int = 100, seed: int = 0,
-                    max_episode_steps: int | None = None) -> tuple[float, float]:
+                    max_episode_steps: int | None = None,
+                    n_envs: int = N_ENVS) -> tuple[float, float]:
     """Mean and standard deviation of the return of the greedy policy of a Q-function.
 
-    The episodes run in lockstep: at every step the policy is evaluated once on the states
-    of all unfinished episodes, so a regressor's ``predict`` is called on batches. Each
-    episode has its own environment, so the result is the same as playing them one by one.
+    ``n_envs`` episodes run at once on gymnasium's vector API: at every step the policy is
+    evaluated once on the states of all of them, so a regressor's ``predict`` is called on
+    batches. Episode ``i`` starts from ``reset(seed=seed + i)`` whichever copy of the
+    environment plays it, so the result is the same as playing the episodes one by one, for
+    any ``n_envs``.
 
     Parameters
     ----------
@@ -46,6 +50,8 @@ def evaluate_policy(env_id: str, policy, n_episodes: int = 100, seed: int = 0,
     max_episode_steps : int or None, default=None
         Episode cap through gymnasium's ``TimeLimit`` (e.g. 200 for the thesis' CartPole);
         None keeps the environment's own cap.
+    n_envs : int, default=N_ENVS
+        Episodes played at once (at most ``n_episodes``); changes the speed, not the result.
 
     Returns
     -------
@@ -60,27 +66,29 @@ def evaluate_policy(env_id: str, policy, n_episodes: int = 100, seed: int = 0,
         For an unknown environment, one that does not have Box observations and Discrete
         actions, or a policy whose Q-values do not have shape (n, n_actions) or are NaN,
         infinite or huge (see :func:`~sklearn_qbsp.rl.envs.checked_q_values`): a return
-        played on such values would mean nothing.
+        played on such values would mean nothing; and for ``n_envs`` that is not an integer
+        >= 1.
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
+    n_envs = min(check_n_envs(n_envs), n_episodes)
     q_function = _q_function(policy)
     source = f"policy {q_function_name(q_function)}"
-    envs = [make_env(env_id, max_episode_steps) for _ in range(n_episodes)]
-    n_actions = int(envs[0].action_space.n)
-    states = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(envs)])
-    states = states.astype(np.float64)
-    returns = np.zeros(n_episodes)
-    running = np.ones(n_episodes, dtype=bool)
-    while running.any():
-        idx = np.flatnonzero(running)
-        q_values = checked_q_values(q_function(states[idx]), idx.size, n_actions, source,
-                                    env_id)
-        for i, action in zip(idx, q_values.argmax(axis=1), strict=True):
-            state, reward, terminated, truncated, _ = envs[i].step(int(action))
-            states[i] = state
-            returns[i] += reward
-            if terminated or truncated:
-                running[i] = False
-                envs[i].close()
+    episodes = SeededEpisodes(env_id, n_envs, seed, max_episode_steps)
+    n_actions = int(episodes.envs.single_action_space.n)
+    returns = np.full(n_episodes, np.nan)
+    try:
+        while np.isnan(returns).any():
+            # Copies past the last episode keep stepping (a vector env steps all of them)
+            # but are not asked about: their episodes are not counted.
+            wanted = episodes.episode < n_episodes
+            actions = np.zeros(n_envs, dtype=np.int64)
+            q_values = checked_q_values(q_function(episodes.states[wanted]), int(wanted.sum()),
+                                        n_actions, source, env_id)
+            actions[wanted] = q_values.argmax(axis=1)
+            ended, ended_returns = episodes.step(actions)
+            counted = ended < n_episodes
+            returns[ended[counted]] = ended_returns[counted]
+    finally:
+        episodes.close()
     return float(returns.mean()), float(returns.std())
