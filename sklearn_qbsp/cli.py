@@ -377,7 +377,7 @@ def parser() -> argparse.ArgumentParser:
                    help="episode cap; none: the environment's own")
     d.add_argument("--seed", type=int, default=0, help="seeds the rollouts and the student")
     d.add_argument("--n-envs", type=int, default=None,
-                   help="environments played at once by the rollouts and evaluations; none: "
+                   help="environments the rollouts play at once; none: "
                    "the library's default")
     d.add_argument("--out", default="qbsp-output", help="directory of the saved files")
 

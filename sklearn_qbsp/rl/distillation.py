@@ -119,9 +119,9 @@ def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
     progress : bool, default=True
         Show a progress bar (tqdm) with each iteration's figures.
     n_envs : int, default=N_ENVS
-        Copies of the environment the rollouts and the evaluations play at once (see
-        :class:`~sklearn_qbsp.rl.rollouts.RolloutStream`); the evaluations' returns do not
-        depend on it, the batches do.
+        Copies of the environment the rollouts play at once (see
+        :class:`~sklearn_qbsp.rl.rollouts.RolloutStream`); the batches depend on it. The
+        evaluations play all their episodes at once whatever it is.
 
     Returns
     -------
@@ -152,8 +152,7 @@ def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
         scores = fidelity(student, test.S, test.Q)
         mean_ret, std_ret = (evaluate_policy(env_id, student, n_episodes=eval_episodes,
                                              seed=seed + 2_000_000,
-                                             max_episode_steps=max_episode_steps,
-                                             n_envs=n_envs)
+                                             max_episode_steps=max_episode_steps)
                              if eval_episodes else (np.nan, np.nan))
         record = Iteration(it, mode, (it + 1) * batch_size, scores["mae"], scores["rmse"],
                            scores["agreement"], int(student.get_n_leaves()), float(mean_ret),

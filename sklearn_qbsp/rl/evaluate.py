@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from .envs import checked_q_values, q_function_name
-from .rollouts import N_ENVS, SeededEpisodes, check_n_envs
+from .rollouts import SeededEpisodes, check_n_envs
 
 
 def _q_function(policy):
@@ -26,7 +26,7 @@ def _q_function(policy):
 
 def evaluate_policy(env_id: str, policy, n_episodes: int = 100, seed: int = 0,
                     max_episode_steps: int | None = None,
-                    n_envs: int = N_ENVS) -> tuple[float, float]:
+                    n_envs: int | None = None) -> tuple[float, float]:
     """Mean and standard deviation of the return of the greedy policy of a Q-function.
 
     ``n_envs`` episodes run at once on gymnasium's vector API: at every step the policy is
@@ -50,8 +50,11 @@ def evaluate_policy(env_id: str, policy, n_episodes: int = 100, seed: int = 0,
     max_episode_steps : int or None, default=None
         Episode cap through gymnasium's ``TimeLimit`` (e.g. 200 for the thesis' CartPole);
         None keeps the environment's own cap.
-    n_envs : int, default=N_ENVS
-        Episodes played at once (at most ``n_episodes``); changes the speed, not the result.
+    n_envs : int or None, default=None
+        Episodes played at once (at most ``n_episodes``); changes the speed and memory, not
+        the result. None plays all of them at once: an episode that ends early leaves its
+        copy idle, but fewer copies mean more policy calls, and on CartPole-v1 with the
+        shipped oracle 20 episodes took 0.31 s on 20 copies and 0.63 s on 16.
 
     Returns
     -------
@@ -71,7 +74,7 @@ def evaluate_policy(env_id: str, policy, n_episodes: int = 100, seed: int = 0,
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
-    n_envs = min(check_n_envs(n_envs), n_episodes)
+    n_envs = n_episodes if n_envs is None else min(check_n_envs(n_envs), n_episodes)
     q_function = _q_function(policy)
     source = f"policy {q_function_name(q_function)}"
     episodes = SeededEpisodes(env_id, n_envs, seed, max_episode_steps)

@@ -23,7 +23,7 @@ from .envs import checked_q_values, make_env, q_function_name
 
 QFunction = Callable[[np.ndarray], np.ndarray]
 
-#: Environments a stream or an evaluation runs at once unless told otherwise. Measured on
+#: Environments a stream runs at once unless told otherwise. Measured on
 #: CartPole-v1 with the shipped oracle (2 shared cores, transitions per second, oracle
 #: labelling included): one environment stepped alone 5,300; on the vector API 4,400 with one
 #: copy, 22,000 with 8, 32,000 with 16 and 42,000 with 32. 16 is the smallest that is 5 times
