@@ -88,7 +88,9 @@ def transitions(env_id: str, seed: int, n_train: int = 30_000, n_test: int = 10_
     from sklearn_qbsp.rl.oracle import load_oracle
     from sklearn_qbsp.rl.rollouts import RolloutStream
 
-    stream = RolloutStream(env_id, load_oracle(env_id), seed=seed)
+    # One environment: the transitions are consecutive, episode after episode, so the test
+    # set is the stretch of play after the training one (copies would interleave episodes).
+    stream = RolloutStream(env_id, load_oracle(env_id), seed=seed, n_envs=1)
     total, S, Q = n_train + n_test, [], []
     while sum(len(s) for s in S) < total:
         b = stream.batch(min(_CHUNK, total - sum(len(s) for s in S)))

@@ -206,9 +206,9 @@ def _cartpole_q(S):
 
 @pytest.mark.parametrize(("oracle", "message"), [
     (lambda S: np.column_stack((_cartpole_q(S), S[:, 0])),
-     r"oracle <lambda> returned Q-values of shape \(1, 3\) for 1 states; CartPole-v1 has 2 "
-     r"actions"),
-    (lambda S: S[:, 0], r"oracle <lambda> returned Q-values of shape \(1,\)"),
+     r"oracle <lambda> returned Q-values of shape \((\d+), 3\) for \1 states; CartPole-v1 has "
+     r"2 actions"),
+    (lambda S: S[:, 0], r"oracle <lambda> returned Q-values of shape \(\d+,\)"),
     (lambda S: np.full((len(S), 2), np.nan), "oracle <lambda> returned a Q-value of nan"),
     (lambda S: np.column_stack((np.full(len(S), 1e300), np.zeros(len(S)))),
      r"oracle <lambda> returned a Q-value of 1e\+300"),
