@@ -53,7 +53,8 @@ def test_distill_kwargs_follow_the_signature():
 def _seed(seed, cost_ratio, rss_gb, succeeded, distill=True):
     """One seed's results carrying only the figures of the headline table."""
     entry = {"seed": seed,
-             "curve": {"cost_ratio": cost_ratio, "pickle_ratio": 1.0, "mae_over_cart": 0.9},
+             "curve": {"cost_ratio": cost_ratio, "pickle_ratio": 1.0, "pickle_band_ratio": 1.0,
+                       "mae_over_cart": 0.9},
              "highdim": {key: {"fit_over_rf": 2.0, "peak_rss_gb": rss_gb, "mae_over_cart": 0.8,
                                "succeeded": succeeded} for key, _, _ in scale.HIGHDIM}}
     if distill:
@@ -72,6 +73,8 @@ def test_figures_are_met_only_when_every_seed_meets_them():
     assert "last 5 / the first 5" in cost["figure"]
     assert rows["curve", "pickle_ratio"]["met"] is None  # reported, no target
     assert rows["curve", "pickle_ratio"]["target"] == "(reported)"
+    assert rows["curve", "pickle_band_ratio"]["met"] and \
+        rows["curve", "pickle_band_ratio"]["target"] == "<= 1.3"
     assert not rows["highdim", "smooth", "peak_rss_gb"]["met"]
     assert "d = 50" in rows["highdim", "smooth", "peak_rss_gb"]["figure"]
     flag = rows["highdim", "smooth_max", "succeeded"]
@@ -138,6 +141,7 @@ def test_tiny_run_writes_stamped_results_and_publishes(monkeypatch, tmp_path):
     assert curve["n_batches"] == 4 and len(curve["batch_seconds"]) == 4
     assert len(curve["pickle_bytes"]) == 4 and all(b > 0 for b in curve["pickle_bytes"])
     assert curve["cost_ratio"] > 0 and curve["pickle_ratio"] > 0 and curve["mae"] >= 0
+    assert curve["pickle_band_ratio"] > 0
     for key, target, dim in scale.HIGHDIM:
         config = entry["highdim"][key]
         assert config["target"] == target and config["d"] == getattr(TINY, dim)

@@ -8,9 +8,11 @@ Run from the repository root::
 Three parts, each figure against a peer (or its own start) measured in the same run and seed:
 
 1. curved stream: ``QBSPRegressor(random_state=seed).partial_fit`` on batches whose two
-   features lie on the unit circle (every point is a hull vertex, the package's known slow
-   case); seconds and pickle size after every batch, the mean seconds of the last batches
-   against the first, the last pickle against the first, and held-out MAE after the last batch
+   features lie on the unit circle (every point is a vertex of the exact hull, the case that
+   made exact hulls grow with the stream); seconds and pickle size after every batch, the mean
+   seconds of the last batches against the first, the largest pickle of the last batches
+   against that of the first (the pickle holds the points waiting for the next refresh, so it
+   swings between refreshes) and the last against the first, and held-out MAE after the last batch
    against CART with as many leaves fitted on the whole stream;
 2. high dimension: ``QBSPRegressor(random_state=seed).fit`` on ``d = 50`` features (a smooth
    target in two of them, and an oblique step in two others) and on ``d = 100``: fit seconds
@@ -194,6 +196,8 @@ TARGET_LABELS = {"smooth": "(a) x0 + sin(x1)", "oblique": "(b) 1[x3 + 0.7 x17 > 
 FIGURES = (
     Figure(("curve", "cost_ratio"), "Curved stream: seconds per partial_fit batch, mean of the "
            "last {window} / the first {window}", 1.3),
+    Figure(("curve", "pickle_band_ratio"), "Curved stream: largest pickle of the last {window} "
+           "batches / of the first {window}", 1.3),
     Figure(("curve", "pickle_ratio"), "Curved stream: pickle size after the last / the first "
            "batch"),
     Figure(("curve", "mae"), "Curved stream: held-out MAE after the last batch"),
@@ -451,8 +455,9 @@ def bench_curve(seed: int, sizes: Sizes) -> dict[str, Any]:
     result : dict
         ``batch_seconds`` and ``pickle_bytes`` after every batch, ``leaves_curve``,
         ``n_batches`` made, ``stopped_early`` (the time budget ran out), the window means and
-        ``cost_ratio``, ``pickle_ratio``, held-out ``mae`` after the last batch, ``cart_mae``
-        of CART with as many leaves fitted on every row streamed, and ``mae_over_cart``.
+        ``cost_ratio``, ``pickle_ratio``, ``pickle_band_ratio``, held-out ``mae`` after the
+        last batch, ``cart_mae`` of CART with as many leaves fitted on every row streamed,
+        and ``mae_over_cart``.
     """
     from sklearn.tree import DecisionTreeRegressor
 
@@ -486,7 +491,10 @@ def bench_curve(seed: int, sizes: Sizes) -> dict[str, Any]:
             "first_window_mean_s": float(np.mean(seconds[:w])),
             "last_window_mean_s": float(np.mean(seconds[-w:])),
             "cost_ratio": window_ratio(seconds, w),
-            "pickle_ratio": ratio(pickles[-1], pickles[0]), "mae": qbsp_mae,
+            "pickle_ratio": ratio(pickles[-1], pickles[0]),
+            # The pickle holds the points waiting for the next refresh, so it swings between
+            # refreshes; flat means the band it swings in does not widen.
+            "pickle_band_ratio": ratio(max(pickles[-w:]), max(pickles[:w])), "mae": qbsp_mae,
             "cart_mae": cart_mae, "cart_n_leaves": n_leaves_of(cart),
             "mae_over_cart": ratio(qbsp_mae, cart_mae)}
 
@@ -688,6 +696,7 @@ def tables(data: dict[str, Any]) -> dict[str, str]:
          mean_std([_mib(c["pickle_bytes"][-1]) if "pickle_bytes" in c else None
                    for c in curve], ".3f")],
         ["Last / first pickle", cv("pickle_ratio", ".3f")],
+        [f"Largest pickle, last {w} / first {w} batches", cv("pickle_band_ratio", ".3f")],
         ["Leaves at the end", mean_std([c["leaves_curve"][-1] if "leaves_curve" in c
                                         else None for c in curve], ",.0f")],
         ["Held-out MAE, Q-BSP after the last batch", cv("mae", ".4f")],
