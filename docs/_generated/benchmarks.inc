@@ -3,7 +3,7 @@
 Fidelity to the oracle
 ----------------------
 
-Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at eaad390b6e + uncommitted changes; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0, 1, 2; 2026-12-15T22:44:00+00:00; suite run time 60.87 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at 62d3b6576d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T14:19:54+00:00; suite run time 3986.18 s. Measured on the current package source (checked when published): yes.
 
 Fidelity on CartPole-v1
 ~~~~~~~~~~~~~~~~~~~~~~~
@@ -12,13 +12,19 @@ Fidelity on CartPole-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","0.077 ± 0.004","0.111 ± 0.005","44 ± 0","0.934 ± 0.010","3.05 ± 0.42","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.748 ± 0.005","0.13 ± 0.00","measured, 3 seed(s)"
-   "CART (unrestricted)","0.019 ± 0.002","0.042 ± 0.003","59942 ± 5","0.881 ± 0.005","0.28 ± 0.00","measured, 3 seed(s)"
-   "M5P (Weka defaults, M=4)","0.012 ± 0.001","0.027 ± 0.003","351 ± 14","0.915 ± 0.003","167.07 ± 75.73","measured, 3 seed(s)"
-   "M5P (M=220)","0.026 ± 0.002","0.065 ± 0.002","55 ± 8","0.854 ± 0.035","153.41 ± 77.21","measured, 3 seed(s)"
-   "HTR (River, model leaves)","0.193 ± 0.111","0.285 ± 0.114","189 ± 16","0.678 ± 0.042","1.15 ± 0.07","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.005","600000 ± 0","0.904 ± 0.003","2.09 ± 0.16","measured, 3 seed(s)"
+   "Q-BSP (default student)","0.073 ± 0.004","0.110 ± 0.008","44 ± 0","0.926 ± 0.005","6.58 ± 0.86","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.749 ± 0.005","0.23 ± 0.06","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","0.081 ± 0.003","0.120 ± 0.006","44 ± 0","0.935 ± 0.001","0.21 ± 0.09","measured, 3 seed(s)"
+   "CART (unrestricted)","0.019 ± 0.001","0.042 ± 0.002","59918 ± 7","0.882 ± 0.001","0.48 ± 0.13","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.018 ± 0.002","0.037 ± 0.003","59861 ± 23","0.972 ± 0.003","0.43 ± 0.06","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4)","0.012 ± 0.001","0.027 ± 0.003","347 ± 19","0.915 ± 0.003","62.01 ± 6.12","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4) on (V, gap)","0.013 ± 0.001","0.027 ± 0.001","314 ± 25","0.975 ± 0.005","49.48 ± 5.53","measured, 3 seed(s)"
+   "M5P (M=220)","0.026 ± 0.002","0.065 ± 0.002","55 ± 8","0.854 ± 0.035","66.00 ± 10.74","measured, 3 seed(s)"
+   "M5P (M=220) on (V, gap)","0.023 ± 0.002","0.063 ± 0.002","72 ± 15","0.946 ± 0.007","54.75 ± 2.19","measured, 3 seed(s)"
+   "HTR (River, model leaves)","0.193 ± 0.110","0.284 ± 0.114","189 ± 14","0.666 ± 0.025","2.28 ± 0.39","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","0.190 ± 0.114","0.279 ± 0.129","179 ± 4","0.807 ± 0.006","2.52 ± 0.37","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.004","600000 ± 0","0.908 ± 0.002","3.19 ± 0.37","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.036 ± 0.002","0.057 ± 0.004","600000 ± 0","0.872 ± 0.023","3.06 ± 0.26","measured, 3 seed(s)"
    "FIMT-DD","32.744","62.862","2195","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","14.230","43.847","416","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","2.222","3.700","45","","","quoted, thesis; its own DQN so different Q scale"
@@ -31,16 +37,44 @@ Fidelity on MountainCar-v0
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","1.151 ± 0.024","1.544 ± 0.028","64 ± 0","0.941 ± 0.006","2.74 ± 0.78","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.08 ± 0.00","measured, 3 seed(s)"
-   "CART (unrestricted)","0.014 ± 0.000","0.071 ± 0.001","89727 ± 1","0.995 ± 0.000","0.18 ± 0.00","measured, 3 seed(s)"
-   "M5P (Weka defaults, M=4)","0.219 ± 0.001","0.313 ± 0.002","247 ± 1","0.895 ± 0.005","76.50 ± 28.49","measured, 3 seed(s)"
-   "M5P (M=506)","0.437 ± 0.005","0.632 ± 0.007","75 ± 1","0.847 ± 0.014","66.99 ± 2.64","measured, 3 seed(s)"
-   "HTR (River, model leaves)","4.314 ± 0.045","6.304 ± 0.093","257 ± 17","0.755 ± 0.018","1.29 ± 0.10","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","3.30 ± 0.74","measured, 3 seed(s)"
+   "Q-BSP (default student)","1.144 ± 0.025","1.532 ± 0.045","64 ± 0","0.942 ± 0.014","4.96 ± 0.37","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.12 ± 0.02","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","1.509 ± 0.003","1.977 ± 0.003","64 ± 0","0.918 ± 0.000","0.15 ± 0.03","measured, 3 seed(s)"
+   "CART (unrestricted)","0.014 ± 0.000","0.070 ± 0.001","89717 ± 1","0.995 ± 0.000","0.32 ± 0.06","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.015 ± 0.000","0.072 ± 0.003","119246 ± 2","0.999 ± 0.000","0.43 ± 0.06","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4)","0.219 ± 0.001","0.313 ± 0.002","247 ± 1","0.895 ± 0.005","63.61 ± 1.73","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4) on (V, gap)","0.219 ± 0.001","0.310 ± 0.001","1537 ± 8","0.990 ± 0.000","100.91 ± 2.24","measured, 3 seed(s)"
+   "M5P (M=506)","0.437 ± 0.005","0.632 ± 0.007","75 ± 1","0.847 ± 0.014","65.46 ± 1.15","measured, 3 seed(s)"
+   "M5P (M=506) on (V, gap)","0.432 ± 0.001","0.623 ± 0.001","174 ± 2","0.973 ± 0.000","114.26 ± 15.05","measured, 3 seed(s)"
+   "HTR (River, model leaves)","4.303 ± 0.048","6.298 ± 0.093","258 ± 14","0.739 ± 0.027","3.09 ± 0.90","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","4.378 ± 0.172","6.353 ± 0.070","349 ± 28","0.841 ± 0.043","3.70 ± 0.43","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","3.49 ± 0.43","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.053 ± 0.000","0.075 ± 0.001","1200000 ± 0","0.974 ± 0.004","5.55 ± 1.27","measured, 3 seed(s)"
    "FIMT-DD","3.735","5.002","1021","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","0.475","1.015","453","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","0.461","0.984","68","","","quoted, thesis; its own DQN so different Q scale"
+
+
+Fidelity on Acrobot-v1
+~~~~~~~~~~~~~~~~~~~~~~
+
+.. csv-table:: Fidelity on Acrobot-v1
+   :header-rows: 1
+
+   "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
+   "Q-BSP (default student)","4.156 ± 0.121","5.767 ± 0.193","64 ± 0","0.868 ± 0.015","21.72 ± 6.90","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","4.167 ± 0.021","5.819 ± 0.019","63 ± 0","0.563 ± 0.007","0.52 ± 0.26","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","4.716 ± 0.005","6.401 ± 0.011","64 ± 0","0.849 ± 0.014","0.69 ± 0.44","measured, 3 seed(s)"
+   "CART (unrestricted)","0.774 ± 0.004","2.252 ± 0.003","89997 ± 0","0.832 ± 0.006","1.47 ± 0.79","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.785 ± 0.012","2.266 ± 0.040","119990 ± 1","0.960 ± 0.002","1.88 ± 1.21","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4)","1.186 ± 0.009","2.567 ± 0.011","2423 ± 32","0.675 ± 0.042","148.74 ± 68.78","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4) on (V, gap)","1.135 ± 0.009","2.520 ± 0.017","3277 ± 63","0.945 ± 0.001","209.65 ± 50.70","measured, 3 seed(s)"
+   "M5P (M=1637)","3.737 ± 0.088","5.651 ± 0.075","64 ± 2","0.450 ± 0.070","184.22 ± 56.45","measured, 3 seed(s)"
+   "M5P (M=1637) on (V, gap)","3.629 ± 0.003","5.549 ± 0.006","57 ± 4","0.879 ± 0.001","202.80 ± 87.89","measured, 3 seed(s)"
+   "HTR (River, model leaves)","2.724 ± 0.096","5.203 ± 1.238","238 ± 10","0.501 ± 0.045","11.35 ± 5.88","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","2.887 ± 0.197","6.143 ± 1.120","329 ± 12","0.894 ± 0.007","15.31 ± 7.72","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.716 ± 0.015","1.656 ± 0.050","900000 ± 0","0.954 ± 0.001","9.17 ± 6.65","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.723 ± 0.014","1.659 ± 0.049","1200000 ± 0","0.924 ± 0.002","11.41 ± 6.52","measured, 3 seed(s)"
 
 
 Where Q-BSP does not beat a peer
@@ -50,14 +84,32 @@ Where Q-BSP does not beat a peer
    :header-rows: 1
 
    "Environment","Peer better than Q-BSP","On","At matched or fewer leaves (<= 1.1x)","Leaves (peer vs Q-BSP)","MAE (peer vs Q-BSP)","RMSE (peer vs Q-BSP)"
-   "CartPole-v1","CART (unrestricted)","MAE and RMSE","no","59942 vs 44","0.019 vs 0.077","0.042 vs 0.111"
-   "CartPole-v1","M5P (Weka defaults, M=4)","MAE and RMSE","no","351 vs 44","0.012 vs 0.077","0.027 vs 0.111"
-   "CartPole-v1","M5P (M=220)","MAE and RMSE","no","55 vs 44","0.026 vs 0.077","0.065 vs 0.111"
-   "CartPole-v1","AMF (River, 10 trees)","MAE and RMSE","no","600000 vs 44","0.036 vs 0.077","0.056 vs 0.111"
-   "MountainCar-v0","CART (unrestricted)","MAE and RMSE","no","89727 vs 64","0.014 vs 1.151","0.071 vs 1.544"
-   "MountainCar-v0","M5P (Weka defaults, M=4)","MAE and RMSE","no","247 vs 64","0.219 vs 1.151","0.313 vs 1.544"
-   "MountainCar-v0","M5P (M=506)","MAE and RMSE","no","75 vs 64","0.437 vs 1.151","0.632 vs 1.544"
-   "MountainCar-v0","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.046 vs 1.151","0.064 vs 1.544"
+   "Acrobot-v1","M5P (M=1637)","MAE and RMSE","yes","64 vs 64","3.737 vs 4.156","5.651 vs 5.767"
+   "Acrobot-v1","M5P (M=1637) on (V, gap)","MAE and RMSE","yes","57 vs 64","3.629 vs 4.156","5.549 vs 5.767"
+   "Acrobot-v1","CART (unrestricted)","MAE and RMSE","no","89997 vs 64","0.774 vs 4.156","2.252 vs 5.767"
+   "Acrobot-v1","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119990 vs 64","0.785 vs 4.156","2.266 vs 5.767"
+   "Acrobot-v1","M5P (Weka defaults, M=4)","MAE and RMSE","no","2423 vs 64","1.186 vs 4.156","2.567 vs 5.767"
+   "Acrobot-v1","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","3277 vs 64","1.135 vs 4.156","2.520 vs 5.767"
+   "Acrobot-v1","HTR (River, model leaves)","MAE and RMSE","no","238 vs 64","2.724 vs 4.156","5.203 vs 5.767"
+   "Acrobot-v1","HTR (River, model leaves) on (V, gap)","MAE","no","329 vs 64","2.887 vs 4.156","6.143 vs 5.767"
+   "Acrobot-v1","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.716 vs 4.156","1.656 vs 5.767"
+   "Acrobot-v1","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.723 vs 4.156","1.659 vs 5.767"
+   "CartPole-v1","CART (unrestricted)","MAE and RMSE","no","59918 vs 44","0.019 vs 0.073","0.042 vs 0.110"
+   "CartPole-v1","CART (unrestricted) on (V, gap)","MAE and RMSE","no","59861 vs 44","0.018 vs 0.073","0.037 vs 0.110"
+   "CartPole-v1","M5P (Weka defaults, M=4)","MAE and RMSE","no","347 vs 44","0.012 vs 0.073","0.027 vs 0.110"
+   "CartPole-v1","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","314 vs 44","0.013 vs 0.073","0.027 vs 0.110"
+   "CartPole-v1","M5P (M=220)","MAE and RMSE","no","55 vs 44","0.026 vs 0.073","0.065 vs 0.110"
+   "CartPole-v1","M5P (M=220) on (V, gap)","MAE and RMSE","no","72 vs 44","0.023 vs 0.073","0.063 vs 0.110"
+   "CartPole-v1","AMF (River, 10 trees)","MAE and RMSE","no","600000 vs 44","0.036 vs 0.073","0.056 vs 0.110"
+   "CartPole-v1","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","600000 vs 44","0.036 vs 0.073","0.057 vs 0.110"
+   "MountainCar-v0","CART (unrestricted)","MAE and RMSE","no","89717 vs 64","0.014 vs 1.144","0.070 vs 1.532"
+   "MountainCar-v0","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119246 vs 64","0.015 vs 1.144","0.072 vs 1.532"
+   "MountainCar-v0","M5P (Weka defaults, M=4)","MAE and RMSE","no","247 vs 64","0.219 vs 1.144","0.313 vs 1.532"
+   "MountainCar-v0","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","1537 vs 64","0.219 vs 1.144","0.310 vs 1.532"
+   "MountainCar-v0","M5P (M=506)","MAE and RMSE","no","75 vs 64","0.437 vs 1.144","0.632 vs 1.532"
+   "MountainCar-v0","M5P (M=506) on (V, gap)","MAE and RMSE","no","174 vs 64","0.432 vs 1.144","0.623 vs 1.532"
+   "MountainCar-v0","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.046 vs 1.144","0.064 vs 1.532"
+   "MountainCar-v0","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.053 vs 1.144","0.075 vs 1.532"
 
 
 Notes
@@ -65,18 +117,18 @@ Notes
 
 - Data: 30,000 consecutive transitions of the shipped oracle playing (episodes seeded from the run seed) train every model; the next 10,000 test it. Q is the oracle's Q-values of every action; MAE and RMSE are over all (state, action) pairs.
 - Q-BSP: ``default_student`` (value and advantage trees), ``partial_fit`` in batches of 5,000. CART @ Q-BSP leaves: one ``DecisionTreeRegressor`` per action with Q-BSP's leaf count split evenly. CART (unrestricted): scikit-learn's defaults.
-- M5P: Weka's M5P, one per action, Weka's defaults (pruned, smoothed model tree, -M 4) and a leaf-matching minimum leaf size (CartPole-v1 -M 220, MountainCar-v0 -M 506; chosen on the first seed's action-0 training data by leaf count, never by test error). Leaves = rules; each leaf holds a linear model, so an M5P leaf carries more than a constant Q-BSP or CART leaf. Fit time = model building inside the JVM.
+- M5P: Weka's M5P, one per action, Weka's defaults (pruned, smoothed model tree, -M 4) and a leaf-matching minimum leaf size (CartPole-v1 -M 220, MountainCar-v0 -M 506, Acrobot-v1 -M 1637; chosen on the first seed's action-0 training data by leaf count, never by test error). Leaves = rules; each leaf holds a linear model, so an M5P leaf carries more than a constant Q-BSP or CART leaf. Fit time = model building inside the JVM.
 - HTR: River ``HoeffdingTreeRegressor(leaf_prediction="model")``, one per action, streamed one transition at a time (River's defaults otherwise). AMF: River ``AMFRegressor`` (10 Mondrian trees, features min-max scaled on the training set), one per action; its leaves are summed over all trees of all actions' forests (the JSON has per-tree counts); Mondrian trees keep splitting, so its leaf count is of the order of the stream length per tree.
+- Rows "on (V, gap)": the peer above, fitted instead on the Q-BSP student's own targets (those of ``DuelingQBSPRegressor``): the state value V = mean_a Q and the gap Q_0 - Q_1 (two actions) or the advantages A_a = Q_a - V (more actions), one model per target; its Q-values are composed as the student's (V ± gap / 2, or V + A_a). CART's leaf budget is split across those targets (the M5P -M is the same as above). Against the row above only the target changes; against Q-BSP the model (and how it learns), not the target.
 - Greedy-action agreement: share of test states where the argmax of the model's Q-values is the oracle's.
 - Thesis rows are quoted, thesis; its own DQN so different Q scale: they cannot be compared number for number with the measured rows, only in their ordering and leaf counts.
 - Mean ± sample std over seeds 0, 1, 2.
-- Not measured in this run: Acrobot-v1 (environments restricted with ``--envs``).
 
 
 Gameplay
 --------
 
-Tables from ``benchmarks/results/gameplay.md``, stamp from ``benchmarks/results/gameplay.json``: sklearn-qbsp 0.1.0 at e6ddafddfc + uncommitted changes; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0, 1, 2; 2026-12-15T22:25:03+00:00; suite run time 347.02 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/gameplay.md``, stamp from ``benchmarks/results/gameplay.json``: sklearn-qbsp 0.1.0 at 62d3b6576d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T14:16:37+00:00; suite run time 1538.82 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/gameplay_leaves.png
    :alt: gameplay_leaves.png
@@ -87,18 +139,19 @@ Average return per episode (APER)
 .. csv-table:: Average return per episode (APER)
    :header-rows: 1
 
-   "Model","CartPole-v1 APER (3 seed(s))","CartPole-v1 APER @ 200-step cap","CartPole-v1 leaves","MountainCar-v0 APER (3 seed(s))","MountainCar-v0 leaves"
-   "DQN oracle (shipped)","500.00 ± 0.00","200.00 ± 0.00","","-100.28 ± 1.34",""
-   "Q-BSP (distill, DAgger)","497.48 ± 2.91","200.00 ± 0.00","44 ± 0","-127.79 ± 5.30","64 ± 0"
-   "VIPER (DAgger, Q-weighted)","474.82 ± 35.07","192.34 ± 13.04","22 ± 16","-101.06 ± 2.10","35 ± 17"
-   "Q-BSP (streamed on oracle transitions)","483.02 ± 16.19","199.99 ± 0.01","44 ± 0","-116.76 ± 12.06","64 ± 0"
-   "CART @ Q-BSP leaves","149.07 ± 30.07","134.42 ± 22.17","44 ± 0","-183.90 ± 1.50","63 ± 0"
-   "CART (unrestricted)","417.20 ± 34.28","194.40 ± 3.60","59942 ± 5","-100.80 ± 1.40","89727 ± 1"
-   "M5P (Weka defaults, M=4)","403.50 ± 17.58","186.24 ± 1.54","351 ± 14","-110.28 ± 0.40","247 ± 1"
-   "M5P (M=220)","484.09 ± 5.85","199.62 ± 0.47","55 ± 8","n/a","n/a"
-   "HTR (River, model leaves)","72.57 ± 31.70","71.97 ± 31.19","189 ± 16","-182.67 ± 15.14","257 ± 17"
-   "AMF (River, 10 trees)","449.57 ± 15.66","193.95 ± 1.93","600000 ± 0","-100.31 ± 1.47","900000 ± 0"
-   "M5P (M=506)","n/a","n/a","n/a","-160.99 ± 13.67","75 ± 1"
+   "Model","CartPole-v1 APER (3 seed(s))","CartPole-v1 APER @ 200-step cap","CartPole-v1 leaves","MountainCar-v0 APER (3 seed(s))","MountainCar-v0 leaves","Acrobot-v1 APER (3 seed(s))","Acrobot-v1 leaves"
+   "DQN oracle (shipped)","500.00 ± 0.00","200.00 ± 0.00","","-100.28 ± 1.34","","-76.82 ± 1.39",""
+   "Q-BSP (distill, DAgger)","500.00 ± 0.00","200.00 ± 0.00","44 ± 0","-128.34 ± 5.01","64 ± 0","-85.72 ± 5.02","64 ± 0"
+   "VIPER (DAgger, Q-weighted)","490.89 ± 5.09","200.00 ± 0.00","27 ± 15","-100.35 ± 0.76","38 ± 11","-81.70 ± 4.21","64 ± 0"
+   "Q-BSP (streamed on oracle transitions)","495.31 ± 5.84","200.00 ± 0.00","44 ± 0","-114.37 ± 12.20","64 ± 0","-99.42 ± 28.74","64 ± 0"
+   "CART @ Q-BSP leaves","149.07 ± 30.07","134.42 ± 22.17","44 ± 0","-183.90 ± 1.50","63 ± 0","-500.00 ± 0.00","63 ± 0"
+   "CART (unrestricted)","425.05 ± 33.89","194.00 ± 4.89","59918 ± 7","-100.80 ± 1.45","89717 ± 1","-119.63 ± 0.61","89997 ± 0"
+   "M5P (Weka defaults, M=4)","403.09 ± 15.20","185.85 ± 2.48","347 ± 19","-110.28 ± 0.40","247 ± 1","-204.05 ± 42.14","2423 ± 32"
+   "M5P (M=220)","484.41 ± 5.96","199.61 ± 0.48","55 ± 8","n/a","n/a","n/a","n/a"
+   "HTR (River, model leaves)","62.58 ± 29.64","62.23 ± 29.21","189 ± 14","-182.67 ± 15.14","258 ± 14","-443.51 ± 92.31","238 ± 10"
+   "AMF (River, 10 trees)","446.40 ± 35.79","195.71 ± 6.86","600000 ± 0","-100.31 ± 1.47","900000 ± 0","-83.37 ± 4.69","900000 ± 0"
+   "M5P (M=506)","n/a","n/a","n/a","-160.99 ± 13.67","75 ± 1","n/a","n/a"
+   "M5P (M=1637)","n/a","n/a","n/a","n/a","n/a","-478.90 ± 36.55","64 ± 2"
 
 
 Thesis table 4.7 (quoted)
@@ -126,7 +179,7 @@ Notes
 Speed
 -----
 
-Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at e6ddafddfc + uncommitted changes; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0, 1, 2; 2026-12-15T22:26:25+00:00; suite run time 579.73 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at 62d3b6576d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T14:22:21+00:00; suite run time 786.53 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/speed_throughput.png
    :alt: speed_throughput.png
@@ -138,15 +191,15 @@ Throughput and accuracy, every model on the same stream
    :header-rows: 1
 
    "Model","Fit 50,000x4 (s)","partial_fit / learn_one (samples/s)","Predict (rows/s)","R^2 after fit","R^2 after stream","Leaves"
-   "QBSPRegressor","2.044 ± 0.112","42,331 ± 8,118","26,232,828 ± 8,896,835","0.7243 ± 0.0207","0.6339 ± 0.0354","32 ± 0"
-   "QBSPRegressor n_threads=1","2.777 ± 0.678","41,504 ± 2,124","35,967,995 ± 1,625,341","0.7243 ± 0.0207","0.6339 ± 0.0354","32 ± 0"
-   "QBSPForestRegressor (4 trees)","9.021 ± 0.309","11,430 ± 661","5,946,799 ± 2,498,715","0.7978 ± 0.0094","0.7592 ± 0.0345","128 ± 0"
-   "CART (unrestricted)","0.290 ± 0.086","","3,217,153 ± 719,336","0.8734 ± 0.0062","","50,000 ± 0"
-   "CART (Q-BSP's leaves)","0.112 ± 0.020","","25,433,663 ± 228,702","0.4841 ± 0.0085","","32 ± 0"
-   "RandomForest (10 trees, n_jobs=1)","1.757 ± 0.373","","397,662 ± 104,209","0.9431 ± 0.0023","","316,059 ± 455"
-   "River HoeffdingTree (model leaves)","","22,777 ± 6,155","184,711 ± 18,856","","0.5481 ± 0.0354","132 ± 8"
-   "River AMF (10 trees)","","17,433 ± 4,747","30,961 ± 7,584","","0.8953 ± 0.0043","n/a"
-   "Weka M5P (defaults)","80.853 ± 9.359","","25,098 ± 3,963","0.9335 ± 0.0013","","737 ± 13"
+   "QBSPRegressor","4.559 ± 1.560","25,251 ± 6,762","29,753,062 ± 8,687,039","0.7059 ± 0.0402","0.6472 ± 0.0438","32 ± 0"
+   "QBSPRegressor n_threads=1","7.362 ± 3.252","18,877 ± 7,567","22,002,643 ± 11,713,507","0.7059 ± 0.0402","0.6472 ± 0.0438","32 ± 0"
+   "QBSPForestRegressor (4 trees)","17.705 ± 5.613","6,110 ± 2,079","5,323,894 ± 2,436,630","0.8191 ± 0.0090","0.7759 ± 0.0180","128 ± 0"
+   "CART (unrestricted)","0.525 ± 0.183","","2,669,698 ± 1,495,110","0.8734 ± 0.0062","","50,000 ± 0"
+   "CART (Q-BSP's leaves)","0.251 ± 0.105","","14,864,145 ± 8,025,661","0.4841 ± 0.0085","","32 ± 0"
+   "RandomForest (10 trees, n_jobs=1)","3.567 ± 1.366","","277,050 ± 150,595","0.9431 ± 0.0023","","316,059 ± 455"
+   "River HoeffdingTree (model leaves)","","10,026 ± 3,847","111,584 ± 5,086","","0.5481 ± 0.0354","132 ± 8"
+   "River AMF (10 trees)","","11,854 ± 4,712","21,801 ± 11,226","","0.8953 ± 0.0043","500,000 ± 0"
+   "Weka M5P (defaults)","99.208 ± 45.626","","21,386 ± 8,745","0.9335 ± 0.0013","","737 ± 13"
 
 
 Mean ± standard deviation over 3 seed(s). Predict: 1,000,000 rows for the numpy models, ``predict_one`` on the 10,000 held-out rows for River, and those rows piped to a JVM for M5P (whose fit time is the model building inside the JVM, JVM start-up excluded). River's learn_one figures exclude the conversion of numpy rows to dicts (timed apart in the JSON). R^2 on 10,000 noiseless held-out rows over the whole drift; the best achievable (E[y \| x]) is 0.9668.
@@ -159,21 +212,21 @@ Ratios against a peer measured in the same run
    :header-rows: 1
 
    "Model","Peer (same run)","Figure","Model / peer"
-   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","1.19 ± 0.19"
-   "QBSPRegressor n_threads=1","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","1.57 ± 0.05"
-   "QBSPRegressor","CART (Q-BSP's leaves)","fit time; above 1: Q-BSP slower","18.50 ± 2.11"
-   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","5.29 ± 1.11"
-   "QBSPRegressor","Weka M5P (defaults)","fit time; above 1: Q-BSP slower","0.03 ± 0.00"
-   "QBSPRegressor","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","2.01 ± 0.87"
-   "QBSPRegressor","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","2.63 ± 1.13"
-   "QBSPRegressor n_threads=1","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","1.91 ± 0.51"
-   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","0.69 ± 0.19"
-   "QBSPRegressor","CART (Q-BSP's leaves)","predict rows/s; above 1: Q-BSP faster","1.03 ± 0.36"
-   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","predict rows/s; above 1: Q-BSP faster","14.55 ± 3.82"
-   "QBSPRegressor","CART (Q-BSP's leaves)","held-out R^2 after fit; above 1: Q-BSP better","1.50 ± 0.06"
-   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","held-out R^2 after fit; above 1: Q-BSP better","0.77 ± 0.02"
-   "QBSPRegressor","River HoeffdingTree (model leaves)","held-out R^2 after the stream; above 1: Q-BSP better","1.16 ± 0.08"
-   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","held-out R^2 after the stream; above 1: Q-BSP better","0.85 ± 0.03"
+   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","1.30 ± 0.08"
+   "QBSPRegressor n_threads=1","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","2.02 ± 0.18"
+   "QBSPRegressor","CART (Q-BSP's leaves)","fit time; above 1: Q-BSP slower","18.68 ± 2.62"
+   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","5.10 ± 0.58"
+   "QBSPRegressor","Weka M5P (defaults)","fit time; above 1: Q-BSP slower","0.05 ± 0.02"
+   "QBSPRegressor","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","2.61 ± 0.45"
+   "QBSPRegressor","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","2.29 ± 0.76"
+   "QBSPRegressor n_threads=1","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","1.89 ± 0.18"
+   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","0.54 ± 0.14"
+   "QBSPRegressor","CART (Q-BSP's leaves)","predict rows/s; above 1: Q-BSP faster","2.36 ± 1.39"
+   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","predict rows/s; above 1: Q-BSP faster","19.79 ± 5.02"
+   "QBSPRegressor","CART (Q-BSP's leaves)","held-out R^2 after fit; above 1: Q-BSP better","1.46 ± 0.08"
+   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","held-out R^2 after fit; above 1: Q-BSP better","0.75 ± 0.04"
+   "QBSPRegressor","River HoeffdingTree (model leaves)","held-out R^2 after the stream; above 1: Q-BSP better","1.18 ± 0.06"
+   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","held-out R^2 after the stream; above 1: Q-BSP better","0.87 ± 0.02"
 
 
 Peak memory (fresh interpreter per run, first seed)
@@ -183,18 +236,18 @@ Peak memory (fresh interpreter per run, first seed)
    :header-rows: 1
 
    "Model","Run","Samples","Peak RSS growth (MiB)","Pickle (bytes)","Note"
-   "QBSPRegressor","stream","50,000","15.0","308,158",""
-   "QBSPRegressor","fit","50,000","60.0","369,376",""
-   "QBSPForestRegressor (4 trees)","stream","50,000","19.3","2,306,348",""
-   "QBSPForestRegressor (4 trees)","fit","50,000","67.2","1,454,498",""
-   "CART (unrestricted)","fit","50,000","9.8","7,201,007",""
-   "RandomForest (10 trees, n_jobs=1)","fit","50,000","44.4","45,525,489",""
-   "River HoeffdingTree (model leaves)","stream","50,000","6.9","980,472",""
-   "River AMF (10 trees)","stream","50,000","189.4","136,043,369",""
-   "QBSPRegressor","stream (long)","1,000,000","22.0","272,115",""
-   "River HoeffdingTree (model leaves)","stream (long)","1,000,000","122.1","12,189,777",""
-   "QBSPRegressor","long / short (1,000,000 / 50,000)","","1.46","0.88","ratio"
-   "River HoeffdingTree (model leaves)","long / short (1,000,000 / 50,000)","","17.79","12.43","ratio"
+   "QBSPRegressor","stream","50,000","15.2","449,898",""
+   "QBSPRegressor","fit","50,000","64.0","253,585",""
+   "QBSPForestRegressor (4 trees)","stream","50,000","17.3","1,891,687",""
+   "QBSPForestRegressor (4 trees)","fit","50,000","68.7","1,011,287",""
+   "CART (unrestricted)","fit","50,000","9.2","7,201,007",""
+   "RandomForest (10 trees, n_jobs=1)","fit","50,000","44.2","45,525,489",""
+   "River HoeffdingTree (model leaves)","stream","50,000","6.8","983,345",""
+   "River AMF (10 trees)","stream","50,000","189.4","136,044,123",""
+   "QBSPRegressor","stream (long)","1,000,000","17.9","462,163",""
+   "River HoeffdingTree (model leaves)","stream (long)","1,000,000","122.3","12,247,156",""
+   "QBSPRegressor","long / short (1,000,000 / 50,000)","","1.18","1.03","ratio"
+   "River HoeffdingTree (model leaves)","long / short (1,000,000 / 50,000)","","17.92","12.45","ratio"
 
 
 First-call latency
@@ -204,15 +257,15 @@ First-call latency
    :header-rows: 1
 
    "Figure (fresh interpreter)","QBSPRegressor","CART","qbsp / CART"
-   "Import, median of 3 warm runs (s)","1.797","1.732","1.0"
-   "First fit+predict, cold numba cache (s)","35.943","0.023","1585.2"
-   "First fit+predict, warm cache, median of 3 (s)","0.428","0.010","42.0"
+   "Import, median of 3 warm runs (s)","3.078","2.901","1.1"
+   "First fit+predict, cold numba cache (s)","78.715","0.020","3896.1"
+   "First fit+predict, warm cache, median of 3 (s)","0.605","0.022","27.3"
 
 
 Streaming (partial_fit)
 -----------------------
 
-Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at e6ddafddfc; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0, 1, 2; 2026-12-15T22:19:13+00:00; suite run time 148.73 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at 62d3b6576d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T13:27:35+00:00; suite run time 172.45 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/stream_cost.png
    :alt: stream_cost.png
@@ -224,12 +277,12 @@ Targets of the online learner
    :header-rows: 1
 
    "Figure","Value","Target","Met"
-   "Held-out MAE, last batch / first batch","0.9767 ± 0.01768","<= 1","yes"
-   "Held-out MAE, last batch / fit on the whole stream (same leaves)","1.038 ± 0.04725","<= 1.03","no"
-   "Seconds per partial_fit batch, mean of the last 20 / the first 20","0.9077 ± 0.2449","<= 1.3","yes"
-   "One-row partial_fit rows/s, Q-BSP / SGDRegressor","0.8523 ± 0.03845",">= 1","no"
-   "Pickle size, 1,000,000 / 20,000 samples streamed","0.8501 ± 0.04426","<= 1.5","yes"
-   "Peak RSS growth, 1,000,000 / 20,000 samples streamed","1.927 ± 0.1451","<= 1.5","no"
+   "Held-out MAE, last batch / first batch","0.9771 ± 0.01757","<= 1","yes"
+   "Held-out MAE, last batch / fit on the whole stream (same leaves)","0.973 ± 0.06787","<= 1.03","no"
+   "Seconds per partial_fit batch, mean of the last 20 / the first 20","0.9897 ± 0.1624","<= 1.3","yes"
+   "One-row partial_fit rows/s, Q-BSP / SGDRegressor","1.054 ± 0.2128",">= 1","no"
+   "Pickle size, 1,000,000 / 20,000 samples streamed","1.006 ± 0.0118","<= 1.5","yes"
+   "Peak RSS growth, 1,000,000 / 20,000 samples streamed","1.335 ± 0.1055","<= 1.5","yes"
 
 
 Mean ± standard deviation over 3 seed(s); met: every seed meets the target. Each ratio is taken per seed between figures of the same run.
@@ -242,19 +295,19 @@ Held-out MAE along the stream
    :header-rows: 1
 
    "Model","Samples seen","Held-out MAE","Leaves"
-   "partial_fit, after batch 1","5,000","0.2365 ± 0.0106","32 ± 0"
-   "partial_fit, after batch 2","10,000","0.2352 ± 0.0110","33 ± 1"
-   "partial_fit, after batch 3","15,000","0.2315 ± 0.0089","32 ± 0"
-   "partial_fit, after batch 4","20,000","0.2313 ± 0.0090","32 ± 0"
-   "partial_fit, after batch 5","25,000","0.2326 ± 0.0088","32 ± 0"
-   "partial_fit, after batch 6","30,000","0.2315 ± 0.0080","32 ± 0"
-   "partial_fit, after batch 7","35,000","0.2314 ± 0.0080","32 ± 0"
-   "partial_fit, after batch 8","40,000","0.2309 ± 0.0065","32 ± 0"
-   "fit on the whole stream, the streamed tree's leaves","40,000","0.2227 ± 0.0100","32 ± 0"
+   "partial_fit, after batch 1","5,000","0.2318 ± 0.0025","32 ± 0"
+   "partial_fit, after batch 2","10,000","0.2305 ± 0.0019","33 ± 2"
+   "partial_fit, after batch 3","15,000","0.2291 ± 0.0086","32 ± 0"
+   "partial_fit, after batch 4","20,000","0.2288 ± 0.0086","32 ± 0"
+   "partial_fit, after batch 5","25,000","0.2262 ± 0.0057","32 ± 0"
+   "partial_fit, after batch 6","30,000","0.2259 ± 0.0057","32 ± 0"
+   "partial_fit, after batch 7","35,000","0.2268 ± 0.0057","32 ± 0"
+   "partial_fit, after batch 8","40,000","0.2265 ± 0.0057","32 ± 0"
+   "fit on the whole stream, the streamed tree's leaves","40,000","0.2333 ± 0.0103","32 ± 0"
    "River HoeffdingTreeRegressor (model leaves), learn_one","40,000","0.1837 ± 0.0186",""
 
 
-MAE on 20,000 noise-free held-out rows (the noise of the stream has standard deviation 0.3). Q-BSP last batch / River: 1.268 ± 0.166.
+MAE on 20,000 noise-free held-out rows (the noise of the stream has standard deviation 0.3). Q-BSP last batch / River: 1.244 ± 0.164.
 
 
 Seconds per partial_fit batch
@@ -264,10 +317,10 @@ Seconds per partial_fit batch
    :header-rows: 1
 
    "Figure","Value"
-   "Mean seconds per batch, first 20","0.0899 ± 0.0135"
-   "Mean seconds per batch, last 20","0.0795 ± 0.0126"
-   "Last / first","0.908 ± 0.245"
-   "Total seconds","16.1 ± 0.5"
+   "Mean seconds per batch, first 20","0.0962 ± 0.0115"
+   "Mean seconds per batch, last 20","0.0940 ± 0.0051"
+   "Last / first","0.990 ± 0.162"
+   "Total seconds","18.5 ± 2.4"
    "Leaves at the end","32 ± 0"
 
 
@@ -281,9 +334,9 @@ One row at a time
    :header-rows: 1
 
    "Model","One-row calls","Rows/s","Median call (ms)","Slowest call (ms)"
-   "QBSPRegressor.partial_fit","5,000 ± 0","2,024 ± 620","0.372 ± 0.085","127.470 ± 54.698"
-   "SGDRegressor.partial_fit","5,000 ± 0","2,398 ± 810","0.325 ± 0.017","8.119 ± 5.575"
-   "Q-BSP / SGDRegressor","","0.852 ± 0.0384","",""
+   "QBSPRegressor.partial_fit","5,000 ± 0","1,377 ± 314","0.555 ± 0.015","151.990 ± 104.276"
+   "SGDRegressor.partial_fit","5,000 ± 0","1,308 ± 177","0.652 ± 0.010","9.774 ± 7.147"
+   "Q-BSP / SGDRegressor","","1.05 ± 0.213","",""
 
 
 After a first partial_fit of 1,000 rows (untimed), 5,000 one-row calls; rows/s counts every call, refreshes included.
@@ -296,18 +349,116 @@ Memory (fresh interpreter per run)
    :header-rows: 1
 
    "Stream","Peak RSS growth (MiB)","Pickle (bytes)","Leaves","Note"
-   "20,000 samples","14.5 ± 1.1","591,435 ± 4,084","32 ± 0",""
-   "1,000,000 samples","27.8 ± 0.3","502,771 ± 25,321","32 ± 0",""
-   "long / short","1.927 ± 0.145","0.850 ± 0.044","","ratio"
+   "20,000 samples","14.2 ± 1.3","480,569 ± 6,605","33 ± 1",""
+   "1,000,000 samples","18.8 ± 0.3","483,570 ± 10,225","32 ± 0",""
+   "long / short","1.335 ± 0.105","1.006 ± 0.012","","ratio"
 
 
 A fresh model streams the rows in batches of 5,000, each run in a fresh interpreter after the imports and a warm-up; growth = the kernel's peak-RSS mark minus the RSS before streaming.
 
 
+Scaling (curved stream, high dimension, Acrobot distillation)
+-------------------------------------------------------------
+
+Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at 62d3b6576d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T14:16:09+00:00; suite run time 1013.32 s. Measured on the current package source (checked when published): yes.
+
+.. image:: _generated/scale_curve.png
+   :alt: scale_curve.png
+
+Targets and ratios of the scale suite
+~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
+
+.. csv-table:: Targets and ratios of the scale suite
+   :header-rows: 1
+
+   "Figure","Value","Target","Met"
+   "Curved stream: seconds per partial_fit batch, mean of the last 5 / the first 5","0.4737 ± 0.08558","<= 1.3","yes"
+   "Curved stream: largest pickle of the last 5 batches / of the first 5","1.012 ± 0.009621","<= 1.3","yes"
+   "Curved stream: pickle size after the last / the first batch","2.738 ± 0.1481","(reported)",""
+   "Curved stream: held-out MAE after the last batch","0.05755 ± 0.0005135","(reported)",""
+   "Curved stream: held-out MAE after the last batch, Q-BSP / CART at its leaves (fit on the whole stream)","1.022 ± 0.0226","(reported)",""
+   "(a) x0 + sin(x1), d = 50: fit seconds, Q-BSP / RF(10)","0.8528 ± 0.1003","<= 5","yes"
+   "(a) x0 + sin(x1), d = 50: peak RSS of the Q-BSP fit (GB)","0.7083 ± 0.01642","<= 2","yes"
+   "(a) x0 + sin(x1), d = 50: held-out MAE, Q-BSP / CART at its leaves","0.8392 ± 0.03212","<= 1","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: fit seconds, Q-BSP / RF(10)","0.378 ± 0.08542","<= 5","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: peak RSS of the Q-BSP fit (GB)","0.6801 ± 0.008615","<= 2","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: held-out MAE, Q-BSP / CART at its leaves","0.3025 ± 0.2183","<= 1","yes"
+   "(a) x0 + sin(x1), d = 100: Q-BSP fit and predict succeed","3 of 3 seeds","succeeds","yes"
+   "(a) x0 + sin(x1), d = 100: fit seconds, Q-BSP / RF(10)","0.6299 ± 0.1554","(reported)",""
+   "(a) x0 + sin(x1), d = 100: peak RSS of the Q-BSP fit (GB)","0.7631 ± 0.02488","(reported)",""
+   "Acrobot-v1: distill wall time (s)","62.88 ± 2.353","<= 120","yes"
+   "Acrobot-v1: APER shortfall, (oracle - Q-BSP) / abs(oracle)","0.1157 ± 0.05821","<= 0.05","no"
+   "Acrobot-v1: wall time, distill / VIPER on the same budget","3.885 ± 0.5179","(reported)",""
+
+
+Mean ± standard deviation over 3 seed(s); met: every seed meets the target; each ratio is taken per seed between figures of the same run. Q-BSP uses every CPU, RF and CART one.
+
+
+Curved stream (features on a circle)
+~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
+
+.. csv-table:: Curved stream (features on a circle)
+   :header-rows: 1
+
+   "Figure","Value"
+   "Batches made","20 ± 0"
+   "Mean seconds per batch, first 5","0.1586 ± 0.0053"
+   "Mean seconds per batch, last 5","0.0749 ± 0.0117"
+   "Last / first","0.474 ± 0.086"
+   "Total seconds","2.0 ± 0.1"
+   "Pickle after the first batch (MiB)","0.107 ± 0.006"
+   "Pickle after the last batch (MiB)","0.292 ± 0.002"
+   "Last / first pickle","2.738 ± 0.148"
+   "Largest pickle, last 5 / first 5 batches","1.012 ± 0.010"
+   "Leaves at the end","32 ± 0"
+   "Held-out MAE, Q-BSP after the last batch","0.0575 ± 0.0005"
+   "Held-out MAE, CART at Q-BSP's leaves on the whole stream","0.0563 ± 0.0007"
+   "Q-BSP / CART","1.022 ± 0.023"
+
+
+20 partial_fit calls of 5,000 rows (x, y) = (cos t, sin t), t ~ U(0, 2 pi), target sin(2t) + 0.5 cos t + N(0, 0.1^2), after an untimed warm-up; streaming stops once the calls of a seed have taken 1800 s (seeds stopped early: 0). MAE on 10,000 noise-free fresh points. 
+
+
+High dimension (fresh interpreter per fit)
+~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
+
+.. csv-table:: High dimension (fresh interpreter per fit)
+   :header-rows: 1
+
+   "Data","Model","Fit (s)","Predict (s)","Peak RSS (MiB)","RSS before fit (MiB)","Peak growth (MiB)","Held-out MAE","Leaves","Note"
+   "(a) x0 + sin(x1), d = 50","QBSPRegressor (defaults)","20.38 ± 3.48","0.002 ± 0.002","675 ± 16","320 ± 1","355 ± 15","0.1369 ± 0.0052","32 ± 0",""
+   "(a) x0 + sin(x1), d = 50","RandomForestRegressor(n_estimators=10)","23.81 ± 1.33","0.073 ± 0.020","241 ± 0","207 ± 0","35 ± 0","0.0380 ± 0.0003","189,614 ± 94",""
+   "(a) x0 + sin(x1), d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","2.06 ± 0.38","0.003 ± 0.002","211 ± 0","205 ± 0","6 ± 0","0.1632 ± 0.0005","32 ± 0",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","QBSPRegressor (defaults)","14.07 ± 2.73","0.001 ± 0.000","649 ± 8","321 ± 0","328 ± 8","0.0067 ± 0.0048","32 ± 0",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","RandomForestRegressor(n_estimators=10)","37.47 ± 1.96","0.069 ± 0.009","241 ± 0","206 ± 0","35 ± 0","0.0250 ± 0.0002","189,614 ± 94",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.86 ± 0.25","0.006 ± 0.004","211 ± 0","205 ± 0","6 ± 0","0.0225 ± 0.0006","32 ± 0",""
+   "(a) x0 + sin(x1), d = 100","QBSPRegressor (defaults)","28.92 ± 5.27","0.007 ± 0.001","728 ± 24","336 ± 0","392 ± 24","0.1369 ± 0.0072","32 ± 0",""
+   "(a) x0 + sin(x1), d = 100","RandomForestRegressor(n_estimators=10)","46.37 ± 3.15","0.074 ± 0.014","262 ± 0","222 ± 0","41 ± 0","0.0389 ± 0.0005","189,614 ± 94",""
+   "(a) x0 + sin(x1), d = 100","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","4.52 ± 0.31","0.009 ± 0.003","232 ± 0","220 ± 0","12 ± 0","0.1632 ± 0.0013","32 ± 0",""
+
+
+X ~ U(-2, 2)^d, 30,000 training rows (noise sd 0.1 for (a), 0.05 for (b)), 10,000 noise-free held-out rows. Every fit in a fresh interpreter after the data are drawn (and Q-BSP's kernels warmed up): the RSS before the fit, then the kernel's peak-RSS mark reset to it (``measure_peak_rss``), then the fit; peak RSS is the process's, growth the peak minus the RSS before. Timeout 3600 s per fit; a worker past the resident-memory cap stops itself (BENCH_SCALE_RSS_LIMIT_GB).
+
+
+Acrobot-v1 distillation
+~~~~~~~~~~~~~~~~~~~~~~~
+
+.. csv-table:: Acrobot-v1 distillation
+   :header-rows: 1
+
+   "Model","Wall time (s)","APER","Leaves","Peak RSS (MiB)","Note"
+   "DQN oracle (shipped)","","-76.82 ± 1.39","","",""
+   "Q-BSP, distill (package defaults)","62.9 ± 2.4","-85.72 ± 5.02","64 ± 0","540 ± 1",""
+   "VIPER, same iterations and batch, Q-BSP's leaves","16.3 ± 1.8","-81.70 ± 4.21","64 ± 0","",""
+
+
+Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes': 20}. APER: mean return of 100 greedy episodes (the gameplay suite's seeds and ``play``). distill runs in a fresh interpreter after its kernels are warmed up, timeout 3600 s; VIPER in the suite's process.
+
+
 General regression
 ------------------
 
-Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at e6ddafddfc + uncommitted changes; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0, 1, 2; 2026-12-15T22:36:11+00:00; suite run time 120.25 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at 6a4a562b41; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T13:16:31+00:00; suite run time 184.19 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/regression_r2.png
    :alt: regression_r2.png
@@ -319,10 +470,10 @@ Held-out R^2
    :header-rows: 1
 
    "Model","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (8 leaves)","0.333 ± 0.119","0.584 ± 0.019","0.832 ± 0.017","0.744 ± 0.049","0.669 ± 0.050","0.718 ± 0.054"
-   "QBSPRegressor (default, 32 leaves)","0.254 ± 0.079","0.645 ± 0.023","0.848 ± 0.012","0.758 ± 0.030","0.774 ± 0.017","0.774 ± 0.022"
-   "QBSPRegressor (64 leaves)","0.192 ± 0.130","0.656 ± 0.038","0.844 ± 0.013","0.757 ± 0.043","0.799 ± 0.029","0.778 ± 0.023"
-   "QBSPForestRegressor (default, 10 trees)","0.414 ± 0.071","0.796 ± 0.017","0.886 ± 0.008","0.864 ± 0.019","0.907 ± 0.008","0.859 ± 0.020"
+   "QBSPRegressor (8 leaves)","0.331 ± 0.113","0.606 ± 0.026","0.838 ± 0.013","0.746 ± 0.034","0.715 ± 0.032","0.756 ± 0.029"
+   "QBSPRegressor (default, 32 leaves)","0.273 ± 0.118","0.688 ± 0.029","0.855 ± 0.013","0.784 ± 0.029","0.822 ± 0.021","0.807 ± 0.025"
+   "QBSPRegressor (64 leaves)","0.210 ± 0.145","0.677 ± 0.010","0.853 ± 0.014","0.769 ± 0.024","0.845 ± 0.015","0.799 ± 0.042"
+   "QBSPForestRegressor (default, 10 trees)","0.420 ± 0.076","0.809 ± 0.014","0.887 ± 0.008","0.869 ± 0.019","0.928 ± 0.011","0.881 ± 0.012"
    "CART (leaves of QBSP 8)","0.309 ± 0.095","0.569 ± 0.033","0.793 ± 0.025","0.646 ± 0.047","0.613 ± 0.031","0.610 ± 0.015"
    "CART (leaves of QBSP 32)","0.032 ± 0.176","0.676 ± 0.018","0.862 ± 0.012","0.788 ± 0.014","0.780 ± 0.018","0.732 ± 0.024"
    "CART (leaves of QBSP 64)","-0.107 ± 0.208","0.689 ± 0.030","0.854 ± 0.012","0.798 ± 0.022","0.819 ± 0.019","0.755 ± 0.018"
@@ -342,15 +493,15 @@ Held-out RMSE
    :header-rows: 1
 
    "Model","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (8 leaves)","62.3 ± 3.69","3.21 ± 0.0932","160 ± 6.06","0.17 ± 0.00956","66 ± 9.01","0.648 ± 0.0606"
-   "QBSPRegressor (default, 32 leaves)","66.2 ± 3.59","2.97 ± 0.0719","153 ± 6.46","0.165 ± 0.0107","54.5 ± 4.94","0.582 ± 0.0363"
-   "QBSPRegressor (64 leaves)","68.7 ± 4.9","2.92 ± 0.125","155 ± 5.85","0.166 ± 0.0171","51.3 ± 5.78","0.577 ± 0.0319"
-   "QBSPForestRegressor (default, 10 trees)","58.6 ± 3.01","2.25 ± 0.0949","132 ± 2.99","0.124 ± 0.00639","35 ± 2.88","0.46 ± 0.0371"
+   "QBSPRegressor (8 leaves)","62.5 ± 2.93","3.13 ± 0.14","158 ± 5.46","0.169 ± 0.00676","61.3 ± 7.1","0.604 ± 0.0409"
+   "QBSPRegressor (default, 32 leaves)","65.2 ± 5.34","2.78 ± 0.113","149 ± 6.07","0.156 ± 0.00472","48.4 ± 5.72","0.537 ± 0.0354"
+   "QBSPRegressor (64 leaves)","67.8 ± 4.35","2.83 ± 0.105","150 ± 5.42","0.162 ± 0.00724","45.2 ± 4.96","0.546 ± 0.0579"
+   "QBSPForestRegressor (default, 10 trees)","58.3 ± 2.87","2.18 ± 0.0997","131 ± 2.99","0.122 ± 0.00548","30.7 ± 3.31","0.422 ± 0.0219"
    "CART (leaves of QBSP 8)","63.6 ± 3.99","3.27 ± 0.114","178 ± 7.83","0.2 ± 0.00956","71.4 ± 7.57","0.766 ± 0.0261"
    "CART (leaves of QBSP 32)","75.2 ± 6.65","2.84 ± 0.0774","145 ± 4.34","0.155 ± 0.00849","53.8 ± 5.04","0.634 ± 0.0282"
    "CART (leaves of QBSP 64)","80.4 ± 7.11","2.77 ± 0.102","149 ± 3.97","0.151 ± 0.0106","48.6 ± 4.12","0.606 ± 0.0186"
    "CART (unrestricted)","83.9 ± 7.01","2.97 ± 0.128","181 ± 6.32","0.175 ± 0.0113","48.4 ± 4.14","0.641 ± 0.0184"
-   "RandomForest (100 trees)","59.5 ± 3.69","1.94 ± 0.0962","133 ± 3.4","0.122 ± 0.00483","30 ± 3.02","0.453 ± 0.0206"
+   "RandomForest (100 trees)","59.5 ± 3.69","1.94 ± 0.0962","133 ± 3.4","0.122 ± 0.00484","30 ± 3.02","0.453 ± 0.0206"
    "ExtraTrees (100 trees)","57.6 ± 2.19","1.84 ± 0.0426","136 ± 3.23","0.117 ± 0.00452","24.3 ± 2.36","0.427 ± 0.0173"
    "River AMF (10 trees, one pass)","60.5 ± 2.66","3.15 ± 0.138","152 ± 2.66","0.216 ± 0.0139","65.7 ± 7.25","0.682 ± 0.0284"
 
@@ -372,7 +523,7 @@ Leaves (summed over a forest's trees)
    "CART (unrestricted)","287 ± 2","1,000 ± 0","1,000 ± 0","1,000 ± 0","1,000 ± 0","1,000 ± 0"
    "RandomForest (100 trees)","18,175 ± 72","63,287 ± 27","63,287 ± 27","63,287 ± 27","63,287 ± 27","63,287 ± 27"
    "ExtraTrees (100 trees)","29,139 ± 79","100,000 ± 0","100,000 ± 0","100,000 ± 0","100,000 ± 0","100,000 ± 0"
-   "River AMF (10 trees, one pass)","n/a","n/a","n/a","n/a","n/a","n/a"
+   "River AMF (10 trees, one pass)","2,947 ± 5","10,000 ± 0","10,000 ± 0","10,000 ± 0","10,000 ± 0","10,000 ± 0"
 
 
 Fit time (s)
@@ -382,17 +533,17 @@ Fit time (s)
    :header-rows: 1
 
    "Model","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (8 leaves)","0.049 ± 0.005","0.152 ± 0.016","0.044 ± 0.005","0.049 ± 0.008","0.117 ± 0.011","0.048 ± 0.005"
-   "QBSPRegressor (default, 32 leaves)","0.092 ± 0.012","0.235 ± 0.025","0.080 ± 0.009","0.081 ± 0.009","0.196 ± 0.024","0.085 ± 0.017"
-   "QBSPRegressor (64 leaves)","0.138 ± 0.017","0.301 ± 0.030","0.118 ± 0.015","0.121 ± 0.011","0.266 ± 0.040","0.120 ± 0.016"
-   "QBSPForestRegressor (default, 10 trees)","0.906 ± 0.093","2.323 ± 0.141","0.795 ± 0.088","0.790 ± 0.095","1.869 ± 0.164","0.819 ± 0.081"
-   "CART (leaves of QBSP 8)","0.001 ± 0.000","0.004 ± 0.000","0.002 ± 0.000","0.002 ± 0.000","0.003 ± 0.001","0.002 ± 0.000"
-   "CART (leaves of QBSP 32)","0.001 ± 0.000","0.004 ± 0.001","0.002 ± 0.000","0.002 ± 0.000","0.004 ± 0.000","0.003 ± 0.000"
-   "CART (leaves of QBSP 64)","0.001 ± 0.000","0.005 ± 0.001","0.002 ± 0.000","0.002 ± 0.000","0.004 ± 0.000","0.003 ± 0.000"
-   "CART (unrestricted)","0.002 ± 0.000","0.007 ± 0.001","0.003 ± 0.000","0.004 ± 0.001","0.006 ± 0.001","0.004 ± 0.001"
-   "RandomForest (100 trees)","0.146 ± 0.022","0.405 ± 0.047","0.226 ± 0.017","0.274 ± 0.049","0.383 ± 0.055","0.291 ± 0.037"
-   "ExtraTrees (100 trees)","0.092 ± 0.012","0.246 ± 0.033","0.152 ± 0.017","0.162 ± 0.028","0.234 ± 0.025","0.170 ± 0.008"
-   "River AMF (10 trees, one pass)","0.018 ± 0.029","0.033 ± 0.003","0.020 ± 0.004","0.024 ± 0.005","0.035 ± 0.006","0.026 ± 0.001"
+   "QBSPRegressor (8 leaves)","0.075 ± 0.006","0.239 ± 0.034","0.080 ± 0.024","0.072 ± 0.013","0.166 ± 0.031","0.076 ± 0.005"
+   "QBSPRegressor (default, 32 leaves)","0.149 ± 0.018","0.354 ± 0.028","0.141 ± 0.024","0.127 ± 0.014","0.270 ± 0.020","0.136 ± 0.010"
+   "QBSPRegressor (64 leaves)","0.226 ± 0.020","0.464 ± 0.020","0.215 ± 0.054","0.192 ± 0.014","0.388 ± 0.030","0.209 ± 0.017"
+   "QBSPForestRegressor (default, 10 trees)","1.460 ± 0.089","3.527 ± 0.125","1.401 ± 0.289","1.289 ± 0.114","2.865 ± 0.203","1.452 ± 0.053"
+   "CART (leaves of QBSP 8)","0.002 ± 0.000","0.005 ± 0.002","0.004 ± 0.004","0.003 ± 0.001","0.005 ± 0.002","0.003 ± 0.000"
+   "CART (leaves of QBSP 32)","0.002 ± 0.000","0.007 ± 0.003","0.003 ± 0.002","0.003 ± 0.001","0.006 ± 0.002","0.003 ± 0.000"
+   "CART (leaves of QBSP 64)","0.002 ± 0.001","0.007 ± 0.002","0.004 ± 0.004","0.003 ± 0.001","0.007 ± 0.003","0.004 ± 0.000"
+   "CART (unrestricted)","0.003 ± 0.001","0.009 ± 0.002","0.005 ± 0.003","0.005 ± 0.001","0.009 ± 0.004","0.005 ± 0.000"
+   "RandomForest (100 trees)","0.229 ± 0.038","0.586 ± 0.117","0.387 ± 0.171","0.356 ± 0.100","0.531 ± 0.076","0.384 ± 0.015"
+   "ExtraTrees (100 trees)","0.146 ± 0.026","0.306 ± 0.025","0.250 ± 0.094","0.191 ± 0.006","0.287 ± 0.005","0.235 ± 0.029"
+   "River AMF (10 trees, one pass)","0.026 ± 0.046","0.038 ± 0.002","0.031 ± 0.012","0.026 ± 0.001","0.042 ± 0.007","0.032 ± 0.001"
 
 
 Fit time against a peer on the same fold (model / peer; above 1: model slower)
@@ -402,17 +553,17 @@ Fit time against a peer on the same fold (model / peer; above 1: model slower)
    :header-rows: 1
 
    "Model","Peer","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","69.5 ± 14.2","54.4 ± 7.8","43.0 ± 4.3","39.8 ± 6.1","53.2 ± 6.9","32.3 ± 3.8"
-   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.6 ± 0.1","0.6 ± 0.1","0.4 ± 0.0","0.3 ± 0.1","0.5 ± 0.1","0.3 ± 0.0"
-   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","36.4 ± 7.9","42.4 ± 7.9","25.7 ± 3.8","25.4 ± 5.3","35.8 ± 5.6","22.6 ± 2.1"
-   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","95.1 ± 21.2","63.7 ± 11.4","60.5 ± 8.2","53.8 ± 9.6","65.3 ± 8.8","42.3 ± 3.6"
-   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","6.3 ± 1.3","5.8 ± 0.6","3.5 ± 0.4","2.9 ± 0.4","4.9 ± 0.4","2.8 ± 0.2"
+   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","86.9 ± 9.7","61.9 ± 20.6","54.7 ± 16.8","47.7 ± 11.3","52.1 ± 13.4","41.4 ± 3.3"
+   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.7 ± 0.1","0.6 ± 0.1","0.4 ± 0.1","0.4 ± 0.1","0.5 ± 0.1","0.4 ± 0.0"
+   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","49.6 ± 4.1","51.1 ± 18.4","32.7 ± 14.8","29.2 ± 9.1","38.0 ± 12.7","28.3 ± 2.6"
+   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","105.0 ± 30.8","74.6 ± 17.1","72.5 ± 21.1","64.3 ± 14.4","65.4 ± 20.1","56.4 ± 4.2"
+   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","6.5 ± 0.8","6.2 ± 1.1","3.9 ± 0.6","3.7 ± 0.5","5.4 ± 0.4","3.8 ± 0.2"
 
 
 Formal verification
 -------------------
 
-Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at e6ddafddfc + uncommitted changes; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0, 1, 2; 2026-12-15T22:34:07+00:00; suite run time 538.58 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at 62d3b6576d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T13:39:54+00:00; suite run time 734.91 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/verify_horizon.png
    :alt: verify_horizon.png
@@ -424,9 +575,9 @@ Verification time, 3 seeds (values per seed)
    :header-rows: 1
 
    "policy","leaves","horizon 10","longest horizon within 60 s","first sampled violation (step)","return (real CartPole)"
-   "QBSP (default student)","44 ± 0","3/3 proved, 0.08 ± 0.03 s","56 (time limit); 39 (time limit); 35 (time limit)","134, none in 200, 142","497.4 ± 2.2"
-   "VIPER (max_leaf_nodes=8)","8 ± 0","3/3 proved, 0.11 ± 0.08 s","59 (time limit); counterexample at step 21; counterexample at step 57","88, 21, 61","455.0 ± 48.3"
-   "VIPER (max_leaf_nodes=44)","22 ± 16","2/3 proved, 0.32 ± 0.06 s","35 (time limit); 40 (time limit); counterexample at step 8","198, none in 200, 8","457.0 ± 38.5"
+   "QBSP (default student)","44 ± 0","3/3 proved, 0.17 ± 0.13 s","40 (time limit); 34 (time limit); 36 (time limit)","none in 200, none in 200, 193","500.0 ± 0.0"
+   "VIPER (max_leaf_nodes=8)","8 ± 0","3/3 proved, 0.20 ± 0.05 s","44 (time limit); 46 (time limit); 44 (time limit)","none in 200, none in 200, none in 200","499.4 ± 1.1"
+   "VIPER (max_leaf_nodes=44)","27 ± 15","3/3 proved, 1.27 ± 0.42 s","23 (time limit); 31 (time limit); 22 (time limit)","197, 124, none in 200","491.0 ± 6.8"
    "QBSP tree (thesis, quoted)","45","8 steps proved in about 492 s","","",""
    "VIPER (paper, quoted)","3 nodes","10 steps proved in 1.5 s","","",""
 
@@ -434,7 +585,7 @@ Verification time, 3 seeds (values per seed)
 Formal verification of one CartPole student
 -------------------------------------------
 
-Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at e6ddafddfc + uncommitted changes; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0; 2026-12-15T22:29:33+00:00; suite run time 180.94 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at 62d3b6576d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-18T13:44:01+00:00; suite run time 241.04 s. Measured on the current package source (checked when published): yes.
 
 Proofs on the linearised CartPole
 ~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
@@ -445,23 +596,21 @@ The default student of ``distill("CartPole-v1", iterations=6, seed=0)`` on the l
    :header-rows: 1
 
    "check","result","figures"
-   "distilled student","44 leaves (22 in the advantage tree that acts)","15 s; return 500.0, agreement 0.808"
-   "bounded safety, horizon 10 (pieces, the default)","proved","0.05 s"
-   "cumulative time per horizon (s)","1: 0.002, 2: 0.003, 3: 0.005, 4: 0.006, 5: 0.010, 6: 0.013, 7: 0.024, 8: 0.029, 9: 0.040, 10: 0.048","level by level"
-   "pieces alive per step","4, 4, 9, 9, 18, 18, 32, 32, 55, 55","convex sets of initial states with one action sequence"
-   "bounded safety, horizon 10 (method=""smt"", the former default)","proved","45.61 s, same machine"
-   "bounded safety, horizon 10","proved","0.04 s (cumulative); 55 pieces"
-   "bounded safety, horizon 20","proved","0.43 s (cumulative); 327 pieces"
-   "bounded safety, horizon 30","proved","2.01 s (cumulative); 1134 pieces"
-   "bounded safety, horizon 40","proved","8.53 s (cumulative); 3830 pieces"
-   "bounded safety, horizon 50","proved","29.14 s (cumulative); 12709 pieces"
-   "longest horizon proved within 60 s","unknown (timeout) after proving 56 steps","56 steps, 60.04 s; longest multiple of 10: 50"
-   "growth of the pieces","x1.106 per step over the last 10","exponential: the cost of every exact enumeration of the action sequences"
-   "sampled rollouts (100,000 initial states, 200 steps)","first violation at step 134","max abs(theta) 0.1010; x0 = [ 0.0142  0.0463 -0.0494  0.0397]"
-   "exact rational replay of that initial state","breaks the bound at step 134","so bounded safety is false from this horizon on, and no inductive invariant containing the initial box lies inside abs(theta) <= 0.1"
-   "inductive invariant: the initial box","counterexample (leaves)","0.08 s"
-   "invariant search, octagon template (32 faces)","not found (iteration 40: candidate counterexample (leaves); the one-step image leaves the safe set)","40 iterations, 57 s"
-   "last state that leaves","[-2.1966  0.3954  0.1     0.1962]","to [-2.1887  0.5891  0.1039 -0.0649]"
+   "distilled student","44 leaves (22 in the advantage tree that acts)","13 s; return 500.0, agreement 0.947"
+   "bounded safety, horizon 10 (pieces, the default)","proved","0.13 s"
+   "cumulative time per horizon (s)","1: 0.007, 2: 0.009, 3: 0.019, 4: 0.021, 5: 0.029, 6: 0.033, 7: 0.049, 8: 0.058, 9: 0.092, 10: 0.126","level by level"
+   "pieces alive per step","4, 4, 6, 6, 15, 16, 31, 32, 52, 53","convex sets of initial states with one action sequence"
+   "bounded safety, horizon 10 (method=""smt"", the former default)","proved","62.35 s, same machine"
+   "bounded safety, horizon 10","proved","0.09 s (cumulative); 53 pieces"
+   "bounded safety, horizon 20","proved","1.56 s (cumulative); 587 pieces"
+   "bounded safety, horizon 30","proved","11.11 s (cumulative); 2891 pieces"
+   "bounded safety, horizon 40","proved","51.97 s (cumulative); 11643 pieces"
+   "longest horizon proved within 60 s","unknown (timeout) after proving 40 steps","40 steps, 60.06 s; longest multiple of 10: 40"
+   "growth of the pieces","x1.135 per step over the last 10","exponential: the cost of every exact enumeration of the action sequences"
+   "sampled rollouts (100,000 initial states, 200 steps)","no violation","max abs(theta) 0.0719"
+   "inductive invariant: the initial box","counterexample (leaves)","0.04 s"
+   "invariant search, octagon template (32 faces)","not found (iteration 40: candidate counterexample (leaves); the one-step image leaves the safe set)","40 iterations, 101 s"
+   "last state that leaves","[1.8693 2.554  0.1    0.0065]","to [ 1.9204  2.7477  0.1001 -0.2547]"
 
 
 Bounded safety is decided over the closed loop's affine pieces (``sklearn_qbsp.verify.paths``): convex sets of initial states sharing an action sequence, split only where the action changes, each bounded by a certified dual bound. Their number grows exponentially with the horizon, which sets the longest horizon within the time limit; the SMT encoding (``method="smt"``) decides the same question by case splits over every leaf of every step.
@@ -472,7 +621,7 @@ No unbounded proof can exist when the exact rational replay confirms a sampled v
 Influence
 ---------
 
-Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at e6ddafddfc + uncommitted changes; Intel(R) Xeon(R) Processor, 2 CPUs; seeds 0, 1, 2; 2026-12-15T22:36:15+00:00; suite run time 0.5 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at 62d3b6576d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T13:50:53+00:00; suite run time 405.38 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/influence_bars.png
    :alt: influence_bars.png
@@ -484,10 +633,10 @@ CartPole-v1: rank (relative importance, mean ± std over 3 seeds), student with 
    :header-rows: 1
 
    "feature","GI (tree impurity)","MDA (Q-fidelity)","MDA (action agreement)","IG (oracle, greedy Q)","IG (oracle, action gap)","thesis GI (quoted)","thesis MDA (quoted)","thesis IG (quoted)"
-   "cart_position","3 (0.019 ± 0.016)","1 (0.480 ± 0.086)","4 (0.005 ± 0.004)","3 (0.257 ± 0.001)","4 (0.072 ± 0.006)","2 (0.231)","1 (0.339)","1 (0.490)"
-   "cart_velocity","2 (0.063 ± 0.066)","3 (0.212 ± 0.037)","3 (0.032 ± 0.040)","2 (0.352 ± 0.003)","2 (0.196 ± 0.000)","3 (0.209)","3 (0.244)","3 (0.170)"
-   "pole_angle","4 (0.009 ± 0.002)","4 (0.028 ± 0.013)","2 (0.252 ± 0.008)","4 (0.014 ± 0.001)","3 (0.103 ± 0.006)","4 (0.106)","4 (0.123)","4 (0.060)"
-   "pole_angular_velocity","1 (0.909 ± 0.054)","2 (0.280 ± 0.045)","1 (0.710 ± 0.032)","1 (0.378 ± 0.005)","1 (0.629 ± 0.012)","1 (0.455)","2 (0.295)","2 (0.280)"
+   "cart_position","3 (0.010 ± 0.004)","1 (0.538 ± 0.057)","4 (0.012 ± 0.006)","3 (0.257 ± 0.001)","4 (0.072 ± 0.006)","2 (0.231)","1 (0.339)","1 (0.490)"
+   "cart_velocity","2 (0.043 ± 0.025)","3 (0.141 ± 0.041)","3 (0.024 ± 0.036)","2 (0.352 ± 0.003)","2 (0.196 ± 0.000)","3 (0.209)","3 (0.244)","3 (0.170)"
+   "pole_angle","4 (0.009 ± 0.002)","4 (0.072 ± 0.018)","2 (0.250 ± 0.011)","4 (0.014 ± 0.001)","3 (0.103 ± 0.006)","4 (0.106)","4 (0.123)","4 (0.060)"
+   "pole_angular_velocity","1 (0.938 ± 0.022)","2 (0.249 ± 0.033)","1 (0.714 ± 0.027)","1 (0.377 ± 0.005)","1 (0.629 ± 0.012)","1 (0.455)","2 (0.295)","2 (0.280)"
 
 
 MountainCar-v0: rank (relative importance, mean ± std over 3 seeds), student with 64 ± 0 leaves
@@ -497,8 +646,23 @@ MountainCar-v0: rank (relative importance, mean ± std over 3 seeds), student wi
    :header-rows: 1
 
    "feature","GI (tree impurity)","MDA (Q-fidelity)","MDA (action agreement)","IG (oracle, greedy Q)","IG (oracle, action gap)","thesis GI (quoted)","thesis MDA (quoted)","thesis IG (quoted)"
-   "position","2 (0.391 ± 0.027)","2 (0.452 ± 0.031)","2 (0.263 ± 0.006)","1 (0.515 ± 0.000)","2 (0.373 ± 0.001)","1 (0.784)","1 (0.521)","1 (0.530)"
-   "velocity","1 (0.609 ± 0.027)","1 (0.548 ± 0.031)","1 (0.737 ± 0.006)","2 (0.485 ± 0.000)","1 (0.627 ± 0.001)","2 (0.216)","2 (0.479)","2 (0.470)"
+   "position","2 (0.411 ± 0.018)","2 (0.439 ± 0.025)","2 (0.270 ± 0.019)","1 (0.515 ± 0.000)","2 (0.373 ± 0.001)","1 (0.784)","1 (0.521)","1 (0.530)"
+   "velocity","1 (0.589 ± 0.018)","1 (0.561 ± 0.025)","1 (0.730 ± 0.019)","2 (0.485 ± 0.000)","1 (0.627 ± 0.001)","2 (0.216)","2 (0.479)","2 (0.470)"
+
+
+Acrobot-v1: rank (relative importance, mean ± std over 3 seeds), student with 64 ± 0 leaves
+~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
+
+.. csv-table:: Acrobot-v1: rank (relative importance, mean ± std over 3 seeds), student with 64 ± 0 leaves
+   :header-rows: 1
+
+   "feature","GI (tree impurity)","MDA (Q-fidelity)","MDA (action agreement)","IG (oracle, greedy Q)","IG (oracle, action gap)"
+   "cos_theta1","6 (0.024 ± 0.004)","1 (0.374 ± 0.055)","4 (0.019 ± 0.012)","1 (0.317 ± 0.000)","6 (0.083 ± 0.000)"
+   "sin_theta1","4 (0.070 ± 0.016)","5 (0.000 ± 0.000)","3 (0.073 ± 0.055)","5 (0.094 ± 0.000)","3 (0.129 ± 0.000)"
+   "cos_theta2","3 (0.093 ± 0.021)","3 (0.209 ± 0.027)","5 (0.016 ± 0.008)","3 (0.147 ± 0.000)","5 (0.103 ± 0.000)"
+   "sin_theta2","5 (0.031 ± 0.022)","6 (0.000 ± 0.000)","6 (0.013 ± 0.014)","6 (0.074 ± 0.000)","4 (0.115 ± 0.000)"
+   "theta1_dot","2 (0.302 ± 0.083)","2 (0.259 ± 0.050)","2 (0.261 ± 0.140)","2 (0.222 ± 0.000)","2 (0.167 ± 0.001)"
+   "theta2_dot","1 (0.479 ± 0.034)","4 (0.159 ± 0.080)","1 (0.618 ± 0.059)","4 (0.146 ± 0.000)","1 (0.403 ± 0.000)"
 
 
 Rank agreement, tree against network
@@ -508,15 +672,21 @@ Rank agreement, tree against network
    :header-rows: 1
 
    "environment","tree","network","Spearman rho","same top feature","same order"
-   "CartPole-v1","GI (tree impurity)","IG (oracle, greedy Q)","0.73 ± 0.31","3/3","1/3"
-   "CartPole-v1","GI (tree impurity)","IG (oracle, action gap)","0.67 ± 0.42","3/3","1/3"
+   "CartPole-v1","GI (tree impurity)","IG (oracle, greedy Q)","0.93 ± 0.12","3/3","2/3"
+   "CartPole-v1","GI (tree impurity)","IG (oracle, action gap)","0.87 ± 0.12","3/3","1/3"
    "CartPole-v1","MDA (Q-fidelity)","IG (oracle, greedy Q)","0.40 ± 0.00","0/3","0/3"
    "CartPole-v1","MDA (Q-fidelity)","IG (oracle, action gap)","-0.20 ± 0.00","0/3","0/3"
-   "CartPole-v1","MDA (action agreement)","IG (oracle, greedy Q)","0.33 ± 0.12","3/3","0/3"
-   "CartPole-v1","MDA (action agreement)","IG (oracle, action gap)","0.67 ± 0.23","3/3","0/3"
+   "CartPole-v1","MDA (action agreement)","IG (oracle, greedy Q)","0.27 ± 0.12","3/3","0/3"
+   "CartPole-v1","MDA (action agreement)","IG (oracle, action gap)","0.53 ± 0.23","3/3","0/3"
    "MountainCar-v0","GI (tree impurity)","IG (oracle, greedy Q)","-1.00 ± 0.00","0/3","0/3"
    "MountainCar-v0","GI (tree impurity)","IG (oracle, action gap)","1.00 ± 0.00","3/3","3/3"
    "MountainCar-v0","MDA (Q-fidelity)","IG (oracle, greedy Q)","-1.00 ± 0.00","0/3","0/3"
    "MountainCar-v0","MDA (Q-fidelity)","IG (oracle, action gap)","1.00 ± 0.00","3/3","3/3"
    "MountainCar-v0","MDA (action agreement)","IG (oracle, greedy Q)","-1.00 ± 0.00","0/3","0/3"
    "MountainCar-v0","MDA (action agreement)","IG (oracle, action gap)","1.00 ± 0.00","3/3","3/3"
+   "Acrobot-v1","GI (tree impurity)","IG (oracle, greedy Q)","0.07 ± 0.16","0/3","0/3"
+   "Acrobot-v1","GI (tree impurity)","IG (oracle, action gap)","0.79 ± 0.07","3/3","0/3"
+   "Acrobot-v1","MDA (Q-fidelity)","IG (oracle, greedy Q)","0.92 ± 0.09","3/3","1/3"
+   "Acrobot-v1","MDA (Q-fidelity)","IG (oracle, action gap)","-0.24 ± 0.18","0/3","0/3"
+   "Acrobot-v1","MDA (action agreement)","IG (oracle, greedy Q)","0.05 ± 0.18","0/3","0/3"
+   "Acrobot-v1","MDA (action agreement)","IG (oracle, action gap)","0.79 ± 0.03","3/3","0/3"
