@@ -8,4 +8,6 @@ cd "$(dirname "$0")/.."
 # The CPU build of torch first: a plain torch requirement resolved alone may pull a CUDA build.
 python -m pip install "torch==2.13.0"
 python -m pip install -e ".[rl]"
+# Compile the numba kernels into their on-disk cache once, so no later process waits for it.
+python scripts/warm_kernels.py
 qbsp distill CartPole-v1
