@@ -8,7 +8,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from ._tree import Particle, TreeData
-from .kernels.grow import reference_log_weights
+from .kernels.grow import cuttable_nodes, reference_log_weights
 from .kernels.stats import leaf_log_marginal
 
 _SEED_MAX = 2**31 - 1
@@ -158,8 +158,7 @@ def log_target(part: Particle, data: TreeData) -> float:
     n = part.n_nodes
     rate = part.perim[:n].sum(axis=1)
     left = part.left[:n]
-    size = part.seg[:n, 1] - part.seg[:n, 0]
-    eligible = (size >= 2) & (part.stats[:n, 0] >= data.min_split) & (rate > 0)
+    eligible = cuttable_nodes(part.seg, part.stats, part.perim, n, data.min_split)
     n_cuts = (n - 1) // 2
     cut_step = np.where(left >= 0, (left - 1) // 2, n_cuts + 1)
     # total[j]: rate of the cuttable leaves just before cut j (j = n_cuts: after the last cut).

@@ -23,7 +23,8 @@ from sklearn.utils.validation import check_array, check_is_fitted
 
 from .export import _checked_names
 
-#: Column labels of the influence table, in table order; the thesis' abbreviations first.
+#: Column labels of the influence table, in table order; first the abbreviations of the thesis
+#: (*Policy Extraction via Online Q-Value Distillation*).
 METHOD_LABELS = {
     "impurity": "GI (tree impurity)",
     "permutation_fidelity": "MDA (Q-fidelity)",

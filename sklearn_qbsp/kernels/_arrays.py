@@ -42,9 +42,10 @@ Settings = namedtuple("Settings",
                        "n_real"])
 
 #: Work buffers of one kernel call: hull vertex indices per pair ``hull_vs`` (n_pairs, n + 1)
-#: and their counts ``hull_nv`` (n_pairs,; negative for a hull still to compute), and the binned
-#: log ratios of every candidate slot ``log_rt`` (n_candidates, n_bins).
-Scratch = namedtuple("Scratch", ["hull_vs", "hull_nv", "log_rt"])
+#: and their counts ``hull_nv`` (n_pairs,; negative for a hull still to compute), the binned
+#: log ratios of every candidate slot ``log_rt`` (n_candidates, n_bins), and per-pair draw
+#: weights ``pair_w`` (n_pairs,).
+Scratch = namedtuple("Scratch", ["hull_vs", "hull_nv", "log_rt", "pair_w"])
 
 #: A fitted tree as :class:`sklearn_qbsp._tree.FlatTree` holds it, for the kernels that route
 #: points through it: children ``left`` (the right child is ``left + 1``), cut pair ``pair``,

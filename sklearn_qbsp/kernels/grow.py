@@ -304,15 +304,15 @@ def _feature_perimeter(perim_k, pair_i, pair_j, f):
 
 
 @njit(cache=True, nogil=True)
-def _draw(probs):
-    """Index drawn with probability ``probs`` (which sum to one)."""
-    target = np.random.random()
+def _draw(weights, total):
+    """Index drawn in proportion to the non-negative ``weights``, which sum to ``total``."""
+    target = np.random.random() * total
     acc = 0.0
     last = -1
-    for a in range(probs.shape[0]):
-        if probs[a] > 0.0:
+    for a in range(weights.shape[0]):
+        if weights[a] > 0.0:
             last = a
-            acc += probs[a]
+            acc += weights[a]
             if target < acc:
                 return a
     return last
@@ -345,7 +345,9 @@ def _screen(points, settings, perm0, start, end, stats_k, perim_k, pi, rho):
     n_open = 0
     for f in range(n_real):
         pi[f] = 0.0
+        # pi < 0 marks a feature of no open pair until the shares below are set.
         if _feature_perimeter(perim_k, points.pair_i, points.pair_j, f) <= 0.0:
+            pi[f] = -1.0
             continue
         n_open += 1
         xs = points.XT[f]
@@ -385,8 +387,8 @@ def _screen(points, settings, perm0, start, end, stats_k, perim_k, pi, rho):
         pi[f] = np.floor(best / sst * 1e9) / 1e9 if sst > 0.0 else 0.0
         gain_total += pi[f]
     for f in range(n_real):
-        open_f = _feature_perimeter(perim_k, points.pair_i, points.pair_j, f) > 0.0
-        if not open_f:
+        if pi[f] < 0.0:
+            pi[f] = 0.0
             continue
         share = pi[f] / gain_total if gain_total > 0.0 else 1.0 / n_open
         pi[f] = (1.0 - UNIFORM_SHARE) * share + UNIFORM_SHARE / n_open
@@ -439,21 +441,14 @@ def _log_slot_ratio(width_t, perim_k, pair_i, pair_j, p, t, axis_slot, pi, rho):
 
 
 @njit(cache=True, nogil=True)
-def _draw_pair(perim_k, pair_i, pair_j, f):
+def _draw_pair(perim_k, pair_i, pair_j, f, weights):
     """A pair drawn in proportion to its perimeter, among those containing ``f`` if
-    ``f >= 0``."""
-    total = _feature_perimeter(perim_k, pair_i, pair_j, f) if f >= 0 else perim_k.sum()
-    target = np.random.random() * total
-    acc = 0.0
-    last = -1
+    ``f >= 0``; ``weights`` is scratch of one entry per pair."""
+    if f < 0:
+        return _draw(perim_k, perim_k.sum())
     for q in range(perim_k.shape[0]):
-        if f >= 0 and pair_i[q] != f and pair_j[q] != f:
-            continue
-        last = q
-        acc += perim_k[q]
-        if target < acc:
-            return q
-    return last
+        weights[q] = perim_k[q] if pair_i[q] == f or pair_j[q] == f else 0.0
+    return _draw(weights, weights.sum())
 
 
 @njit(cache=True, nogil=True)
@@ -471,7 +466,7 @@ def _scratch(points, settings):
     n_pairs = points.pair_i.shape[0]
     return Scratch(np.empty((n_pairs, points.XT.shape[1] + 1), dtype=np.int64),
                    np.empty(n_pairs, dtype=np.int64),
-                   np.empty((settings.n_candidates, settings.n_bins)))
+                   np.empty((settings.n_candidates, settings.n_bins)), np.empty(n_pairs))
 
 
 @njit(cache=True, nogil=True)
@@ -504,26 +499,27 @@ def _node_candidates(points, settings, tree, k, perim_k, pi, rho, cand, scratch,
     """
     pair_i = points.pair_i
     pair_j = points.pair_j
-    hull_vs, hull_nv, log_rt = scratch
+    hull_vs, hull_nv, log_rt = scratch.hull_vs, scratch.hull_nv, scratch.log_rt
     perm = tree.perm
     start = tree.seg[k, 0]
     end = tree.seg[k, 1]
     n_cand = settings.n_candidates
     informed = n_cand > 1
+    rho_total = rho.sum()
     log_z = cand.logz[k]
     for c in range(n_cand):
         if c == skip:
             continue
         axis_slot = informed and c < n_cand // 2
-        f = _draw(pi) if axis_slot else -1
+        f = _draw(pi, 1.0) if axis_slot else -1
         axis_cut = f >= 0 and np.random.random() < AXIS_MIX
         if axis_cut:
-            p = _draw_pair(perim_k, pair_i, pair_j, f)
-        elif not axis_slot and informed and rho.sum() > 0.0 \
+            p = _draw_pair(perim_k, pair_i, pair_j, f, scratch.pair_w)
+        elif not axis_slot and informed and rho_total > 0.0 \
                 and np.random.random() < PAIR_MIX:
-            p = _draw(rho)
+            p = _draw(rho, 1.0)
         else:
-            p = _draw_pair(perim_k, pair_i, pair_j, -1)
+            p = _draw_pair(perim_k, pair_i, pair_j, -1, scratch.pair_w)
         xs = points.XT[pair_i[p]]
         ys = points.XT[pair_j[p]]
         if hull_nv[p] < 0:
@@ -561,9 +557,25 @@ def _new_leaf(points, settings, tree, k, cand, scratch):
 
 
 @njit(cache=True, nogil=True)
+def cuttable(seg, stats, perim, k, min_split):
+    """Whether the process may cut node ``k``: at least two points, weight ``min_split`` and
+    a positive rate (SPEC section 3). The one definition of the target's cuttable leaves."""
+    return seg[k, 1] - seg[k, 0] >= 2 and stats[k, 0] >= min_split and perim[k].sum() > 0.0
+
+
+@njit(cache=True, nogil=True)
+def cuttable_nodes(seg, stats, perim, n_nodes, min_split):
+    """:func:`cuttable` of nodes ``0 .. n_nodes - 1``, as a boolean array."""
+    out = np.zeros(n_nodes, dtype=np.bool_)
+    for k in range(n_nodes):
+        out[k] = cuttable(seg, stats, perim, k, min_split)
+    return out
+
+
+@njit(cache=True, nogil=True)
 def _eligible(tree, zbar, k, min_split):
-    return (tree.left[k] < 0 and tree.seg[k, 1] - tree.seg[k, 0] >= 2
-            and tree.stats[k, 0] >= min_split and tree.perim[k].sum() > 0.0
+    """A leaf the sampler may cut: cuttable, with a candidate of positive weight."""
+    return (tree.left[k] < 0 and cuttable(tree.seg, tree.stats, tree.perim, k, min_split)
             and zbar[k] > -np.inf)
 
 
@@ -734,7 +746,7 @@ def reference_log_weights(points, ranking, settings, tree, hull_offsets, hull_id
     use_rank = ranking.cost.shape[0] == n
     go_left = np.zeros(n, dtype=np.bool_)
     scratch = _scratch(points, settings)
-    hull_vs, hull_nv, log_rt = scratch
+    hull_vs, hull_nv, log_rt = scratch.hull_vs, scratch.hull_nv, scratch.log_rt
     cand = new_candidates(n_nodes, n_cand)
     perim = np.zeros((n_nodes, n_pairs))
     cut_step = np.full(n_nodes, n_cuts + 1, dtype=np.int64)
@@ -805,8 +817,7 @@ def reference_log_weights(points, ranking, settings, tree, hull_offsets, hull_id
         total = 0.0
         for k in range(2 * j + 1):
             log_p[k] = -np.inf
-            if cut_step[k] >= j and seg[k, 1] - seg[k, 0] >= 2 \
-                    and stats[k, 0] >= settings.min_split and perim[k].sum() > 0.0 \
+            if cut_step[k] >= j and cuttable(seg, stats, perim, k, settings.min_split) \
                     and cand.zbar[k] > -np.inf:
                 total += perim[k].sum()
                 log_p[k] = np.log(perim[k].sum()) + cand.zbar[k]

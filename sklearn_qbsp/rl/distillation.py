@@ -12,8 +12,9 @@ from .evaluate import evaluate_policy
 from .oracle import as_oracle
 from .rollouts import N_ENVS, RolloutStream
 
-#: The default student's leaf budget per action: 2 x 22 = 44 for CartPole (the thesis' tree
-#: had 45) and 3 x 22 = 66 for MountainCar (thesis: 68), shared evenly by its trees.
+#: The default student's leaf budget per action: 2 x 22 = 44 for CartPole (the tree of the
+#: thesis, *Policy Extraction via Online Q-Value Distillation*, had 45) and 3 x 22 = 66 for
+#: MountainCar (thesis: 68), shared evenly by its trees.
 LEAVES_PER_ACTION = 22
 
 

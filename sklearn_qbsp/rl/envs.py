@@ -104,7 +104,8 @@ def make_env(env_id: str, max_episode_steps: int | None = None) -> gym.Env:
     env_id : str
         A registered gymnasium id, such as ``"CartPole-v1"``.
     max_episode_steps : int or None, default=None
-        Overrides the environment's episode cap (e.g. 200 for the thesis' CartPole).
+        Overrides the environment's episode cap (e.g. 200 for the CartPole of the thesis,
+        *Policy Extraction via Online Q-Value Distillation*).
 
     Returns
     -------

@@ -48,8 +48,9 @@ def evaluate_policy(env_id: str, policy, n_episodes: int = 100, seed: int = 0,
     seed : int, default=0
         Episode ``i`` starts from ``env.reset(seed=seed + i)``.
     max_episode_steps : int or None, default=None
-        Episode cap through gymnasium's ``TimeLimit`` (e.g. 200 for the thesis' CartPole);
-        None keeps the environment's own cap.
+        Episode cap through gymnasium's ``TimeLimit`` (e.g. 200 for the CartPole of the
+        thesis, *Policy Extraction via Online Q-Value Distillation*); None keeps the
+        environment's own cap.
     n_envs : int or None, default=None
         Episodes played at once (at most ``n_episodes``); changes the speed and memory, not
         the result. None plays all of them at once: an episode that ends early leaves its

@@ -12,11 +12,11 @@ mean of the visited states anyway), but MountainCar's position 0 lies on the rig
 far from the valley where episodes start, and would make "position" look important merely for
 not being 0. ``baseline="zeros"`` and an explicit state are available.
 
-Targets. ``"q"`` attributes the Q-value of the state's greedy action, what the thesis'
-table compares; ``"gap"`` attributes the difference between the greedy and the runner-up
-action's Q-values, the quantity that decides which action is taken (the state-value part,
-common to every action, cancels out of it).
-"""
+Targets. ``"q"`` attributes the Q-value of the state's greedy action, what the table of the
+thesis (*Policy Extraction via Online Q-Value Distillation*) compares; ``"gap"`` attributes
+the difference between the greedy and the runner-up action's Q-values, the quantity that
+decides which action is taken (the state-value part, common to every action, cancels out of
+it). """
 
 from __future__ import annotations
 

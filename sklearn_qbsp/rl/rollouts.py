@@ -1,8 +1,9 @@
 """Episodes of a gymnasium environment turned into streaming (states, Q-values) batches.
 
-The acting policy is the oracle (the thesis' active play), the student, or a DAgger-style
-mixture that lets the oracle act with probability ``beta`` at each step; every visited state
-is labelled with the oracle's Q-values whoever acted.
+The acting policy is the oracle (the active play of the thesis, *Policy Extraction via
+Online Q-Value Distillation*), the student, or a DAgger-style mixture that lets the oracle
+act with probability ``beta`` at each step; every visited state is labelled with the
+oracle's Q-values whoever acted.
 
 Several copies of the environment run at once on gymnasium's vector API, so that the oracle
 (a torch forward pass whose cost is mostly per call) is called once per vector step on the
@@ -23,11 +24,10 @@ from .envs import checked_q_values, make_env, q_function_name
 
 QFunction = Callable[[np.ndarray], np.ndarray]
 
-#: Environments a stream runs at once unless told otherwise. Measured on
-#: CartPole-v1 with the shipped oracle (2 shared cores, transitions per second, oracle
-#: labelling included): one environment stepped alone 5,300; on the vector API 4,400 with one
-#: copy, 22,000 with 8, 32,000 with 16 and 42,000 with 32. 16 is the smallest that is 5 times
-#: faster; more copies mean longer waits for the first finished episodes.
+#: Environments a stream runs at once unless told otherwise. More copies share each oracle
+#: call among more states (the rollout table of the gameplay suite measures the throughput),
+#: but the first finished episodes wait longer: 16 keeps a batch of a few thousand steps
+#: spread over several episodes.
 N_ENVS = 16
 
 
