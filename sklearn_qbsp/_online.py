@@ -59,6 +59,11 @@ MOVED_REFRESH_RATIO = 0.5
 MOVED_SHARE = 1.0 / 32.0
 
 
+#: Settings a stream may change between batches: when to refresh and how much of the tree a
+#: refresh regrows. The others (the process, the priors, the memory) are fixed by the first.
+STREAM_SETTINGS = ("refresh_every", "regrow_stages")
+
+
 @dataclass(frozen=True)
 class Settings:
     """The sampler's and the memory's settings, as the estimator's parameters give them."""
@@ -400,15 +405,23 @@ class OnlineLearner:
         return s.budget
 
     def update(self, XT: np.ndarray, Y: np.ndarray, w: np.ndarray, refresh: bool = False,
-               rank_offset: Callable[[np.ndarray], np.ndarray] | None = None) -> OnlineLearner:
+               rank_offset: Callable[[np.ndarray], np.ndarray] | None = None,
+               stream: dict | None = None) -> OnlineLearner:
         """The learner after a batch of scaled feature rows ``XT`` and standardised ``Y``.
 
         The trees are extended to the batch and the batch joins the pending points; a
         refresh follows when ``refresh`` is set, when there is no tree yet, or when
         :meth:`refresh_due` says so. ``rank_offset`` is for sum forests (see
-        :meth:`_set_ranking`); it is used by this call only, never kept.
+        :meth:`_set_ranking`); it is used by this call only, never kept. ``stream`` holds
+        new values of the settings in :data:`STREAM_SETTINGS`, for this batch and later ones.
         """
         new = copy.copy(self)
+        if stream:
+            unknown = set(stream) - set(STREAM_SETTINGS)
+            if unknown:
+                raise ValueError(f"only {STREAM_SETTINGS} may change during a stream, "
+                                 f"not {sorted(unknown)}")
+            new.settings = replace(self.settings, **stream)
         new.sigma2 = self.sigma2.copy()
         new.trees, new.exact, new.inserted, new.memories = (
             list(self.trees), list(self.exact), list(self.inserted), list(self.memories))

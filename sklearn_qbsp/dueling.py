@@ -10,6 +10,7 @@ from sklearn.utils import check_random_state
 from sklearn.utils._param_validation import Interval
 from sklearn.utils.validation import check_is_fitted, validate_data
 
+from ._online import STREAM_SETTINGS
 from .tree import QBSPRegressor, undone_on_failure
 
 #: Parameters handed to both the value and the advantage regressors.
@@ -170,6 +171,9 @@ selection, reservoir_size, refresh_every, regrow_stages, max_pairs, n_threads
             else:
                 self.value_._validate_batch(X, value, sample_weight, first=False)
                 self.advantage_._validate_batch(X, advantage, sample_weight, first=False)
+                stream = {name: getattr(self, name) for name in STREAM_SETTINGS}
+                self.value_.set_params(**stream)
+                self.advantage_.set_params(**stream)
             self.value_.partial_fit(X, value, sample_weight)
             self.advantage_.partial_fit(X, advantage, sample_weight)
         return self

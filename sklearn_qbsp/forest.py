@@ -12,6 +12,7 @@ from sklearn.utils import check_random_state
 from sklearn.utils._param_validation import Interval, StrOptions
 from sklearn.utils.validation import check_is_fitted, validate_data
 
+from ._online import STREAM_SETTINGS
 from .tree import QBSPRegressor, undone_on_failure
 
 #: Parameters handed to every tree of the forest.
@@ -190,6 +191,9 @@ refresh_every, regrow_stages, max_pairs
             else:
                 # Validate against the trees before any of them changes.
                 self.estimators_[0]._validate_batch(X, y, sample_weight, first=False)
+                stream = {name: getattr(self, name) for name in STREAM_SETTINGS}
+                for tree in self.estimators_:
+                    tree.set_params(**stream)
             self._learn(X, y, sample_weight, partial=True)
         return self
 

@@ -12,7 +12,7 @@ from sklearn.utils import check_random_state
 from sklearn.utils._param_validation import Interval, RealNotInt, StrOptions
 from sklearn.utils.validation import _check_sample_weight, check_is_fitted, validate_data
 
-from ._online import OnlineLearner, Settings, augmented, data_priors
+from ._online import STREAM_SETTINGS, OnlineLearner, Settings, augmented, data_priors
 from ._pairs import draw_pairs
 from ._tree import FlatTree
 from .kernels.cut import route
@@ -126,7 +126,8 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         once the points that arrived since the last refresh are twice as many as the memory
         holds (half as many once extension inserted cuts, the sign that the data moved), so
         a refresh, whose cost is linear in memory plus new points, costs a bounded amount
-        per point; an integer ``k`` refreshes on every ``k``-th batch.
+        per point; an integer ``k`` refreshes on every ``k``-th batch. It may change between
+        ``partial_fit`` calls (``set_params``): the next batch uses the new value.
     regrow_stages : int, default=2
         Stages a refresh regrows: the particles start from the current tree truncated
         ``n_stages - regrow_stages`` stages in (earlier if extension inserted a cut before
@@ -134,7 +135,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         are resampled on the memory. ``n_stages`` or more
         regrows the whole tree; then every leaf's statistics become estimates from the
         memory, which is what made a long stationary stream worse than its first batch
-        (see the docs).
+        (see the docs). Like ``refresh_every`` it may change between ``partial_fit`` calls.
     max_pairs : int, float, "auto", "sqrt" or None, default="auto"
         Feature pairs the cuts may use, out of all ``d (d - 1) / 2``, chosen on the first
         batch: an int is a count, a float a fraction, ``"sqrt"`` the square root of the
@@ -386,7 +387,9 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
                 return self._rank_offset(XT_memory.T * scale + center)
         rng = state["_learner"].rng
         saved = rng.bit_generator.state
-        learner = state["_learner"].update(XT, Ys, w, refresh=refresh, rank_offset=offset)
+        stream = {name: getattr(self, name) for name in STREAM_SETTINGS}
+        learner = state["_learner"].update(XT, Ys, w, refresh=refresh, rank_offset=offset,
+                                           stream=stream)
         if not all(_finite(tree) for tree in learner.trees):
             rng.bit_generator.state = saved
             raise ValueError("This batch would make the model's leaf values non-finite (its "

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from sklearn.metrics import mean_absolute_error, r2_score
 
-from sklearn_qbsp import QBSPRegressor, _online
+from sklearn_qbsp import DuelingQBSPRegressor, QBSPForestRegressor, QBSPRegressor, _online
 from sklearn_qbsp._online import pps_sample
 from sklearn_qbsp.kernels.stats import posterior_mean
 
@@ -155,3 +155,39 @@ def test_a_stream_that_starts_with_one_row_or_a_constant_batch_learns_like_one_b
         ratios.append(r2_score(_target(X_test), model.predict(X_test))
                       / r2_score(_target(X_test), batch.predict(X_test)))
     assert np.mean(ratios) >= 0.95
+
+
+@pytest.mark.parametrize("make", [
+    lambda: QBSPRegressor(max_leaf_nodes=8, random_state=0),
+    lambda: QBSPForestRegressor(n_estimators=2, max_leaf_nodes=8, random_state=0),
+    lambda: DuelingQBSPRegressor(4, 4, random_state=0),
+], ids=["tree", "forest", "dueling"])
+def test_stream_settings_changed_between_batches_take_effect(make):
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1, 1, (1200, 2))
+    Y = np.column_stack((X[:, 0], -X[:, 0] + 0.1 * X[:, 1]))
+    model = make().partial_fit(X[:1000], Y[:1000])
+    trees = {"tree": lambda m: [m], "forest": lambda m: m.estimators_,
+             "dueling": lambda m: [m.value_, m.advantage_]}
+
+    def learners():
+        kind = ("forest" if hasattr(model, "estimators_") else
+                "dueling" if hasattr(model, "value_") else "tree")
+        return [tree._learner for tree in trees[kind](model)]
+
+    before = [learner.n_refreshes for learner in learners()]
+    # 50 rows are far fewer than "auto" waits for, so only the new refresh_every refreshes.
+    model.set_params(refresh_every=1, regrow_stages=3).partial_fit(X[1000:1050], Y[1000:1050])
+    for learner, n in zip(learners(), before, strict=True):
+        assert learner.settings.refresh_every == 1 and learner.settings.regrow_stages == 3
+        assert learner.n_refreshes == n + 1
+    model.set_params(refresh_every="auto").partial_fit(X[1050:1100], Y[1050:1100])
+    assert [learner.n_refreshes for learner in learners()] == [n + 1 for n in before]
+
+
+def test_only_stream_settings_may_change_in_a_learner():
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1, 1, (300, 2))
+    model = QBSPRegressor(max_leaf_nodes=4, random_state=0).fit(X, X[:, 0])
+    with pytest.raises(ValueError, match="n_stages"):
+        model._learner.update(X.T, X[:, :1], np.ones(300), stream={"n_stages": 2})
