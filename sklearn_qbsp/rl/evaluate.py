@@ -54,8 +54,8 @@ def evaluate_policy(env_id: str, policy, n_episodes: int = 100, seed: int = 0,
     n_envs : int or None, default=None
         Episodes played at once (at most ``n_episodes``); changes the speed and memory, not
         the result. None plays all of them at once: an episode that ends early leaves its
-        copy idle, but fewer copies mean more policy calls, and on CartPole-v1 with the
-        shipped oracle 20 episodes took 0.31 s on 20 copies and 0.63 s on 16.
+        copy idle, but fewer copies mean more policy calls, each of which costs about as
+        much as a call on all copies.
 
     Returns
     -------
