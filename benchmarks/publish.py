@@ -43,7 +43,7 @@ ORDER = ("fidelity", "gameplay", "speed", "stream", "scale", "regression", "veri
 #: Section titles of the Markdown file shown in the README, per suite (prefix match).
 HEADLINES = {
     "fidelity": ("Fidelity on", "Where Q-BSP does not beat a peer"),
-    "gameplay": ("Average return per episode",),
+    "gameplay": ("Average return per episode", "Last and best iterate", "Rollout throughput"),
     "speed": ("Throughput and accuracy", "Ratios against a peer"),
     "stream": ("Targets of the online learner",),
     "scale": ("Targets and ratios of the scale suite",),

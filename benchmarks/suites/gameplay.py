@@ -24,16 +24,21 @@ from . import fidelity
 
 #: Sizes of a full and of a ``--quick`` run. ``distill`` and ``viper`` get ``iterations`` and
 #: ``batch`` (the package's defaults in full mode).
-FULL = {"envs": ENVS, "episodes": 100, "iterations": 8, "batch": 5000, "test_size": 10_000,
+FULL = {"envs": (*ENVS, "LunarLander-v3"), "peer_envs": ENVS, "episodes": 100,
+        "iterations": 8, "batch": 5000, "test_size": 10_000,
         "select_episodes": 20,
         "fidelity": fidelity.FULL, "m5p_matched": True,
         "cart_sweep": (8, 16, 32, 64, 128, 256, 1024), "viper_sweep": (8, 128),
         "viper_sweep_envs": ("CartPole-v1", "MountainCar-v0"),
-        "qbsp_sweep": {"CartPole-v1": ((4, 4), (8, 8))}}
-QUICK = {"envs": ("CartPole-v1",), "episodes": 10, "iterations": 2, "batch": 2000,
+        "qbsp_sweep": {"CartPole-v1": ((4, 4), (8, 8))},
+        "rollout_envs": ("CartPole-v1", "LunarLander-v3"), "rollout_steps": 20_000,
+        "rollout_repeats": 3}
+QUICK = {"envs": ("CartPole-v1",), "peer_envs": ("CartPole-v1",), "episodes": 10,
+         "iterations": 2, "batch": 2000,
          "test_size": 1000, "select_episodes": 5,
          "fidelity": fidelity.QUICK, "m5p_matched": False,
-         "cart_sweep": (8, 32), "viper_sweep": (), "viper_sweep_envs": (), "qbsp_sweep": {}}
+         "cart_sweep": (8, 32), "viper_sweep": (), "viper_sweep_envs": (), "qbsp_sweep": {},
+         "rollout_envs": ("CartPole-v1",), "rollout_steps": 2000, "rollout_repeats": 1}
 #: Episode cap of the thesis' CartPole; CartPole is also evaluated at it.
 THESIS_CAP = 200
 #: Thesis table 4.7 (its own DQNs; CartPole at a 200-step cap).
@@ -84,7 +89,15 @@ def run(ctx: Context) -> dict:
     size = dict(QUICK if ctx.quick else FULL)
     ctx.extra_stamp["weka"] = weka_version()
     envs: dict[str, Any] = {}
+    skipped: dict[str, str] = {}
     for env_id in ctx.pick_envs(size["envs"]):
+        try:
+            load_oracle(env_id)
+        except (ImportError, FileNotFoundError, ValueError) as exc:
+            # LunarLander-v3 needs the box2d extra and its oracle file.
+            skipped[env_id] = f"{type(exc).__name__}: {exc}"
+            log(f"gameplay: {env_id} skipped: {exc}")
+            continue
         rows: dict[str, dict] = {}
         sweeps: dict[str, list] = {"CART": [], "VIPER": [], "Q-BSP": []}
         unavailable: dict[str, str] = {}
@@ -112,6 +125,8 @@ def run(ctx: Context) -> dict:
                 f"{seconds:.0f} s")
             _record(rows, VIPER, play(env_id, TreePolicy(tree, n_actions), size, seed),
                     int(tree.get_n_leaves()), {"viper_seconds": seconds, "history": vhist})
+            if env_id not in size["peer_envs"]:
+                continue
             if m5p_m is None and size["m5p_matched"] and weka_version() is not None:
                 fsize = size["fidelity"]
                 qbsp = fidelity.fit_qbsp(env_id, seed, fsize)
@@ -136,11 +151,15 @@ def run(ctx: Context) -> dict:
                         "summary": {n: {k: summary(r[k]) for k in ("mean", "mean_cap200",
                                                                      "leaves")}
                                     for n, r in rows.items()}}
+    rollouts = rollout_throughput(size)
     data = {"sizes": {k: v for k, v in size.items() if k != "fidelity"},
             "fidelity_sizes": size["fidelity"], "envs": envs, "thesis": THESIS,
-            "eval_seeds": {s: eval_seed(s) for s in ctx.seeds}}
+            "eval_seeds": {s: eval_seed(s) for s in ctx.seeds}, "rollouts": rollouts,
+            "skipped_envs": skipped}
     tables = {"Average return per episode (APER)": aper_table(envs),
-              "Thesis table 4.7 (quoted)": thesis_table(), "Notes": notes(size, envs, ctx)}
+              "Last and best iterate of distill": iterate_table(envs),
+              "Rollout throughput": rollout_table(rollouts, size),
+              "Thesis table 4.7 (quoted)": thesis_table(), "Notes": notes(size, envs, ctx, skipped)}
     ctx.save("gameplay", data, tables, {"leaves": figure(envs)})
     return data
 
@@ -177,6 +196,91 @@ def sweep(env_id: str, seed: int, size: dict[str, Any], data, n_actions: int,
     return out
 
 
+def single_env_rollout(env_id: str, oracle, n_steps: int, seed: int) -> np.ndarray:
+    """``n_steps`` oracle-labelled states of one environment stepped alone, one oracle call
+    per state: how :class:`~sklearn_qbsp.rl.rollouts.RolloutStream` collected before it ran
+    on gymnasium's vector API, kept here as the baseline of the throughput table."""
+    from sklearn_qbsp.rl.envs import make_env
+
+    env = make_env(env_id)
+    state, _ = env.reset(seed=seed)
+    episode = 0
+    S, Q = [], []
+    for _ in range(n_steps):
+        q = np.asarray(oracle(state[None, :]))[0]
+        S.append(state)
+        Q.append(q)
+        state, _, terminated, truncated, _ = env.step(int(q.argmax()))
+        if terminated or truncated:
+            episode += 1
+            state, _ = env.reset(seed=seed + episode)
+    env.close()
+    return np.asarray(Q)
+
+
+def rollout_throughput(size: dict[str, Any]) -> dict[str, Any]:
+    """Oracle-labelled transitions per second: one environment with one oracle call per
+    state against :class:`~sklearn_qbsp.rl.rollouts.RolloutStream` (``N_ENVS`` copies, one
+    oracle call per vector step), alternated ``rollout_repeats`` times in this process."""
+    from sklearn_qbsp.rl import load_oracle
+    from sklearn_qbsp.rl.rollouts import N_ENVS, RolloutStream
+
+    out: dict[str, Any] = {"n_envs": N_ENVS, "envs": {}, "unavailable": {}}
+    n = size["rollout_steps"]
+    for env_id in size["rollout_envs"]:
+        try:
+            oracle = load_oracle(env_id)
+            RolloutStream(env_id, oracle, seed=0).batch(100)  # imports and first calls
+        except (ImportError, ModuleNotFoundError, FileNotFoundError, ValueError) as exc:
+            out["unavailable"][env_id] = f"{type(exc).__name__}: {exc}"
+            continue
+        single, vector = [], []
+        for r in range(size["rollout_repeats"]):
+            start = time.perf_counter()
+            single_env_rollout(env_id, oracle, n, seed=r)
+            single.append(n / (time.perf_counter() - start))
+            start = time.perf_counter()
+            RolloutStream(env_id, oracle, seed=r).batch(n)
+            vector.append(n / (time.perf_counter() - start))
+        out["envs"][env_id] = {"single": single, "vector": vector,
+                               "ratio": [v / s for v, s in zip(vector, single, strict=True)]}
+        log(f"gameplay: {env_id} rollouts {np.median(single):.0f} -> "
+            f"{np.median(vector):.0f} transitions/s")
+    return out
+
+
+def rollout_table(rollouts: dict[str, Any], size: dict[str, Any]) -> str:
+    """Transitions per second of both collectors, and their ratio, per environment."""
+    rows = [[env_id, mean_std(r["single"], ".0f"), mean_std(r["vector"], ".0f"),
+             mean_std(r["ratio"], ".2f")] for env_id, r in rollouts["envs"].items()]
+    rows += [[env_id, "unavailable", reason, ""]
+             for env_id, reason in rollouts["unavailable"].items()]
+    return (markdown_table(["environment", "one env, one oracle call per state (/s)",
+                            f"RolloutStream, {rollouts['n_envs']} envs (/s)", "ratio"], rows)
+            + f"\n\n{size['rollout_steps']:,} transitions of the shipped oracle acting, "
+            "labelling included, per collector and repeat; the two alternate "
+            f"{size['rollout_repeats']} times in one process (mean +- std over repeats).")
+
+
+def iterate_table(envs: dict[str, Any]) -> str:
+    """Per seed, the return of distill's last iterate against its best one (each iterate's
+    return is distill's own evaluation, ``select_episodes`` episodes)."""
+    rows = []
+    for env_id, env in envs.items():
+        row = env["models"].get(QBSP_DISTILL)
+        if row is None:
+            continue
+        for seed, extra in zip(env["seeds"], row["extra"], strict=True):
+            returns = [h["mean_return"] for h in extra["history"]]
+            best, last = max(returns), returns[-1]
+            # Returns can be negative: the shortfall is relative to the best's magnitude.
+            short = (best - last) / abs(best) if best != 0 else 0.0
+            rows.append([env_id, seed, ", ".join(f"{r:.1f}" for r in returns),
+                         f"{best:.2f}", f"{last:.2f}", f"{100 * short:.1f}%"])
+    return markdown_table(["environment", "seed", "return per iterate", "best", "last",
+                           "last below best"], rows)
+
+
 def aper_table(envs: dict[str, Any]) -> str:
     """Rows: models; per environment, APER (mean ± std over seeds) and leaves."""
     names: list[str] = []
@@ -211,7 +315,8 @@ def thesis_table() -> str:
     return markdown_table(["Model", "CartPole APER", "MountainCar APER", "Source"], rows)
 
 
-def notes(size: dict[str, Any], envs: dict[str, Any], ctx: Context) -> str:
+def notes(size: dict[str, Any], envs: dict[str, Any], ctx: Context,
+          skipped: dict[str, str]) -> str:
     """Protocol and caveats."""
     lines = [
         f"- APER: mean return over {size['episodes']} greedy episodes per seed (episode seeds "
@@ -226,7 +331,8 @@ def notes(size: dict[str, Any], envs: dict[str, Any], ctx: Context) -> str:
         "by the previous tree), resampled with probability proportional to max_a Q - min_a Q, "
         "`DecisionTreeClassifier(max_leaf_nodes=<Q-BSP's leaves>)`, best iterate by return "
         f"over {size['select_episodes']} episodes of its own seeds.",
-        "- The other rows are the fidelity suite's models (trained on "
+        "- The other rows are the fidelity suite's models, on "
+        f"{', '.join(size['peer_envs'])} (trained on "
         f"{size['fidelity']['n_train']:,} oracle transitions, no DAgger) played greedily on "
         "their predicted Q-values. Leaves are summed over per-action models (AMF: over all "
         "trees of all forests).",
@@ -240,6 +346,7 @@ def notes(size: dict[str, Any], envs: dict[str, Any], ctx: Context) -> str:
     else:
         lines.append("- **Quick run**: CartPole only, 2 short iterations, 10 episodes, one "
                      "seed; the figures only check that the suite works.")
+    lines += [f"- {env_id} not run: {reason}" for env_id, reason in skipped.items()]
     return "\n".join(lines) + "\n"
 
 
