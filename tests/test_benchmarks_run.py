@@ -296,3 +296,36 @@ def test_stream_targets_met_only_when_every_seed_meets_them():
     assert next(iter(tables)) == publish.HEADLINES["stream"][0]
     assert "| Held-out MAE, last batch / first batch | 1.025 ± 0.03536 | <= 1 | no |" in (
         tables["Targets of the online learner"])
+
+
+def test_gameplay_iterate_table_measures_the_last_iterate_against_the_best():
+    from benchmarks.suites.gameplay import QBSP_DISTILL, iterate_table
+
+    def env(returns):
+        return {"seeds": [0], "models": {QBSP_DISTILL: {"extra": [
+            {"history": [{"mean_return": r} for r in returns]}]}}}
+
+    table = iterate_table({"CartPole-v1": env([400.0, 500.0, 490.0]),
+                           "MountainCar-v0": env([-120.0, -110.0, -121.0])})
+    cartpole, mountaincar = (line for line in table.splitlines() if "-v" in line)
+    assert "| 500.00 | 490.00 | 2.0% |" in cartpole
+    # Negative returns: 11 below a best of -110 is 10% of its magnitude.
+    assert "| -110.00 | -121.00 | 10.0% |" in mountaincar
+
+
+def test_single_env_rollout_labels_every_state_with_the_oracle():
+    pytest.importorskip("gymnasium")
+    from benchmarks.suites.gameplay import single_env_rollout
+    from sklearn_qbsp.rl import load_oracle
+
+    oracle = load_oracle("CartPole-v1")
+    Q = single_env_rollout("CartPole-v1", oracle, 300, seed=0)
+    assert Q.shape == (300, 2)
+    # Replaying the recorded greedy actions from the same seed reaches the same states.
+    from sklearn_qbsp.rl.envs import make_env
+
+    env = make_env("CartPole-v1")
+    state, _ = env.reset(seed=0)
+    np.testing.assert_allclose(Q[0], oracle(state[None, :])[0])
+    state, *_ = env.step(int(Q[0].argmax()))
+    np.testing.assert_allclose(Q[1], oracle(state[None, :])[0])
