@@ -101,6 +101,7 @@ def _distill(args) -> None:
     model, history = distill(args.env, oracle, iterations=args.iterations,
                              batch_size=args.batch_size, eval_episodes=args.eval_episodes,
                              max_episode_steps=args.max_steps, seed=args.seed,
+                             aggregate=args.aggregate, keep_best=args.keep_best,
                              **({} if args.n_envs is None else {"n_envs": args.n_envs}))
     print(f"\n{'iter':>4} {'acting':>7} {'samples':>8} {'MAE':>8} {'RMSE':>8} {'agree':>6} "
           f"{'leaves':>6} {'return':>14}")
@@ -379,6 +380,11 @@ def parser() -> argparse.ArgumentParser:
     d.add_argument("--n-envs", type=int, default=None,
                    help="environments the rollouts play at once; none: "
                    "the library's default")
+    d.add_argument("--aggregate", action=argparse.BooleanOptionalAction, default=True,
+                   help="keep every transition in the student's memory (DAgger's "
+                   "aggregation); --no-aggregate bounds it as a stream does")
+    d.add_argument("--keep-best", action=argparse.BooleanOptionalAction, default=True,
+                   help="save the iterate with the best return; --no-keep-best saves the last")
     d.add_argument("--out", default="qbsp-output", help="directory of the saved files")
 
     e = command("evaluate", "play a saved student", _evaluate)

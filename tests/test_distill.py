@@ -113,6 +113,29 @@ def test_default_student_shares_the_leaf_budget():
     assert 4 * three.get_params()["advantage_leaves"] <= 68
 
 
+def test_an_aggregating_student_keeps_every_transition():
+    rng = np.random.default_rng(0)
+    student = default_student(2, seed=0, n_samples=1800)
+    for _ in range(3):
+        S = rng.uniform(-1, 1, (600, 4))
+        student.partial_fit(S, np.column_stack((S[:, 2], -S[:, 2])) + 1.0)
+    for tree in (student.value_, student.advantage_):
+        learner = tree._learner
+        assert sum(m.n_points for m in learner.memories) + learner.pending.n_points == 1800
+    # The stream's bounded memory subsamples the same data (22 leaves x 16 points < 1,800).
+    bounded = default_student(2, seed=0).set_params(reservoir_size=16)
+    bounded.partial_fit(S, np.column_stack((S[:, 2], -S[:, 2])) + 1.0)
+    assert sum(m.n_points for m in bounded.value_._learner.memories) <= 22 * 16
+
+
+@pytest.mark.parametrize("aggregate", [True, False])
+def test_distill_aggregates_only_when_asked(aggregate):
+    model, _ = distill("CartPole-v1", iterations=2, batch_size=500, test_size=200,
+                       eval_episodes=0, aggregate=aggregate, progress=False, seed=0)
+    expected = 1000 if aggregate else DuelingQBSPRegressor().reservoir_size
+    assert model.value_.reservoir_size == model.advantage_.reservoir_size == expected
+
+
 def test_q_gap_weights():
     Q = np.array([[1.0, 1.0], [0.0, 2.0], [5.0, 3.0]])
     np.testing.assert_allclose(q_gap_weights(Q), [0.0, 1.5, 1.5])

@@ -33,14 +33,20 @@ class Iteration:
     std_return: float
 
 
-def default_student(n_actions: int, seed: int = 0) -> DuelingQBSPRegressor:
+def default_student(n_actions: int, seed: int = 0,
+                    n_samples: int | None = None) -> DuelingQBSPRegressor:
     """The student :func:`distill` uses when given none: value and advantage trees sharing
     ``LEAVES_PER_ACTION * n_actions`` leaves (one advantage tree for two actions, one per
     action otherwise).
 
-    Measured on CartPole-v1 with the shipped oracle, 44 leaves, 6 batches of 5,000: per-action
-    trees agreed with the oracle's action on 0.73-0.78 of held-out states and played 80-260;
-    value and advantage trees agreed on 0.75-0.92 and played 330-500.
+    With ``n_samples`` (the transitions the student will be given) every leaf's memory can
+    hold them all (``reservoir_size=n_samples``): nothing is subsampled, so every refresh
+    refits the whole data set seen so far, DAgger's aggregation. Without it the memory is the
+    stream's bounded reservoir.
+
+    Value and advantage trees rather than one tree per action: a tree then splits on where
+    the action changes, not on the state value the actions share (the fidelity suite's
+    "(V, gap)" rows compare the two parameterisations with the same peers).
 
     Unlike a stream's defaults, the student regrows its whole trees on every batch
     (``refresh_every=1``, ``regrow_stages=n_stages``): DAgger moves the state distribution
@@ -53,6 +59,8 @@ def default_student(n_actions: int, seed: int = 0) -> DuelingQBSPRegressor:
     n_trees = 2 if n_actions == 2 else n_actions + 1
     leaves = round(LEAVES_PER_ACTION * n_actions / n_trees)
     student = DuelingQBSPRegressor(leaves, leaves, random_state=seed, refresh_every=1)
+    if n_samples is not None:
+        student.set_params(reservoir_size=max(int(n_samples), 1))
     return student.set_params(regrow_stages=student.n_stages)
 
 
@@ -75,9 +83,10 @@ def fidelity(model, S: np.ndarray, Q: np.ndarray) -> dict[str, float]:
 
 def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
             batch_size: int = 5000, acting: str = "dagger", beta: float = 0.8,
-            weight_by_gap: bool = True, test_size: int = 10_000, eval_episodes: int = 20,
-            max_episode_steps: int | None = None, keep_best: bool = True, seed: int = 0,
-            progress: bool = True, n_envs: int = N_ENVS):
+            weight_by_gap: bool = True, aggregate: bool = True, test_size: int = 10_000,
+            eval_episodes: int = 20, max_episode_steps: int | None = None,
+            keep_best: bool = True, seed: int = 0, progress: bool = True,
+            n_envs: int = N_ENVS):
     """Distil an oracle's Q-function into ``estimator`` by playing ``env_id``.
 
     Each iteration plays ``batch_size`` steps, labels every visited state with the oracle's
@@ -102,11 +111,18 @@ def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
         Who acts after the first batch (always the oracle's): a mixture where the oracle acts
         with probability ``beta`` at each step, the oracle alone, or the student alone.
     beta : float, default=0.8
-        The oracle's share of the steps for ``acting="dagger"``. Measured with the default
-        student (seed 0, 100 episodes of the best iterate): 0.5 gave CartPole-v1 494.61 and
-        MountainCar-v0 -126.42, 0.8 gave 500.00 and -111.30.
+        The oracle's share of the steps for ``acting="dagger"``.
     weight_by_gap : bool, default=True
         Weight states by their Q-gap (see :func:`q_gap_weights`).
+    aggregate : bool, default=True
+        With the default student, keep every transition of every iteration in its memory
+        (:func:`default_student` with ``n_samples=iterations * batch_size``), so that each
+        iterate is refitted on all the data so far, as DAgger aggregates its data sets, and
+        the iterates rest on more data as the run goes on; False bounds the memory as a
+        stream does, and each iterate then rests on a sample. A given ``estimator`` keeps its
+        own memory. Chosen on development seeds 10 to 12 of CartPole-v1 and 11 and 12 of
+        MountainCar-v0 (the gameplay suite reports seeds 0 to 2); the iterates still differ
+        (the suite's iterate table shows by how much).
     test_size : int, default=10000
         Held-out oracle transitions for MAE, RMSE and action agreement.
     eval_episodes : int, default=20
@@ -138,8 +154,11 @@ def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
                           n_envs=n_envs)
     test = RolloutStream(env_id, teacher, seed=seed + 1_000_000,
                          max_episode_steps=max_episode_steps, n_envs=n_envs).batch(test_size)
-    student = default_student(train.n_actions, seed) if estimator is None \
-        else estimator
+    if estimator is None:
+        student = default_student(train.n_actions, seed,
+                                  iterations * batch_size if aggregate else None)
+    else:
+        student = estimator
     history: list[dict] = []
     best, best_key = student, None
     bar = _progress(iterations, env_id) if progress else None
