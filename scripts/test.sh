@@ -6,7 +6,7 @@ cd "$(dirname "$0")/.."
 
 # The CPU build of torch first: a plain torch requirement resolved alone may pull a CUDA build.
 python -m pip install "torch==2.13.0"
-python -m pip install -e ".[test,docs,rl]"
+python -m pip install -e ".[test,docs,rl,box2d]"
 # Compile the numba kernels into their on-disk cache once, as the main job's set-up does.
 python scripts/warm_kernels.py
 python -m ruff --version
