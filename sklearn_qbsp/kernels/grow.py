@@ -248,7 +248,9 @@ def _bin_offsets(points, settings, xs, ys, ct, st, perm0, start, end, lo, hi, b,
     s_buf = np.empty(end - start)
     nl = 0.0
     sl = 0.0
-    kl = 0
+    # Typed int64 from the start: a literal 0 would make numba compile _bin_pieces once more,
+    # for the constant.
+    kl = np.int64(0)
     m = 0
     for pos in range(start, end):
         p = perm0[pos]
@@ -519,7 +521,9 @@ def _node_candidates(points, settings, tree, k, perim_k, pi, rho, cand, scratch,
                 and np.random.random() < PAIR_MIX:
             p = _draw(rho, 1.0)
         else:
-            p = _draw_pair(perim_k, pair_i, pair_j, -1, scratch.pair_w)
+            # np.int64: a literal -1 would make numba compile _draw_pair once more, for the
+            # constant.
+            p = _draw_pair(perim_k, pair_i, pair_j, np.int64(-1), scratch.pair_w)
         xs = points.XT[pair_i[p]]
         ys = points.XT[pair_j[p]]
         if hull_nv[p] < 0:
@@ -553,7 +557,10 @@ def _new_leaf(points, settings, tree, k, cand, scratch):
                     tree.perim[k])
     scratch.hull_nv[:] = -1
     pi, rho = _node_screen(points, settings, tree, k, tree.perim[k])
-    _node_candidates(points, settings, tree, k, tree.perim[k], pi, rho, cand, scratch, -1)
+    # np.int64: reference_log_weights passes a slot here, and a literal -1 would make numba
+    # compile _node_candidates (and all it calls) once more, for the constant.
+    _node_candidates(points, settings, tree, k, tree.perim[k], pi, rho, cand, scratch,
+                     np.int64(-1))
 
 
 @njit(cache=True, nogil=True)
@@ -880,7 +887,10 @@ def node_supports(points, tree, n_nodes, out):
                 supports_of(points.XT[points.pair_i[p]], points.XT[points.pair_j[p]],
                             tree.perm[0], tree.seg[k, 0], tree.seg[k, 1], out[k, p])
             else:
-                out[k, p] = np.maximum(out[tree.left[k], p], out[tree.right[k], p])
+                # Element by element: an array assignment makes numba compile its shape-mismatch
+                # error message (string formatting), seconds of a cold fit.
+                for d in range(out.shape[2]):
+                    out[k, p, d] = np.maximum(out[tree.left[k], p, d], out[tree.right[k], p, d])
 
 
 @njit(cache=True, nogil=True)

@@ -30,7 +30,7 @@ def unit_scale(largest):
     return math.ldexp(1.0, -math.frexp(largest)[1])
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _cross(ox, oy, ax, ay, bx, by, s):
     """Orientation of ``(o, a, b)`` on coordinates scaled by ``s`` (see the module notes)."""
     ox *= s
@@ -73,7 +73,7 @@ def monotone_chain(xs, ys, order, start, end, out):
         for pos in range(start, end):
             largest = max(largest, abs(ys[order[pos]]))
         if _UNSCALED_MIN <= largest <= _UNSCALED_MAX:
-            # Scaling would change no decision; the literal 1 compiles the multiplications out.
+            # Scaling would change no decision, and multiplying by 1 is exact.
             return _chain(xs, ys, order, start, end, out, 1.0)
         return _chain(xs, ys, order, start, end, out, unit_scale(largest))
     south = west
@@ -91,12 +91,14 @@ def monotone_chain(xs, ys, order, start, end, out):
                      unit_scale(largest))
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _filtered(xs, ys, order, start, end, out, west, east, south, north, s):
     """The chain on the points outside the extreme points' quadrilateral (orientation scale
     ``s``)."""
     kept = np.empty(end - start, dtype=order.dtype)
-    n_kept = 0
+    # Typed int64 from the start: literal 0s would make numba compile _chain once more for
+    # each combination of constants.
+    n_kept = np.int64(0)
     for pos in range(start, end):
         p = order[pos]
         px = xs[p]
@@ -108,10 +110,10 @@ def _filtered(xs, ys, order, start, end, out, west, east, south, north, s):
         if not inside:
             kept[n_kept] = p
             n_kept += 1
-    return _chain(xs, ys, kept, 0, n_kept, out, s)
+    return _chain(xs, ys, kept, np.int64(0), n_kept, out, s)
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _chain(xs, ys, order, start, end, out, s):
     """Andrew's monotone chain proper (see :func:`monotone_chain`), orientation scale ``s``.
 

@@ -43,6 +43,24 @@ def _add_stats(stats, k, w, y):
 
 
 @njit(cache=True, nogil=True)
+def _copy_row(src, dst):
+    """``dst[:] = src`` for two rows of one length.
+
+    The kernels copy element by element because an array assignment makes numba compile its
+    shape-mismatch error message (string formatting), seconds of a cold start.
+    """
+    for d in range(src.shape[0]):
+        dst[d] = src[d]
+
+
+@njit(cache=True, nogil=True)
+def _copy_polygons(src, dst):
+    """``dst[:] = src`` for two (n_pairs, K) support arrays (see :func:`_copy_row`)."""
+    for p in range(src.shape[0]):
+        _copy_row(src[p], dst[p])
+
+
+@njit(cache=True, nogil=True)
 def absorb_interior(points, tree, absorbed):
     """Take in the points that lie inside their leaf's polygons; flag them in ``absorbed``.
 
@@ -94,13 +112,15 @@ def extend(points, tree, n_nodes, clock, seed):
     n_pairs = pair_i.shape[0]
     gain = np.empty(n_pairs)
     grown = np.empty((n_pairs, supports.shape[2]))
-    root = 0
+    # Typed int64 from the start: a literal 0 would make numba compile _insert twice, once
+    # for the constant and once for the node index it unifies to.
+    root = np.int64(0)
     for r in range(XT.shape[1]):
         k = root
         while True:
             total = 0.0
             for p in range(n_pairs):
-                grown[p] = supports[k, p]
+                _copy_row(supports[k, p], grown[p])
                 add_point(grown[p], XT[pair_i[p], r], XT[pair_j[p], r])
                 gain[p] = max(perimeter(grown[p]) - perimeter(supports[k, p]), 0.0)
                 total += gain[p]
@@ -121,7 +141,7 @@ def extend(points, tree, n_nodes, clock, seed):
                     root = n_nodes
                 n_nodes += 2
                 break
-            supports[k] = grown
+            _copy_polygons(grown, supports[k])
             _add_stats(stats, k, w[r], y[r])
             if left[k] < 0:
                 break
@@ -212,7 +232,7 @@ def _insert(points, tree, r, k, t_new, gain, total, grown, n_nodes):
     _add_stats(stats, new_leaf, w[r], y[r])
     for c in range(3):
         stats[new_parent, c] = stats[k, c] + stats[new_leaf, c]
-    supports[new_parent] = grown
+    _copy_polygons(grown, supports[new_parent])
     for q in range(gain.shape[0]):
         supports[new_leaf, q] = -np.inf
         add_point(supports[new_leaf, q], XT[pair_i[q], r], XT[pair_j[q], r])
