@@ -41,8 +41,8 @@ def test_oblique_boundary_needs_far_fewer_leaves_than_cart():
         assert qbsp < cart, (seed, qbsp, cart)
 
 
-@pytest.mark.xfail(strict=True, reason="known gap: on axis-aligned steps a sampled tree's cuts "
-                   "are 1.5-3x CART's MSE at the same leaf count (see docs/algorithm.rst)")
+@pytest.mark.xfail(strict=True, reason="known gap: on axis-aligned steps a sampled tree's test "
+                   "MSE is above CART's at the same leaf count (see docs/algorithm.rst)")
 def test_axis_aligned_not_worse_than_cart_at_same_leaf_count():
     for leaves in (16, 32):
         cart = _test_mse(DecisionTreeRegressor(max_leaf_nodes=leaves, random_state=0),
