@@ -43,6 +43,7 @@ import numpy as np
 import z3
 
 from .encode import PolicyEncoder, linear, rational, z3_value
+from .real import OBS_ROUNDING
 
 #: Relative outward margin of every float row and bound (see the module docstring).
 _MARGIN = 1e-9
@@ -164,13 +165,24 @@ def _cut(P: _Poly, g: np.ndarray, e: float, bounder: _Bounder, stats: dict) -> _
 
 class _Piece:
     """Initial states that share an action sequence: the polytope, ``c_t`` of
-    ``x_t = M_t x_0 + c_t`` with the magnitude of its terms, and the actions and cuts taken
-    (as linked tuples, for the exact fallback)."""
+    ``x_t = M_t x_0 + c_t + r`` with the magnitude of its terms, the box ``[r_lo, r_hi]`` of
+    the remainder ``r`` (zero for linear dynamics), and the actions and cuts taken (as linked
+    tuples, for the exact fallback)."""
 
-    __slots__ = ("actions", "c", "cmag", "path", "poly")
+    __slots__ = ("actions", "c", "cmag", "path", "poly", "r_hi", "r_lo")
 
-    def __init__(self, poly, c, cmag, actions, path):
+    def __init__(self, poly, c, cmag, actions, path, r_lo, r_hi):
         self.poly, self.c, self.cmag, self.actions, self.path = poly, c, cmag, actions, path
+        self.r_lo, self.r_hi = r_lo, r_hi
+
+
+class Undecided(Exception):
+    """A piece may break the bound at step ``t`` on the enclosure of the real dynamics, and
+    no rollout of the environment from it does."""
+
+    def __init__(self, t: int):
+        super().__init__(t)
+        self.t = t
 
 
 def _unlink(chain) -> list:
@@ -195,8 +207,10 @@ class PiecewiseSearch:
     bound : float
     """
 
-    def __init__(self, policy, A, B, forces, lo, hi, angle_index: int, bound: float):
+    def __init__(self, policy, A, B, forces, lo, hi, angle_index: int, bound: float,
+                 remainder=None):
         self.policy, self.A, self.B, self.forces = policy, A, B, forces
+        self.remainder = remainder
         self.encoder = PolicyEncoder(policy)
         self.angle, self.bound = angle_index, float(bound)
         self.bound_exact = rational(bound)
@@ -212,7 +226,7 @@ class PiecewiseSearch:
         self.t = 0
         self.stats = {"saturated": 0, "fallback": 0, "candidates": 0}
         self.frontier = [_Piece(_box_poly(self.lo, self.hi), np.zeros(d), np.zeros(d),
-                                None, None)]
+                                None, None, np.zeros(d), np.zeros(d))]
         self._subtree: dict = {}
         self.A_exact = [[rational(a) for a in row] for row in A]
         self.B_exact = [rational(b) for b in B]
@@ -250,13 +264,13 @@ class PiecewiseSearch:
                 acts = self._subtree_actions(i, k, leaves)
                 if len(acts) == 1:
                     return [(Q, next(iter(acts)), cuts)]
-            g, e, slack = rows[i][0][k], rows[i][1][k], rows[i][2][k]
+            g, e = rows[i][0][k], rows[i][1][k]
             found = []
             left = int(tree.left[k])
-            Q_left = _cut(Q, g, e + slack, self.bounder, self.stats)
+            Q_left = _cut(Q, g, e + rows[i][2][k], self.bounder, self.stats)
             if Q_left is not None:
                 found += descend(i, left, Q_left, leaves, (cuts, (t, i, k, 0)))
-            Q_right = _cut(Q, -g, -e + slack, self.bounder, self.stats)
+            Q_right = _cut(Q, -g, -e + rows[i][3][k], self.bounder, self.stats)
             if Q_right is not None:
                 found += descend(i, left + 1, Q_right, leaves, (cuts, (t, i, k, 1)))
             if len(found) > 1 and len({a for _, a, _ in found}) == 1:
@@ -266,19 +280,48 @@ class PiecewiseSearch:
         return descend(0, 0, piece.poly, (), piece.path)
 
     # -- one step ------------------------------------------------------------------------
+    def _reach_boxes(self, xmax: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Certified boxes of ``x_t`` over every piece of the frontier, shape (n, d): the
+        piece's bound of every ``+-M_t[i] @ x_0``, plus ``c_t`` and the remainder box."""
+        d = self.M.shape[0]
+        lo = np.empty((len(self.frontier), d))
+        hi = np.empty_like(lo)
+        rowmag = self.Mmag @ xmax
+        for n, piece in enumerate(self.frontier):
+            P = piece.poly
+            values = P.V @ self.M.T
+            slack = _MARGIN * (rowmag + piece.cmag)
+            for i in range(d):
+                up = self.bounder.upper(P, self.M[i], int(np.argmax(values[:, i])))
+                down = self.bounder.upper(P, -self.M[i], int(np.argmin(values[:, i])))
+                hi[n, i] = up + piece.c[i] + piece.r_hi[i] + slack[i]
+                lo[n, i] = -down + piece.c[i] + piece.r_lo[i] - slack[i]
+        if self.t > 0:  # step t is proved: every real state has |theta_t| <= bound
+            lo[:, self.angle] = np.maximum(lo[:, self.angle], -self.bound)
+            hi[:, self.angle] = np.minimum(hi[:, self.angle], self.bound)
+        return lo, hi
+
     def step(self, deadline: float):
         """Extend every piece by one step and bound ``theta`` there. Returns None when the
         step is proved, a counterexample initial state (exact Fractions) otherwise, or
-        raises TimeoutError."""
+        raises TimeoutError; with real dynamics, raises :class:`Undecided` when a piece may
+        break the bound but no replay in the environment confirms it."""
         A, B = self.A, self.B
         xmax = self.bounder.xmax
         t = self.t
-        # The cuts of every tree at step t as rows in x_0: (w M_t) x_0 <= thr - w c_t.
+        real = self.remainder is not None
+        # The cuts of every tree at step t as rows in x_0: (w M_t) x_0 <= thr - w c_t - w r.
         base = []
         for tree in self.policy.trees:
             Gt = tree.coef @ self.M
             Gmag = np.abs(tree.coef) @ self.Mmag @ xmax
-            base.append((Gt, Gmag))
+            base.append((Gt, Gmag, np.abs(tree.coef)))
+        if real:
+            box_lo, box_hi = self._reach_boxes(xmax)
+            obs = OBS_ROUNDING * np.maximum(np.abs(box_lo), np.abs(box_hi))
+            # delta[a, n]: the remainder of one real step from piece n's box under action a
+            delta = [self.remainder.bounds(box_lo, box_hi, np.full(len(self.frontier), f))
+                     for f in self.forces]
         M_next = A @ self.M
         Mmag_next = self.absA @ self.Mmag
         q = M_next[self.angle]
@@ -288,30 +331,49 @@ class PiecewiseSearch:
             if n % 64 == 0 and time.perf_counter() > deadline:
                 raise TimeoutError
             rows = []
-            for tree, (Gt, Gmag) in zip(self.policy.trees, base, strict=True):
+            rc = (piece.r_lo + piece.r_hi) / 2
+            rr = (piece.r_hi - piece.r_lo) / 2
+            for tree, (Gt, Gmag, absw) in zip(self.policy.trees, base, strict=True):
                 wc = tree.coef @ piece.c
                 e = tree.threshold - wc
-                slack = _MARGIN * (Gmag + np.abs(tree.coef) @ piece.cmag
-                                   + np.abs(tree.threshold))
-                rows.append((Gt, e, slack))
+                slack = _MARGIN * (Gmag + absw @ piece.cmag + np.abs(tree.threshold))
+                if real:
+                    # w @ (r + eta) over the remainder box and the observation's rounding
+                    wr, spread = tree.coef @ rc, absw @ (rr + obs[n])
+                    slack = slack + _MARGIN * (absw @ np.abs(rc))
+                    rows.append((Gt, e, slack - wr + spread, slack + wr + spread))
+                else:
+                    rows.append((Gt, e, slack, slack))
             for Q, action, cuts in self._cells(piece, rows, t):
                 f = self.forces[action]
                 c = A @ piece.c + B * f
                 cmag = self.absA @ piece.cmag + np.abs(B) * abs(f)
-                child = _Piece(Q, c, cmag, (piece.actions, action), cuts)
-                offset = c[self.angle]
+                if real:
+                    d_lo, d_hi = delta[action][0][n], delta[action][1][n]
+                    center = A @ rc + (d_lo + d_hi) / 2
+                    radius = self.absA @ rr + (d_hi - d_lo) / 2
+                    radius = radius + _MARGIN * (self.absA @ np.abs(rc) + np.abs(d_lo)
+                                                 + np.abs(d_hi) + self.absA @ rr)
+                    r_lo, r_hi = center - radius, center + radius
+                else:
+                    r_lo = r_hi = piece.r_lo
+                child = _Piece(Q, c, cmag, (piece.actions, action), cuts, r_lo, r_hi)
                 slack = _MARGIN * (qmag + cmag[self.angle] + self.bound)
-                values = Q.V @ q + offset
-                top, bottom = int(np.argmax(values)), int(np.argmin(values))
                 spread = np.abs(q) @ xmax
-                for sign, vertex in ((1.0, top), (-1.0, bottom)):
+                for sign, r in ((1.0, r_hi[self.angle]), (-1.0, r_lo[self.angle])):
+                    offset = c[self.angle] + r
+                    values = Q.V @ q + offset
+                    vertex = int(np.argmax(values) if sign > 0 else np.argmin(values))
                     if spread + sign * offset + slack <= self.bound:
                         continue  # the whole initial box is safe at this step
                     if sign * values[vertex] > self.bound + slack:
-                        x0 = self._confirm(child, sign, sign * q, sign * offset, t + 1)
+                        x0 = (self._confirm_real(child, sign * q, sign * offset, t + 1) if real
+                              else self._confirm(child, sign, sign * q, sign * offset, t + 1))
                     elif (self.bounder.upper(Q, sign * q, vertex) + sign * offset + slack
                           <= self.bound):
                         continue
+                    elif real:
+                        x0 = self._confirm_real(child, sign * q, sign * offset, t + 1)
                     else:  # too close to the bound for the float certificate
                         x0 = self._z3_piece(child, sign, t + 1)
                     if x0 is not None:
@@ -321,6 +383,23 @@ class PiecewiseSearch:
         self.M, self.Mmag = M_next, Mmag_next
         self.t = t + 1
         return None
+
+    def _confirm_real(self, piece: _Piece, q: np.ndarray, offset: float, t: int):
+        """An initial state of the piece whose rollout in the real environment breaks the
+        bound within ``t`` steps; raises :class:`Undecided` when no candidate does (the
+        enclosure may be too loose there, so neither a proof nor a counterexample)."""
+        self.stats["candidates"] += 1
+        Q = piece.poly
+        candidates = list(self._candidates(piece, q, offset))
+        candidates += [*Q.V, Q.V.mean(axis=0)]
+        for x0 in candidates:
+            x0 = np.clip(x0, self.lo, self.hi)
+            if not self._in_box(x0):
+                continue
+            states = self.remainder.rollout(self.policy, x0, t)
+            if np.any(np.abs(states[1:, self.angle]) > self.bound):
+                return [Fraction(v) for v in x0]
+        raise Undecided(t)
 
     # -- exact confirmation --------------------------------------------------------------
     def replay_exact(self, x0, horizon: int) -> int | None:

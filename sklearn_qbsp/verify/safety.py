@@ -25,8 +25,9 @@ from scipy.optimize import linprog
 
 from .dynamics import ReachBounds, simulate
 from .encode import PolicyEncoder, linear, rational, z3_value
-from .paths import PiecewiseSearch
-from .policy import TreePolicy, as_policy
+from .paths import PiecewiseSearch, Undecided
+from .policy import TreePolicy, as_policy, policy_greedy_actions
+from .real import CartPoleRemainder
 
 
 @dataclass
@@ -65,6 +66,11 @@ class SafetyResult:
         no interior one could be found).
     reason : str
         The solver's reason when unknown.
+    dynamics : {"linear", "cartpole"}
+        What the result is about: ``"linear"``, the closed loop ``x' = A x + B u`` itself;
+        ``"cartpole"``, gymnasium's real CartPole step (``A x + B u`` plus a rigorous bound of
+        the rest, :class:`~sklearn_qbsp.verify.real.CartPoleRemainder`), the policy acting on
+        the float32 observations, and a counterexample is a rollout of the environment.
     step_pieces : list of int
         With ``method="pieces"``, the number of pieces (convex sets of initial states with
         one action sequence) alive after each proved step ``1, 2, ...``.
@@ -87,6 +93,7 @@ class SafetyResult:
     violation_step: int | None = None
     replayed: bool = False
     reason: str = ""
+    dynamics: str = "linear"
     step_pieces: list[int] = field(default_factory=list)
     stats: dict = field(default_factory=dict)
 
@@ -161,7 +168,8 @@ def _violates(value: z3.ArithRef, bound: float) -> z3.BoolRef:
 
 def bounded_safety(policy, A, B, action_forces, init_box, angle_index: int, bound: float,
                    horizon: int, *, timeout: float = 60.0, method: str = "pieces",
-                   assert_bounds: bool = False) -> SafetyResult:
+                   assert_bounds: bool = False, dynamics: str = "linear",
+                   env=None) -> SafetyResult:
     """Prove ``|x_t[angle_index]| <= bound`` for ``t = 1..horizon`` from every initial state.
 
     Two methods decide the same exact question (the policy's floats, the dynamics read by
@@ -214,6 +222,18 @@ def bounded_safety(policy, A, B, action_forces, init_box, angle_index: int, boun
         to multiples of ``2**-24``). They are implied, and on CartPole they made Z3 slower
         (more atoms to keep in the simplex tableau), so by default they serve the pruning
         only.
+    dynamics : {"linear", "cartpole"}, default="linear"
+        ``"linear"``: the property of ``x' = A x + B u`` itself. ``"cartpole"``: of
+        gymnasium's real CartPole step (``sin``, ``cos``, ``theta_dot**2``, the coupled
+        accelerations), ``A x + B u`` being the affine part of its enclosure: every piece
+        carries a box of the remainder, recomputed each step from a certified box of the
+        piece's states by :class:`~sklearn_qbsp.verify.real.CartPoleRemainder`, and the
+        policy acts on the float32 observation. ``action_forces`` must then be the env's
+        ``(-force_mag, force_mag)``; ``method="pieces"`` only. A piece that may break the
+        bound and whose rollouts in the environment do not gives ``"unknown"``.
+    env : gymnasium CartPoleEnv or None, default=None
+        With ``dynamics="cartpole"``, the environment whose constants and step are meant;
+        None: a default ``CartPoleEnv()``.
 
     Returns
     -------
@@ -224,7 +244,9 @@ def bounded_safety(policy, A, B, action_forces, init_box, angle_index: int, boun
     ValueError
         For a horizon below 1, a bound that is not a finite positive number, an
         ``angle_index`` that is not a coordinate, an initial box that is not finite with
-        ``low <= high`` in every row, or dynamics of the wrong shapes.
+        ``low <= high`` in every row, dynamics of the wrong shapes, or an unknown
+        ``dynamics`` (or ``"cartpole"`` with ``method="smt"``, forces other than the env's
+        or a policy that is not CartPole's 4 features and 2 actions).
 
     Notes
     -----
@@ -237,11 +259,12 @@ def bounded_safety(policy, A, B, action_forces, init_box, angle_index: int, boun
     policy, A, B, forces = _problem(policy, A, B, action_forces)
     _check_property(policy, angle_index, bound, horizon)
     lo, hi = _box(init_box, policy.n_features)
+    if method not in ("pieces", "smt"):
+        raise ValueError(f"method must be 'pieces' or 'smt', got {method!r}")
+    remainder = _real_dynamics(dynamics, method, policy, A, B, forces, env)
     if method == "pieces":
         return _pieces_safety(policy, A, B, forces, lo, hi, angle_index, bound, horizon,
-                              timeout, start)
-    if method != "smt":
-        raise ValueError(f"method must be 'pieces' or 'smt', got {method!r}")
+                              timeout, start, remainder)
     encoder = PolicyEncoder(policy)
     solver = z3.Solver()
     x = [z3.Real(f"x0_{i}") for i in range(policy.n_features)]
@@ -294,11 +317,32 @@ def bounded_safety(policy, A, B, action_forces, init_box, angle_index: int, boun
     return result
 
 
+def _real_dynamics(dynamics: str, method: str, policy: TreePolicy, A, B, forces, env):
+    """The remainder model of ``dynamics`` (None for the linear loop itself), checked."""
+    if dynamics == "linear":
+        return None
+    if dynamics != "cartpole":
+        raise ValueError(f"dynamics must be 'linear' or 'cartpole', got {dynamics!r}")
+    if method != "pieces":
+        raise ValueError("dynamics='cartpole' needs method='pieces' (the SMT encoding is "
+                         "linear)")
+    if (policy.n_features, policy.n_actions) != (4, 2):
+        raise ValueError("dynamics='cartpole' needs a CartPole policy of 4 features and 2 "
+                         f"actions, got {policy.n_features} and {policy.n_actions}")
+    remainder = CartPoleRemainder(A, B, env)
+    if not np.array_equal(forces, remainder.forces):
+        raise ValueError("with dynamics='cartpole' action_forces must be the env's "
+                         f"{remainder.forces.tolist()}, got {forces.tolist()}")
+    return remainder
+
+
 def _pieces_safety(policy, A, B, forces, lo, hi, angle_index: int, bound: float,
-                   horizon: int, timeout: float, start: float) -> SafetyResult:
+                   horizon: int, timeout: float, start: float,
+                   remainder=None) -> SafetyResult:
     """:func:`bounded_safety` by :class:`~sklearn_qbsp.verify.paths.PiecewiseSearch`."""
-    search = PiecewiseSearch(policy, A, B, forces, lo, hi, angle_index, bound)
-    result = SafetyResult("proved", horizon, 0, 0.0)
+    search = PiecewiseSearch(policy, A, B, forces, lo, hi, angle_index, bound, remainder)
+    result = SafetyResult("proved", horizon, 0, 0.0,
+                          dynamics="linear" if remainder is None else "cartpole")
     deadline = start + timeout
     for t in range(1, horizon + 1):
         step_start = time.perf_counter()
@@ -307,16 +351,31 @@ def _pieces_safety(policy, A, B, forces, lo, hi, angle_index: int, bound: float,
         except TimeoutError:
             result.status, result.reason = "unknown", "timeout"
             break
+        except Undecided as exc:
+            result.step_times.append(time.perf_counter() - step_start)
+            result.status = "unknown"
+            result.reason = (f"step {exc.t}: the enclosure of the real dynamics may break the "
+                             "bound and no rollout of the environment does")
+            break
         result.step_times.append(time.perf_counter() - step_start)
         if x0 is None:
             result.proved_horizon = t
             result.step_pieces.append(len(search.frontier))
             continue
         result.status = "counterexample"
+        initial = np.array([float(v) for v in x0])
+        if remainder is not None:
+            traj = remainder.rollout(policy, initial, t)
+            acts = policy_greedy_actions(policy, traj[:-1].astype(np.float32))
+            broken = np.flatnonzero(np.abs(traj[1:, angle_index]) > bound)
+            stop = int(broken[0]) + 1  # _confirm_real returns only states that break it
+            result.replayed = True
+            result.initial_state, result.violation_step = initial, stop
+            result.trajectory, result.actions = traj[:stop + 1], acts[:stop]
+            break
         # The piece found breaks the bound at step t: replaying further than t would only
         # cost time (a horizon of 10^9 would run for hours past the timeout).
         exact_step = search.replay_exact(x0, t)
-        initial = np.array([float(v) for v in x0])
         traj, acts = simulate(policy, A, B, forces, initial, t)
         broken = np.flatnonzero(np.abs(traj[1:, angle_index]) > bound)
         stop = int(broken[0]) + 1 if broken.size else (exact_step or t)
