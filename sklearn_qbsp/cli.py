@@ -264,37 +264,70 @@ def _check_verify_args(args) -> None:
 
 
 def _verify(args) -> int:
-    from .verify import bounded_safety, cartpole_linear, find_invariant
+    from .verify import PRESETS, find_invariant
 
     _check_verify_args(args)
     saved = _load(args.model, args.trust_pickle)
     env_id, model = saved["env_id"], saved["model"]
-    if env_id != "CartPole-v1":
-        raise UsageError(f"no linearised dynamics preset for {env_id!r} (only CartPole-v1); "
-                         "verify from Python with sklearn_qbsp.verify.bounded_safety(policy, "
-                         "A, B, action_forces, ...) and your own A, B")
-    if (model.n_features_in_, model.n_outputs_) != (4, 2):
+    preset = PRESETS.get(env_id)
+    if preset is None:
+        raise UsageError(f"no verification preset for {env_id!r} (only "
+                         f"{', '.join(PRESETS)}); verify from Python with "
+                         "sklearn_qbsp.verify.bounded_safety(policy, A, B, action_forces, ...)")
+    if (model.n_features_in_, model.n_outputs_) != (preset.n_features, preset.n_actions):
         raise UsageError(f"{args.model} holds a model of {model.n_features_in_} features and "
-                         f"{model.n_outputs_} outputs; a CartPole-v1 student has 4 and 2")
-    A, B, forces = cartpole_linear()
-    box = np.array([[-args.init, args.init]] * 4)
-    print(f"{env_id}, {model.get_n_leaves()} leaves: |pole_angle| <= {args.bound} for "
-          f"{args.horizon} steps from [-{args.init}, {args.init}]^4 (linearised dynamics)")
-    result = bounded_safety(model, A, B, forces, box, 2, args.bound, args.horizon,
-                            timeout=args.timeout)
-    times = ", ".join(f"{t}: {c:.2f}" for t, c in enumerate(result.cumulative_times, 1))
-    print(f"{result.status} in {result.time:.2f} s (seconds to prove each horizon: {times})")
-    if result.status == "counterexample":
-        print(f"initial state {np.array2string(result.initial_state, precision=6)} breaks the "
-              f"bound at step {result.violation_step}: pole angle "
-              f"{np.array2string(result.trajectory[:, 2], precision=4)}")
-    elif result.status == "unknown":
-        print(f"proved up to horizon {result.proved_horizon}; {result.reason}")
+                         f"{model.n_outputs_} outputs; a {env_id} student has "
+                         f"{preset.n_features} and {preset.n_actions}")
+    real, linear = preset.dynamics[0], "linear" in preset.dynamics
+    if args.dynamics == "linear" and not linear:
+        raise UsageError(f"{env_id} has no linearised model: its property is verified on the "
+                         "real dynamics only")
+    dynamics = real if args.dynamics == "real" else "linear"
+    horizon = preset.horizon if args.horizon is None else args.horizon
+    options = {"bound": args.bound, "init": args.init} if env_id == "CartPole-v1" else {}
+    print(f"{env_id}, {model.get_n_leaves()} leaves: "
+          f"{preset.describe(horizon, dynamics, **options)}")
+    result = preset.run(model, horizon, dynamics, args.timeout, **options)
+    if env_id == "CartPole-v1":
+        _report_safety(result)
+    else:
+        _report_reach(result)
     if args.invariant:
+        if env_id != "CartPole-v1" or dynamics != "linear":
+            raise UsageError("--invariant searches an invariant of the linearised CartPole "
+                             "loop: use it with a CartPole-v1 student and --dynamics linear")
+        from .verify import cartpole_linear
+
+        A, B, forces = cartpole_linear()
+        box = np.array([[-args.init, args.init]] * 4)
         search = find_invariant(model, A, B, forces, box, 2, args.bound, timeout=args.timeout)
         print(f"inductive invariant: {'found' if search.found else 'not found'} "
               f"({search.iterations} iterations, {search.time:.1f} s; {search.history[-1]})")
     return _VERIFY_STATUS[result.status]
+
+
+def _report_safety(result) -> None:
+    times = ", ".join(f"{t}: {c:.2f}" for t, c in enumerate(result.cumulative_times, 1))
+    print(f"{result.status} in {result.time:.2f} s (seconds to prove each horizon: {times})")
+    if result.status == "counterexample":
+        where = "in gymnasium" if result.dynamics == "cartpole" else "on the linear model"
+        print(f"initial state {np.array2string(result.initial_state, precision=6)} breaks the "
+              f"bound at step {result.violation_step} ({where}): pole angle "
+              f"{np.array2string(result.trajectory[:, 2], precision=4)}")
+    elif result.status == "unknown":
+        print(f"proved up to horizon {result.proved_horizon}; {result.reason}")
+
+
+def _report_reach(result) -> None:
+    print(f"{result.status} in {result.time:.2f} s ({result.pieces} pieces)")
+    if result.status == "proved":
+        print(f"every initial state reaches the goal by step {result.reached_by}")
+    elif result.status == "counterexample":
+        print(f"initial state {np.array2string(result.initial_state, precision=8)} does not "
+              f"reach the goal within {result.horizon} steps in gymnasium (final state "
+              f"{np.array2string(result.trajectory[-1], precision=4)})")
+    else:
+        print(result.reason)
 
 
 class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter,
@@ -311,7 +344,7 @@ _VERIFY_EPILOG = """\
 exit status:
   0   proved: no initial state breaks the bound up to the horizon
   1   counterexample: an initial state that breaks it (printed) was found
-  2   usage or input error: a bad option, an unreadable model file, not a CartPole student
+  2   usage or input error: a bad option, an unreadable model file, no preset's student
   3   unknown: the time-out ran out before a proof or a counterexample
   70  internal error: the traceback printed is a bug to report, not a verdict
 --invariant only adds a report; the status is that of the bounded proof."""
@@ -401,21 +434,32 @@ def parser() -> argparse.ArgumentParser:
     x.add_argument("--seed", type=int, default=1,
                    help="seeds the transitions and permutations")
 
-    v = command("verify", "prove a saved CartPole student safe, or find a counterexample",
+    v = command("verify", "prove a saved student's property, or find a counterexample",
                 _verify, epilog=_VERIFY_EPILOG,
-                description="Prove |pole_angle| <= BOUND at every step up to HORIZON from "
-                "every initial state in [-INIT, INIT]^4 on CartPole's dynamics linearised "
-                "about the upright equilibrium, by splitting the initial box into pieces "
-                "that share an action sequence (sklearn_qbsp.verify.bounded_safety).")
+                description="Check the property of the student's environment "
+                "(sklearn_qbsp.verify.PRESETS). CartPole-v1: |pole_angle| <= BOUND at every "
+                "step up to HORIZON from every initial state in [-INIT, INIT]^4, on "
+                "gymnasium's real CartPole step (or, with --dynamics linear, on the step "
+                "linearised about the upright equilibrium), by splitting the initial box "
+                "into pieces that share an action sequence (bounded_safety). "
+                "MountainCar-v0: the goal within HORIZON steps from every reset state "
+                "(position in [-0.6, -0.4], velocity 0) on gymnasium's real MountainCar "
+                "step (mountain_car_reach). Counterexamples on the real dynamics replay in "
+                "gymnasium.")
     _model_arguments(v)
-    v.add_argument("--horizon", type=int, default=10, help="steps to prove (>= 1)")
-    v.add_argument("--bound", type=float, default=0.1, help="pole angle bound in rad (> 0)")
+    v.add_argument("--horizon", type=int, default=None,
+                   help="steps (>= 1); none: the preset's (CartPole 10, MountainCar 200)")
+    v.add_argument("--dynamics", choices=("real", "linear"), default="real",
+                   help="the environment's real step, or CartPole's linearised one")
+    v.add_argument("--bound", type=float, default=0.1,
+                   help="CartPole: pole angle bound in rad (> 0)")
     v.add_argument("--init", type=float, default=0.05,
-                   help="half-width of the initial box (>= 0)")
+                   help="CartPole: half-width of the initial box (>= 0)")
     v.add_argument("--timeout", type=float, default=600.0,
                    help="seconds for the proof (> 0); then the result is unknown")
     v.add_argument("--invariant", action="store_true",
-                   help="also search an inductive invariant (a proof for every horizon)")
+                   help="CartPole with --dynamics linear: also search an inductive invariant "
+                   "(a proof for every horizon)")
     return top
 
 

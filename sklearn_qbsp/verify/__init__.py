@@ -11,11 +11,21 @@ loop's affine pieces (:mod:`sklearn_qbsp.verify.paths`), or by one Z3 encoding
 :func:`inductive_invariant` proves the bound for every horizon from an invariant set and
 :func:`find_invariant` searches for one. :func:`cartpole_linear` is CartPole's linearised
 Euler step.
+
+Proofs about the real environments: ``bounded_safety(..., dynamics="cartpole")`` encloses
+gymnasium's CartPole step by ``A x + B u`` plus a rigorous remainder
+(:class:`~sklearn_qbsp.verify.real.CartPoleRemainder`), and :func:`mountain_car_reach` proves
+that Mountain Car reaches its goal on its real step; their counterexamples replay in
+gymnasium (:func:`cartpole_rollout`, :func:`mountain_car_rollout`). :data:`PRESETS` holds the
+property and dynamics of each environment's students, as ``qbsp verify`` applies them.
 """
 
 from .dynamics import ReachBounds, cartpole_linear, sampled_violation, simulate
 from .encode import PolicyEncoder, StepEncoding
 from .policy import LinearTree, TreePolicy, as_policy, policy_greedy_actions
+from .presets import PRESETS, Preset
+from .reach import ReachResult, mountain_car_reach, mountain_car_rollout
+from .real import CartPoleRemainder, cartpole_rollout
 from .safety import (
     InvariantResult,
     InvariantSearch,
@@ -28,19 +38,26 @@ from .safety import (
 )
 
 __all__ = [
+    "PRESETS",
+    "CartPoleRemainder",
     "InvariantResult",
     "InvariantSearch",
     "LinearTree",
     "PolicyEncoder",
+    "Preset",
     "ReachBounds",
+    "ReachResult",
     "SafetyResult",
     "StepEncoding",
     "TreePolicy",
     "as_policy",
     "bounded_safety",
     "cartpole_linear",
+    "cartpole_rollout",
     "find_invariant",
     "inductive_invariant",
+    "mountain_car_reach",
+    "mountain_car_rollout",
     "policy_greedy_actions",
     "sampled_violation",
     "simulate",

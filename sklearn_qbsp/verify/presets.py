@@ -1,0 +1,92 @@
+"""The property and dynamics verified for each environment's students (``qbsp verify``)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Preset:
+    """How a student of one environment is verified.
+
+    Attributes
+    ----------
+    env_id : str
+        The gymnasium id.
+    n_features, n_actions : int
+        The shape of the environment's students.
+    dynamics : tuple of str
+        The dynamics the property can be checked on, the real environment's first (the
+        default).
+    horizon : int
+        The default horizon.
+    describe : callable
+        ``describe(horizon, dynamics, **options) -> str``: the property in one line.
+    run : callable
+        ``run(policy, horizon, dynamics, timeout, **options)``: a
+        :class:`~sklearn_qbsp.verify.SafetyResult` or
+        :class:`~sklearn_qbsp.verify.reach.ReachResult` (both have ``status``, ``time`` and
+        ``dynamics``).
+    """
+
+    env_id: str
+    n_features: int
+    n_actions: int
+    dynamics: tuple[str, ...]
+    horizon: int
+    describe: Callable[..., str]
+    run: Callable
+
+
+def _check_dynamics(preset: str, dynamics: str, allowed: tuple[str, ...]) -> None:
+    if dynamics not in allowed:
+        raise ValueError(f"{preset} is verified on dynamics {' or '.join(map(repr, allowed))}"
+                         f", got {dynamics!r}")
+
+
+def _cartpole_describe(horizon: int, dynamics: str, *, bound: float = 0.1,
+                       init: float = 0.05) -> str:
+    where = ("gymnasium's real CartPole step" if dynamics == "cartpole"
+             else "the Euler step linearised about the upright equilibrium")
+    return (f"|pole_angle| <= {bound} for {horizon} steps from [-{init}, {init}]^4 on "
+            f"{where}")
+
+
+def _cartpole_run(policy, horizon: int, dynamics: str = "cartpole", timeout: float = 600.0,
+                  *, bound: float = 0.1, init: float = 0.05):
+    """VIPER's CartPole property: the pole angle stays within ``bound`` rad from every state
+    of ``[-init, init]^4``."""
+    # Looked up at call time, so that a patched bounded_safety (the CLI's tests) is used.
+    from . import bounded_safety, cartpole_linear
+
+    _check_dynamics("CartPole-v1", dynamics, ("cartpole", "linear"))
+    A, B, forces = cartpole_linear()
+    box = np.array([[-init, init]] * 4)
+    return bounded_safety(policy, A, B, forces, box, 2, bound, horizon, timeout=timeout,
+                          dynamics=dynamics)
+
+
+def _mountain_car_describe(horizon: int, dynamics: str) -> str:
+    return (f"the goal (position >= 0.5) within {horizon} steps from every position in "
+            "[-0.6, -0.4] at velocity 0, on gymnasium's real MountainCar step")
+
+
+def _mountain_car_run(policy, horizon: int, dynamics: str = "mountaincar",
+                      timeout: float = 600.0):
+    """Mountain Car's reach property from gymnasium's reset range."""
+    from .reach import mountain_car_reach
+
+    _check_dynamics("MountainCar-v0", dynamics, ("mountaincar",))
+    return mountain_car_reach(policy, horizon, timeout=timeout)
+
+
+#: The verification preset of every environment ``qbsp verify`` knows, by gymnasium id.
+PRESETS: dict[str, Preset] = {
+    "CartPole-v1": Preset("CartPole-v1", 4, 2, ("cartpole", "linear"), 10,
+                          _cartpole_describe, _cartpole_run),
+    "MountainCar-v0": Preset("MountainCar-v0", 2, 3, ("mountaincar",), 200,
+                             _mountain_car_describe, _mountain_car_run),
+}
