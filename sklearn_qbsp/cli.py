@@ -449,8 +449,9 @@ def parser() -> argparse.ArgumentParser:
     _model_arguments(v)
     v.add_argument("--horizon", type=int, default=None,
                    help="steps (>= 1); none: the preset's (CartPole 10, MountainCar 200)")
-    v.add_argument("--dynamics", choices=("real", "linear"), default="real",
-                   help="the environment's real step, or CartPole's linearised one")
+    v.add_argument("--dynamics", choices=("real", "linear"), default="real", metavar="DYN",
+                   help="real: the environment's own step; linear: CartPole's linearised "
+                   "one")
     v.add_argument("--bound", type=float, default=0.1,
                    help="CartPole: pole angle bound in rad (> 0)")
     v.add_argument("--init", type=float, default=0.05,
