@@ -1,15 +1,18 @@
 """Formal verification time against horizon, for Q-BSP and VIPER CartPole policies.
 
 The property is VIPER's: from every initial state in [-0.05, 0.05]^4 the pole angle stays
-within 0.1 rad at every step, on CartPole's Euler step linearised about the upright
-equilibrium (:func:`sklearn_qbsp.verify.cartpole_linear`). For every seed the suite distils
-the package's default CartPole student (``distill(..., iterations=6)``, 44 leaves, as
+within 0.1 rad at every step, proved twice: on CartPole's Euler step linearised about the
+upright equilibrium (:func:`sklearn_qbsp.verify.cartpole_linear`) and on gymnasium's real
+step (``bounded_safety(..., dynamics="cartpole")``: the linear step plus a rigorous bound of
+the rest, so the proof is about ``CartPoleEnv.step``), side by side. For every seed the suite
+distils the package's default CartPole student (``distill(..., iterations=6)``, 44 leaves, as
 :mod:`benchmarks.cartpole_proof` does) and fits VIPER's decision-tree policy
 (:func:`benchmarks.peers.viper`) at a small and at the student's leaf count, then proves
 horizon after horizon with one incremental :func:`~sklearn_qbsp.verify.bounded_safety` call
-limited to :data:`TIME_LIMIT` seconds. Reported per policy: the time to prove horizon 10, the
-longest horizon proved within the limit (or the first counterexample), the first violation
-among sampled rollouts of the same dynamics, and the return in the real environment.
+limited to :data:`TIME_LIMIT` seconds per dynamics. Reported per policy and dynamics: the
+time to prove horizon 10, the longest horizon proved within the limit (or the first
+counterexample); per policy, the first violation among sampled rollouts of the linear
+dynamics and the return in the real environment.
 
 The thesis' 492 s for an 8-step property and VIPER's 1.5 s for 10 steps on a 3-node tree are
 quoted as published: other policies, other machines.
@@ -34,6 +37,9 @@ ENV = "CartPole-v1"
 INIT = np.array([[-0.05, 0.05]] * 4)
 ANGLE, BOUND = 2, 0.1
 TIME_LIMIT = 60.0
+#: The dynamics every policy is verified on: the linearised step, then the real one.
+DYNAMICS = ("linear", "cartpole")
+DYNAMICS_NAME = {"linear": "linearised", "cartpole": "real"}
 MAX_HORIZON = 200
 QUOTED = [
     ["QBSP tree (thesis, quoted)", "45", "8 steps proved in about 492 s", "", "", ""],
@@ -42,27 +48,31 @@ QUOTED = [
 
 
 def _measure(name: str, model, leaves: int, seed: int, limit: float, quick: bool) -> dict:
-    """Verification figures of one policy."""
+    """Verification figures of one policy, on the linear and on the real dynamics."""
     A, B, forces = cartpole_linear()
     log(f"verify {name} ({leaves} leaves) seed {seed}")
     policy = as_policy(model)
-    result = bounded_safety(policy, A, B, forces, INIT, ANGLE, BOUND, MAX_HORIZON,
-                            timeout=limit)
-    cumulative = result.cumulative_times.tolist()
-    reached = result.proved_horizon
+    row = {"policy": name, "seed": seed, "leaves": leaves}
+    for dynamics in DYNAMICS:
+        result = bounded_safety(policy, A, B, forces, INIT, ANGLE, BOUND, MAX_HORIZON,
+                                timeout=limit, dynamics=dynamics)
+        cumulative = result.cumulative_times.tolist()
+        reached = result.proved_horizon
+        row[dynamics] = {
+            "status": result.status, "proved_horizon": reached,
+            "cumulative_seconds": cumulative,
+            "horizon10_seconds": cumulative[9] if reached >= 10 else None,
+            "violation_step": result.violation_step, "reason": result.reason,
+            "seconds": result.time,
+        }
     player = TreePolicy(model, 2) if isinstance(model, DecisionTreeClassifier) else model
     mean_return, _ = evaluate_policy(ENV, player, n_episodes=10 if quick else 50,
                                      seed=50_000 + seed)
-    return {
-        "policy": name, "seed": seed, "leaves": leaves, "status": result.status,
-        "proved_horizon": reached, "cumulative_seconds": cumulative,
-        "horizon10_seconds": cumulative[9] if reached >= 10 else None,
-        "violation_step": result.violation_step,
-        "sampled_violation": sampled_violation(
-            policy, A, B, forces, INIT, ANGLE, BOUND, n_samples=20_000 if quick else 100_000,
-            steps=MAX_HORIZON, seed=seed)[0],
-        "return": mean_return, "seconds": result.time,
-    }
+    row["sampled_violation"] = sampled_violation(
+        policy, A, B, forces, INIT, ANGLE, BOUND, n_samples=20_000 if quick else 100_000,
+        steps=MAX_HORIZON, seed=seed)[0]
+    row["return"] = mean_return
+    return row
 
 
 def _policies(seed: int, quick: bool):
@@ -87,25 +97,30 @@ def _figure(rows: list[dict], limit: float):
     colours = {}
     for row in rows:
         colour = colours.setdefault(row["policy"], f"C{len(colours)}")
-        times = row["cumulative_seconds"]
-        ax.plot(np.arange(1, len(times) + 1), np.maximum(times, 1e-3), color=colour,
-                label=row["policy"] if row["seed"] == rows[0]["seed"] else None)
+        for dynamics, style in zip(DYNAMICS, ("-", "--"), strict=True):
+            times = row[dynamics]["cumulative_seconds"]
+            label = (f"{row['policy']}, {DYNAMICS_NAME[dynamics]}"
+                     if row["seed"] == rows[0]["seed"] else None)
+            ax.plot(np.arange(1, len(times) + 1), np.maximum(times, 1e-3), color=colour,
+                    linestyle=style, label=label)
     ax.axhline(limit, color="grey", linestyle=":", label=f"{limit:.0f} s limit")
     ax.set_yscale("log")
     ax.set_xlabel("horizon (steps proved)")
     ax.set_ylabel("cumulative solver time (s)")
-    ax.set_title(f"{ENV}: |theta| <= {BOUND} from [-0.05, 0.05]^4, linearised")
-    ax.legend(fontsize=8)
+    ax.set_title(f"{ENV}: |theta| <= {BOUND} from [-0.05, 0.05]^4, linearised and real")
+    ax.legend(fontsize=7)
     fig.tight_layout()
     return fig
 
 
-def _outcome(row: dict) -> str:
-    if row["status"] == "counterexample":
-        return f"counterexample at step {row['violation_step']}"
-    if row["status"] == "proved":
+def _outcome(result: dict) -> str:
+    if result["status"] == "counterexample":
+        return f"counterexample at step {result['violation_step']}"
+    if result["status"] == "proved":
         return f"proved all {MAX_HORIZON}"
-    return f"{row['proved_horizon']} (time limit)"
+    if result["reason"] == "timeout":
+        return f"{result['proved_horizon']} (time limit)"
+    return f"{result['proved_horizon']} (unknown: {result['reason']})"
 
 
 def run(ctx: Context) -> dict:
@@ -115,21 +130,27 @@ def run(ctx: Context) -> dict:
     table = []
     for name in dict.fromkeys(r["policy"] for r in rows):
         mine = [r for r in rows if r["policy"] == name]
-        h10 = [r["horizon10_seconds"] for r in mine]
-        proved10 = sum(t is not None for t in h10)
-        table.append([
-            name, mean_std([r["leaves"] for r in mine], ".0f"),
-            f"{proved10}/{len(mine)} proved, {mean_std([t for t in h10 if t is not None], '.2f')} s"
-            if proved10 else "not proved",
-            "; ".join(_outcome(r) for r in mine),
-            ", ".join(str(r["sampled_violation"] or f"none in {MAX_HORIZON}") for r in mine),
-            mean_std([r["return"] for r in mine], ".1f"),
-        ])
-    header = ["policy", "leaves", "horizon 10", f"longest horizon within {limit:.0f} s",
-              "first sampled violation (step)", "return (real CartPole)"]
+        for dynamics in DYNAMICS:
+            h10 = [r[dynamics]["horizon10_seconds"] for r in mine]
+            proved10 = sum(t is not None for t in h10)
+            table.append([
+                name, DYNAMICS_NAME[dynamics], mean_std([r["leaves"] for r in mine], ".0f"),
+                f"{proved10}/{len(mine)} proved, "
+                f"{mean_std([t for t in h10 if t is not None], '.2f')} s"
+                if proved10 else "not proved",
+                "; ".join(_outcome(r[dynamics]) for r in mine),
+                ", ".join(str(r["sampled_violation"] or f"none in {MAX_HORIZON}")
+                          for r in mine) if dynamics == "linear" else "",
+                mean_std([r["return"] for r in mine], ".1f") if dynamics == "linear" else "",
+            ])
+    header = ["policy", "dynamics", "leaves", "horizon 10",
+              f"longest horizon within {limit:.0f} s",
+              "first sampled violation, linearised (step)", "return (real CartPole)"]
+    quoted = [[q[0], "linearised", *q[1:]] for q in QUOTED]
     tables = {f"Verification time, {len(ctx.seeds)} seeds (values per seed)":
-              markdown_table(header, table + QUOTED)}
+              markdown_table(header, table + quoted)}
     data = {"rows": rows, "time_limit": limit, "max_horizon": MAX_HORIZON,
+            "dynamics": list(DYNAMICS),
             "property": {"init_box": INIT.tolist(), "angle_index": ANGLE, "bound": BOUND}}
     ctx.save("verify", data, tables, {"horizon": _figure(rows, limit)})
     return data
