@@ -102,7 +102,7 @@ def test_verify_rejects_bad_numbers_in_one_line(student, capsys, option, value, 
     _one_line_error(capsys, message)
 
 
-def test_verify_rejects_a_model_that_is_not_a_cartpole_student(tmp_path, capsys):
+def test_verify_rejects_a_model_that_does_not_fit_its_environment(tmp_path, capsys):
     pytest.importorskip("z3")
     X = np.random.default_rng(0).normal(size=(60, 3))
     model = QBSPRegressor(n_particles=2, max_leaf_nodes=2).fit(X, np.c_[X[:, 0], -X[:, 0]])
@@ -112,7 +112,7 @@ def test_verify_rejects_a_model_that_is_not_a_cartpole_student(tmp_path, capsys)
     _one_line_error(capsys, "3 features and 2 outputs; a CartPole-v1 student has 4 and 2")
     persist.save(model, path, info={"env_id": "MountainCar-v0"})
     assert main(["verify", str(path)]) == 2
-    _one_line_error(capsys, "no linearised dynamics preset for 'MountainCar-v0'")
+    _one_line_error(capsys, "3 features and 2 outputs; a MountainCar-v0 student has 2 and 3")
 
 
 def test_verify_exit_statuses(student, capsys, monkeypatch):
