@@ -28,7 +28,8 @@ from sklearn_qbsp.rl.dqn import train_dqn
 from sklearn_qbsp.rl.evaluate import evaluate_policy
 from sklearn_qbsp.rl.oracle import SHIPPED, save_oracle
 
-GATES = {"CartPole-v1": 495.0, "MountainCar-v0": -110.0, "Acrobot-v1": -85.0}
+GATES = {"CartPole-v1": 495.0, "MountainCar-v0": -110.0, "Acrobot-v1": -85.0,
+         "LunarLander-v3": 200.0}
 SELECTION_SEED = 5_000
 FINAL_SEED = 10_000
 N_EPISODES = 100

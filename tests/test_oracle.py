@@ -11,7 +11,8 @@ gym = pytest.importorskip("gymnasium")
 from sklearn_qbsp.rl import QNetwork, TorchOracle, evaluate_policy, load_oracle, train_dqn  # noqa: E402
 from sklearn_qbsp.rl.oracle import SHIPPED, as_oracle, save_oracle  # noqa: E402
 
-SHAPES = {"CartPole-v1": (4, 2), "MountainCar-v0": (2, 3), "Acrobot-v1": (6, 3)}
+SHAPES = {"CartPole-v1": (4, 2), "MountainCar-v0": (2, 3), "Acrobot-v1": (6, 3),
+          "LunarLander-v3": (8, 4)}
 
 
 @pytest.fixture(autouse=True)

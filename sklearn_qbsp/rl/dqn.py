@@ -40,6 +40,12 @@ DEFAULTS: dict[str, dict] = {
                        buffer_size=50_000, batch_size=128, learning_starts=0,
                        train_freq=4, gradient_steps=4, target_update=250,
                        eps_end=0.1, eps_decay_steps=12_000),
+    # rl-baselines3-zoo's LunarLander settings run for 300,000 steps instead of its 100,000,
+    # with its exploration fraction (0.12 of the run): the best checkpoint is kept.
+    "LunarLander-v3": dict(total_steps=300_000, hidden=(256, 256), lr=6.3e-4, gamma=0.99,
+                           buffer_size=50_000, batch_size=128, learning_starts=0,
+                           train_freq=4, gradient_steps=4, target_update=250,
+                           eps_end=0.1, eps_decay_steps=36_000),
 }
 
 # Used for environments without an entry in DEFAULTS.
@@ -107,8 +113,8 @@ def train_dqn(env_id: str, *, seed: int = 0, total_steps: int | None = None,
     """Train a DQN on a gymnasium environment and return its best greedy checkpoint.
 
     Parameters left at None take the value of ``DEFAULTS[env_id]`` (rl-baselines3-zoo's
-    tuned settings for CartPole-v1, MountainCar-v0 and Acrobot-v1) or generic settings for
-    other environments.
+    tuned settings for CartPole-v1, MountainCar-v0 and Acrobot-v1; longer for LunarLander-v3)
+    or generic settings for other environments.
 
     Parameters
     ----------

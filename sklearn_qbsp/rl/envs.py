@@ -14,6 +14,11 @@ ENV_NAMES = {
                        ["accelerate_left", "no_accelerate", "accelerate_right"]),
     "Acrobot-v1": (["cos_theta1", "sin_theta1", "cos_theta2", "sin_theta2", "theta1_dot",
                     "theta2_dot"], ["torque_-1", "torque_0", "torque_+1"]),
+    # gymnasium's LunarLander observation: position, velocity, angle, angular velocity and
+    # the two legs' ground contacts; its actions fire no engine, the left, main or right one.
+    "LunarLander-v3": (["x", "y", "x_velocity", "y_velocity", "angle", "angular_velocity",
+                        "left_leg_contact", "right_leg_contact"],
+                       ["noop", "fire_left", "fire_main", "fire_right"]),
 }
 
 #: Largest magnitude of a Q-value a student is trained on. The estimators standardise their

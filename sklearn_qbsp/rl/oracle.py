@@ -21,7 +21,7 @@ import torch
 from .dqn import QNetwork
 
 FORMAT = 1
-SHIPPED = ("CartPole-v1", "MountainCar-v0", "Acrobot-v1")
+SHIPPED = ("CartPole-v1", "MountainCar-v0", "Acrobot-v1", "LunarLander-v3")
 _KEYS = ("format", "env_id", "obs_dim", "n_actions", "hidden", "state_dict", "train")
 
 
@@ -281,8 +281,8 @@ def load_oracle(env_id_or_path: str | os.PathLike) -> TorchOracle:
     Parameters
     ----------
     env_id_or_path : str or path-like
-        One of ``SHIPPED`` (``"CartPole-v1"``, ``"MountainCar-v0"``, ``"Acrobot-v1"``), or
-        the path of a file written by :func:`save_oracle`.
+        One of ``SHIPPED`` (``"CartPole-v1"``, ``"MountainCar-v0"``, ``"Acrobot-v1"``,
+        ``"LunarLander-v3"``), or the path of a file written by :func:`save_oracle`.
 
     Returns
     -------
