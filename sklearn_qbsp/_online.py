@@ -77,6 +77,7 @@ class Settings:
     n_candidates: int
     n_bins: int
     n_sweeps: int
+    n_moves: int
     selection: str
     rank_weight: float
     reservoir_size: int
@@ -512,7 +513,8 @@ class OnlineLearner:
                                            reference=reference[j], pool=pool,
                                            selection=s.selection,
                                            kept_stages=kept_stages,
-                                           kept_cuts=self._unchanged_cuts(j))
+                                           kept_cuts=self._unchanged_cuts(j),
+                                           n_moves=s.n_moves)
                     reference[j] = part
                     tree = FlatTree.from_particle(part, data)
                     if extended[j] is not None and not self.complete:

@@ -9,6 +9,7 @@ import numpy as np
 
 from ._tree import Particle, TreeData
 from .kernels.grow import cuttable_nodes, reference_log_weights
+from .kernels.move import move_cuts
 from .kernels.stats import leaf_log_marginal
 
 _SEED_MAX = 2**31 - 1
@@ -74,7 +75,8 @@ def _normalised(log_w: np.ndarray) -> np.ndarray:
 def conditional_smc(data: TreeData, stages: Sequence[tuple[float, float]], n_particles: int,
                     rng: np.random.Generator, reference: Particle | None = None,
                     pool: ThreadPoolExecutor | None = None, selection: str = "map",
-                    kept_stages: int = 0, kept_cuts: int | None = None) -> Particle:
+                    kept_stages: int = 0, kept_cuts: int | None = None,
+                    n_moves: int = 0) -> Particle:
     """A tree from ``n_particles`` free particles (plus ``reference`` if given).
 
     With a reference and ``kept_stages > 0`` the particles start from the reference's tree
@@ -94,6 +96,9 @@ def conditional_smc(data: TreeData, stages: Sequence[tuple[float, float]], n_par
     so in that mode it competes on its fit alone. Particles grow in ``pool``'s threads when
     given (the kernels release the GIL); every call gets its seed up front, so the result
     does not depend on the threads.
+
+    The tree taken then gets ``n_moves`` sweeps of Metropolis-Hastings moves on its cuts
+    (:func:`rejuvenate`), except on the kept prefix, whose cells a refresh keeps as they are.
     """
     def seed() -> int:
         return int(rng.integers(_SEED_MAX))
@@ -134,8 +139,29 @@ def conditional_smc(data: TreeData, stages: Sequence[tuple[float, float]], n_par
             log_w[:] = 0.0
     final = particles + ([ref.at_stage(data, len(stages) - 1, seed())] if ref else [])
     if selection == "map":
-        return final[int(np.argmax([log_target(part, data) for part in final]))]
-    return final[int(rng.choice(n_total, p=_normalised(log_w)))]
+        chosen = final[int(np.argmax([log_target(part, data) for part in final]))]
+    else:
+        chosen = final[int(rng.choice(n_total, p=_normalised(log_w)))]
+    if n_moves > 0:
+        first_cut = ref.n_cuts[kept_stages - 1] if kept_stages > 0 else 0
+        rejuvenate(chosen, data, stages[-1][1], n_moves, seed(), first_cut)
+    return chosen
+
+
+def rejuvenate(part: Particle, data: TreeData, leaf_limit: float, n_sweeps: int, seed: int,
+               first_cut: int = 0) -> int:
+    """Metropolis-Hastings moves on a particle's cuts that leave :func:`log_target`
+    invariant (:func:`sklearn_qbsp.kernels.move.move_cuts`), in place; returns the number
+    accepted.
+
+    ``n_sweeps`` sweeps visit cuts ``first_cut, ...`` in birth order. ``leaf_limit`` is the
+    leaf cap the particle grew under: without a budget, a tree short of it stopped because no
+    leaf could be cut, and moves must keep it so. The particle's proposal candidates are not
+    updated: it must not grow further without :meth:`Particle.prepare_leaves`.
+    """
+    stuck = not np.isfinite(data.tau) and part.n_leaves < leaf_limit
+    return move_cuts(data.points, data.ranking, data.settings, part.tree, data.sorted_rank,
+                     part.n_nodes, float(part.clock), first_cut, stuck, n_sweeps, seed)
 
 
 def log_target(part: Particle, data: TreeData) -> float:

@@ -15,7 +15,7 @@ from .tree import QBSPRegressor, undone_on_failure
 
 #: Parameters handed to both the value and the advantage regressors.
 _SHARED = ("n_particles", "n_stages", "min_samples_split", "n_candidates", "n_bins",
-           "n_sweeps", "prior_k", "selection", "reservoir_size", "refresh_every",
+           "n_sweeps", "n_moves", "prior_k", "selection", "reservoir_size", "refresh_every",
            "regrow_stages", "max_pairs", "n_threads")
 
 
@@ -40,8 +40,8 @@ class DuelingQBSPRegressor(RegressorMixin, BaseEstimator):
         Ranking term across the advantage trees (three or more actions).
     random_state : int or None, default=None
         Seeds both regressors.
-    n_particles, n_stages, min_samples_split, n_candidates, n_bins, n_sweeps, prior_k, \
-selection, reservoir_size, refresh_every, regrow_stages, max_pairs, n_threads
+    n_particles, n_stages, min_samples_split, n_candidates, n_bins, n_sweeps, n_moves, \
+prior_k, selection, reservoir_size, refresh_every, regrow_stages, max_pairs, n_threads
         Passed to both :class:`QBSPRegressor` instances.
 
     Attributes
@@ -64,8 +64,9 @@ selection, reservoir_size, refresh_every, regrow_stages, max_pairs, n_threads
 
     def __init__(self, value_leaves=22, advantage_leaves=22, *, rank_weight=1.0, n_particles=20,
                  n_stages=8, min_samples_split=2, n_candidates=8, n_bins=32, n_sweeps=1,
-                 prior_k=2.0, selection="map", reservoir_size=128, refresh_every="auto",
-                 regrow_stages=2, max_pairs="auto", n_threads=None, random_state=None):
+                 n_moves=10, prior_k=2.0, selection="map", reservoir_size=128,
+                 refresh_every="auto", regrow_stages=2, max_pairs="auto", n_threads=None,
+                 random_state=None):
         self.value_leaves = value_leaves
         self.advantage_leaves = advantage_leaves
         self.rank_weight = rank_weight
@@ -75,6 +76,7 @@ selection, reservoir_size, refresh_every, regrow_stages, max_pairs, n_threads
         self.n_candidates = n_candidates
         self.n_bins = n_bins
         self.n_sweeps = n_sweeps
+        self.n_moves = n_moves
         self.prior_k = prior_k
         self.selection = selection
         self.reservoir_size = reservoir_size

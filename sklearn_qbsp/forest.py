@@ -18,7 +18,7 @@ from .tree import QBSPRegressor, undone_on_failure
 #: Parameters handed to every tree of the forest.
 _TREE_PARAMS = ("n_particles", "n_stages", "budget", "budget_scale", "max_leaf_nodes",
                 "min_samples_split", "rank_weight", "n_candidates", "n_bins", "n_sweeps",
-                "prior_k", "selection", "reservoir_size", "refresh_every",
+                "n_moves", "prior_k", "selection", "reservoir_size", "refresh_every",
                 "regrow_stages", "max_pairs")
 
 
@@ -76,7 +76,7 @@ class QBSPForestRegressor(RegressorMixin, BaseEstimator):
     random_state : int, RandomState instance or None, default=None
         Seeds every tree; the forest does not depend on ``n_jobs`` or the backend.
     n_particles, n_stages, budget, budget_scale, max_leaf_nodes, min_samples_split, \
-rank_weight, n_candidates, n_bins, n_sweeps, prior_k, selection, reservoir_size, \
+rank_weight, n_candidates, n_bins, n_sweeps, n_moves, prior_k, selection, reservoir_size, \
 refresh_every, regrow_stages, max_pairs
         Passed to every :class:`QBSPRegressor` (each tree draws its own pairs).
 
@@ -102,8 +102,8 @@ refresh_every, regrow_stages, max_pairs
     def __init__(self, n_estimators=10, *, combine="mean", n_backfit_sweeps=2, n_jobs=None,
                  n_particles=20, n_stages=8, budget=None, budget_scale=1.0, max_leaf_nodes=32,
                  min_samples_split=2, rank_weight=1.0, n_candidates=8, n_bins=32, n_sweeps=1,
-                 prior_k=2.0, selection="map", reservoir_size=128, refresh_every="auto",
-                 regrow_stages=2, max_pairs="auto", random_state=None):
+                 n_moves=10, prior_k=2.0, selection="map", reservoir_size=128,
+                 refresh_every="auto", regrow_stages=2, max_pairs="auto", random_state=None):
         self.n_estimators = n_estimators
         self.combine = combine
         self.n_backfit_sweeps = n_backfit_sweeps
@@ -118,6 +118,7 @@ refresh_every, regrow_stages, max_pairs
         self.n_candidates = n_candidates
         self.n_bins = n_bins
         self.n_sweeps = n_sweeps
+        self.n_moves = n_moves
         self.prior_k = prior_k
         self.selection = selection
         self.reservoir_size = reservoir_size

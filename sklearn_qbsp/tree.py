@@ -105,6 +105,11 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     n_sweeps : int, default=1
         Passes of the sampler over the outputs; after each, the noise variance gets a Gibbs
         update and the next pass refines the trees with the current ones as reference.
+    n_moves : int, default=10
+        Sweeps of Metropolis-Hastings moves (resample-move) over the cuts of each tree the
+        sampler returns, each making 10 proposals per cut on its pair, angle and offset with
+        the sampler's target invariant; they sharpen cuts whose posterior is too narrow for
+        the proposal to hit. 0 turns them off. A refresh moves only the cuts it regrew.
     prior_k : float, default=2.0
         BART's ``k``: leaf means have prior standard deviation
         ``range(y) / std(y) / (2 k)`` in standardised units.
@@ -199,6 +204,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         "n_candidates": [Interval(Integral, 1, None, closed="left")],
         "n_bins": [Interval(Integral, 1, None, closed="left")],
         "n_sweeps": [Interval(Integral, 1, None, closed="left")],
+        "n_moves": [Interval(Integral, 0, None, closed="left")],
         "prior_k": [Interval(Real, 0, None, closed="neither")],
         "selection": [StrOptions({"map", "weight"})],
         "reservoir_size": [Interval(Integral, 1, None, closed="left")],
@@ -213,9 +219,9 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
 
     def __init__(self, *, n_particles=20, n_stages=8, budget=None, budget_scale=1.0,
                  max_leaf_nodes=32, min_samples_split=2, rank_weight=1.0, n_candidates=8,
-                 n_bins=32, n_sweeps=1, prior_k=2.0, selection="map", reservoir_size=128,
-                 refresh_every="auto", regrow_stages=2, max_pairs="auto", n_threads=None,
-                 random_state=None):
+                 n_bins=32, n_sweeps=1, n_moves=10, prior_k=2.0, selection="map",
+                 reservoir_size=128, refresh_every="auto", regrow_stages=2, max_pairs="auto",
+                 n_threads=None, random_state=None):
         self.n_particles = n_particles
         self.n_stages = n_stages
         self.budget = budget
@@ -226,6 +232,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         self.n_candidates = n_candidates
         self.n_bins = n_bins
         self.n_sweeps = n_sweeps
+        self.n_moves = n_moves
         self.prior_k = prior_k
         self.selection = selection
         self.reservoir_size = reservoir_size
@@ -363,7 +370,8 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
             n_particles=self.n_particles, n_stages=self.n_stages, budget=self.budget,
             budget_scale=self.budget_scale, max_leaf_nodes=self.max_leaf_nodes,
             min_split=float(self.min_samples_split), n_candidates=self.n_candidates,
-            n_bins=self.n_bins, n_sweeps=self.n_sweeps, selection=self.selection,
+            n_bins=self.n_bins, n_sweeps=self.n_sweeps, n_moves=self.n_moves,
+            selection=self.selection,
             rank_weight=self.rank_weight, reservoir_size=self.reservoir_size,
             refresh_every=self.refresh_every, n_threads=self.n_threads, prior_k=self.prior_k,
             regrow_stages=self.regrow_stages)
