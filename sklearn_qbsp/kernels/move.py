@@ -18,7 +18,8 @@ that meet the node's hull, so a move's acceptance ratio is the ratio of
   so the ratio is the target's. *Pivot*: a random walk on ``(t, v)``, with ``v = u - m . e_t``
   the signed distance of the line from the centroid ``m`` of ``k``'s points on the pair,
   ``t`` wrapped modulo ``pi``; the map ``(t, u) -> (t, v)`` has unit Jacobian and the walk is
-  symmetric, so again the ratio is the target's.
+  symmetric, so again the ratio is the target's. Half the walks pivot about one of ``k``'s
+  points drawn uniformly instead of the centroid (a mixture of such kernels, each valid).
 
 A move is rejected (density zero) when the new cut misses ``k``'s hull, when a child of a node
 below ``k`` comes out empty (its cut no longer meets its block's hull) or a cut node falls below
@@ -191,7 +192,7 @@ def _propose(points, tree, k, hull_k, nv_k, centroid):
     """A new cut ``(pair, cos, sin, u)`` for node ``k``, or pair -1 if it misses ``k``'s hull.
 
     ``hull_k[p, :nv_k[p]]`` is ``k``'s hull and ``centroid[p]`` the mean of its points on
-    pair ``p``.
+    pair ``p``. ``tree.perm[0]`` must hold ``k``'s points in its segment (in any order).
     """
     perim_k = tree.perim[k]
     if np.random.random() < INDEPENDENT_SHARE:
@@ -214,8 +215,16 @@ def _propose(points, tree, k, hull_k, nv_k, centroid):
     p = tree.pair[k]
     xs = points.XT[points.pair_i[p]]
     ys = points.XT[points.pair_j[p]]
-    mx = centroid[p, 0]
-    my = centroid[p, 1]
+    # The pivot is the centroid or one of k's points drawn uniformly, neither of which depends
+    # on k's cut: a point near one end of a chord pivots the line about that end.
+    if np.random.random() < 0.5:
+        mx = centroid[p, 0]
+        my = centroid[p, 1]
+    else:
+        pt = tree.perm[0, tree.seg[k, 0] + int(np.random.random()
+                                               * (tree.seg[k, 1] - tree.seg[k, 0]))]
+        mx = xs[pt]
+        my = ys[pt]
     ct = tree.cut[k, 0]
     st = tree.cut[k, 1]
     v = tree.cut[k, 2] - (mx * ct + my * st)
