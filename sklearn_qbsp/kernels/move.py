@@ -19,7 +19,8 @@ that meet the node's hull, so a move's acceptance ratio is the ratio of
   the signed distance of the line from the centroid ``m`` of ``k``'s points on the pair,
   ``t`` wrapped modulo ``pi``; the map ``(t, u) -> (t, v)`` has unit Jacobian and the walk is
   symmetric, so again the ratio is the target's. Half the walks pivot about one of ``k``'s
-  points drawn uniformly instead of the centroid (a mixture of such kernels, each valid).
+  points drawn in proportion to weight instead of the (weighted) centroid (a mixture of such
+  kernels, each valid).
 
 A move is rejected (density zero) when the new cut misses ``k``'s hull, when a child of a node
 below ``k`` comes out empty (its cut no longer meets its block's hull) or a cut node falls below
@@ -191,8 +192,9 @@ def _projection(xs, ys, verts, nv, ct, st):
 def _propose(points, tree, k, hull_k, nv_k, centroid):
     """A new cut ``(pair, cos, sin, u)`` for node ``k``, or pair -1 if it misses ``k``'s hull.
 
-    ``hull_k[p, :nv_k[p]]`` is ``k``'s hull and ``centroid[p]`` the mean of its points on
-    pair ``p``. ``tree.perm[0]`` must hold ``k``'s points in its segment (in any order).
+    ``hull_k[p, :nv_k[p]]`` is ``k``'s hull and ``centroid[p]`` the weighted mean of its
+    points on pair ``p``. ``tree.perm[0]`` must hold ``k``'s points in its segment (in any
+    order).
     """
     perim_k = tree.perim[k]
     if np.random.random() < INDEPENDENT_SHARE:
@@ -221,8 +223,15 @@ def _propose(points, tree, k, hull_k, nv_k, centroid):
         mx = centroid[p, 0]
         my = centroid[p, 1]
     else:
-        pt = tree.perm[0, tree.seg[k, 0] + int(np.random.random()
-                                               * (tree.seg[k, 1] - tree.seg[k, 0]))]
+        # In proportion to weight, so that an integer weight acts as repeated rows.
+        target = np.random.random() * tree.stats[k, 0]
+        acc = 0.0
+        pt = tree.perm[0, tree.seg[k, 1] - 1]
+        for pos in range(tree.seg[k, 0], tree.seg[k, 1]):
+            acc += points.w[tree.perm[0, pos]]
+            if target < acc:
+                pt = tree.perm[0, pos]
+                break
         mx = xs[pt]
         my = ys[pt]
     ct = tree.cut[k, 0]
@@ -317,7 +326,8 @@ def _routed_fit(points, ranking, settings, tree, k, in_sub, n_nodes, use_rank, c
 @njit(cache=True, nogil=True)
 def _sorted_segments(points, tree, rank, k):
     """Node ``k``'s points sorted on every pair (``(n_pairs, size)``), its hull on every pair
-    ``hull_k[p, :nv_k[p]]`` and the centroid of its points on every pair."""
+    ``hull_k[p, :nv_k[p]]`` and the weighted centroid of its points on every pair (summed in
+    pair 0's order, so that every pair's centroid sums the same terms in the same order)."""
     start = tree.seg[k, 0]
     end = tree.seg[k, 1]
     n_pairs = points.pair_i.shape[0]
@@ -336,9 +346,10 @@ def _sorted_segments(points, tree, rank, k):
         ys = points.XT[points.pair_j[p]]
         nv_k[p] = monotone_chain(xs, ys, ordered[p], 0, end - start, hull_k[p])
         for a in range(end - start):
-            centroid[p, 0] += xs[ordered[p, a]]
-            centroid[p, 1] += ys[ordered[p, a]]
-    centroid /= end - start
+            pt = ordered[0, a]
+            centroid[p, 0] += points.w[pt] * xs[pt]
+            centroid[p, 1] += points.w[pt] * ys[pt]
+    centroid /= tree.stats[k, 0]
     return ordered, hull_k, nv_k, centroid
 
 
