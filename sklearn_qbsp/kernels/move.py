@@ -256,53 +256,66 @@ def _propose(points, tree, k, hull_k, nv_k, centroid):
 
 @njit(cache=True, nogil=True)
 def _routed_fit(points, ranking, settings, tree, k, in_sub, n_nodes, use_rank, cut_k, pair_k,
-                node_stats, leaf_of, parent, node_changed):
+                node_stats, node_count, leaf_of, parent, node_changed, in_left):
     """Leaf marginal likelihoods and ranking term of ``k``'s subtree with ``k``'s cut replaced
-    by ``pair_k, cut_k``, by routing ``k``'s points one at a time (no partition, no hull).
+    by ``pair_k, cut_k`` (no partition, no hull).
 
-    Returns ``(fit, changed)``: ``fit`` is ``-inf`` if a node below ``k`` that is cut gets an
-    empty child or less than ``min_split`` weight (the process cannot make that tree);
-    ``changed`` is False when every point stays in its leaf (``leaf_of`` holds the current
-    leaves on entry, the new ones on return). ``node_changed`` marks the nodes that gain or
-    lose a point (``parent`` is every node's parent).
+    A point that stays on its side of ``k``'s cut stays in its leaf (the subtrees below are
+    unchanged), so only the points that cross are routed, down the other child's subtree,
+    and the statistics of the nodes they leave and enter are updated. ``in_left`` marks the
+    nodes of ``k``'s left subtree. Returns ``(fit, changed)``: ``fit`` is ``-inf`` if a node
+    that is cut gets an empty child or a node below ``k`` that is cut has less than
+    ``min_split`` weight (the process cannot make that tree); ``changed`` is False when every
+    point stays in its leaf (``leaf_of`` holds the current leaves on entry, the new ones on
+    return). ``node_changed`` marks the nodes that gain or lose a point (``parent`` is every
+    node's parent).
     """
     XT = points.XT
     changed = False
     for d in range(k, n_nodes):
         if in_sub[d]:
             node_changed[d] = False
-            node_stats[d, 0] = 0.0
-            node_stats[d, 1] = 0.0
-            node_stats[d, 2] = 0.0
+            node_stats[d] = tree.stats[d]
+            node_count[d] = tree.seg[d, 1] - tree.seg[d, 0]
+    xs = XT[points.pair_i[pair_k]]
+    ys = XT[points.pair_j[pair_k]]
     for pos in range(tree.seg[k, 0], tree.seg[k, 1]):
         pt = tree.perm[0, pos]
-        wy = points.w[pt] * points.y[pt]
-        d = k
+        go = xs[pt] * cut_k[0] + ys[pt] * cut_k[1] <= cut_k[2]
+        if go == in_left[leaf_of[pt]]:
+            continue
+        changed = True
+        w = points.w[pt]
+        wy = w * points.y[pt]
+        wyy = wy * points.y[pt]
+        e = leaf_of[pt]
+        while e != k:
+            node_stats[e, 0] -= w
+            node_stats[e, 1] -= wy
+            node_stats[e, 2] -= wyy
+            node_count[e] -= 1
+            node_changed[e] = True
+            e = parent[e]
+        d = tree.left[k] if go else tree.right[k]
         while True:
-            node_stats[d, 0] += points.w[pt]
+            node_stats[d, 0] += w
             node_stats[d, 1] += wy
-            node_stats[d, 2] += wy * points.y[pt]
+            node_stats[d, 2] += wyy
+            node_count[d] += 1
+            node_changed[d] = True
             if tree.left[d] < 0:
                 break
-            if d == k:
-                q, c = pair_k, cut_k
-            else:
-                q, c = tree.pair[d], tree.cut[d]
-            go = XT[points.pair_i[q], pt] * c[0] + XT[points.pair_j[q], pt] * c[1] <= c[2]
-            d = tree.left[d] if go else tree.right[d]
-        if leaf_of[pt] != d:
-            changed = True
-            for e in (d, leaf_of[pt]):
-                while e != k:
-                    node_changed[e] = True
-                    e = parent[e]
+            q = tree.pair[d]
+            c = tree.cut[d]
+            below = XT[points.pair_i[q], pt] * c[0] + XT[points.pair_j[q], pt] * c[1] <= c[2]
+            d = tree.left[d] if below else tree.right[d]
         leaf_of[pt] = d
     out = 0.0
     for d in range(k, n_nodes):
         if not in_sub[d]:
             continue
         if tree.left[d] >= 0:
-            if node_stats[tree.left[d], 0] <= 0.0 or node_stats[tree.right[d], 0] <= 0.0 \
+            if node_count[tree.left[d]] == 0 or node_count[tree.right[d]] == 0 \
                     or (d != k and node_stats[d, 0] < settings.min_split):
                 return -np.inf, changed
         else:
@@ -381,6 +394,8 @@ def move_cuts(points, ranking, settings, tree, rank, n_nodes, clock, first_cut, 
     leaf_of = np.empty(n, dtype=np.int64)
     current = np.empty(n, dtype=np.int64)  # every point's leaf in the current tree
     node_stats = np.zeros((n_nodes, 3))
+    node_count = np.zeros(n_nodes, dtype=np.int64)
+    in_left = np.zeros(n_nodes, dtype=np.bool_)
     n_cuts = (n_nodes - 1) // 2
     node_of_cut = np.empty(n_cuts, dtype=np.int64)
     for k in range(n_nodes):
@@ -407,6 +422,12 @@ def move_cuts(points, ranking, settings, tree, rank, n_nodes, clock, first_cut, 
                 if in_sub[d] and tree.left[d] >= 0:
                     in_sub[tree.left[d]] = True
                     in_sub[tree.right[d]] = True
+            in_left[:] = False
+            in_left[tree.left[k]] = True
+            for d in range(tree.left[k], n_nodes):
+                if in_left[d] and tree.left[d] >= 0:
+                    in_left[tree.left[d]] = True
+                    in_left[tree.right[d]] = True
             # k's points sorted on every pair, which a rebuild partitions from; k's points
             # do not change while its cut moves.
             ordered, hull_k, nv_k, centroid = _sorted_segments(points, tree, rank, k)
@@ -424,13 +445,13 @@ def move_cuts(points, ranking, settings, tree, rank, n_nodes, clock, first_cut, 
                     leaf_of[tree.perm[0, pos]] = current[tree.perm[0, pos]]
                 new_fit, changed = _routed_fit(points, ranking, settings, tree, k, in_sub,
                                                n_nodes, use_rank, new_cut, p, node_stats,
-                                               leaf_of, parent, node_changed)
+                                               node_count, leaf_of, parent, node_changed,
+                                               in_left)
                 if not np.log(1.0 - np.random.random()) < new_fit - fit:
                     continue
                 if not changed:
                     tree.pair[k] = p
                     tree.cut[k] = new_cut
-                    fit = new_fit
                     accepted += 1
                     continue
                 kept = tree.perm[:, start:end].copy()
@@ -451,7 +472,9 @@ def move_cuts(points, ranking, settings, tree, rank, n_nodes, clock, first_cut, 
                         np.log(1.0 - np.random.random()) < new_prior - prior
                 if ok:
                     prior = new_prior
-                    fit = new_fit
+                    # From the rebuilt statistics: the routed ones carry the rounding of
+                    # their updates.
+                    fit = _subtree_log_fit(ranking, settings, tree, in_sub, n_nodes, use_rank)
                     for pos in range(start, end):
                         current[tree.perm[0, pos]] = leaf_of[tree.perm[0, pos]]
                     accepted += 1
