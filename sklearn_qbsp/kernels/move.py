@@ -34,7 +34,7 @@ import numpy as np
 from numba import njit
 
 from .cut import sample_direction, stable_partition
-from .grow import _segment_stats
+from .grow import _segment_stats, cuttable
 from .hull import monotone_chain, perimeter
 from .stats import leaf_log_marginal, posterior_mean
 
@@ -68,8 +68,7 @@ def log_prior(tree, n_nodes, tau, min_split, clock):
         total = 0.0
         for k in range(2 * j + 1):
             cut_step = (left[k] - 1) // 2 if left[k] >= 0 else n_cuts + 1
-            if cut_step >= j and tree.seg[k, 1] - tree.seg[k, 0] >= 2 \
-                    and tree.stats[k, 0] >= min_split:
+            if cut_step >= j and cuttable(tree.seg, tree.stats, tree.perim, k, min_split):
                 total += tree.perim[k].sum()
         if np.isfinite(tau):
             t_prev = tree.times[2 * j - 1, 0] if j > 0 else 0.0
