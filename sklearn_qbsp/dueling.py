@@ -64,7 +64,7 @@ prior_k, selection, reservoir_size, refresh_every, regrow_stages, max_pairs, n_t
 
     def __init__(self, value_leaves=22, advantage_leaves=22, *, rank_weight=1.0, n_particles=20,
                  n_stages=8, min_samples_split=2, n_candidates=8, n_bins=32, n_sweeps=1,
-                 n_moves=10, prior_k=2.0, selection="map", reservoir_size=128,
+                 n_moves=0, prior_k=2.0, selection="map", reservoir_size=128,
                  refresh_every="auto", regrow_stages=2, max_pairs="auto", n_threads=None,
                  random_state=None):
         self.value_leaves = value_leaves

@@ -105,11 +105,12 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     n_sweeps : int, default=1
         Passes of the sampler over the outputs; after each, the noise variance gets a Gibbs
         update and the next pass refines the trees with the current ones as reference.
-    n_moves : int, default=10
+    n_moves : int, default=0
         Sweeps of Metropolis-Hastings moves (resample-move) over the cuts of each tree the
         sampler returns, each making 10 proposals per cut on its pair, angle and offset with
         the sampler's target invariant; they sharpen cuts whose posterior is too narrow for
-        the proposal to hit. 0 turns them off. A refresh moves only the cuts it regrew.
+        the proposal to hit. A refresh moves only the cuts it regrew, so a stream gains less
+        from them than a fit on the same data; until it does they are off by default (0).
     prior_k : float, default=2.0
         BART's ``k``: leaf means have prior standard deviation
         ``range(y) / std(y) / (2 k)`` in standardised units.
@@ -219,7 +220,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
 
     def __init__(self, *, n_particles=20, n_stages=8, budget=None, budget_scale=1.0,
                  max_leaf_nodes=32, min_samples_split=2, rank_weight=1.0, n_candidates=8,
-                 n_bins=32, n_sweeps=1, n_moves=10, prior_k=2.0, selection="map",
+                 n_bins=32, n_sweeps=1, n_moves=0, prior_k=2.0, selection="map",
                  reservoir_size=128, refresh_every="auto", regrow_stages=2, max_pairs="auto",
                  n_threads=None, random_state=None):
         self.n_particles = n_particles

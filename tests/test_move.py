@@ -170,3 +170,14 @@ def test_regressor_moves_and_refuses_bad_values():
     np.testing.assert_array_equal(fitted.predict(X), again.predict(X))
     with pytest.raises(ValueError, match="n_moves"):
         QBSPRegressor(n_moves=-1).fit(X, y)
+
+
+def test_moves_sharpen_an_oblique_step():
+    # Issue 14's step: one oblique line in 4 features; the right cut explains about 0.99 of
+    # the variance, and a cut drawn by the proposal alone misses it by a few degrees.
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-1, 1, (10_000, 4))
+    y = (X[:, 0] + 0.8 * X[:, 2] > 0.15).astype(float) + rng.normal(0, 0.05, 10_000)
+    r2 = {n: QBSPRegressor(max_leaf_nodes=2, n_moves=n, random_state=0).fit(
+        X[:6000], y[:6000]).score(X[6000:], y[6000:]) for n in (0, 10)}
+    assert r2[10] >= 0.98 and r2[10] > r2[0], r2
