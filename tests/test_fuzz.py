@@ -665,12 +665,20 @@ def test_evaluate_refuses_bad_counts_as_usage_errors(option, tmp_path, code_payl
 def test_verify_huge_horizon_keeps_to_the_timeout(tmp_path, code_payload):
     import subprocess
     import sys
+    import time
 
     script = ("import sys; from sklearn_qbsp.cli import main; "
-              "sys.exit(main(['verify', sys.argv[1], '--horizon=1000000000', '--timeout=1']))")
+              "sys.exit(main(['verify', sys.argv[1], sys.argv[2], '--timeout=1']))")
+    student = _student(tmp_path, code_payload)
+    # The interpreter's start and the imports take seconds on a loaded machine: time a
+    # one-step proof first, so that the limit below is on the verification alone.
+    start = time.perf_counter()
+    subprocess.run([sys.executable, "-c", script, student, "--horizon=1"], capture_output=True,
+                   check=False)
+    overhead = time.perf_counter() - start
     try:
-        done = subprocess.run([sys.executable, "-c", script, _student(tmp_path, code_payload)],
-                              capture_output=True, timeout=12)
+        done = subprocess.run([sys.executable, "-c", script, student, "--horizon=1000000000"],
+                              capture_output=True, timeout=overhead + 10)
     except subprocess.TimeoutExpired:
         pytest.fail("qbsp verify ran past its 1 s timeout by more than 10 s")
     assert done.returncode in (1, 3), done.stderr
