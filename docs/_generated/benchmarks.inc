@@ -3,7 +3,7 @@
 Fidelity to the oracle
 ----------------------
 
-Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at 62d3b6576d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T14:19:54+00:00; suite run time 3986.18 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at 17e0be3246; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T16:00:24+00:00; suite run time 603.65 s. Measured on the current package source (checked when published): yes.
 
 Fidelity on CartPole-v1
 ~~~~~~~~~~~~~~~~~~~~~~~
@@ -12,19 +12,19 @@ Fidelity on CartPole-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","0.073 ± 0.004","0.110 ± 0.008","44 ± 0","0.926 ± 0.005","6.58 ± 0.86","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.749 ± 0.005","0.23 ± 0.06","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","0.081 ± 0.003","0.120 ± 0.006","44 ± 0","0.935 ± 0.001","0.21 ± 0.09","measured, 3 seed(s)"
-   "CART (unrestricted)","0.019 ± 0.001","0.042 ± 0.002","59918 ± 7","0.882 ± 0.001","0.48 ± 0.13","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.018 ± 0.002","0.037 ± 0.003","59861 ± 23","0.972 ± 0.003","0.43 ± 0.06","measured, 3 seed(s)"
+   "Q-BSP (default student)","0.073 ± 0.004","0.110 ± 0.008","44 ± 0","0.926 ± 0.005","14.24 ± 12.97","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.749 ± 0.005","0.27 ± 0.08","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","0.081 ± 0.003","0.120 ± 0.006","44 ± 0","0.935 ± 0.001","0.27 ± 0.04","measured, 3 seed(s)"
+   "CART (unrestricted)","0.019 ± 0.001","0.042 ± 0.002","59918 ± 7","0.882 ± 0.001","0.74 ± 0.10","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.018 ± 0.002","0.037 ± 0.003","59861 ± 23","0.972 ± 0.003","0.69 ± 0.20","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","0.012 ± 0.001","0.027 ± 0.003","347 ± 19","0.915 ± 0.003","62.01 ± 6.12","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","0.013 ± 0.001","0.027 ± 0.001","314 ± 25","0.975 ± 0.005","49.48 ± 5.53","measured, 3 seed(s)"
    "M5P (M=220)","0.026 ± 0.002","0.065 ± 0.002","55 ± 8","0.854 ± 0.035","66.00 ± 10.74","measured, 3 seed(s)"
    "M5P (M=220) on (V, gap)","0.023 ± 0.002","0.063 ± 0.002","72 ± 15","0.946 ± 0.007","54.75 ± 2.19","measured, 3 seed(s)"
-   "HTR (River, model leaves)","0.193 ± 0.110","0.284 ± 0.114","189 ± 14","0.666 ± 0.025","2.28 ± 0.39","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","0.190 ± 0.114","0.279 ± 0.129","179 ± 4","0.807 ± 0.006","2.52 ± 0.37","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.004","600000 ± 0","0.908 ± 0.002","3.19 ± 0.37","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.036 ± 0.002","0.057 ± 0.004","600000 ± 0","0.872 ± 0.023","3.06 ± 0.26","measured, 3 seed(s)"
+   "HTR (River, model leaves)","0.193 ± 0.110","0.284 ± 0.114","189 ± 14","0.666 ± 0.025","3.90 ± 0.82","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","0.190 ± 0.114","0.279 ± 0.129","179 ± 4","0.807 ± 0.006","3.80 ± 0.48","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.004","600000 ± 0","0.908 ± 0.002","4.66 ± 0.62","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.036 ± 0.002","0.057 ± 0.004","600000 ± 0","0.872 ± 0.023","4.38 ± 0.40","measured, 3 seed(s)"
    "FIMT-DD","32.744","62.862","2195","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","14.230","43.847","416","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","2.222","3.700","45","","","quoted, thesis; its own DQN so different Q scale"
@@ -37,19 +37,19 @@ Fidelity on MountainCar-v0
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","1.144 ± 0.025","1.532 ± 0.045","64 ± 0","0.942 ± 0.014","4.96 ± 0.37","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.12 ± 0.02","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","1.509 ± 0.003","1.977 ± 0.003","64 ± 0","0.918 ± 0.000","0.15 ± 0.03","measured, 3 seed(s)"
-   "CART (unrestricted)","0.014 ± 0.000","0.070 ± 0.001","89717 ± 1","0.995 ± 0.000","0.32 ± 0.06","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.015 ± 0.000","0.072 ± 0.003","119246 ± 2","0.999 ± 0.000","0.43 ± 0.06","measured, 3 seed(s)"
+   "Q-BSP (default student)","1.144 ± 0.025","1.532 ± 0.045","64 ± 0","0.942 ± 0.014","6.79 ± 0.78","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.22 ± 0.03","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","1.509 ± 0.003","1.977 ± 0.003","64 ± 0","0.918 ± 0.000","0.27 ± 0.02","measured, 3 seed(s)"
+   "CART (unrestricted)","0.014 ± 0.000","0.070 ± 0.001","89717 ± 1","0.995 ± 0.000","0.45 ± 0.08","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.015 ± 0.000","0.072 ± 0.003","119246 ± 2","0.999 ± 0.000","0.65 ± 0.13","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","0.219 ± 0.001","0.313 ± 0.002","247 ± 1","0.895 ± 0.005","63.61 ± 1.73","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","0.219 ± 0.001","0.310 ± 0.001","1537 ± 8","0.990 ± 0.000","100.91 ± 2.24","measured, 3 seed(s)"
    "M5P (M=506)","0.437 ± 0.005","0.632 ± 0.007","75 ± 1","0.847 ± 0.014","65.46 ± 1.15","measured, 3 seed(s)"
    "M5P (M=506) on (V, gap)","0.432 ± 0.001","0.623 ± 0.001","174 ± 2","0.973 ± 0.000","114.26 ± 15.05","measured, 3 seed(s)"
-   "HTR (River, model leaves)","4.303 ± 0.048","6.298 ± 0.093","258 ± 14","0.739 ± 0.027","3.09 ± 0.90","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","4.378 ± 0.172","6.353 ± 0.070","349 ± 28","0.841 ± 0.043","3.70 ± 0.43","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","3.49 ± 0.43","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.053 ± 0.000","0.075 ± 0.001","1200000 ± 0","0.974 ± 0.004","5.55 ± 1.27","measured, 3 seed(s)"
+   "HTR (River, model leaves)","4.303 ± 0.048","6.298 ± 0.093","258 ± 14","0.739 ± 0.027","4.63 ± 0.36","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","4.378 ± 0.172","6.353 ± 0.070","349 ± 28","0.841 ± 0.043","6.25 ± 1.00","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","5.42 ± 0.88","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.053 ± 0.000","0.075 ± 0.001","1200000 ± 0","0.974 ± 0.004","7.50 ± 0.84","measured, 3 seed(s)"
    "FIMT-DD","3.735","5.002","1021","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","0.475","1.015","453","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","0.461","0.984","68","","","quoted, thesis; its own DQN so different Q scale"
@@ -62,19 +62,19 @@ Fidelity on Acrobot-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","4.156 ± 0.121","5.767 ± 0.193","64 ± 0","0.868 ± 0.015","21.72 ± 6.90","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","4.167 ± 0.021","5.819 ± 0.019","63 ± 0","0.563 ± 0.007","0.52 ± 0.26","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","4.716 ± 0.005","6.401 ± 0.011","64 ± 0","0.849 ± 0.014","0.69 ± 0.44","measured, 3 seed(s)"
-   "CART (unrestricted)","0.774 ± 0.004","2.252 ± 0.003","89997 ± 0","0.832 ± 0.006","1.47 ± 0.79","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.785 ± 0.012","2.266 ± 0.040","119990 ± 1","0.960 ± 0.002","1.88 ± 1.21","measured, 3 seed(s)"
+   "Q-BSP (default student)","4.156 ± 0.121","5.767 ± 0.193","64 ± 0","0.868 ± 0.015","26.59 ± 1.18","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","4.167 ± 0.021","5.819 ± 0.019","63 ± 0","0.563 ± 0.007","0.64 ± 0.09","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","4.716 ± 0.005","6.401 ± 0.011","64 ± 0","0.849 ± 0.014","0.69 ± 0.12","measured, 3 seed(s)"
+   "CART (unrestricted)","0.774 ± 0.004","2.252 ± 0.003","89997 ± 0","0.832 ± 0.006","1.57 ± 0.17","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.785 ± 0.012","2.266 ± 0.040","119990 ± 1","0.960 ± 0.002","1.82 ± 0.13","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","1.186 ± 0.009","2.567 ± 0.011","2423 ± 32","0.675 ± 0.042","148.74 ± 68.78","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","1.135 ± 0.009","2.520 ± 0.017","3277 ± 63","0.945 ± 0.001","209.65 ± 50.70","measured, 3 seed(s)"
    "M5P (M=1637)","3.737 ± 0.088","5.651 ± 0.075","64 ± 2","0.450 ± 0.070","184.22 ± 56.45","measured, 3 seed(s)"
    "M5P (M=1637) on (V, gap)","3.629 ± 0.003","5.549 ± 0.006","57 ± 4","0.879 ± 0.001","202.80 ± 87.89","measured, 3 seed(s)"
-   "HTR (River, model leaves)","2.724 ± 0.096","5.203 ± 1.238","238 ± 10","0.501 ± 0.045","11.35 ± 5.88","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","2.887 ± 0.197","6.143 ± 1.120","329 ± 12","0.894 ± 0.007","15.31 ± 7.72","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.716 ± 0.015","1.656 ± 0.050","900000 ± 0","0.954 ± 0.001","9.17 ± 6.65","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.723 ± 0.014","1.659 ± 0.049","1200000 ± 0","0.924 ± 0.002","11.41 ± 6.52","measured, 3 seed(s)"
+   "HTR (River, model leaves)","2.724 ± 0.096","5.203 ± 1.238","238 ± 10","0.501 ± 0.045","14.46 ± 1.26","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","2.887 ± 0.197","6.143 ± 1.120","329 ± 12","0.894 ± 0.007","21.29 ± 1.86","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.716 ± 0.015","1.656 ± 0.050","900000 ± 0","0.954 ± 0.001","11.55 ± 0.94","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.723 ± 0.014","1.659 ± 0.049","1200000 ± 0","0.924 ± 0.002","14.79 ± 0.65","measured, 3 seed(s)"
 
 
 Where Q-BSP does not beat a peer
@@ -128,7 +128,7 @@ Notes
 Gameplay
 --------
 
-Tables from ``benchmarks/results/gameplay.md``, stamp from ``benchmarks/results/gameplay.json``: sklearn-qbsp 0.1.0 at 62d3b6576d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T14:16:37+00:00; suite run time 1538.82 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/gameplay.md``, stamp from ``benchmarks/results/gameplay.json``: sklearn-qbsp 0.1.0 at 648e9a3d7a + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T16:24:52+00:00; suite run time 2072.31 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/gameplay_leaves.png
    :alt: gameplay_leaves.png
@@ -139,19 +139,55 @@ Average return per episode (APER)
 .. csv-table:: Average return per episode (APER)
    :header-rows: 1
 
-   "Model","CartPole-v1 APER (3 seed(s))","CartPole-v1 APER @ 200-step cap","CartPole-v1 leaves","MountainCar-v0 APER (3 seed(s))","MountainCar-v0 leaves","Acrobot-v1 APER (3 seed(s))","Acrobot-v1 leaves"
-   "DQN oracle (shipped)","500.00 ± 0.00","200.00 ± 0.00","","-100.28 ± 1.34","","-76.82 ± 1.39",""
-   "Q-BSP (distill, DAgger)","500.00 ± 0.00","200.00 ± 0.00","44 ± 0","-128.34 ± 5.01","64 ± 0","-85.72 ± 5.02","64 ± 0"
-   "VIPER (DAgger, Q-weighted)","490.89 ± 5.09","200.00 ± 0.00","27 ± 15","-100.35 ± 0.76","38 ± 11","-81.70 ± 4.21","64 ± 0"
-   "Q-BSP (streamed on oracle transitions)","495.31 ± 5.84","200.00 ± 0.00","44 ± 0","-114.37 ± 12.20","64 ± 0","-99.42 ± 28.74","64 ± 0"
-   "CART @ Q-BSP leaves","149.07 ± 30.07","134.42 ± 22.17","44 ± 0","-183.90 ± 1.50","63 ± 0","-500.00 ± 0.00","63 ± 0"
-   "CART (unrestricted)","425.05 ± 33.89","194.00 ± 4.89","59918 ± 7","-100.80 ± 1.45","89717 ± 1","-119.63 ± 0.61","89997 ± 0"
-   "M5P (Weka defaults, M=4)","403.09 ± 15.20","185.85 ± 2.48","347 ± 19","-110.28 ± 0.40","247 ± 1","-204.05 ± 42.14","2423 ± 32"
-   "M5P (M=220)","484.41 ± 5.96","199.61 ± 0.48","55 ± 8","n/a","n/a","n/a","n/a"
-   "HTR (River, model leaves)","62.58 ± 29.64","62.23 ± 29.21","189 ± 14","-182.67 ± 15.14","258 ± 14","-443.51 ± 92.31","238 ± 10"
-   "AMF (River, 10 trees)","446.40 ± 35.79","195.71 ± 6.86","600000 ± 0","-100.31 ± 1.47","900000 ± 0","-83.37 ± 4.69","900000 ± 0"
-   "M5P (M=506)","n/a","n/a","n/a","-160.99 ± 13.67","75 ± 1","n/a","n/a"
-   "M5P (M=1637)","n/a","n/a","n/a","n/a","n/a","-478.90 ± 36.55","64 ± 2"
+   "Model","CartPole-v1 APER (3 seed(s))","CartPole-v1 APER @ 200-step cap","CartPole-v1 leaves","MountainCar-v0 APER (3 seed(s))","MountainCar-v0 leaves","Acrobot-v1 APER (3 seed(s))","Acrobot-v1 leaves","LunarLander-v3 APER (3 seed(s))","LunarLander-v3 leaves"
+   "DQN oracle (shipped)","500.00 ± 0.00","200.00 ± 0.00","","-100.28 ± 1.34","","-76.82 ± 1.39","","256.14 ± 3.03",""
+   "Q-BSP (distill, DAgger)","499.82 ± 0.31","200.00 ± 0.00","44 ± 0","-127.17 ± 4.25","64 ± 0","-86.00 ± 11.09","64 ± 0","-104.85 ± 55.78","90 ± 0"
+   "VIPER (DAgger, Q-weighted)","490.89 ± 5.09","200.00 ± 0.00","27 ± 15","-100.35 ± 0.76","38 ± 11","-81.70 ± 4.21","64 ± 0","98.61 ± 11.28","90 ± 0"
+   "Q-BSP (streamed on oracle transitions)","495.31 ± 5.84","200.00 ± 0.00","44 ± 0","-114.37 ± 12.20","64 ± 0","-99.42 ± 28.74","64 ± 0","n/a","n/a"
+   "CART @ Q-BSP leaves","149.07 ± 30.07","134.42 ± 22.17","44 ± 0","-183.90 ± 1.50","63 ± 0","-500.00 ± 0.00","63 ± 0","n/a","n/a"
+   "CART (unrestricted)","425.05 ± 33.89","194.00 ± 4.89","59918 ± 7","-100.80 ± 1.45","89717 ± 1","-119.63 ± 0.61","89997 ± 0","n/a","n/a"
+   "M5P (Weka defaults, M=4)","403.09 ± 15.20","185.85 ± 2.48","347 ± 19","-110.28 ± 0.40","247 ± 1","-204.05 ± 42.14","2423 ± 32","n/a","n/a"
+   "M5P (M=220)","484.41 ± 5.96","199.61 ± 0.48","55 ± 8","n/a","n/a","n/a","n/a","n/a","n/a"
+   "HTR (River, model leaves)","62.58 ± 29.64","62.23 ± 29.21","189 ± 14","-182.67 ± 15.14","258 ± 14","-443.51 ± 92.31","238 ± 10","n/a","n/a"
+   "AMF (River, 10 trees)","446.40 ± 35.79","195.71 ± 6.86","600000 ± 0","-100.31 ± 1.47","900000 ± 0","-83.37 ± 4.69","900000 ± 0","n/a","n/a"
+   "M5P (M=506)","n/a","n/a","n/a","-160.99 ± 13.67","75 ± 1","n/a","n/a","n/a","n/a"
+   "M5P (M=1637)","n/a","n/a","n/a","n/a","n/a","-478.90 ± 36.55","64 ± 2","n/a","n/a"
+
+
+Last and best iterate of distill
+~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
+
+.. csv-table:: Last and best iterate of distill
+   :header-rows: 1
+
+   "environment","seed","return per iterate","best","last","last below best"
+   "CartPole-v1","0","490.6, 453.2, 500.0, 500.0, 500.0, 500.0, 500.0, 500.0","500.00","500.00","0.0%"
+   "CartPole-v1","1","488.9, 496.4, 437.4, 454.9, 454.9, 454.9, 454.9, 500.0","500.00","500.00","0.0%"
+   "CartPole-v1","2","465.8, 455.6, 500.0, 461.4, 297.1, 297.1, 500.0, 500.0","500.00","500.00","0.0%"
+   "MountainCar-v0","0","-132.8, -141.1, -137.8, -137.8, -134.6, -140.1, -139.8, -139.5","-132.80","-139.50","5.0%"
+   "MountainCar-v0","1","-132.9, -145.4, -138.1, -135.2, -135.2, -140.1, -137.2, -137.2","-132.95","-137.15","3.2%"
+   "MountainCar-v0","2","-134.8, -135.7, -154.4, -131.3, -150.2, -152.2, -152.2, -136.1","-131.30","-136.05","3.6%"
+   "Acrobot-v1","0","-147.1, -113.6, -83.3, -90.0, -76.6, -73.6, -73.6, -73.6","-73.60","-73.60","0.0%"
+   "Acrobot-v1","1","-86.7, -80.0, -74.9, -87.1, -80.0, -84.8, -84.6, -87.2","-74.90","-87.25","16.5%"
+   "Acrobot-v1","2","-106.8, -81.1, -78.7, -78.7, -92.2, -97.5, -97.5, -83.1","-78.65","-83.10","5.7%"
+   "LunarLander-v3","0","-371.0, -279.2, -707.7, -161.7, -68.6, -213.8, -173.6, -125.7","-68.57","-125.71","83.3%"
+   "LunarLander-v3","1","-311.4, -159.5, -504.3, -167.6, -477.3, -181.8, -208.7, -235.6","-159.54","-235.62","47.7%"
+   "LunarLander-v3","2","-553.4, -523.6, -178.0, -123.1, -54.3, -21.0, -195.1, 34.9","34.87","34.87","0.0%"
+
+
+Rollout throughput
+~~~~~~~~~~~~~~~~~~
+
+.. csv-table:: Rollout throughput
+   :header-rows: 1
+
+   "environment","one env, one oracle call per state (/s)","RolloutStream, 16 envs (/s)","ratio"
+   "CartPole-v1","5341 ± 1104","28752 ± 5517","5.46 ± 1.19"
+   "LunarLander-v3","4403 ± 666","10917 ± 2614","2.46 ± 0.24"
+
+
+
+20,000 transitions of the shipped oracle acting, labelling included, per collector and repeat; the two alternate 3 times in one process (mean +- std over repeats).
 
 
 Thesis table 4.7 (quoted)
@@ -172,14 +208,14 @@ Notes
 
 - APER: mean return over 100 greedy episodes per seed (episode seeds 10,000,000 + 1,000 seed + k, used by no model to pick an iterate); mean ± sample std over the seeds' APERs. Per-episode standard deviations are in the JSON. Episode caps are gymnasium's (CartPole-v1: 500); CartPole is also played at the thesis' 200-step cap, the cap of its table 4.7.
 - Q-BSP (distill): ``distill(env_id, seed=seed)``: 8 DAgger iterations of 5,000 steps, the best iterate by return over 20 episodes of its own seeds. VIPER: 8 iterations of 5,000 steps (the first played by the oracle, the others by the previous tree), resampled with probability proportional to max_a Q - min_a Q, ``DecisionTreeClassifier(max_leaf_nodes=<Q-BSP's leaves>)``, best iterate by return over 20 episodes of its own seeds.
-- The other rows are the fidelity suite's models (trained on 30,000 oracle transitions, no DAgger) played greedily on their predicted Q-values. Leaves are summed over per-action models (AMF: over all trees of all forests).
+- The other rows are the fidelity suite's models, on CartPole-v1, MountainCar-v0, Acrobot-v1 (trained on 30,000 oracle transitions, no DAgger) played greedily on their predicted Q-values. Leaves are summed over per-action models (AMF: over all trees of all forests).
 - Leaf sweeps (plot only, first seed): CART at total budgets 8, 16, 32, 64, 128, 256, 1024; VIPER at 8, 128 leaves on CartPole-v1, MountainCar-v0; Q-BSP distilled with smaller value+advantage trees on CartPole-v1.
 
 
 Speed
 -----
 
-Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at 62d3b6576d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T14:22:21+00:00; suite run time 786.53 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at 261f76b400 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T16:40:23+00:00; suite run time 531.35 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/speed_throughput.png
    :alt: speed_throughput.png
@@ -191,15 +227,15 @@ Throughput and accuracy, every model on the same stream
    :header-rows: 1
 
    "Model","Fit 50,000x4 (s)","partial_fit / learn_one (samples/s)","Predict (rows/s)","R^2 after fit","R^2 after stream","Leaves"
-   "QBSPRegressor","4.559 ± 1.560","25,251 ± 6,762","29,753,062 ± 8,687,039","0.7059 ± 0.0402","0.6472 ± 0.0438","32 ± 0"
-   "QBSPRegressor n_threads=1","7.362 ± 3.252","18,877 ± 7,567","22,002,643 ± 11,713,507","0.7059 ± 0.0402","0.6472 ± 0.0438","32 ± 0"
-   "QBSPForestRegressor (4 trees)","17.705 ± 5.613","6,110 ± 2,079","5,323,894 ± 2,436,630","0.8191 ± 0.0090","0.7759 ± 0.0180","128 ± 0"
-   "CART (unrestricted)","0.525 ± 0.183","","2,669,698 ± 1,495,110","0.8734 ± 0.0062","","50,000 ± 0"
-   "CART (Q-BSP's leaves)","0.251 ± 0.105","","14,864,145 ± 8,025,661","0.4841 ± 0.0085","","32 ± 0"
-   "RandomForest (10 trees, n_jobs=1)","3.567 ± 1.366","","277,050 ± 150,595","0.9431 ± 0.0023","","316,059 ± 455"
-   "River HoeffdingTree (model leaves)","","10,026 ± 3,847","111,584 ± 5,086","","0.5481 ± 0.0354","132 ± 8"
-   "River AMF (10 trees)","","11,854 ± 4,712","21,801 ± 11,226","","0.8953 ± 0.0043","500,000 ± 0"
-   "Weka M5P (defaults)","99.208 ± 45.626","","21,386 ± 8,745","0.9335 ± 0.0013","","737 ± 13"
+   "QBSPRegressor","2.509 ± 0.195","37,926 ± 2,018","33,152,528 ± 3,752,263","0.7059 ± 0.0402","0.6472 ± 0.0438","32 ± 0"
+   "QBSPRegressor n_threads=1","3.683 ± 0.096","31,691 ± 3,131","36,700,218 ± 299,310","0.7059 ± 0.0402","0.6472 ± 0.0438","32 ± 0"
+   "QBSPForestRegressor (4 trees)","9.633 ± 0.427","10,261 ± 195","6,477,409 ± 1,294,535","0.8191 ± 0.0090","0.7759 ± 0.0180","128 ± 0"
+   "CART (unrestricted)","0.304 ± 0.002","","4,266,861 ± 430,137","0.8734 ± 0.0062","","50,000 ± 0"
+   "CART (Q-BSP's leaves)","0.133 ± 0.001","","24,393,464 ± 840,819","0.4841 ± 0.0085","","32 ± 0"
+   "RandomForest (10 trees, n_jobs=1)","1.872 ± 0.034","","500,661 ± 17,475","0.9431 ± 0.0023","","316,059 ± 455"
+   "River HoeffdingTree (model leaves)","","15,171 ± 901","119,098 ± 1,678","","0.5481 ± 0.0354","132 ± 8"
+   "River AMF (10 trees)","","17,353 ± 735","33,072 ± 747","","0.8953 ± 0.0043","500,000 ± 0"
+   "Weka M5P (defaults)","66.481 ± 0.756","","30,879 ± 7,284","0.9335 ± 0.0013","","737 ± 13"
 
 
 Mean ± standard deviation over 3 seed(s). Predict: 1,000,000 rows for the numpy models, ``predict_one`` on the 10,000 held-out rows for River, and those rows piped to a JVM for M5P (whose fit time is the model building inside the JVM, JVM start-up excluded). River's learn_one figures exclude the conversion of numpy rows to dicts (timed apart in the JSON). R^2 on 10,000 noiseless held-out rows over the whole drift; the best achievable (E[y \| x]) is 0.9668.
@@ -212,17 +248,17 @@ Ratios against a peer measured in the same run
    :header-rows: 1
 
    "Model","Peer (same run)","Figure","Model / peer"
-   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","1.30 ± 0.08"
-   "QBSPRegressor n_threads=1","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","2.02 ± 0.18"
-   "QBSPRegressor","CART (Q-BSP's leaves)","fit time; above 1: Q-BSP slower","18.68 ± 2.62"
-   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","5.10 ± 0.58"
-   "QBSPRegressor","Weka M5P (defaults)","fit time; above 1: Q-BSP slower","0.05 ± 0.02"
-   "QBSPRegressor","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","2.61 ± 0.45"
-   "QBSPRegressor","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","2.29 ± 0.76"
-   "QBSPRegressor n_threads=1","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","1.89 ± 0.18"
-   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","0.54 ± 0.14"
-   "QBSPRegressor","CART (Q-BSP's leaves)","predict rows/s; above 1: Q-BSP faster","2.36 ± 1.39"
-   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","predict rows/s; above 1: Q-BSP faster","19.79 ± 5.02"
+   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","1.34 ± 0.13"
+   "QBSPRegressor n_threads=1","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","1.97 ± 0.09"
+   "QBSPRegressor","CART (Q-BSP's leaves)","fit time; above 1: Q-BSP slower","18.88 ± 1.65"
+   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","5.15 ± 0.29"
+   "QBSPRegressor","Weka M5P (defaults)","fit time; above 1: Q-BSP slower","0.04 ± 0.00"
+   "QBSPRegressor","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","2.51 ± 0.20"
+   "QBSPRegressor","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","2.19 ± 0.13"
+   "QBSPRegressor n_threads=1","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","2.10 ± 0.28"
+   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","0.59 ± 0.01"
+   "QBSPRegressor","CART (Q-BSP's leaves)","predict rows/s; above 1: Q-BSP faster","1.36 ± 0.11"
+   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","predict rows/s; above 1: Q-BSP faster","12.90 ± 2.30"
    "QBSPRegressor","CART (Q-BSP's leaves)","held-out R^2 after fit; above 1: Q-BSP better","1.46 ± 0.08"
    "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","held-out R^2 after fit; above 1: Q-BSP better","0.75 ± 0.04"
    "QBSPRegressor","River HoeffdingTree (model leaves)","held-out R^2 after the stream; above 1: Q-BSP better","1.18 ± 0.06"
@@ -236,18 +272,18 @@ Peak memory (fresh interpreter per run, first seed)
    :header-rows: 1
 
    "Model","Run","Samples","Peak RSS growth (MiB)","Pickle (bytes)","Note"
-   "QBSPRegressor","stream","50,000","15.2","449,898",""
-   "QBSPRegressor","fit","50,000","64.0","253,585",""
-   "QBSPForestRegressor (4 trees)","stream","50,000","17.3","1,891,687",""
-   "QBSPForestRegressor (4 trees)","fit","50,000","68.7","1,011,287",""
+   "QBSPRegressor","stream","50,000","15.4","449,914",""
+   "QBSPRegressor","fit","50,000","64.1","253,601",""
+   "QBSPForestRegressor (4 trees)","stream","50,000","17.8","1,891,740",""
+   "QBSPForestRegressor (4 trees)","fit","50,000","68.5","1,011,340",""
    "CART (unrestricted)","fit","50,000","9.2","7,201,007",""
    "RandomForest (10 trees, n_jobs=1)","fit","50,000","44.2","45,525,489",""
-   "River HoeffdingTree (model leaves)","stream","50,000","6.8","983,345",""
+   "River HoeffdingTree (model leaves)","stream","50,000","6.9","983,345",""
    "River AMF (10 trees)","stream","50,000","189.4","136,044,123",""
-   "QBSPRegressor","stream (long)","1,000,000","17.9","462,163",""
-   "River HoeffdingTree (model leaves)","stream (long)","1,000,000","122.3","12,247,156",""
-   "QBSPRegressor","long / short (1,000,000 / 50,000)","","1.18","1.03","ratio"
-   "River HoeffdingTree (model leaves)","long / short (1,000,000 / 50,000)","","17.92","12.45","ratio"
+   "QBSPRegressor","stream (long)","1,000,000","17.7","462,179",""
+   "River HoeffdingTree (model leaves)","stream (long)","1,000,000","121.9","12,247,156",""
+   "QBSPRegressor","long / short (1,000,000 / 50,000)","","1.15","1.03","ratio"
+   "River HoeffdingTree (model leaves)","long / short (1,000,000 / 50,000)","","17.78","12.45","ratio"
 
 
 First-call latency
@@ -257,15 +293,15 @@ First-call latency
    :header-rows: 1
 
    "Figure (fresh interpreter)","QBSPRegressor","CART","qbsp / CART"
-   "Import, median of 3 warm runs (s)","3.078","2.901","1.1"
-   "First fit+predict, cold numba cache (s)","78.715","0.020","3896.1"
-   "First fit+predict, warm cache, median of 3 (s)","0.605","0.022","27.3"
+   "Import, median of 3 warm runs (s)","1.509","1.315","1.1"
+   "First fit+predict, cold numba cache (s)","22.261","0.011","2012.1"
+   "First fit+predict, warm cache, median of 3 (s)","0.306","0.011","28.0"
 
 
 Streaming (partial_fit)
 -----------------------
 
-Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at 62d3b6576d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T13:27:35+00:00; suite run time 172.45 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at 17e0be3246 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T16:10:01+00:00; suite run time 275.82 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/stream_cost.png
    :alt: stream_cost.png
@@ -279,10 +315,10 @@ Targets of the online learner
    "Figure","Value","Target","Met"
    "Held-out MAE, last batch / first batch","0.9771 ± 0.01757","<= 1","yes"
    "Held-out MAE, last batch / fit on the whole stream (same leaves)","0.973 ± 0.06787","<= 1.03","no"
-   "Seconds per partial_fit batch, mean of the last 20 / the first 20","0.9897 ± 0.1624","<= 1.3","yes"
-   "One-row partial_fit rows/s, Q-BSP / SGDRegressor","1.054 ± 0.2128",">= 1","no"
+   "Seconds per partial_fit batch, mean of the last 20 / the first 20","0.8046 ± 0.1347","<= 1.3","yes"
+   "One-row partial_fit rows/s, Q-BSP / SGDRegressor","1.133 ± 0.04289",">= 1","yes"
    "Pickle size, 1,000,000 / 20,000 samples streamed","1.006 ± 0.0118","<= 1.5","yes"
-   "Peak RSS growth, 1,000,000 / 20,000 samples streamed","1.335 ± 0.1055","<= 1.5","yes"
+   "Peak RSS growth, 1,000,000 / 20,000 samples streamed","1.367 ± 0.1052","<= 1.5","yes"
 
 
 Mean ± standard deviation over 3 seed(s); met: every seed meets the target. Each ratio is taken per seed between figures of the same run.
@@ -317,10 +353,10 @@ Seconds per partial_fit batch
    :header-rows: 1
 
    "Figure","Value"
-   "Mean seconds per batch, first 20","0.0962 ± 0.0115"
-   "Mean seconds per batch, last 20","0.0940 ± 0.0051"
-   "Last / first","0.990 ± 0.162"
-   "Total seconds","18.5 ± 2.4"
+   "Mean seconds per batch, first 20","0.1597 ± 0.0135"
+   "Mean seconds per batch, last 20","0.1297 ± 0.0313"
+   "Last / first","0.805 ± 0.135"
+   "Total seconds","27.3 ± 6.7"
    "Leaves at the end","32 ± 0"
 
 
@@ -334,9 +370,9 @@ One row at a time
    :header-rows: 1
 
    "Model","One-row calls","Rows/s","Median call (ms)","Slowest call (ms)"
-   "QBSPRegressor.partial_fit","5,000 ± 0","1,377 ± 314","0.555 ± 0.015","151.990 ± 104.276"
-   "SGDRegressor.partial_fit","5,000 ± 0","1,308 ± 177","0.652 ± 0.010","9.774 ± 7.147"
-   "Q-BSP / SGDRegressor","","1.05 ± 0.213","",""
+   "QBSPRegressor.partial_fit","5,000 ± 0","915 ± 139","0.558 ± 0.005","214.963 ± 200.117"
+   "SGDRegressor.partial_fit","5,000 ± 0","806 ± 94","0.644 ± 0.003","10.492 ± 2.222"
+   "Q-BSP / SGDRegressor","","1.13 ± 0.0429","",""
 
 
 After a first partial_fit of 1,000 rows (untimed), 5,000 one-row calls; rows/s counts every call, refreshes included.
@@ -349,9 +385,9 @@ Memory (fresh interpreter per run)
    :header-rows: 1
 
    "Stream","Peak RSS growth (MiB)","Pickle (bytes)","Leaves","Note"
-   "20,000 samples","14.2 ± 1.3","480,569 ± 6,605","33 ± 1",""
-   "1,000,000 samples","18.8 ± 0.3","483,570 ± 10,225","32 ± 0",""
-   "long / short","1.335 ± 0.105","1.006 ± 0.012","","ratio"
+   "20,000 samples","13.9 ± 1.3","480,585 ± 6,605","33 ± 1",""
+   "1,000,000 samples","18.9 ± 0.5","483,586 ± 10,225","32 ± 0",""
+   "long / short","1.367 ± 0.105","1.006 ± 0.012","","ratio"
 
 
 A fresh model streams the rows in batches of 5,000, each run in a fresh interpreter after the imports and a warm-up; growth = the kernel's peak-RSS mark minus the RSS before streaming.
@@ -360,7 +396,7 @@ A fresh model streams the rows in batches of 5,000, each run in a fresh interpre
 Scaling (curved stream, high dimension, Acrobot distillation)
 -------------------------------------------------------------
 
-Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at 62d3b6576d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T14:16:09+00:00; suite run time 1013.32 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at 261f76b400 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T16:31:28+00:00; suite run time 679.75 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/scale_curve.png
    :alt: scale_curve.png
@@ -372,23 +408,23 @@ Targets and ratios of the scale suite
    :header-rows: 1
 
    "Figure","Value","Target","Met"
-   "Curved stream: seconds per partial_fit batch, mean of the last 5 / the first 5","0.4737 ± 0.08558","<= 1.3","yes"
-   "Curved stream: largest pickle of the last 5 batches / of the first 5","1.012 ± 0.009621","<= 1.3","yes"
+   "Curved stream: seconds per partial_fit batch, mean of the last 5 / the first 5","0.4268 ± 0.02963","<= 1.3","yes"
+   "Curved stream: largest pickle of the last 5 batches / of the first 5","1.012 ± 0.00962","<= 1.3","yes"
    "Curved stream: pickle size after the last / the first batch","2.738 ± 0.1481","(reported)",""
    "Curved stream: held-out MAE after the last batch","0.05755 ± 0.0005135","(reported)",""
    "Curved stream: held-out MAE after the last batch, Q-BSP / CART at its leaves (fit on the whole stream)","1.022 ± 0.0226","(reported)",""
-   "(a) x0 + sin(x1), d = 50: fit seconds, Q-BSP / RF(10)","0.8528 ± 0.1003","<= 5","yes"
-   "(a) x0 + sin(x1), d = 50: peak RSS of the Q-BSP fit (GB)","0.7083 ± 0.01642","<= 2","yes"
+   "(a) x0 + sin(x1), d = 50: fit seconds, Q-BSP / RF(10)","0.8996 ± 0.05732","<= 5","yes"
+   "(a) x0 + sin(x1), d = 50: peak RSS of the Q-BSP fit (GB)","0.6834 ± 0.01201","<= 2","yes"
    "(a) x0 + sin(x1), d = 50: held-out MAE, Q-BSP / CART at its leaves","0.8392 ± 0.03212","<= 1","yes"
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: fit seconds, Q-BSP / RF(10)","0.378 ± 0.08542","<= 5","yes"
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: peak RSS of the Q-BSP fit (GB)","0.6801 ± 0.008615","<= 2","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: fit seconds, Q-BSP / RF(10)","0.4117 ± 0.0953","<= 5","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: peak RSS of the Q-BSP fit (GB)","0.7031 ± 0.02577","<= 2","yes"
    "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: held-out MAE, Q-BSP / CART at its leaves","0.3025 ± 0.2183","<= 1","yes"
    "(a) x0 + sin(x1), d = 100: Q-BSP fit and predict succeed","3 of 3 seeds","succeeds","yes"
-   "(a) x0 + sin(x1), d = 100: fit seconds, Q-BSP / RF(10)","0.6299 ± 0.1554","(reported)",""
-   "(a) x0 + sin(x1), d = 100: peak RSS of the Q-BSP fit (GB)","0.7631 ± 0.02488","(reported)",""
-   "Acrobot-v1: distill wall time (s)","62.88 ± 2.353","<= 120","yes"
-   "Acrobot-v1: APER shortfall, (oracle - Q-BSP) / abs(oracle)","0.1157 ± 0.05821","<= 0.05","no"
-   "Acrobot-v1: wall time, distill / VIPER on the same budget","3.885 ± 0.5179","(reported)",""
+   "(a) x0 + sin(x1), d = 100: fit seconds, Q-BSP / RF(10)","0.5996 ± 0.09974","(reported)",""
+   "(a) x0 + sin(x1), d = 100: peak RSS of the Q-BSP fit (GB)","0.7591 ± 0.02465","(reported)",""
+   "Acrobot-v1: distill wall time (s)","87.63 ± 1.85","<= 120","yes"
+   "Acrobot-v1: APER shortfall, (oracle - Q-BSP) / abs(oracle)","0.1208 ± 0.1589","<= 0.05","no"
+   "Acrobot-v1: wall time, distill / VIPER on the same budget","11.68 ± 0.1357","(reported)",""
 
 
 Mean ± standard deviation over 3 seed(s); met: every seed meets the target; each ratio is taken per seed between figures of the same run. Q-BSP uses every CPU, RF and CART one.
@@ -402,10 +438,10 @@ Curved stream (features on a circle)
 
    "Figure","Value"
    "Batches made","20 ± 0"
-   "Mean seconds per batch, first 5","0.1586 ± 0.0053"
-   "Mean seconds per batch, last 5","0.0749 ± 0.0117"
-   "Last / first","0.474 ± 0.086"
-   "Total seconds","2.0 ± 0.1"
+   "Mean seconds per batch, first 5","0.0932 ± 0.0028"
+   "Mean seconds per batch, last 5","0.0397 ± 0.0022"
+   "Last / first","0.427 ± 0.030"
+   "Total seconds","1.2 ± 0.0"
    "Pickle after the first batch (MiB)","0.107 ± 0.006"
    "Pickle after the last batch (MiB)","0.292 ± 0.002"
    "Last / first pickle","2.738 ± 0.148"
@@ -426,15 +462,15 @@ High dimension (fresh interpreter per fit)
    :header-rows: 1
 
    "Data","Model","Fit (s)","Predict (s)","Peak RSS (MiB)","RSS before fit (MiB)","Peak growth (MiB)","Held-out MAE","Leaves","Note"
-   "(a) x0 + sin(x1), d = 50","QBSPRegressor (defaults)","20.38 ± 3.48","0.002 ± 0.002","675 ± 16","320 ± 1","355 ± 15","0.1369 ± 0.0052","32 ± 0",""
-   "(a) x0 + sin(x1), d = 50","RandomForestRegressor(n_estimators=10)","23.81 ± 1.33","0.073 ± 0.020","241 ± 0","207 ± 0","35 ± 0","0.0380 ± 0.0003","189,614 ± 94",""
-   "(a) x0 + sin(x1), d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","2.06 ± 0.38","0.003 ± 0.002","211 ± 0","205 ± 0","6 ± 0","0.1632 ± 0.0005","32 ± 0",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","QBSPRegressor (defaults)","14.07 ± 2.73","0.001 ± 0.000","649 ± 8","321 ± 0","328 ± 8","0.0067 ± 0.0048","32 ± 0",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","RandomForestRegressor(n_estimators=10)","37.47 ± 1.96","0.069 ± 0.009","241 ± 0","206 ± 0","35 ± 0","0.0250 ± 0.0002","189,614 ± 94",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.86 ± 0.25","0.006 ± 0.004","211 ± 0","205 ± 0","6 ± 0","0.0225 ± 0.0006","32 ± 0",""
-   "(a) x0 + sin(x1), d = 100","QBSPRegressor (defaults)","28.92 ± 5.27","0.007 ± 0.001","728 ± 24","336 ± 0","392 ± 24","0.1369 ± 0.0072","32 ± 0",""
-   "(a) x0 + sin(x1), d = 100","RandomForestRegressor(n_estimators=10)","46.37 ± 3.15","0.074 ± 0.014","262 ± 0","222 ± 0","41 ± 0","0.0389 ± 0.0005","189,614 ± 94",""
-   "(a) x0 + sin(x1), d = 100","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","4.52 ± 0.31","0.009 ± 0.003","232 ± 0","220 ± 0","12 ± 0","0.1632 ± 0.0013","32 ± 0",""
+   "(a) x0 + sin(x1), d = 50","QBSPRegressor (defaults)","10.92 ± 1.51","0.001 ± 0.000","652 ± 11","320 ± 0","332 ± 11","0.1369 ± 0.0052","32 ± 0",""
+   "(a) x0 + sin(x1), d = 50","RandomForestRegressor(n_estimators=10)","12.19 ± 1.93","0.040 ± 0.013","241 ± 0","206 ± 0","35 ± 0","0.0380 ± 0.0003","189,614 ± 94",""
+   "(a) x0 + sin(x1), d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.04 ± 0.14","0.002 ± 0.000","210 ± 0","205 ± 0","6 ± 0","0.1632 ± 0.0005","32 ± 0",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","QBSPRegressor (defaults)","7.85 ± 0.40","0.001 ± 0.000","671 ± 25","320 ± 0","351 ± 25","0.0067 ± 0.0048","32 ± 0",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","RandomForestRegressor(n_estimators=10)","19.60 ± 3.58","0.030 ± 0.001","241 ± 0","206 ± 0","35 ± 0","0.0250 ± 0.0002","189,614 ± 94",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","0.81 ± 0.14","0.002 ± 0.000","210 ± 0","205 ± 0","6 ± 0","0.0225 ± 0.0006","32 ± 0",""
+   "(a) x0 + sin(x1), d = 100","QBSPRegressor (defaults)","13.62 ± 1.14","0.004 ± 0.005","724 ± 24","336 ± 1","388 ± 23","0.1369 ± 0.0072","32 ± 0",""
+   "(a) x0 + sin(x1), d = 100","RandomForestRegressor(n_estimators=10)","22.99 ± 2.62","0.034 ± 0.011","262 ± 0","222 ± 0","41 ± 0","0.0389 ± 0.0005","189,614 ± 94",""
+   "(a) x0 + sin(x1), d = 100","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","2.14 ± 0.37","0.003 ± 0.000","231 ± 0","220 ± 0","12 ± 0","0.1632 ± 0.0013","32 ± 0",""
 
 
 X ~ U(-2, 2)^d, 30,000 training rows (noise sd 0.1 for (a), 0.05 for (b)), 10,000 noise-free held-out rows. Every fit in a fresh interpreter after the data are drawn (and Q-BSP's kernels warmed up): the RSS before the fit, then the kernel's peak-RSS mark reset to it (``measure_peak_rss``), then the fit; peak RSS is the process's, growth the peak minus the RSS before. Timeout 3600 s per fit; a worker past the resident-memory cap stops itself (BENCH_SCALE_RSS_LIMIT_GB).
@@ -448,8 +484,8 @@ Acrobot-v1 distillation
 
    "Model","Wall time (s)","APER","Leaves","Peak RSS (MiB)","Note"
    "DQN oracle (shipped)","","-76.82 ± 1.39","","",""
-   "Q-BSP, distill (package defaults)","62.9 ± 2.4","-85.72 ± 5.02","64 ± 0","540 ± 1",""
-   "VIPER, same iterations and batch, Q-BSP's leaves","16.3 ± 1.8","-81.70 ± 4.21","64 ± 0","",""
+   "Q-BSP, distill (package defaults)","87.6 ± 1.9","-86.00 ± 11.09","64 ± 0","682 ± 11",""
+   "VIPER, same iterations and batch, Q-BSP's leaves","7.5 ± 0.2","-81.70 ± 4.21","64 ± 0","",""
 
 
 Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes': 20}. APER: mean return of 100 greedy episodes (the gameplay suite's seeds and ``play``). distill runs in a fresh interpreter after its kernels are warmed up, timeout 3600 s; VIPER in the suite's process.
@@ -458,7 +494,7 @@ Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes
 General regression
 ------------------
 
-Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at 6a4a562b41; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T13:16:31+00:00; suite run time 184.19 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at 17e0be3246 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T16:05:20+00:00; suite run time 289.97 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/regression_r2.png
    :alt: regression_r2.png
@@ -533,17 +569,17 @@ Fit time (s)
    :header-rows: 1
 
    "Model","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (8 leaves)","0.075 ± 0.006","0.239 ± 0.034","0.080 ± 0.024","0.072 ± 0.013","0.166 ± 0.031","0.076 ± 0.005"
-   "QBSPRegressor (default, 32 leaves)","0.149 ± 0.018","0.354 ± 0.028","0.141 ± 0.024","0.127 ± 0.014","0.270 ± 0.020","0.136 ± 0.010"
-   "QBSPRegressor (64 leaves)","0.226 ± 0.020","0.464 ± 0.020","0.215 ± 0.054","0.192 ± 0.014","0.388 ± 0.030","0.209 ± 0.017"
-   "QBSPForestRegressor (default, 10 trees)","1.460 ± 0.089","3.527 ± 0.125","1.401 ± 0.289","1.289 ± 0.114","2.865 ± 0.203","1.452 ± 0.053"
-   "CART (leaves of QBSP 8)","0.002 ± 0.000","0.005 ± 0.002","0.004 ± 0.004","0.003 ± 0.001","0.005 ± 0.002","0.003 ± 0.000"
-   "CART (leaves of QBSP 32)","0.002 ± 0.000","0.007 ± 0.003","0.003 ± 0.002","0.003 ± 0.001","0.006 ± 0.002","0.003 ± 0.000"
-   "CART (leaves of QBSP 64)","0.002 ± 0.001","0.007 ± 0.002","0.004 ± 0.004","0.003 ± 0.001","0.007 ± 0.003","0.004 ± 0.000"
-   "CART (unrestricted)","0.003 ± 0.001","0.009 ± 0.002","0.005 ± 0.003","0.005 ± 0.001","0.009 ± 0.004","0.005 ± 0.000"
-   "RandomForest (100 trees)","0.229 ± 0.038","0.586 ± 0.117","0.387 ± 0.171","0.356 ± 0.100","0.531 ± 0.076","0.384 ± 0.015"
-   "ExtraTrees (100 trees)","0.146 ± 0.026","0.306 ± 0.025","0.250 ± 0.094","0.191 ± 0.006","0.287 ± 0.005","0.235 ± 0.029"
-   "River AMF (10 trees, one pass)","0.026 ± 0.046","0.038 ± 0.002","0.031 ± 0.012","0.026 ± 0.001","0.042 ± 0.007","0.032 ± 0.001"
+   "QBSPRegressor (8 leaves)","0.118 ± 0.013","0.373 ± 0.073","0.111 ± 0.020","0.105 ± 0.028","0.255 ± 0.042","0.128 ± 0.024"
+   "QBSPRegressor (default, 32 leaves)","0.208 ± 0.027","0.596 ± 0.122","0.191 ± 0.031","0.190 ± 0.029","0.420 ± 0.061","0.211 ± 0.049"
+   "QBSPRegressor (64 leaves)","0.310 ± 0.039","0.757 ± 0.125","0.270 ± 0.042","0.274 ± 0.044","0.601 ± 0.084","0.327 ± 0.060"
+   "QBSPForestRegressor (default, 10 trees)","1.994 ± 0.207","5.686 ± 0.513","1.860 ± 0.265","1.786 ± 0.246","4.143 ± 0.559","2.094 ± 0.205"
+   "CART (leaves of QBSP 8)","0.002 ± 0.001","0.010 ± 0.004","0.004 ± 0.003","0.003 ± 0.001","0.007 ± 0.002","0.005 ± 0.003"
+   "CART (leaves of QBSP 32)","0.003 ± 0.002","0.011 ± 0.004","0.005 ± 0.004","0.005 ± 0.003","0.007 ± 0.002","0.005 ± 0.003"
+   "CART (leaves of QBSP 64)","0.003 ± 0.002","0.013 ± 0.003","0.006 ± 0.004","0.005 ± 0.002","0.008 ± 0.003","0.006 ± 0.004"
+   "CART (unrestricted)","0.005 ± 0.003","0.016 ± 0.005","0.009 ± 0.004","0.010 ± 0.004","0.012 ± 0.004","0.013 ± 0.007"
+   "RandomForest (100 trees)","0.402 ± 0.095","1.122 ± 0.263","0.598 ± 0.093","0.676 ± 0.111","1.027 ± 0.154","0.786 ± 0.146"
+   "ExtraTrees (100 trees)","0.245 ± 0.060","0.658 ± 0.135","0.427 ± 0.033","0.397 ± 0.040","0.607 ± 0.116","0.437 ± 0.076"
+   "River AMF (10 trees, one pass)","0.037 ± 0.056","0.085 ± 0.023","0.057 ± 0.007","0.048 ± 0.013","0.084 ± 0.025","0.075 ± 0.010"
 
 
 Fit time against a peer on the same fold (model / peer; above 1: model slower)
@@ -553,17 +589,17 @@ Fit time against a peer on the same fold (model / peer; above 1: model slower)
    :header-rows: 1
 
    "Model","Peer","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","86.9 ± 9.7","61.9 ± 20.6","54.7 ± 16.8","47.7 ± 11.3","52.1 ± 13.4","41.4 ± 3.3"
-   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.7 ± 0.1","0.6 ± 0.1","0.4 ± 0.1","0.4 ± 0.1","0.5 ± 0.1","0.4 ± 0.0"
-   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","49.6 ± 4.1","51.1 ± 18.4","32.7 ± 14.8","29.2 ± 9.1","38.0 ± 12.7","28.3 ± 2.6"
-   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","105.0 ± 30.8","74.6 ± 17.1","72.5 ± 21.1","64.3 ± 14.4","65.4 ± 20.1","56.4 ± 4.2"
-   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","6.5 ± 0.8","6.2 ± 1.1","3.9 ± 0.6","3.7 ± 0.5","5.4 ± 0.4","3.8 ± 0.2"
+   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","95.1 ± 48.0","59.9 ± 22.2","56.7 ± 32.3","45.7 ± 24.8","60.9 ± 11.8","50.0 ± 28.3"
+   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.5 ± 0.2","0.6 ± 0.1","0.3 ± 0.0","0.3 ± 0.1","0.4 ± 0.1","0.3 ± 0.1"
+   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","69.0 ± 19.2","39.0 ± 11.8","38.0 ± 18.9","47.4 ± 18.5","38.4 ± 14.4","31.9 ± 19.5"
+   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","122.5 ± 53.6","61.0 ± 19.8","62.8 ± 39.4","67.6 ± 26.4","76.5 ± 19.1","68.8 ± 37.6"
+   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","5.2 ± 1.4","5.3 ± 1.0","3.1 ± 0.3","2.7 ± 0.3","4.1 ± 0.4","2.7 ± 0.4"
 
 
 Formal verification
 -------------------
 
-Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at 62d3b6576d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T13:39:54+00:00; suite run time 734.91 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at 648e9a3d7a + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T16:14:40+00:00; suite run time 1460.08 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/verify_horizon.png
    :alt: verify_horizon.png
@@ -574,18 +610,21 @@ Verification time, 3 seeds (values per seed)
 .. csv-table:: Verification time, 3 seeds (values per seed)
    :header-rows: 1
 
-   "policy","leaves","horizon 10","longest horizon within 60 s","first sampled violation (step)","return (real CartPole)"
-   "QBSP (default student)","44 ± 0","3/3 proved, 0.17 ± 0.13 s","40 (time limit); 34 (time limit); 36 (time limit)","none in 200, none in 200, 193","500.0 ± 0.0"
-   "VIPER (max_leaf_nodes=8)","8 ± 0","3/3 proved, 0.20 ± 0.05 s","44 (time limit); 46 (time limit); 44 (time limit)","none in 200, none in 200, none in 200","499.4 ± 1.1"
-   "VIPER (max_leaf_nodes=44)","27 ± 15","3/3 proved, 1.27 ± 0.42 s","23 (time limit); 31 (time limit); 22 (time limit)","197, 124, none in 200","491.0 ± 6.8"
-   "QBSP tree (thesis, quoted)","45","8 steps proved in about 492 s","","",""
-   "VIPER (paper, quoted)","3 nodes","10 steps proved in 1.5 s","","",""
+   "policy","dynamics","leaves","horizon 10","longest horizon within 60 s","first sampled violation, linearised (step)","return (real CartPole)"
+   "QBSP (default student)","linearised","44 ± 0","3/3 proved, 0.23 ± 0.06 s","35 (time limit); 36 (time limit); 39 (time limit)","none in 200, 154, 94","497.9 ± 3.6"
+   "QBSP (default student)","real","44 ± 0","3/3 proved, 0.64 ± 0.08 s","26 (time limit); 26 (time limit); 29 (time limit)","",""
+   "VIPER (max_leaf_nodes=8)","linearised","8 ± 0","3/3 proved, 0.33 ± 0.09 s","38 (time limit); 39 (time limit); 42 (time limit)","none in 200, none in 200, none in 200","499.4 ± 1.1"
+   "VIPER (max_leaf_nodes=8)","real","8 ± 0","3/3 proved, 0.76 ± 0.42 s","27 (time limit); 30 (time limit); 30 (time limit)","",""
+   "VIPER (max_leaf_nodes=44)","linearised","27 ± 15","3/3 proved, 2.52 ± 0.93 s","20 (time limit); 26 (time limit); 21 (time limit)","197, 124, none in 200","491.0 ± 6.8"
+   "VIPER (max_leaf_nodes=44)","real","27 ± 15","3/3 proved, 3.95 ± 1.45 s","16 (time limit); 20 (time limit); 16 (time limit)","",""
+   "QBSP tree (thesis, quoted)","linearised","45","8 steps proved in about 492 s","","",""
+   "VIPER (paper, quoted)","linearised","3 nodes","10 steps proved in 1.5 s","","",""
 
 
 Formal verification of one CartPole student
 -------------------------------------------
 
-Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at 62d3b6576d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-18T13:44:01+00:00; suite run time 241.04 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at 261f76b400 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-18T16:30:54+00:00; suite run time 354.97 s. Measured on the current package source (checked when published): yes.
 
 Proofs on the linearised CartPole
 ~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
@@ -596,21 +635,20 @@ The default student of ``distill("CartPole-v1", iterations=6, seed=0)`` on the l
    :header-rows: 1
 
    "check","result","figures"
-   "distilled student","44 leaves (22 in the advantage tree that acts)","13 s; return 500.0, agreement 0.947"
-   "bounded safety, horizon 10 (pieces, the default)","proved","0.13 s"
-   "cumulative time per horizon (s)","1: 0.007, 2: 0.009, 3: 0.019, 4: 0.021, 5: 0.029, 6: 0.033, 7: 0.049, 8: 0.058, 9: 0.092, 10: 0.126","level by level"
-   "pieces alive per step","4, 4, 6, 6, 15, 16, 31, 32, 52, 53","convex sets of initial states with one action sequence"
-   "bounded safety, horizon 10 (method=""smt"", the former default)","proved","62.35 s, same machine"
-   "bounded safety, horizon 10","proved","0.09 s (cumulative); 53 pieces"
-   "bounded safety, horizon 20","proved","1.56 s (cumulative); 587 pieces"
-   "bounded safety, horizon 30","proved","11.11 s (cumulative); 2891 pieces"
-   "bounded safety, horizon 40","proved","51.97 s (cumulative); 11643 pieces"
-   "longest horizon proved within 60 s","unknown (timeout) after proving 40 steps","40 steps, 60.06 s; longest multiple of 10: 40"
-   "growth of the pieces","x1.135 per step over the last 10","exponential: the cost of every exact enumeration of the action sequences"
-   "sampled rollouts (100,000 initial states, 200 steps)","no violation","max abs(theta) 0.0719"
-   "inductive invariant: the initial box","counterexample (leaves)","0.04 s"
-   "invariant search, octagon template (32 faces)","not found (iteration 40: candidate counterexample (leaves); the one-step image leaves the safe set)","40 iterations, 101 s"
-   "last state that leaves","[1.8693 2.554  0.1    0.0065]","to [ 1.9204  2.7477  0.1001 -0.2547]"
+   "distilled student","44 leaves (22 in the advantage tree that acts)","18 s; return 500.0, agreement 0.956"
+   "bounded safety, horizon 10 (pieces, the default)","proved","0.16 s"
+   "cumulative time per horizon (s)","1: 0.005, 2: 0.007, 3: 0.015, 4: 0.018, 5: 0.032, 6: 0.039, 7: 0.069, 8: 0.083, 9: 0.133, 10: 0.159","level by level"
+   "pieces alive per step","6, 6, 13, 13, 30, 30, 56, 56, 96, 97","convex sets of initial states with one action sequence"
+   "bounded safety, horizon 10 (method=""smt"", the former default)","proved","134.98 s, same machine"
+   "bounded safety, horizon 10","proved","0.23 s (cumulative); 97 pieces"
+   "bounded safety, horizon 20","proved","3.79 s (cumulative); 945 pieces"
+   "bounded safety, horizon 30","proved","20.38 s (cumulative); 4022 pieces"
+   "longest horizon proved within 60 s","unknown (timeout) after proving 37 steps","37 steps, 60.05 s; longest multiple of 10: 30"
+   "growth of the pieces","x1.129 per step over the last 10","exponential: the cost of every exact enumeration of the action sequences"
+   "sampled rollouts (100,000 initial states, 200 steps)","no violation","max abs(theta) 0.0778"
+   "inductive invariant: the initial box","counterexample (leaves)","0.11 s"
+   "invariant search, octagon template (32 faces)","not found (iteration 40: candidate counterexample (leaves); the one-step image leaves the safe set)","40 iterations, 137 s"
+   "last state that leaves","[-0.0291  2.0883 -0.089  -1.88  ]","to [ 0.0126  1.8944 -0.1266 -1.6154]"
 
 
 Bounded safety is decided over the closed loop's affine pieces (``sklearn_qbsp.verify.paths``): convex sets of initial states sharing an action sequence, split only where the action changes, each bounded by a certified dual bound. Their number grows exponentially with the horizon, which sets the longest horizon within the time limit; the SMT encoding (``method="smt"``) decides the same question by case splits over every leaf of every step.
@@ -621,7 +659,7 @@ No unbounded proof can exist when the exact rational replay confirms a sampled v
 Influence
 ---------
 
-Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at 62d3b6576d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T13:50:53+00:00; suite run time 405.38 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at 648e9a3d7a + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T16:20:04+00:00; suite run time 404.71 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/influence_bars.png
    :alt: influence_bars.png
