@@ -329,3 +329,19 @@ def test_single_env_rollout_labels_every_state_with_the_oracle():
     np.testing.assert_allclose(Q[0], oracle(state[None, :])[0])
     state, *_ = env.step(int(Q[0].argmax()))
     np.testing.assert_allclose(Q[1], oracle(state[None, :])[0])
+
+
+def test_verify_suite_real_rollouts_count_the_states_that_break_the_bound():
+    pytest.importorskip("gymnasium")
+    from benchmarks.suites.verify import real_rollouts
+    from sklearn_qbsp import QBSPRegressor
+    from sklearn_qbsp.verify import as_policy
+
+    X = np.random.default_rng(0).uniform(-0.05, 0.05, (200, 4))
+    # Always push right: the pole falls back past 0.1 rad within a few dozen steps.
+    pushing = as_policy(QBSPRegressor(max_leaf_nodes=2, random_state=0).fit(
+        X, np.c_[np.zeros(200), np.ones(200)]))
+    short = real_rollouts(pushing, 2, 2000, seed=0)
+    long = real_rollouts(pushing, 40, 2000, seed=0)
+    assert short["violations"] == 0 and short["max_abs_angle"] <= 0.1
+    assert long["violations"] == 2000 and long["n_samples"] == 2000

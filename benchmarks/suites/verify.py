@@ -12,7 +12,9 @@ horizon after horizon with one incremental :func:`~sklearn_qbsp.verify.bounded_s
 limited to :data:`TIME_LIMIT` seconds per dynamics. Reported per policy and dynamics: the
 time to prove horizon 10, the longest horizon proved within the limit (or the first
 counterexample); per policy, the first violation among sampled rollouts of the linear
-dynamics and the return in the real environment.
+dynamics, the return in the real environment, and :data:`REAL_ROLLOUTS` rollouts of
+gymnasium's (vectorised) CartPole from the initial box to the horizon proved on the real
+step, which must never break the bound.
 
 The thesis' 492 s for an 8-step property and VIPER's 1.5 s for 10 steps on a 3-node tree are
 quoted as published: other policies, other machines.
@@ -41,6 +43,8 @@ TIME_LIMIT = 60.0
 DYNAMICS = ("linear", "cartpole")
 DYNAMICS_NAME = {"linear": "linearised", "cartpole": "real"}
 MAX_HORIZON = 200
+#: Real-environment rollouts that check every real-dynamics proof, to its proved horizon.
+REAL_ROLLOUTS = 100_000
 QUOTED = [
     ["QBSP tree (thesis, quoted)", "45", "8 steps proved in about 492 s", "", "", ""],
     ["VIPER (paper, quoted)", "3 nodes", "10 steps proved in 1.5 s", "", "", ""],
@@ -72,7 +76,37 @@ def _measure(name: str, model, leaves: int, seed: int, limit: float, quick: bool
         policy, A, B, forces, INIT, ANGLE, BOUND, n_samples=20_000 if quick else 100_000,
         steps=MAX_HORIZON, seed=seed)[0]
     row["return"] = mean_return
+    proved = row["cartpole"]["proved_horizon"]
+    row["real_rollouts"] = real_rollouts(policy, proved, 10_000 if quick else REAL_ROLLOUTS,
+                                         seed) if proved > 0 else None
     return row
+
+
+def real_rollouts(policy, horizon: int, n_samples: int, seed: int) -> dict:
+    """Rollouts of gymnasium's vectorised CartPole (``CartPoleVectorEnv``: the equations of
+    ``CartPoleEnv.step`` on arrays) from ``n_samples`` initial states uniform in ``INIT``,
+    ``horizon`` steps, the policy acting on the float32 observations: how many leave the
+    bound, and the largest ``|theta|`` seen. A real-dynamics proof to ``horizon`` says none."""
+    from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
+
+    from sklearn_qbsp.verify import policy_greedy_actions
+
+    env = CartPoleVectorEnv(num_envs=n_samples, max_episode_steps=horizon + 1)
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    env.state = rng.uniform(INIT[:, 0], INIT[:, 1], size=(n_samples, 4)).T.copy()
+    broken = np.abs(env.state[ANGLE]) > BOUND
+    worst = float(np.abs(env.state[ANGLE]).max())
+    for _ in range(horizon):
+        obs = env.state.T.astype(np.float32).astype(np.float64)
+        env.step(policy_greedy_actions(policy, obs).astype(np.int64))
+        # A copy that broke the bound stays counted even if the env resets it later.
+        theta = np.abs(env.state[ANGLE])
+        broken |= theta > BOUND
+        worst = max(worst, float(theta[~broken].max(initial=0.0)))
+    env.close()
+    return {"horizon": horizon, "n_samples": n_samples, "violations": int(broken.sum()),
+            "max_abs_angle": worst}
 
 
 def _policies(seed: int, quick: bool):
@@ -113,6 +147,13 @@ def _figure(rows: list[dict], limit: float):
     return fig
 
 
+def _rollout_outcome(check: dict | None) -> str:
+    if check is None:
+        return "nothing proved"
+    return (f"{check['violations']} of {check['n_samples']:,} to step {check['horizon']} "
+            f"(max abs theta {check['max_abs_angle']:.4f})")
+
+
 def _outcome(result: dict) -> str:
     if result["status"] == "counterexample":
         return f"counterexample at step {result['violation_step']}"
@@ -140,12 +181,14 @@ def run(ctx: Context) -> dict:
                 if proved10 else "not proved",
                 "; ".join(_outcome(r[dynamics]) for r in mine),
                 ", ".join(str(r["sampled_violation"] or f"none in {MAX_HORIZON}")
-                          for r in mine) if dynamics == "linear" else "",
+                          for r in mine) if dynamics == "linear" else
+                ", ".join(_rollout_outcome(r["real_rollouts"]) for r in mine),
                 mean_std([r["return"] for r in mine], ".1f") if dynamics == "linear" else "",
             ])
     header = ["policy", "dynamics", "leaves", "horizon 10",
               f"longest horizon within {limit:.0f} s",
-              "first sampled violation, linearised (step)", "return (real CartPole)"]
+              "sampled rollouts: linearised, first violation (step); real, violations to "
+              "the proved horizon", "return (real CartPole)"]
     quoted = [[q[0], "linearised", *q[1:]] for q in QUOTED]
     tables = {f"Verification time, {len(ctx.seeds)} seeds (values per seed)":
               markdown_table(header, table + quoted)}
