@@ -345,3 +345,21 @@ def test_verify_suite_real_rollouts_count_the_states_that_break_the_bound():
     long = real_rollouts(pushing, 40, 2000, seed=0)
     assert short["violations"] == 0 and short["max_abs_angle"] <= 0.1
     assert long["violations"] == 2000 and long["n_samples"] == 2000
+
+
+def test_zoo_member_is_trained_once_cached_and_labelled(tmp_path, monkeypatch):
+    pytest.importorskip("torch")
+    from benchmarks import zoo
+    from sklearn_qbsp.rl import dqn, load_oracle
+
+    monkeypatch.setattr(zoo, "ZOO_DIR", tmp_path)
+    short = {**dqn.DEFAULTS["CartPole-v1"], "total_steps": 600, "learning_starts": 100}
+    monkeypatch.setitem(dqn.DEFAULTS, "CartPole-v1", short)
+    monkeypatch.setattr(zoo, "N_EPISODES", 3)
+    info = zoo.train_member("CartPole-v1", (8, 8), 101)
+    path = zoo.member_path("CartPole-v1", (8, 8), 101)
+    assert path.is_file() and info["role"] == "held out" and info["hidden"] == [8, 8]
+    assert load_oracle(path)(np.zeros((2, 4))).shape == (2, 2)
+    # Cached: a second call reads the file instead of training again.
+    monkeypatch.setattr(dqn, "train_dqn", None)
+    assert zoo.train_member("CartPole-v1", (8, 8), 101)["eval_mean"] == info["eval_mean"]

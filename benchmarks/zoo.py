@@ -1,0 +1,82 @@
+"""The oracle zoo: DQN oracles the package's defaults were not chosen on (issue 13).
+
+Each member is ``train_dqn(env_id, seed=seed, hidden=hidden)`` with the environment's
+``DEFAULTS`` otherwise, evaluated over :data:`N_EPISODES` greedy episodes seeded from
+:data:`EVAL_SEED` (episodes no training run or distillation uses), and cached as an oracle
+file ``<cache>/zoo/<env>_<width>x<depth>_s<seed>.pt`` with that evaluation in its header, so
+a member is trained once per machine and is reproducible from its seed. The zoo is a
+benchmark artefact, never shipped. Which members serve to choose defaults and which are held
+out is fixed by :data:`DEVELOPMENT_SEEDS`: the others are held out.
+
+Run from the repository root; members already cached are skipped::
+
+    python -m benchmarks.zoo --envs CartPole-v1 MountainCar-v0
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from .data import CACHE_DIR
+
+#: Zoo seeds and network sizes, per environment: 5 seeds x 2 sizes.
+SEEDS = (100, 101, 102, 103, 104)
+SIZES = ((64, 64), (256, 256))
+#: Seeds whose members may be used to choose defaults; every other member is held out.
+DEVELOPMENT_SEEDS = (100,)
+ENVS = ("CartPole-v1", "MountainCar-v0", "Acrobot-v1", "LunarLander-v3")
+N_EPISODES = 100
+EVAL_SEED = 20_000
+ZOO_DIR = CACHE_DIR / "zoo"
+
+
+def member_path(env_id: str, hidden: tuple[int, ...], seed: int) -> Path:
+    """Where the member trained with ``hidden`` widths and ``seed`` is cached."""
+    return ZOO_DIR / f"{env_id}_{hidden[0]}x{len(hidden)}_s{seed}.pt"
+
+
+def train_member(env_id: str, hidden: tuple[int, ...], seed: int) -> dict:
+    """Train, evaluate and cache one member (or read the cached one); its header's figures."""
+    import torch
+
+    from sklearn_qbsp.rl.dqn import train_dqn
+    from sklearn_qbsp.rl.evaluate import evaluate_policy
+    from sklearn_qbsp.rl.oracle import save_oracle
+
+    path = member_path(env_id, hidden, seed)
+    if path.is_file():
+        return torch.load(path, map_location="cpu", weights_only=True)["train"]
+    net, history = train_dqn(env_id, seed=seed, hidden=hidden)
+    mean, std = evaluate_policy(env_id, net, n_episodes=N_EPISODES, seed=EVAL_SEED)
+    info = {"seed": seed, "hidden": list(hidden), "steps": history["steps"],
+            "best_step": history["best_step"], "train_time_s": history["train_time_s"],
+            "hyperparameters": history["hyperparameters"], "eval_mean": mean,
+            "eval_std": std, "eval_episodes": N_EPISODES, "eval_seed": EVAL_SEED,
+            "role": "development" if seed in DEVELOPMENT_SEEDS else "held out"}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_oracle(net, path, env_id, info)
+    return info
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Command-line entry point: train the missing members of the chosen environments."""
+    import torch
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--envs", nargs="+", default=list(ENVS), choices=ENVS)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    for env_id in args.envs:
+        for hidden in SIZES:
+            for seed in SEEDS:
+                start = time.perf_counter()
+                info = train_member(env_id, hidden, seed)
+                print(f"{env_id} {hidden} seed {seed} ({info['role']}): "
+                      f"{info['eval_mean']:.2f} +- {info['eval_std']:.2f} over "
+                      f"{N_EPISODES} episodes, {time.perf_counter() - start:.0f} s", flush=True)
+
+
+if __name__ == "__main__":
+    main()
