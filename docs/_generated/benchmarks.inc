@@ -599,7 +599,7 @@ Fit time against a peer on the same fold (model / peer; above 1: model slower)
 Formal verification
 -------------------
 
-Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at 648e9a3d7a + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T16:14:40+00:00; suite run time 1460.08 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at 106055d636; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T17:07:36+00:00; suite run time 1244.19 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/verify_horizon.png
    :alt: verify_horizon.png
@@ -610,13 +610,13 @@ Verification time, 3 seeds (values per seed)
 .. csv-table:: Verification time, 3 seeds (values per seed)
    :header-rows: 1
 
-   "policy","dynamics","leaves","horizon 10","longest horizon within 60 s","first sampled violation, linearised (step)","return (real CartPole)"
-   "QBSP (default student)","linearised","44 ± 0","3/3 proved, 0.23 ± 0.06 s","35 (time limit); 36 (time limit); 39 (time limit)","none in 200, 154, 94","497.9 ± 3.6"
-   "QBSP (default student)","real","44 ± 0","3/3 proved, 0.64 ± 0.08 s","26 (time limit); 26 (time limit); 29 (time limit)","",""
-   "VIPER (max_leaf_nodes=8)","linearised","8 ± 0","3/3 proved, 0.33 ± 0.09 s","38 (time limit); 39 (time limit); 42 (time limit)","none in 200, none in 200, none in 200","499.4 ± 1.1"
-   "VIPER (max_leaf_nodes=8)","real","8 ± 0","3/3 proved, 0.76 ± 0.42 s","27 (time limit); 30 (time limit); 30 (time limit)","",""
-   "VIPER (max_leaf_nodes=44)","linearised","27 ± 15","3/3 proved, 2.52 ± 0.93 s","20 (time limit); 26 (time limit); 21 (time limit)","197, 124, none in 200","491.0 ± 6.8"
-   "VIPER (max_leaf_nodes=44)","real","27 ± 15","3/3 proved, 3.95 ± 1.45 s","16 (time limit); 20 (time limit); 16 (time limit)","",""
+   "policy","dynamics","leaves","horizon 10","longest horizon within 60 s","sampled rollouts: linearised, first violation (step); real, violations to the proved horizon","return (real CartPole)"
+   "QBSP (default student)","linearised","44 ± 0","3/3 proved, 0.13 ± 0.04 s","40 (time limit); 41 (time limit); 45 (time limit)","none in 200, 154, 94","497.9 ± 3.6"
+   "QBSP (default student)","real","44 ± 0","3/3 proved, 0.26 ± 0.08 s","28 (time limit); 29 (time limit); 33 (time limit)","0 of 100,000 to step 28 (max abs theta 0.0522), 0 of 100,000 to step 29 (max abs theta 0.0647), 0 of 100,000 to step 33 (max abs theta 0.0531)",""
+   "VIPER (max_leaf_nodes=8)","linearised","8 ± 0","3/3 proved, 0.20 ± 0.05 s","45 (time limit); 47 (time limit); 45 (time limit)","none in 200, none in 200, none in 200","499.4 ± 1.1"
+   "VIPER (max_leaf_nodes=8)","real","8 ± 0","3/3 proved, 0.40 ± 0.09 s","30 (time limit); 35 (time limit); 31 (time limit)","0 of 100,000 to step 30 (max abs theta 0.0531), 0 of 100,000 to step 35 (max abs theta 0.0510), 0 of 100,000 to step 31 (max abs theta 0.0509)",""
+   "VIPER (max_leaf_nodes=44)","linearised","27 ± 15","3/3 proved, 1.12 ± 0.37 s","23 (time limit); 32 (time limit); 23 (time limit)","197, 124, none in 200","491.0 ± 6.8"
+   "VIPER (max_leaf_nodes=44)","real","27 ± 15","3/3 proved, 2.19 ± 0.72 s","19 (time limit); 22 (time limit); 18 (time limit)","0 of 100,000 to step 19 (max abs theta 0.0605), 0 of 100,000 to step 22 (max abs theta 0.0616), 0 of 100,000 to step 18 (max abs theta 0.0582)",""
    "QBSP tree (thesis, quoted)","linearised","45","8 steps proved in about 492 s","","",""
    "VIPER (paper, quoted)","linearised","3 nodes","10 steps proved in 1.5 s","","",""
 
