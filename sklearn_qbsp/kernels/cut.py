@@ -68,6 +68,39 @@ def stable_partition(perm, start, end, go_left, buf):
     return nl
 
 
+@njit(cache=True, nogil=True)
+def draw_index(weights, total):
+    """Index drawn in proportion to the non-negative ``weights``, which sum to ``total``."""
+    target = np.random.random() * total
+    acc = 0.0
+    last = -1
+    for a in range(weights.shape[0]):
+        if weights[a] > 0.0:
+            last = a
+            acc += weights[a]
+            if target < acc:
+                return a
+    return last
+
+
+@njit(cache=True, nogil=True)
+def partition_by_line(perm, start, end, xs, ys, ct, st, u, go_left, buf):
+    """Split the points of ``perm[:, start:end]`` by the cut ``xs cos + ys sin <= u``: every
+    row of ``perm`` is stably partitioned, the points that go left first. Returns the number
+    that go left; when that is 0 or all of them (the line misses the points, or a cut lost to
+    rounding) nothing is reordered."""
+    n_left = 0
+    for pos in range(start, end):
+        pt = perm[0, pos]
+        go_left[pt] = xs[pt] * ct + ys[pt] * st <= u
+        n_left += go_left[pt]
+    if n_left == 0 or n_left == end - start:
+        return n_left
+    for q in range(perm.shape[0]):
+        stable_partition(perm[q], start, end, go_left, buf)
+    return n_left
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _step(X, r, k, nodes_int, nodes_float):
     """One step of row ``r`` from node ``k`` (a leaf stays where it is)."""

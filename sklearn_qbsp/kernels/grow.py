@@ -34,7 +34,7 @@ import numpy as np
 from numba import njit
 
 from ._arrays import Candidates, Scratch
-from .cut import sample_direction, stable_partition
+from .cut import draw_index, partition_by_line, sample_direction
 from .hull import lexsort_indices, monotone_chain, perimeter
 from .polygon import supports_of
 from .stats import posterior_mean, split_log_ratio
@@ -306,21 +306,6 @@ def _feature_perimeter(perim_k, pair_i, pair_j, f):
 
 
 @njit(cache=True, nogil=True)
-def _draw(weights, total):
-    """Index drawn in proportion to the non-negative ``weights``, which sum to ``total``."""
-    target = np.random.random() * total
-    acc = 0.0
-    last = -1
-    for a in range(weights.shape[0]):
-        if weights[a] > 0.0:
-            last = a
-            acc += weights[a]
-            if target < acc:
-                return a
-    return last
-
-
-@njit(cache=True, nogil=True)
 def _screen(points, settings, perm0, start, end, stats_k, perim_k, pi, rho):
     """The informed parts of a node's proposal: over features ``pi``, over pairs ``rho``.
 
@@ -447,10 +432,10 @@ def _draw_pair(perim_k, pair_i, pair_j, f, weights):
     """A pair drawn in proportion to its perimeter, among those containing ``f`` if
     ``f >= 0``; ``weights`` is scratch of one entry per pair."""
     if f < 0:
-        return _draw(perim_k, perim_k.sum())
+        return draw_index(perim_k, perim_k.sum())
     for q in range(perim_k.shape[0]):
         weights[q] = perim_k[q] if pair_i[q] == f or pair_j[q] == f else 0.0
-    return _draw(weights, weights.sum())
+    return draw_index(weights, weights.sum())
 
 
 @njit(cache=True, nogil=True)
@@ -513,13 +498,13 @@ def _node_candidates(points, settings, tree, k, perim_k, pi, rho, cand, scratch,
         if c == skip:
             continue
         axis_slot = informed and c < n_cand // 2
-        f = _draw(pi, 1.0) if axis_slot else -1
+        f = draw_index(pi, 1.0) if axis_slot else -1
         axis_cut = f >= 0 and np.random.random() < AXIS_MIX
         if axis_cut:
             p = _draw_pair(perim_k, pair_i, pair_j, f, scratch.pair_w)
         elif not axis_slot and informed and rho_total > 0.0 \
                 and np.random.random() < PAIR_MIX:
-            p = _draw(rho, 1.0)
+            p = draw_index(rho, 1.0)
         else:
             # np.int64: a literal -1 would make numba compile _draw_pair once more, for the
             # constant.
@@ -622,7 +607,6 @@ def grow(points, ranking, settings, tree, cand, n_nodes, n_leaves, clock, time_l
     perm, seg, left, right, pair, cut, times, perim, stats = tree
     XT = points.XT
     n = XT.shape[1]
-    n_pairs = points.pair_i.shape[0]
     informed = settings.n_candidates > 1
     use_rank = ranking.cost.shape[0] == n
     go_left = np.zeros(n, dtype=np.bool_)
@@ -674,16 +658,10 @@ def grow(points, ranking, settings, tree, cand, n_nodes, n_leaves, clock, time_l
             continue
         a = _choose(log_terms)
         u = bounds[a] + np.random.random() * (bounds[a + 1] - bounds[a])
-        n_left_pts = 0
-        for pos in range(start, end):
-            pt = perm[0, pos]
-            go_left[pt] = xs[pt] * ct + ys[pt] * st <= u
-            n_left_pts += go_left[pt]
+        n_left_pts = partition_by_line(perm, start, end, xs, ys, ct, st, u, go_left, buf)
         if n_left_pts == 0 or n_left_pts == end - start:
             cand.zbar[k] = -np.inf  # a cut lost to rounding: the leaf stays a leaf
             continue
-        for q in range(n_pairs):
-            stable_partition(perm[q], start, end, go_left, buf)
         mid = start + n_left_pts
         kl = n_nodes
         kr = n_nodes + 1
@@ -927,13 +905,8 @@ def partition_tree(points, tree, n_nodes):
         end = seg[k, 1]
         xs = points.XT[points.pair_i[tree.pair[k]]]
         ys = points.XT[points.pair_j[tree.pair[k]]]
-        n_left = 0
-        for pos in range(start, end):
-            pt = perm[0, pos]
-            go_left[pt] = xs[pt] * cut[k, 0] + ys[pt] * cut[k, 1] <= cut[k, 2]
-            n_left += go_left[pt]
-        for q in range(perm.shape[0]):
-            stable_partition(perm[q], start, end, go_left, buf)
+        n_left = partition_by_line(perm, start, end, xs, ys, cut[k, 0], cut[k, 1], cut[k, 2],
+                                   go_left, buf)
         kl = tree.left[k]
         kr = tree.right[k]
         seg[kl, 0] = start

@@ -33,7 +33,7 @@ Randomness comes from numba's generator, seeded from the caller's ``seed``.
 import numpy as np
 from numba import njit
 
-from .cut import sample_direction, stable_partition
+from .cut import draw_index, partition_by_line, sample_direction
 from .grow import _segment_stats, cuttable
 from .hull import monotone_chain, perimeter
 from .stats import leaf_log_marginal, posterior_mean
@@ -104,7 +104,6 @@ def _subtree_log_fit(ranking, settings, tree, in_sub, n_nodes, use_rank):
 def _route(points, tree, k, go_left, buf):
     """Partition node ``k``'s segments (sorted) by its cut into its children's; returns False
     if a child would be empty."""
-    perm = tree.perm
     start = tree.seg[k, 0]
     end = tree.seg[k, 1]
     xs = points.XT[points.pair_i[tree.pair[k]]]
@@ -112,15 +111,9 @@ def _route(points, tree, k, go_left, buf):
     ct = tree.cut[k, 0]
     st = tree.cut[k, 1]
     u = tree.cut[k, 2]
-    n_left = 0
-    for pos in range(start, end):
-        pt = perm[0, pos]
-        go_left[pt] = xs[pt] * ct + ys[pt] * st <= u
-        n_left += go_left[pt]
+    n_left = partition_by_line(tree.perm, start, end, xs, ys, ct, st, u, go_left, buf)
     if n_left == 0 or n_left == end - start:
         return False
-    for q in range(perm.shape[0]):
-        stable_partition(perm[q], start, end, go_left, buf)
     kl = tree.left[k]
     kr = tree.right[k]
     tree.seg[kl, 0] = start
@@ -197,14 +190,7 @@ def _propose(points, tree, k, hull_k, nv_k, centroid):
     """
     perim_k = tree.perim[k]
     if np.random.random() < INDEPENDENT_SHARE:
-        target = np.random.random() * perim_k.sum()
-        p = perim_k.shape[0] - 1
-        acc = 0.0
-        for q in range(perim_k.shape[0]):
-            acc += perim_k[q]
-            if target < acc:
-                p = q
-                break
+        p = draw_index(perim_k, perim_k.sum())
         xs = points.XT[points.pair_i[p]]
         ys = points.XT[points.pair_j[p]]
         t = sample_direction(xs, ys, hull_k[p], nv_k[p], np.random.random(),

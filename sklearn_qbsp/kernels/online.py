@@ -18,7 +18,7 @@ excess, ``(1 / cos(pi / K) - 1)`` of the hull's; docs/algorithm.rst, "Bounded hu
 import numpy as np
 from numba import njit
 
-from .cut import sample_direction
+from .cut import draw_index, sample_direction
 from .polygon import add_point, contains, perimeter, projection_range, vertices
 
 OK = 0
@@ -160,14 +160,7 @@ def _insert(points, tree, r, k, t_new, gain, total, grown, n_nodes):
     """
     XT, pair_i, pair_j, y, w = points
     left, right, parent, pair, cut, times, stats, supports = tree
-    target = np.random.random() * total
-    p = gain.shape[0] - 1
-    acc = 0.0
-    for q in range(gain.shape[0]):
-        acc += gain[q]
-        if target < acc:
-            p = q
-            break
+    p = draw_index(gain, total)
     px = XT[pair_i[p], r]
     py = XT[pair_j[p], r]
     n_dirs = supports.shape[2]
