@@ -38,12 +38,13 @@ from .run import latest_runs_table
 
 #: Suites in the order they are published (``cartpole_proof``: :mod:`benchmarks.cartpole_proof`,
 #: stamped like a suite but run on its own).
-ORDER = ("fidelity", "gameplay", "speed", "stream", "scale", "regression", "verify",
+ORDER = ("fidelity", "gameplay", "heldout", "speed", "stream", "scale", "regression", "verify",
          "cartpole_proof", "influence")
 #: Section titles of the Markdown file shown in the README, per suite (prefix match).
 HEADLINES = {
     "fidelity": ("Fidelity on", "Where Q-BSP does not beat a peer"),
     "gameplay": ("Average return per episode", "Last and best iterate", "Rollout throughput"),
+    "heldout": ("Targets on held-out oracles", "Held-out oracles"),
     "speed": ("Throughput and accuracy", "Ratios against a peer"),
     "stream": ("Targets of the online learner",),
     "scale": ("Targets and ratios of the scale suite",),
@@ -54,6 +55,7 @@ HEADLINES = {
 TITLES = {
     "fidelity": "Fidelity to the oracle",
     "gameplay": "Gameplay",
+    "heldout": "Gameplay on held-out oracles (the zoo)",
     "speed": "Speed",
     "stream": "Streaming (partial_fit)",
     "scale": "Scaling (curved stream, high dimension, Acrobot distillation)",

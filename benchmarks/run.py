@@ -42,8 +42,8 @@ from ._common import (
 )
 
 #: Every suite, in the order ``--suite all`` runs them.
-SUITES = ("fidelity", "gameplay", "influence", "speed", "stream", "verify", "regression",
-          "scale")
+SUITES = ("fidelity", "gameplay", "heldout", "influence", "speed", "stream", "verify",
+          "regression", "scale")
 #: Lines of a failing suite's traceback kept in ``run.json`` / ``run.md``.
 TRACEBACK_LINES = 12
 

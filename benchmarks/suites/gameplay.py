@@ -28,9 +28,12 @@ FULL = {"envs": (*ENVS, "LunarLander-v3"), "peer_envs": ENVS, "episodes": 100,
         "iterations": 8, "batch": 5000, "test_size": 10_000,
         "select_episodes": 20,
         "fidelity": fidelity.FULL, "m5p_matched": True,
-        "cart_sweep": (8, 16, 32, 64, 128, 256, 1024), "viper_sweep": (8, 128),
-        "viper_sweep_envs": ("CartPole-v1", "MountainCar-v0"),
-        "qbsp_sweep": {"CartPole-v1": ((4, 4), (8, 8))},
+        "cart_sweep": (8, 16, 32, 64, 128, 256, 1024), "viper_sweep": (8, 32, 128, 512),
+        "viper_sweep_envs": (*ENVS, "LunarLander-v3"),
+        "qbsp_sweep": {"CartPole-v1": ((4, 4), (8, 8)),
+                       "MountainCar-v0": ((4, 4), (8, 8), (32, 32)),
+                       "Acrobot-v1": ((4, 4), (8, 8)),
+                       "LunarLander-v3": ((8, 8), (40, 40))},
         "rollout_envs": ("CartPole-v1", "LunarLander-v3"), "rollout_steps": 20_000,
         "rollout_repeats": 3}
 QUICK = {"envs": ("CartPole-v1",), "peer_envs": ("CartPole-v1",), "episodes": 10,
@@ -125,24 +128,24 @@ def run(ctx: Context) -> dict:
                 f"{seconds:.0f} s")
             _record(rows, VIPER, play(env_id, TreePolicy(tree, n_actions), size, seed),
                     int(tree.get_n_leaves()), {"viper_seconds": seconds, "history": vhist})
-            if env_id not in size["peer_envs"]:
-                continue
-            if m5p_m is None and size["m5p_matched"] and weka_version() is not None:
-                fsize = size["fidelity"]
-                qbsp = fidelity.fit_qbsp(env_id, seed, fsize)
-                target = qbsp.n_leaves / qbsp.n_actions
-                m5p_m = fidelity.match_m5p(env_id, fsize, target, seed)["min_instances"]
-            models, missing, data = fidelity.train_models(env_id, seed, size["fidelity"], m5p_m)
-            unavailable.update(missing)
-            for model in models:
-                if model.name == QBSP.name:
-                    name = "Q-BSP (streamed on oracle transitions)"
-                else:
-                    name = model.name
-                log(f"gameplay: {env_id} seed {seed}: playing {name}")
-                _record(rows, name, play(env_id, model, size, seed), int(model.n_leaves),
-                        {"fit_seconds": model.fit_seconds})
-                model.close()
+            data = None
+            if env_id in size["peer_envs"]:
+                if m5p_m is None and size["m5p_matched"] and weka_version() is not None:
+                    fsize = size["fidelity"]
+                    qbsp = fidelity.fit_qbsp(env_id, seed, fsize)
+                    target = qbsp.n_leaves / qbsp.n_actions
+                    m5p_m = fidelity.match_m5p(env_id, fsize, target, seed)["min_instances"]
+                models, missing, data = fidelity.train_models(env_id, seed, size["fidelity"], m5p_m)
+                unavailable.update(missing)
+                for model in models:
+                    if model.name == QBSP.name:
+                        name = "Q-BSP (streamed on oracle transitions)"
+                    else:
+                        name = model.name
+                    log(f"gameplay: {env_id} seed {seed}: playing {name}")
+                    _record(rows, name, play(env_id, model, size, seed), int(model.n_leaves),
+                            {"fit_seconds": model.fit_seconds})
+                    model.close()
             if seed == ctx.seeds[0]:
                 sweeps.update(sweep(env_id, seed, size, data, n_actions,
                                     DuelingQBSPRegressor, distill))
@@ -159,6 +162,7 @@ def run(ctx: Context) -> dict:
     tables = {"Average return per episode (APER)": aper_table(envs),
               "Last and best iterate of distill": iterate_table(envs),
               "Rollout throughput": rollout_table(rollouts, size),
+              "Leaf sweeps (first seed)": sweep_table(envs),
               "Thesis table 4.7 (quoted)": thesis_table(), "Notes": notes(size, envs, ctx, skipped)}
     ctx.save("gameplay", data, tables, {"leaves": figure(envs)})
     return data
@@ -166,12 +170,13 @@ def run(ctx: Context) -> dict:
 
 def sweep(env_id: str, seed: int, size: dict[str, Any], data, n_actions: int,
           dueling_cls, distill) -> dict[str, list]:
-    """APER at a few leaf budgets (first seed only): CART on the fidelity transitions, VIPER,
-    and Q-BSP distilled with smaller value and advantage trees."""
+    """APER at a few leaf budgets (first seed only): CART on the fidelity transitions (on the
+    peer environments, whose transitions ``data`` are), VIPER, and Q-BSP distilled with value
+    and advantage trees of other sizes."""
     from ..peers import CART
 
     out: dict[str, list] = {"CART": [], "VIPER": [], "Q-BSP": []}
-    for budget in size["cart_sweep"]:
+    for budget in size["cart_sweep"] if data is not None else ():
         cart = CART(budget, seed).fit(data.S_train, data.Q_train)
         out["CART"].append({"budget": budget, "leaves": cart.n_leaves,
                             **play(env_id, cart, size, seed)})
@@ -218,6 +223,22 @@ def single_env_rollout(env_id: str, oracle, n_steps: int, seed: int) -> np.ndarr
     return np.asarray(Q)
 
 
+def environment_alone(env_id: str, n_envs: int, n_steps: int, seed: int) -> float:
+    """Transitions per second of ``n_envs`` copies stepped with random actions and no oracle:
+    about what the environment's own step costs in this process."""
+    from sklearn_qbsp.rl.rollouts import SeededEpisodes
+
+    episodes = SeededEpisodes(env_id, n_envs, seed, None)
+    rng = np.random.default_rng(seed)
+    n_actions = int(episodes.envs.single_action_space.n)
+    start = time.perf_counter()
+    for _ in range(-(-n_steps // n_envs)):
+        episodes.step(rng.integers(n_actions, size=n_envs))
+    seconds = time.perf_counter() - start
+    episodes.close()
+    return n_envs * -(-n_steps // n_envs) / seconds
+
+
 def rollout_throughput(size: dict[str, Any]) -> dict[str, Any]:
     """Oracle-labelled transitions per second: one environment with one oracle call per
     state against :class:`~sklearn_qbsp.rl.rollouts.RolloutStream` (``N_ENVS`` copies, one
@@ -234,7 +255,7 @@ def rollout_throughput(size: dict[str, Any]) -> dict[str, Any]:
         except (ImportError, ModuleNotFoundError, FileNotFoundError, ValueError) as exc:
             out["unavailable"][env_id] = f"{type(exc).__name__}: {exc}"
             continue
-        single, vector = [], []
+        single, vector, alone = [], [], []
         for r in range(size["rollout_repeats"]):
             start = time.perf_counter()
             single_env_rollout(env_id, oracle, n, seed=r)
@@ -242,8 +263,11 @@ def rollout_throughput(size: dict[str, Any]) -> dict[str, Any]:
             start = time.perf_counter()
             RolloutStream(env_id, oracle, seed=r).batch(n)
             vector.append(n / (time.perf_counter() - start))
-        out["envs"][env_id] = {"single": single, "vector": vector,
-                               "ratio": [v / s for v, s in zip(vector, single, strict=True)]}
+            alone.append(environment_alone(env_id, N_ENVS, n, seed=r))
+        out["envs"][env_id] = {"single": single, "vector": vector, "environment_alone": alone,
+                               "ratio": [v / s for v, s in zip(vector, single, strict=True)],
+                               "ratio_alone": [a / s for a, s in zip(alone, single,
+                                                                      strict=True)]}
         log(f"gameplay: {env_id} rollouts {np.median(single):.0f} -> "
             f"{np.median(vector):.0f} transitions/s")
     return out
@@ -252,14 +276,30 @@ def rollout_throughput(size: dict[str, Any]) -> dict[str, Any]:
 def rollout_table(rollouts: dict[str, Any], size: dict[str, Any]) -> str:
     """Transitions per second of both collectors, and their ratio, per environment."""
     rows = [[env_id, mean_std(r["single"], ".0f"), mean_std(r["vector"], ".0f"),
-             mean_std(r["ratio"], ".2f")] for env_id, r in rollouts["envs"].items()]
-    rows += [[env_id, "unavailable", reason, ""]
+             mean_std(r["ratio"], ".2f"), mean_std(r["environment_alone"], ".0f"),
+             mean_std(r["ratio_alone"], ".2f")] for env_id, r in rollouts["envs"].items()]
+    rows += [[env_id, "unavailable", reason, "", "", ""]
              for env_id, reason in rollouts["unavailable"].items()]
     return (markdown_table(["environment", "one env, one oracle call per state (/s)",
-                            f"RolloutStream, {rollouts['n_envs']} envs (/s)", "ratio"], rows)
+                            f"RolloutStream, {rollouts['n_envs']} envs (/s)", "ratio",
+                            "the environment alone, random actions, no oracle (/s)",
+                            "alone / one env"], rows)
             + f"\n\n{size['rollout_steps']:,} transitions of the shipped oracle acting, "
-            "labelling included, per collector and repeat; the two alternate "
-            f"{size['rollout_repeats']} times in one process (mean +- std over repeats).")
+            "labelling included, per collector and repeat; the collectors alternate "
+            f"{size['rollout_repeats']} times in one process (mean +- std over repeats). The "
+            "environment alone is the same copies stepped with random actions and no oracle "
+            "call: about what stepping the environment costs in this process, so its ratio to "
+            "the one-environment collector is about the most a collector that steps it here "
+            "can gain (random play ends episodes sooner than the oracle's, so it counts more "
+            "resets).")
+
+
+def iterate_shortfall(history: list[dict]) -> float:
+    """How far distill's last iterate's return is below its best one's, as a share of the
+    best's magnitude (returns can be negative)."""
+    returns = [h["mean_return"] for h in history]
+    best, last = max(returns), returns[-1]
+    return (best - last) / abs(best) if best != 0 else 0.0
 
 
 def iterate_table(envs: dict[str, Any]) -> str:
@@ -272,11 +312,9 @@ def iterate_table(envs: dict[str, Any]) -> str:
             continue
         for seed, extra in zip(env["seeds"], row["extra"], strict=True):
             returns = [h["mean_return"] for h in extra["history"]]
-            best, last = max(returns), returns[-1]
-            # Returns can be negative: the shortfall is relative to the best's magnitude.
-            short = (best - last) / abs(best) if best != 0 else 0.0
             rows.append([env_id, seed, ", ".join(f"{r:.1f}" for r in returns),
-                         f"{best:.2f}", f"{last:.2f}", f"{100 * short:.1f}%"])
+                         f"{max(returns):.2f}", f"{returns[-1]:.2f}",
+                         f"{100 * iterate_shortfall(extra['history']):.1f}%"])
     return markdown_table(["environment", "seed", "return per iterate", "best", "last",
                            "last below best"], rows)
 
@@ -306,6 +344,27 @@ def aper_table(envs: dict[str, Any]) -> str:
             row.append(mean_std(leaves, ".0f") if leaves else "")
         rows.append(row)
     return markdown_table(header, rows)
+
+
+def sweep_table(envs: dict[str, Any]) -> str:
+    """Every leaf-sweep point, and per method the fewest leaves whose APER reaches the
+    environment's reward threshold (gymnasium's registry)."""
+    import gymnasium as gym
+
+    rows = []
+    for env_id, entry in envs.items():
+        threshold = gym.spec(env_id).reward_threshold
+        for name, points in entry["sweeps"].items():
+            pts = sorted(points, key=lambda p: p["leaves"])
+            if not pts:
+                continue
+            reach = [p["leaves"] for p in pts
+                     if threshold is not None and p["mean"] >= threshold]
+            rows.append([env_id, name, ", ".join(f"{p['leaves']}: {p['mean']:.1f}" for p in pts),
+                         "n/a" if threshold is None else f"{threshold:g}",
+                         str(reach[0]) if reach else "none of these"])
+    return markdown_table(["environment", "method", "leaves: APER", "reward threshold",
+                           "fewest leaves reaching it"], rows)
 
 
 def thesis_table() -> str:
@@ -338,11 +397,12 @@ def notes(size: dict[str, Any], envs: dict[str, Any], ctx: Context,
         "trees of all forests).",
     ]
     if not ctx.quick:
-        lines.append("- Leaf sweeps (plot only, first seed): CART at total budgets "
+        lines.append("- Leaf sweeps (the plot and the sweep table, first seed): CART at total "
+                     "budgets "
                      f"{', '.join(map(str, size['cart_sweep']))}; VIPER at "
                      f"{', '.join(map(str, size['viper_sweep']))} leaves on "
-                     f"{', '.join(size['viper_sweep_envs'])}; Q-BSP distilled with smaller "
-                     "value+advantage trees on " + ", ".join(size["qbsp_sweep"]) + ".")
+                     f"{', '.join(size['viper_sweep_envs'])}; Q-BSP distilled with other "
+                     "value+advantage tree sizes on " + ", ".join(size["qbsp_sweep"]) + ".")
     else:
         lines.append("- **Quick run**: CartPole only, 2 short iterations, 10 episodes, one "
                      "seed; the figures only check that the suite works.")
