@@ -16,6 +16,13 @@ dynamics, the return in the real environment, and :data:`REAL_ROLLOUTS` rollouts
 gymnasium's (vectorised) CartPole from the initial box to the horizon proved on the real
 step, which must never break the bound.
 
+Mountain Car, the thesis' second environment: per seed, the package's default MountainCar
+student (``distill("MountainCar-v0", seed=seed)``) and VIPER at its leaf count are checked
+with :func:`~sklearn_qbsp.verify.mountain_car_reach`: from every initial position of the
+environment's reset range (velocity 0) the car reaches the goal within :data:`MC_HORIZON`
+steps of gymnasium's real step, or a counterexample, replayed in gymnasium, says how many steps
+that start needs.
+
 The thesis' 492 s for an 8-step property and VIPER's 1.5 s for 10 steps on a 3-node tree are
 quoted as published: other policies, other machines.
 
@@ -43,6 +50,9 @@ TIME_LIMIT = 60.0
 DYNAMICS = ("linear", "cartpole")
 DYNAMICS_NAME = {"linear": "linearised", "cartpole": "real"}
 MAX_HORIZON = 200
+MC_ENV = "MountainCar-v0"
+#: Steps the Mountain Car reach property allows: MountainCar-v0's time limit.
+MC_HORIZON = 200
 #: Real-environment rollouts that check every real-dynamics proof, to its proved horizon.
 REAL_ROLLOUTS = 100_000
 QUOTED = [
@@ -121,6 +131,74 @@ def _policies(seed: int, quick: bool):
         yield f"VIPER (max_leaf_nodes={leaves})", tree, tree.get_n_leaves()
 
 
+def _mc_policies(seed: int, quick: bool):
+    """(name, model) of the Mountain Car policies checked for one seed."""
+    iterations, batch, episodes = (2, 1000, 5) if quick else (8, 5000, 20)
+    student, _ = distill(MC_ENV, iterations=iterations, batch_size=batch, progress=False,
+                         eval_episodes=episodes, seed=seed)
+    yield "QBSP (default student)", student
+    tree = viper(MC_ENV, max_leaf_nodes=student.get_n_leaves(), iterations=iterations,
+                 batch_size=batch, eval_episodes=episodes, seed=seed)
+    yield f"VIPER (max_leaf_nodes={student.get_n_leaves()})", tree
+
+
+def _reach(name: str, model, seed: int, limit: float, quick: bool) -> dict:
+    """The reach check of one Mountain Car policy, its counterexample's replay and its
+    return."""
+    from sklearn_qbsp.rl import load_oracle
+    from sklearn_qbsp.verify import mountain_car_reach, mountain_car_rollout
+
+    policy = as_policy(model)
+    leaves = int(model.get_n_leaves())
+    log(f"verify {name} ({leaves} leaves) seed {seed}: Mountain Car reach")
+    result = mountain_car_reach(policy, MC_HORIZON, timeout=limit, seed=seed)
+    row = {"policy": name, "seed": seed, "leaves": leaves, "status": result.status,
+           "seconds": result.time, "reached_by": result.reached_by, "pieces": result.pieces,
+           "reason": result.reason}
+    if result.status == "counterexample":
+        start = float(result.initial_state[0])
+        # How many steps that start needs: the same policy played past the horizon.
+        _, _, needed = mountain_car_rollout(policy, start, 10 * MC_HORIZON)
+        row.update(initial_position=start, steps_needed=needed)
+    player = TreePolicy(model, 3) if isinstance(model, DecisionTreeClassifier) else model
+    episodes = 10 if quick else 100
+    row["return"] = evaluate_policy(MC_ENV, player, n_episodes=episodes,
+                                    seed=50_000 + seed)[0]
+    row["oracle_return"] = evaluate_policy(MC_ENV, load_oracle(MC_ENV), n_episodes=episodes,
+                                           seed=50_000 + seed)[0]
+    return row
+
+
+def _reach_table(rows: list[dict]) -> str:
+    """Per policy: the verdict per seed (proof time and the step by which every start has
+    arrived, or the counterexample's start and the steps it needs) and the returns."""
+    table = []
+    for name in dict.fromkeys(r["policy"] for r in rows):
+        mine = [r for r in rows if r["policy"] == name]
+        verdicts = []
+        for r in mine:
+            if r["status"] == "proved":
+                verdicts.append(f"proved in {r['seconds']:.1f} s, all arrived by step "
+                                f"{r['reached_by']}")
+            elif r["status"] == "counterexample":
+                needed = r["steps_needed"]
+                verdicts.append(f"counterexample: start {r['initial_position']:.4f} needs "
+                                f"{needed if needed is not None else '> 2000'} steps "
+                                f"({r['seconds']:.1f} s)")
+            else:
+                verdicts.append(f"unknown after {r['seconds']:.1f} s, {r['pieces']:,} pieces "
+                                f"({r['reason']})")
+        table.append([name, mean_std([r["leaves"] for r in mine], ".0f"),
+                      "; ".join(verdicts), mean_std([r["return"] for r in mine], ".2f"),
+                      mean_std([r["oracle_return"] for r in mine], ".2f")])
+    return (markdown_table(["policy", "leaves", f"goal within {MC_HORIZON} steps from every "
+                            "start in [-0.6, -0.4] (per seed)", "return",
+                            "shipped oracle's return, same episodes"], table)
+            + "\n\nReal dynamics (gymnasium's MountainCarEnv step, cos(3x) and the clipping), "
+            "velocity 0 at the start; a counterexample is replayed in gymnasium, and its start "
+            "is played on to say how many steps it needs.")
+
+
 def _figure(rows: list[dict], limit: float):
     import matplotlib
 
@@ -195,5 +273,10 @@ def run(ctx: Context) -> dict:
     data = {"rows": rows, "time_limit": limit, "max_horizon": MAX_HORIZON,
             "dynamics": list(DYNAMICS),
             "property": {"init_box": INIT.tolist(), "angle_index": ANGLE, "bound": BOUND}}
+    reach = [_reach(name, model, seed, limit, ctx.quick)
+             for seed in ctx.seeds for name, model in _mc_policies(seed, ctx.quick)]
+    tables["Mountain Car: reaching the goal from the whole initial range"] = _reach_table(
+        reach)
+    data["mountain_car"] = {"rows": reach, "horizon": MC_HORIZON}
     ctx.save("verify", data, tables, {"horizon": _figure(rows, limit)})
     return data
