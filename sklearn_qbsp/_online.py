@@ -407,13 +407,14 @@ class OnlineLearner:
 
     def update(self, XT: np.ndarray, Y: np.ndarray, w: np.ndarray, refresh: bool = False,
                rank_offset: Callable[[np.ndarray], np.ndarray] | None = None,
-               stream: dict | None = None) -> OnlineLearner:
+               stream: dict | None = None, rank_sign: bool = False) -> OnlineLearner:
         """The learner after a batch of scaled feature rows ``XT`` and standardised ``Y``.
 
         The trees are extended to the batch and the batch joins the pending points; a
         refresh follows when ``refresh`` is set, when there is no tree yet, or when
         :meth:`refresh_due` says so. ``rank_offset`` is for sum forests (see
-        :meth:`_set_ranking`); it is used by this call only, never kept. ``stream`` holds
+        :meth:`_set_ranking`) and ``rank_sign`` for a single output whose sign is the greedy
+        action; both are used by this call only, never kept. ``stream`` holds
         new values of the settings in :data:`STREAM_SETTINGS`, for this batch and later ones.
         """
         new = copy.copy(self)
@@ -431,7 +432,7 @@ class OnlineLearner:
         try:
             new._take(XT, Y, w)
             if refresh or new.trees[0] is None or new.refresh_due():
-                new._refresh(rank_offset)
+                new._refresh(rank_offset, rank_sign)
         except BaseException:
             self.rng.bit_generator.state = saved
             raise
@@ -480,7 +481,8 @@ class OnlineLearner:
                         s.n_candidates, s.n_bins, float(self.sigma2[j]),
                         float(self.prior_var[j]), int((used < self.n_features).sum()))
 
-    def _refresh(self, rank_offset: Callable[[np.ndarray], np.ndarray] | None) -> None:
+    def _refresh(self, rank_offset: Callable[[np.ndarray], np.ndarray] | None,
+                 rank_sign: bool = False) -> None:
         """Regrow every tree on its memory + the pending points, extended tree as reference."""
         s = self.settings
         stages = stage_limits(self.budget(), s.max_leaf_nodes, s.n_stages)
@@ -508,7 +510,7 @@ class OnlineLearner:
                         reference[j] = Particle.from_tree(data, tree.left, tree.right,
                                                           tree.pair, tree.cut, tree.times,
                                                           tree.clock)
-                    self._set_ranking(data, points[j], j, rank_offset)
+                    self._set_ranking(data, points[j], j, rank_offset, rank_sign)
                     part = conditional_smc(data, stages, s.n_particles, self.rng,
                                            reference=reference[j], pool=pool,
                                            selection=s.selection,
@@ -552,7 +554,8 @@ class OnlineLearner:
         return int((tree.left[made].min() - 1) // 2) if made.size else None
 
     def _set_ranking(self, data: TreeData, points: Memory, j: int,
-                     rank_offset: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+                     rank_offset: Callable[[np.ndarray], np.ndarray] | None = None,
+                     rank_sign: bool = False) -> None:
         """Per-sample thresholds that decide whether tree ``j``'s value keeps the argmax.
 
         The other outputs are valued by their current trees (their means before any tree).
@@ -560,9 +563,23 @@ class OnlineLearner:
         the argmax of the forest's total; ``rank_offset`` (scaled feature rows to the other
         trees' summed predictions, original units) then adds the other trees' sum to targets
         and values alike, and the thresholds are moved back into this tree's units.
+
+        With ``rank_sign`` and one output, the output is a gap ``Q_0 - Q_1`` whose sign is
+        the greedy action (a dueling student's advantage tree for two actions): the
+        threshold is 0 in original units, and a sample counts against the tree when its
+        value's sign differs from the target's (a zero target, a tie that argmax gives to
+        action 0, wants a positive value).
         """
         s = self.settings
-        if self.n_outputs < 2 or s.rank_weight == 0:
+        if s.rank_weight == 0:
+            return
+        if self.n_outputs == 1 and rank_sign:
+            target = self.y_center[0] + self.y_scale[0] * points.Y[:, 0]
+            data.rank_mode = np.where(target >= 0.0, 1, -1).astype(np.int8)
+            data.rank_thr = np.full(len(target), -self.y_center[0] / self.y_scale[0])
+            data.rank_cost = s.rank_weight * data.w
+            return
+        if self.n_outputs < 2:
             return
         Y = self.y_center + self.y_scale * points.Y
         offset = np.zeros_like(Y) if rank_offset is None else rank_offset(points.XT)

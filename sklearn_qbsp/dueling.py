@@ -37,7 +37,9 @@ class DuelingQBSPRegressor(RegressorMixin, BaseEstimator):
     advantage_leaves : int, default=22
         Leaves of each advantage tree.
     rank_weight : float, default=1.0
-        Ranking term across the advantage trees (three or more actions).
+        Ranking term of the advantage trees: across them with three or more actions; with
+        two, on the gap tree's sign (a sample whose predicted gap has the wrong sign counts
+        against the tree, in proportion to its weight). 0 turns it off.
     random_state : int or None, default=None
         Seeds both regressors.
     n_particles, n_stages, min_samples_split, n_candidates, n_bins, n_sweeps, n_moves, \
@@ -142,6 +144,7 @@ prior_k, selection, reservoir_size, refresh_every, regrow_stages, max_pairs, n_t
         self._new()
         value, advantage = self._targets(Q)
         self.value_.fit(X, value, sample_weight)
+        self.advantage_._rank_sign = self.n_outputs_ == 2
         self.advantage_.fit(X, advantage, sample_weight)
         return self
 
@@ -177,6 +180,7 @@ prior_k, selection, reservoir_size, refresh_every, regrow_stages, max_pairs, n_t
                 self.value_.set_params(**stream)
                 self.advantage_.set_params(**stream)
             self.value_.partial_fit(X, value, sample_weight)
+            self.advantage_._rank_sign = self.n_outputs_ == 2
             self.advantage_.partial_fit(X, advantage, sample_weight)
         return self
 

@@ -193,6 +193,10 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     #: Set by a sum forest while it fits this tree (see ``OnlineLearner._set_ranking``): raw
     #: ``X`` to the other trees' summed predictions, ``(n_samples, n_outputs)``, original units.
     _rank_offset = None
+    #: Set by a dueling student on its advantage tree for two actions, for each batch (see
+    #: ``OnlineLearner._set_ranking``): the single output is the gap ``Q_0 - Q_1``, whose sign
+    #: the ranking term then keeps.
+    _rank_sign = False
 
     _parameter_constraints: dict = {
         "n_particles": [Interval(Integral, 1, None, closed="left")],
@@ -398,7 +402,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         saved = rng.bit_generator.state
         stream = {name: getattr(self, name) for name in STREAM_SETTINGS}
         learner = state["_learner"].update(XT, Ys, w, refresh=refresh, rank_offset=offset,
-                                           stream=stream)
+                                           stream=stream, rank_sign=self._rank_sign)
         if not all(_finite(tree) for tree in learner.trees):
             rng.bit_generator.state = saved
             raise ValueError("This batch would make the model's leaf values non-finite (its "

@@ -211,3 +211,56 @@ def test_qbsp_distill_names_an_oracle_for_another_action_count(tmp_path, capsys)
     assert main(["distill", "CartPole-v1", "--oracle", str(path), "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and f"oracle {path} returned Q-values of shape (1, 3)" in err
+
+
+def _heavy_tailed_gap(rng, n):
+    """Two actions whose gap is a 0.2-high oblique step almost everywhere, and 50 times that,
+    varying, in a corner holding 1% of the states (the heavy tail of some DQNs' gaps)."""
+    X = rng.uniform(-1, 1, size=(n, 3))
+    base = 3 * np.sin(2 * X[:, 0]) + 2 * X[:, 1] ** 2
+    gap = 0.2 * np.tanh(5 * (X[:, 2] - 0.3 * X[:, 0]))
+    corner = (X[:, 0] > 0.8) & (X[:, 1] > 0.9)
+    gap[corner] = 10.0 * np.sin(8 * X[corner, 2])
+    return X, np.column_stack([base + gap, base])
+
+
+def test_the_sign_ranking_keeps_two_actions_greedy_action_under_a_heavy_tailed_gap():
+    rng = np.random.default_rng(1)
+    X, Q = _heavy_tailed_gap(rng, 4000)
+    X_test, Q_test = _heavy_tailed_gap(rng, 5000)
+
+    def agreement(rank_weight):
+        return np.mean([(DuelingQBSPRegressor(8, 8, rank_weight=rank_weight, random_state=s)
+                         .fit(X, Q).predict(X_test).argmax(axis=1)
+                         == Q_test.argmax(axis=1)).mean() for s in (0, 1, 2)])
+
+    # An agreement rate near 0.95 on 5,000 states has a standard error of about 0.003, so a
+    # gain of 0.02 in the mean over 3 seeds is several of them (measured: 0.952 -> 0.981).
+    assert agreement(1.0) > agreement(0.0) + 0.02
+
+
+def test_the_sign_ranking_sets_a_zero_threshold_in_original_units(monkeypatch):
+    from sklearn_qbsp._online import OnlineLearner
+
+    seen = []
+    set_ranking = OnlineLearner._set_ranking
+
+    def spy(learner, data, points, j, rank_offset=None, rank_sign=False):
+        set_ranking(learner, data, points, j, rank_offset, rank_sign)
+        if rank_sign:
+            gap = learner.y_center[0] + learner.y_scale[0] * points.Y[:, 0]
+            seen.append((gap, data.rank_mode.copy(),
+                         learner.y_center[0] + learner.y_scale[0] * data.rank_thr))
+
+    monkeypatch.setattr(OnlineLearner, "_set_ranking", spy)
+    rng = np.random.default_rng(0)
+    X, Q = _heavy_tailed_gap(rng, 500)
+    DuelingQBSPRegressor(4, 4, random_state=0).fit(X, Q)
+    assert seen, "the gap tree of a two-action student is ranked on its sign"
+    for gap, mode, thr in seen:
+        np.testing.assert_array_equal(mode, np.where(gap >= 0, 1, -1))
+        np.testing.assert_allclose(thr, 0.0, atol=1e-9)
+    # Three actions: the advantage trees rank across each other, no sign term.
+    seen.clear()
+    DuelingQBSPRegressor(4, 4, random_state=0).fit(X, np.column_stack([Q, Q[:, 1]]))
+    assert not seen

@@ -161,8 +161,8 @@ def test_sum_forest_ranks_the_total_q(monkeypatch):
         fitting.append(tree)
         return fit_tree(tree, *args)
 
-    def spy(learner, data, points, j, rank_offset=None):
-        set_ranking(learner, data, points, j, rank_offset)
+    def spy(learner, data, points, j, rank_offset=None, rank_sign=False):
+        set_ranking(learner, data, points, j, rank_offset, rank_sign)
         tree = fitting[-1]
         others = [t for t in forest.estimators_ if t is not tree and hasattr(t, "trees_")]
         offset = sum((t.predict(X) for t in others), np.zeros_like(Y))
