@@ -11,6 +11,11 @@ size is linear in the number of nodes. Given a box that contains every state the
 see, a cut whose linear form lies on one side of its threshold over the whole box is not
 encoded and its other subtree is dropped, and an action that cannot win within the box gets
 no literal at all.
+
+Affine leaves (:attr:`~sklearn_qbsp.verify.LinearTree.slope`) are encoded exactly too: the
+tree's value is a real term equal to the leaf's ``value + slope . x`` under the leaf's literal,
+so the scores are linear terms in the state and the argmax is the same comparisons, with the
+lowest-index tie rule, as for constant leaves.
 """
 
 from __future__ import annotations
@@ -95,11 +100,12 @@ class PolicyEncoder:
         self._terms = []
         self._threshold = []
         self._value = []
+        self._slope = []
         for tree in policy.trees:
-            self._terms.append([[(int(j), exact(c)) for j, c in enumerate(row) if c != 0.0]
-                                for row in tree.coef])
+            self._terms.append(_sparse(tree.coef))
             self._threshold.append([exact(t) for t in tree.threshold])
             self._value.append([exact(v) for v in tree.value])
+            self._slope.append(None if tree.slope is None else _sparse(tree.slope))
         self._weight = [[exact(w) for w in row] for row in policy.weight]
         self._offset = [exact(o) for o in policy.offset]
 
@@ -115,16 +121,55 @@ class PolicyEncoder:
             out.append(k)
         return out
 
-    def scores(self, leaves: Sequence[int]) -> list[Fraction]:
-        """Exact action scores when tree ``i`` sits in leaf ``leaves[i]``."""
-        values = [self._value[i][leaf] for i, leaf in enumerate(leaves)]
+    def _exact_value(self, i: int, leaf: int, x: Sequence[Fraction] | None) -> Fraction:
+        """Exact value of leaf ``leaf`` of tree ``i`` at the exact state ``x``."""
+        if self._slope[i] is None:
+            return self._value[i][leaf]
+        if x is None:
+            raise ValueError("a policy with affine leaves needs the state")
+        return self._value[i][leaf] + sum((c * x[j] for j, c in self._slope[i][leaf]),
+                                          Fraction(0))
+
+    def _value_term(self, i: int, leaf: int, x: Sequence[z3.ArithRef]) -> z3.ArithRef:
+        """Value of leaf ``leaf`` of tree ``i`` at the symbolic state ``x``, a linear term."""
+        value = z3_value(self._value[i][leaf])
+        return value if self._slope[i] is None else value + linear(self._slope[i][leaf], x)
+
+    def scores(self, leaves: Sequence[int], x: Sequence[Fraction] | None = None
+               ) -> list[Fraction]:
+        """Exact action scores when tree ``i`` sits in leaf ``leaves[i]``, at the exact state
+        ``x`` (needed with affine leaves only)."""
+        values = [self._exact_value(i, leaf, x) for i, leaf in enumerate(leaves)]
         return [o + sum((w * v for w, v in zip(row, values, strict=True)), Fraction(0))
                 for o, row in zip(self._offset, self._weight, strict=True)]
 
-    def action(self, leaves: Sequence[int]) -> int:
-        """Greedy action, ties to the lowest index, when the trees sit in ``leaves``."""
-        scores = self.scores(leaves)
+    def score_terms(self, leaves: Sequence[int], x: Sequence[z3.ArithRef]) -> list:
+        """The action scores as Z3 terms at the symbolic state ``x``, the trees in
+        ``leaves``."""
+        values = [self._value_term(i, leaf, x) for i, leaf in enumerate(leaves)]
+        return self._score_terms(values)
+
+    def _score_terms(self, values: list) -> list:
+        return [z3_value(o) + z3.Sum([z3_value(w) * v for w, v in zip(row, values, strict=True)
+                                      if w != 0] or [z3.RealVal(0)])
+                for o, row in zip(self._offset, self._weight, strict=True)]
+
+    @staticmethod
+    def wins(score: Sequence, a: int) -> list:
+        """The comparisons under which action ``a`` is the argmax of ``score``, ties to the
+        lowest index: strictly above every lower action, at least every higher one."""
+        return ([score[a] > score[b] for b in range(a)]
+                + [score[a] >= score[b] for b in range(a + 1, len(score))])
+
+    def action(self, leaves: Sequence[int], x: Sequence[Fraction] | None = None) -> int:
+        """Greedy action, ties to the lowest index, when the trees sit in ``leaves``, at the
+        exact state ``x`` (needed with affine leaves only)."""
+        scores = self.scores(leaves, x)
         return scores.index(max(scores))
+
+    def act(self, x: Sequence[Fraction]) -> int:
+        """Greedy action at the exact state ``x``."""
+        return self.action(self.leaves(x), x)
 
     def _side(self, tree: int, node: int, lo: np.ndarray, hi: np.ndarray) -> int:
         """-1 when every state of the box goes left at ``node``, 1 when every one goes right,
@@ -192,10 +237,11 @@ class PolicyEncoder:
         trees = [self._tree(i, x, lo, hi, tag, constraints)
                  for i in range(len(self.policy.trees))]
         n_leaves = sum(len(t) for t in trees)
-        if len(trees) == 1:
+        if len(trees) == 1 and not self.policy.affine:
             return StepEncoding(constraints, self._by_leaves(trees[0], tag, constraints),
                                 n_leaves)
-        return StepEncoding(constraints, self._by_scores(trees, tag, constraints), n_leaves)
+        return StepEncoding(constraints, self._by_scores(trees, x, lo, hi, tag, constraints),
+                            n_leaves)
 
     def _by_leaves(self, leaves: dict, tag: str, constraints: list) -> dict:
         """One tree: an action's literal is the disjunction of its leaves' literals."""
@@ -210,42 +256,57 @@ class PolicyEncoder:
             constraints.append(out[a] == z3.Or(literals))
         return out
 
-    def _by_scores(self, trees: list[dict], tag: str, constraints: list) -> dict:
-        """Several trees (or none): real tree values, linear scores, and the argmax."""
+    def _range(self, i: int, leaf: int, lo: np.ndarray, hi: np.ndarray):
+        """Exact ``(min, max)`` of leaf ``leaf``'s value over the box, None when unbounded."""
+        low = high = self._value[i][leaf]
+        for j, c in (self._slope[i][leaf] if self._slope[i] is not None else ()):
+            if not (np.isfinite(lo[j]) and np.isfinite(hi[j])):
+                return None
+            a, b = c * exact(lo[j]), c * exact(hi[j])
+            low, high = low + min(a, b), high + max(a, b)
+        return low, high
+
+    def _by_scores(self, trees: list[dict], x, lo, hi, tag: str, constraints: list) -> dict:
+        """Several trees (or none), or affine leaves: real tree values, linear scores, and
+        the argmax."""
         values, ranges = [], []
         for i, leaves in enumerate(trees):
-            leaf_values = {leaf: self._value[i][leaf] for leaf in leaves}
-            ranges.append((min(leaf_values.values()), max(leaf_values.values())))
+            leaf_ranges = [self._range(i, leaf, lo, hi) for leaf in leaves]
+            ranges.append(None if None in leaf_ranges else
+                          (min(r[0] for r in leaf_ranges), max(r[1] for r in leaf_ranges)))
+            leaf_values = {leaf: self._value_term(i, leaf, x) for leaf in leaves}
             if len(leaves) == 1:
-                values.append(z3_value(next(iter(leaf_values.values()))))
+                values.append(next(iter(leaf_values.values())))
                 continue
             v = z3.Real(f"{tag}_v{i}")
             values.append(v)
-            constraints.extend(z3.Implies(literal, v == z3_value(leaf_values[leaf]))
+            constraints.extend(z3.Implies(literal, v == leaf_values[leaf])
                                for leaf, literal in leaves.items())
             constraints.append(z3.Or(list(leaves.values())))
         n_actions = self.policy.n_actions
-        low, high = [], []
-        for o, row in zip(self._offset, self._weight, strict=True):
-            low.append(o + sum((w * (lo_v if w > 0 else hi_v)
-                                for w, (lo_v, hi_v) in zip(row, ranges, strict=True)),
-                               Fraction(0)))
-            high.append(o + sum((w * (hi_v if w > 0 else lo_v)
-                                 for w, (lo_v, hi_v) in zip(row, ranges, strict=True)),
-                                Fraction(0)))
-        possible = [a for a in range(n_actions)
-                    if not any(low[b] >= high[a] for b in range(a))
-                    and not any(low[b] > high[a] for b in range(a + 1, n_actions))]
+        possible = list(range(n_actions))
+        if None not in ranges:  # the box bounds every score: drop actions that cannot win
+            low, high = [], []
+            for o, row in zip(self._offset, self._weight, strict=True):
+                low.append(o + sum((w * (lo_v if w > 0 else hi_v)
+                                    for w, (lo_v, hi_v) in zip(row, ranges, strict=True)),
+                                   Fraction(0)))
+                high.append(o + sum((w * (hi_v if w > 0 else lo_v)
+                                     for w, (lo_v, hi_v) in zip(row, ranges, strict=True)),
+                                    Fraction(0)))
+            possible = [a for a in possible
+                        if not any(low[b] >= high[a] for b in range(a))
+                        and not any(low[b] > high[a] for b in range(a + 1, n_actions))]
         if len(possible) == 1:
             return {possible[0]: z3.BoolVal(True)}
-        score = [z3_value(o) + z3.Sum([z3_value(w) * v for w, v in zip(row, values,
-                                                                          strict=True)
-                                       if w != 0] or [z3.RealVal(0)])
-                 for o, row in zip(self._offset, self._weight, strict=True)]
+        score = self._score_terms(values)
         out = {}
         for a in possible:
             out[a] = z3.Bool(f"{tag}_a{a}")
-            wins = [score[a] > score[b] for b in range(a)]
-            wins += [score[a] >= score[b] for b in range(a + 1, n_actions)]
-            constraints.append(out[a] == z3.And(wins))
+            constraints.append(out[a] == z3.And(self.wins(score, a)))
         return out
+
+
+def _sparse(rows: np.ndarray) -> list[list[tuple[int, Fraction]]]:
+    """The nonzero ``(j, exact(c))`` of every row."""
+    return [[(int(j), exact(c)) for j, c in enumerate(row) if c != 0.0] for row in rows]

@@ -39,13 +39,23 @@ class LinearTree:
     threshold : ndarray of shape (n_nodes,)
         Cut thresholds.
     value : ndarray of shape (n_nodes,)
-        Leaf values (entries of internal nodes are ignored).
+        Leaf values, the constant part (intercept) of an affine leaf (entries of internal
+        nodes are ignored).
+    slope : ndarray of shape (n_nodes, n_features) or None, default=None
+        Affine leaves: leaf ``k``'s value at ``x`` is ``value[k] + slope[k] @ x``, original
+        feature units (rows of internal nodes are ignored). None: constant leaves.
     """
 
     left: np.ndarray
     coef: np.ndarray
     threshold: np.ndarray
     value: np.ndarray
+    slope: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.slope is not None and np.shape(self.slope) != np.shape(self.coef):
+            raise ValueError(f"slope must have the shape of coef {np.shape(self.coef)}, got "
+                             f"{np.shape(self.slope)}")
 
     @property
     def n_nodes(self) -> int:
@@ -70,12 +80,23 @@ class LinearTree:
             active = self.left[node] >= 0
         return node
 
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        """Value of the leaf reached by every row of ``X``, affine in the row when the leaves
+        are."""
+        leaf = self.apply(X)
+        if self.slope is None:
+            return self.value[leaf]
+        return self.value[leaf] + (X * self.slope[leaf]).sum(axis=1)
+
 
 @dataclass(frozen=True)
 class TreePolicy:
     """The greedy policy ``argmax_a (offset[a] + sum_k weight[a, k] * trees[k](x))``.
 
-    Ties go to the lowest action, as :func:`numpy.argmax` breaks them.
+    Ties go to the lowest action, as :func:`numpy.argmax` breaks them. ``trees[k](x)`` is the
+    value of the leaf ``x`` reaches, affine in ``x`` when the tree has a ``slope``: within one
+    combination of leaves (a *cell*) the scores are then affine and the action changes on
+    the hyperplanes where two scores are equal (:meth:`cell_scores`).
 
     Parameters
     ----------
@@ -98,6 +119,38 @@ class TreePolicy:
     def n_actions(self) -> int:
         """Number of actions."""
         return self.offset.shape[0]
+
+    @property
+    def affine(self) -> bool:
+        """Whether some tree has affine leaves (the action may change within a cell)."""
+        return any(tree.slope is not None for tree in self.trees)
+
+    def cell_scores(self, leaves) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The action scores ``S @ x + s`` when tree ``k`` sits in leaf ``leaves[k]``.
+
+        Parameters
+        ----------
+        leaves : sequence of int
+            One leaf per tree.
+
+        Returns
+        -------
+        S : ndarray of shape (n_actions, n_features)
+        s : ndarray of shape (n_actions,)
+        S_mag, s_mag : ndarray
+            The same sums of absolute values of their terms (bounds of the float rounding).
+        """
+        S = np.zeros((self.n_actions, self.n_features))
+        S_mag = np.zeros_like(S)
+        s, s_mag = self.offset.copy(), np.abs(self.offset)
+        for k, (tree, leaf) in enumerate(zip(self.trees, leaves, strict=True)):
+            w = self.weight[:, k]
+            s = s + w * tree.value[leaf]
+            s_mag = s_mag + np.abs(w) * abs(tree.value[leaf])
+            if tree.slope is not None:
+                S = S + np.outer(w, tree.slope[leaf])
+                S_mag = S_mag + np.outer(np.abs(w), np.abs(tree.slope[leaf]))
+        return S, s, S_mag, s_mag
 
     @classmethod
     def constant(cls, action: int, n_actions: int, n_features: int) -> TreePolicy:
@@ -145,7 +198,7 @@ class TreePolicy:
     def scores(self, X: np.ndarray) -> np.ndarray:
         """Action scores of every row of ``X``, shape (n_samples, n_actions)."""
         X = np.asarray(X, dtype=np.float64)
-        values = np.column_stack([tree.value[tree.apply(X)] for tree in self.trees]) \
+        values = np.column_stack([tree.predict(X) for tree in self.trees]) \
             if self.trees else np.zeros((X.shape[0], 0))
         return self.offset + values @ self.weight.T
 

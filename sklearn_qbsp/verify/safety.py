@@ -412,7 +412,7 @@ def _fill_counterexample(result: SafetyResult, model, states, encoder: PolicyEnc
     exact = [_fractions(model, x) for x in states[:t + 1]]
     raw = np.array([float(v) for v in exact[0]])
     leaves = [encoder.leaves(x) for x in exact[:t]]
-    actions = [encoder.action(leaf) for leaf in leaves]
+    actions = [encoder.action(leaf, x) for leaf, x in zip(leaves, exact[:t], strict=True)]
     sign = 1.0 if exact[t][angle_index] > 0 else -1.0
     candidates = [_interior(encoder.policy, A, B, forces, lo, hi, leaves, actions,
                             angle_index, sign * bound), raw]
@@ -434,7 +434,8 @@ def _fill_counterexample(result: SafetyResult, model, states, encoder: PolicyEnc
 def _interior(policy: TreePolicy, A, B, forces, lo, hi, leaves, actions, angle_index: int,
               signed_bound: float) -> np.ndarray | None:
     """The initial state deepest inside the cells the counterexample visits (a Chebyshev
-    centre by linear programming), or None when those cells have no interior."""
+    centre by linear programming), or None when those cells have no interior. With affine
+    leaves a cell is also cut to where its action's score is at least every other's."""
     d = policy.n_features
     M, c = np.eye(d), np.zeros(d)
     rows, rhs = [], []
@@ -448,6 +449,10 @@ def _interior(policy: TreePolicy, A, B, forces, lo, hi, leaves, actions, angle_i
                 rows.append(side * tree.coef[k] @ M)
                 rhs.append(side * (tree.threshold[k] - tree.coef[k] @ c))
                 node = k
+        if policy.affine:  # score_b - score_a <= 0 at x_t = M x_0 + c for every b
+            S, s, _, _ = policy.cell_scores(step_leaves)
+            rows.extend((S - S[a]) @ M)
+            rhs.extend(s[a] - s - (S - S[a]) @ c)
         M, c = A @ M, A @ c + B * forces[a]
     sign = np.sign(signed_bound)
     rows.append(-sign * M[angle_index])
@@ -631,7 +636,7 @@ def inductive_invariant(policy, A, B, action_forces, box, angle_index: int, boun
     if answer == z3.unknown:
         return done(InvariantResult("unknown", reason=solver.reason_unknown()))
     exact = _fractions(solver.model(), x)
-    action = encoder.action(encoder.leaves(exact))
+    action = encoder.act(exact)
     state = np.array([float(v) for v in exact])
     return done(InvariantResult("counterexample", "leaves", state,
                                 A @ state + B * forces[action], action))
