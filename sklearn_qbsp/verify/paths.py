@@ -6,8 +6,12 @@ the actions. :func:`piecewise_safety` walks the horizon level by level over *pie
 polytopes of initial states that share an action sequence. A piece at step ``t`` is cut by the
 policy's tree cuts, each a linear inequality in ``x_0`` once ``x_t`` is substituted, into the
 convex cells where the action is constant; a subtree whose reachable leaves all take the same
-action is not split, so a piece splits only where the action really changes. At every step
-each piece's ``theta_t`` is bounded over the piece.
+action is not split, so a piece splits only where the action really changes. With affine
+leaves the scores are affine within a cell, so the cell is cut further by the hyperplanes
+``score_a = score_b``: action ``a``'s part is where ``score_b <= score_a`` for every other
+``b``, kept closed as the right side of a tree cut is (its exact sides, strict against lower
+actions for the lowest-index tie rule, are recorded on the piece's path for the exact
+fallback). At every step each piece's ``theta_t`` is bounded over the piece.
 
 Every piece is kept both as inequalities and as its vertices (incremental double
 description in the initial-state space, usually four dimensions). The vertices answer every
@@ -167,7 +171,9 @@ class _Piece:
     """Initial states that share an action sequence: the polytope, ``c_t`` of
     ``x_t = M_t x_0 + c_t + r`` with the magnitude of its terms, the box ``[r_lo, r_hi]`` of
     the remainder ``r`` (zero for linear dynamics), and the actions and cuts taken (as linked
-    tuples, for the exact fallback)."""
+    tuples, for the exact fallback: ``(t, i, k, side)``, tree ``i`` went to the ``side`` (0
+    left) of node ``k`` at step ``t``, or ``(t, -1, leaves, a)``, action ``a`` won the affine
+    scores of the cell ``leaves``)."""
 
     __slots__ = ("actions", "c", "cmag", "path", "poly", "r_hi", "r_lo")
 
@@ -228,6 +234,8 @@ class PiecewiseSearch:
         self.frontier = [_Piece(_box_poly(self.lo, self.hi), np.zeros(d), np.zeros(d),
                                 None, None, np.zeros(d), np.zeros(d))]
         self._subtree: dict = {}
+        self.affine = policy.affine
+        self._score_rows: dict = {}
         self.A_exact = [[rational(a) for a in row] for row in A]
         self.B_exact = [rational(b) for b in B]
         self.forces_exact = [rational(f) for f in forces]
@@ -249,18 +257,21 @@ class PiecewiseSearch:
             self._subtree[key] = frozenset(acts)
         return self._subtree[key]
 
-    def _cells(self, piece: _Piece, rows, t: int) -> list:
-        """``(polytope, action, cuts)`` covering the piece, one per reachable cell."""
+    def _cells(self, piece: _Piece, rows, t: int, noise) -> list:
+        """``(polytope, action, cuts)`` covering the piece, one per reachable cell (and per
+        action of a cell with affine scores); ``noise`` as in :meth:`_rows`."""
         trees = self.policy.trees
         n_trees = len(trees)
 
         def descend(i, k, Q, leaves, cuts):
             if i == n_trees:
+                if self.affine:
+                    return self._argmax_cells(Q, leaves, cuts, piece, noise, t)
                 return [(Q, self.encoder.action(list(leaves)), cuts)]
             tree = trees[i]
             if tree.left[k] < 0:
                 return descend(i + 1, 0, Q, (*leaves, k), cuts)
-            if i == n_trees - 1:
+            if i == n_trees - 1 and not self.affine:
                 acts = self._subtree_actions(i, k, leaves)
                 if len(acts) == 1:
                     return [(Q, next(iter(acts)), cuts)]
@@ -278,6 +289,57 @@ class PiecewiseSearch:
             return found
 
         return descend(0, 0, piece.poly, (), piece.path)
+
+    def _argmax_cells(self, Q: _Poly, leaves: tuple, cuts, piece: _Piece, noise,
+                      t: int) -> list:
+        """``(polytope, action, cuts)`` of every action that may win over ``Q``, the trees
+        in ``leaves`` and the scores affine there: action ``a``'s polytope is ``Q`` cut by
+        ``score_b <= score_a`` for every ``b != a`` (closed; the exact, partly strict, sides
+        are the path's ``(t, -1, leaves, a)`` entry)."""
+        if leaves not in self._score_rows:
+            S, s, S_mag, s_mag = self.policy.cell_scores(leaves)
+            # Row a * n_actions + b: score_b - score_a <= 0, that is W x_t <= thr.
+            W = (S[None, :, :] - S[:, None, :]).reshape(-1, S.shape[1])
+            W_mag = (S_mag[None, :, :] + S_mag[:, None, :]).reshape(W.shape)
+            thr = (s[:, None] - s[None, :]).ravel()
+            thr_mag = (s_mag[:, None] + s_mag[None, :]).ravel()
+            self._score_rows[leaves] = (W, W_mag, thr, thr_mag, W @ self.M,
+                                        W_mag @ self.Mmag @ self.bounder.xmax)
+        G, e, slack, _ = self._rows(*self._score_rows[leaves], piece, noise)
+        n_actions = self.policy.n_actions
+        found = []
+        for a in range(n_actions):
+            R = Q
+            for b in range(n_actions):
+                j = a * n_actions + b
+                if b != a and R is not None:
+                    R = _cut(R, G[j], e[j] + slack[j], self.bounder, self.stats)
+            if R is not None:
+                found.append((R, a, (cuts, (t, -1, leaves, a))))
+        if len(found) == 1:  # the others are certified empty: one action over all of Q
+            return [(Q, found[0][1], cuts)]
+        return found
+
+    @staticmethod
+    def _rows(W, W_mag, thr, thr_mag, G, G_mag, piece: _Piece, noise):
+        """``W @ x_t <= thr`` and ``W @ x_t > thr`` as rows in ``x_0`` over the piece.
+
+        Returns ``(G, e, slack_le, slack_gt)``: every state of the piece on the first side
+        has ``G x_0 <= e + slack_le``, on the second ``-G x_0 <= -e + slack_gt``. ``G = W M_t``
+        and ``G_mag`` bound the magnitudes of ``W M_t x_0``, ``W_mag`` and ``thr_mag`` those
+        of ``W`` and ``thr`` (above ``|W|`` where ``W`` is a difference). ``noise`` is None for
+        linear dynamics, else ``(rc, rr, obs)``: the centre and radius of the remainder box
+        and the observation's rounding, over which both sides are widened.
+        """
+        e = thr - W @ piece.c
+        slack = _MARGIN * (G_mag + W_mag @ piece.cmag + thr_mag)
+        if noise is None:
+            return G, e, slack, slack
+        rc, rr, obs = noise
+        # w @ (r + eta) over the remainder box and the observation's rounding
+        wr, spread = W @ rc, W_mag @ (rr + obs)
+        slack = slack + _MARGIN * (W_mag @ np.abs(rc))
+        return G, e, slack - wr + spread, slack + wr + spread
 
     # -- one step ------------------------------------------------------------------------
     def _reach_boxes(self, xmax: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -315,7 +377,7 @@ class PiecewiseSearch:
         for tree in self.policy.trees:
             Gt = tree.coef @ self.M
             Gmag = np.abs(tree.coef) @ self.Mmag @ xmax
-            base.append((Gt, Gmag, np.abs(tree.coef)))
+            base.append((Gt, Gmag, np.abs(tree.coef), np.abs(tree.threshold)))
         if real:
             box_lo, box_hi = self._reach_boxes(xmax)
             obs = OBS_ROUNDING * np.maximum(np.abs(box_lo), np.abs(box_hi))
@@ -327,24 +389,17 @@ class PiecewiseSearch:
         q = M_next[self.angle]
         qmag = Mmag_next[self.angle] @ xmax
         new_frontier = []
+        self._score_rows.clear()  # their rows in x_0 hold for M_t only
         for n, piece in enumerate(self.frontier):
             if n % 64 == 0 and time.perf_counter() > deadline:
                 raise TimeoutError
-            rows = []
             rc = (piece.r_lo + piece.r_hi) / 2
             rr = (piece.r_hi - piece.r_lo) / 2
-            for tree, (Gt, Gmag, absw) in zip(self.policy.trees, base, strict=True):
-                wc = tree.coef @ piece.c
-                e = tree.threshold - wc
-                slack = _MARGIN * (Gmag + absw @ piece.cmag + np.abs(tree.threshold))
-                if real:
-                    # w @ (r + eta) over the remainder box and the observation's rounding
-                    wr, spread = tree.coef @ rc, absw @ (rr + obs[n])
-                    slack = slack + _MARGIN * (absw @ np.abs(rc))
-                    rows.append((Gt, e, slack - wr + spread, slack + wr + spread))
-                else:
-                    rows.append((Gt, e, slack, slack))
-            for Q, action, cuts in self._cells(piece, rows, t):
+            noise = (rc, rr, obs[n]) if real else None
+            rows = [self._rows(tree.coef, absw, tree.threshold, thr_mag, Gt, Gmag, piece, noise)
+                    for tree, (Gt, Gmag, absw, thr_mag) in zip(self.policy.trees, base,
+                                                              strict=True)]
+            for Q, action, cuts in self._cells(piece, rows, t, noise):
                 f = self.forces[action]
                 c = A @ piece.c + B * f
                 cmag = self.absA @ piece.cmag + np.abs(B) * abs(f)
@@ -408,7 +463,7 @@ class PiecewiseSearch:
         x = [Fraction(v) for v in x0]
         d = len(x)
         for step in range(1, horizon + 1):
-            a = self.encoder.action(self.encoder.leaves(x))
+            a = self.encoder.act(x)
             u = self.forces_exact[a]
             x = [sum((self.A_exact[i][j] * x[j] for j in range(d)), Fraction(0))
                  + self.B_exact[i] * u for i in range(d)]
@@ -469,6 +524,9 @@ class PiecewiseSearch:
                                        + z3_value(self.B_exact[i] * self.forces_exact[a]))
                            for i in range(d)])
         for step, i, k, side in cuts:
+            if i < 0:  # action ``side`` wins with the trees in the leaves ``k``
+                solver.add(*self.encoder.wins(self.encoder.score_terms(k, states[step]), side))
+                continue
             lhs = linear(self.encoder._terms[i][k], states[step])
             thr = z3_value(self.encoder._threshold[i][k])
             solver.add(lhs <= thr if side == 0 else lhs > thr)
