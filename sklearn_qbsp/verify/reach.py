@@ -16,8 +16,10 @@ remainder radius, ``p_t = p_0 + p_1 u + [-p_e, p_e]`` and the same for the veloc
 encloses ``cos(3 p)`` by its first-order Taylor expansion at the centre and the Lagrange bound
 ``9 / 2 (p - p_c)**2`` of the rest. The policy's cuts, tested on the float32 observation,
 restrict ``u`` to an interval per branch, so a piece splits exactly where the action may
-change, with an overlap of the remainder's width; clipping and the left wall split it the
-same way, the clipped part enclosed by a box. The part of a piece that has certainly reached
+change, with an overlap of the remainder's width; with affine leaves the action's scores are
+affine in the state within a cell, and each action keeps the part of ``u`` where its score may
+be at least every other's, found the same way; clipping and the left wall split it the same
+way, the clipped part enclosed by a box. The part of a piece that has certainly reached
 the goal is dropped. "proved" needs every piece gone within ``N`` steps; a counterexample is
 an initial position whose rollout in gymnasium (:func:`mountain_car_rollout`) does not
 terminate within ``N`` steps. Every float bound is padded outwards by ``_PAD`` times the
@@ -253,6 +255,7 @@ class _Search:
         self.trees = [(t.left.tolist(), t.coef.tolist(), t.threshold.tolist())
                       for t in self.policy.trees]
         self._actions: dict[tuple, int] = {}
+        self._scores: dict[tuple, tuple] = {}
 
     # -- the policy --------------------------------------------------------------------
     def cells(self, f: _Form) -> list[tuple[int, float, float]]:
@@ -267,8 +270,39 @@ class _Search:
         gens = f.gens
         found: dict[int, list[tuple[float, float]]] = {}
 
+        def form(w0, w1, m0, m1, thr_mag):
+            """``alpha + beta u + [-gamma, gamma]`` encloses ``w0 p + w1 v`` on the piece's
+            observations; ``m0, m1, thr_mag`` bound the magnitudes of the terms."""
+            alpha = w0 * f.p0 + w1 * f.v0
+            beta = w0 * f.p1 + w1 * f.v1
+            gamma = (sum(abs(w0 * gp + w1 * gv) for gp, gv in gens) + m0 * ep + m1 * ev
+                     + _PAD * (m0 * pmag + m1 * vmag + thr_mag))
+            return alpha, beta, gamma
+
+        def argmax(lo, hi, leaves):
+            """Where each action may win the cell's affine scores: ``score_a > score_b``
+            may hold for every lower ``b`` and ``score_a >= score_b`` for every higher one
+            (the strict side kept as a cut's right side is)."""
+            if leaves not in self._scores:
+                self._scores[leaves] = self.policy.cell_scores(leaves)
+            S, s, S_mag, s_mag = self._scores[leaves]
+            for a in range(S.shape[0]):
+                part = (lo, hi)
+                for b in range(S.shape[0]):
+                    if b != a and part is not None:
+                        # (S_a - S_b) x > s_b - s_a for b < a; (S_b - S_a) x <= s_a - s_b
+                        sign = 1.0 if b < a else -1.0
+                        w, m = sign * (S[a] - S[b]), S_mag[a] + S_mag[b]
+                        enclosure = form(w[0], w[1], m[0], m[1], s_mag[a] + s_mag[b])
+                        part = _interval(*enclosure, *part, b > a, sign * (s[b] - s[a]))
+                if part is not None:
+                    found.setdefault(a, []).append(part)
+
         def descend(i, k, lo, hi, leaves):
             if i == len(self.trees):
+                if self.policy.affine:
+                    argmax(lo, hi, leaves)
+                    return
                 if leaves not in self._actions:
                     self._actions[leaves] = self.encoder.action(list(leaves))
                 found.setdefault(self._actions[leaves], []).append((lo, hi))
@@ -278,10 +312,7 @@ class _Search:
                 descend(i + 1, 0, lo, hi, (*leaves, k))
                 return
             w0, w1 = coef[k]
-            alpha = w0 * f.p0 + w1 * f.v0
-            beta = w0 * f.p1 + w1 * f.v1
-            gamma = (sum(abs(w0 * gp + w1 * gv) for gp, gv in gens) + abs(w0) * ep
-                     + abs(w1) * ev + _PAD * (abs(w0) * pmag + abs(w1) * vmag + abs(thr[k])))
+            alpha, beta, gamma = form(w0, w1, abs(w0), abs(w1), abs(thr[k]))
             part = _interval(alpha, beta, gamma, lo, hi, True, thr[k])
             if part is not None:
                 descend(i, left[k], *part, leaves)
