@@ -3,7 +3,9 @@
 Needs the ``verify`` extra (``pip install sklearn-qbsp[verify]``: z3-solver). A fitted Q-BSP
 tree, forest or dueling model, or a scikit-learn decision tree, becomes a :class:`TreePolicy`
 (:func:`as_policy`) whose cuts are linear inequalities and whose action is the argmax of its
-action scores, ties to the lowest action as :func:`numpy.argmax` breaks them.
+action scores, ties to the lowest action as :func:`numpy.argmax` breaks them. Leaves may be
+constant or affine in the state (:attr:`LinearTree.slope`); every method below decides the
+same exact question for both.
 :func:`bounded_safety` proves a bound on one coordinate of the linear closed loop
 ``x' = A x + B u`` up to a horizon, or finds a replayable counterexample: by default over the
 loop's affine pieces (:mod:`sklearn_qbsp.verify.paths`), or by one Z3 encoding

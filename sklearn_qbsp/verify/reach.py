@@ -256,6 +256,7 @@ class _Search:
                       for t in self.policy.trees]
         self._actions: dict[tuple, int] = {}
         self._scores: dict[tuple, tuple] = {}
+        self.affine = self.policy.affine
 
     # -- the policy --------------------------------------------------------------------
     def cells(self, f: _Form) -> list[tuple[int, float, float]]:
@@ -300,7 +301,7 @@ class _Search:
 
         def descend(i, k, lo, hi, leaves):
             if i == len(self.trees):
-                if self.policy.affine:
+                if self.affine:
                     argmax(lo, hi, leaves)
                     return
                 if leaves not in self._actions:
