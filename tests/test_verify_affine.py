@@ -21,6 +21,7 @@ from sklearn_qbsp.verify import (  # noqa: E402
     mountain_car_rollout,
     simulate,
 )
+from sklearn_qbsp.verify.encode import z3_value  # noqa: E402
 from sklearn_qbsp.verify.paths import PiecewiseSearch, _unlink  # noqa: E402
 
 INIT = np.array([[-0.05, 0.05]] * 4)
@@ -85,6 +86,24 @@ def test_affine_scores_act_as_their_argmax():
     encoder = PolicyEncoder(policy)
     exact = [encoder.act([Fraction(v) for v in x]) for x in X[:300]]
     np.testing.assert_array_equal(exact, actions[:300])
+    # On the tie gain @ x = 0 the lowest action wins, in floats, in rationals and in Z3.
+    switch = _affine_switches(GAIN)["one tree"]
+    encoder = PolicyEncoder(switch)
+    x = [z3.Real(f"x{i}") for i in range(4)]
+    step = encoder.encode(x, np.full(4, -1.0), np.full(4, 1.0), "t")
+    for tie, above in (((0.0, 0.0, 0.25, -1.0), (0.0, 0.0, 0.25, -0.96875)),
+                       ((0.5, -0.5, 0.0, 0.0), (0.5, -0.5, 2.0 ** -20, 0.0))):
+        for state, action in ((tie, 0), (above, 1)):
+            assert switch.act(np.array([state]))[0] == action
+            assert encoder.act([Fraction(v) for v in state]) == action
+            solver = z3.Solver()
+            solver.add(*step.constraints,
+                       *[xi == z3_value(v) for xi, v in zip(x, state, strict=True)])
+            assert solver.check() == z3.sat
+            model = solver.model()
+            taken = [a for a, literal in step.actions.items()
+                     if z3.is_true(model.eval(literal, model_completion=True))]
+            assert taken == [action]
     with pytest.raises(ValueError, match="shape of coef"):
         LinearTree(np.array([-1]), np.zeros((1, 4)), np.zeros(1), np.zeros(1), np.zeros((1, 3)))
 
@@ -188,6 +207,29 @@ def test_pieces_agree_with_smt_on_affine_policies(seed, bound, horizon):
     if fast.status == "counterexample":
         assert fast.replayed and smt.replayed
         assert fast.violation_step == smt.violation_step
+
+
+@pytest.mark.parametrize("seed, bound, expected",
+                         [(2, 0.1, "proved"), (2, 0.056, "counterexample"), (4, 0.056, "proved")])
+def test_three_affine_scores_agree_with_smt(seed, bound, expected):
+    """Three actions (forces -10, 0, 10): a cell splits into three parts by the tie rule."""
+    A, B, _ = cartpole_linear()
+    forces = np.array([-10.0, 0.0, 10.0])
+    base = _random_policy(seed, n_trees=1 + seed % 2)
+    rng = np.random.default_rng(50 + seed)
+    weight = np.vstack((-base.weight[1], rng.normal(scale=0.3, size=base.weight.shape[1]),
+                        base.weight[1]))
+    policy = TreePolicy(base.trees, weight, np.array([0.0, 0.002, 0.0]), 4)
+    taken = np.bincount(policy.act(np.random.default_rng(0).uniform(-0.1, 0.1, (2000, 4))),
+                        minlength=3)
+    assert taken.min() > 10  # every action wins somewhere
+    fast = bounded_safety(policy, A, B, forces, INIT, 2, bound, 5, timeout=60)
+    smt = bounded_safety(policy, A, B, forces, INIT, 2, bound, 5, timeout=60, method="smt")
+    assert fast.status == smt.status == expected
+    assert fast.proved_horizon == smt.proved_horizon
+    _check_linear(policy, fast, A, B, forces, bound, 5, np.random.default_rng(seed))
+    if expected == "counterexample":
+        assert fast.violation_step == smt.violation_step and smt.replayed
 
 
 @pytest.mark.parametrize("seed", [1, 4])
