@@ -138,7 +138,8 @@ class TreePolicy:
         S : ndarray of shape (n_actions, n_features)
         s : ndarray of shape (n_actions,)
         S_mag, s_mag : ndarray
-            The same sums of absolute values of their terms (bounds of the float rounding).
+            ``S`` and ``s`` summed with every term's absolute value: their float rounding is
+            bounded relative to these.
         """
         S = np.zeros((self.n_actions, self.n_features))
         S_mag = np.zeros_like(S)
