@@ -41,6 +41,7 @@ from ._tree import FlatTree, Particle, TreeData, presort
 from .kernels import online as K
 from .kernels._arrays import DenseTree, PackedTree, Points
 from .kernels.cut import route
+from .kernels.linear import node_linear_stats, regressors
 from .kernels.polygon import clipped
 from .kernels.stats import leaf_sse
 
@@ -85,6 +86,7 @@ class Settings:
     n_threads: int | None
     regrow_stages: int
     prior_k: float
+    leaf_model: str = "constant"
 
 
 @dataclass
@@ -190,14 +192,18 @@ def extend_tree(tree: FlatTree, exact: np.ndarray, inserted: np.ndarray, XT, y, 
     ``exact`` flags the nodes whose statistics are exact sums over the stream, ``inserted``
     the parents that extension made; the flags of the extended tree are returned with it. A
     new leaf holds only its new point and a new parent holds what its old child held, so
-    both inherit exactness.
+    both inherit exactness. Linear leaf statistics, when the tree has them, are exact in the
+    same way (:func:`_with_batch_linear`).
     """
+    batch = (XT, y, w, np.column_stack((pair_i, pair_j)))
     stats = tree.stats.copy()
     absorbed = np.empty(XT.shape[1], dtype=bool)
     K.absorb_interior(Points(XT, pair_i, pair_j, y, w),
                       PackedTree(tree.left, tree.pair, tree.cut, stats, tree.supports), absorbed)
     tree = replace(tree, stats=stats)
     if absorbed.all():
+        if tree.linear:
+            tree = _with_batch_linear(tree, tree.lin_xx, tree.lin_xy, *batch)
         return tree, exact, inserted
     outside = ~absorbed
     XT, y, w = np.ascontiguousarray(XT[:, outside]), y[outside], w[outside]
@@ -225,6 +231,9 @@ def extend_tree(tree: FlatTree, exact: np.ndarray, inserted: np.ndarray, XT, y, 
         spare_nodes *= 4
     flags = np.ones(n_nodes, dtype=bool)  # new leaves hold exactly their point
     flags[:n] = exact
+    # The old node whose points each node held before the batch (-1: a new leaf, none).
+    source = np.full(n_nodes, -1, dtype=np.int64)
+    source[:n] = np.arange(n)
     made = np.zeros(n_nodes, dtype=bool)
     made[:n] = inserted
     made[n::2] = True
@@ -240,12 +249,40 @@ def extend_tree(tree: FlatTree, exact: np.ndarray, inserted: np.ndarray, XT, y, 
         while below >= n and (below - n) % 2 == 0:
             below = kept_child(below)
         flags[new_parent] = flags[below]
+        source[new_parent] = below
     if n_nodes == n:
         order = np.arange(n)
     else:
         order = _birth_order(left[:n_nodes], right[:n_nodes], times[:n_nodes, 0])
-    return (_renumbered(tree, order, left, right, pair, cut, times, stats, supports),
-            flags[order], made[order])
+    extended = _renumbered(tree, order, left, right, pair, cut, times, stats, supports)
+    if tree.linear:
+        held = source[order]
+        before_xx = np.where((held >= 0)[:, None, None], tree.lin_xx[np.maximum(held, 0)], 0.0)
+        before_xy = np.where((held >= 0)[:, None], tree.lin_xy[np.maximum(held, 0)], 0.0)
+        extended = _with_batch_linear(extended, before_xx, before_xy, *batch)
+    return extended, flags[order], made[order]
+
+
+def linear_stats(tree: FlatTree, XT: np.ndarray, y: np.ndarray, w: np.ndarray,
+                 pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Linear leaf statistics ``(lin_xx, lin_xy)`` of every node of ``tree`` on the points
+    with scaled feature rows ``XT`` (not augmented), standardised ``y`` and weights ``w``."""
+    leaf = scaled_leaves(tree, augmented(XT), pairs)
+    return node_linear_stats(tree.left, tree.right, leaf, regressors(XT.T), y, w)
+
+
+def _with_batch_linear(tree: FlatTree, before_xx: np.ndarray, before_xy: np.ndarray, XT, y, w,
+                       pairs: np.ndarray) -> FlatTree:
+    """``tree`` with linear statistics ``before`` (what each node held before the batch) plus
+    the batch's points (augmented rows ``XT``) on every node of their paths.
+
+    Extension keeps every earlier point on its node's side of an inserted cut, so routing the
+    batch through the extended tree adds each point to exactly the nodes whose exact constant
+    statistics it entered.
+    """
+    d = before_xy.shape[1] - 1
+    xx, xy = linear_stats(tree, XT[:d], y, w, pairs)
+    return replace(tree, lin_xx=before_xx + xx, lin_xy=before_xy + xy)
 
 
 def _birth_order(left, right, birth) -> np.ndarray:
@@ -295,7 +332,8 @@ def with_exact_cells(new: FlatTree, old: FlatTree,
 
     ``new`` was scored on the memory, so its statistics and polygons are the memory's; where
     it kept a cell of ``old`` (the extended tree), that cell's exact statistics and its
-    polygons, which contain every point of the stream that reached it, replace them. A
+    polygons (and linear statistics), which contain every point of the stream that reached
+    it, replace them. A
     regrown cell's polygons are its parent's, cut by the parent's cut on that cut's pair: they
     contain the stream's points in the cell too, where the memory's polygons would leave out
     all but the sampled ones. Returns the tree and its exactness flags.
@@ -308,6 +346,11 @@ def with_exact_cells(new: FlatTree, old: FlatTree,
     exact[kept] = old_exact[match[kept]]
     supports = new.supports.copy()
     supports[kept] = old.supports[match[kept]]
+    linear = {}
+    if new.linear:
+        linear = {"lin_xx": new.lin_xx.copy(), "lin_xy": new.lin_xy.copy()}
+        linear["lin_xx"][kept] = old.lin_xx[match[kept]]
+        linear["lin_xy"][kept] = old.lin_xy[match[kept]]
     parent = _parents(new.left, new.right)
     for k in np.flatnonzero(~kept):
         up = parent[k]
@@ -315,7 +358,7 @@ def with_exact_cells(new: FlatTree, old: FlatTree,
         p = new.pair[up]
         clipped(supports[up, p], new.cut[up, 0], new.cut[up, 1], new.cut[up, 2],
                 new.left[up] == k, supports[k, p])
-    return replace(new, stats=stats, supports=supports), exact
+    return replace(new, stats=stats, supports=supports, **linear), exact
 
 
 def leaf_memory(part: Particle, data: TreeData, reservoir_size: int,
@@ -517,6 +560,10 @@ class OnlineLearner:
                                            n_moves=s.n_moves)
                     reference[j] = part
                     tree = FlatTree.from_particle(part, data)
+                    if s.leaf_model == "linear":
+                        lin_xx, lin_xy = linear_stats(tree, points[j].XT, points[j].Y[:, j],
+                                                      points[j].w, self.pairs)
+                        tree = replace(tree, lin_xx=lin_xx, lin_xy=lin_xy)
                     if extended[j] is not None and not self.complete:
                         tree, self.exact[j] = with_exact_cells(tree, extended[j], exact[j])
                     else:

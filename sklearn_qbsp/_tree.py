@@ -15,6 +15,7 @@ import numpy as np
 
 from .kernels import grow as K
 from .kernels._arrays import Candidates, Points, Ranking, Settings, TreeArrays
+from .kernels.linear import linear_posterior
 from .kernels.polygon import N_DIRECTIONS
 from .kernels.polygon import vertices as polygon_vertices
 from .kernels.stats import posterior_mean, posterior_var
@@ -222,6 +223,12 @@ class FlatTree:
     ``(n, sum y, sum y^2)`` of standardised targets, and ``supports[k, p]`` node ``k``'s bounded
     hull on pair ``p`` (support values in scaled coordinates, :mod:`sklearn_qbsp.kernels.polygon`),
     an outer polygon of at most ``K`` vertices that contains the points of the node.
+
+    With ``leaf_model="linear"``, ``lin_xx[k]`` (p, p) and ``lin_xy[k]`` (p,) hold node ``k``'s
+    weighted ``sum w x x'`` and ``sum w y x`` of the regressors ``x = [1, z]``, ``z`` the
+    ``p - 1`` scaled real features (:mod:`sklearn_qbsp.kernels.linear`); ``lin_xx[k, 0, 0]``
+    and ``lin_xy[k, 0]`` equal ``stats[k, 0]`` and ``stats[k, 1]``. Both are None for constant
+    leaves.
     """
 
     left: np.ndarray
@@ -234,6 +241,8 @@ class FlatTree:
     sigma2: float
     prior_var: float
     clock: float  # time of the process the tree stands at (its last cut, or the budget)
+    lin_xx: np.ndarray | None = None
+    lin_xy: np.ndarray | None = None
 
     @classmethod
     def from_particle(cls, part: Particle, data: TreeData) -> FlatTree:
@@ -268,6 +277,18 @@ class FlatTree:
     def node_var(self) -> np.ndarray:
         """Posterior variance of every node's value, standardised units."""
         return posterior_var(self.stats[:, 0], self.sigma2, self.prior_var)
+
+    @property
+    def linear(self) -> bool:
+        """Whether the leaves are linear models (``leaf_model="linear"``)."""
+        return self.lin_xx is not None
+
+    def node_coef(self) -> tuple[np.ndarray, np.ndarray]:
+        """Posterior of every node's linear coefficients (see
+        :func:`sklearn_qbsp.kernels.linear.linear_posterior`): the mean, shape (n_nodes, p),
+        intercept first, and the square root ``root`` of the covariance, shape
+        (n_nodes, p, p); standardised target units on scaled features."""
+        return linear_posterior(self.lin_xx, self.lin_xy, self.sigma2, self.prior_var)
 
     def hull(self, node: int, pair: int) -> np.ndarray:
         """Vertices (counter-clockwise, scaled coordinates) of node ``node``'s bounded hull on

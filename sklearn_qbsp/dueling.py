@@ -16,7 +16,7 @@ from .tree import QBSPRegressor, undone_on_failure
 #: Parameters handed to both the value and the advantage regressors.
 _SHARED = ("n_particles", "n_stages", "min_samples_split", "n_candidates", "n_bins",
            "n_sweeps", "n_moves", "prior_k", "selection", "reservoir_size", "refresh_every",
-           "regrow_stages", "max_pairs", "n_threads")
+           "regrow_stages", "max_pairs", "n_threads", "leaf_model")
 
 
 class DuelingQBSPRegressor(RegressorMixin, BaseEstimator):
@@ -41,7 +41,8 @@ class DuelingQBSPRegressor(RegressorMixin, BaseEstimator):
     random_state : int or None, default=None
         Seeds both regressors.
     n_particles, n_stages, min_samples_split, n_candidates, n_bins, n_sweeps, n_moves, \
-prior_k, selection, reservoir_size, refresh_every, regrow_stages, max_pairs, n_threads
+prior_k, selection, reservoir_size, refresh_every, regrow_stages, max_pairs, n_threads, \
+leaf_model
         Passed to both :class:`QBSPRegressor` instances.
 
     Attributes
@@ -66,7 +67,7 @@ prior_k, selection, reservoir_size, refresh_every, regrow_stages, max_pairs, n_t
                  n_stages=8, min_samples_split=2, n_candidates=8, n_bins=32, n_sweeps=1,
                  n_moves=0, prior_k=2.0, selection="map", reservoir_size=128,
                  refresh_every="auto", regrow_stages=2, max_pairs="auto", n_threads=None,
-                 random_state=None):
+                 leaf_model="constant", random_state=None):
         self.value_leaves = value_leaves
         self.advantage_leaves = advantage_leaves
         self.rank_weight = rank_weight
@@ -84,6 +85,7 @@ prior_k, selection, reservoir_size, refresh_every, regrow_stages, max_pairs, n_t
         self.regrow_stages = regrow_stages
         self.max_pairs = max_pairs
         self.n_threads = n_threads
+        self.leaf_model = leaf_model
         self.random_state = random_state
 
     def __sklearn_tags__(self):

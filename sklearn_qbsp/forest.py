@@ -19,7 +19,7 @@ from .tree import QBSPRegressor, undone_on_failure
 _TREE_PARAMS = ("n_particles", "n_stages", "budget", "budget_scale", "max_leaf_nodes",
                 "min_samples_split", "rank_weight", "n_candidates", "n_bins", "n_sweeps",
                 "n_moves", "prior_k", "selection", "reservoir_size", "refresh_every",
-                "regrow_stages", "max_pairs")
+                "regrow_stages", "max_pairs", "leaf_model")
 
 
 def _unit(*parts: np.ndarray) -> np.ndarray:
@@ -77,7 +77,7 @@ class QBSPForestRegressor(RegressorMixin, BaseEstimator):
         Seeds every tree; the forest does not depend on ``n_jobs`` or the backend.
     n_particles, n_stages, budget, budget_scale, max_leaf_nodes, min_samples_split, \
 rank_weight, n_candidates, n_bins, n_sweeps, n_moves, prior_k, selection, reservoir_size, \
-refresh_every, regrow_stages, max_pairs
+refresh_every, regrow_stages, max_pairs, leaf_model
         Passed to every :class:`QBSPRegressor` (each tree draws its own pairs).
 
     Attributes
@@ -103,7 +103,8 @@ refresh_every, regrow_stages, max_pairs
                  n_particles=20, n_stages=8, budget=None, budget_scale=1.0, max_leaf_nodes=32,
                  min_samples_split=2, rank_weight=1.0, n_candidates=8, n_bins=32, n_sweeps=1,
                  n_moves=0, prior_k=2.0, selection="map", reservoir_size=128,
-                 refresh_every="auto", regrow_stages=2, max_pairs="auto", random_state=None):
+                 refresh_every="auto", regrow_stages=2, max_pairs="auto", leaf_model="constant",
+                 random_state=None):
         self.n_estimators = n_estimators
         self.combine = combine
         self.n_backfit_sweeps = n_backfit_sweeps
@@ -125,6 +126,7 @@ refresh_every, regrow_stages, max_pairs
         self.refresh_every = refresh_every
         self.regrow_stages = regrow_stages
         self.max_pairs = max_pairs
+        self.leaf_model = leaf_model
         self.random_state = random_state
 
     def __sklearn_tags__(self):

@@ -16,6 +16,7 @@ from ._online import STREAM_SETTINGS, OnlineLearner, Settings, augmented, data_p
 from ._pairs import draw_pairs
 from ._tree import FlatTree
 from .kernels.cut import route
+from .kernels.linear import regressors
 
 #: Attributes frozen at the first batch that every later batch is scaled with.
 _FROZEN = ("x_center_", "x_scale_", "y_center_", "y_scale_", "weight_unit_")
@@ -34,8 +35,12 @@ MAX_TOTAL_WEIGHT = 1e50
 
 def _finite(tree: FlatTree) -> bool:
     """Whether every statistic and leaf value of the tree, and its noise variance, is finite."""
-    return bool(np.isfinite(tree.stats).all() and np.isfinite(tree.node_mean()).all()
-                and np.isfinite(tree.node_var()).all() and np.isfinite(tree.sigma2))
+    finite = bool(np.isfinite(tree.stats).all() and np.isfinite(tree.node_mean()).all()
+                  and np.isfinite(tree.node_var()).all() and np.isfinite(tree.sigma2))
+    if finite and tree.linear:
+        finite = bool(np.isfinite(tree.lin_xx).all() and np.isfinite(tree.lin_xy).all()
+                      and all(np.isfinite(part).all() for part in tree.node_coef()))
+    return finite
 
 
 @contextmanager
@@ -154,6 +159,14 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         Threads the particles grow in (the kernels release the GIL). None uses every CPU,
         as scikit-learn's histogram gradient boosting does. The fitted model does not depend
         on it.
+    leaf_model : {"constant", "linear"}, default="constant"
+        What a leaf predicts. ``"constant"``: a Normal mean with a Normal prior. ``"linear"``:
+        a conjugate Bayesian linear regression on every scaled real feature with an
+        intercept, coefficients ``N(0, prior_var I)`` (the leaf-mean prior on standardised
+        features), known noise; its posterior mean is the prediction and its posterior
+        predictive the ``return_std``. The cuts are still chosen with the constant leaves'
+        likelihood; ``partial_fit`` keeps each leaf's ``X'WX`` and ``X'Wy`` as exactly as the
+        constant statistics (see the docs).
     random_state : int, RandomState instance or None, default=None
         Seeds every random draw, in the kernels too.
 
@@ -177,6 +190,12 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         are divided by it, so it counts as one observation; see ``fit``.
     sigma2_ : ndarray of shape (n_outputs,)
         Noise variance of each output, standardised units.
+    leaf_linear_models_ : list of (ndarray, ndarray)
+        Per output, ``(intercept, slope)`` of every node's posterior-mean model in original
+        feature and target units: ``intercept`` of shape (n_nodes,), ``slope`` of shape
+        (n_nodes, n_features_in_), so a row ``x`` reaching leaf ``k`` is predicted
+        ``intercept[k] + slope[k] @ x``. Constant leaves have zero slopes and their value as
+        intercept.
 
     Examples
     --------
@@ -215,6 +234,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
                       Interval(RealNotInt, 0, 1, closed="right"), StrOptions({"auto", "sqrt"}),
                       None],
         "n_threads": [Interval(Integral, 1, None, closed="left"), None],
+        "leaf_model": [StrOptions({"constant", "linear"})],
         "random_state": ["random_state"],
     }
 
@@ -222,7 +242,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
                  max_leaf_nodes=32, min_samples_split=2, rank_weight=1.0, n_candidates=8,
                  n_bins=32, n_sweeps=1, n_moves=0, prior_k=2.0, selection="map",
                  reservoir_size=128, refresh_every="auto", regrow_stages=2, max_pairs="auto",
-                 n_threads=None, random_state=None):
+                 n_threads=None, leaf_model="constant", random_state=None):
         self.n_particles = n_particles
         self.n_stages = n_stages
         self.budget = budget
@@ -241,6 +261,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         self.regrow_stages = regrow_stages
         self.max_pairs = max_pairs
         self.n_threads = n_threads
+        self.leaf_model = leaf_model
         self.random_state = random_state
 
     def __sklearn_tags__(self):
@@ -375,7 +396,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
             selection=self.selection,
             rank_weight=self.rank_weight, reservoir_size=self.reservoir_size,
             refresh_every=self.refresh_every, n_threads=self.n_threads, prior_k=self.prior_k,
-            regrow_stages=self.regrow_stages)
+            regrow_stages=self.regrow_stages, leaf_model=self.leaf_model)
         state["feature_pairs_"] = pairs
         state["_learner"] = OnlineLearner(
             settings, pairs, X.shape[1], state["y_center_"], state["y_scale_"], prior_var,
@@ -519,6 +540,8 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         """
         X = self._validate_for_predict(X)
         leaves = self._leaves(X)
+        if self.trees_[0].linear:
+            return self._predict_linear(X, leaves, return_std)
         mean = [(self.y_center_[j] + self.y_scale_[j] * tree.node_mean())[leaf]
                 for j, (tree, leaf) in enumerate(zip(self.trees_, leaves, strict=True))]
         if not return_std:
@@ -526,6 +549,46 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         std = [(self.y_scale_[j] * np.sqrt(tree.sigma2 + tree.node_var()))[leaf]
                for j, (tree, leaf) in enumerate(zip(self.trees_, leaves, strict=True))]
         return self._shape_output(mean), self._shape_output(std)
+
+    def _predict_linear(self, X, leaves: list[np.ndarray], return_std: bool):
+        """:meth:`predict` with linear leaves: ``x' m`` of the leaf's posterior mean ``m``,
+        and ``sqrt(sigma^2 + |root x|^2)`` (the noise plus ``x' S x``) as the std."""
+        design = regressors((X - self.x_center_) / self.x_scale_)
+        mean, std = [], []
+        for j, (tree, leaf) in enumerate(zip(self.trees_, leaves, strict=True)):
+            coef, root = tree.node_coef()
+            mean.append(self.y_center_[j]
+                        + self.y_scale_[j] * np.einsum("ij,ij->i", coef[leaf], design))
+            if return_std:
+                spread = np.einsum("ijk,ik->ij", root[leaf], design)
+                std.append(self.y_scale_[j] * np.sqrt(tree.sigma2 + (spread**2).sum(axis=1)))
+        if not return_std:
+            return self._shape_output(mean)
+        return self._shape_output(mean), self._shape_output(std)
+
+    @property
+    def leaf_linear_models_(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Per output, ``(intercept, slope)`` of every node in original units.
+
+        ``intercept`` has shape (n_nodes,) and ``slope`` (n_nodes, n_features_in_): a row
+        ``x`` reaching node ``k`` is predicted ``intercept[k] + slope[k] @ x``. The feature
+        scaling and target standardisation are undone exactly: with scaled coefficients
+        ``(b0, b)``, ``slope = y_scale * b / x_scale`` and
+        ``intercept = y_center + y_scale * b0 - slope @ x_center``. Constant leaves give their
+        value as intercept and zero slopes.
+        """
+        check_is_fitted(self)
+        models = []
+        for j, tree in enumerate(self.trees_):
+            if tree.linear:
+                coef = tree.node_coef()[0]
+            else:
+                coef = np.zeros((tree.n_nodes, self.n_features_in_ + 1))
+                coef[:, 0] = tree.node_mean()
+            slope = self.y_scale_[j] * coef[:, 1:] / self.x_scale_
+            intercept = self.y_center_[j] + self.y_scale_[j] * coef[:, 0] - slope @ self.x_center_
+            models.append((intercept, slope))
+        return models
 
     def apply(self, X):
         """Index of the leaf each sample reaches.

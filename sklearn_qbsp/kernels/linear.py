@@ -1,0 +1,141 @@
+"""Conjugate Bayesian linear leaf model (``leaf_model="linear"``).
+
+A leaf holds the weighted sufficient statistics of the regressors ``x = [1, z]`` (``z`` the
+scaled real features) and the standardised target: ``XX = sum w x x'`` of shape (p, p) and
+``Xy = sum w y x`` of shape (p,), with ``XX[0, 0] = sum w`` and ``Xy[0] = sum w y`` the
+constant leaf's ``n`` and ``s``; ``q = sum w y^2`` is the constant leaf's too. With
+``y_i | beta ~ N(x_i' beta, sigma2 / w_i)`` and ``beta ~ N(0, prior_var I)`` the posterior is
+``N(m, S)`` with precision ``P = XX / sigma2 + I / prior_var`` and ``m = S Xy / sigma2``; it is
+the constant model of :mod:`.stats` when ``p = 1``. Every solve goes through the Cholesky
+factor of ``P``, which is symmetric positive definite thanks to the prior.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def regressors(Z: np.ndarray) -> np.ndarray:
+    """The leaf model's regressors ``[1, z]`` of every point.
+
+    Parameters
+    ----------
+    Z : ndarray of shape (n, d)
+        Scaled real features, one row per point.
+
+    Returns
+    -------
+    X : ndarray of shape (n, d + 1)
+        A column of ones, then ``Z``.
+    """
+    return np.column_stack((np.ones(Z.shape[0]), Z))
+
+
+def node_linear_stats(left: np.ndarray, right: np.ndarray, leaf: np.ndarray, X: np.ndarray,
+                      y: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted ``(XX, Xy)`` of every node of a tree, from the leaf each point reaches.
+
+    Each leaf sums its points with one matrix product; an internal node is the sum of its
+    children, accumulated upwards (children come after their parent in the node order).
+
+    Parameters
+    ----------
+    left, right : ndarray of shape (n_nodes,)
+        Children of every node (-1 at a leaf); node 0 is the root.
+    leaf : ndarray of shape (n,)
+        The leaf each point reaches.
+    X : ndarray of shape (n, p)
+        Regressors of the points (:func:`regressors`).
+    y, w : ndarray of shape (n,)
+        Standardised targets and weights.
+
+    Returns
+    -------
+    xx : ndarray of shape (n_nodes, p, p)
+    xy : ndarray of shape (n_nodes, p)
+    """
+    n_nodes, p = left.shape[0], X.shape[1]
+    xx = np.zeros((n_nodes, p, p))
+    xy = np.zeros((n_nodes, p))
+    order = np.argsort(leaf, kind="stable")
+    nodes, starts = np.unique(leaf[order], return_index=True)
+    for k, idx in zip(nodes, np.split(order, starts[1:]), strict=True):
+        Xw = X[idx] * w[idx, None]
+        xx[k] = Xw.T @ X[idx]
+        xy[k] = Xw.T @ y[idx]
+    for k in range(n_nodes - 1, -1, -1):
+        if left[k] >= 0:
+            xx[k] = xx[left[k]] + xx[right[k]]
+            xy[k] = xy[left[k]] + xy[right[k]]
+    return xx, xy
+
+
+def _precision_factor(xx: np.ndarray, sigma2: float, prior_var: float) -> np.ndarray:
+    """Lower Cholesky factor ``L`` of every posterior precision ``XX / sigma2 + I / prior_var``."""
+    p = xx.shape[-1]
+    # Symmetrised: sums of outer products in a different order can differ in the last ulp.
+    precision = (xx + np.swapaxes(xx, -1, -2)) / (2.0 * sigma2) + np.eye(p) / prior_var
+    return np.linalg.cholesky(precision)
+
+
+def linear_posterior(xx: np.ndarray, xy: np.ndarray, sigma2: float,
+                     prior_var: float) -> tuple[np.ndarray, np.ndarray]:
+    """Posterior mean of every node's coefficients and a square root of their covariance.
+
+    Parameters
+    ----------
+    xx : ndarray of shape (m, p, p)
+        Weighted ``sum w x x'`` per node.
+    xy : ndarray of shape (m, p)
+        Weighted ``sum w y x`` per node.
+    sigma2 : float
+        Noise variance (standardised units).
+    prior_var : float
+        Prior variance of every coefficient.
+
+    Returns
+    -------
+    mean : ndarray of shape (m, p)
+        ``S Xy / sigma2``: intercept, then slopes on the scaled features.
+    root : ndarray of shape (m, p, p)
+        ``L^{-1}`` for the Cholesky factor ``L`` of the precision, so the covariance is
+        ``S = root' root`` and a point's predictive variance of ``x' beta`` is
+        ``|root x|^2``.
+    """
+    factor = _precision_factor(xx, sigma2, prior_var)
+    root = np.linalg.solve(factor, np.broadcast_to(np.eye(xx.shape[-1]), xx.shape))
+    half = np.einsum("mij,mj->mi", root, xy / sigma2)
+    return np.einsum("mji,mj->mi", root, half), root
+
+
+def linear_log_marginal(xx: np.ndarray, xy: np.ndarray, q: np.ndarray, sigma2: float,
+                        prior_var: float) -> np.ndarray:
+    """Log marginal likelihood of every node's targets under the linear model.
+
+    ``y ~ N(0, sigma2 W^{-1} + X V X')`` with ``V = prior_var I``, from the sufficient
+    statistics alone (matrix determinant lemma and Woodbury):
+    ``-n/2 log(2 pi sigma2) - q / (2 sigma2) + |L^{-1} b|^2 / 2 - log|V| / 2 - log|L|``
+    with ``b = Xy / sigma2`` and ``L`` the Cholesky factor of the precision. Like
+    :func:`sklearn_qbsp.kernels.stats.leaf_log_marginal`, it leaves out the ``sum log w_i / 2``
+    constant, and equals it when ``p = 1``.
+
+    Parameters
+    ----------
+    xx : ndarray of shape (m, p, p)
+    xy : ndarray of shape (m, p)
+    q : ndarray of shape (m,)
+        Weighted ``sum w y^2`` per node.
+    sigma2, prior_var : float
+        Noise variance and coefficient prior variance.
+
+    Returns
+    -------
+    log_ml : ndarray of shape (m,)
+    """
+    p = xx.shape[-1]
+    factor = _precision_factor(xx, sigma2, prior_var)
+    half = np.linalg.solve(factor, (xy / sigma2)[..., None])[..., 0]
+    log_det = np.log(np.diagonal(factor, axis1=-2, axis2=-1)).sum(axis=-1)
+    n = xx[:, 0, 0]
+    return (-0.5 * n * np.log(2.0 * np.pi * sigma2) - q / (2.0 * sigma2)
+            + 0.5 * (half * half).sum(axis=-1) - 0.5 * p * np.log(prior_var) - log_det)
