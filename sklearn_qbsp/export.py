@@ -54,15 +54,31 @@ def _node_texts(regressor: QBSPRegressor, j: int, feature_names,
     """
     tree = regressor.trees_[j]
     names = [*feature_names, "1"]
-    values = regressor.y_center_[j] + regressor.y_scale_[j] * tree.node_mean()
+    values = _leaf_equations(regressor, j, feature_names, digits)
     # The trees count weight in units of the first batch's smallest weight; print the user's.
     weights = tree.stats[:, 0] * regressor.weight_unit_
     counted = np.array_equal(weights, np.round(weights))
-    return [(f"value: {values[k]:.{digits}g}",
+    return [(f"value: {values[k]}",
              f"samples: {weights[k]:.0f}" if counted else f"weight: {weights[k]:.{digits}g}")
             if tree.left[k] < 0 else
             _format_rule(*oblique_rule(regressor, tree, k, names), digits)
             for k in range(tree.n_nodes)]
+
+
+def _leaf_equations(regressor: QBSPRegressor, j: int, feature_names,
+                    digits: int) -> list[str]:
+    """Every node's value of output tree ``j`` as printed: the posterior mean, or with linear
+    leaves the equation ``b0 + b1*x1 - b2*x2 ...`` in original units (terms whose slope is
+    exactly zero left out)."""
+    tree = regressor.trees_[j]
+    if not tree.linear:
+        values = regressor.y_center_[j] + regressor.y_scale_[j] * tree.node_mean()
+        return [f"{v:.{digits}g}" for v in values]
+    intercept, slope = regressor.leaf_linear_models_[j]
+    return [f"{b0:.{digits}g}" + "".join(
+        f" {'-' if c < 0 else '+'} {abs(c):.{digits}g}*{name}"
+        for c, name in zip(row, feature_names, strict=True) if c != 0.0)
+        for b0, row in zip(intercept, slope, strict=True)]
 
 
 def _feature_names(model, feature_names) -> list[str]:
@@ -81,7 +97,8 @@ def export_text(model, feature_names=None, output_names=None, digits: int = 4) -
     subtree, the rule of its right rows. A cut reads ``x1 + b*x2 <= t`` (or ``>=``) with
     ``|b| <= 1``, ``x1`` the feature of the larger coefficient, and a cut on one feature
     ``x1 <= t``; a term whose coefficient is exactly zero is left out. Leaves show the
-    posterior mean and the weight of their training rows: ``samples: n`` when every leaf
+    posterior mean (with ``leaf_model="linear"`` the leaf's equation in original units,
+    ``value: 1.23 + 0.5*x0 - 2.1*x3``) and the weight of their training rows: ``samples: n`` when every leaf
     of the tree holds an integer weight, ``weight: w`` otherwise.
 
     Parameters

@@ -343,14 +343,19 @@ class _Decoder:
         if cls is None:
             raise self.error(f"{where} is of unknown class {node.get('class')!r}")
         fields = self.attributes(node, "fields", depth, where)
+        defaults = {}
         if dataclasses.is_dataclass(cls):
             expected = {f.name for f in dataclasses.fields(cls)}
-            if set(fields) != expected:
+            # Fields added since an archive was written (leaf_model, the linear statistics)
+            # take their defaults: an older archive loads as the model it was.
+            defaults = {f.name: f.default for f in dataclasses.fields(cls)
+                        if f.default is not dataclasses.MISSING and f.name not in fields}
+            if set(fields) | set(defaults) != expected:
                 raise self.error(f"{where}: a {cls.__name__} has fields "
                                  f"{sorted(expected)}, not {sorted(fields)}")
         # The state is restored as saved: no constructor runs.
         obj = object.__new__(cls)
-        obj.__dict__.update(fields)
+        obj.__dict__.update({**defaults, **fields})
         return obj
 
     def generator(self, kind: str, state, where: str):
@@ -437,13 +442,20 @@ def _check_regressor(est: QBSPRegressor) -> None:
     if len(trees) != m:
         raise ValueError(f"trees_ holds {len(trees)} trees for {m} outputs")
     for tree in trees:
-        _check_tree(tree, len(pairs))
+        _check_tree(tree, len(pairs), _linear_features(est))
     learner = getattr(est, "_learner", None)
     if learner is not None:
         _check_learner(learner, est)
 
 
-def _check_tree(tree, n_pairs: int) -> None:
+def _linear_features(est: QBSPRegressor) -> int | None:
+    """The feature count of ``est``'s linear leaves, None with constant leaves."""
+    return est.n_features_in_ if est.leaf_model == "linear" else None
+
+
+def _check_tree(tree, n_pairs: int, linear_features: int | None) -> None:
+    """Check a tree's arrays; ``linear_features`` is the feature count of linear leaves, None
+    for constant leaves."""
     if type(tree) is not FlatTree:
         raise ValueError(f"a tree is a {type(tree).__name__}, not a FlatTree")
     left = _array(tree, "left", np.int64, (None,))
@@ -467,6 +479,15 @@ def _check_tree(tree, n_pairs: int) -> None:
         raise ValueError("a tree's bounded hulls (supports) are not all finite")
     for name in ("sigma2", "prior_var", "clock"):
         _need(tree, name, float)
+    if linear_features is None:
+        if tree.lin_xx is not None or tree.lin_xy is not None:
+            raise ValueError("a tree of constant leaves holds linear leaf statistics")
+        return
+    p = linear_features + 1
+    xx = _array(tree, "lin_xx", np.float64, (n, p, p))
+    xy = _array(tree, "lin_xy", np.float64, (n, p))
+    if not (np.isfinite(xx).all() and np.isfinite(xy).all()):
+        raise ValueError("a tree's linear leaf statistics are not all finite")
 
 
 def _check_learner(learner, est: QBSPRegressor) -> None:
@@ -475,6 +496,8 @@ def _check_learner(learner, est: QBSPRegressor) -> None:
     d, m = est.n_features_in_, est.n_outputs_
     if type(getattr(learner, "settings", None)) is not Settings:
         raise ValueError("the learner's settings are not a Settings")
+    if learner.settings.leaf_model != est.leaf_model:
+        raise ValueError("the learner's leaf model differs from the estimator's leaf_model")
     n_pairs = len(est.feature_pairs_)
     _array(learner, "pairs", np.int64, (n_pairs, 2))
     for name in ("pair_i", "pair_j"):
@@ -496,7 +519,7 @@ def _check_learner(learner, est: QBSPRegressor) -> None:
     for tree, flags, made in zip(trees, exact, inserted, strict=True):
         if tree is None:
             continue
-        _check_tree(tree, len(learner.pairs))
+        _check_tree(tree, len(learner.pairs), _linear_features(est))
         for value in (flags, made):
             if not isinstance(value, np.ndarray) or value.dtype != bool \
                     or value.shape != (tree.n_nodes,):

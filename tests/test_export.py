@@ -17,7 +17,10 @@ DIGITS = 4
 ROUNDING = 0.5 * 10.0 ** (1 - DIGITS)
 
 RULE = re.compile(r"(?P<lead>\S+)(?P<rest>(?: [+-] \S+\*\S+)*) (?P<op><=|>=|<|>) (?P<t>\S+)")
-LEAF = re.compile(r"value: (?P<v>\S+) \((?P<what>samples|weight): (?P<w>\S+)\)")
+#: A leaf: its value, or with linear leaves its equation ``b0 + b1*x1 - b2*x2 ...``.
+LEAF = re.compile(r"value: (?P<v>\S+)(?P<terms>(?: [+-] \S+\*\S+)*) "
+                  r"\((?P<what>samples|weight): (?P<w>\S+)\)")
+TERM = re.compile(r" ([+-]) (\S+)\*(\S+)")
 OPS = {"<=": np.less_equal, ">=": np.greater_equal, "<": np.less, ">": np.greater}
 
 
@@ -53,15 +56,20 @@ def _evaluate(lines: list[str], X: pd.DataFrame) -> tuple[np.ndarray, np.ndarray
         here = np.isnan(value) & (depth == level)
         leaf = LEAF.fullmatch(body)
         if leaf:
-            v = float(leaf["v"])
-            value[here] = v
-            bound[here] = ROUNDING * abs(v)
+            v = np.full(n, float(leaf["v"]))
+            size = np.abs(v)
+            for sign, c, name in TERM.findall(leaf["terms"]):
+                term = float(c) * (-1 if sign == "-" else 1) * X[name].to_numpy()
+                v, size = v + term, size + np.abs(term)
+            value[here] = v[here]
+            # Every printed number is rounded: the bound adds up each term's rounding.
+            bound[here] = ROUNDING * size[here]
             continue
         rule = RULE.fullmatch(body)
         assert rule, body
         terms = [(1.0, rule["lead"])] + [
             (float(c) * (-1 if s == "-" else 1), name)
-            for s, c, name in re.findall(r" ([+-]) (\S+)\*(\S+)", rule["rest"])]
+            for s, c, name in TERM.findall(rule["rest"])]
         assert all(c != 0 for c, _ in terms), body
         threshold = float(rule["t"])
         lhs = sum(c * X[name].to_numpy() for c, name in terms)
@@ -80,19 +88,20 @@ def _data(n: int, seed: int) -> tuple[pd.DataFrame, np.ndarray]:
     return pd.DataFrame(S, columns=FEATURES), Q
 
 
-def _tree():
-    return QBSPRegressor(max_leaf_nodes=8, n_particles=5, random_state=0), 2, None
+def _tree(leaf_model="constant"):
+    return (QBSPRegressor(max_leaf_nodes=8, n_particles=5, leaf_model=leaf_model,
+                          random_state=0), 2, None)
 
 
-def _forest(combine):
+def _forest(combine, leaf_model="constant"):
     return (QBSPForestRegressor(3, combine=combine, max_leaf_nodes=6, n_particles=5,
-                                random_state=0), 2, None)
+                                leaf_model=leaf_model, random_state=0), 2, None)
 
 
-def _dueling(n_actions):
+def _dueling(n_actions, leaf_model="constant"):
     # Fractional weights, as distill's Q-gap weights are: the leaves print a weight.
-    return (DuelingQBSPRegressor(6, 6, n_particles=5, random_state=0), n_actions,
-            np.random.default_rng(1).uniform(0.5, 1.5, 800))
+    return (DuelingQBSPRegressor(6, 6, n_particles=5, leaf_model=leaf_model, random_state=0),
+            n_actions, np.random.default_rng(1).uniform(0.5, 1.5, 800))
 
 
 def _combination(model, blocks) -> np.ndarray:
@@ -112,14 +121,19 @@ def _combination(model, blocks) -> np.ndarray:
     return np.tile(np.eye(model.n_outputs_), n_trees) * share
 
 
-@pytest.mark.parametrize("make", [_tree, lambda: _forest("mean"), lambda: _forest("sum"),
-                                  lambda: _dueling(2), lambda: _dueling(3)],
+@pytest.mark.parametrize("leaf_model", ["constant", "linear"])
+@pytest.mark.parametrize("make", [_tree, lambda lm: _forest("mean", lm),
+                                  lambda lm: _forest("sum", lm), lambda lm: _dueling(2, lm),
+                                  lambda lm: _dueling(3, lm)],
                          ids=["tree", "forest-mean", "forest-sum", "dueling-2", "dueling-3"])
-def test_printed_rules_reproduce_predict(make):
-    model, n_outputs, weight = make()
+def test_printed_rules_reproduce_predict(make, leaf_model):
+    model, n_outputs, weight = make(leaf_model)
     X, Q = _data(800, 0)
     model.fit(X, Q[:, :n_outputs], sample_weight=weight)
     text = export_text(model, digits=DIGITS)
+    # Linear leaves print their equation, constant leaves a number.
+    equations = [m["terms"] for m in LEAF.finditer(text)]
+    assert all(equations) if leaf_model == "linear" else not any(equations)
     # The DataFrame's column names, not x0, x1, ...
     assert "x0" not in text and "pole_angle" in text
     assert ("weight: " in text) == (weight is not None) != ("samples: " in text)

@@ -37,10 +37,18 @@ def models():
                                           random_state=np.random.RandomState(1),
                                           **FAST).fit(X, Q),
         "dueling": DuelingQBSPRegressor(4, 4, random_state=0, **FAST).fit(X, Q),
+        "tree-linear": QBSPRegressor(max_leaf_nodes=5, leaf_model="linear", random_state=0,
+                                     **FAST).fit(X, Q),
+        "forest-linear": QBSPForestRegressor(2, combine="sum", max_leaf_nodes=3,
+                                             leaf_model="linear", random_state=0,
+                                             **FAST).fit(X, Q),
+        "dueling-linear": DuelingQBSPRegressor(4, 4, leaf_model="linear", random_state=0,
+                                               **FAST).fit(X, Q),
     }
 
 
-@pytest.mark.parametrize("name", ["tree", "tree-1d", "forest-mean", "forest-sum", "dueling"])
+@pytest.mark.parametrize("name", ["tree", "tree-1d", "forest-mean", "forest-sum", "dueling",
+                                  "tree-linear", "forest-linear", "dueling-linear"])
 def test_round_trip_predicts_bit_identically_and_continues_partial_fit(models, name, tmp_path):
     model = copy.deepcopy(models[name])
     path = tmp_path / "model.npz"
@@ -190,3 +198,33 @@ def test_files_that_are_not_archives_are_refused_without_unpickling(tmp_path, co
     _write(tmp_path / "json.npz", {}, {})
     with pytest.raises(ValueError, match="does not say format"):
         persist.load(tmp_path / "json.npz")
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    (lambda m, a: a.update({_tree_key(m, "lin_xx"): a[_tree_key(m, "lin_xx")][:, :2]}),
+     "FlatTree.lin_xx is not a float64 array of shape"),
+    (lambda m, a: a[_tree_key(m, "lin_xy")].__setitem__((0, 1), np.nan),
+     "linear leaf statistics are not all finite"),
+    (lambda m, a: _set(m, ("params", "leaf_model"), "constant"),
+     "tree of constant leaves holds linear leaf statistics"),
+])
+def test_tampered_linear_leaves_give_a_clear_error(models, tmp_path, edit, message):
+    path = _tampered(models["tree-linear"], tmp_path, edit)
+    with pytest.raises(ValueError, match="is not a valid sklearn-qbsp model file") as info:
+        persist.load(path)
+    assert message in str(info.value)
+
+
+def test_archive_from_before_linear_leaves_loads_as_constant(models, tmp_path):
+    """Files written before ``leaf_model`` existed lack it and the trees' linear fields."""
+    def strip(meta, arrays):
+        del meta["params"]["leaf_model"]
+        for tree in [*meta["attributes"]["trees_"],
+                     *meta["attributes"]["_learner"]["fields"]["trees"]]:
+            del tree["fields"]["lin_xx"], tree["fields"]["lin_xy"]
+        del meta["attributes"]["_learner"]["fields"]["settings"]["fields"]["leaf_model"]
+
+    loaded = persist.load(_tampered(models["tree"], tmp_path, strip))
+    X, _ = _data(seed=1)
+    assert loaded.leaf_model == "constant"
+    assert np.array_equal(loaded.predict(X), models["tree"].predict(X))
