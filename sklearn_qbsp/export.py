@@ -98,8 +98,9 @@ def export_text(model, feature_names=None, output_names=None, digits: int = 4) -
     ``|b| <= 1``, ``x1`` the feature of the larger coefficient, and a cut on one feature
     ``x1 <= t``; a term whose coefficient is exactly zero is left out. Leaves show the
     posterior mean (with ``leaf_model="linear"`` the leaf's equation in original units,
-    ``value: 1.23 + 0.5*x0 - 2.1*x3``) and the weight of their training rows: ``samples: n`` when every leaf
-    of the tree holds an integer weight, ``weight: w`` otherwise.
+    ``value: 1.23 + 0.5*x0 - 2.1*x3``) and the weight of their training rows:
+    ``samples: n`` when every leaf of the tree holds an integer weight, ``weight: w``
+    otherwise.
 
     Parameters
     ----------
