@@ -41,7 +41,7 @@ from ._tree import FlatTree, Particle, TreeData, presort
 from .kernels import online as K
 from .kernels._arrays import DenseTree, PackedTree, Points
 from .kernels.cut import route
-from .kernels.linear import node_linear_stats, regressors
+from .kernels.linear import node_linear_stats, regressors, summed_up
 from .kernels.polygon import clipped
 from .kernels.stats import leaf_sse
 
@@ -231,9 +231,6 @@ def extend_tree(tree: FlatTree, exact: np.ndarray, inserted: np.ndarray, XT, y, 
         spare_nodes *= 4
     flags = np.ones(n_nodes, dtype=bool)  # new leaves hold exactly their point
     flags[:n] = exact
-    # The old node whose points each node held before the batch (-1: a new leaf, none).
-    source = np.full(n_nodes, -1, dtype=np.int64)
-    source[:n] = np.arange(n)
     made = np.zeros(n_nodes, dtype=bool)
     made[:n] = inserted
     made[n::2] = True
@@ -249,16 +246,20 @@ def extend_tree(tree: FlatTree, exact: np.ndarray, inserted: np.ndarray, XT, y, 
         while below >= n and (below - n) % 2 == 0:
             below = kept_child(below)
         flags[new_parent] = flags[below]
-        source[new_parent] = below
     if n_nodes == n:
         order = np.arange(n)
     else:
         order = _birth_order(left[:n_nodes], right[:n_nodes], times[:n_nodes, 0])
     extended = _renumbered(tree, order, left, right, pair, cut, times, stats, supports)
     if tree.linear:
-        held = source[order]
-        before_xx = np.where((held >= 0)[:, None, None], tree.lin_xx[np.maximum(held, 0)], 0.0)
-        before_xy = np.where((held >= 0)[:, None], tree.lin_xy[np.maximum(held, 0)], 0.0)
+        # Before the batch an old node held its statistics, a new leaf nothing and a new
+        # parent what its children held, as the kernel's insertion adds them.
+        old = order < n
+        before_xx = np.zeros((n_nodes, *tree.lin_xx.shape[1:]))
+        before_xy = np.zeros((n_nodes, tree.lin_xy.shape[1]))
+        before_xx[old] = tree.lin_xx[order[old]]
+        before_xy[old] = tree.lin_xy[order[old]]
+        summed_up(extended.left, extended.right, before_xx, before_xy, ~old)
         extended = _with_batch_linear(extended, before_xx, before_xy, *batch)
     return extended, flags[order], made[order]
 
@@ -274,11 +275,11 @@ def linear_stats(tree: FlatTree, XT: np.ndarray, y: np.ndarray, w: np.ndarray,
 def _with_batch_linear(tree: FlatTree, before_xx: np.ndarray, before_xy: np.ndarray, XT, y, w,
                        pairs: np.ndarray) -> FlatTree:
     """``tree`` with linear statistics ``before`` (what each node held before the batch) plus
-    the batch's points (augmented rows ``XT``) on every node of their paths.
+    the batch's points (augmented rows ``XT``) on every node of their paths, as the
+    extension adds them to the constant statistics.
 
-    Extension keeps every earlier point on its node's side of an inserted cut, so routing the
-    batch through the extended tree adds each point to exactly the nodes whose exact constant
-    statistics it entered.
+    Node by node, not summed from the leaves: after a refresh, a kept cell holds exact
+    statistics while its regrown children hold estimates from the memory.
     """
     d = before_xy.shape[1] - 1
     xx, xy = linear_stats(tree, XT[:d], y, w, pairs)

@@ -8,6 +8,7 @@ from sklearn_qbsp import DuelingQBSPRegressor, QBSPForestRegressor, QBSPRegresso
 @parametrize_with_checks([
     QBSPRegressor(n_particles=5, random_state=0),
     QBSPRegressor(),
+    QBSPRegressor(n_particles=5, leaf_model="linear", random_state=0),
     QBSPForestRegressor(n_estimators=3, n_particles=5, random_state=0),
     # Its later trees fit residuals of rounding noise where the first fits the check's 15
     # samples exactly; the proposal's screening ignores such noise (a leaf whose sum of

@@ -31,17 +31,16 @@ def regressors(Z: np.ndarray) -> np.ndarray:
     return np.column_stack((np.ones(Z.shape[0]), Z))
 
 
-def node_linear_stats(left: np.ndarray, right: np.ndarray, leaf: np.ndarray, X: np.ndarray,
-                      y: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted ``(XX, Xy)`` of every node of a tree, from the leaf each point reaches.
+def leaf_linear_stats(n_nodes: int, leaf: np.ndarray, X: np.ndarray, y: np.ndarray,
+                      w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted ``(XX, Xy)`` of the points in each leaf (zero at every other node).
 
-    Each leaf sums its points with one matrix product; an internal node is the sum of its
-    children, accumulated upwards (children come after their parent in the node order).
+    Each leaf sums its points with one matrix product.
 
     Parameters
     ----------
-    left, right : ndarray of shape (n_nodes,)
-        Children of every node (-1 at a leaf); node 0 is the root.
+    n_nodes : int
+        Nodes of the tree.
     leaf : ndarray of shape (n,)
         The leaf each point reaches.
     X : ndarray of shape (n, p)
@@ -54,7 +53,7 @@ def node_linear_stats(left: np.ndarray, right: np.ndarray, leaf: np.ndarray, X: 
     xx : ndarray of shape (n_nodes, p, p)
     xy : ndarray of shape (n_nodes, p)
     """
-    n_nodes, p = left.shape[0], X.shape[1]
+    p = X.shape[1]
     xx = np.zeros((n_nodes, p, p))
     xy = np.zeros((n_nodes, p))
     order = np.argsort(leaf, kind="stable")
@@ -63,10 +62,36 @@ def node_linear_stats(left: np.ndarray, right: np.ndarray, leaf: np.ndarray, X: 
         Xw = X[idx] * w[idx, None]
         xx[k] = Xw.T @ X[idx]
         xy[k] = Xw.T @ y[idx]
-    for k in range(n_nodes - 1, -1, -1):
-        if left[k] >= 0:
+    return xx, xy
+
+
+def summed_up(left: np.ndarray, right: np.ndarray, xx: np.ndarray, xy: np.ndarray,
+              which: np.ndarray | None = None) -> None:
+    """Set internal nodes' ``(XX, Xy)`` to the sum of their children's, in place.
+
+    Children come after their parent in the node order, so one backward pass suffices.
+
+    Parameters
+    ----------
+    left, right : ndarray of shape (n_nodes,)
+        Children of every node (-1 at a leaf); node 0 is the root.
+    xx : ndarray of shape (n_nodes, p, p)
+    xy : ndarray of shape (n_nodes, p)
+    which : ndarray of bool of shape (n_nodes,), default=None
+        The nodes to set (the others keep their statistics); every internal node when None.
+    """
+    for k in range(left.shape[0] - 1, -1, -1):
+        if left[k] >= 0 and (which is None or which[k]):
             xx[k] = xx[left[k]] + xx[right[k]]
             xy[k] = xy[left[k]] + xy[right[k]]
+
+
+def node_linear_stats(left: np.ndarray, right: np.ndarray, leaf: np.ndarray, X: np.ndarray,
+                      y: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted ``(XX, Xy)`` of every node of a tree, from the leaf each point reaches
+    (:func:`leaf_linear_stats`, then :func:`summed_up`); arguments as there."""
+    xx, xy = leaf_linear_stats(left.shape[0], leaf, X, y, w)
+    summed_up(left, right, xx, xy)
     return xx, xy
 
 
