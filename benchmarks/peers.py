@@ -605,6 +605,21 @@ class QBSP(Peer):
         return np.asarray(self.model_.predict(S), dtype=np.float64).reshape(len(S), -1)
 
 
+class QBSPLinear(QBSP):
+    """:class:`QBSP` with ``leaf_model="linear"``: the same student, leaf budget and stream,
+    with a Bayesian linear model in every leaf."""
+
+    name = "Q-BSP (linear leaves)"
+
+    def fit(self, S, Q):
+        if self.estimator is None:
+            from sklearn_qbsp.rl.distillation import default_student
+
+            self.estimator = default_student(Q.shape[1], self.seed).set_params(
+                leaf_model="linear")
+        return super().fit(S, Q)
+
+
 # --------------------------------------------------------------------------------------------
 # The Q-BSP student's targets
 

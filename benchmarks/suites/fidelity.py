@@ -24,7 +24,7 @@ from sklearn_qbsp.rl.distillation import fidelity as q_fidelity
 
 from .._common import Context, log, markdown_table, mean_std, summary
 from ..data import ENVS, transitions
-from ..peers import M5P, QBSP, Peer, PeerUnavailable, fidelity_peers, weka_version
+from ..peers import M5P, QBSP, Peer, PeerUnavailable, QBSPLinear, fidelity_peers, weka_version
 
 #: Sizes of a full and of a ``--quick`` run.
 FULL = {"envs": ENVS, "n_train": 30_000, "n_test": 10_000, "batch": 5000, "match_m5p": True}
@@ -100,10 +100,13 @@ def match_m5p(env_id: str, size: dict[str, Any], target: float, seed: int) -> di
 
 def train_models(env_id: str, seed: int, size: dict[str, Any], m5p_m: int | None = None,
                  include: tuple[str, ...] = ("cart", "cart_full", "m5p", "htr", "amf"),
-                 value_gap: bool = False) -> tuple[list[Peer], dict[str, str], Any]:
+                 value_gap: bool = False,
+                 linear: bool = False) -> tuple[list[Peer], dict[str, str], Any]:
     """Q-BSP and the peers trained on the transitions of ``(env_id, seed)``.
 
-    ``value_gap`` adds every peer fitted on the student's (V, gap) targets beside it.
+    ``value_gap`` adds every peer fitted on the student's (V, gap) targets beside it;
+    ``linear`` adds the student with linear leaves (:class:`benchmarks.peers.QBSPLinear`) at
+    the same leaf budget.
 
     Returns
     -------
@@ -117,6 +120,10 @@ def train_models(env_id: str, seed: int, size: dict[str, Any], m5p_m: int | None
     data = transitions(env_id, seed, size["n_train"], size["n_test"])
     qbsp = fit_qbsp(env_id, seed, size)
     models: list[Peer] = [qbsp]
+    if linear:
+        models.append(QBSPLinear(seed, size["batch"]).fit(data.S_train, data.Q_train))
+        log(f"{env_id} seed {seed}: Q-BSP (linear leaves) fitted, {models[-1].n_leaves} "
+            f"leaves, {models[-1].fit_seconds:.1f} s")
     unavailable: dict[str, str] = {}
     for peer in fidelity_peers(qbsp.n_leaves, seed, m5p_m, include, value_gap):
         start = time.perf_counter()
@@ -149,7 +156,8 @@ def run(ctx: Context) -> dict:
                 target = qbsp.n_leaves / qbsp.n_actions
                 matched[env_id] = {"seed": seed, **match_m5p(env_id, size, target, seed)}
                 m5p_m = matched[env_id]["min_instances"]
-            models, missing, data = train_models(env_id, seed, size, m5p_m, value_gap=True)
+            models, missing, data = train_models(env_id, seed, size, m5p_m, value_gap=True,
+                                                 linear=True)
             unavailable.update(missing)
             for model in models:
                 s = q_fidelity(model, data.S_test, data.Q_test)
@@ -251,8 +259,11 @@ def notes(size: dict[str, Any], ctx: Context, data: dict[str, Any]) -> str:
         "test it. Q is the oracle's Q-values of every action; MAE and RMSE are over all "
         "(state, action) pairs.",
         f"- Q-BSP: `default_student` (value and advantage trees), `partial_fit` in batches of "
-        f"{size['batch']:,}. CART @ Q-BSP leaves: one `DecisionTreeRegressor` per action with "
-        "Q-BSP's leaf count split evenly. CART (unrestricted): scikit-learn's defaults.",
+        f"{size['batch']:,}. Q-BSP (linear leaves): the same student with "
+        "`leaf_model=\"linear\"` (a Bayesian linear model on all features in every leaf; "
+        "the cuts are chosen as for constant leaves). CART @ Q-BSP leaves: one "
+        "`DecisionTreeRegressor` per action with Q-BSP's leaf count split evenly. "
+        "CART (unrestricted): scikit-learn's defaults.",
         "- M5P: Weka's M5P, one per action, Weka's defaults (pruned, smoothed model tree, "
         f"-M 4) {m}. Leaves = rules; each leaf holds a linear model, so an M5P leaf carries "
         "more than a constant Q-BSP or CART leaf. Fit time = model building inside the JVM.",

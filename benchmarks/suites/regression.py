@@ -9,7 +9,8 @@ scikit-learn (``make_friedman1``, ``make_friedman2``, ``make_friedman3``, ``make
 plus ``oblique``, a synthetic target made of oblique steps and ridges (see :func:`oblique`).
 For every seed the generated datasets are drawn anew and every dataset is split by a shuffled
 K-fold; every model is fitted on each training fold and scored on its test fold. Models:
-``QBSPRegressor`` at its default (32 leaves) and at 8 and 64 leaves, ``QBSPForestRegressor``
+``QBSPRegressor`` at its default (32 leaves), at 8 and 64 leaves and with linear leaves at
+32 (``leaf_model="linear"``), ``QBSPForestRegressor``
 (defaults), CART with each Q-BSP tree's number of leaves and unrestricted, random forest and
 extra trees (100 trees each, one job), and River's AMF (features mapped to [0, 1] with the
 training fold's range, one pass of ``learn_one``). Figures: held-out :math:`R^2` and RMSE,
@@ -98,6 +99,7 @@ MODELS = {
     "qbsp_8": "QBSPRegressor (8 leaves)",
     "qbsp": "QBSPRegressor (default, 32 leaves)",
     "qbsp_64": "QBSPRegressor (64 leaves)",
+    "qbsp_linear": "QBSPRegressor (linear leaves, 32 leaves)",
     "qbsp_forest": "QBSPForestRegressor (default, 10 trees)",
     "cart_at_qbsp_8": "CART (leaves of QBSP 8)",
     "cart_at_qbsp": "CART (leaves of QBSP 32)",
@@ -120,6 +122,9 @@ def make_model(name: str, seed: int, leaves: dict[str, int]) -> Any:
 
     if name in QBSP_LEAVES:
         return QBSPRegressor(max_leaf_nodes=QBSP_LEAVES[name], random_state=seed)
+    if name == "qbsp_linear":
+        return QBSPRegressor(max_leaf_nodes=QBSP_LEAVES["qbsp"], leaf_model="linear",
+                             random_state=seed)
     if name == "qbsp_forest":
         return QBSPForestRegressor(random_state=seed)
     if name.startswith("cart_at_"):
