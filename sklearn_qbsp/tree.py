@@ -621,7 +621,9 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
 
         A cut's decrease in weighted squared error (standardised units, summed over outputs)
         is shared between its two features in proportion to the absolute cut coefficients in
-        scaled units; the constant partner of a single feature gets nothing.
+        scaled units; the constant partner of a single feature gets nothing. With
+        ``leaf_model="linear"`` it still scores the cuts by that constant-leaf error, as the
+        sampler chose them: what the leaves' slopes explain is not counted.
         """
         check_is_fitted(self)
         importance = np.zeros(self.n_features_in_ + 1)
