@@ -9,6 +9,7 @@ import numpy as np
 
 from ..dueling import DuelingQBSPRegressor
 from .evaluate import evaluate_policy
+from .guided import History, added_capacity, as_verify_goal, guide
 from .oracle import as_oracle
 from .rollouts import N_ENVS, RolloutStream
 
@@ -86,7 +87,7 @@ def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
             weight_by_gap: bool = True, aggregate: bool = True, test_size: int = 10_000,
             eval_episodes: int = 20, max_episode_steps: int | None = None,
             keep_best: bool = True, seed: int = 0, progress: bool = True,
-            n_envs: int = N_ENVS):
+            n_envs: int = N_ENVS, verify=None):
     """Distil an oracle's Q-function into ``estimator`` by playing ``env_id``.
 
     Each iteration plays ``batch_size`` steps, labels every visited state with the oracle's
@@ -139,28 +140,56 @@ def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
         Copies of the environment the rollouts play at once (see
         :class:`~sklearn_qbsp.rl.rollouts.RolloutStream`); the batches depend on it. The
         evaluations play all their episodes at once whatever it is.
+    verify : VerifyGoal, str, dict, True or None, default=None
+        Verification-guided distillation (needs the ``verify`` extra): after the iterations,
+        prove the student's property (:data:`sklearn_qbsp.verify.PRESETS`) at the goal's
+        horizon; on a counterexample, replay it in gymnasium with the student acting, label
+        the visited states and those of the oracle's rollouts from the counterexample's
+        initial state and perturbations of it with the oracle's Q-values, ``partial_fit``
+        them (with the weight of ``VerifyGoal.weight`` batches), and verify again, until a
+        proof or the budget's end (see :class:`~sklearn_qbsp.rl.guided.VerifyGoal`, which a
+        preset name such as ``"cartpole"``, a dict of its fields or True stand for). The
+        guided phase refits the iterate the loop would return, and returns the proved
+        iterate, or with no proof the one with the best return; ``history.verification``
+        says which.
 
     Returns
     -------
     estimator : regressor
         The distilled student.
-    history : list of dict
-        One :class:`Iteration` (as a dict) per iteration.
+    history : History (a list of dict)
+        One :class:`Iteration` (as a dict) per iteration, then one per guided refit
+        (``acting="guided"``); ``history.verification`` is the
+        :class:`~sklearn_qbsp.rl.guided.GuidedResult` of a run with ``verify``, else None.
     """
     if acting not in ("dagger", "oracle", "student"):
         raise ValueError(f"acting must be 'dagger', 'oracle' or 'student', got {acting!r}")
+    # Checked before any play, so that a bad goal fails fast.
+    goal = None if verify is None else as_verify_goal(verify, env_id)
     teacher = as_oracle(env_id if oracle is None else oracle)
     train = RolloutStream(env_id, teacher, seed=seed, max_episode_steps=max_episode_steps,
                           n_envs=n_envs)
     test = RolloutStream(env_id, teacher, seed=seed + 1_000_000,
                          max_episode_steps=max_episode_steps, n_envs=n_envs).batch(test_size)
     if estimator is None:
-        student = default_student(train.n_actions, seed,
-                                  iterations * batch_size if aggregate else None)
+        # Room for the guided phase's states too, so that aggregation keeps all of them.
+        capacity = iterations * batch_size + (0 if goal is None else added_capacity(goal))
+        student = default_student(train.n_actions, seed, capacity if aggregate else None)
     else:
         student = estimator
-    history: list[dict] = []
-    best, best_key = student, None
+
+    def measure(model, it: int, mode: str, n_samples: int) -> dict:
+        scores = fidelity(model, test.S, test.Q)
+        mean_ret, std_ret = (evaluate_policy(env_id, model, n_episodes=eval_episodes,
+                                             seed=seed + 2_000_000,
+                                             max_episode_steps=max_episode_steps)
+                             if eval_episodes else (np.nan, np.nan))
+        return asdict(Iteration(it, mode, n_samples, scores["mae"], scores["rmse"],
+                                scores["agreement"], int(model.get_n_leaves()),
+                                float(mean_ret), float(std_ret)))
+
+    history = History()
+    best, best_key, best_record = student, None, None
     bar = _progress(iterations, env_id) if progress else None
     for it in range(iterations):
         mode = "oracle" if it == 0 or acting == "oracle" else acting
@@ -169,25 +198,33 @@ def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
                             beta=share)
         weights = q_gap_weights(batch.Q) if weight_by_gap else None
         student.partial_fit(batch.S, batch.Q, sample_weight=weights)
-        scores = fidelity(student, test.S, test.Q)
-        mean_ret, std_ret = (evaluate_policy(env_id, student, n_episodes=eval_episodes,
-                                             seed=seed + 2_000_000,
-                                             max_episode_steps=max_episode_steps)
-                             if eval_episodes else (np.nan, np.nan))
-        record = Iteration(it, mode, (it + 1) * batch_size, scores["mae"], scores["rmse"],
-                           scores["agreement"], int(student.get_n_leaves()), float(mean_ret),
-                           float(std_ret))
-        history.append(asdict(record))
-        key = (np.nan_to_num(mean_ret, nan=-np.inf), scores["agreement"])
+        record = measure(student, it, mode, (it + 1) * batch_size)
+        history.append(record)
+        key = (np.nan_to_num(record["mean_return"], nan=-np.inf), record["agreement"])
         if keep_best and (best_key is None or key > best_key):
-            best, best_key = copy.deepcopy(student), key
+            best, best_key, best_record = copy.deepcopy(student), key, record
         if bar is not None:
-            bar.set_postfix(ret=f"{mean_ret:.1f}", agree=f"{scores['agreement']:.3f}",
-                            leaves=record.leaves)
+            bar.set_postfix(ret=f"{record['mean_return']:.1f}",
+                            agree=f"{record['agreement']:.3f}", leaves=record["leaves"])
             bar.update()
     if bar is not None:
         bar.close()
-    return (best if keep_best else student), history
+    chosen, chosen_record = (best, best_record) if keep_best else (student, history[-1])
+    if goal is None:
+        return chosen, history
+    n_seen = chosen_record["n_samples"]
+
+    def measure_guided(model, rnd: int, n_added: int) -> dict:
+        nonlocal n_seen
+        n_seen += n_added
+        return measure(model, iterations - 1 + rnd, "guided", n_seen)
+
+    chosen, history.verification, records = guide(
+        chosen, teacher, goal, batch_size=batch_size, weight_by_gap=weight_by_gap,
+        measure=measure_guided, initial_return=chosen_record["mean_return"], seed=seed,
+        progress=progress)
+    history.extend(records)
+    return chosen, history
 
 
 def _progress(total: int, env_id: str):
