@@ -1,6 +1,6 @@
 """Reinforcement-learning tools: DQN oracles, their files, distillation into Q-BSP trees
-(verification-guided with the ``verify`` extra),
-greedy policy evaluation and the oracle's side of feature influence.
+(verification-guided with the ``verify`` extra), greedy policy evaluation and the oracle's
+side of feature influence.
 
 Needs the ``rl`` extra (``pip install sklearn-qbsp[rl]``: gymnasium and torch).
 """
