@@ -1,9 +1,10 @@
 """The qbsp command: distil a shipped DQN oracle into Q-BSP trees, then evaluate, read,
 explain and verify the saved student.
 
-Exit statuses: 0 success (for verify: proved), 1 verify found a counterexample, 2 usage or
-input error (bad option, unreadable or foreign model file, missing extra), 3 verify ran out
-of time (unknown), 70 internal error: a traceback follows, and it is a bug to report, not a
+Exit statuses: 0 success (for verify and distill --verify: proved), 1 verify found a
+counterexample (distill --verify: its rounds ran out on one), 2 usage or input error (bad
+option, unreadable or foreign model file, missing extra), 3 verify ran out of time (unknown),
+70 internal error: a traceback follows, and it is a bug to report, not a
 verdict on the model.
 """
 
@@ -79,9 +80,12 @@ def _check_student(saved: dict, path: str) -> None:
                          f"{n_states} and {n_actions}")
 
 
-def _distill(args) -> None:
+def _distill(args) -> int:
     _check_at_least(args, iterations=1, batch_size=1, eval_episodes=0, episodes=1, max_steps=1,
-                    seed=0, n_envs=1)
+                    seed=0, n_envs=1, verify_horizon=1, verify_rounds=0)
+    if not (math.isfinite(args.verify_timeout) and args.verify_timeout > 0):
+        raise UsageError(f"--verify-timeout must be a finite number > 0, got "
+                         f"{args.verify_timeout}")
     from . import persist
     from .export import export_text
     from .rl import distill
@@ -98,10 +102,18 @@ def _distill(args) -> None:
         checked_q_values(oracle(env.reset(seed=args.seed)[0][None, :]), 1,
                          int(env.action_space.n), f"oracle {source}", args.env)
     env.close()
+    goal = None
+    if args.verify:
+        from .rl.guided import as_verify_goal
+
+        with _user_input():
+            goal = as_verify_goal({"horizon": args.verify_horizon,
+                                   "max_rounds": args.verify_rounds,
+                                   "timeout": args.verify_timeout}, args.env)
     model, history = distill(args.env, oracle, iterations=args.iterations,
                              batch_size=args.batch_size, eval_episodes=args.eval_episodes,
                              max_episode_steps=args.max_steps, seed=args.seed,
-                             aggregate=args.aggregate, keep_best=args.keep_best,
+                             aggregate=args.aggregate, keep_best=args.keep_best, verify=goal,
                              **({} if args.n_envs is None else {"n_envs": args.n_envs}))
     print(f"\n{'iter':>4} {'acting':>7} {'samples':>8} {'MAE':>8} {'RMSE':>8} {'agree':>6} "
           f"{'leaves':>6} {'return':>14}")
@@ -119,12 +131,35 @@ def _distill(args) -> None:
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"{args.env}.npz"
     features, actions = env_names(args.env, model.n_features_in_, model.n_outputs_)
+    verification = history.verification
     persist.save(model, path, info={"env_id": args.env, "oracle": source,
                                     "feature_names": features, "action_names": actions,
-                                    "history": history})
+                                    "history": list(history),
+                                    **({} if verification is None
+                                       else {"verification": verification.to_dict()})})
     rules = out / f"{args.env}.rules.txt"
     rules.write_text(export_text(model, feature_names=features, output_names=actions))
     print(f"saved {path} and {rules}")
+    if verification is None:
+        return EXIT_OK
+    return _report_guided(verification)
+
+
+def _report_guided(result) -> int:
+    """Print how the guided phase ended; its exit status, as ``qbsp verify`` would give the
+    saved student."""
+    proved = [r["round"] for r in result.rounds if r["status"] == "proved"]
+    if result.status == "proved":
+        print(f"verification-guided: proved {result.dynamics} to horizon {result.horizon} in "
+              f"round {proved[0]} of {len(result.rounds) - 1} refits")
+        return EXIT_OK
+    print(f"verification-guided: budget ran out ({result.reason}); saved round "
+          f"{result.chosen_round}'s iterate, the one with the best return")
+    if result.counterexample is None:
+        return EXIT_UNKNOWN
+    state = np.array2string(result.counterexample, precision=6)
+    print(f"last counterexample: initial state {state}")
+    return EXIT_COUNTEREXAMPLE
 
 
 def _load(path: str, trust_pickle: bool) -> dict:
@@ -350,9 +385,17 @@ exit status:
   70  internal error: the traceback printed is a bug to report, not a verdict
 --invariant only adds a report; the status is that of the bounded proof."""
 
+_DISTILL_EPILOG = """\
+exit status:
+  0   saved (with --verify: and proved to the horizon)
+  1   --verify: the rounds ran out; the saved student has the counterexample printed
+  2   usage or input error: a bad option, an unknown environment, a foreign oracle
+  3   --verify: a check ran out of time (--verify-timeout) before a verdict
+  70  internal error: the traceback printed is a bug to report, not a verdict"""
+
 _TOP_EPILOG = """\
 exit status: 0 success, 2 usage or input error, 70 internal error (a traceback follows);
-verify has its own statuses (qbsp verify --help)."""
+verify and distill --verify have their own statuses (qbsp verify --help)."""
 
 
 def _check_at_least(args, **least: int) -> None:
@@ -396,8 +439,14 @@ def parser() -> argparse.ArgumentParser:
         return p
 
     d = command("distill", "distil a DQN oracle into Q-BSP trees", _distill,
+                epilog=_DISTILL_EPILOG,
                 description="Distil a DQN oracle into Q-BSP trees by playing ENV; save the "
-                "student to OUT/ENV.npz and its rules to OUT/ENV.rules.txt.")
+                "student to OUT/ENV.npz and its rules to OUT/ENV.rules.txt. With --verify, "
+                "then prove the student's property (the preset of 'qbsp verify', on the "
+                "real dynamics); on a counterexample, replay it in gymnasium, label its "
+                "states and the oracle's rollouts from its initial state with the oracle's "
+                "Q-values, refit the student on them and verify again, until a proof at "
+                "--verify-horizon or --verify-rounds refits.")
     d.add_argument("env", nargs="?", default="CartPole-v1", metavar="ENV",
                    help="gymnasium environment id")
     d.add_argument("--oracle", default=None,
@@ -419,6 +468,14 @@ def parser() -> argparse.ArgumentParser:
     d.add_argument("--keep-best", action=argparse.BooleanOptionalAction, default=True,
                    help="save the iterate with the best return; --no-keep-best saves the last")
     d.add_argument("--out", default="qbsp-output", help="directory of the saved files")
+    d.add_argument("--verify", action="store_true",
+                   help="verification-guided distillation (needs the verify extra)")
+    d.add_argument("--verify-horizon", type=int, default=None,
+                   help="with --verify: steps to prove (>= 1); none: the preset's")
+    d.add_argument("--verify-rounds", type=int, default=5,
+                   help="with --verify: refits on counterexamples at most (>= 0)")
+    d.add_argument("--verify-timeout", type=float, default=60.0,
+                   help="with --verify: seconds for each check (> 0)")
 
     e = command("evaluate", "play a saved student", _evaluate)
     _model_arguments(e)
