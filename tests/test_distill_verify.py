@@ -1,0 +1,184 @@
+"""Verification-guided distillation: distill(..., verify=...) and qbsp distill --verify."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("gymnasium")
+pytest.importorskip("z3")
+
+import sklearn_qbsp.rl
+from sklearn_qbsp import DuelingQBSPRegressor
+from sklearn_qbsp.cli import main, parser
+from sklearn_qbsp.rl import distill, evaluate_policy
+from sklearn_qbsp.rl.distillation import default_student
+from sklearn_qbsp.rl.guided import (
+    STATUSES,
+    GuidedResult,
+    History,
+    VerifyGoal,
+    as_verify_goal,
+    guide,
+)
+from sklearn_qbsp.rl.oracle import load_oracle
+from sklearn_qbsp.verify import PRESETS
+
+ENV = "CartPole-v1"
+
+
+@pytest.fixture
+def fits(monkeypatch):
+    """Every partial_fit call of a dueling student, as (X, Q, sample_weight)."""
+    calls = []
+    original = DuelingQBSPRegressor.partial_fit
+
+    def recording(self, X, y, sample_weight=None):
+        calls.append((np.array(X), np.array(y), sample_weight))
+        return original(self, X, y, sample_weight=sample_weight)
+
+    monkeypatch.setattr(DuelingQBSPRegressor, "partial_fit", recording)
+    return calls
+
+
+def _held(model) -> int:
+    """Points in the memory of both trees of a dueling student (the same in each)."""
+    held = {sum(m.n_points for m in tree._learner.memories) + tree._learner.pending.n_points
+            for tree in (model.value_, model.advantage_)}
+    assert len(held) == 1
+    return held.pop()
+
+
+def test_counterexample_states_are_added_oracle_labelled_and_weighted(fits):
+    # From [-0.15, 0.15]^4 some pole angles start past 0.1 rad, so every student has a
+    # counterexample at step 1 and the guided phase runs all its rounds.
+    oracle = load_oracle(ENV)
+    goal = {"horizon": 5, "max_rounds": 2, "timeout": 30, "perturbations": 2,
+            "options": {"init": 0.15}}
+    model, history = distill(ENV, iterations=1, batch_size=300, test_size=200,
+                             eval_episodes=2, n_envs=2, progress=False, seed=0, verify=goal)
+    result = history.verification
+    assert isinstance(history, History) and isinstance(result, GuidedResult)
+    assert result.status == "budget" and result.reason == "2 rounds"
+    assert [r["status"] for r in result.rounds] == ["counterexample"] * 3
+    assert [h["acting"] for h in history] == ["oracle", "guided", "guided"]
+    # One DAgger batch, then one fit per refit, each of exactly the states that round added.
+    assert len(fits) == 3 and len(fits[0][0]) == 300
+    for (S, Q, w), r, record in zip(fits[1:], result.rounds[:-1], history[1:], strict=True):
+        assert len(S) == r["n_added"] > 0
+        np.testing.assert_allclose(Q, oracle(S))
+        # The replay starts at the counterexample (as the float32 observation the policy sees).
+        np.testing.assert_allclose(S[0], np.float32(r["initial_state"]), rtol=0, atol=1e-7)
+        # Together as heavy as one batch of 300 states (weight=1).
+        assert w.sum() == pytest.approx(300.0)
+        assert record["n_samples"] == 300 + sum(x["n_added"] for x in result.rounds[:r["round"]
+                                                                                    + 1])
+    # Returned: the best return among the three iterates, each verified once; its memory
+    # (the default student's aggregates) holds the batch and the rounds before it.
+    chosen = result.chosen_round
+    assert _held(model) == 300 + sum(r["n_added"] for r in result.rounds[:chosen])
+    returns = [r["mean_return"] for r in result.rounds]
+    assert returns[chosen] == max(returns)
+    independent = PRESETS[ENV].run(model, 5, "cartpole", 30, init=0.15)
+    assert independent.status == "counterexample"
+
+
+def test_guided_status_agrees_with_an_independent_check():
+    """A student that always pushes right tips the pole within 10 steps; the guided phase
+    refits it on the counterexamples, and what it returns is what a fresh check says."""
+    oracle = load_oracle(ENV)
+    rng = np.random.default_rng(4)
+    X = rng.uniform(-0.1, 0.1, size=(300, 4))
+    student = default_student(2, seed=0, n_samples=5000)
+    student.partial_fit(X, np.column_stack((np.zeros(300), 1.0 + 0.1 * X[:, 0])))
+    horizon = 10
+    before = PRESETS[ENV].run(student, horizon, "cartpole", 30)
+    assert before.status == "counterexample"
+
+    def measure(model, rnd, n_added):
+        return {"mean_return": evaluate_policy(ENV, model, n_episodes=2, seed=1)[0]}
+
+    goal = as_verify_goal({"horizon": horizon, "max_rounds": 3, "timeout": 30}, ENV)
+    model, result, records = guide(student, oracle, goal, batch_size=300,
+                                   weight_by_gap=True, measure=measure, progress=False)
+    assert result.status in STATUSES and len(records) == len(result.rounds) - 1
+    # Refitted in place: the student now holds its 300 states and every round's.
+    assert _held(student) == 300 + sum(r["n_added"] for r in result.rounds) > 300
+    assert result.rounds[0]["status"] == "counterexample"
+    after = PRESETS[ENV].run(model, horizon, "cartpole", 30)
+    if result.status == "proved":
+        assert after.status == "proved" and result.rounds[-1]["status"] == "proved"
+        assert result.chosen_round == len(result.rounds) - 1
+    else:
+        assert after.status == result.rounds[result.chosen_round]["status"] != "proved"
+
+
+@pytest.mark.parametrize(("verify", "error", "message"), [
+    ("acrobot", ValueError, "no preset 'acrobot'"),
+    ("mountaincar", ValueError, "another environment"),
+    ({"horizon": 0}, ValueError, "VerifyGoal.horizon must be >= 1"),
+    ({"timeout": float("nan")}, ValueError, "VerifyGoal.timeout must be a finite number"),
+    ({"max_rounds": 1.5}, TypeError, "VerifyGoal.max_rounds must be an int"),
+    ({"dynamics": "mountaincar"}, ValueError, "dynamics of CartPole-v1 must be one of"),
+    ({"horizn": 5}, TypeError, "unknown keys ['horizn']"),
+    (3, TypeError, "verify must be a preset name, a dict, a VerifyGoal or True, got int"),
+])
+def test_bad_verify_values_are_named_before_any_play(verify, error, message):
+    with pytest.raises(error, match=message.replace("[", r"\[").replace("]", r"\]")):
+        distill(ENV, iterations=1, batch_size=10, progress=False, verify=verify)
+
+
+def test_a_goal_is_filled_in_from_the_preset():
+    assert as_verify_goal(True, ENV) == VerifyGoal(preset=ENV, horizon=10, dynamics="cartpole")
+    assert as_verify_goal("cartpole", ENV).horizon == PRESETS[ENV].horizon
+    goal = as_verify_goal(VerifyGoal(horizon=30, dynamics="linear"), ENV)
+    assert (goal.preset, goal.horizon, goal.dynamics) == (ENV, 30, "linear")
+
+
+def _fake_distill(status, seen):
+    rng = np.random.default_rng(0)
+    X = rng.uniform(-0.1, 0.1, (200, 4))
+    model = DuelingQBSPRegressor(2, 2, random_state=0).fit(X, np.column_stack((X[:, 2],
+                                                                               -X[:, 2])))
+
+    def fake(env_id, oracle, **kwargs):
+        seen.update(kwargs)
+        history = History([{"iteration": 0, "acting": "oracle", "n_samples": 1, "mae": 0.0,
+                            "rmse": 0.0, "agreement": 1.0, "leaves": 4, "mean_return": 9.0,
+                            "std_return": 0.0}])
+        if kwargs["verify"] is None:
+            return model, history
+        history.verification = GuidedResult(
+            status, ENV, "cartpole", kwargs["verify"].horizon,
+            rounds=[{"round": 0, "status": "proved" if status == "proved" else
+                     "counterexample", "proved_horizon": 3, "time": 0.1, "mean_return": 9.0,
+                     "n_added": 0, "initial_state": [0.0] * 4}],
+            counterexample=None if status == "proved" else np.zeros(4),
+            reason="" if status == "proved" else "2 rounds")
+        return model, history
+
+    return fake
+
+
+@pytest.mark.parametrize(("status", "exit_status"), [("proved", 0), ("budget", 1)])
+def test_cli_verify_flags_reach_distill(status, exit_status, monkeypatch, tmp_path, capsys):
+    seen: dict = {}
+    monkeypatch.setattr(sklearn_qbsp.rl, "distill", _fake_distill(status, seen))
+    argv = ["distill", ENV, "--verify", "--verify-horizon", "7", "--verify-rounds", "2",
+            "--episodes", "1", "--out", str(tmp_path)]
+    assert main(argv) == exit_status
+    goal = seen["verify"]
+    assert (goal.preset, goal.horizon, goal.max_rounds, goal.dynamics) == (ENV, 7, 2,
+                                                                            "cartpole")
+    out = capsys.readouterr().out
+    assert ("proved cartpole to horizon 7" if status == "proved"
+            else "last counterexample") in out
+    # Without --verify, no goal reaches distill.
+    seen.clear()
+    assert main(argv[:2] + argv[7:]) == 0 and seen["verify"] is None
+
+
+def test_cli_verify_options_are_checked_and_described(capsys):
+    assert main(["distill", ENV, "--verify", "--verify-horizon", "0"]) == 2
+    assert "--verify-horizon must be >= 1" in capsys.readouterr().err
+    text = parser()._subparsers._group_actions[0].choices["distill"].format_help()
+    assert "--verify-rounds" in text and "counterexample" in text
