@@ -470,11 +470,11 @@ def parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="qbsp-output", help="directory of the saved files")
     d.add_argument("--verify", action="store_true",
                    help="verification-guided distillation (needs the verify extra)")
-    d.add_argument("--verify-horizon", type=int, default=None,
+    d.add_argument("--verify-horizon", type=int, default=None, metavar="H",
                    help="with --verify: steps to prove (>= 1); none: the preset's")
-    d.add_argument("--verify-rounds", type=int, default=5,
+    d.add_argument("--verify-rounds", type=int, default=5, metavar="R",
                    help="with --verify: refits on counterexamples at most (>= 0)")
-    d.add_argument("--verify-timeout", type=float, default=60.0,
+    d.add_argument("--verify-timeout", type=float, default=60.0, metavar="SECONDS",
                    help="with --verify: seconds for each check (> 0)")
 
     e = command("evaluate", "play a saved student", _evaluate)
