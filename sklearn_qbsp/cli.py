@@ -148,10 +148,10 @@ def _distill(args) -> int:
 def _report_guided(result) -> int:
     """Print how the guided phase ended; its exit status, as ``qbsp verify`` would give the
     saved student."""
-    proved = [r["round"] for r in result.rounds if r["status"] == "proved"]
     if result.status == "proved":
-        print(f"verification-guided: proved {result.dynamics} to horizon {result.horizon} in "
-              f"round {proved[0]} of {len(result.rounds) - 1} refits")
+        # The loop stops at the first proof: its round is the number of refits it took.
+        print(f"verification-guided: proved on {result.dynamics} to horizon {result.horizon} "
+              f"after {result.chosen_round} refits on counterexamples")
         return EXIT_OK
     print(f"verification-guided: budget ran out ({result.reason}); saved round "
           f"{result.chosen_round}'s iterate, the one with the best return")

@@ -170,7 +170,7 @@ def test_cli_verify_flags_reach_distill(status, exit_status, monkeypatch, tmp_pa
     assert (goal.preset, goal.horizon, goal.max_rounds, goal.dynamics) == (ENV, 7, 2,
                                                                             "cartpole")
     out = capsys.readouterr().out
-    assert ("proved cartpole to horizon 7" if status == "proved"
+    assert ("proved on cartpole to horizon 7 after 0 refits" if status == "proved"
             else "last counterexample") in out
     # Without --verify, no goal reaches distill.
     seen.clear()
