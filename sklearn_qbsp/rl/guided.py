@@ -70,25 +70,26 @@ class VerifyGoal:
     options: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        for name in ("horizon", "max_rounds", "perturbations"):
+        # None is "the default" for the optional fields horizon and max_seconds.
+        for name, low in (("horizon", 1), ("max_rounds", 0), ("perturbations", 0)):
             value = getattr(self, name)
-            least = 1 if name == "horizon" else 0
             if value is None and name == "horizon":
                 continue
             if isinstance(value, bool) or not isinstance(value, int | np.integer):
                 raise TypeError(f"VerifyGoal.{name} must be an int, got {value!r}")
-            if value < least:
-                raise ValueError(f"VerifyGoal.{name} must be >= {least}, got {value}")
-        for name in ("timeout", "max_seconds", "perturbation", "weight"):
+            if value < low:
+                raise ValueError(f"VerifyGoal.{name} must be >= {low}, got {value}")
+        # (name, lowest value, whether the lowest itself is allowed)
+        for name, low, closed in (("timeout", 0, False), ("max_seconds", 0, False),
+                                  ("perturbation", 0, True), ("weight", 0, False)):
             value = getattr(self, name)
             if value is None and name == "max_seconds":
                 continue
             if isinstance(value, bool) or not isinstance(value, int | float | np.number):
                 raise TypeError(f"VerifyGoal.{name} must be a number, got {value!r}")
-            zero_ok = name == "perturbation"
-            if not (np.isfinite(value) and (value >= 0 if zero_ok else value > 0)):
+            if not (np.isfinite(value) and (value >= low if closed else value > low)):
                 raise ValueError(f"VerifyGoal.{name} must be a finite number "
-                                 f"{'>= 0' if zero_ok else '> 0'}, got {value}")
+                                 f"{'>=' if closed else '>'} {low}, got {value}")
         if not isinstance(self.options, dict):
             raise TypeError(f"VerifyGoal.options must be a dict, got {self.options!r}")
 
