@@ -282,3 +282,36 @@ def test_an_affine_energy_rule_reaches_the_goal_as_the_one_cut_rule():
     short = mountain_car_reach(affine, 60, **kwargs)
     assert short.status == "counterexample"
     assert mountain_car_rollout(affine, short.initial_state[0], 60)[2] is None
+
+
+@pytest.mark.parametrize("dueling", [True, False])
+def test_a_linear_leaf_student_is_verified_as_the_affine_policy_it_predicts(dueling):
+    # as_policy reads leaf_model="linear" models as affine leaves in original units: the
+    # policy takes the student's greedy actions, and a real-dynamics verdict on it holds (a
+    # proof in gymnasium's rollouts, a counterexample in its replay).
+    from sklearn_qbsp import DuelingQBSPRegressor, QBSPRegressor
+    from sklearn_qbsp.rl import load_oracle
+    from sklearn_qbsp.rl.rollouts import RolloutStream
+    from sklearn_qbsp.verify import as_policy, policy_greedy_actions
+
+    oracle = load_oracle("CartPole-v1")
+    batch = RolloutStream("CartPole-v1", oracle, seed=0).batch(4000)
+    student = (DuelingQBSPRegressor(8, 8, leaf_model="linear", random_state=0) if dueling
+               else QBSPRegressor(max_leaf_nodes=8, leaf_model="linear", random_state=0))
+    student.fit(batch.S, batch.Q)
+    policy = as_policy(student)
+    assert policy.affine
+    states = np.random.default_rng(1).uniform(-0.3, 0.3, size=(5000, 4))
+    np.testing.assert_array_equal(policy_greedy_actions(policy, states),
+                                  student.predict(states).argmax(axis=1))
+    A, B, forces = cartpole_linear()
+    result = bounded_safety(policy, A, B, forces, INIT, 2, 0.1, 5, timeout=60.0,
+                            dynamics="cartpole")
+    assert result.status in ("proved", "counterexample")
+    if result.status == "counterexample":
+        seen, _ = cartpole_rollout(policy, result.initial_state, result.violation_step)
+        assert np.abs(seen[:, 2]).max() > 0.1
+    else:
+        starts = np.random.default_rng(2).uniform(-0.05, 0.05, size=(200, 4))
+        for x0 in starts:
+            assert np.abs(cartpole_rollout(policy, x0, 5)[0][:, 2]).max() <= 0.1

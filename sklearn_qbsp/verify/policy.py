@@ -209,9 +209,12 @@ class TreePolicy:
 
 
 def _regressor_trees(model: QBSPRegressor) -> list[LinearTree]:
-    """One :class:`LinearTree` per output tree of a fitted regressor, in original units."""
+    """One :class:`LinearTree` per output tree of a fitted regressor, in original units
+    (with ``leaf_model="linear"``, affine leaves: ``leaf_linear_models_``)."""
     trees = []
     d = model.n_features_in_
+    linear = model.trees_[0].linear
+    models = model.leaf_linear_models_ if linear else None
     for j, tree in enumerate(model.trees_):
         feat, coef, threshold = model._routing(tree)
         internal = tree.left >= 0
@@ -219,9 +222,13 @@ def _regressor_trees(model: QBSPRegressor) -> list[LinearTree]:
         rows = np.flatnonzero(internal)
         np.add.at(dense, (rows, feat[rows, 0]), coef[rows, 0])
         np.add.at(dense, (rows, feat[rows, 1]), coef[rows, 1])
-        value = model.y_center_[j] + model.y_scale_[j] * tree.node_mean()
+        if linear:
+            value, slope = models[j]
+        else:
+            value, slope = model.y_center_[j] + model.y_scale_[j] * tree.node_mean(), None
         trees.append(LinearTree(left=tree.left.copy(), coef=dense,
-                                threshold=np.where(internal, threshold, 0.0), value=value))
+                                threshold=np.where(internal, threshold, 0.0), value=value,
+                                slope=slope))
     return trees
 
 
@@ -246,7 +253,10 @@ DecisionTreeClassifier or DecisionTreeRegressor
         coefficients and leaf values as exact numbers. A scikit-learn tree compares
         ``float32(x_j) <= threshold`` (it casts the states to float32); each threshold is
         replaced by the float64 that makes ``x_j <= threshold'`` the same test on every
-        float64 state, so the policy agrees with ``predict`` on every float64 state.
+        float64 state, so the policy agrees with ``predict`` on every float64 state. Linear
+        leaves become affine leaves in original units (``leaf_linear_models_``), equal to
+        ``predict``'s scaled-unit evaluation up to floating-point rounding, so the two can
+        differ only where two actions' scores agree to about 1e-15 of their size.
 
     Raises
     ------
