@@ -235,17 +235,21 @@ def extend_tree(tree: FlatTree, exact: np.ndarray, inserted: np.ndarray, XT, y, 
     made[:n] = inserted
     made[n::2] = True
 
-    def kept_child(node: int) -> int:
-        return left[node] if left[node] != node + 1 else right[node]
+    def is_new_parent(node: int) -> bool:
+        return node >= n and (node - n) % 2 == 0
+
+    def bottom(node: int) -> int:
+        """The old node or new leaf that ``node`` stands on, down past new parents."""
+        while is_new_parent(node):
+            # A new parent's new leaf is ``node + 1``, unless a later insertion put new
+            # parents above it too: the kept child is the branch not standing on it.
+            node = right[node] if bottom(left[node]) == node + 1 else left[node]
+        return node
 
     for new_parent in range(n, n_nodes, 2):
         # A new parent holds what the node it was inserted above held (plus exact points), so
-        # it inherits that node's flag. A later insertion above that node sits between them,
-        # so follow the kept children down past other new parents.
-        below = kept_child(new_parent)
-        while below >= n and (below - n) % 2 == 0:
-            below = kept_child(below)
-        flags[new_parent] = flags[below]
+        # it inherits the flag of the old node or new leaf (exact) it stands on.
+        flags[new_parent] = flags[bottom(new_parent)]
     if n_nodes == n:
         order = np.arange(n)
     else:

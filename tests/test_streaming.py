@@ -165,3 +165,44 @@ def test_extension_keeps_every_node_consistent():
         node[active] = tree.left[k] + (proj > tree.cut[k, 2])
     np.testing.assert_array_equal(tree.stats[:, 0], counts)
     _assert_bounds(tree.supports[0, 0], scaled)
+
+
+def test_a_new_parent_inherits_the_flag_of_the_node_it_was_inserted_above():
+    # Extension inserts a parent above a node with a new leaf for the point; a later point of
+    # the same batch can insert another parent above that new leaf. A new parent holds what
+    # the topmost old node below it held (plus new points), so it is exact iff that node is;
+    # above new leaves alone it holds new points only, and is exact.
+    from sklearn_qbsp._online import extend_tree
+
+    rng = np.random.default_rng(0)
+    X = rng.uniform(0, 1, size=(1000, 2))
+    model = QBSPRegressor(max_leaf_nodes=6, random_state=0).fit(X, X[:, 0])
+    pairs = model.feature_pairs_
+    n = model.trees_[0].n_nodes
+    above_new_leaves = 0
+    for seed in range(8):
+        new = rng.uniform(-3, 4, size=(60, 2))
+        scaled = (new - model.x_center_) / model.x_scale_
+        old_exact = rng.random(n) < 0.5
+        # The batch's targets are 0, so a new leaf (new points only) is a leaf whose sum of
+        # targets is 0; an old one holds fitted points too.
+        tree, exact, made = extend_tree(
+            model.trees_[0], old_exact, np.zeros(n, dtype=bool), np.ascontiguousarray(scaled.T),
+            np.zeros(len(new)), np.ones(len(new)), pairs[:, 0].copy(), pairs[:, 1].copy(), seed)
+        new_leaf = (tree.left < 0) & (tree.stats[:, 1] == 0.0)
+        old = ~made & ~new_leaf
+        assert old.sum() == n
+        for p in np.flatnonzero(made):
+            level, expected = [p], True
+            while level:
+                found = [k for k in level if old[k]]
+                if found:
+                    assert len(found) == 1
+                    expected = exact[found[0]]
+                    break
+                level = [c for k in level if tree.left[k] >= 0
+                         for c in (tree.left[k], tree.right[k])]
+            else:
+                above_new_leaves += 1
+            assert exact[p] == expected, (seed, p)
+    assert above_new_leaves > 0, "no parent was inserted above a new leaf: the case is untested"
