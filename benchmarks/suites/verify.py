@@ -6,7 +6,8 @@ upright equilibrium (:func:`sklearn_qbsp.verify.cartpole_linear`) and on gymnasi
 step (``bounded_safety(..., dynamics="cartpole")``: the linear step plus a rigorous bound of
 the rest, so the proof is about ``CartPoleEnv.step``), side by side. For every seed the suite
 distils the package's default CartPole student (``distill(..., iterations=6)``, 44 leaves, as
-:mod:`benchmarks.cartpole_proof` does) and fits VIPER's decision-tree policy
+:mod:`benchmarks.cartpole_proof` does), the same student with ``leaf_model="linear"`` (affine
+leaves, verified exactly as such), and fits VIPER's decision-tree policy
 (:func:`benchmarks.peers.viper`) at a small and at the student's leaf count, then proves
 horizon after horizon with one incremental :func:`~sklearn_qbsp.verify.bounded_safety` call
 limited to :data:`TIME_LIMIT` seconds per dynamics. Reported per policy and dynamics: the
@@ -36,6 +37,7 @@ import numpy as np
 from sklearn.tree import DecisionTreeClassifier
 
 from sklearn_qbsp.rl import distill
+from sklearn_qbsp.rl.distillation import default_student
 from sklearn_qbsp.rl.evaluate import evaluate_policy
 from sklearn_qbsp.verify import as_policy, bounded_safety, cartpole_linear, sampled_violation
 
@@ -125,6 +127,10 @@ def _policies(seed: int, quick: bool):
     student, _ = distill(ENV, iterations=iterations, batch_size=batch, progress=False,
                          eval_episodes=episodes, seed=seed)
     yield "QBSP (default student)", student, student.get_n_leaves()
+    linear = default_student(2, seed, iterations * batch).set_params(leaf_model="linear")
+    linear, _ = distill(ENV, estimator=linear, iterations=iterations, batch_size=batch,
+                        progress=False, eval_episodes=episodes, seed=seed)
+    yield "QBSP (linear leaves)", linear, linear.get_n_leaves()
     for leaves in ((8,) if quick else (8, student.get_n_leaves())):
         tree = viper(ENV, max_leaf_nodes=leaves, iterations=iterations, batch_size=batch,
                      eval_episodes=episodes, seed=seed)
