@@ -193,7 +193,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     leaf_linear_models_ : list of (ndarray, ndarray)
         Per output, ``(intercept, slope)`` of every node's posterior-mean model in original
         feature and target units: ``intercept`` of shape (n_nodes,), ``slope`` of shape
-        (n_nodes, n_features_in_), so a row ``x`` reaching leaf ``k`` is predicted
+        (n_nodes, ``n_features_in_``), so a row ``x`` reaching leaf ``k`` is predicted
         ``intercept[k] + slope[k] @ x``. Constant leaves have zero slopes and their value as
         intercept.
 
@@ -574,7 +574,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     def leaf_linear_models_(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """Per output, ``(intercept, slope)`` of every node in original units.
 
-        ``intercept`` has shape (n_nodes,) and ``slope`` (n_nodes, n_features_in_): a row
+        ``intercept`` has shape (n_nodes,) and ``slope`` (n_nodes, ``n_features_in_``): a row
         ``x`` reaching node ``k`` is predicted ``intercept[k] + slope[k] @ x``. The feature
         scaling and target standardisation are undone exactly: with scaled coefficients
         ``(b0, b)``, ``slope = y_scale * b / x_scale`` and
