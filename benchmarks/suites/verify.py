@@ -18,7 +18,10 @@ gymnasium's (vectorised) CartPole from the initial box to the horizon proved on 
 step, which must never break the bound.
 
 Mountain Car, the thesis' second environment: per seed, the package's default MountainCar
-student (``distill("MountainCar-v0", seed=seed)``) and VIPER at its leaf count are checked
+student (``distill("MountainCar-v0", seed=seed)``), the verification-guided one
+(``distill(..., verify=VerifyGoal(horizon=200))``: counterexamples fed back until the
+property is proved or :data:`GUIDED_ROUNDS` refits are spent) and VIPER at the default
+student's leaf count are checked
 with :func:`~sklearn_qbsp.verify.mountain_car_reach`: from every initial position of the
 environment's reset range (velocity 0) the car reaches the goal within :data:`MC_HORIZON`
 steps of gymnasium's real step, or a counterexample, replayed in gymnasium, says how many steps
@@ -36,7 +39,7 @@ from __future__ import annotations
 import numpy as np
 from sklearn.tree import DecisionTreeClassifier
 
-from sklearn_qbsp.rl import distill
+from sklearn_qbsp.rl import VerifyGoal, distill
 from sklearn_qbsp.rl.distillation import default_student
 from sklearn_qbsp.rl.evaluate import evaluate_policy
 from sklearn_qbsp.verify import as_policy, bounded_safety, cartpole_linear, sampled_violation
@@ -55,6 +58,8 @@ MAX_HORIZON = 200
 MC_ENV = "MountainCar-v0"
 #: Steps the Mountain Car reach property allows: MountainCar-v0's time limit.
 MC_HORIZON = 200
+#: Refits the verification-guided Mountain Car student may spend on counterexamples.
+GUIDED_ROUNDS = 5
 #: Real-environment rollouts that check every real-dynamics proof, to its proved horizon.
 REAL_ROLLOUTS = 100_000
 QUOTED = [
@@ -137,12 +142,19 @@ def _policies(seed: int, quick: bool):
         yield f"VIPER (max_leaf_nodes={leaves})", tree, tree.get_n_leaves()
 
 
-def _mc_policies(seed: int, quick: bool):
+def _mc_policies(seed: int, quick: bool, limit: float):
     """(name, model) of the Mountain Car policies checked for one seed."""
     iterations, batch, episodes = (2, 1000, 5) if quick else (8, 5000, 20)
     student, _ = distill(MC_ENV, iterations=iterations, batch_size=batch, progress=False,
                          eval_episodes=episodes, seed=seed)
     yield "QBSP (default student)", student
+    guided, history = distill(MC_ENV, iterations=iterations, batch_size=batch, progress=False,
+                              eval_episodes=episodes, seed=seed,
+                              verify=VerifyGoal(horizon=MC_HORIZON, timeout=limit,
+                                                max_rounds=GUIDED_ROUNDS))
+    log(f"verify Mountain Car seed {seed}: guided distill {history.verification.status} "
+        f"after {len(history.verification.rounds)} round(s)")
+    yield "QBSP (verification-guided distill)", guided
     tree = viper(MC_ENV, max_leaf_nodes=student.get_n_leaves(), iterations=iterations,
                  batch_size=batch, eval_episodes=episodes, seed=seed)
     yield f"VIPER (max_leaf_nodes={student.get_n_leaves()})", tree
@@ -280,7 +292,7 @@ def run(ctx: Context) -> dict:
             "dynamics": list(DYNAMICS),
             "property": {"init_box": INIT.tolist(), "angle_index": ANGLE, "bound": BOUND}}
     reach = [_reach(name, model, seed, limit, ctx.quick)
-             for seed in ctx.seeds for name, model in _mc_policies(seed, ctx.quick)]
+             for seed in ctx.seeds for name, model in _mc_policies(seed, ctx.quick, limit)]
     tables["Mountain Car: reaching the goal from the whole initial range"] = _reach_table(
         reach)
     data["mountain_car"] = {"rows": reach, "horizon": MC_HORIZON}
