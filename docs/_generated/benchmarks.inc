@@ -3,7 +3,7 @@
 Fidelity to the oracle
 ----------------------
 
-Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at 17e0be3246; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T16:00:24+00:00; suite run time 603.65 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T18:42:34+00:00; suite run time 915.41 s. Measured on the current package source (checked when published): yes.
 
 Fidelity on CartPole-v1
 ~~~~~~~~~~~~~~~~~~~~~~~
@@ -12,19 +12,20 @@ Fidelity on CartPole-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","0.073 ± 0.004","0.110 ± 0.008","44 ± 0","0.926 ± 0.005","14.24 ± 12.97","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.749 ± 0.005","0.27 ± 0.08","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","0.081 ± 0.003","0.120 ± 0.006","44 ± 0","0.935 ± 0.001","0.27 ± 0.04","measured, 3 seed(s)"
-   "CART (unrestricted)","0.019 ± 0.001","0.042 ± 0.002","59918 ± 7","0.882 ± 0.001","0.74 ± 0.10","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.018 ± 0.002","0.037 ± 0.003","59861 ± 23","0.972 ± 0.003","0.69 ± 0.20","measured, 3 seed(s)"
+   "Q-BSP (default student)","0.073 ± 0.004","0.110 ± 0.008","44 ± 0","0.946 ± 0.009","10.97 ± 1.10","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","0.023 ± 0.004","0.045 ± 0.006","44 ± 0","0.960 ± 0.008","10.23 ± 1.31","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.749 ± 0.005","0.44 ± 0.05","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","0.081 ± 0.003","0.120 ± 0.006","44 ± 0","0.935 ± 0.001","0.41 ± 0.06","measured, 3 seed(s)"
+   "CART (unrestricted)","0.019 ± 0.001","0.042 ± 0.002","59918 ± 7","0.882 ± 0.001","0.96 ± 0.10","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.018 ± 0.002","0.037 ± 0.003","59861 ± 23","0.972 ± 0.003","1.03 ± 0.16","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","0.012 ± 0.001","0.027 ± 0.003","347 ± 19","0.915 ± 0.003","62.01 ± 6.12","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","0.013 ± 0.001","0.027 ± 0.001","314 ± 25","0.975 ± 0.005","49.48 ± 5.53","measured, 3 seed(s)"
    "M5P (M=220)","0.026 ± 0.002","0.065 ± 0.002","55 ± 8","0.854 ± 0.035","66.00 ± 10.74","measured, 3 seed(s)"
    "M5P (M=220) on (V, gap)","0.023 ± 0.002","0.063 ± 0.002","72 ± 15","0.946 ± 0.007","54.75 ± 2.19","measured, 3 seed(s)"
-   "HTR (River, model leaves)","0.193 ± 0.110","0.284 ± 0.114","189 ± 14","0.666 ± 0.025","3.90 ± 0.82","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","0.190 ± 0.114","0.279 ± 0.129","179 ± 4","0.807 ± 0.006","3.80 ± 0.48","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.004","600000 ± 0","0.908 ± 0.002","4.66 ± 0.62","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.036 ± 0.002","0.057 ± 0.004","600000 ± 0","0.872 ± 0.023","4.38 ± 0.40","measured, 3 seed(s)"
+   "HTR (River, model leaves)","0.193 ± 0.110","0.284 ± 0.114","189 ± 14","0.666 ± 0.025","5.36 ± 0.43","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","0.190 ± 0.114","0.279 ± 0.129","179 ± 4","0.807 ± 0.006","5.30 ± 0.57","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.004","600000 ± 0","0.908 ± 0.002","7.07 ± 0.84","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.036 ± 0.002","0.057 ± 0.004","600000 ± 0","0.872 ± 0.023","6.63 ± 0.98","measured, 3 seed(s)"
    "FIMT-DD","32.744","62.862","2195","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","14.230","43.847","416","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","2.222","3.700","45","","","quoted, thesis; its own DQN so different Q scale"
@@ -37,19 +38,20 @@ Fidelity on MountainCar-v0
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","1.144 ± 0.025","1.532 ± 0.045","64 ± 0","0.942 ± 0.014","6.79 ± 0.78","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.22 ± 0.03","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","1.509 ± 0.003","1.977 ± 0.003","64 ± 0","0.918 ± 0.000","0.27 ± 0.02","measured, 3 seed(s)"
-   "CART (unrestricted)","0.014 ± 0.000","0.070 ± 0.001","89717 ± 1","0.995 ± 0.000","0.45 ± 0.08","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.015 ± 0.000","0.072 ± 0.003","119246 ± 2","0.999 ± 0.000","0.65 ± 0.13","measured, 3 seed(s)"
+   "Q-BSP (default student)","1.144 ± 0.025","1.532 ± 0.045","64 ± 0","0.942 ± 0.014","7.56 ± 0.91","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","0.476 ± 0.045","0.810 ± 0.089","64 ± 0","0.958 ± 0.010","8.19 ± 0.98","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.24 ± 0.06","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","1.509 ± 0.003","1.977 ± 0.003","64 ± 0","0.918 ± 0.000","0.30 ± 0.09","measured, 3 seed(s)"
+   "CART (unrestricted)","0.014 ± 0.000","0.070 ± 0.001","89717 ± 1","0.995 ± 0.000","0.53 ± 0.16","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.015 ± 0.000","0.072 ± 0.003","119246 ± 2","0.999 ± 0.000","0.77 ± 0.20","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","0.219 ± 0.001","0.313 ± 0.002","247 ± 1","0.895 ± 0.005","63.61 ± 1.73","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","0.219 ± 0.001","0.310 ± 0.001","1537 ± 8","0.990 ± 0.000","100.91 ± 2.24","measured, 3 seed(s)"
    "M5P (M=506)","0.437 ± 0.005","0.632 ± 0.007","75 ± 1","0.847 ± 0.014","65.46 ± 1.15","measured, 3 seed(s)"
    "M5P (M=506) on (V, gap)","0.432 ± 0.001","0.623 ± 0.001","174 ± 2","0.973 ± 0.000","114.26 ± 15.05","measured, 3 seed(s)"
-   "HTR (River, model leaves)","4.303 ± 0.048","6.298 ± 0.093","258 ± 14","0.739 ± 0.027","4.63 ± 0.36","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","4.378 ± 0.172","6.353 ± 0.070","349 ± 28","0.841 ± 0.043","6.25 ± 1.00","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","5.42 ± 0.88","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.053 ± 0.000","0.075 ± 0.001","1200000 ± 0","0.974 ± 0.004","7.50 ± 0.84","measured, 3 seed(s)"
+   "HTR (River, model leaves)","4.303 ± 0.048","6.298 ± 0.093","258 ± 14","0.739 ± 0.027","5.43 ± 0.57","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","4.378 ± 0.172","6.353 ± 0.070","349 ± 28","0.841 ± 0.043","7.58 ± 1.35","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","6.54 ± 1.09","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.053 ± 0.000","0.075 ± 0.001","1200000 ± 0","0.974 ± 0.004","10.07 ± 0.48","measured, 3 seed(s)"
    "FIMT-DD","3.735","5.002","1021","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","0.475","1.015","453","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","0.461","0.984","68","","","quoted, thesis; its own DQN so different Q scale"
@@ -62,19 +64,20 @@ Fidelity on Acrobot-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","4.156 ± 0.121","5.767 ± 0.193","64 ± 0","0.868 ± 0.015","26.59 ± 1.18","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","4.167 ± 0.021","5.819 ± 0.019","63 ± 0","0.563 ± 0.007","0.64 ± 0.09","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","4.716 ± 0.005","6.401 ± 0.011","64 ± 0","0.849 ± 0.014","0.69 ± 0.12","measured, 3 seed(s)"
-   "CART (unrestricted)","0.774 ± 0.004","2.252 ± 0.003","89997 ± 0","0.832 ± 0.006","1.57 ± 0.17","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.785 ± 0.012","2.266 ± 0.040","119990 ± 1","0.960 ± 0.002","1.82 ± 0.13","measured, 3 seed(s)"
+   "Q-BSP (default student)","4.156 ± 0.121","5.767 ± 0.193","64 ± 0","0.868 ± 0.015","32.37 ± 2.87","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","2.934 ± 0.118","4.489 ± 0.144","64 ± 0","0.885 ± 0.004","30.73 ± 3.79","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","4.167 ± 0.021","5.819 ± 0.019","63 ± 0","0.563 ± 0.007","0.74 ± 0.15","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","4.716 ± 0.005","6.401 ± 0.011","64 ± 0","0.849 ± 0.014","0.92 ± 0.10","measured, 3 seed(s)"
+   "CART (unrestricted)","0.774 ± 0.004","2.252 ± 0.003","89997 ± 0","0.832 ± 0.006","2.13 ± 0.24","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.785 ± 0.012","2.266 ± 0.040","119990 ± 1","0.960 ± 0.002","2.84 ± 0.29","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","1.186 ± 0.009","2.567 ± 0.011","2423 ± 32","0.675 ± 0.042","148.74 ± 68.78","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","1.135 ± 0.009","2.520 ± 0.017","3277 ± 63","0.945 ± 0.001","209.65 ± 50.70","measured, 3 seed(s)"
    "M5P (M=1637)","3.737 ± 0.088","5.651 ± 0.075","64 ± 2","0.450 ± 0.070","184.22 ± 56.45","measured, 3 seed(s)"
    "M5P (M=1637) on (V, gap)","3.629 ± 0.003","5.549 ± 0.006","57 ± 4","0.879 ± 0.001","202.80 ± 87.89","measured, 3 seed(s)"
-   "HTR (River, model leaves)","2.724 ± 0.096","5.203 ± 1.238","238 ± 10","0.501 ± 0.045","14.46 ± 1.26","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","2.887 ± 0.197","6.143 ± 1.120","329 ± 12","0.894 ± 0.007","21.29 ± 1.86","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.716 ± 0.015","1.656 ± 0.050","900000 ± 0","0.954 ± 0.001","11.55 ± 0.94","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.723 ± 0.014","1.659 ± 0.049","1200000 ± 0","0.924 ± 0.002","14.79 ± 0.65","measured, 3 seed(s)"
+   "HTR (River, model leaves)","2.724 ± 0.096","5.203 ± 1.238","238 ± 10","0.501 ± 0.045","19.49 ± 3.46","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","2.887 ± 0.197","6.143 ± 1.120","329 ± 12","0.894 ± 0.007","29.00 ± 2.28","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.716 ± 0.015","1.656 ± 0.050","900000 ± 0","0.954 ± 0.001","13.88 ± 3.49","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.723 ± 0.014","1.659 ± 0.049","1200000 ± 0","0.924 ± 0.002","20.62 ± 4.44","measured, 3 seed(s)"
 
 
 Where Q-BSP does not beat a peer
@@ -84,8 +87,11 @@ Where Q-BSP does not beat a peer
    :header-rows: 1
 
    "Environment","Peer better than Q-BSP","On","At matched or fewer leaves (<= 1.1x)","Leaves (peer vs Q-BSP)","MAE (peer vs Q-BSP)","RMSE (peer vs Q-BSP)"
+   "Acrobot-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","64 vs 64","2.934 vs 4.156","4.489 vs 5.767"
    "Acrobot-v1","M5P (M=1637)","MAE and RMSE","yes","64 vs 64","3.737 vs 4.156","5.651 vs 5.767"
    "Acrobot-v1","M5P (M=1637) on (V, gap)","MAE and RMSE","yes","57 vs 64","3.629 vs 4.156","5.549 vs 5.767"
+   "CartPole-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","44 vs 44","0.023 vs 0.073","0.045 vs 0.110"
+   "MountainCar-v0","Q-BSP (linear leaves)","MAE and RMSE","yes","64 vs 64","0.476 vs 1.144","0.810 vs 1.532"
    "Acrobot-v1","CART (unrestricted)","MAE and RMSE","no","89997 vs 64","0.774 vs 4.156","2.252 vs 5.767"
    "Acrobot-v1","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119990 vs 64","0.785 vs 4.156","2.266 vs 5.767"
    "Acrobot-v1","M5P (Weka defaults, M=4)","MAE and RMSE","no","2423 vs 64","1.186 vs 4.156","2.567 vs 5.767"
@@ -116,7 +122,7 @@ Notes
 ~~~~~
 
 - Data: 30,000 consecutive transitions of the shipped oracle playing (episodes seeded from the run seed) train every model; the next 10,000 test it. Q is the oracle's Q-values of every action; MAE and RMSE are over all (state, action) pairs.
-- Q-BSP: ``default_student`` (value and advantage trees), ``partial_fit`` in batches of 5,000. CART @ Q-BSP leaves: one ``DecisionTreeRegressor`` per action with Q-BSP's leaf count split evenly. CART (unrestricted): scikit-learn's defaults.
+- Q-BSP: ``default_student`` (value and advantage trees), ``partial_fit`` in batches of 5,000. Q-BSP (linear leaves): the same student with ``leaf_model="linear"`` (a Bayesian linear model on all features in every leaf; the cuts are chosen as for constant leaves). CART @ Q-BSP leaves: one ``DecisionTreeRegressor`` per action with Q-BSP's leaf count split evenly. CART (unrestricted): scikit-learn's defaults.
 - M5P: Weka's M5P, one per action, Weka's defaults (pruned, smoothed model tree, -M 4) and a leaf-matching minimum leaf size (CartPole-v1 -M 220, MountainCar-v0 -M 506, Acrobot-v1 -M 1637; chosen on the first seed's action-0 training data by leaf count, never by test error). Leaves = rules; each leaf holds a linear model, so an M5P leaf carries more than a constant Q-BSP or CART leaf. Fit time = model building inside the JVM.
 - HTR: River ``HoeffdingTreeRegressor(leaf_prediction="model")``, one per action, streamed one transition at a time (River's defaults otherwise). AMF: River ``AMFRegressor`` (10 Mondrian trees, features min-max scaled on the training set), one per action; its leaves are summed over all trees of all actions' forests (the JSON has per-tree counts); Mondrian trees keep splitting, so its leaf count is of the order of the stream length per tree.
 - Rows "on (V, gap)": the peer above, fitted instead on the Q-BSP student's own targets (those of ``DuelingQBSPRegressor``): the state value V = mean_a Q and the gap Q_0 - Q_1 (two actions) or the advantages A_a = Q_a - V (more actions), one model per target; its Q-values are composed as the student's (V ± gap / 2, or V + A_a). CART's leaf budget is split across those targets (the M5P -M is the same as above). Against the row above only the target changes; against Q-BSP the model (and how it learns), not the target.
@@ -128,7 +134,7 @@ Notes
 Gameplay
 --------
 
-Tables from ``benchmarks/results/gameplay.md``, stamp from ``benchmarks/results/gameplay.json``: sklearn-qbsp 0.1.0 at 648e9a3d7a + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T16:24:52+00:00; suite run time 2072.31 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/gameplay.md``, stamp from ``benchmarks/results/gameplay.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T19:02:38+00:00; suite run time 3465.53 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/gameplay_leaves.png
    :alt: gameplay_leaves.png
@@ -141,9 +147,9 @@ Average return per episode (APER)
 
    "Model","CartPole-v1 APER (3 seed(s))","CartPole-v1 APER @ 200-step cap","CartPole-v1 leaves","MountainCar-v0 APER (3 seed(s))","MountainCar-v0 leaves","Acrobot-v1 APER (3 seed(s))","Acrobot-v1 leaves","LunarLander-v3 APER (3 seed(s))","LunarLander-v3 leaves"
    "DQN oracle (shipped)","500.00 ± 0.00","200.00 ± 0.00","","-100.28 ± 1.34","","-76.82 ± 1.39","","256.14 ± 3.03",""
-   "Q-BSP (distill, DAgger)","499.82 ± 0.31","200.00 ± 0.00","44 ± 0","-127.17 ± 4.25","64 ± 0","-86.00 ± 11.09","64 ± 0","-104.85 ± 55.78","90 ± 0"
+   "Q-BSP (distill, DAgger)","500.00 ± 0.00","200.00 ± 0.00","44 ± 0","-127.17 ± 4.25","64 ± 0","-86.00 ± 11.09","64 ± 0","-104.85 ± 55.78","90 ± 0"
    "VIPER (DAgger, Q-weighted)","490.89 ± 5.09","200.00 ± 0.00","27 ± 15","-100.35 ± 0.76","38 ± 11","-81.70 ± 4.21","64 ± 0","98.61 ± 11.28","90 ± 0"
-   "Q-BSP (streamed on oracle transitions)","495.31 ± 5.84","200.00 ± 0.00","44 ± 0","-114.37 ± 12.20","64 ± 0","-99.42 ± 28.74","64 ± 0","n/a","n/a"
+   "Q-BSP (streamed on oracle transitions)","488.98 ± 3.73","200.00 ± 0.00","44 ± 0","-114.37 ± 12.20","64 ± 0","-99.42 ± 28.74","64 ± 0","n/a","n/a"
    "CART @ Q-BSP leaves","149.07 ± 30.07","134.42 ± 22.17","44 ± 0","-183.90 ± 1.50","63 ± 0","-500.00 ± 0.00","63 ± 0","n/a","n/a"
    "CART (unrestricted)","425.05 ± 33.89","194.00 ± 4.89","59918 ± 7","-100.80 ± 1.45","89717 ± 1","-119.63 ± 0.61","89997 ± 0","n/a","n/a"
    "M5P (Weka defaults, M=4)","403.09 ± 15.20","185.85 ± 2.48","347 ± 19","-110.28 ± 0.40","247 ± 1","-204.05 ± 42.14","2423 ± 32","n/a","n/a"
@@ -161,9 +167,9 @@ Last and best iterate of distill
    :header-rows: 1
 
    "environment","seed","return per iterate","best","last","last below best"
-   "CartPole-v1","0","490.6, 453.2, 500.0, 500.0, 500.0, 500.0, 500.0, 500.0","500.00","500.00","0.0%"
+   "CartPole-v1","0","490.6, 453.2, 500.0, 500.0, 500.0, 500.0, 500.0, 425.9","500.00","425.95","14.8%"
    "CartPole-v1","1","488.9, 496.4, 437.4, 454.9, 454.9, 454.9, 454.9, 500.0","500.00","500.00","0.0%"
-   "CartPole-v1","2","465.8, 455.6, 500.0, 461.4, 297.1, 297.1, 500.0, 500.0","500.00","500.00","0.0%"
+   "CartPole-v1","2","465.8, 466.8, 500.0, 500.0, 500.0, 500.0, 500.0, 500.0","500.00","500.00","0.0%"
    "MountainCar-v0","0","-132.8, -141.1, -137.8, -137.8, -134.6, -140.1, -139.8, -139.5","-132.80","-139.50","5.0%"
    "MountainCar-v0","1","-132.9, -145.4, -138.1, -135.2, -135.2, -140.1, -137.2, -137.2","-132.95","-137.15","3.2%"
    "MountainCar-v0","2","-134.8, -135.7, -154.4, -131.3, -150.2, -152.2, -152.2, -136.1","-131.30","-136.05","3.6%"
@@ -181,13 +187,33 @@ Rollout throughput
 .. csv-table:: Rollout throughput
    :header-rows: 1
 
-   "environment","one env, one oracle call per state (/s)","RolloutStream, 16 envs (/s)","ratio"
-   "CartPole-v1","5341 ± 1104","28752 ± 5517","5.46 ± 1.19"
-   "LunarLander-v3","4403 ± 666","10917 ± 2614","2.46 ± 0.24"
+   "environment","one env, one oracle call per state (/s)","RolloutStream, 16 envs (/s)","ratio","the environment alone, random actions, no oracle (/s)","alone / one env"
+   "CartPole-v1","3539 ± 455","16013 ± 359","4.56 ± 0.46","25800 ± 4854","7.25 ± 0.41"
+   "LunarLander-v3","2514 ± 230","6254 ± 847","2.50 ± 0.39","7144 ± 121","2.85 ± 0.21"
 
 
 
-20,000 transitions of the shipped oracle acting, labelling included, per collector and repeat; the two alternate 3 times in one process (mean +- std over repeats).
+20,000 transitions of the shipped oracle acting, labelling included, per collector and repeat; the collectors alternate 3 times in one process (mean +- std over repeats). The environment alone is the same copies stepped with random actions and no oracle call: about what stepping the environment costs in this process, so its ratio to the one-environment collector is about the most a collector that steps it here can gain (random play ends episodes sooner than the oracle's, so it counts more resets).
+
+
+Leaf sweeps (first seed)
+~~~~~~~~~~~~~~~~~~~~~~~~
+
+.. csv-table:: Leaf sweeps (first seed)
+   :header-rows: 1
+
+   "environment","method","leaves: APER","reward threshold","fewest leaves reaching it"
+   "CartPole-v1","CART","8: 106.1, 16: 129.8, 32: 158.0, 64: 142.4, 128: 118.3, 256: 342.6, 1024: 379.7","475","none of these"
+   "CartPole-v1","VIPER","8: 499.4, 32: 478.8, 128: 497.3, 150: 497.4","475","8"
+   "CartPole-v1","Q-BSP","8: 491.2, 16: 496.5","475","8"
+   "MountainCar-v0","CART","6: -192.5, 15: -148.8, 30: -186.0, 63: -183.1, 126: -139.5, 255: -200.0, 1023: -134.1","-110","none of these"
+   "MountainCar-v0","VIPER","8: -100.4, 30: -100.2, 30: -100.2, 30: -100.2","-110","8"
+   "MountainCar-v0","Q-BSP","16: -116.2, 32: -112.6, 128: -111.3","-110","none of these"
+   "Acrobot-v1","CART","6: -500.0, 15: -500.0, 30: -500.0, 63: -500.0, 126: -500.0, 255: -465.3, 1023: -131.5","-100","none of these"
+   "Acrobot-v1","VIPER","8: -81.9, 32: -80.8, 128: -79.7, 512: -76.3","-100","8"
+   "Acrobot-v1","Q-BSP","16: -84.6, 32: -89.6","-100","16"
+   "LunarLander-v3","VIPER","8: -56.6, 32: 66.2, 128: 151.2, 512: 185.2","200","none of these"
+   "LunarLander-v3","Q-BSP","40: -320.7, 200: -135.1","200","none of these"
 
 
 Thesis table 4.7 (quoted)
@@ -209,13 +235,100 @@ Notes
 - APER: mean return over 100 greedy episodes per seed (episode seeds 10,000,000 + 1,000 seed + k, used by no model to pick an iterate); mean ± sample std over the seeds' APERs. Per-episode standard deviations are in the JSON. Episode caps are gymnasium's (CartPole-v1: 500); CartPole is also played at the thesis' 200-step cap, the cap of its table 4.7.
 - Q-BSP (distill): ``distill(env_id, seed=seed)``: 8 DAgger iterations of 5,000 steps, the best iterate by return over 20 episodes of its own seeds. VIPER: 8 iterations of 5,000 steps (the first played by the oracle, the others by the previous tree), resampled with probability proportional to max_a Q - min_a Q, ``DecisionTreeClassifier(max_leaf_nodes=<Q-BSP's leaves>)``, best iterate by return over 20 episodes of its own seeds.
 - The other rows are the fidelity suite's models, on CartPole-v1, MountainCar-v0, Acrobot-v1 (trained on 30,000 oracle transitions, no DAgger) played greedily on their predicted Q-values. Leaves are summed over per-action models (AMF: over all trees of all forests).
-- Leaf sweeps (plot only, first seed): CART at total budgets 8, 16, 32, 64, 128, 256, 1024; VIPER at 8, 128 leaves on CartPole-v1, MountainCar-v0; Q-BSP distilled with smaller value+advantage trees on CartPole-v1.
+- Leaf sweeps (the plot and the sweep table, first seed): CART at total budgets 8, 16, 32, 64, 128, 256, 1024; VIPER at 8, 32, 128, 512 leaves on CartPole-v1, MountainCar-v0, Acrobot-v1, LunarLander-v3; Q-BSP distilled with other value+advantage tree sizes on CartPole-v1, MountainCar-v0, Acrobot-v1, LunarLander-v3.
+
+
+Gameplay on held-out oracles (the zoo)
+--------------------------------------
+
+Tables from ``benchmarks/results/heldout.md``, stamp from ``benchmarks/results/heldout.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T18:27:06+00:00; suite run time 1333.56 s. Measured on the current package source (checked when published): yes.
+
+.. image:: _generated/heldout_aper.png
+   :alt: heldout_aper.png
+
+Held-out oracles
+~~~~~~~~~~~~~~~~
+
+.. csv-table:: Held-out oracles
+   :header-rows: 1
+
+   "environment","member (held out)","member's zoo return","oracle APER","Q-BSP distill APER","Q-BSP leaves","VIPER APER (same budget)","VIPER leaves","last iterate below best, per seed"
+   "CartPole-v1","64x2 s103","500.00","500.00 ± 0.00","499.23 ± 0.88","44 ± 0","491.05 ± 15.50","44 ± 0","0.7%, 10.4%, 5.2%"
+   "CartPole-v1","64x2 s104","500.00","500.00 ± 0.00","444.00 ± 41.28","44 ± 0","497.13 ± 4.97","44 ± 0","0.0%, 28.3%, 79.4%"
+   "CartPole-v1","256x2 s102","500.00","500.00 ± 0.00","251.89 ± 214.93","44 ± 0","499.26 ± 1.28","44 ± 0","76.8%, 72.7%, 54.2%"
+   "CartPole-v1","256x2 s103","500.00","500.00 ± 0.00","146.78 ± 66.84","44 ± 0","500.00 ± 0.00","44 ± 0","68.2%, 80.7%, 31.1%"
+   "CartPole-v1","256x2 s104","500.00","500.00 ± 0.00","124.00 ± 6.82","44 ± 0","499.81 ± 0.33","44 ± 0","22.8%, 61.9%, 0.0%"
+   "MountainCar-v0","64x2 s104","-97.78","-97.64 ± 1.19","-105.46 ± 6.58","64 ± 0","-97.80 ± 1.07","42 ± 12","13.3%, 0.0%, 49.5%"
+   "MountainCar-v0","256x2 s101","-99.43","-99.42 ± 1.32","-99.43 ± 1.30","64 ± 0","-99.48 ± 1.31","33 ± 7","6.3%, 0.0%, 6.8%"
+
+
+Targets on held-out oracles
+~~~~~~~~~~~~~~~~~~~~~~~~~~~
+
+.. csv-table:: Targets on held-out oracles
+   :header-rows: 1
+
+   "environment","return target","runs meeting it","Q-BSP vs VIPER, mean over members and seeds","last iterate within 2% of the best"
+   "CartPole-v1",">= 495 at <= 45 leaves","4 of 15","293.18 vs 497.45 (not met)","3 of 15"
+   "MountainCar-v0",">= oracle - 5","4 of 6","-102.44 vs -98.64 (not met)","2 of 6"
+   "Acrobot-v1","within 5% of the oracle","no member played","",""
+   "LunarLander-v3",">= 200","no member played","",""
+
+
+Members left out
+~~~~~~~~~~~~~~~~
+
+.. csv-table:: Members left out
+   :header-rows: 1
+
+   "environment","member","zoo return","why it did not play"
+   "CartPole-v1","64x2 s100","","development member"
+   "CartPole-v1","64x2 s101","180.92","below the reward threshold 475"
+   "CartPole-v1","64x2 s102","373.21","below the reward threshold 475"
+   "CartPole-v1","256x2 s100","","development member"
+   "CartPole-v1","256x2 s101","256.52","below the reward threshold 475"
+   "MountainCar-v0","64x2 s100","","development member"
+   "MountainCar-v0","64x2 s101","-155.42","below the reward threshold -110"
+   "MountainCar-v0","64x2 s102","-148.64","below the reward threshold -110"
+   "MountainCar-v0","64x2 s103","-131.46","below the reward threshold -110"
+   "MountainCar-v0","256x2 s100","","development member"
+   "MountainCar-v0","256x2 s102","","not trained on this machine (python -m benchmarks.zoo --envs MountainCar-v0)"
+   "MountainCar-v0","256x2 s103","","not trained on this machine (python -m benchmarks.zoo --envs MountainCar-v0)"
+   "MountainCar-v0","256x2 s104","","not trained on this machine (python -m benchmarks.zoo --envs MountainCar-v0)"
+   "Acrobot-v1","64x2 s100","","development member"
+   "Acrobot-v1","64x2 s101","","not trained on this machine (python -m benchmarks.zoo --envs Acrobot-v1)"
+   "Acrobot-v1","64x2 s102","","not trained on this machine (python -m benchmarks.zoo --envs Acrobot-v1)"
+   "Acrobot-v1","64x2 s103","","not trained on this machine (python -m benchmarks.zoo --envs Acrobot-v1)"
+   "Acrobot-v1","64x2 s104","","not trained on this machine (python -m benchmarks.zoo --envs Acrobot-v1)"
+   "Acrobot-v1","256x2 s100","","development member"
+   "Acrobot-v1","256x2 s101","","not trained on this machine (python -m benchmarks.zoo --envs Acrobot-v1)"
+   "Acrobot-v1","256x2 s102","","not trained on this machine (python -m benchmarks.zoo --envs Acrobot-v1)"
+   "Acrobot-v1","256x2 s103","","not trained on this machine (python -m benchmarks.zoo --envs Acrobot-v1)"
+   "Acrobot-v1","256x2 s104","","not trained on this machine (python -m benchmarks.zoo --envs Acrobot-v1)"
+   "LunarLander-v3","64x2 s100","","development member"
+   "LunarLander-v3","64x2 s101","","not trained on this machine (python -m benchmarks.zoo --envs LunarLander-v3)"
+   "LunarLander-v3","64x2 s102","","not trained on this machine (python -m benchmarks.zoo --envs LunarLander-v3)"
+   "LunarLander-v3","64x2 s103","","not trained on this machine (python -m benchmarks.zoo --envs LunarLander-v3)"
+   "LunarLander-v3","64x2 s104","","not trained on this machine (python -m benchmarks.zoo --envs LunarLander-v3)"
+   "LunarLander-v3","256x2 s100","","development member"
+   "LunarLander-v3","256x2 s101","","not trained on this machine (python -m benchmarks.zoo --envs LunarLander-v3)"
+   "LunarLander-v3","256x2 s102","","not trained on this machine (python -m benchmarks.zoo --envs LunarLander-v3)"
+   "LunarLander-v3","256x2 s103","","not trained on this machine (python -m benchmarks.zoo --envs LunarLander-v3)"
+   "LunarLander-v3","256x2 s104","","not trained on this machine (python -m benchmarks.zoo --envs LunarLander-v3)"
+
+
+Notes
+~~~~~
+
+- Members: ``benchmarks.zoo`` (train_dqn with the environment's DEFAULTS at seeds 100, 101, 102, 103, 104 and hidden sizes 64x64, 256x256); seed(s) 100 are for choosing defaults, every other member is held out. A member's zoo return is its own evaluation (100 episodes from seed 20,000); the oracle APER column is the same member on this suite's episodes.
+- Per member and seed: ``distill(env_id, oracle=member, seed=seed)``, 8 iterations of 5,000 steps, the package's defaults; VIPER at Q-BSP's leaf count with the same iterations; both played on 100 episodes seeded 10,000,000 + 1,000 seed + k.
+- Last iterate below best: (best - last) / \|best\| over distill's own per-iterate evaluations.
 
 
 Speed
 -----
 
-Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at 261f76b400 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T16:40:23+00:00; suite run time 531.35 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T19:07:25+00:00; suite run time 1047.43 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/speed_throughput.png
    :alt: speed_throughput.png
@@ -227,15 +340,15 @@ Throughput and accuracy, every model on the same stream
    :header-rows: 1
 
    "Model","Fit 50,000x4 (s)","partial_fit / learn_one (samples/s)","Predict (rows/s)","R^2 after fit","R^2 after stream","Leaves"
-   "QBSPRegressor","2.509 ± 0.195","37,926 ± 2,018","33,152,528 ± 3,752,263","0.7059 ± 0.0402","0.6472 ± 0.0438","32 ± 0"
-   "QBSPRegressor n_threads=1","3.683 ± 0.096","31,691 ± 3,131","36,700,218 ± 299,310","0.7059 ± 0.0402","0.6472 ± 0.0438","32 ± 0"
-   "QBSPForestRegressor (4 trees)","9.633 ± 0.427","10,261 ± 195","6,477,409 ± 1,294,535","0.8191 ± 0.0090","0.7759 ± 0.0180","128 ± 0"
-   "CART (unrestricted)","0.304 ± 0.002","","4,266,861 ± 430,137","0.8734 ± 0.0062","","50,000 ± 0"
-   "CART (Q-BSP's leaves)","0.133 ± 0.001","","24,393,464 ± 840,819","0.4841 ± 0.0085","","32 ± 0"
-   "RandomForest (10 trees, n_jobs=1)","1.872 ± 0.034","","500,661 ± 17,475","0.9431 ± 0.0023","","316,059 ± 455"
-   "River HoeffdingTree (model leaves)","","15,171 ± 901","119,098 ± 1,678","","0.5481 ± 0.0354","132 ± 8"
-   "River AMF (10 trees)","","17,353 ± 735","33,072 ± 747","","0.8953 ± 0.0043","500,000 ± 0"
-   "Weka M5P (defaults)","66.481 ± 0.756","","30,879 ± 7,284","0.9335 ± 0.0013","","737 ± 13"
+   "QBSPRegressor","4.820 ± 0.499","24,766 ± 8,475","30,532,932 ± 10,914,649","0.7059 ± 0.0402","0.6472 ± 0.0438","32 ± 0"
+   "QBSPRegressor n_threads=1","7.095 ± 1.111","16,082 ± 2,308","19,066,830 ± 1,116,699","0.7059 ± 0.0402","0.6472 ± 0.0438","32 ± 0"
+   "QBSPForestRegressor (4 trees)","19.457 ± 1.641","5,515 ± 1,923","3,349,825 ± 597,972","0.8191 ± 0.0090","0.7759 ± 0.0180","128 ± 0"
+   "CART (unrestricted)","0.686 ± 0.111","","2,033,205 ± 556,192","0.8734 ± 0.0062","","50,000 ± 0"
+   "CART (Q-BSP's leaves)","0.307 ± 0.065","","12,014,208 ± 923,753","0.4841 ± 0.0085","","32 ± 0"
+   "RandomForest (10 trees, n_jobs=1)","3.969 ± 1.042","","237,376 ± 35,411","0.9431 ± 0.0023","","316,059 ± 455"
+   "River HoeffdingTree (model leaves)","","7,408 ± 1,349","60,183 ± 1,080","","0.5481 ± 0.0354","132 ± 8"
+   "River AMF (10 trees)","","8,505 ± 1,155","16,472 ± 1,225","","0.8953 ± 0.0043","500,000 ± 0"
+   "Weka M5P (defaults)","129.818 ± 6.382","","18,862 ± 2,384","0.9335 ± 0.0013","","737 ± 13"
 
 
 Mean ± standard deviation over 3 seed(s). Predict: 1,000,000 rows for the numpy models, ``predict_one`` on the 10,000 held-out rows for River, and those rows piped to a JVM for M5P (whose fit time is the model building inside the JVM, JVM start-up excluded). River's learn_one figures exclude the conversion of numpy rows to dicts (timed apart in the JSON). R^2 on 10,000 noiseless held-out rows over the whole drift; the best achievable (E[y \| x]) is 0.9668.
@@ -248,17 +361,17 @@ Ratios against a peer measured in the same run
    :header-rows: 1
 
    "Model","Peer (same run)","Figure","Model / peer"
-   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","1.34 ± 0.13"
-   "QBSPRegressor n_threads=1","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","1.97 ± 0.09"
-   "QBSPRegressor","CART (Q-BSP's leaves)","fit time; above 1: Q-BSP slower","18.88 ± 1.65"
-   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","5.15 ± 0.29"
+   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","1.25 ± 0.18"
+   "QBSPRegressor n_threads=1","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","1.83 ± 0.30"
+   "QBSPRegressor","CART (Q-BSP's leaves)","fit time; above 1: Q-BSP slower","15.90 ± 1.57"
+   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","5.06 ± 1.01"
    "QBSPRegressor","Weka M5P (defaults)","fit time; above 1: Q-BSP slower","0.04 ± 0.00"
-   "QBSPRegressor","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","2.51 ± 0.20"
-   "QBSPRegressor","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","2.19 ± 0.13"
-   "QBSPRegressor n_threads=1","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","2.10 ± 0.28"
-   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","0.59 ± 0.01"
-   "QBSPRegressor","CART (Q-BSP's leaves)","predict rows/s; above 1: Q-BSP faster","1.36 ± 0.11"
-   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","predict rows/s; above 1: Q-BSP faster","12.90 ± 2.30"
+   "QBSPRegressor","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","3.37 ± 1.01"
+   "QBSPRegressor","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","2.91 ± 0.83"
+   "QBSPRegressor n_threads=1","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","2.19 ± 0.16"
+   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","0.64 ± 0.18"
+   "QBSPRegressor","CART (Q-BSP's leaves)","predict rows/s; above 1: Q-BSP faster","2.50 ± 0.75"
+   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","predict rows/s; above 1: Q-BSP faster","14.11 ± 1.36"
    "QBSPRegressor","CART (Q-BSP's leaves)","held-out R^2 after fit; above 1: Q-BSP better","1.46 ± 0.08"
    "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","held-out R^2 after fit; above 1: Q-BSP better","0.75 ± 0.04"
    "QBSPRegressor","River HoeffdingTree (model leaves)","held-out R^2 after the stream; above 1: Q-BSP better","1.18 ± 0.06"
@@ -272,18 +385,18 @@ Peak memory (fresh interpreter per run, first seed)
    :header-rows: 1
 
    "Model","Run","Samples","Peak RSS growth (MiB)","Pickle (bytes)","Note"
-   "QBSPRegressor","stream","50,000","15.4","449,914",""
-   "QBSPRegressor","fit","50,000","64.1","253,601",""
-   "QBSPForestRegressor (4 trees)","stream","50,000","17.8","1,891,740",""
-   "QBSPForestRegressor (4 trees)","fit","50,000","68.5","1,011,340",""
-   "CART (unrestricted)","fit","50,000","9.2","7,201,007",""
+   "QBSPRegressor","stream","50,000","15.7","449,965",""
+   "QBSPRegressor","fit","50,000","64.3","253,652",""
+   "QBSPForestRegressor (4 trees)","stream","50,000","17.7","1,891,834",""
+   "QBSPForestRegressor (4 trees)","fit","50,000","72.3","1,011,434",""
+   "CART (unrestricted)","fit","50,000","9.6","7,201,007",""
    "RandomForest (10 trees, n_jobs=1)","fit","50,000","44.2","45,525,489",""
-   "River HoeffdingTree (model leaves)","stream","50,000","6.9","983,345",""
-   "River AMF (10 trees)","stream","50,000","189.4","136,044,123",""
-   "QBSPRegressor","stream (long)","1,000,000","17.7","462,179",""
-   "River HoeffdingTree (model leaves)","stream (long)","1,000,000","121.9","12,247,156",""
+   "River HoeffdingTree (model leaves)","stream","50,000","6.8","983,345",""
+   "River AMF (10 trees)","stream","50,000","189.3","136,044,123",""
+   "QBSPRegressor","stream (long)","1,000,000","18.1","462,230",""
+   "River HoeffdingTree (model leaves)","stream (long)","1,000,000","122.2","12,247,156",""
    "QBSPRegressor","long / short (1,000,000 / 50,000)","","1.15","1.03","ratio"
-   "River HoeffdingTree (model leaves)","long / short (1,000,000 / 50,000)","","17.78","12.45","ratio"
+   "River HoeffdingTree (model leaves)","long / short (1,000,000 / 50,000)","","17.93","12.45","ratio"
 
 
 First-call latency
@@ -293,15 +406,15 @@ First-call latency
    :header-rows: 1
 
    "Figure (fresh interpreter)","QBSPRegressor","CART","qbsp / CART"
-   "Import, median of 3 warm runs (s)","1.509","1.315","1.1"
-   "First fit+predict, cold numba cache (s)","22.261","0.011","2012.1"
-   "First fit+predict, warm cache, median of 3 (s)","0.306","0.011","28.0"
+   "Import, median of 3 warm runs (s)","4.224","3.233","1.3"
+   "First fit+predict, cold numba cache (s)","53.205","0.038","1398.4"
+   "First fit+predict, warm cache, median of 3 (s)","0.920","0.026","35.4"
 
 
 Streaming (partial_fit)
 -----------------------
 
-Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at 17e0be3246 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T16:10:01+00:00; suite run time 275.82 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T19:06:47+00:00; suite run time 239.48 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/stream_cost.png
    :alt: stream_cost.png
@@ -315,10 +428,10 @@ Targets of the online learner
    "Figure","Value","Target","Met"
    "Held-out MAE, last batch / first batch","0.9771 ± 0.01757","<= 1","yes"
    "Held-out MAE, last batch / fit on the whole stream (same leaves)","0.973 ± 0.06787","<= 1.03","no"
-   "Seconds per partial_fit batch, mean of the last 20 / the first 20","0.8046 ± 0.1347","<= 1.3","yes"
-   "One-row partial_fit rows/s, Q-BSP / SGDRegressor","1.133 ± 0.04289",">= 1","yes"
+   "Seconds per partial_fit batch, mean of the last 20 / the first 20","0.7777 ± 0.2075","<= 1.3","yes"
+   "One-row partial_fit rows/s, Q-BSP / SGDRegressor","1.129 ± 0.04653",">= 1","yes"
    "Pickle size, 1,000,000 / 20,000 samples streamed","1.006 ± 0.0118","<= 1.5","yes"
-   "Peak RSS growth, 1,000,000 / 20,000 samples streamed","1.367 ± 0.1052","<= 1.5","yes"
+   "Peak RSS growth, 1,000,000 / 20,000 samples streamed","1.396 ± 0.1473","<= 1.5","no"
 
 
 Mean ± standard deviation over 3 seed(s); met: every seed meets the target. Each ratio is taken per seed between figures of the same run.
@@ -353,10 +466,10 @@ Seconds per partial_fit batch
    :header-rows: 1
 
    "Figure","Value"
-   "Mean seconds per batch, first 20","0.1597 ± 0.0135"
-   "Mean seconds per batch, last 20","0.1297 ± 0.0313"
-   "Last / first","0.805 ± 0.135"
-   "Total seconds","27.3 ± 6.7"
+   "Mean seconds per batch, first 20","0.1334 ± 0.0254"
+   "Mean seconds per batch, last 20","0.1005 ± 0.0091"
+   "Last / first","0.778 ± 0.208"
+   "Total seconds","21.4 ± 1.1"
    "Leaves at the end","32 ± 0"
 
 
@@ -370,9 +483,9 @@ One row at a time
    :header-rows: 1
 
    "Model","One-row calls","Rows/s","Median call (ms)","Slowest call (ms)"
-   "QBSPRegressor.partial_fit","5,000 ± 0","915 ± 139","0.558 ± 0.005","214.963 ± 200.117"
-   "SGDRegressor.partial_fit","5,000 ± 0","806 ± 94","0.644 ± 0.003","10.492 ± 2.222"
-   "Q-BSP / SGDRegressor","","1.13 ± 0.0429","",""
+   "QBSPRegressor.partial_fit","5,000 ± 0","1,036 ± 74","0.562 ± 0.005","167.488 ± 117.798"
+   "SGDRegressor.partial_fit","5,000 ± 0","917 ± 29","0.637 ± 0.000","12.698 ± 0.038"
+   "Q-BSP / SGDRegressor","","1.13 ± 0.0465","",""
 
 
 After a first partial_fit of 1,000 rows (untimed), 5,000 one-row calls; rows/s counts every call, refreshes included.
@@ -385,9 +498,9 @@ Memory (fresh interpreter per run)
    :header-rows: 1
 
    "Stream","Peak RSS growth (MiB)","Pickle (bytes)","Leaves","Note"
-   "20,000 samples","13.9 ± 1.3","480,585 ± 6,605","33 ± 1",""
-   "1,000,000 samples","18.9 ± 0.5","483,586 ± 10,225","32 ± 0",""
-   "long / short","1.367 ± 0.105","1.006 ± 0.012","","ratio"
+   "20,000 samples","13.4 ± 1.8","480,636 ± 6,605","33 ± 1",""
+   "1,000,000 samples","18.5 ± 0.7","483,637 ± 10,225","32 ± 0",""
+   "long / short","1.396 ± 0.147","1.006 ± 0.012","","ratio"
 
 
 A fresh model streams the rows in batches of 5,000, each run in a fresh interpreter after the imports and a warm-up; growth = the kernel's peak-RSS mark minus the RSS before streaming.
@@ -396,7 +509,7 @@ A fresh model streams the rows in batches of 5,000, each run in a fresh interpre
 Scaling (curved stream, high dimension, Acrobot distillation)
 -------------------------------------------------------------
 
-Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at 261f76b400 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T16:31:28+00:00; suite run time 679.75 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T18:49:51+00:00; suite run time 1413.42 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/scale_curve.png
    :alt: scale_curve.png
@@ -408,23 +521,23 @@ Targets and ratios of the scale suite
    :header-rows: 1
 
    "Figure","Value","Target","Met"
-   "Curved stream: seconds per partial_fit batch, mean of the last 5 / the first 5","0.4268 ± 0.02963","<= 1.3","yes"
-   "Curved stream: largest pickle of the last 5 batches / of the first 5","1.012 ± 0.00962","<= 1.3","yes"
-   "Curved stream: pickle size after the last / the first batch","2.738 ± 0.1481","(reported)",""
+   "Curved stream: seconds per partial_fit batch, mean of the last 5 / the first 5","0.4876 ± 0.06682","<= 1.3","yes"
+   "Curved stream: largest pickle of the last 5 batches / of the first 5","1.012 ± 0.009619","<= 1.3","yes"
+   "Curved stream: pickle size after the last / the first batch","2.737 ± 0.148","(reported)",""
    "Curved stream: held-out MAE after the last batch","0.05755 ± 0.0005135","(reported)",""
    "Curved stream: held-out MAE after the last batch, Q-BSP / CART at its leaves (fit on the whole stream)","1.022 ± 0.0226","(reported)",""
-   "(a) x0 + sin(x1), d = 50: fit seconds, Q-BSP / RF(10)","0.8996 ± 0.05732","<= 5","yes"
-   "(a) x0 + sin(x1), d = 50: peak RSS of the Q-BSP fit (GB)","0.6834 ± 0.01201","<= 2","yes"
+   "(a) x0 + sin(x1), d = 50: fit seconds, Q-BSP / RF(10)","0.889 ± 0.1259","<= 5","yes"
+   "(a) x0 + sin(x1), d = 50: peak RSS of the Q-BSP fit (GB)","0.6807 ± 0.008699","<= 2","yes"
    "(a) x0 + sin(x1), d = 50: held-out MAE, Q-BSP / CART at its leaves","0.8392 ± 0.03212","<= 1","yes"
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: fit seconds, Q-BSP / RF(10)","0.4117 ± 0.0953","<= 5","yes"
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: peak RSS of the Q-BSP fit (GB)","0.7031 ± 0.02577","<= 2","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: fit seconds, Q-BSP / RF(10)","0.3522 ± 0.04954","<= 5","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: peak RSS of the Q-BSP fit (GB)","0.6927 ± 0.02321","<= 2","yes"
    "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: held-out MAE, Q-BSP / CART at its leaves","0.3025 ± 0.2183","<= 1","yes"
    "(a) x0 + sin(x1), d = 100: Q-BSP fit and predict succeed","3 of 3 seeds","succeeds","yes"
-   "(a) x0 + sin(x1), d = 100: fit seconds, Q-BSP / RF(10)","0.5996 ± 0.09974","(reported)",""
-   "(a) x0 + sin(x1), d = 100: peak RSS of the Q-BSP fit (GB)","0.7591 ± 0.02465","(reported)",""
-   "Acrobot-v1: distill wall time (s)","87.63 ± 1.85","<= 120","yes"
+   "(a) x0 + sin(x1), d = 100: fit seconds, Q-BSP / RF(10)","0.5757 ± 0.1396","(reported)",""
+   "(a) x0 + sin(x1), d = 100: peak RSS of the Q-BSP fit (GB)","0.7576 ± 0.02298","(reported)",""
+   "Acrobot-v1: distill wall time (s)","166.9 ± 3.412","<= 120","no"
    "Acrobot-v1: APER shortfall, (oracle - Q-BSP) / abs(oracle)","0.1208 ± 0.1589","<= 0.05","no"
-   "Acrobot-v1: wall time, distill / VIPER on the same budget","11.68 ± 0.1357","(reported)",""
+   "Acrobot-v1: wall time, distill / VIPER on the same budget","9.672 ± 0.963","(reported)",""
 
 
 Mean ± standard deviation over 3 seed(s); met: every seed meets the target; each ratio is taken per seed between figures of the same run. Q-BSP uses every CPU, RF and CART one.
@@ -438,13 +551,13 @@ Curved stream (features on a circle)
 
    "Figure","Value"
    "Batches made","20 ± 0"
-   "Mean seconds per batch, first 5","0.0932 ± 0.0028"
-   "Mean seconds per batch, last 5","0.0397 ± 0.0022"
-   "Last / first","0.427 ± 0.030"
-   "Total seconds","1.2 ± 0.0"
+   "Mean seconds per batch, first 5","0.1907 ± 0.0193"
+   "Mean seconds per batch, last 5","0.0921 ± 0.0038"
+   "Last / first","0.488 ± 0.067"
+   "Total seconds","2.5 ± 0.1"
    "Pickle after the first batch (MiB)","0.107 ± 0.006"
    "Pickle after the last batch (MiB)","0.292 ± 0.002"
-   "Last / first pickle","2.738 ± 0.148"
+   "Last / first pickle","2.737 ± 0.148"
    "Largest pickle, last 5 / first 5 batches","1.012 ± 0.010"
    "Leaves at the end","32 ± 0"
    "Held-out MAE, Q-BSP after the last batch","0.0575 ± 0.0005"
@@ -462,15 +575,15 @@ High dimension (fresh interpreter per fit)
    :header-rows: 1
 
    "Data","Model","Fit (s)","Predict (s)","Peak RSS (MiB)","RSS before fit (MiB)","Peak growth (MiB)","Held-out MAE","Leaves","Note"
-   "(a) x0 + sin(x1), d = 50","QBSPRegressor (defaults)","10.92 ± 1.51","0.001 ± 0.000","652 ± 11","320 ± 0","332 ± 11","0.1369 ± 0.0052","32 ± 0",""
-   "(a) x0 + sin(x1), d = 50","RandomForestRegressor(n_estimators=10)","12.19 ± 1.93","0.040 ± 0.013","241 ± 0","206 ± 0","35 ± 0","0.0380 ± 0.0003","189,614 ± 94",""
-   "(a) x0 + sin(x1), d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.04 ± 0.14","0.002 ± 0.000","210 ± 0","205 ± 0","6 ± 0","0.1632 ± 0.0005","32 ± 0",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","QBSPRegressor (defaults)","7.85 ± 0.40","0.001 ± 0.000","671 ± 25","320 ± 0","351 ± 25","0.0067 ± 0.0048","32 ± 0",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","RandomForestRegressor(n_estimators=10)","19.60 ± 3.58","0.030 ± 0.001","241 ± 0","206 ± 0","35 ± 0","0.0250 ± 0.0002","189,614 ± 94",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","0.81 ± 0.14","0.002 ± 0.000","210 ± 0","205 ± 0","6 ± 0","0.0225 ± 0.0006","32 ± 0",""
-   "(a) x0 + sin(x1), d = 100","QBSPRegressor (defaults)","13.62 ± 1.14","0.004 ± 0.005","724 ± 24","336 ± 1","388 ± 23","0.1369 ± 0.0072","32 ± 0",""
-   "(a) x0 + sin(x1), d = 100","RandomForestRegressor(n_estimators=10)","22.99 ± 2.62","0.034 ± 0.011","262 ± 0","222 ± 0","41 ± 0","0.0389 ± 0.0005","189,614 ± 94",""
-   "(a) x0 + sin(x1), d = 100","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","2.14 ± 0.37","0.003 ± 0.000","231 ± 0","220 ± 0","12 ± 0","0.1632 ± 0.0013","32 ± 0",""
+   "(a) x0 + sin(x1), d = 50","QBSPRegressor (defaults)","22.08 ± 3.99","0.001 ± 0.000","649 ± 8","320 ± 0","329 ± 8","0.1369 ± 0.0052","32 ± 0",""
+   "(a) x0 + sin(x1), d = 50","RandomForestRegressor(n_estimators=10)","25.00 ± 4.25","0.076 ± 0.020","241 ± 0","206 ± 0","35 ± 0","0.0380 ± 0.0003","189,614 ± 94",""
+   "(a) x0 + sin(x1), d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","2.28 ± 0.43","0.008 ± 0.006","211 ± 0","205 ± 0","6 ± 0","0.1632 ± 0.0005","32 ± 0",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","QBSPRegressor (defaults)","16.15 ± 1.74","0.001 ± 0.000","661 ± 22","320 ± 0","340 ± 22","0.0067 ± 0.0048","32 ± 0",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","RandomForestRegressor(n_estimators=10)","46.04 ± 2.91","0.080 ± 0.017","241 ± 0","206 ± 0","35 ± 0","0.0250 ± 0.0002","189,614 ± 94",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.92 ± 0.32","0.007 ± 0.002","210 ± 0","205 ± 0","6 ± 0","0.0225 ± 0.0006","32 ± 0",""
+   "(a) x0 + sin(x1), d = 100","QBSPRegressor (defaults)","29.64 ± 5.50","0.001 ± 0.000","723 ± 22","335 ± 0","387 ± 22","0.1369 ± 0.0072","32 ± 0",""
+   "(a) x0 + sin(x1), d = 100","RandomForestRegressor(n_estimators=10)","52.07 ± 3.67","0.075 ± 0.017","262 ± 0","222 ± 0","40 ± 0","0.0389 ± 0.0005","189,614 ± 94",""
+   "(a) x0 + sin(x1), d = 100","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","4.24 ± 1.08","0.006 ± 0.003","231 ± 0","220 ± 0","12 ± 0","0.1632 ± 0.0013","32 ± 0",""
 
 
 X ~ U(-2, 2)^d, 30,000 training rows (noise sd 0.1 for (a), 0.05 for (b)), 10,000 noise-free held-out rows. Every fit in a fresh interpreter after the data are drawn (and Q-BSP's kernels warmed up): the RSS before the fit, then the kernel's peak-RSS mark reset to it (``measure_peak_rss``), then the fit; peak RSS is the process's, growth the peak minus the RSS before. Timeout 3600 s per fit; a worker past the resident-memory cap stops itself (BENCH_SCALE_RSS_LIMIT_GB).
@@ -484,8 +597,8 @@ Acrobot-v1 distillation
 
    "Model","Wall time (s)","APER","Leaves","Peak RSS (MiB)","Note"
    "DQN oracle (shipped)","","-76.82 ± 1.39","","",""
-   "Q-BSP, distill (package defaults)","87.6 ± 1.9","-86.00 ± 11.09","64 ± 0","682 ± 11",""
-   "VIPER, same iterations and batch, Q-BSP's leaves","7.5 ± 0.2","-81.70 ± 4.21","64 ± 0","",""
+   "Q-BSP, distill (package defaults)","166.9 ± 3.4","-86.00 ± 11.09","64 ± 0","687 ± 9",""
+   "VIPER, same iterations and batch, Q-BSP's leaves","17.4 ± 2.0","-81.70 ± 4.21","64 ± 0","",""
 
 
 Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes': 20}. APER: mean return of 100 greedy episodes (the gameplay suite's seeds and ``play``). distill runs in a fresh interpreter after its kernels are warmed up, timeout 3600 s; VIPER in the suite's process.
@@ -494,7 +607,7 @@ Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes
 General regression
 ------------------
 
-Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at 17e0be3246 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T16:05:20+00:00; suite run time 289.97 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T19:10:22+00:00; suite run time 210.0 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/regression_r2.png
    :alt: regression_r2.png
@@ -509,6 +622,7 @@ Held-out R^2
    "QBSPRegressor (8 leaves)","0.331 ± 0.113","0.606 ± 0.026","0.838 ± 0.013","0.746 ± 0.034","0.715 ± 0.032","0.756 ± 0.029"
    "QBSPRegressor (default, 32 leaves)","0.273 ± 0.118","0.688 ± 0.029","0.855 ± 0.013","0.784 ± 0.029","0.822 ± 0.021","0.807 ± 0.025"
    "QBSPRegressor (64 leaves)","0.210 ± 0.145","0.677 ± 0.010","0.853 ± 0.014","0.769 ± 0.024","0.845 ± 0.015","0.799 ± 0.042"
+   "QBSPRegressor (linear leaves, 32 leaves)","0.185 ± 0.160","0.758 ± 0.022","0.881 ± 0.010","0.844 ± 0.025","0.980 ± 0.003","0.831 ± 0.037"
    "QBSPForestRegressor (default, 10 trees)","0.420 ± 0.076","0.809 ± 0.014","0.887 ± 0.008","0.869 ± 0.019","0.928 ± 0.011","0.881 ± 0.012"
    "CART (leaves of QBSP 8)","0.309 ± 0.095","0.569 ± 0.033","0.793 ± 0.025","0.646 ± 0.047","0.613 ± 0.031","0.610 ± 0.015"
    "CART (leaves of QBSP 32)","0.032 ± 0.176","0.676 ± 0.018","0.862 ± 0.012","0.788 ± 0.014","0.780 ± 0.018","0.732 ± 0.024"
@@ -532,6 +646,7 @@ Held-out RMSE
    "QBSPRegressor (8 leaves)","62.5 ± 2.93","3.13 ± 0.14","158 ± 5.46","0.169 ± 0.00676","61.3 ± 7.1","0.604 ± 0.0409"
    "QBSPRegressor (default, 32 leaves)","65.2 ± 5.34","2.78 ± 0.113","149 ± 6.07","0.156 ± 0.00472","48.4 ± 5.72","0.537 ± 0.0354"
    "QBSPRegressor (64 leaves)","67.8 ± 4.35","2.83 ± 0.105","150 ± 5.42","0.162 ± 0.00724","45.2 ± 4.96","0.546 ± 0.0579"
+   "QBSPRegressor (linear leaves, 32 leaves)","68.9 ± 6.19","2.45 ± 0.0847","135 ± 4.7","0.133 ± 0.00919","16.1 ± 1.24","0.501 ± 0.0577"
    "QBSPForestRegressor (default, 10 trees)","58.3 ± 2.87","2.18 ± 0.0997","131 ± 2.99","0.122 ± 0.00548","30.7 ± 3.31","0.422 ± 0.0219"
    "CART (leaves of QBSP 8)","63.6 ± 3.99","3.27 ± 0.114","178 ± 7.83","0.2 ± 0.00956","71.4 ± 7.57","0.766 ± 0.0261"
    "CART (leaves of QBSP 32)","75.2 ± 6.65","2.84 ± 0.0774","145 ± 4.34","0.155 ± 0.00849","53.8 ± 5.04","0.634 ± 0.0282"
@@ -552,6 +667,7 @@ Leaves (summed over a forest's trees)
    "QBSPRegressor (8 leaves)","8 ± 0","8 ± 0","8 ± 0","8 ± 0","8 ± 0","8 ± 0"
    "QBSPRegressor (default, 32 leaves)","32 ± 0","32 ± 0","32 ± 0","32 ± 0","32 ± 0","32 ± 0"
    "QBSPRegressor (64 leaves)","64 ± 0","64 ± 0","64 ± 0","64 ± 0","64 ± 0","64 ± 0"
+   "QBSPRegressor (linear leaves, 32 leaves)","32 ± 0","32 ± 0","32 ± 0","32 ± 0","32 ± 0","32 ± 0"
    "QBSPForestRegressor (default, 10 trees)","320 ± 0","320 ± 0","320 ± 0","320 ± 0","320 ± 0","320 ± 0"
    "CART (leaves of QBSP 8)","8 ± 0","8 ± 0","8 ± 0","8 ± 0","8 ± 0","8 ± 0"
    "CART (leaves of QBSP 32)","32 ± 0","32 ± 0","32 ± 0","32 ± 0","32 ± 0","32 ± 0"
@@ -569,17 +685,18 @@ Fit time (s)
    :header-rows: 1
 
    "Model","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (8 leaves)","0.118 ± 0.013","0.373 ± 0.073","0.111 ± 0.020","0.105 ± 0.028","0.255 ± 0.042","0.128 ± 0.024"
-   "QBSPRegressor (default, 32 leaves)","0.208 ± 0.027","0.596 ± 0.122","0.191 ± 0.031","0.190 ± 0.029","0.420 ± 0.061","0.211 ± 0.049"
-   "QBSPRegressor (64 leaves)","0.310 ± 0.039","0.757 ± 0.125","0.270 ± 0.042","0.274 ± 0.044","0.601 ± 0.084","0.327 ± 0.060"
-   "QBSPForestRegressor (default, 10 trees)","1.994 ± 0.207","5.686 ± 0.513","1.860 ± 0.265","1.786 ± 0.246","4.143 ± 0.559","2.094 ± 0.205"
-   "CART (leaves of QBSP 8)","0.002 ± 0.001","0.010 ± 0.004","0.004 ± 0.003","0.003 ± 0.001","0.007 ± 0.002","0.005 ± 0.003"
-   "CART (leaves of QBSP 32)","0.003 ± 0.002","0.011 ± 0.004","0.005 ± 0.004","0.005 ± 0.003","0.007 ± 0.002","0.005 ± 0.003"
-   "CART (leaves of QBSP 64)","0.003 ± 0.002","0.013 ± 0.003","0.006 ± 0.004","0.005 ± 0.002","0.008 ± 0.003","0.006 ± 0.004"
-   "CART (unrestricted)","0.005 ± 0.003","0.016 ± 0.005","0.009 ± 0.004","0.010 ± 0.004","0.012 ± 0.004","0.013 ± 0.007"
-   "RandomForest (100 trees)","0.402 ± 0.095","1.122 ± 0.263","0.598 ± 0.093","0.676 ± 0.111","1.027 ± 0.154","0.786 ± 0.146"
-   "ExtraTrees (100 trees)","0.245 ± 0.060","0.658 ± 0.135","0.427 ± 0.033","0.397 ± 0.040","0.607 ± 0.116","0.437 ± 0.076"
-   "River AMF (10 trees, one pass)","0.037 ± 0.056","0.085 ± 0.023","0.057 ± 0.007","0.048 ± 0.013","0.084 ± 0.025","0.075 ± 0.010"
+   "QBSPRegressor (8 leaves)","0.078 ± 0.016","0.274 ± 0.051","0.071 ± 0.006","0.077 ± 0.019","0.193 ± 0.046","0.082 ± 0.006"
+   "QBSPRegressor (default, 32 leaves)","0.150 ± 0.018","0.412 ± 0.084","0.131 ± 0.016","0.127 ± 0.024","0.280 ± 0.037","0.151 ± 0.004"
+   "QBSPRegressor (64 leaves)","0.241 ± 0.031","0.541 ± 0.104","0.194 ± 0.009","0.206 ± 0.047","0.450 ± 0.065","0.222 ± 0.013"
+   "QBSPRegressor (linear leaves, 32 leaves)","0.155 ± 0.033","0.405 ± 0.073","0.129 ± 0.007","0.140 ± 0.030","0.315 ± 0.060","0.147 ± 0.008"
+   "QBSPForestRegressor (default, 10 trees)","1.539 ± 0.147","4.064 ± 0.684","1.322 ± 0.113","1.405 ± 0.191","3.124 ± 0.474","1.456 ± 0.033"
+   "CART (leaves of QBSP 8)","0.002 ± 0.001","0.005 ± 0.002","0.002 ± 0.000","0.002 ± 0.001","0.004 ± 0.001","0.003 ± 0.000"
+   "CART (leaves of QBSP 32)","0.002 ± 0.000","0.006 ± 0.002","0.002 ± 0.000","0.003 ± 0.002","0.005 ± 0.001","0.003 ± 0.000"
+   "CART (leaves of QBSP 64)","0.002 ± 0.000","0.008 ± 0.007","0.003 ± 0.001","0.004 ± 0.002","0.005 ± 0.001","0.004 ± 0.000"
+   "CART (unrestricted)","0.003 ± 0.001","0.009 ± 0.004","0.005 ± 0.002","0.006 ± 0.003","0.008 ± 0.003","0.005 ± 0.000"
+   "RandomForest (100 trees)","0.248 ± 0.085","0.603 ± 0.172","0.340 ± 0.083","0.397 ± 0.138","0.613 ± 0.207","0.366 ± 0.004"
+   "ExtraTrees (100 trees)","0.165 ± 0.060","0.335 ± 0.091","0.220 ± 0.052","0.223 ± 0.072","0.363 ± 0.126","0.217 ± 0.001"
+   "River AMF (10 trees, one pass)","0.029 ± 0.053","0.045 ± 0.017","0.028 ± 0.009","0.033 ± 0.012","0.053 ± 0.020","0.031 ± 0.000"
 
 
 Fit time against a peer on the same fold (model / peer; above 1: model slower)
@@ -589,17 +706,17 @@ Fit time against a peer on the same fold (model / peer; above 1: model slower)
    :header-rows: 1
 
    "Model","Peer","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","95.1 ± 48.0","59.9 ± 22.2","56.7 ± 32.3","45.7 ± 24.8","60.9 ± 11.8","50.0 ± 28.3"
-   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.5 ± 0.2","0.6 ± 0.1","0.3 ± 0.0","0.3 ± 0.1","0.4 ± 0.1","0.3 ± 0.1"
-   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","69.0 ± 19.2","39.0 ± 11.8","38.0 ± 18.9","47.4 ± 18.5","38.4 ± 14.4","31.9 ± 19.5"
-   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","122.5 ± 53.6","61.0 ± 19.8","62.8 ± 39.4","67.6 ± 26.4","76.5 ± 19.1","68.8 ± 37.6"
-   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","5.2 ± 1.4","5.3 ± 1.0","3.1 ± 0.3","2.7 ± 0.3","4.1 ± 0.4","2.7 ± 0.4"
+   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","91.9 ± 13.5","76.6 ± 18.7","56.9 ± 7.2","45.6 ± 11.2","57.2 ± 11.9","47.6 ± 2.3"
+   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.6 ± 0.1","0.7 ± 0.1","0.4 ± 0.1","0.3 ± 0.1","0.5 ± 0.1","0.4 ± 0.0"
+   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","43.0 ± 12.6","64.9 ± 22.3","35.2 ± 2.7","33.8 ± 8.3","48.7 ± 13.4","32.3 ± 2.0"
+   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","130.0 ± 15.0","83.1 ± 29.7","68.0 ± 17.2","57.6 ± 16.0","84.8 ± 17.7","62.5 ± 4.1"
+   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","6.6 ± 1.3","6.9 ± 0.8","4.0 ± 0.7","3.7 ± 0.6","5.3 ± 0.8","4.0 ± 0.1"
 
 
 Formal verification
 -------------------
 
-Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at 106055d636; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T17:07:36+00:00; suite run time 1244.19 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T19:08:07+00:00; suite run time 2500.88 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/verify_horizon.png
    :alt: verify_horizon.png
@@ -611,20 +728,38 @@ Verification time, 3 seeds (values per seed)
    :header-rows: 1
 
    "policy","dynamics","leaves","horizon 10","longest horizon within 60 s","sampled rollouts: linearised, first violation (step); real, violations to the proved horizon","return (real CartPole)"
-   "QBSP (default student)","linearised","44 ± 0","3/3 proved, 0.13 ± 0.04 s","40 (time limit); 41 (time limit); 45 (time limit)","none in 200, 154, 94","497.9 ± 3.6"
-   "QBSP (default student)","real","44 ± 0","3/3 proved, 0.26 ± 0.08 s","28 (time limit); 29 (time limit); 33 (time limit)","0 of 100,000 to step 28 (max abs theta 0.0522), 0 of 100,000 to step 29 (max abs theta 0.0647), 0 of 100,000 to step 33 (max abs theta 0.0531)",""
-   "VIPER (max_leaf_nodes=8)","linearised","8 ± 0","3/3 proved, 0.20 ± 0.05 s","45 (time limit); 47 (time limit); 45 (time limit)","none in 200, none in 200, none in 200","499.4 ± 1.1"
-   "VIPER (max_leaf_nodes=8)","real","8 ± 0","3/3 proved, 0.40 ± 0.09 s","30 (time limit); 35 (time limit); 31 (time limit)","0 of 100,000 to step 30 (max abs theta 0.0531), 0 of 100,000 to step 35 (max abs theta 0.0510), 0 of 100,000 to step 31 (max abs theta 0.0509)",""
-   "VIPER (max_leaf_nodes=44)","linearised","27 ± 15","3/3 proved, 1.12 ± 0.37 s","23 (time limit); 32 (time limit); 23 (time limit)","197, 124, none in 200","491.0 ± 6.8"
-   "VIPER (max_leaf_nodes=44)","real","27 ± 15","3/3 proved, 2.19 ± 0.72 s","19 (time limit); 22 (time limit); 18 (time limit)","0 of 100,000 to step 19 (max abs theta 0.0605), 0 of 100,000 to step 22 (max abs theta 0.0616), 0 of 100,000 to step 18 (max abs theta 0.0582)",""
+   "QBSP (default student)","linearised","44 ± 0","3/3 proved, 0.38 ± 0.05 s","29 (time limit); 32 (time limit); 30 (time limit)","97, 154, none in 200","497.9 ± 3.6"
+   "QBSP (default student)","real","44 ± 0","3/3 proved, 1.05 ± 0.12 s","22 (time limit); 25 (time limit); 23 (time limit)","0 of 100,000 to step 22 (max abs theta 0.0664), 0 of 100,000 to step 25 (max abs theta 0.0647), 0 of 100,000 to step 23 (max abs theta 0.0550)",""
+   "QBSP (linear leaves)","linearised","44 ± 0","3/3 proved, 4.75 ± 3.09 s","16 (time limit); 17 (time limit); 23 (time limit)","none in 200, none in 200, 78","496.9 ± 5.3"
+   "QBSP (linear leaves)","real","44 ± 0","3/3 proved, 9.82 ± 5.71 s","13 (time limit); 14 (time limit); 18 (time limit)","0 of 100,000 to step 13 (max abs theta 0.0510), 0 of 100,000 to step 14 (max abs theta 0.0510), 0 of 100,000 to step 18 (max abs theta 0.0509)",""
+   "VIPER (max_leaf_nodes=8)","linearised","8 ± 0","3/3 proved, 0.53 ± 0.24 s","35 (time limit); 38 (time limit); 41 (time limit)","none in 200, none in 200, none in 200","499.4 ± 1.1"
+   "VIPER (max_leaf_nodes=8)","real","8 ± 0","3/3 proved, 1.04 ± 0.66 s","26 (time limit); 29 (time limit); 29 (time limit)","0 of 100,000 to step 26 (max abs theta 0.0531), 0 of 100,000 to step 29 (max abs theta 0.0510), 0 of 100,000 to step 29 (max abs theta 0.0509)",""
+   "VIPER (max_leaf_nodes=44)","linearised","27 ± 15","3/3 proved, 2.52 ± 0.19 s","19 (time limit); 25 (time limit); 20 (time limit)","197, 124, none in 200","491.0 ± 6.8"
+   "VIPER (max_leaf_nodes=44)","real","27 ± 15","3/3 proved, 5.16 ± 1.69 s","16 (time limit); 19 (time limit); 16 (time limit)","0 of 100,000 to step 16 (max abs theta 0.0605), 0 of 100,000 to step 19 (max abs theta 0.0581), 0 of 100,000 to step 16 (max abs theta 0.0582)",""
    "QBSP tree (thesis, quoted)","linearised","45","8 steps proved in about 492 s","","",""
    "VIPER (paper, quoted)","linearised","3 nodes","10 steps proved in 1.5 s","","",""
+
+
+Mountain Car: reaching the goal from the whole initial range
+~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
+
+.. csv-table:: Mountain Car: reaching the goal from the whole initial range
+   :header-rows: 1
+
+   "policy","leaves","goal within 200 steps from every start in [-0.6, -0.4] (per seed)","return","shipped oracle's return, same episodes"
+   "QBSP (default student)","64 ± 0","counterexample: start -0.5246 needs > 2000 steps (0.7 s); proved in 16.6 s, all arrived by step 184; counterexample: start -0.4900 needs 201 steps (0.9 s)","-127.84 ± 3.26","-100.49 ± 0.12"
+   "QBSP (verification-guided distill)","64 ± 0","proved in 10.8 s, all arrived by step 175; proved in 15.6 s, all arrived by step 184; proved in 11.4 s, all arrived by step 165","-119.17 ± 7.15","-100.49 ± 0.12"
+   "VIPER (max_leaf_nodes=64)","38 ± 11","proved in 6.8 s, all arrived by step 107; proved in 5.6 s, all arrived by step 107; proved in 9.0 s, all arrived by step 108","-100.58 ± 0.75","-100.49 ± 0.12"
+
+
+
+Real dynamics (gymnasium's MountainCarEnv step, cos(3x) and the clipping), velocity 0 at the start; a counterexample is replayed in gymnasium, and its start is played on to say how many steps it needs.
 
 
 Formal verification of one CartPole student
 -------------------------------------------
 
-Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at 261f76b400 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-18T16:30:54+00:00; suite run time 354.97 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-18T19:12:10+00:00; suite run time 276.18 s. Measured on the current package source (checked when published): yes.
 
 Proofs on the linearised CartPole
 ~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
@@ -635,20 +770,21 @@ The default student of ``distill("CartPole-v1", iterations=6, seed=0)`` on the l
    :header-rows: 1
 
    "check","result","figures"
-   "distilled student","44 leaves (22 in the advantage tree that acts)","18 s; return 500.0, agreement 0.956"
-   "bounded safety, horizon 10 (pieces, the default)","proved","0.16 s"
-   "cumulative time per horizon (s)","1: 0.005, 2: 0.007, 3: 0.015, 4: 0.018, 5: 0.032, 6: 0.039, 7: 0.069, 8: 0.083, 9: 0.133, 10: 0.159","level by level"
-   "pieces alive per step","6, 6, 13, 13, 30, 30, 56, 56, 96, 97","convex sets of initial states with one action sequence"
-   "bounded safety, horizon 10 (method=""smt"", the former default)","proved","134.98 s, same machine"
-   "bounded safety, horizon 10","proved","0.23 s (cumulative); 97 pieces"
-   "bounded safety, horizon 20","proved","3.79 s (cumulative); 945 pieces"
-   "bounded safety, horizon 30","proved","20.38 s (cumulative); 4022 pieces"
-   "longest horizon proved within 60 s","unknown (timeout) after proving 37 steps","37 steps, 60.05 s; longest multiple of 10: 30"
-   "growth of the pieces","x1.129 per step over the last 10","exponential: the cost of every exact enumeration of the action sequences"
-   "sampled rollouts (100,000 initial states, 200 steps)","no violation","max abs(theta) 0.0778"
-   "inductive invariant: the initial box","counterexample (leaves)","0.11 s"
-   "invariant search, octagon template (32 faces)","not found (iteration 40: candidate counterexample (leaves); the one-step image leaves the safe set)","40 iterations, 137 s"
-   "last state that leaves","[-0.0291  2.0883 -0.089  -1.88  ]","to [ 0.0126  1.8944 -0.1266 -1.6154]"
+   "distilled student","44 leaves (22 in the advantage tree that acts)","30 s; return 500.0, agreement 0.942"
+   "bounded safety, horizon 10 (pieces, the default)","proved","0.29 s"
+   "cumulative time per horizon (s)","1: 0.008, 2: 0.010, 3: 0.024, 4: 0.026, 5: 0.049, 6: 0.058, 7: 0.100, 8: 0.123, 9: 0.242, 10: 0.292","level by level"
+   "pieces alive per step","5, 5, 9, 9, 23, 23, 50, 50, 95, 96","convex sets of initial states with one action sequence"
+   "bounded safety, horizon 10 (method=""smt"", the former default)","proved","95.67 s, same machine"
+   "bounded safety, horizon 10","proved","0.16 s (cumulative); 96 pieces"
+   "bounded safety, horizon 20","proved","3.59 s (cumulative); 1182 pieces"
+   "bounded safety, horizon 30","proved","25.23 s (cumulative); 6951 pieces"
+   "longest horizon proved within 60 s","unknown (timeout) after proving 35 steps","35 steps, 60.01 s; longest multiple of 10: 30"
+   "growth of the pieces","x1.184 per step over the last 10","exponential: the cost of every exact enumeration of the action sequences"
+   "sampled rollouts (100,000 initial states, 200 steps)","first violation at step 97","max abs(theta) 0.1038; x0 = [-0.0286  0.0387  0.0487  0.0432]"
+   "exact rational replay of that initial state","breaks the bound at step 97","so bounded safety is false from this horizon on, and no inductive invariant containing the initial box lies inside abs(theta) <= 0.1"
+   "inductive invariant: the initial box","counterexample (leaves)","0.04 s"
+   "invariant search, octagon template (32 faces)","not found (iteration 40: candidate counterexample (leaves); the one-step image leaves the safe set)","40 iterations, 89 s"
+   "last state that leaves","[-0.762  -1.2394  0.1     0.0164]","to [-0.7867 -1.0457  0.1003 -0.2447]"
 
 
 Bounded safety is decided over the closed loop's affine pieces (``sklearn_qbsp.verify.paths``): convex sets of initial states sharing an action sequence, split only where the action changes, each bounded by a certified dual bound. Their number grows exponentially with the horizon, which sets the longest horizon within the time limit; the SMT encoding (``method="smt"``) decides the same question by case splits over every leaf of every step.
@@ -659,7 +795,7 @@ No unbounded proof can exist when the exact rational replay confirms a sampled v
 Influence
 ---------
 
-Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at 648e9a3d7a + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T16:20:04+00:00; suite run time 404.71 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T18:53:46+00:00; suite run time 660.59 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/influence_bars.png
    :alt: influence_bars.png
@@ -671,10 +807,10 @@ CartPole-v1: rank (relative importance, mean ± std over 3 seeds), student with 
    :header-rows: 1
 
    "feature","GI (tree impurity)","MDA (Q-fidelity)","MDA (action agreement)","IG (oracle, greedy Q)","IG (oracle, action gap)","thesis GI (quoted)","thesis MDA (quoted)","thesis IG (quoted)"
-   "cart_position","3 (0.010 ± 0.004)","1 (0.538 ± 0.057)","4 (0.012 ± 0.006)","3 (0.257 ± 0.001)","4 (0.072 ± 0.006)","2 (0.231)","1 (0.339)","1 (0.490)"
-   "cart_velocity","2 (0.043 ± 0.025)","3 (0.141 ± 0.041)","3 (0.024 ± 0.036)","2 (0.352 ± 0.003)","2 (0.196 ± 0.000)","3 (0.209)","3 (0.244)","3 (0.170)"
-   "pole_angle","4 (0.009 ± 0.002)","4 (0.072 ± 0.018)","2 (0.250 ± 0.011)","4 (0.014 ± 0.001)","3 (0.103 ± 0.006)","4 (0.106)","4 (0.123)","4 (0.060)"
-   "pole_angular_velocity","1 (0.938 ± 0.022)","2 (0.249 ± 0.033)","1 (0.714 ± 0.027)","1 (0.377 ± 0.005)","1 (0.629 ± 0.012)","1 (0.455)","2 (0.295)","2 (0.280)"
+   "cart_position","3 (0.012 ± 0.002)","1 (0.537 ± 0.054)","3 (0.009 ± 0.008)","3 (0.257 ± 0.001)","4 (0.072 ± 0.006)","2 (0.231)","1 (0.339)","1 (0.490)"
+   "cart_velocity","2 (0.045 ± 0.047)","3 (0.141 ± 0.039)","4 (0.007 ± 0.001)","2 (0.352 ± 0.003)","2 (0.196 ± 0.000)","3 (0.209)","3 (0.244)","3 (0.170)"
+   "pole_angle","4 (0.008 ± 0.004)","4 (0.071 ± 0.018)","2 (0.261 ± 0.004)","4 (0.014 ± 0.001)","3 (0.103 ± 0.006)","4 (0.106)","4 (0.123)","4 (0.060)"
+   "pole_angular_velocity","1 (0.936 ± 0.050)","2 (0.250 ± 0.031)","1 (0.723 ± 0.004)","1 (0.377 ± 0.005)","1 (0.629 ± 0.012)","1 (0.455)","2 (0.295)","2 (0.280)"
 
 
 MountainCar-v0: rank (relative importance, mean ± std over 3 seeds), student with 64 ± 0 leaves
@@ -714,8 +850,8 @@ Rank agreement, tree against network
    "CartPole-v1","GI (tree impurity)","IG (oracle, action gap)","0.87 ± 0.12","3/3","1/3"
    "CartPole-v1","MDA (Q-fidelity)","IG (oracle, greedy Q)","0.40 ± 0.00","0/3","0/3"
    "CartPole-v1","MDA (Q-fidelity)","IG (oracle, action gap)","-0.20 ± 0.00","0/3","0/3"
-   "CartPole-v1","MDA (action agreement)","IG (oracle, greedy Q)","0.27 ± 0.12","3/3","0/3"
-   "CartPole-v1","MDA (action agreement)","IG (oracle, action gap)","0.53 ± 0.23","3/3","0/3"
+   "CartPole-v1","MDA (action agreement)","IG (oracle, greedy Q)","0.33 ± 0.12","3/3","0/3"
+   "CartPole-v1","MDA (action agreement)","IG (oracle, action gap)","0.67 ± 0.23","3/3","0/3"
    "MountainCar-v0","GI (tree impurity)","IG (oracle, greedy Q)","-1.00 ± 0.00","0/3","0/3"
    "MountainCar-v0","GI (tree impurity)","IG (oracle, action gap)","1.00 ± 0.00","3/3","3/3"
    "MountainCar-v0","MDA (Q-fidelity)","IG (oracle, greedy Q)","-1.00 ± 0.00","0/3","0/3"
