@@ -231,23 +231,23 @@ def notes(size: dict[str, Any], ctx: Context) -> str:
 
 
 def figure(envs: dict[str, Any]):
-    """Per environment, Q-BSP's and VIPER's APER against the oracle's, one point per member
-    (mean over seeds, bars: std)."""
+    """Per environment and held-out member: the oracle's, Q-BSP's and VIPER's APER (mean over
+    seeds, bars: std), side by side."""
     shown = {e: env for e, env in envs.items() if env["members"]}
-    fig, axes = new_figure(1, max(1, len(shown)), figsize=(5 * max(1, len(shown)), 4.2),
+    fig, axes = new_figure(1, max(1, len(shown)), figsize=(5.5 * max(1, len(shown)), 4.2),
                            squeeze=False)
     for ax, (env_id, env) in zip(axes[0], shown.items(), strict=False):
-        oracle = [np.mean([r["oracle"]["mean"] for r in m["seeds"]])
-                  for m in env["members"].values()]
-        for key, label, marker in (("qbsp", "Q-BSP distill", "o"),
-                                   ("viper", "VIPER, same leaves", "s")):
+        names = list(env["members"])
+        x = np.arange(len(names))
+        for shift, (key, label, marker) in zip((-0.2, 0.0, 0.2), (
+                ("oracle", "oracle", "x"), ("qbsp", "Q-BSP distill", "o"),
+                ("viper", "VIPER, same leaves", "s")), strict=True):
             vals = [[r[key]["mean"] for r in m["seeds"]] for m in env["members"].values()]
-            ax.errorbar(oracle, [np.mean(v) for v in vals],
+            ax.errorbar(x + shift, [np.mean(v) for v in vals],
                         yerr=[np.std(v, ddof=1) if len(v) > 1 else 0.0 for v in vals],
                         marker=marker, ls="none", capsize=3, label=label)
-        lo, hi = min(oracle), max(oracle)
-        ax.plot([lo, hi], [lo, hi], "k--", lw=1, label="oracle's return")
-        ax.set_xlabel("held-out oracle APER")
+        ax.set_xticks(x, names, rotation=20)
+        ax.set_xlabel("held-out member (hidden sizes, seed)")
         ax.set_ylabel("APER")
         ax.set_title(env_id)
         ax.grid(True, alpha=0.3)
