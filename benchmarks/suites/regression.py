@@ -13,10 +13,11 @@ K-fold; every model is fitted on each training fold and scored on its test fold.
 32 (``leaf_model="linear"``), ``QBSPForestRegressor``
 (defaults), CART with each Q-BSP tree's number of leaves and unrestricted, random forest and
 extra trees (100 trees each, one job), and River's AMF (features mapped to [0, 1] with the
-training fold's range, one pass of ``learn_one``). Figures: held-out :math:`R^2` and RMSE,
-leaves, and fit time, as mean ± standard deviation over every fold of every seed; fit times
-are also given as ratios against CART with as many leaves and against the random forest,
-measured on the same fold.
+training fold's range, one pass of ``learn_one``), Weka's M5P (defaults) and the linear-leaf
+``QBSPRegressor`` at the leaves M5P grew on the same fold (equal leaves). Figures: held-out
+:math:`R^2` and RMSE, leaves, and fit time, as mean ± standard deviation over every fold of
+every seed; fit times are also given as ratios against CART with as many leaves and against
+the random forest, measured on the same fold.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ from .._common import (
     new_figure,
     summary,
 )
-from ..peers import AMF, SingleOutput
+from ..peers import AMF, M5P, SingleOutput
 
 
 @dataclass(frozen=True)
@@ -108,6 +109,8 @@ MODELS = {
     "rf": "RandomForest (100 trees)",
     "et": "ExtraTrees (100 trees)",
     "amf": "River AMF (10 trees, one pass)",
+    "m5p": "Weka M5P (defaults)",
+    "qbsp_linear_at_m5p": "QBSPRegressor (linear leaves, M5P's leaves)",
 }
 #: Q-BSP tree name -> ``max_leaf_nodes``.
 QBSP_LEAVES = {"qbsp_8": 8, "qbsp": 32, "qbsp_64": 64}
@@ -138,6 +141,12 @@ def make_model(name: str, seed: int, leaves: dict[str, int]) -> Any:
         return ExtraTreesRegressor(n_estimators=100, n_jobs=1, random_state=seed)
     if name == "amf":
         return SingleOutput(AMF(seed=seed))
+    if name == "m5p":
+        return SingleOutput(M5P())
+    if name == "qbsp_linear_at_m5p":
+        # The linear-leaf tree at the leaf count M5P grew on this fold: equal leaves.
+        return QBSPRegressor(max_leaf_nodes=max(leaves["m5p"], 2), leaf_model="linear",
+                             random_state=seed)
     raise ValueError(f"unknown model {name!r}")
 
 
@@ -160,6 +169,7 @@ def bench_fold(X_train: np.ndarray, y_train: np.ndarray, X_test: np.ndarray,
     out: dict[str, dict[str, Any]] = {}
     leaves: dict[str, int] = {}
     for name in MODELS:
+        model = None
         try:
             model = make_model(name, seed, leaves)
             start = time.perf_counter()
@@ -168,12 +178,15 @@ def bench_fold(X_train: np.ndarray, y_train: np.ndarray, X_test: np.ndarray,
             acc = accuracy(y_test, model.predict(X_test))
             out[name] = {"r2": acc["r2"], "rmse": acc["rmse"], "n_leaves": n_leaves_of(model),
                          "fit_s": fit_s}
-            if name in QBSP_LEAVES:
+            if name in QBSP_LEAVES or name == "m5p":
                 leaves[name] = out[name]["n_leaves"]
         except Exception as exc:  # reported in the results and the tables
             out[name] = {"error": f"{type(exc).__name__}: {exc}",
                          "traceback": traceback.format_exc().splitlines()[-6:]}
             log(f"regression: {name} FAILED: {out[name]['error']}")
+        finally:
+            if isinstance(model, SingleOutput) and hasattr(model.peer, "close"):
+                model.peer.close()  # M5P's JVM
     return out
 
 
