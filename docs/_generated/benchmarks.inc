@@ -607,7 +607,7 @@ Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes
 General regression
 ------------------
 
-Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T19:10:22+00:00; suite run time 210.0 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at 8304260d4c; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T19:23:06+00:00; suite run time 268.99 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/regression_r2.png
    :alt: regression_r2.png
@@ -631,6 +631,8 @@ Held-out R^2
    "RandomForest (100 trees)","0.393 ± 0.096","0.848 ± 0.014","0.885 ± 0.010","0.869 ± 0.016","0.932 ± 0.006","0.863 ± 0.010"
    "ExtraTrees (100 trees)","0.434 ± 0.068","0.864 ± 0.007","0.880 ± 0.010","0.879 ± 0.016","0.955 ± 0.005","0.878 ± 0.009"
    "River AMF (10 trees, one pass)","0.377 ± 0.063","0.599 ± 0.027","0.850 ± 0.009","0.590 ± 0.047","0.671 ± 0.038","0.691 ± 0.019"
+   "Weka M5P (defaults)","0.486 ± 0.051","0.798 ± 0.021","0.892 ± 0.008","0.867 ± 0.014","0.992 ± 0.001","0.777 ± 0.018"
+   "QBSPRegressor (linear leaves, M5P's leaves)","0.461 ± 0.067","0.779 ± 0.023","0.882 ± 0.008","0.854 ± 0.027","0.992 ± 0.001","0.828 ± 0.038"
 
 
 Mean ± standard deviation over 3 folds x 3 seed(s) = 9 test folds per dataset. Datasets: ``diabetes``: load_diabetes (442 x 10, shipped); ``friedman1``: make_friedman1 (10 features, noise 1); ``friedman2``: make_friedman2 (4 features, noise 125); ``friedman3``: make_friedman3 (4 features, noise 0.1); ``make_regression``: make_regression (10 features, 5 informative, noise 10); ``oblique``: oblique steps and ridge (6 features, noise 0.2). Generated datasets have 1,500 rows, drawn anew for each seed.
@@ -655,6 +657,8 @@ Held-out RMSE
    "RandomForest (100 trees)","59.5 ± 3.69","1.94 ± 0.0962","133 ± 3.4","0.122 ± 0.00484","30 ± 3.02","0.453 ± 0.0206"
    "ExtraTrees (100 trees)","57.6 ± 2.19","1.84 ± 0.0426","136 ± 3.23","0.117 ± 0.00452","24.3 ± 2.36","0.427 ± 0.0173"
    "River AMF (10 trees, one pass)","60.5 ± 2.66","3.15 ± 0.138","152 ± 2.66","0.216 ± 0.0139","65.7 ± 7.25","0.682 ± 0.0284"
+   "Weka M5P (defaults)","54.9 ± 1.73","2.24 ± 0.0936","129 ± 3.07","0.123 ± 0.00264","10.1 ± 0.37","0.578 ± 0.0308"
+   "QBSPRegressor (linear leaves, M5P's leaves)","56.2 ± 2.48","2.34 ± 0.134","134 ± 3.66","0.128 ± 0.00746","10.1 ± 0.318","0.506 ± 0.0589"
 
 
 Leaves (summed over a forest's trees)
@@ -676,6 +680,8 @@ Leaves (summed over a forest's trees)
    "RandomForest (100 trees)","18,175 ± 72","63,287 ± 27","63,287 ± 27","63,287 ± 27","63,287 ± 27","63,287 ± 27"
    "ExtraTrees (100 trees)","29,139 ± 79","100,000 ± 0","100,000 ± 0","100,000 ± 0","100,000 ± 0","100,000 ± 0"
    "River AMF (10 trees, one pass)","2,947 ± 5","10,000 ± 0","10,000 ± 0","10,000 ± 0","10,000 ± 0","10,000 ± 0"
+   "Weka M5P (defaults)","1 ± 0","7 ± 1","6 ± 1","12 ± 3","1 ± 0","32 ± 8"
+   "QBSPRegressor (linear leaves, M5P's leaves)","2 ± 0","7 ± 1","6 ± 1","12 ± 3","2 ± 0","32 ± 8"
 
 
 Fit time (s)
@@ -685,18 +691,20 @@ Fit time (s)
    :header-rows: 1
 
    "Model","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (8 leaves)","0.078 ± 0.016","0.274 ± 0.051","0.071 ± 0.006","0.077 ± 0.019","0.193 ± 0.046","0.082 ± 0.006"
-   "QBSPRegressor (default, 32 leaves)","0.150 ± 0.018","0.412 ± 0.084","0.131 ± 0.016","0.127 ± 0.024","0.280 ± 0.037","0.151 ± 0.004"
-   "QBSPRegressor (64 leaves)","0.241 ± 0.031","0.541 ± 0.104","0.194 ± 0.009","0.206 ± 0.047","0.450 ± 0.065","0.222 ± 0.013"
-   "QBSPRegressor (linear leaves, 32 leaves)","0.155 ± 0.033","0.405 ± 0.073","0.129 ± 0.007","0.140 ± 0.030","0.315 ± 0.060","0.147 ± 0.008"
-   "QBSPForestRegressor (default, 10 trees)","1.539 ± 0.147","4.064 ± 0.684","1.322 ± 0.113","1.405 ± 0.191","3.124 ± 0.474","1.456 ± 0.033"
-   "CART (leaves of QBSP 8)","0.002 ± 0.001","0.005 ± 0.002","0.002 ± 0.000","0.002 ± 0.001","0.004 ± 0.001","0.003 ± 0.000"
-   "CART (leaves of QBSP 32)","0.002 ± 0.000","0.006 ± 0.002","0.002 ± 0.000","0.003 ± 0.002","0.005 ± 0.001","0.003 ± 0.000"
-   "CART (leaves of QBSP 64)","0.002 ± 0.000","0.008 ± 0.007","0.003 ± 0.001","0.004 ± 0.002","0.005 ± 0.001","0.004 ± 0.000"
-   "CART (unrestricted)","0.003 ± 0.001","0.009 ± 0.004","0.005 ± 0.002","0.006 ± 0.003","0.008 ± 0.003","0.005 ± 0.000"
-   "RandomForest (100 trees)","0.248 ± 0.085","0.603 ± 0.172","0.340 ± 0.083","0.397 ± 0.138","0.613 ± 0.207","0.366 ± 0.004"
-   "ExtraTrees (100 trees)","0.165 ± 0.060","0.335 ± 0.091","0.220 ± 0.052","0.223 ± 0.072","0.363 ± 0.126","0.217 ± 0.001"
-   "River AMF (10 trees, one pass)","0.029 ± 0.053","0.045 ± 0.017","0.028 ± 0.009","0.033 ± 0.012","0.053 ± 0.020","0.031 ± 0.000"
+   "QBSPRegressor (8 leaves)","0.073 ± 0.003","0.254 ± 0.029","0.068 ± 0.003","0.070 ± 0.004","0.162 ± 0.036","0.082 ± 0.003"
+   "QBSPRegressor (default, 32 leaves)","0.140 ± 0.009","0.363 ± 0.015","0.130 ± 0.004","0.131 ± 0.005","0.286 ± 0.029","0.146 ± 0.015"
+   "QBSPRegressor (64 leaves)","0.215 ± 0.013","0.482 ± 0.029","0.197 ± 0.018","0.193 ± 0.012","0.414 ± 0.051","0.210 ± 0.016"
+   "QBSPRegressor (linear leaves, 32 leaves)","0.138 ± 0.010","0.381 ± 0.045","0.131 ± 0.011","0.131 ± 0.006","0.304 ± 0.039","0.145 ± 0.012"
+   "QBSPForestRegressor (default, 10 trees)","1.387 ± 0.052","3.681 ± 0.090","1.313 ± 0.050","1.311 ± 0.056","2.954 ± 0.217","1.422 ± 0.092"
+   "CART (leaves of QBSP 8)","0.002 ± 0.000","0.004 ± 0.002","0.002 ± 0.001","0.002 ± 0.000","0.004 ± 0.001","0.003 ± 0.000"
+   "CART (leaves of QBSP 32)","0.002 ± 0.000","0.006 ± 0.002","0.003 ± 0.001","0.002 ± 0.000","0.005 ± 0.001","0.003 ± 0.001"
+   "CART (leaves of QBSP 64)","0.002 ± 0.001","0.006 ± 0.001","0.004 ± 0.002","0.003 ± 0.000","0.005 ± 0.000","0.004 ± 0.000"
+   "CART (unrestricted)","0.002 ± 0.001","0.008 ± 0.001","0.005 ± 0.002","0.004 ± 0.001","0.008 ± 0.001","0.005 ± 0.000"
+   "RandomForest (100 trees)","0.195 ± 0.003","0.529 ± 0.030","0.308 ± 0.025","0.340 ± 0.031","0.496 ± 0.021","0.371 ± 0.005"
+   "ExtraTrees (100 trees)","0.126 ± 0.001","0.315 ± 0.024","0.201 ± 0.013","0.209 ± 0.024","0.302 ± 0.059","0.223 ± 0.003"
+   "River AMF (10 trees, one pass)","0.018 ± 0.023","0.037 ± 0.002","0.027 ± 0.007","0.028 ± 0.008","0.039 ± 0.001","0.032 ± 0.002"
+   "Weka M5P (defaults)","0.605 ± 0.046","1.173 ± 0.133","1.048 ± 0.139","1.076 ± 0.123","1.120 ± 0.139","1.029 ± 0.070"
+   "QBSPRegressor (linear leaves, M5P's leaves)","0.040 ± 0.004","0.236 ± 0.025","0.067 ± 0.015","0.087 ± 0.014","0.092 ± 0.030","0.147 ± 0.023"
 
 
 Fit time against a peer on the same fold (model / peer; above 1: model slower)
@@ -706,11 +714,11 @@ Fit time against a peer on the same fold (model / peer; above 1: model slower)
    :header-rows: 1
 
    "Model","Peer","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","91.9 ± 13.5","76.6 ± 18.7","56.9 ± 7.2","45.6 ± 11.2","57.2 ± 11.9","47.6 ± 2.3"
-   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.6 ± 0.1","0.7 ± 0.1","0.4 ± 0.1","0.3 ± 0.1","0.5 ± 0.1","0.4 ± 0.0"
-   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","43.0 ± 12.6","64.9 ± 22.3","35.2 ± 2.7","33.8 ± 8.3","48.7 ± 13.4","32.3 ± 2.0"
-   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","130.0 ± 15.0","83.1 ± 29.7","68.0 ± 17.2","57.6 ± 16.0","84.8 ± 17.7","62.5 ± 4.1"
-   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","6.6 ± 1.3","6.9 ± 0.8","4.0 ± 0.7","3.7 ± 0.6","5.3 ± 0.8","4.0 ± 0.1"
+   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","82.3 ± 7.7","67.8 ± 14.9","53.1 ± 9.1","53.7 ± 4.1","58.1 ± 9.5","44.2 ± 8.3"
+   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.7 ± 0.0","0.7 ± 0.1","0.4 ± 0.0","0.4 ± 0.0","0.6 ± 0.1","0.4 ± 0.0"
+   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","47.8 ± 4.0","61.6 ± 13.0","31.1 ± 7.4","34.2 ± 2.6","41.6 ± 11.4","32.0 ± 1.2"
+   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","109.9 ± 21.1","85.0 ± 7.8","63.2 ± 23.0","70.4 ± 3.6","78.1 ± 11.9","58.8 ± 5.5"
+   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","7.1 ± 0.3","7.0 ± 0.4","4.3 ± 0.3","3.9 ± 0.3","6.0 ± 0.5","3.8 ± 0.3"
 
 
 Formal verification
