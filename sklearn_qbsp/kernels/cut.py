@@ -69,6 +69,19 @@ def stable_partition(perm, start, end, go_left, buf):
 
 
 @njit(cache=True, nogil=True)
+def projection_range(xs, ys, verts, nv, ct, st):
+    """``(lo, hi)``: the range of ``x cos t + y sin t`` over the hull ``verts[:nv]``, the offsets
+    ``u`` at which a cut of direction ``t`` meets it."""
+    lo = np.inf
+    hi = -np.inf
+    for a in range(nv):
+        v = xs[verts[a]] * ct + ys[verts[a]] * st
+        lo = min(lo, v)
+        hi = max(hi, v)
+    return lo, hi
+
+
+@njit(cache=True, nogil=True)
 def draw_index(weights, total):
     """Index drawn in proportion to the non-negative ``weights``, which sum to ``total``."""
     target = np.random.random() * total

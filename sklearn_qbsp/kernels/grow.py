@@ -34,7 +34,7 @@ import numpy as np
 from numba import njit
 
 from ._arrays import Candidates, Scratch
-from .cut import draw_index, partition_by_line, sample_direction
+from .cut import draw_index, partition_by_line, projection_range, sample_direction
 from .hull import lexsort_indices, monotone_chain, perimeter
 from .polygon import supports_of
 from .stats import posterior_mean, split_log_ratio
@@ -119,12 +119,7 @@ def _candidate(points, settings, xs, ys, verts, nv, ct, st, perm0, start, end, n
                log_rt, refine):
     """Project the node's hull on ``(ct, st)`` and bin its points; fills ``log_rt`` and returns
     ``(lo, hi, log Z)``."""
-    lo = np.inf
-    hi = -np.inf
-    for a in range(nv):
-        v = xs[verts[a]] * ct + ys[verts[a]] * st
-        lo = min(lo, v)
-        hi = max(hi, v)
+    lo, hi = projection_range(xs, ys, verts, nv, ct, st)
     return lo, hi, _candidate_bins(points, settings, xs, ys, lo, hi, ct, st, perm0, start, end,
                                    n_tot, s_tot, log_rt, refine)
 

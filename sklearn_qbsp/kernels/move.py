@@ -33,7 +33,7 @@ Randomness comes from numba's generator, seeded from the caller's ``seed``.
 import numpy as np
 from numba import njit
 
-from .cut import draw_index, partition_by_line, sample_direction
+from .cut import draw_index, partition_by_line, projection_range, sample_direction
 from .grow import _segment_stats, cuttable
 from .hull import monotone_chain, perimeter
 from .stats import leaf_log_marginal, posterior_mean
@@ -170,17 +170,6 @@ def _rebuild(points, settings, tree, k, in_sub, n_nodes, go_left, buf, hull_buf,
 
 
 @njit(cache=True, nogil=True)
-def _projection(xs, ys, verts, nv, ct, st):
-    lo = np.inf
-    hi = -np.inf
-    for a in range(nv):
-        v = xs[verts[a]] * ct + ys[verts[a]] * st
-        lo = min(lo, v)
-        hi = max(hi, v)
-    return lo, hi
-
-
-@njit(cache=True, nogil=True)
 def _propose(points, tree, k, hull_k, nv_k, centroid):
     """A new cut ``(pair, cos, sin, u)`` for node ``k``, or pair -1 if it misses ``k``'s hull.
 
@@ -197,7 +186,7 @@ def _propose(points, tree, k, hull_k, nv_k, centroid):
                              np.random.random())
         ct = np.cos(t)
         st = np.sin(t)
-        lo, hi = _projection(xs, ys, hull_k[p], nv_k[p], ct, st)
+        lo, hi = projection_range(xs, ys, hull_k[p], nv_k[p], ct, st)
         return p, ct, st, lo + np.random.random() * (hi - lo)
     p = tree.pair[k]
     xs = points.XT[points.pair_i[p]]
@@ -233,7 +222,7 @@ def _propose(points, tree, k, hull_k, nv_k, centroid):
     ct = np.cos(t)
     st = np.sin(t)
     u = mx * ct + my * st + v
-    lo, hi = _projection(xs, ys, hull_k[p], nv_k[p], ct, st)
+    lo, hi = projection_range(xs, ys, hull_k[p], nv_k[p], ct, st)
     if not lo <= u < hi:
         return -1, ct, st, u
     return p, ct, st, u
