@@ -329,16 +329,30 @@ def _verify(args) -> int:
     else:
         _report_reach(result)
     if args.invariant:
-        if env_id != "CartPole-v1" or dynamics != "linear":
-            raise UsageError("--invariant searches an invariant of the linearised CartPole "
-                             "loop: use it with a CartPole-v1 student and --dynamics linear")
-        from .verify import cartpole_linear
-
-        A, B, forces = cartpole_linear()
+        if env_id != "CartPole-v1":
+            raise UsageError("--invariant searches an invariant of CartPole's loop: use it "
+                             "with a CartPole-v1 student")
         box = np.array([[-args.init, args.init]] * 4)
-        search = find_invariant(model, A, B, forces, box, 2, args.bound, timeout=args.timeout)
-        print(f"inductive invariant: {'found' if search.found else 'not found'} "
-              f"({search.iterations} iterations, {search.time:.1f} s; {search.history[-1]})")
+        if dynamics == "linear":
+            from .verify import cartpole_linear
+
+            A, B, forces = cartpole_linear()
+            search = find_invariant(model, A, B, forces, box, 2, args.bound,
+                                    timeout=args.timeout)
+            print(f"inductive invariant: {'found' if search.found else 'not found'} "
+                  f"({search.iterations} iterations, {search.time:.1f} s; "
+                  f"{search.history[-1]})")
+        else:
+            from .verify import cartpole_invariant
+
+            cells = cartpole_invariant(model, box, args.bound, timeout=args.timeout)
+            verdict = {"invariant": "found: proved for every horizon",
+                       "horizon": f"not found, proved to horizon {cells.proved_horizon}",
+                       "counterexample": "not found: a rollout breaks the bound at step "
+                                         f"{cells.violation_step}",
+                       "unknown": "not found"}[cells.status]
+            print(f"inductive invariant on the real step: {verdict} ({cells.n_cells} cells, "
+                  f"{cells.time:.1f} s{'; ' + cells.reason if cells.reason else ''})")
     return _VERIFY_STATUS[result.status]
 
 
@@ -522,8 +536,9 @@ def parser() -> argparse.ArgumentParser:
     v.add_argument("--timeout", type=float, default=600.0,
                    help="seconds for the proof (> 0); then the result is unknown")
     v.add_argument("--invariant", action="store_true",
-                   help="CartPole with --dynamics linear: also search an inductive invariant "
-                   "(a proof for every horizon)")
+                   help="CartPole: also search an inductive invariant (a proof for every "
+                   "horizon): of grid cells on the real step (cartpole_invariant), of "
+                   "template polytopes with --dynamics linear (find_invariant)")
     return top
 
 

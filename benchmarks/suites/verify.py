@@ -30,6 +30,11 @@ that start needs.
 The thesis' 492 s for an 8-step property and VIPER's 1.5 s for 10 steps on a 3-node tree are
 quoted as published: other policies, other machines.
 
+Unbounded proofs: per policy, :func:`~sklearn_qbsp.verify.cartpole_invariant` searches an
+inductive invariant of grid cells on the real step for :data:`INVARIANT_LIMIT` seconds
+(``INVARIANT_SEARCH``'s grid): an invariant, the horizon its rounds proved, or a
+counterexample replayed in gymnasium, each checked by rollouts of the vectorised CartPole.
+
 Quick mode: one seed, a 2-iteration student of 1,000-step batches, VIPER at 8 leaves only, a
 10 s limit.
 """
@@ -42,7 +47,13 @@ from sklearn.tree import DecisionTreeClassifier
 from sklearn_qbsp.rl import VerifyGoal, distill
 from sklearn_qbsp.rl.distillation import default_student
 from sklearn_qbsp.rl.evaluate import evaluate_policy
-from sklearn_qbsp.verify import as_policy, bounded_safety, cartpole_linear, sampled_violation
+from sklearn_qbsp.verify import (
+    as_policy,
+    bounded_safety,
+    cartpole_invariant,
+    cartpole_linear,
+    sampled_violation,
+)
 
 from .._common import Context, log, markdown_table, mean_std
 from ..peers import TreePolicy, viper
@@ -62,6 +73,11 @@ MC_HORIZON = 200
 GUIDED_ROUNDS = 5
 #: Real-environment rollouts that check every real-dynamics proof, to its proved horizon.
 REAL_ROLLOUTS = 100_000
+#: Seconds of the invariant search (:func:`~sklearn_qbsp.verify.cartpole_invariant`) per
+#: policy on the real step, and its grid: cells of 1/16 in the cart's coordinates, 1/128 in
+#: the angle, 1/64 in its rate, pushed 4 steps per round.
+INVARIANT_LIMIT = 20.0
+INVARIANT_SEARCH = {"cell": [1 / 16, 1 / 16, 1 / 128, 1 / 64], "steps": 4}
 QUOTED = [
     ["QBSP tree (thesis, quoted)", "45", "8 steps proved in about 492 s", "", "", ""],
     ["VIPER (paper, quoted)", "3 nodes", "10 steps proved in 1.5 s", "", "", ""],
@@ -96,7 +112,37 @@ def _measure(name: str, model, leaves: int, seed: int, limit: float, quick: bool
     proved = row["cartpole"]["proved_horizon"]
     row["real_rollouts"] = real_rollouts(policy, proved, 10_000 if quick else REAL_ROLLOUTS,
                                          seed) if proved > 0 else None
+    row["invariant"] = _invariant(policy, 3.0 if quick else INVARIANT_LIMIT, seed, quick)
     return row
+
+
+def _invariant(policy, limit: float, seed: int, quick: bool) -> dict:
+    """The grid-cell invariant search on the real step, its horizon checked by rollouts."""
+    found = cartpole_invariant(policy, INIT, BOUND, ANGLE, timeout=limit, **INVARIANT_SEARCH)
+    horizon = (MAX_HORIZON if found.status == "invariant"
+               else int(found.proved_horizon))
+    return {"status": found.status, "proved_horizon": found.proved_horizon,
+            "cells": found.n_cells, "rounds": found.rounds, "boxes": found.boxes,
+            "seconds": found.time, "reason": found.reason,
+            "violation_step": found.violation_step,
+            "rollouts": real_rollouts(policy, horizon, 2_000 if quick else 20_000, seed)
+            if horizon > 0 else None}
+
+
+def _invariant_table(rows: list[dict]) -> str:
+    table = []
+    for r in rows:
+        inv = r["invariant"]
+        verdict = {"invariant": "invariant (every horizon)",
+                   "horizon": f"proved to horizon {inv['proved_horizon']}",
+                   "counterexample": f"counterexample at step {inv['violation_step']}",
+                   "unknown": "unknown"}[inv["status"]]
+        table.append([r["policy"], str(r["seed"]), verdict, str(inv["cells"]),
+                      f"{inv['seconds']:.1f}", inv["reason"],
+                      _rollout_outcome(inv["rollouts"])])
+    return markdown_table(["policy", "seed", "result", "cells", "seconds",
+                           "where the search stopped", "real rollouts to that horizon"],
+                          table)
 
 
 def real_rollouts(policy, horizon: int, n_samples: int, seed: int) -> dict:
@@ -291,6 +337,7 @@ def run(ctx: Context) -> dict:
     data = {"rows": rows, "time_limit": limit, "max_horizon": MAX_HORIZON,
             "dynamics": list(DYNAMICS),
             "property": {"init_box": INIT.tolist(), "angle_index": ANGLE, "bound": BOUND}}
+    tables["Inductive invariant of grid cells on the real step"] = _invariant_table(rows)
     reach = [_reach(name, model, seed, limit, ctx.quick)
              for seed in ctx.seeds for name, model in _mc_policies(seed, ctx.quick, limit)]
     tables["Mountain Car: reaching the goal from the whole initial range"] = _reach_table(
