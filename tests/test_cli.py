@@ -133,15 +133,6 @@ def test_verify_exit_statuses(student, capsys, monkeypatch):
         assert status in capsys.readouterr().out
 
 
-def test_verify_invariant_on_the_real_step(student, capsys):
-    pytest.importorskip("z3")
-    pytest.importorskip("gymnasium")
-    assert main(["verify", str(student), "--horizon", "10", "--timeout", "30",
-                 "--invariant"]) == 1
-    out = capsys.readouterr().out
-    assert "inductive invariant on the real step: not found" in out and "cells" in out
-
-
 def test_unexpected_errors_are_crash_reports(student, capsys, monkeypatch):
     import sklearn_qbsp.export as export
 

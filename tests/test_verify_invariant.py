@@ -177,3 +177,22 @@ def test_bad_input_is_a_clear_value_error(kwargs, match):
 def test_a_policy_of_the_wrong_shape_is_a_value_error():
     with pytest.raises(ValueError, match="4 features and 2 actions"):
         cartpole_invariant(TreePolicy.constant(0, 3, 4))
+
+
+def test_qbsp_verify_invariant_searches_on_the_real_step(tmp_path, capsys):
+    """``qbsp verify --invariant`` on the default (real) dynamics: an always-right student
+    is never given an invariant."""
+    pytest.importorskip("z3")
+    from sklearn_qbsp import QBSPRegressor, persist
+    from sklearn_qbsp.cli import main
+
+    rng = np.random.default_rng(4)
+    X = rng.uniform(-0.1, 0.1, size=(300, 4))
+    Q = np.column_stack((np.zeros(300), 1.0 + 0.1 * X[:, 0]))
+    model = QBSPRegressor(max_leaf_nodes=2, n_particles=3, random_state=0).fit(X, Q)
+    path = tmp_path / "CartPole-v1.npz"
+    persist.save(model, path, info={"env_id": "CartPole-v1"})
+    assert main(["verify", str(path), "--horizon", "10", "--timeout", "30",
+                 "--invariant"]) == 1
+    out = capsys.readouterr().out
+    assert "inductive invariant on the real step: not found" in out and "cells" in out
