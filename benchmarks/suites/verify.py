@@ -76,7 +76,7 @@ REAL_ROLLOUTS = 100_000
 #: Seconds of the invariant search (:func:`~sklearn_qbsp.verify.cartpole_invariant`) per
 #: policy on the real step, and its grid: cells of 1/16 in the cart's coordinates, 1/128 in
 #: the angle, 1/64 in its rate, pushed 4 steps per round.
-INVARIANT_LIMIT = 20.0
+INVARIANT_LIMIT = 10.0
 INVARIANT_SEARCH = {"cell": [1 / 16, 1 / 16, 1 / 128, 1 / 64], "steps": 4}
 QUOTED = [
     ["QBSP tree (thesis, quoted)", "45", "8 steps proved in about 492 s", "", "", ""],

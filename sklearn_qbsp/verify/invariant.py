@@ -324,7 +324,8 @@ def cartpole_invariant(policy, init_box=None, bound: float = 0.1, angle_index: i
         Boxes carried from one step to the next; above it they are merged into the cells
         that cover them (sound, coarser).
     timeout : float, default=300.0
-        Seconds.
+        Seconds, checked after every step of a round: the step in progress, and the
+        falsifying rollouts after an escape, finish first.
     keep_tube : bool, default=False
         With an invariant, keep every intermediate box (:attr:`CellInvariantResult.tube_lo`).
     falsify_samples : int, default=2000
