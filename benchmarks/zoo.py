@@ -8,6 +8,14 @@ a member is trained once per machine and is reproducible from its seed. The zoo 
 benchmark artefact, never shipped. Which members serve to choose defaults and which are held
 out is fixed by :data:`DEVELOPMENT_SEEDS`: the others are held out.
 
+Seeds 105 and 106 were added as development members for issue 13 (distillation that
+generalises to oracles it was not tuned on): the held-out CartPole-v1 256x2 members that
+distilled badly had heavy-tailed Q-gaps, and of the seed-100 members only 256x2 shows a tail
+(on 10,000 oracle states from seed 10, gap standard deviation 2.2 times the median gap and a
+largest gap 80 times it; 64x2 s100 and the shipped oracle: 0.8 and about 3 times), so more
+development members were trained and measured the same way before any distillation:
+256x2 s106 has a tail (2.4, and 100 times), 256x2 s105 has none (0.8, 4 times).
+
 Run from the repository root; members already cached are skipped::
 
     python -m benchmarks.zoo --envs CartPole-v1 MountainCar-v0
@@ -21,11 +29,11 @@ from pathlib import Path
 
 from .data import CACHE_DIR
 
-#: Zoo seeds and network sizes, per environment: 5 seeds x 2 sizes.
-SEEDS = (100, 101, 102, 103, 104)
+#: Zoo seeds and network sizes, per environment: 7 seeds x 2 sizes.
+SEEDS = (100, 101, 102, 103, 104, 105, 106)
 SIZES = ((64, 64), (256, 256))
 #: Seeds whose members may be used to choose defaults; every other member is held out.
-DEVELOPMENT_SEEDS = (100,)
+DEVELOPMENT_SEEDS = (100, 105, 106)
 ENVS = ("CartPole-v1", "MountainCar-v0", "Acrobot-v1", "LunarLander-v3")
 N_EPISODES = 100
 EVAL_SEED = 20_000
