@@ -524,10 +524,11 @@ class OnlineLearner:
         pair_i, pair_j = local[:, 0].copy(), local[:, 1].copy()
         perm, rank = presort(XT, pair_i, pair_j)
         budget = self.budget()
+        XL = regressors(points.XT.T) if s.leaf_model == "linear" else np.zeros((0, 0))
         return TreeData(XT, pair_i, pair_j, points.Y[:, j].copy(), points.w, perm, rank,
                         np.inf if budget is None else float(budget), s.min_split,
                         s.n_candidates, s.n_bins, float(self.sigma2[j]),
-                        float(self.prior_var[j]), int((used < self.n_features).sum()))
+                        float(self.prior_var[j]), int((used < self.n_features).sum()), XL=XL)
 
     def _refresh(self, rank_offset: Callable[[np.ndarray], np.ndarray] | None,
                  rank_sign: bool = False) -> None:
@@ -657,5 +658,12 @@ class OnlineLearner:
     def _gibbs_sigma2(self, tree: FlatTree, j: int) -> float:
         """Draw the noise variance from InvGamma(1.5 + N / 2, lambda + SSE / 2)."""
         sse, total = leaf_sse(tree.stats, tree.left < 0)
+        if tree.linear:
+            # About the linear leaves' posterior means: the residuals of the fitted model.
+            leaf = tree.left < 0
+            mean = tree.node_coef()[0][leaf]
+            xx, xy = tree.lin_xx[leaf], tree.lin_xy[leaf]
+            sse = max(float(np.sum(tree.stats[leaf, 2] - 2.0 * np.einsum("mi,mi->m", mean, xy)
+                                   + np.einsum("mi,mij,mj->m", mean, xx, mean))), 0.0)
         rate = self.noise_scale[j] + sse / 2.0
         return max(float(rate / self.rng.gamma(NOISE_SHAPE + total / 2.0)), MIN_SIGMA2)

@@ -9,6 +9,7 @@ import numpy as np
 
 from ._tree import Particle, TreeData
 from .kernels.grow import cuttable_nodes, reference_log_weights
+from .kernels.linear import leaf_linear_stats, linear_log_marginal
 from .kernels.move import move_cuts
 from .kernels.stats import leaf_log_marginal
 
@@ -197,7 +198,16 @@ def log_target(part: Particle, data: TreeData) -> float:
         log_prior = -float(np.log(total[:n_cuts]).sum())
     leaf = left < 0
     n_l, s_l, q_l = part.stats[:n][leaf].T
-    log_lik = float(np.sum(leaf_log_marginal(n_l, s_l, q_l, data.sigma2, data.prior_var)))
+    if data.linear:
+        # Linear leaves: their marginal likelihood, from each leaf's regressors.
+        of = np.empty(data.XT.shape[1], dtype=np.int64)
+        for k in np.flatnonzero(leaf):
+            of[part.perm[0, part.seg[k, 0]:part.seg[k, 1]]] = k
+        xx, xy = leaf_linear_stats(n, of, data.XL, data.y, data.w)
+        log_lik = float(np.sum(linear_log_marginal(xx[leaf], xy[leaf], q_l, data.sigma2,
+                                                   data.prior_var)))
+    else:
+        log_lik = float(np.sum(leaf_log_marginal(n_l, s_l, q_l, data.sigma2, data.prior_var)))
     log_rank = 0.0
     if data.rank_cost.shape[0] == data.XT.shape[1]:
         value = part.leaf_values(data)

@@ -44,6 +44,14 @@ class TreeData:
     rank_thr: np.ndarray = field(default_factory=lambda: np.empty(0))
     rank_mode: np.ndarray = field(default_factory=lambda: np.empty(0, dtype=np.int8))
     rank_cost: np.ndarray = field(default_factory=lambda: np.empty(0))
+    #: (n, p) regressors of linear leaves (:func:`sklearn_qbsp.kernels.linear.regressors`),
+    #: which the sampler's scores then use; no columns for constant leaves.
+    XL: np.ndarray = field(default_factory=lambda: np.zeros((0, 0)))
+
+    @property
+    def linear(self) -> bool:
+        """Whether the sampler scores linear leaves."""
+        return self.XL.shape[1] > 0
 
     @property
     def n_pairs(self) -> int:
@@ -54,7 +62,7 @@ class TreeData:
     @property
     def points(self) -> Points:
         """The scaled data, as the kernels take it."""
-        return Points(self.XT, self.pair_i, self.pair_j, self.y, self.w)
+        return Points(self.XT, self.pair_i, self.pair_j, self.y, self.w, self.XL)
 
     @property
     def ranking(self) -> Ranking:

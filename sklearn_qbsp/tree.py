@@ -164,9 +164,10 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         a conjugate Bayesian linear regression on every scaled real feature with an
         intercept, coefficients ``N(0, prior_var I)`` (the leaf-mean prior on standardised
         features), known noise; its posterior mean is the prediction and its posterior
-        predictive the ``return_std``. The cuts are still chosen with the constant leaves'
-        likelihood; ``partial_fit`` keeps each leaf's ``X'WX`` and ``X'Wy`` as exactly as the
-        constant statistics (see the docs).
+        predictive the ``return_std``. The sampler chooses the cuts by the linear leaves'
+        marginal likelihood (the ranking term of several outputs excepted); ``partial_fit``
+        keeps each leaf's ``X'WX`` and ``X'Wy`` as exactly as the constant statistics (see
+        the docs).
     random_state : int, RandomState instance or None, default=None
         Seeds every random draw, in the kernels too.
 
@@ -626,8 +627,8 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         A cut's decrease in weighted squared error (standardised units, summed over outputs)
         is shared between its two features in proportion to the absolute cut coefficients in
         scaled units; the constant partner of a single feature gets nothing. With
-        ``leaf_model="linear"`` it still scores the cuts by that constant-leaf error, as the
-        sampler chose them: what the leaves' slopes explain is not counted.
+        ``leaf_model="linear"`` it still scores the cuts by that constant-leaf error: what the
+        leaves' slopes explain is not counted.
         """
         check_is_fitted(self)
         importance = np.zeros(self.n_features_in_ + 1)

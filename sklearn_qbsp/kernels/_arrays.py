@@ -7,10 +7,16 @@ pickle their class for its on-disk cache.
 
 from collections import namedtuple
 
+import numpy as np
+
 #: The scaled data of one output tree: feature rows ``XT`` (n_features_aug, n), the two
-#: features of every pair ``pair_i, pair_j`` (n_pairs,), the standardised target ``y`` (n,) and
-#: the sample weights ``w`` (n,).
-Points = namedtuple("Points", ["XT", "pair_i", "pair_j", "y", "w"])
+#: features of every pair ``pair_i, pair_j`` (n_pairs,), the standardised target ``y`` (n,),
+#: the sample weights ``w`` (n,) and, with linear leaves, the leaf model's regressors ``XL``
+#: (n, p) (:func:`sklearn_qbsp.kernels.linear.regressors`); with constant leaves ``XL`` has
+#: no columns (the default, of the same numba type), and every split score is the constant
+#: leaves' one.
+Points = namedtuple("Points", ["XT", "pair_i", "pair_j", "y", "w", "XL"],
+                    defaults=(np.zeros((0, 0)),))
 
 #: The ranking term, per point: the threshold ``thr`` the leaf value must beat, ``mode`` (+1:
 #: stay above it, -1: stay below it, 0: no term) and the ``cost`` of getting it wrong. Empty

@@ -37,7 +37,7 @@ from ._arrays import Candidates, Scratch
 from .cut import draw_index, partition_by_line, projection_range, sample_direction
 from .hull import lexsort_indices, monotone_chain, perimeter
 from .polygon import supports_of
-from .stats import posterior_mean, split_log_ratio
+from .stats import lin_split_log_ratio, lin_split_term, posterior_mean, split_log_ratio
 
 OK = 0
 NEED_CAPACITY = 1
@@ -134,6 +134,9 @@ def _candidate_bins(points, settings, xs, ys, lo, hi, ct, st, perm0, start, end,
     best bins get their exact mean ratio instead, since a boundary that falls between two
     edges is what makes candidates differ.
     """
+    if points.XL.shape[1] > 0:
+        return _candidate_bins_lin(points, settings, xs, ys, lo, hi, ct, st, perm0, start, end,
+                                   log_rt, refine)
     y = points.y
     w = points.w
     n_bins = log_rt.shape[0]
@@ -235,6 +238,9 @@ def _bin_pieces(settings, vs, ws, ss, nl, sl, kl, n_pts, e_lo, e_hi, n_tot, s_to
 def _bin_offsets(points, settings, xs, ys, ct, st, perm0, start, end, lo, hi, b, n_bins, n_tot,
                  s_tot):
     """:func:`_bin_pieces` of bin ``b`` of the projections on ``(ct, st)``."""
+    if points.XL.shape[1] > 0:
+        return _bin_offsets_lin(points, settings, xs, ys, ct, st, perm0, start, end, lo, hi, b,
+                                n_bins)
     y = points.y
     w = points.w
     scale = n_bins / (hi - lo)
@@ -263,6 +269,171 @@ def _bin_offsets(points, settings, xs, ys, ct, st, perm0, start, end, lo, hi, b,
     e_lo, e_hi = _bin_edges(lo, hi, b, n_bins)
     return _bin_pieces(settings, v_buf[:m], w_buf[:m], s_buf[:m], nl, sl, kl, end - start, e_lo,
                        e_hi, n_tot, s_tot)
+
+
+# Linear leaves (``points.XL`` has columns): the same bins and pieces, scored by the linear
+# leaves' marginal likelihood (:func:`sklearn_qbsp.kernels.stats.lin_split_term`) from
+# per-bin sums of ``w x x'`` and ``w y x``: O(m p^2) to bin a candidate's m points, O(p^3) per
+# bin edge and per piece of a refined bin.
+
+
+@njit(cache=True, nogil=True)
+def _add_point(XL, y, w, pt, xx, xy, sign):
+    """Add (``sign = 1``) or remove (``sign = -1``) point ``pt``'s ``w x x'`` and ``w y x``."""
+    p = XL.shape[1]
+    wp = sign * w[pt]
+    for i in range(p):
+        xi = wp * XL[pt, i]
+        xy[i] += xi * y[pt]
+        for j in range(p):
+            xx[i, j] += xi * XL[pt, j]
+
+
+@njit(cache=True, nogil=True)
+def lin_segment_stats(points, perm0, start, end):
+    """Weighted ``(XX, Xy)`` of the regressors of the points ``perm0[start:end]``."""
+    p = points.XL.shape[1]
+    xx = np.zeros((p, p))
+    xy = np.zeros(p)
+    for pos in range(start, end):
+        _add_point(points.XL, points.y, points.w, perm0[pos], xx, xy, 1.0)
+    return xx, xy
+
+
+@njit(cache=True, nogil=True)
+def _candidate_bins_lin(points, settings, xs, ys, lo, hi, ct, st, perm0, start, end, log_rt,
+                        refine):
+    """:func:`_candidate_bins` with linear leaves."""
+    XL = points.XL
+    y = points.y
+    w = points.w
+    n_bins = log_rt.shape[0]
+    if not hi - lo > 1e-12 * max(1.0, abs(lo), abs(hi)):
+        return -np.inf
+    p = XL.shape[1]
+    m = end - start
+    bxx = np.zeros((n_bins, p, p))
+    bxy = np.zeros((n_bins, p))
+    pts = np.zeros(n_bins, dtype=np.int64)
+    refine = refine and n_bins > 1
+    proj = np.empty(m if refine else 0)
+    bidx = np.empty(m if refine else 0, dtype=np.int64)
+    scale = n_bins / (hi - lo)
+    for pos in range(start, end):
+        pt = perm0[pos]
+        v = xs[pt] * ct + ys[pt] * st
+        b = min(max(int((v - lo) * scale), 0), n_bins - 1)
+        _add_point(XL, y, w, pt, bxx[b], bxy[b], 1.0)
+        pts[b] += 1
+        if refine:
+            proj[pos - start] = v
+            bidx[pos - start] = b
+    txx = bxx.sum(axis=0)
+    txy = bxy.sum(axis=0)
+    t_tot = lin_split_term(txx, txy, settings.sigma2, settings.prior_var)
+    cxx = np.zeros((p, p))
+    cxy = np.zeros(p)
+    kl = 0
+    prev_edge = 0.0
+    for b in range(n_bins):
+        cxx += bxx[b]
+        cxy += bxy[b]
+        kl += pts[b]
+        if kl == 0 or kl == m:
+            edge = 0.0
+        else:
+            edge = (lin_split_term(cxx, cxy, settings.sigma2, settings.prior_var)
+                    + lin_split_term(txx - cxx, txy - cxy, settings.sigma2, settings.prior_var)
+                    - t_tot)
+        log_rt[b] = max(prev_edge, edge)
+        prev_edge = edge
+    if refine:
+        order = np.argsort(log_rt)
+        for b in (order[n_bins - 1], order[n_bins - 2]):
+            vs = np.empty(pts[b])
+            idx = np.empty(pts[b], dtype=np.int64)
+            a = 0
+            for pos in range(m):
+                if bidx[pos] == b:
+                    vs[a] = proj[pos]
+                    idx[a] = perm0[start + pos]
+                    a += 1
+            e_lo, e_hi = _bin_edges(lo, hi, b, n_bins)
+            log_rt[b] = _bin_pieces_lin(points, settings, vs, idx, bxx[:b].sum(axis=0),
+                                        bxy[:b].sum(axis=0), pts[:b].sum(), m, e_lo, e_hi,
+                                        txx, txy)[2]
+    return _logsumexp(log_rt) - np.log(n_bins)
+
+
+@njit(cache=True, nogil=True)
+def _bin_pieces_lin(points, settings, vs, idx, cxx, cxy, kl, n_pts, e_lo, e_hi, txx, txy):
+    """:func:`_bin_pieces` with linear leaves: ``idx`` are the bin's points, ``cxx, cxy`` the
+    statistics below the bin (updated in place) and ``txx, txy`` the node's."""
+    m = vs.shape[0]
+    order = np.argsort(vs)
+    log_terms = np.empty(m + 1)
+    bounds = np.empty(m + 2)
+    bounds[0] = e_lo
+    for a in range(m):
+        bounds[a + 1] = min(max(vs[order[a]], e_lo), e_hi)
+    bounds[m + 1] = e_hi
+    t_tot = lin_split_term(txx, txy, settings.sigma2, settings.prior_var)
+    for a in range(m + 1):
+        if a > 0:
+            _add_point(points.XL, points.y, points.w, idx[order[a - 1]], cxx, cxy, 1.0)
+            kl += 1
+        length = bounds[a + 1] - bounds[a]
+        if length <= 0.0 or kl == 0 or kl == n_pts:
+            log_terms[a] = -np.inf
+        else:
+            log_terms[a] = np.log(length) + (
+                lin_split_term(cxx, cxy, settings.sigma2, settings.prior_var)
+                + lin_split_term(txx - cxx, txy - cxy, settings.sigma2, settings.prior_var)
+                - t_tot)
+    return log_terms, bounds, _logsumexp(log_terms) - np.log(e_hi - e_lo)
+
+
+@njit(cache=True, nogil=True)
+def _bin_offsets_lin(points, settings, xs, ys, ct, st, perm0, start, end, lo, hi, b, n_bins):
+    """:func:`_bin_offsets` with linear leaves."""
+    XL = points.XL
+    p = XL.shape[1]
+    scale = n_bins / (hi - lo)
+    v_buf = np.empty(end - start)
+    i_buf = np.empty(end - start, dtype=np.int64)
+    cxx = np.zeros((p, p))
+    cxy = np.zeros(p)
+    txx = np.zeros((p, p))
+    txy = np.zeros(p)
+    kl = np.int64(0)
+    m = 0
+    for pos in range(start, end):
+        pt = perm0[pos]
+        v = xs[pt] * ct + ys[pt] * st
+        bi = min(max(int((v - lo) * scale), 0), n_bins - 1)
+        _add_point(XL, points.y, points.w, pt, txx, txy, 1.0)
+        if bi < b:
+            _add_point(XL, points.y, points.w, pt, cxx, cxy, 1.0)
+            kl += 1
+        elif bi == b:
+            v_buf[m] = v
+            i_buf[m] = pt
+            m += 1
+    e_lo, e_hi = _bin_edges(lo, hi, b, n_bins)
+    return _bin_pieces_lin(points, settings, v_buf[:m], i_buf[:m], cxx, cxy, kl, end - start,
+                           e_lo, e_hi, txx, txy)
+
+
+@njit(cache=True, nogil=True)
+def _split_log_ratio_of(points, settings, perm0, start, mid, end, left_stats, right_stats):
+    """The split's exact log marginal-likelihood ratio: of the constant leaves from their
+    ``stats`` rows, of the linear leaves from the segments' regressors."""
+    if points.XL.shape[1] > 0:
+        xxl, xyl = lin_segment_stats(points, perm0, start, mid)
+        xxt, xyt = lin_segment_stats(points, perm0, start, end)
+        return lin_split_log_ratio(xxl, xyl, xxt, xyt, settings.sigma2, settings.prior_var)
+    return split_log_ratio(left_stats[0], left_stats[1], right_stats[0], right_stats[1],
+                           settings.sigma2, settings.prior_var)
 
 
 @njit(cache=True, nogil=True)
@@ -665,8 +836,8 @@ def grow(points, ranking, settings, tree, cand, n_nodes, n_leaves, clock, time_l
         stats[kr, 1] = stats[k, 1] - stats[kl, 1]
         stats[kr, 2] = stats[k, 2] - stats[kl, 2]
         if not informed:
-            log_offset = split_log_ratio(stats[kl, 0], stats[kl, 1], stats[kr, 0],
-                                         stats[kr, 1], settings.sigma2, settings.prior_var)
+            log_offset = _split_log_ratio_of(points, settings, perm[0], start, mid, end,
+                                             stats[kl], stats[kr])
         log_rank = 0.0
         if use_rank:
             log_rank = _log_rank(ranking, settings, perm[0], start, end, go_left, stats[k],
@@ -780,8 +951,8 @@ def reference_log_weights(points, ranking, settings, tree, hull_offsets, hull_id
             log_offset = _bin_offsets(points, settings, xs, ys, cut[k, 0], cut[k, 1], perm[0],
                                       start, end, lo, hi, b, n_bins, n_tot, s_tot)[2]
         else:
-            log_offset = split_log_ratio(stats[kl, 0], stats[kl, 1], stats[kr, 0],
-                                         stats[kr, 1], settings.sigma2, settings.prior_var)
+            log_offset = _split_log_ratio_of(points, settings, perm[0], start, seg[kl, 1], end,
+                                             stats[kl], stats[kr])
         log_rank = 0.0
         if use_rank:
             for pos in range(seg[kl, 0], seg[kl, 1]):

@@ -34,9 +34,9 @@ import numpy as np
 from numba import njit
 
 from .cut import draw_index, partition_by_line, projection_range, sample_direction
-from .grow import _segment_stats, cuttable
+from .grow import _add_point, _segment_stats, cuttable
 from .hull import monotone_chain, perimeter
-from .stats import leaf_log_marginal, posterior_mean
+from .stats import leaf_log_marginal, lin_log_marginal, posterior_mean
 
 #: Probability that a move redraws the cut from the process (any pair) rather than pivoting.
 INDEPENDENT_SHARE = 0.1
@@ -80,14 +80,40 @@ def log_prior(tree, n_nodes, tau, min_split, clock):
 
 
 @njit(cache=True, nogil=True)
-def _subtree_log_fit(ranking, settings, tree, in_sub, n_nodes, use_rank):
+def _linear_leaves_fit(points, settings, tree, k, in_sub, n_nodes, leaf_of, q):
+    """Linear leaves' marginal likelihoods of ``k``'s subtree (the leaves marked in
+    ``in_sub``), their points ``k``'s segment assigned by ``leaf_of``, their ``sum w y^2``
+    in ``q[:, 2]``: one pass of ``O(p^2)`` per point, one factorisation per leaf."""
+    p = points.XL.shape[1]
+    xx = np.zeros((n_nodes, p, p))
+    xy = np.zeros((n_nodes, p))
+    for pos in range(tree.seg[k, 0], tree.seg[k, 1]):
+        pt = tree.perm[0, pos]
+        _add_point(points.XL, points.y, points.w, pt, xx[leaf_of[pt]], xy[leaf_of[pt]], 1.0)
+    out = 0.0
+    for d in range(k, n_nodes):
+        if in_sub[d] and tree.left[d] < 0:
+            out += lin_log_marginal(xx[d], xy[d], q[d, 2], settings.sigma2, settings.prior_var)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _subtree_log_fit(points, ranking, settings, tree, in_sub, n_nodes, use_rank):
     """Leaf marginal likelihoods and ranking term of the leaves marked in ``in_sub``."""
     out = 0.0
+    linear = points.XL.shape[1] > 0
     for k in range(n_nodes):
         if not in_sub[k] or tree.left[k] >= 0:
             continue
         n_k, s_k, q_k = tree.stats[k, 0], tree.stats[k, 1], tree.stats[k, 2]
-        out += leaf_log_marginal(n_k, s_k, q_k, settings.sigma2, settings.prior_var)
+        if linear:
+            xx = np.zeros((points.XL.shape[1], points.XL.shape[1]))
+            xy = np.zeros(points.XL.shape[1])
+            for pos in range(tree.seg[k, 0], tree.seg[k, 1]):
+                _add_point(points.XL, points.y, points.w, tree.perm[0, pos], xx, xy, 1.0)
+            out += lin_log_marginal(xx, xy, q_k, settings.sigma2, settings.prior_var)
+        else:
+            out += leaf_log_marginal(n_k, s_k, q_k, settings.sigma2, settings.prior_var)
         if not use_rank:
             continue
         value = posterior_mean(n_k, s_k, settings.sigma2, settings.prior_var)
@@ -285,6 +311,7 @@ def _routed_fit(points, ranking, settings, tree, k, in_sub, n_nodes, use_rank, c
             d = tree.left[d] if below else tree.right[d]
         leaf_of[pt] = d
     out = 0.0
+    linear = points.XL.shape[1] > 0
     for d in range(k, n_nodes):
         if not in_sub[d]:
             continue
@@ -292,9 +319,12 @@ def _routed_fit(points, ranking, settings, tree, k, in_sub, n_nodes, use_rank, c
             if node_count[tree.left[d]] == 0 or node_count[tree.right[d]] == 0 \
                     or (d != k and node_stats[d, 0] < settings.min_split):
                 return -np.inf, changed
-        else:
+        elif not linear:
             out += leaf_log_marginal(node_stats[d, 0], node_stats[d, 1], node_stats[d, 2],
                                      settings.sigma2, settings.prior_var)
+    if linear:
+        out = _linear_leaves_fit(points, settings, tree, k, in_sub, n_nodes, leaf_of,
+                                 node_stats)
     if use_rank:
         for pos in range(tree.seg[k, 0], tree.seg[k, 1]):
             pt = tree.perm[0, pos]
@@ -405,7 +435,7 @@ def move_cuts(points, ranking, settings, tree, rank, n_nodes, clock, first_cut, 
             # k's points sorted on every pair, which a rebuild partitions from; k's points
             # do not change while its cut moves.
             ordered, hull_k, nv_k, centroid = _sorted_segments(points, tree, rank, k)
-            fit = _subtree_log_fit(ranking, settings, tree, in_sub, n_nodes, use_rank)
+            fit = _subtree_log_fit(points, ranking, settings, tree, in_sub, n_nodes, use_rank)
             for d in range(k, n_nodes):
                 if in_sub[d] and tree.left[d] < 0:
                     for pos in range(tree.seg[d, 0], tree.seg[d, 1]):
@@ -448,7 +478,8 @@ def move_cuts(points, ranking, settings, tree, rank, n_nodes, clock, first_cut, 
                     prior = new_prior
                     # From the rebuilt statistics: the routed ones carry the rounding of
                     # their updates.
-                    fit = _subtree_log_fit(ranking, settings, tree, in_sub, n_nodes, use_rank)
+                    fit = _subtree_log_fit(points, ranking, settings, tree, in_sub, n_nodes,
+                                           use_rank)
                     for pos in range(start, end):
                         current[tree.perm[0, pos]] = leaf_of[tree.perm[0, pos]]
                     accepted += 1

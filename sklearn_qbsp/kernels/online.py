@@ -73,7 +73,7 @@ def absorb_interior(points, tree, absorbed):
     :data:`~sklearn_qbsp.kernels._arrays.Points`, ``tree`` a
     :data:`~sklearn_qbsp.kernels._arrays.PackedTree` whose statistics are updated in place.
     """
-    XT, pair_i, pair_j, y, w = points
+    XT, pair_i, pair_j, y, w = points.XT, points.pair_i, points.pair_j, points.y, points.w
     left, pair, cut, stats, supports = tree
     n_pairs = pair_i.shape[0]
     for r in range(XT.shape[1]):
@@ -106,7 +106,7 @@ def extend(points, tree, n_nodes, clock, seed):
     :data:`~sklearn_qbsp.kernels._arrays.Points` (the new points), ``tree`` a
     :data:`~sklearn_qbsp.kernels._arrays.DenseTree` updated in place.
     """
-    XT, pair_i, pair_j, y, w = points
+    XT, pair_i, pair_j, y, w = points.XT, points.pair_i, points.pair_j, points.y, points.w
     left, right, _, pair, cut, times, stats, supports = tree
     np.random.seed(seed)
     n_pairs = pair_i.shape[0]
@@ -158,7 +158,7 @@ def _insert(points, tree, r, k, t_new, gain, total, grown, n_nodes):
     inserted above ``k`` with a new leaf for the point, and True is returned; otherwise the
     event is a no-op and False is returned.
     """
-    XT, pair_i, pair_j, y, w = points
+    XT, pair_i, pair_j, y, w = points.XT, points.pair_i, points.pair_j, points.y, points.w
     left, right, parent, pair, cut, times, stats, supports = tree
     p = draw_index(gain, total)
     px = XT[pair_i[p], r]

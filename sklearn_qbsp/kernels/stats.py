@@ -51,3 +51,58 @@ def leaf_sse(stats, is_leaf):
             sse += stats[k, 2] - stats[k, 1] * stats[k, 1] / stats[k, 0]
             total += stats[k, 0]
     return max(sse, 0.0), total
+
+
+@njit(cache=True, nogil=True)
+def lin_split_term(xx, xy, sigma2, prior_var):
+    """The part of a linear leaf's log marginal likelihood (see
+    :func:`sklearn_qbsp.kernels.linear.linear_log_marginal`) that does not cancel in split
+    ratios: ``|L^{-1} b|^2 / 2 - log|L| - p log(prior_var) / 2`` with ``b = xy / sigma2`` and
+    ``L`` the Cholesky factor of the precision ``xx / sigma2 + I / prior_var``.
+
+    ``xx`` (p, p) and ``xy`` (p,) are a leaf's weighted ``sum w x x'`` and ``sum w y x``. One
+    in-place Cholesky and forward solve of ``p^3 / 6`` flops; ``p = 1`` gives
+    :func:`split_term`.
+    """
+    p = xy.shape[0]
+    fac = np.empty((p, p))
+    half = np.empty(p)
+    log_det = 0.0
+    quad = 0.0
+    for i in range(p):
+        for j in range(i + 1):
+            # Symmetrised, as linear_log_marginal does.
+            acc = 0.5 * (xx[i, j] + xx[j, i]) / sigma2
+            if i == j:
+                acc += 1.0 / prior_var
+            for k in range(j):
+                acc -= fac[i, k] * fac[j, k]
+            if i == j:
+                d = np.sqrt(max(acc, 1e-300))
+                fac[i, i] = d
+                log_det += np.log(d)
+            else:
+                fac[i, j] = acc / fac[j, j]
+        acc = xy[i] / sigma2
+        for k in range(i):
+            acc -= fac[i, k] * half[k]
+        half[i] = acc / fac[i, i]
+        quad += half[i] * half[i]
+    return 0.5 * quad - log_det - 0.5 * p * np.log(prior_var)
+
+
+@njit(cache=True, nogil=True)
+def lin_log_marginal(xx, xy, q, sigma2, prior_var):
+    """Log marginal likelihood of a linear leaf, up to the ``sum log w_i`` constant (equals
+    :func:`sklearn_qbsp.kernels.linear.linear_log_marginal` of one node)."""
+    return (lin_split_term(xx, xy, sigma2, prior_var) - q / (2.0 * sigma2)
+            - 0.5 * xx[0, 0] * np.log(2.0 * np.pi * sigma2))
+
+
+@njit(cache=True, nogil=True)
+def lin_split_log_ratio(xxl, xyl, xxt, xyt, sigma2, prior_var):
+    """Log marginal-likelihood ratio of a linear leaf's two children against their union:
+    left ``(xxl, xyl)``, union ``(xxt, xyt)``, right their difference."""
+    return (lin_split_term(xxl, xyl, sigma2, prior_var)
+            + lin_split_term(xxt - xxl, xyt - xyl, sigma2, prior_var)
+            - lin_split_term(xxt, xyt, sigma2, prior_var))
