@@ -2,21 +2,23 @@
 
 Each member is ``train_dqn(env_id, seed=seed, hidden=hidden)`` with the environment's
 ``DEFAULTS`` otherwise, evaluated over :data:`N_EPISODES` greedy episodes seeded from
-:data:`EVAL_SEED` (episodes no training run or distillation uses), and cached as an oracle
-file ``<cache>/zoo/<env>_<width>x<depth>_s<seed>.pt`` with that evaluation in its header, so
-a member is trained once per machine and is reproducible from its seed. The zoo is a
-benchmark artefact, never shipped. Which members serve to choose defaults and which are held
-out is fixed by :data:`DEVELOPMENT_SEEDS`: the others are held out.
+:data:`EVAL_SEED` (episodes no training run or distillation uses), and saved as an oracle
+file ``benchmarks/oracle_zoo/<env>_<width>x<depth>_s<seed>.pt`` with that evaluation in its
+header. The trained members are committed there (weights only, loaded with torch's
+``weights_only`` reader, so a file is data), because the benchmarks run on fresh machines and
+one member takes minutes to half an hour to train; each is still reproducible from its seed
+(a member retrained from its seed here gave the same return as its committed header). The
+zoo is a benchmark artefact, never shipped in the package. Which members serve to choose
+defaults and which are held out is fixed by :data:`DEVELOPMENT_SEEDS`: the others are held
+out.
 
 Seeds 105 and 106 were added as development members for issue 13 (distillation that
 generalises to oracles it was not tuned on): the held-out CartPole-v1 256x2 members that
-distilled badly had heavy-tailed Q-gaps, and of the seed-100 members only 256x2 shows a tail
-(on 10,000 oracle states from seed 10, gap standard deviation 2.2 times the median gap and a
-largest gap 80 times it; 64x2 s100 and the shipped oracle: 0.8 and about 3 times), so more
-development members were trained and measured the same way before any distillation:
-256x2 s106 has a tail (2.4, and 100 times), 256x2 s105 has none (0.8, 4 times).
+distilled badly had heavy-tailed Q-gaps, and of the seed-100 members only 256x2 shows a
+tail, so more development members were trained and their gaps measured on oracle states
+before any distillation: 256x2 s106 has a tail, 256x2 s105 has none.
 
-Run from the repository root; members already cached are skipped::
+Run from the repository root; members already trained are skipped::
 
     python -m benchmarks.zoo --envs CartPole-v1 MountainCar-v0
 """
@@ -27,8 +29,6 @@ import argparse
 import time
 from pathlib import Path
 
-from .data import CACHE_DIR
-
 #: Zoo seeds and network sizes, per environment: 7 seeds x 2 sizes.
 SEEDS = (100, 101, 102, 103, 104, 105, 106)
 SIZES = ((64, 64), (256, 256))
@@ -37,11 +37,11 @@ DEVELOPMENT_SEEDS = (100, 105, 106)
 ENVS = ("CartPole-v1", "MountainCar-v0", "Acrobot-v1", "LunarLander-v3")
 N_EPISODES = 100
 EVAL_SEED = 20_000
-ZOO_DIR = CACHE_DIR / "zoo"
+ZOO_DIR = Path(__file__).resolve().parent / "oracle_zoo"
 
 
 def member_path(env_id: str, hidden: tuple[int, ...], seed: int) -> Path:
-    """Where the member trained with ``hidden`` widths and ``seed`` is cached."""
+    """Where the member trained with ``hidden`` widths and ``seed`` is kept."""
     return ZOO_DIR / f"{env_id}_{hidden[0]}x{len(hidden)}_s{seed}.pt"
 
 

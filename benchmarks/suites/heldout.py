@@ -1,15 +1,15 @@
 """Held-out gameplay suite: ``distill`` and VIPER on oracles no default was chosen on.
 
 The oracles are the held-out members of the zoo (:mod:`benchmarks.zoo`: DQNs trained by the
-package's own ``train_dqn`` at 5 seeds and 2 network sizes per environment, cached per
-machine). A member plays as an oracle only if its own 100-episode return reaches the
-environment's ``reward_threshold`` in gymnasium's registry (the environment authors' "solved"
-line, not a figure chosen here); members under it are listed with their returns and not
+package's own ``train_dqn`` at 5 held-out seeds and 2 network sizes per environment, committed
+in ``benchmarks/oracle_zoo``). A member plays as an oracle only if its own 100-episode return
+reaches the environment's ``reward_threshold`` in gymnasium's registry (the environment authors'
+"solved" line, not a figure chosen here); members under it are listed with their returns and not
 distilled, since a student of a policy that does not solve the task measures nothing about
 distillation. Per member and seed: the oracle, ``distill(env_id, oracle=member, seed=seed)``
-with the package's defaults, and VIPER (:func:`benchmarks.peers.viper`) at Q-BSP's leaf
-count, all played on the gameplay suite's evaluation episodes (seeds ``10,000,000 + 1,000 *
-seed + k``). The targets of issue 13 are checked in their own table.
+with the package's defaults, and VIPER (:func:`benchmarks.peers.viper`) at Q-BSP's leaf count,
+all played on the gameplay suite's evaluation episodes (seeds ``10,000,000 + 1,000 * seed +
+k``). The targets of issue 13 are checked in their own table.
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ def members(env_id: str, size: dict[str, Any]) -> tuple[list[dict], list[dict]]:
                 left_out.append({"name": name, "reason": "development member"})
                 continue
             if not path.is_file():
-                left_out.append({"name": name, "reason": "not trained on this machine "
+                left_out.append({"name": name, "reason": "not trained yet "
                                  f"(python -m benchmarks.zoo --envs {env_id})"})
                 continue
             info = torch.load(path, map_location="cpu", weights_only=True)["train"]
