@@ -3,7 +3,7 @@
 Fidelity to the oracle
 ----------------------
 
-Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T18:42:34+00:00; suite run time 915.41 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T18:42:34+00:00; suite run time 915.41 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 Fidelity on CartPole-v1
 ~~~~~~~~~~~~~~~~~~~~~~~
@@ -134,7 +134,7 @@ Notes
 Gameplay
 --------
 
-Tables from ``benchmarks/results/gameplay.md``, stamp from ``benchmarks/results/gameplay.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T19:02:38+00:00; suite run time 3465.53 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/gameplay.md``, stamp from ``benchmarks/results/gameplay.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T19:02:38+00:00; suite run time 3465.53 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/gameplay_leaves.png
    :alt: gameplay_leaves.png
@@ -241,7 +241,7 @@ Notes
 Gameplay on held-out oracles (the zoo)
 --------------------------------------
 
-Tables from ``benchmarks/results/heldout.md``, stamp from ``benchmarks/results/heldout.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T18:27:06+00:00; suite run time 1333.56 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/heldout.md``, stamp from ``benchmarks/results/heldout.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T18:27:06+00:00; suite run time 1333.56 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/heldout_aper.png
    :alt: heldout_aper.png
@@ -328,7 +328,7 @@ Notes
 Speed
 -----
 
-Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T19:07:25+00:00; suite run time 1047.43 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T19:07:25+00:00; suite run time 1047.43 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/speed_throughput.png
    :alt: speed_throughput.png
@@ -414,7 +414,7 @@ First-call latency
 Streaming (partial_fit)
 -----------------------
 
-Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T19:06:47+00:00; suite run time 239.48 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at d862180248 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-19T21:31:13+00:00; suite run time 458.18 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/stream_cost.png
    :alt: stream_cost.png
@@ -428,10 +428,10 @@ Targets of the online learner
    "Figure","Value","Target","Met"
    "Held-out MAE, last batch / first batch","0.9771 ± 0.01757","<= 1","yes"
    "Held-out MAE, last batch / fit on the whole stream (same leaves)","0.973 ± 0.06787","<= 1.03","no"
-   "Seconds per partial_fit batch, mean of the last 20 / the first 20","0.7777 ± 0.2075","<= 1.3","yes"
-   "One-row partial_fit rows/s, Q-BSP / SGDRegressor","1.129 ± 0.04653",">= 1","yes"
+   "Seconds per partial_fit batch, mean of the last 20 / the first 20","1.307 ± 0.1893","<= 1.3","no"
+   "One-row partial_fit rows/s, Q-BSP / SGDRegressor","0.987 ± 0.1947",">= 1","no"
    "Pickle size, 1,000,000 / 20,000 samples streamed","1.006 ± 0.0118","<= 1.5","yes"
-   "Peak RSS growth, 1,000,000 / 20,000 samples streamed","1.396 ± 0.1473","<= 1.5","no"
+   "Peak RSS growth, 1,000,000 / 20,000 samples streamed","1.379 ± 0.143","<= 1.5","no"
 
 
 Mean ± standard deviation over 3 seed(s); met: every seed meets the target. Each ratio is taken per seed between figures of the same run.
@@ -466,10 +466,10 @@ Seconds per partial_fit batch
    :header-rows: 1
 
    "Figure","Value"
-   "Mean seconds per batch, first 20","0.1334 ± 0.0254"
-   "Mean seconds per batch, last 20","0.1005 ± 0.0091"
-   "Last / first","0.778 ± 0.208"
-   "Total seconds","21.4 ± 1.1"
+   "Mean seconds per batch, first 20","0.1933 ± 0.0339"
+   "Mean seconds per batch, last 20","0.2488 ± 0.0221"
+   "Last / first","1.307 ± 0.189"
+   "Total seconds","44.3 ± 0.6"
    "Leaves at the end","32 ± 0"
 
 
@@ -483,9 +483,9 @@ One row at a time
    :header-rows: 1
 
    "Model","One-row calls","Rows/s","Median call (ms)","Slowest call (ms)"
-   "QBSPRegressor.partial_fit","5,000 ± 0","1,036 ± 74","0.562 ± 0.005","167.488 ± 117.798"
-   "SGDRegressor.partial_fit","5,000 ± 0","917 ± 29","0.637 ± 0.000","12.698 ± 0.038"
-   "Q-BSP / SGDRegressor","","1.13 ± 0.0465","",""
+   "QBSPRegressor.partial_fit","5,000 ± 0","453 ± 36","1.169 ± 0.008","314.229 ± 249.709"
+   "SGDRegressor.partial_fit","5,000 ± 0","468 ± 67","1.194 ± 0.107","14.397 ± 4.243"
+   "Q-BSP / SGDRegressor","","0.987 ± 0.195","",""
 
 
 After a first partial_fit of 1,000 rows (untimed), 5,000 one-row calls; rows/s counts every call, refreshes included.
@@ -498,9 +498,9 @@ Memory (fresh interpreter per run)
    :header-rows: 1
 
    "Stream","Peak RSS growth (MiB)","Pickle (bytes)","Leaves","Note"
-   "20,000 samples","13.4 ± 1.8","480,636 ± 6,605","33 ± 1",""
-   "1,000,000 samples","18.5 ± 0.7","483,637 ± 10,225","32 ± 0",""
-   "long / short","1.396 ± 0.147","1.006 ± 0.012","","ratio"
+   "20,000 samples","14.0 ± 1.2","480,636 ± 6,605","33 ± 1",""
+   "1,000,000 samples","19.2 ± 0.5","483,637 ± 10,225","32 ± 0",""
+   "long / short","1.379 ± 0.143","1.006 ± 0.012","","ratio"
 
 
 A fresh model streams the rows in batches of 5,000, each run in a fresh interpreter after the imports and a warm-up; growth = the kernel's peak-RSS mark minus the RSS before streaming.
@@ -509,7 +509,7 @@ A fresh model streams the rows in batches of 5,000, each run in a fresh interpre
 Scaling (curved stream, high dimension, Acrobot distillation)
 -------------------------------------------------------------
 
-Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T18:49:51+00:00; suite run time 1413.42 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T18:49:51+00:00; suite run time 1413.42 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/scale_curve.png
    :alt: scale_curve.png
@@ -607,7 +607,7 @@ Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes
 General regression
 ------------------
 
-Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at 8304260d4c; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T19:23:06+00:00; suite run time 268.99 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at d862180248; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-19T21:22:19+00:00; suite run time 868.18 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/regression_r2.png
    :alt: regression_r2.png
@@ -622,7 +622,7 @@ Held-out R^2
    "QBSPRegressor (8 leaves)","0.331 ± 0.113","0.606 ± 0.026","0.838 ± 0.013","0.746 ± 0.034","0.715 ± 0.032","0.756 ± 0.029"
    "QBSPRegressor (default, 32 leaves)","0.273 ± 0.118","0.688 ± 0.029","0.855 ± 0.013","0.784 ± 0.029","0.822 ± 0.021","0.807 ± 0.025"
    "QBSPRegressor (64 leaves)","0.210 ± 0.145","0.677 ± 0.010","0.853 ± 0.014","0.769 ± 0.024","0.845 ± 0.015","0.799 ± 0.042"
-   "QBSPRegressor (linear leaves, 32 leaves)","0.185 ± 0.160","0.758 ± 0.022","0.881 ± 0.010","0.844 ± 0.025","0.980 ± 0.003","0.831 ± 0.037"
+   "QBSPRegressor (linear leaves, 32 leaves)","0.401 ± 0.054","0.856 ± 0.021","0.879 ± 0.011","0.829 ± 0.020","0.946 ± 0.019","0.850 ± 0.025"
    "QBSPForestRegressor (default, 10 trees)","0.420 ± 0.076","0.809 ± 0.014","0.887 ± 0.008","0.869 ± 0.019","0.928 ± 0.011","0.881 ± 0.012"
    "CART (leaves of QBSP 8)","0.309 ± 0.095","0.569 ± 0.033","0.793 ± 0.025","0.646 ± 0.047","0.613 ± 0.031","0.610 ± 0.015"
    "CART (leaves of QBSP 32)","0.032 ± 0.176","0.676 ± 0.018","0.862 ± 0.012","0.788 ± 0.014","0.780 ± 0.018","0.732 ± 0.024"
@@ -632,7 +632,7 @@ Held-out R^2
    "ExtraTrees (100 trees)","0.434 ± 0.068","0.864 ± 0.007","0.880 ± 0.010","0.879 ± 0.016","0.955 ± 0.005","0.878 ± 0.009"
    "River AMF (10 trees, one pass)","0.377 ± 0.063","0.599 ± 0.027","0.850 ± 0.009","0.590 ± 0.047","0.671 ± 0.038","0.691 ± 0.019"
    "Weka M5P (defaults)","0.486 ± 0.051","0.798 ± 0.021","0.892 ± 0.008","0.867 ± 0.014","0.992 ± 0.001","0.777 ± 0.018"
-   "QBSPRegressor (linear leaves, M5P's leaves)","0.461 ± 0.067","0.779 ± 0.023","0.882 ± 0.008","0.854 ± 0.027","0.992 ± 0.001","0.828 ± 0.038"
+   "QBSPRegressor (linear leaves, M5P's leaves)","0.478 ± 0.050","0.882 ± 0.019","0.885 ± 0.010","0.833 ± 0.027","0.990 ± 0.004","0.851 ± 0.025"
 
 
 Mean ± standard deviation over 3 folds x 3 seed(s) = 9 test folds per dataset. Datasets: ``diabetes``: load_diabetes (442 x 10, shipped); ``friedman1``: make_friedman1 (10 features, noise 1); ``friedman2``: make_friedman2 (4 features, noise 125); ``friedman3``: make_friedman3 (4 features, noise 0.1); ``make_regression``: make_regression (10 features, 5 informative, noise 10); ``oblique``: oblique steps and ridge (6 features, noise 0.2). Generated datasets have 1,500 rows, drawn anew for each seed.
@@ -648,7 +648,7 @@ Held-out RMSE
    "QBSPRegressor (8 leaves)","62.5 ± 2.93","3.13 ± 0.14","158 ± 5.46","0.169 ± 0.00676","61.3 ± 7.1","0.604 ± 0.0409"
    "QBSPRegressor (default, 32 leaves)","65.2 ± 5.34","2.78 ± 0.113","149 ± 6.07","0.156 ± 0.00472","48.4 ± 5.72","0.537 ± 0.0354"
    "QBSPRegressor (64 leaves)","67.8 ± 4.35","2.83 ± 0.105","150 ± 5.42","0.162 ± 0.00724","45.2 ± 4.96","0.546 ± 0.0579"
-   "QBSPRegressor (linear leaves, 32 leaves)","68.9 ± 6.19","2.45 ± 0.0847","135 ± 4.7","0.133 ± 0.00919","16.1 ± 1.24","0.501 ± 0.0577"
+   "QBSPRegressor (linear leaves, 32 leaves)","59.3 ± 2.3","1.89 ± 0.139","136 ± 4.62","0.139 ± 0.00733","26.1 ± 4.07","0.473 ± 0.0423"
    "QBSPForestRegressor (default, 10 trees)","58.3 ± 2.87","2.18 ± 0.0997","131 ± 2.99","0.122 ± 0.00548","30.7 ± 3.31","0.422 ± 0.0219"
    "CART (leaves of QBSP 8)","63.6 ± 3.99","3.27 ± 0.114","178 ± 7.83","0.2 ± 0.00956","71.4 ± 7.57","0.766 ± 0.0261"
    "CART (leaves of QBSP 32)","75.2 ± 6.65","2.84 ± 0.0774","145 ± 4.34","0.155 ± 0.00849","53.8 ± 5.04","0.634 ± 0.0282"
@@ -658,7 +658,7 @@ Held-out RMSE
    "ExtraTrees (100 trees)","57.6 ± 2.19","1.84 ± 0.0426","136 ± 3.23","0.117 ± 0.00452","24.3 ± 2.36","0.427 ± 0.0173"
    "River AMF (10 trees, one pass)","60.5 ± 2.66","3.15 ± 0.138","152 ± 2.66","0.216 ± 0.0139","65.7 ± 7.25","0.682 ± 0.0284"
    "Weka M5P (defaults)","54.9 ± 1.73","2.24 ± 0.0936","129 ± 3.07","0.123 ± 0.00264","10.1 ± 0.37","0.578 ± 0.0308"
-   "QBSPRegressor (linear leaves, M5P's leaves)","56.2 ± 2.48","2.34 ± 0.134","134 ± 3.66","0.128 ± 0.00746","10.1 ± 0.318","0.506 ± 0.0589"
+   "QBSPRegressor (linear leaves, M5P's leaves)","55.3 ± 1.9","1.71 ± 0.135","133 ± 4.58","0.137 ± 0.00793","11.2 ± 2.43","0.472 ± 0.0413"
 
 
 Leaves (summed over a forest's trees)
@@ -691,20 +691,20 @@ Fit time (s)
    :header-rows: 1
 
    "Model","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (8 leaves)","0.073 ± 0.003","0.254 ± 0.029","0.068 ± 0.003","0.070 ± 0.004","0.162 ± 0.036","0.082 ± 0.003"
-   "QBSPRegressor (default, 32 leaves)","0.140 ± 0.009","0.363 ± 0.015","0.130 ± 0.004","0.131 ± 0.005","0.286 ± 0.029","0.146 ± 0.015"
-   "QBSPRegressor (64 leaves)","0.215 ± 0.013","0.482 ± 0.029","0.197 ± 0.018","0.193 ± 0.012","0.414 ± 0.051","0.210 ± 0.016"
-   "QBSPRegressor (linear leaves, 32 leaves)","0.138 ± 0.010","0.381 ± 0.045","0.131 ± 0.011","0.131 ± 0.006","0.304 ± 0.039","0.145 ± 0.012"
-   "QBSPForestRegressor (default, 10 trees)","1.387 ± 0.052","3.681 ± 0.090","1.313 ± 0.050","1.311 ± 0.056","2.954 ± 0.217","1.422 ± 0.092"
-   "CART (leaves of QBSP 8)","0.002 ± 0.000","0.004 ± 0.002","0.002 ± 0.001","0.002 ± 0.000","0.004 ± 0.001","0.003 ± 0.000"
-   "CART (leaves of QBSP 32)","0.002 ± 0.000","0.006 ± 0.002","0.003 ± 0.001","0.002 ± 0.000","0.005 ± 0.001","0.003 ± 0.001"
-   "CART (leaves of QBSP 64)","0.002 ± 0.001","0.006 ± 0.001","0.004 ± 0.002","0.003 ± 0.000","0.005 ± 0.000","0.004 ± 0.000"
-   "CART (unrestricted)","0.002 ± 0.001","0.008 ± 0.001","0.005 ± 0.002","0.004 ± 0.001","0.008 ± 0.001","0.005 ± 0.000"
-   "RandomForest (100 trees)","0.195 ± 0.003","0.529 ± 0.030","0.308 ± 0.025","0.340 ± 0.031","0.496 ± 0.021","0.371 ± 0.005"
-   "ExtraTrees (100 trees)","0.126 ± 0.001","0.315 ± 0.024","0.201 ± 0.013","0.209 ± 0.024","0.302 ± 0.059","0.223 ± 0.003"
-   "River AMF (10 trees, one pass)","0.018 ± 0.023","0.037 ± 0.002","0.027 ± 0.007","0.028 ± 0.008","0.039 ± 0.001","0.032 ± 0.002"
-   "Weka M5P (defaults)","0.605 ± 0.046","1.173 ± 0.133","1.048 ± 0.139","1.076 ± 0.123","1.120 ± 0.139","1.029 ± 0.070"
-   "QBSPRegressor (linear leaves, M5P's leaves)","0.040 ± 0.004","0.236 ± 0.025","0.067 ± 0.015","0.087 ± 0.014","0.092 ± 0.030","0.147 ± 0.023"
+   "QBSPRegressor (8 leaves)","0.193 ± 0.038","0.532 ± 0.100","0.204 ± 0.037","0.181 ± 0.039","0.395 ± 0.076","0.193 ± 0.048"
+   "QBSPRegressor (default, 32 leaves)","0.376 ± 0.084","0.838 ± 0.118","0.364 ± 0.053","0.309 ± 0.074","0.697 ± 0.103","0.355 ± 0.055"
+   "QBSPRegressor (64 leaves)","0.555 ± 0.111","1.089 ± 0.158","0.491 ± 0.102","0.478 ± 0.099","0.963 ± 0.162","0.501 ± 0.057"
+   "QBSPRegressor (linear leaves, 32 leaves)","1.710 ± 0.247","2.614 ± 0.262","0.968 ± 0.197","0.868 ± 0.174","3.807 ± 0.415","1.137 ± 0.098"
+   "QBSPForestRegressor (default, 10 trees)","3.597 ± 0.561","9.313 ± 1.377","3.417 ± 0.633","3.232 ± 0.387","6.757 ± 0.918","3.519 ± 0.203"
+   "CART (leaves of QBSP 8)","0.008 ± 0.005","0.011 ± 0.004","0.008 ± 0.003","0.007 ± 0.004","0.011 ± 0.007","0.008 ± 0.002"
+   "CART (leaves of QBSP 32)","0.005 ± 0.003","0.015 ± 0.006","0.011 ± 0.006","0.007 ± 0.003","0.013 ± 0.007","0.011 ± 0.005"
+   "CART (leaves of QBSP 64)","0.007 ± 0.004","0.018 ± 0.008","0.014 ± 0.005","0.013 ± 0.005","0.013 ± 0.007","0.011 ± 0.005"
+   "CART (unrestricted)","0.010 ± 0.007","0.022 ± 0.008","0.015 ± 0.006","0.017 ± 0.005","0.018 ± 0.010","0.015 ± 0.009"
+   "RandomForest (100 trees)","0.882 ± 0.239","2.031 ± 0.421","1.260 ± 0.247","1.306 ± 0.222","1.674 ± 0.406","1.354 ± 0.223"
+   "ExtraTrees (100 trees)","0.519 ± 0.143","1.188 ± 0.242","0.842 ± 0.149","0.783 ± 0.151","1.110 ± 0.209","0.842 ± 0.187"
+   "River AMF (10 trees, one pass)","0.081 ± 0.108","0.208 ± 0.062","0.136 ± 0.029","0.142 ± 0.046","0.200 ± 0.038","0.141 ± 0.041"
+   "Weka M5P (defaults)","2.013 ± 0.292","4.001 ± 0.597","3.374 ± 0.349","3.494 ± 0.425","3.430 ± 0.488","3.328 ± 0.315"
+   "QBSPRegressor (linear leaves, M5P's leaves)","0.246 ± 0.035","1.161 ± 0.255","0.411 ± 0.089","0.592 ± 0.111","0.363 ± 0.049","1.235 ± 0.306"
 
 
 Fit time against a peer on the same fold (model / peer; above 1: model slower)
@@ -714,17 +714,17 @@ Fit time against a peer on the same fold (model / peer; above 1: model slower)
    :header-rows: 1
 
    "Model","Peer","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","82.3 ± 7.7","67.8 ± 14.9","53.1 ± 9.1","53.7 ± 4.1","58.1 ± 9.5","44.2 ± 8.3"
-   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.7 ± 0.0","0.7 ± 0.1","0.4 ± 0.0","0.4 ± 0.0","0.6 ± 0.1","0.4 ± 0.0"
-   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","47.8 ± 4.0","61.6 ± 13.0","31.1 ± 7.4","34.2 ± 2.6","41.6 ± 11.4","32.0 ± 1.2"
-   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","109.9 ± 21.1","85.0 ± 7.8","63.2 ± 23.0","70.4 ± 3.6","78.1 ± 11.9","58.8 ± 5.5"
-   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","7.1 ± 0.3","7.0 ± 0.4","4.3 ± 0.3","3.9 ± 0.3","6.0 ± 0.5","3.8 ± 0.3"
+   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","100.0 ± 57.9","65.4 ± 28.9","39.8 ± 17.2","52.8 ± 31.1","71.9 ± 33.8","43.4 ± 27.7"
+   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.4 ± 0.1","0.4 ± 0.1","0.3 ± 0.1","0.2 ± 0.0","0.4 ± 0.1","0.3 ± 0.1"
+   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","38.0 ± 27.2","58.7 ± 24.7","31.4 ± 22.0","32.1 ± 23.3","49.1 ± 20.2","28.1 ± 11.7"
+   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","92.9 ± 42.2","69.8 ± 34.1","39.5 ± 13.2","45.2 ± 28.3","95.8 ± 45.3","57.5 ± 32.4"
+   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","4.2 ± 0.7","4.7 ± 0.5","2.7 ± 0.4","2.5 ± 0.3","4.2 ± 0.6","2.7 ± 0.5"
 
 
 Formal verification
 -------------------
 
-Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T19:08:07+00:00; suite run time 2500.88 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at d862180248 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-19T21:34:37+00:00; suite run time 3425.04 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/verify_horizon.png
    :alt: verify_horizon.png
@@ -736,16 +736,37 @@ Verification time, 3 seeds (values per seed)
    :header-rows: 1
 
    "policy","dynamics","leaves","horizon 10","longest horizon within 60 s","sampled rollouts: linearised, first violation (step); real, violations to the proved horizon","return (real CartPole)"
-   "QBSP (default student)","linearised","44 ± 0","3/3 proved, 0.38 ± 0.05 s","29 (time limit); 32 (time limit); 30 (time limit)","97, 154, none in 200","497.9 ± 3.6"
-   "QBSP (default student)","real","44 ± 0","3/3 proved, 1.05 ± 0.12 s","22 (time limit); 25 (time limit); 23 (time limit)","0 of 100,000 to step 22 (max abs theta 0.0664), 0 of 100,000 to step 25 (max abs theta 0.0647), 0 of 100,000 to step 23 (max abs theta 0.0550)",""
-   "QBSP (linear leaves)","linearised","44 ± 0","3/3 proved, 4.75 ± 3.09 s","16 (time limit); 17 (time limit); 23 (time limit)","none in 200, none in 200, 78","496.9 ± 5.3"
-   "QBSP (linear leaves)","real","44 ± 0","3/3 proved, 9.82 ± 5.71 s","13 (time limit); 14 (time limit); 18 (time limit)","0 of 100,000 to step 13 (max abs theta 0.0510), 0 of 100,000 to step 14 (max abs theta 0.0510), 0 of 100,000 to step 18 (max abs theta 0.0509)",""
-   "VIPER (max_leaf_nodes=8)","linearised","8 ± 0","3/3 proved, 0.53 ± 0.24 s","35 (time limit); 38 (time limit); 41 (time limit)","none in 200, none in 200, none in 200","499.4 ± 1.1"
-   "VIPER (max_leaf_nodes=8)","real","8 ± 0","3/3 proved, 1.04 ± 0.66 s","26 (time limit); 29 (time limit); 29 (time limit)","0 of 100,000 to step 26 (max abs theta 0.0531), 0 of 100,000 to step 29 (max abs theta 0.0510), 0 of 100,000 to step 29 (max abs theta 0.0509)",""
-   "VIPER (max_leaf_nodes=44)","linearised","27 ± 15","3/3 proved, 2.52 ± 0.19 s","19 (time limit); 25 (time limit); 20 (time limit)","197, 124, none in 200","491.0 ± 6.8"
-   "VIPER (max_leaf_nodes=44)","real","27 ± 15","3/3 proved, 5.16 ± 1.69 s","16 (time limit); 19 (time limit); 16 (time limit)","0 of 100,000 to step 16 (max abs theta 0.0605), 0 of 100,000 to step 19 (max abs theta 0.0581), 0 of 100,000 to step 16 (max abs theta 0.0582)",""
+   "QBSP (default student)","linearised","44 ± 0","3/3 proved, 0.53 ± 0.16 s","28 (time limit); 32 (time limit); 27 (time limit)","97, 154, none in 200","497.9 ± 3.6"
+   "QBSP (default student)","real","44 ± 0","3/3 proved, 1.20 ± 0.32 s","22 (time limit); 24 (time limit); 21 (time limit)","0 of 100,000 to step 22 (max abs theta 0.0664), 0 of 100,000 to step 24 (max abs theta 0.0647), 0 of 100,000 to step 21 (max abs theta 0.0550)",""
+   "QBSP (linear leaves)","linearised","44 ± 0","3/3 proved, 16.40 ± 8.22 s","13 (time limit); 12 (time limit); counterexample at step 12","none in 200, none in 200, 12","500.0 ± 0.0"
+   "QBSP (linear leaves)","real","44 ± 0","3/3 proved, 20.67 ± 9.69 s","12 (time limit); 11 (time limit); counterexample at step 12","0 of 100,000 to step 12 (max abs theta 0.0510), 0 of 100,000 to step 11 (max abs theta 0.0510), 0 of 100,000 to step 11 (max abs theta 0.0887)",""
+   "VIPER (max_leaf_nodes=8)","linearised","8 ± 0","3/3 proved, 0.81 ± 0.04 s","34 (time limit); 36 (time limit); 31 (time limit)","none in 200, none in 200, none in 200","499.4 ± 1.1"
+   "VIPER (max_leaf_nodes=8)","real","8 ± 0","3/3 proved, 1.58 ± 0.29 s","24 (time limit); 28 (time limit); 24 (time limit)","0 of 100,000 to step 24 (max abs theta 0.0531), 0 of 100,000 to step 28 (max abs theta 0.0510), 0 of 100,000 to step 24 (max abs theta 0.0509)",""
+   "VIPER (max_leaf_nodes=44)","linearised","27 ± 15","3/3 proved, 5.44 ± 3.34 s","18 (time limit); 24 (time limit); 16 (time limit)","197, 124, none in 200","491.0 ± 6.8"
+   "VIPER (max_leaf_nodes=44)","real","27 ± 15","3/3 proved, 10.15 ± 4.00 s","15 (time limit); 18 (time limit); 14 (time limit)","0 of 100,000 to step 15 (max abs theta 0.0605), 0 of 100,000 to step 18 (max abs theta 0.0563), 0 of 100,000 to step 14 (max abs theta 0.0568)",""
    "QBSP tree (thesis, quoted)","linearised","45","8 steps proved in about 492 s","","",""
    "VIPER (paper, quoted)","linearised","3 nodes","10 steps proved in 1.5 s","","",""
+
+
+Inductive invariant of grid cells on the real step
+~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
+
+.. csv-table:: Inductive invariant of grid cells on the real step
+   :header-rows: 1
+
+   "policy","seed","result","cells","seconds","where the search stopped","real rollouts to that horizon"
+   "QBSP (default student)","0","proved to horizon 8","5064","12.2","timeout","0 of 20,000 to step 8 (max abs theta 0.0547)"
+   "QBSP (linear leaves)","0","proved to horizon 4","1812","13.1","timeout","0 of 20,000 to step 4 (max abs theta 0.0509)"
+   "VIPER (max_leaf_nodes=8)","0","proved to horizon 4","2028","10.1","timeout","0 of 20,000 to step 4 (max abs theta 0.0509)"
+   "VIPER (max_leaf_nodes=44)","0","proved to horizon 4","2049","12.8","timeout","0 of 20,000 to step 4 (max abs theta 0.0595)"
+   "QBSP (default student)","1","proved to horizon 8","4928","10.5","timeout","0 of 20,000 to step 8 (max abs theta 0.0600)"
+   "QBSP (linear leaves)","1","proved to horizon 4","1820","11.2","timeout","0 of 20,000 to step 4 (max abs theta 0.0510)"
+   "VIPER (max_leaf_nodes=8)","1","proved to horizon 4","1858","11.5","timeout","0 of 20,000 to step 4 (max abs theta 0.0510)"
+   "VIPER (max_leaf_nodes=44)","1","proved to horizon 8","4846","12.6","timeout","0 of 20,000 to step 8 (max abs theta 0.0560)"
+   "QBSP (default student)","2","proved to horizon 4","1741","11.2","timeout","0 of 20,000 to step 4 (max abs theta 0.0550)"
+   "QBSP (linear leaves)","2","unknown","448","12.7","timeout","nothing proved"
+   "VIPER (max_leaf_nodes=8)","2","proved to horizon 16","3197","10.6","timeout","0 of 20,000 to step 16 (max abs theta 0.0509)"
+   "VIPER (max_leaf_nodes=44)","2","proved to horizon 8","4779","10.7","timeout","0 of 20,000 to step 8 (max abs theta 0.0566)"
 
 
 Mountain Car: reaching the goal from the whole initial range
@@ -755,9 +776,9 @@ Mountain Car: reaching the goal from the whole initial range
    :header-rows: 1
 
    "policy","leaves","goal within 200 steps from every start in [-0.6, -0.4] (per seed)","return","shipped oracle's return, same episodes"
-   "QBSP (default student)","64 ± 0","counterexample: start -0.5246 needs > 2000 steps (0.7 s); proved in 16.6 s, all arrived by step 184; counterexample: start -0.4900 needs 201 steps (0.9 s)","-127.84 ± 3.26","-100.49 ± 0.12"
-   "QBSP (verification-guided distill)","64 ± 0","proved in 10.8 s, all arrived by step 175; proved in 15.6 s, all arrived by step 184; proved in 11.4 s, all arrived by step 165","-119.17 ± 7.15","-100.49 ± 0.12"
-   "VIPER (max_leaf_nodes=64)","38 ± 11","proved in 6.8 s, all arrived by step 107; proved in 5.6 s, all arrived by step 107; proved in 9.0 s, all arrived by step 108","-100.58 ± 0.75","-100.49 ± 0.12"
+   "QBSP (default student)","64 ± 0","counterexample: start -0.5246 needs > 2000 steps (0.9 s); proved in 24.6 s, all arrived by step 184; counterexample: start -0.4900 needs 201 steps (0.8 s)","-127.84 ± 3.26","-100.49 ± 0.12"
+   "QBSP (verification-guided distill)","64 ± 0","proved in 23.0 s, all arrived by step 175; proved in 29.1 s, all arrived by step 184; proved in 13.5 s, all arrived by step 165","-119.17 ± 7.15","-100.49 ± 0.12"
+   "VIPER (max_leaf_nodes=64)","38 ± 11","proved in 8.1 s, all arrived by step 107; proved in 9.6 s, all arrived by step 107; proved in 9.6 s, all arrived by step 108","-100.58 ± 0.75","-100.49 ± 0.12"
 
 
 
@@ -767,7 +788,7 @@ Real dynamics (gymnasium's MountainCarEnv step, cos(3x) and the clipping), veloc
 Formal verification of one CartPole student
 -------------------------------------------
 
-Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-18T19:12:10+00:00; suite run time 276.18 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at d862180248 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-19T21:23:22+00:00; suite run time 633.91 s. Measured on the current package source (checked when published): yes.
 
 Proofs on the linearised CartPole
 ~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
@@ -778,21 +799,20 @@ The default student of ``distill("CartPole-v1", iterations=6, seed=0)`` on the l
    :header-rows: 1
 
    "check","result","figures"
-   "distilled student","44 leaves (22 in the advantage tree that acts)","30 s; return 500.0, agreement 0.942"
-   "bounded safety, horizon 10 (pieces, the default)","proved","0.29 s"
-   "cumulative time per horizon (s)","1: 0.008, 2: 0.010, 3: 0.024, 4: 0.026, 5: 0.049, 6: 0.058, 7: 0.100, 8: 0.123, 9: 0.242, 10: 0.292","level by level"
+   "distilled student","44 leaves (22 in the advantage tree that acts)","93 s; return 500.0, agreement 0.942"
+   "bounded safety, horizon 10 (pieces, the default)","proved","0.76 s"
+   "cumulative time per horizon (s)","1: 0.014, 2: 0.024, 3: 0.058, 4: 0.063, 5: 0.144, 6: 0.185, 7: 0.326, 8: 0.382, 9: 0.664, 10: 0.754","level by level"
    "pieces alive per step","5, 5, 9, 9, 23, 23, 50, 50, 95, 96","convex sets of initial states with one action sequence"
-   "bounded safety, horizon 10 (method=""smt"", the former default)","proved","95.67 s, same machine"
-   "bounded safety, horizon 10","proved","0.16 s (cumulative); 96 pieces"
-   "bounded safety, horizon 20","proved","3.59 s (cumulative); 1182 pieces"
-   "bounded safety, horizon 30","proved","25.23 s (cumulative); 6951 pieces"
-   "longest horizon proved within 60 s","unknown (timeout) after proving 35 steps","35 steps, 60.01 s; longest multiple of 10: 30"
-   "growth of the pieces","x1.184 per step over the last 10","exponential: the cost of every exact enumeration of the action sequences"
+   "bounded safety, horizon 10 (method=""smt"", the former default)","proved","292.65 s, same machine"
+   "bounded safety, horizon 10","proved","0.55 s (cumulative); 96 pieces"
+   "bounded safety, horizon 20","proved","12.34 s (cumulative); 1182 pieces"
+   "longest horizon proved within 60 s","unknown (timeout) after proving 26 steps","26 steps, 60.74 s; longest multiple of 10: 20"
+   "growth of the pieces","x1.190 per step over the last 10","exponential: the cost of every exact enumeration of the action sequences"
    "sampled rollouts (100,000 initial states, 200 steps)","first violation at step 97","max abs(theta) 0.1038; x0 = [-0.0286  0.0387  0.0487  0.0432]"
    "exact rational replay of that initial state","breaks the bound at step 97","so bounded safety is false from this horizon on, and no inductive invariant containing the initial box lies inside abs(theta) <= 0.1"
-   "inductive invariant: the initial box","counterexample (leaves)","0.04 s"
-   "invariant search, octagon template (32 faces)","not found (iteration 40: candidate counterexample (leaves); the one-step image leaves the safe set)","40 iterations, 89 s"
-   "last state that leaves","[-0.762  -1.2394  0.1     0.0164]","to [-0.7867 -1.0457  0.1003 -0.2447]"
+   "inductive invariant: the initial box","counterexample (leaves)","0.26 s"
+   "invariant search, octagon template (32 faces)","not found (iteration 26: candidate counterexample (leaves); image support: timeout)","26 iterations, 180 s"
+   "last state that leaves","[ 0.9417  1.2404 -0.1    -0.442 ]","to [ 0.9665  1.0467 -0.1088 -0.1809]"
 
 
 Bounded safety is decided over the closed loop's affine pieces (``sklearn_qbsp.verify.paths``): convex sets of initial states sharing an action sequence, split only where the action changes, each bounded by a certified dual bound. Their number grows exponentially with the horizon, which sets the longest horizon within the time limit; the SMT encoding (``method="smt"``) decides the same question by case splits over every leaf of every step.
@@ -803,7 +823,7 @@ No unbounded proof can exist when the exact rational replay confirms a sampled v
 Influence
 ---------
 
-Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T18:53:46+00:00; suite run time 660.59 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T18:53:46+00:00; suite run time 660.59 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/influence_bars.png
    :alt: influence_bars.png
