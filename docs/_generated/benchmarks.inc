@@ -823,7 +823,7 @@ No unbounded proof can exist when the exact rational replay confirms a sampled v
 Influence
 ---------
 
-Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T18:53:46+00:00; suite run time 660.59 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at 12f2578372; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-19T21:45:06+00:00; suite run time 816.15 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/influence_bars.png
    :alt: influence_bars.png
@@ -835,10 +835,10 @@ CartPole-v1: rank (relative importance, mean ± std over 3 seeds), student with 
    :header-rows: 1
 
    "feature","GI (tree impurity)","MDA (Q-fidelity)","MDA (action agreement)","IG (oracle, greedy Q)","IG (oracle, action gap)","thesis GI (quoted)","thesis MDA (quoted)","thesis IG (quoted)"
-   "cart_position","3 (0.012 ± 0.002)","1 (0.537 ± 0.054)","3 (0.009 ± 0.008)","3 (0.257 ± 0.001)","4 (0.072 ± 0.006)","2 (0.231)","1 (0.339)","1 (0.490)"
-   "cart_velocity","2 (0.045 ± 0.047)","3 (0.141 ± 0.039)","4 (0.007 ± 0.001)","2 (0.352 ± 0.003)","2 (0.196 ± 0.000)","3 (0.209)","3 (0.244)","3 (0.170)"
-   "pole_angle","4 (0.008 ± 0.004)","4 (0.071 ± 0.018)","2 (0.261 ± 0.004)","4 (0.014 ± 0.001)","3 (0.103 ± 0.006)","4 (0.106)","4 (0.123)","4 (0.060)"
-   "pole_angular_velocity","1 (0.936 ± 0.050)","2 (0.250 ± 0.031)","1 (0.723 ± 0.004)","1 (0.377 ± 0.005)","1 (0.629 ± 0.012)","1 (0.455)","2 (0.295)","2 (0.280)"
+   "cart_position","3 (0.011 ± 0.002)","1 (0.538 ± 0.054)","3 (0.028 ± 0.029)","3 (0.257 ± 0.001)","4 (0.072 ± 0.006)","2 (0.231)","1 (0.339)","1 (0.490)"
+   "cart_velocity","2 (0.093 ± 0.068)","3 (0.141 ± 0.039)","4 (0.008 ± 0.001)","2 (0.352 ± 0.003)","2 (0.196 ± 0.000)","3 (0.209)","3 (0.244)","3 (0.170)"
+   "pole_angle","4 (0.008 ± 0.004)","4 (0.071 ± 0.018)","2 (0.256 ± 0.007)","4 (0.014 ± 0.001)","3 (0.103 ± 0.006)","4 (0.106)","4 (0.123)","4 (0.060)"
+   "pole_angular_velocity","1 (0.888 ± 0.068)","2 (0.250 ± 0.031)","1 (0.708 ± 0.023)","1 (0.377 ± 0.005)","1 (0.629 ± 0.012)","1 (0.455)","2 (0.295)","2 (0.280)"
 
 
 MountainCar-v0: rank (relative importance, mean ± std over 3 seeds), student with 64 ± 0 leaves
@@ -878,8 +878,8 @@ Rank agreement, tree against network
    "CartPole-v1","GI (tree impurity)","IG (oracle, action gap)","0.87 ± 0.12","3/3","1/3"
    "CartPole-v1","MDA (Q-fidelity)","IG (oracle, greedy Q)","0.40 ± 0.00","0/3","0/3"
    "CartPole-v1","MDA (Q-fidelity)","IG (oracle, action gap)","-0.20 ± 0.00","0/3","0/3"
-   "CartPole-v1","MDA (action agreement)","IG (oracle, greedy Q)","0.33 ± 0.12","3/3","0/3"
-   "CartPole-v1","MDA (action agreement)","IG (oracle, action gap)","0.67 ± 0.23","3/3","0/3"
+   "CartPole-v1","MDA (action agreement)","IG (oracle, greedy Q)","0.27 ± 0.12","3/3","0/3"
+   "CartPole-v1","MDA (action agreement)","IG (oracle, action gap)","0.53 ± 0.23","3/3","0/3"
    "MountainCar-v0","GI (tree impurity)","IG (oracle, greedy Q)","-1.00 ± 0.00","0/3","0/3"
    "MountainCar-v0","GI (tree impurity)","IG (oracle, action gap)","1.00 ± 0.00","3/3","3/3"
    "MountainCar-v0","MDA (Q-fidelity)","IG (oracle, greedy Q)","-1.00 ± 0.00","0/3","0/3"
