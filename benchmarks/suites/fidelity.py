@@ -261,8 +261,8 @@ def notes(size: dict[str, Any], ctx: Context, data: dict[str, Any]) -> str:
         f"- Q-BSP: `default_student` (value and advantage trees), `partial_fit` in batches of "
         f"{size['batch']:,}. Q-BSP (linear leaves): the same student with "
         "`leaf_model=\"linear\"` (a Bayesian linear model on all features in every leaf; "
-        "the cuts are chosen as for constant leaves). CART @ Q-BSP leaves: one "
-        "`DecisionTreeRegressor` per action with Q-BSP's leaf count split evenly. "
+        "the cuts are scored by the linear leaves' marginal likelihood). CART @ Q-BSP "
+        "leaves: one `DecisionTreeRegressor` per action with Q-BSP's leaf count split evenly. "
         "CART (unrestricted): scikit-learn's defaults.",
         "- M5P: Weka's M5P, one per action, Weka's defaults (pruned, smoothed model tree, "
         f"-M 4) {m}. Leaves = rules; each leaf holds a linear model, so an M5P leaf carries "
