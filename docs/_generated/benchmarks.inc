@@ -3,7 +3,7 @@
 Fidelity to the oracle
 ----------------------
 
-Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T18:42:34+00:00; suite run time 915.41 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at e0cb9024a6; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-19T23:10:48+00:00; suite run time 2508.06 s. Measured on the current package source (checked when published): yes.
 
 Fidelity on CartPole-v1
 ~~~~~~~~~~~~~~~~~~~~~~~
@@ -12,20 +12,20 @@ Fidelity on CartPole-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","0.073 ± 0.004","0.110 ± 0.008","44 ± 0","0.946 ± 0.009","10.97 ± 1.10","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","0.023 ± 0.004","0.045 ± 0.006","44 ± 0","0.960 ± 0.008","10.23 ± 1.31","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.749 ± 0.005","0.44 ± 0.05","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","0.081 ± 0.003","0.120 ± 0.006","44 ± 0","0.935 ± 0.001","0.41 ± 0.06","measured, 3 seed(s)"
-   "CART (unrestricted)","0.019 ± 0.001","0.042 ± 0.002","59918 ± 7","0.882 ± 0.001","0.96 ± 0.10","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.018 ± 0.002","0.037 ± 0.003","59861 ± 23","0.972 ± 0.003","1.03 ± 0.16","measured, 3 seed(s)"
-   "M5P (Weka defaults, M=4)","0.012 ± 0.001","0.027 ± 0.003","347 ± 19","0.915 ± 0.003","62.01 ± 6.12","measured, 3 seed(s)"
-   "M5P (Weka defaults, M=4) on (V, gap)","0.013 ± 0.001","0.027 ± 0.001","314 ± 25","0.975 ± 0.005","49.48 ± 5.53","measured, 3 seed(s)"
-   "M5P (M=220)","0.026 ± 0.002","0.065 ± 0.002","55 ± 8","0.854 ± 0.035","66.00 ± 10.74","measured, 3 seed(s)"
-   "M5P (M=220) on (V, gap)","0.023 ± 0.002","0.063 ± 0.002","72 ± 15","0.946 ± 0.007","54.75 ± 2.19","measured, 3 seed(s)"
-   "HTR (River, model leaves)","0.193 ± 0.110","0.284 ± 0.114","189 ± 14","0.666 ± 0.025","5.36 ± 0.43","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","0.190 ± 0.114","0.279 ± 0.129","179 ± 4","0.807 ± 0.006","5.30 ± 0.57","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.004","600000 ± 0","0.908 ± 0.002","7.07 ± 0.84","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.036 ± 0.002","0.057 ± 0.004","600000 ± 0","0.872 ± 0.023","6.63 ± 0.98","measured, 3 seed(s)"
+   "Q-BSP (default student)","0.073 ± 0.004","0.110 ± 0.008","44 ± 0","0.942 ± 0.009","8.37 ± 0.79","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","0.009 ± 0.001","0.019 ± 0.005","44 ± 0","0.987 ± 0.003","28.05 ± 2.52","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.749 ± 0.005","0.26 ± 0.03","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","0.081 ± 0.003","0.120 ± 0.006","44 ± 0","0.935 ± 0.001","0.29 ± 0.10","measured, 3 seed(s)"
+   "CART (unrestricted)","0.019 ± 0.001","0.041 ± 0.003","59925 ± 2","0.881 ± 0.003","0.64 ± 0.22","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.018 ± 0.002","0.038 ± 0.003","59843 ± 7","0.972 ± 0.002","0.64 ± 0.14","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4)","0.012 ± 0.001","0.027 ± 0.003","347 ± 19","0.915 ± 0.003","142.22 ± 4.72","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4) on (V, gap)","0.013 ± 0.001","0.027 ± 0.001","314 ± 25","0.975 ± 0.005","131.83 ± 21.58","measured, 3 seed(s)"
+   "M5P (M=220)","0.026 ± 0.002","0.065 ± 0.002","55 ± 8","0.854 ± 0.035","148.90 ± 11.37","measured, 3 seed(s)"
+   "M5P (M=220) on (V, gap)","0.023 ± 0.002","0.063 ± 0.002","72 ± 15","0.946 ± 0.008","133.14 ± 8.28","measured, 3 seed(s)"
+   "HTR (River, model leaves)","0.191 ± 0.112","0.283 ± 0.115","189 ± 14","0.675 ± 0.034","3.27 ± 0.90","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","0.190 ± 0.114","0.279 ± 0.129","179 ± 4","0.807 ± 0.006","3.39 ± 0.41","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.004","600000 ± 0","0.908 ± 0.002","6.16 ± 2.18","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.036 ± 0.002","0.057 ± 0.004","600000 ± 0","0.872 ± 0.023","4.17 ± 0.36","measured, 3 seed(s)"
    "FIMT-DD","32.744","62.862","2195","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","14.230","43.847","416","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","2.222","3.700","45","","","quoted, thesis; its own DQN so different Q scale"
@@ -38,20 +38,20 @@ Fidelity on MountainCar-v0
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","1.144 ± 0.025","1.532 ± 0.045","64 ± 0","0.942 ± 0.014","7.56 ± 0.91","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","0.476 ± 0.045","0.810 ± 0.089","64 ± 0","0.958 ± 0.010","8.19 ± 0.98","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.24 ± 0.06","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","1.509 ± 0.003","1.977 ± 0.003","64 ± 0","0.918 ± 0.000","0.30 ± 0.09","measured, 3 seed(s)"
-   "CART (unrestricted)","0.014 ± 0.000","0.070 ± 0.001","89717 ± 1","0.995 ± 0.000","0.53 ± 0.16","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.015 ± 0.000","0.072 ± 0.003","119246 ± 2","0.999 ± 0.000","0.77 ± 0.20","measured, 3 seed(s)"
-   "M5P (Weka defaults, M=4)","0.219 ± 0.001","0.313 ± 0.002","247 ± 1","0.895 ± 0.005","63.61 ± 1.73","measured, 3 seed(s)"
-   "M5P (Weka defaults, M=4) on (V, gap)","0.219 ± 0.001","0.310 ± 0.001","1537 ± 8","0.990 ± 0.000","100.91 ± 2.24","measured, 3 seed(s)"
-   "M5P (M=506)","0.437 ± 0.005","0.632 ± 0.007","75 ± 1","0.847 ± 0.014","65.46 ± 1.15","measured, 3 seed(s)"
-   "M5P (M=506) on (V, gap)","0.432 ± 0.001","0.623 ± 0.001","174 ± 2","0.973 ± 0.000","114.26 ± 15.05","measured, 3 seed(s)"
-   "HTR (River, model leaves)","4.303 ± 0.048","6.298 ± 0.093","258 ± 14","0.739 ± 0.027","5.43 ± 0.57","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","4.378 ± 0.172","6.353 ± 0.070","349 ± 28","0.841 ± 0.043","7.58 ± 1.35","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","6.54 ± 1.09","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.053 ± 0.000","0.075 ± 0.001","1200000 ± 0","0.974 ± 0.004","10.07 ± 0.48","measured, 3 seed(s)"
+   "Q-BSP (default student)","1.144 ± 0.025","1.532 ± 0.045","64 ± 0","0.942 ± 0.014","7.31 ± 1.05","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","0.294 ± 0.007","0.531 ± 0.057","64 ± 0","0.964 ± 0.009","27.43 ± 3.17","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.21 ± 0.09","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","1.509 ± 0.003","1.977 ± 0.003","64 ± 0","0.918 ± 0.000","0.24 ± 0.05","measured, 3 seed(s)"
+   "CART (unrestricted)","0.014 ± 0.000","0.070 ± 0.001","89717 ± 1","0.995 ± 0.000","0.46 ± 0.12","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.015 ± 0.000","0.072 ± 0.003","119246 ± 2","0.999 ± 0.000","0.60 ± 0.22","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4)","0.219 ± 0.001","0.313 ± 0.002","247 ± 1","0.895 ± 0.005","168.54 ± 51.82","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4) on (V, gap)","0.219 ± 0.001","0.310 ± 0.001","1537 ± 8","0.990 ± 0.000","204.21 ± 91.82","measured, 3 seed(s)"
+   "M5P (M=506)","0.437 ± 0.005","0.632 ± 0.007","75 ± 1","0.847 ± 0.014","118.42 ± 33.76","measured, 3 seed(s)"
+   "M5P (M=506) on (V, gap)","0.432 ± 0.001","0.623 ± 0.001","174 ± 2","0.973 ± 0.000","208.29 ± 62.59","measured, 3 seed(s)"
+   "HTR (River, model leaves)","4.303 ± 0.048","6.298 ± 0.093","258 ± 14","0.739 ± 0.027","3.47 ± 1.02","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","4.378 ± 0.172","6.353 ± 0.070","349 ± 28","0.841 ± 0.043","4.68 ± 0.33","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","5.88 ± 1.14","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.053 ± 0.000","0.075 ± 0.001","1200000 ± 0","0.974 ± 0.004","8.79 ± 0.98","measured, 3 seed(s)"
    "FIMT-DD","3.735","5.002","1021","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","0.475","1.015","453","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","0.461","0.984","68","","","quoted, thesis; its own DQN so different Q scale"
@@ -64,20 +64,20 @@ Fidelity on Acrobot-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","4.156 ± 0.121","5.767 ± 0.193","64 ± 0","0.868 ± 0.015","32.37 ± 2.87","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","2.934 ± 0.118","4.489 ± 0.144","64 ± 0","0.885 ± 0.004","30.73 ± 3.79","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","4.167 ± 0.021","5.819 ± 0.019","63 ± 0","0.563 ± 0.007","0.74 ± 0.15","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","4.716 ± 0.005","6.401 ± 0.011","64 ± 0","0.849 ± 0.014","0.92 ± 0.10","measured, 3 seed(s)"
-   "CART (unrestricted)","0.774 ± 0.004","2.252 ± 0.003","89997 ± 0","0.832 ± 0.006","2.13 ± 0.24","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.785 ± 0.012","2.266 ± 0.040","119990 ± 1","0.960 ± 0.002","2.84 ± 0.29","measured, 3 seed(s)"
-   "M5P (Weka defaults, M=4)","1.186 ± 0.009","2.567 ± 0.011","2423 ± 32","0.675 ± 0.042","148.74 ± 68.78","measured, 3 seed(s)"
-   "M5P (Weka defaults, M=4) on (V, gap)","1.135 ± 0.009","2.520 ± 0.017","3277 ± 63","0.945 ± 0.001","209.65 ± 50.70","measured, 3 seed(s)"
-   "M5P (M=1637)","3.737 ± 0.088","5.651 ± 0.075","64 ± 2","0.450 ± 0.070","184.22 ± 56.45","measured, 3 seed(s)"
-   "M5P (M=1637) on (V, gap)","3.629 ± 0.003","5.549 ± 0.006","57 ± 4","0.879 ± 0.001","202.80 ± 87.89","measured, 3 seed(s)"
-   "HTR (River, model leaves)","2.724 ± 0.096","5.203 ± 1.238","238 ± 10","0.501 ± 0.045","19.49 ± 3.46","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","2.887 ± 0.197","6.143 ± 1.120","329 ± 12","0.894 ± 0.007","29.00 ± 2.28","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.716 ± 0.015","1.656 ± 0.050","900000 ± 0","0.954 ± 0.001","13.88 ± 3.49","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.723 ± 0.014","1.659 ± 0.049","1200000 ± 0","0.924 ± 0.002","20.62 ± 4.44","measured, 3 seed(s)"
+   "Q-BSP (default student)","4.156 ± 0.121","5.767 ± 0.193","64 ± 0","0.868 ± 0.015","28.77 ± 2.53","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","1.758 ± 0.114","3.011 ± 0.166","64 ± 0","0.894 ± 0.001","77.02 ± 11.77","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","4.167 ± 0.021","5.819 ± 0.019","63 ± 0","0.563 ± 0.007","0.57 ± 0.16","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","4.716 ± 0.005","6.401 ± 0.011","64 ± 0","0.849 ± 0.014","0.59 ± 0.14","measured, 3 seed(s)"
+   "CART (unrestricted)","0.774 ± 0.004","2.252 ± 0.003","89997 ± 0","0.832 ± 0.006","1.30 ± 0.50","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.785 ± 0.012","2.266 ± 0.040","119990 ± 1","0.960 ± 0.002","1.76 ± 0.36","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4)","1.186 ± 0.009","2.567 ± 0.011","2423 ± 32","0.675 ± 0.042","147.71 ± 7.06","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4) on (V, gap)","1.135 ± 0.009","2.520 ± 0.017","3277 ± 63","0.945 ± 0.001","184.04 ± 24.91","measured, 3 seed(s)"
+   "M5P (M=1637)","3.737 ± 0.088","5.651 ± 0.075","64 ± 2","0.450 ± 0.070","159.66 ± 12.77","measured, 3 seed(s)"
+   "M5P (M=1637) on (V, gap)","3.629 ± 0.003","5.549 ± 0.006","57 ± 4","0.879 ± 0.001","218.07 ± 3.83","measured, 3 seed(s)"
+   "HTR (River, model leaves)","2.724 ± 0.096","5.203 ± 1.238","238 ± 10","0.501 ± 0.045","16.36 ± 3.24","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","2.887 ± 0.197","6.143 ± 1.120","329 ± 12","0.894 ± 0.007","19.62 ± 3.84","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.716 ± 0.015","1.656 ± 0.050","900000 ± 0","0.954 ± 0.001","11.59 ± 2.94","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.723 ± 0.014","1.659 ± 0.049","1200000 ± 0","0.924 ± 0.002","17.91 ± 2.25","measured, 3 seed(s)"
 
 
 Where Q-BSP does not beat a peer
@@ -87,11 +87,11 @@ Where Q-BSP does not beat a peer
    :header-rows: 1
 
    "Environment","Peer better than Q-BSP","On","At matched or fewer leaves (<= 1.1x)","Leaves (peer vs Q-BSP)","MAE (peer vs Q-BSP)","RMSE (peer vs Q-BSP)"
-   "Acrobot-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","64 vs 64","2.934 vs 4.156","4.489 vs 5.767"
+   "Acrobot-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","64 vs 64","1.758 vs 4.156","3.011 vs 5.767"
    "Acrobot-v1","M5P (M=1637)","MAE and RMSE","yes","64 vs 64","3.737 vs 4.156","5.651 vs 5.767"
    "Acrobot-v1","M5P (M=1637) on (V, gap)","MAE and RMSE","yes","57 vs 64","3.629 vs 4.156","5.549 vs 5.767"
-   "CartPole-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","44 vs 44","0.023 vs 0.073","0.045 vs 0.110"
-   "MountainCar-v0","Q-BSP (linear leaves)","MAE and RMSE","yes","64 vs 64","0.476 vs 1.144","0.810 vs 1.532"
+   "CartPole-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","44 vs 44","0.009 vs 0.073","0.019 vs 0.110"
+   "MountainCar-v0","Q-BSP (linear leaves)","MAE and RMSE","yes","64 vs 64","0.294 vs 1.144","0.531 vs 1.532"
    "Acrobot-v1","CART (unrestricted)","MAE and RMSE","no","89997 vs 64","0.774 vs 4.156","2.252 vs 5.767"
    "Acrobot-v1","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119990 vs 64","0.785 vs 4.156","2.266 vs 5.767"
    "Acrobot-v1","M5P (Weka defaults, M=4)","MAE and RMSE","no","2423 vs 64","1.186 vs 4.156","2.567 vs 5.767"
@@ -100,8 +100,8 @@ Where Q-BSP does not beat a peer
    "Acrobot-v1","HTR (River, model leaves) on (V, gap)","MAE","no","329 vs 64","2.887 vs 4.156","6.143 vs 5.767"
    "Acrobot-v1","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.716 vs 4.156","1.656 vs 5.767"
    "Acrobot-v1","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.723 vs 4.156","1.659 vs 5.767"
-   "CartPole-v1","CART (unrestricted)","MAE and RMSE","no","59918 vs 44","0.019 vs 0.073","0.042 vs 0.110"
-   "CartPole-v1","CART (unrestricted) on (V, gap)","MAE and RMSE","no","59861 vs 44","0.018 vs 0.073","0.037 vs 0.110"
+   "CartPole-v1","CART (unrestricted)","MAE and RMSE","no","59925 vs 44","0.019 vs 0.073","0.041 vs 0.110"
+   "CartPole-v1","CART (unrestricted) on (V, gap)","MAE and RMSE","no","59843 vs 44","0.018 vs 0.073","0.038 vs 0.110"
    "CartPole-v1","M5P (Weka defaults, M=4)","MAE and RMSE","no","347 vs 44","0.012 vs 0.073","0.027 vs 0.110"
    "CartPole-v1","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","314 vs 44","0.013 vs 0.073","0.027 vs 0.110"
    "CartPole-v1","M5P (M=220)","MAE and RMSE","no","55 vs 44","0.026 vs 0.073","0.065 vs 0.110"
@@ -122,7 +122,7 @@ Notes
 ~~~~~
 
 - Data: 30,000 consecutive transitions of the shipped oracle playing (episodes seeded from the run seed) train every model; the next 10,000 test it. Q is the oracle's Q-values of every action; MAE and RMSE are over all (state, action) pairs.
-- Q-BSP: ``default_student`` (value and advantage trees), ``partial_fit`` in batches of 5,000. Q-BSP (linear leaves): the same student with ``leaf_model="linear"`` (a Bayesian linear model on all features in every leaf; the cuts are chosen as for constant leaves). CART @ Q-BSP leaves: one ``DecisionTreeRegressor`` per action with Q-BSP's leaf count split evenly. CART (unrestricted): scikit-learn's defaults.
+- Q-BSP: ``default_student`` (value and advantage trees), ``partial_fit`` in batches of 5,000. Q-BSP (linear leaves): the same student with ``leaf_model="linear"`` (a Bayesian linear model on all features in every leaf; the cuts are scored by the linear leaves' marginal likelihood). CART @ Q-BSP leaves: one ``DecisionTreeRegressor`` per action with Q-BSP's leaf count split evenly. CART (unrestricted): scikit-learn's defaults.
 - M5P: Weka's M5P, one per action, Weka's defaults (pruned, smoothed model tree, -M 4) and a leaf-matching minimum leaf size (CartPole-v1 -M 220, MountainCar-v0 -M 506, Acrobot-v1 -M 1637; chosen on the first seed's action-0 training data by leaf count, never by test error). Leaves = rules; each leaf holds a linear model, so an M5P leaf carries more than a constant Q-BSP or CART leaf. Fit time = model building inside the JVM.
 - HTR: River ``HoeffdingTreeRegressor(leaf_prediction="model")``, one per action, streamed one transition at a time (River's defaults otherwise). AMF: River ``AMFRegressor`` (10 Mondrian trees, features min-max scaled on the training set), one per action; its leaves are summed over all trees of all actions' forests (the JSON has per-tree counts); Mondrian trees keep splitting, so its leaf count is of the order of the stream length per tree.
 - Rows "on (V, gap)": the peer above, fitted instead on the Q-BSP student's own targets (those of ``DuelingQBSPRegressor``): the state value V = mean_a Q and the gap Q_0 - Q_1 (two actions) or the advantages A_a = Q_a - V (more actions), one model per target; its Q-values are composed as the student's (V ± gap / 2, or V + A_a). CART's leaf budget is split across those targets (the M5P -M is the same as above). Against the row above only the target changes; against Q-BSP the model (and how it learns), not the target.
@@ -134,7 +134,7 @@ Notes
 Gameplay
 --------
 
-Tables from ``benchmarks/results/gameplay.md``, stamp from ``benchmarks/results/gameplay.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T19:02:38+00:00; suite run time 3465.53 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/gameplay.md``, stamp from ``benchmarks/results/gameplay.json``: sklearn-qbsp 0.1.0 at e0cb9024a6 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-19T23:37:17+00:00; suite run time 4096.34 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/gameplay_leaves.png
    :alt: gameplay_leaves.png
@@ -149,12 +149,12 @@ Average return per episode (APER)
    "DQN oracle (shipped)","500.00 ± 0.00","200.00 ± 0.00","","-100.28 ± 1.34","","-76.82 ± 1.39","","256.14 ± 3.03",""
    "Q-BSP (distill, DAgger)","500.00 ± 0.00","200.00 ± 0.00","44 ± 0","-127.17 ± 4.25","64 ± 0","-86.00 ± 11.09","64 ± 0","-104.85 ± 55.78","90 ± 0"
    "VIPER (DAgger, Q-weighted)","490.89 ± 5.09","200.00 ± 0.00","27 ± 15","-100.35 ± 0.76","38 ± 11","-81.70 ± 4.21","64 ± 0","98.61 ± 11.28","90 ± 0"
-   "Q-BSP (streamed on oracle transitions)","488.98 ± 3.73","200.00 ± 0.00","44 ± 0","-114.37 ± 12.20","64 ± 0","-99.42 ± 28.74","64 ± 0","n/a","n/a"
+   "Q-BSP (streamed on oracle transitions)","479.84 ± 15.92","199.92 ± 0.14","44 ± 0","-114.37 ± 12.20","64 ± 0","-99.42 ± 28.74","64 ± 0","n/a","n/a"
    "CART @ Q-BSP leaves","149.07 ± 30.07","134.42 ± 22.17","44 ± 0","-183.90 ± 1.50","63 ± 0","-500.00 ± 0.00","63 ± 0","n/a","n/a"
-   "CART (unrestricted)","425.05 ± 33.89","194.00 ± 4.89","59918 ± 7","-100.80 ± 1.45","89717 ± 1","-119.63 ± 0.61","89997 ± 0","n/a","n/a"
+   "CART (unrestricted)","394.12 ± 9.33","190.31 ± 2.77","59925 ± 2","-100.80 ± 1.45","89717 ± 1","-119.63 ± 0.61","89997 ± 0","n/a","n/a"
    "M5P (Weka defaults, M=4)","403.09 ± 15.20","185.85 ± 2.48","347 ± 19","-110.28 ± 0.40","247 ± 1","-204.05 ± 42.14","2423 ± 32","n/a","n/a"
    "M5P (M=220)","484.41 ± 5.96","199.61 ± 0.48","55 ± 8","n/a","n/a","n/a","n/a","n/a","n/a"
-   "HTR (River, model leaves)","62.58 ± 29.64","62.23 ± 29.21","189 ± 14","-182.67 ± 15.14","258 ± 14","-443.51 ± 92.31","238 ± 10","n/a","n/a"
+   "HTR (River, model leaves)","71.31 ± 36.43","70.47 ± 35.68","189 ± 14","-182.67 ± 15.14","258 ± 14","-443.51 ± 92.31","238 ± 10","n/a","n/a"
    "AMF (River, 10 trees)","446.40 ± 35.79","195.71 ± 6.86","600000 ± 0","-100.31 ± 1.47","900000 ± 0","-83.37 ± 4.69","900000 ± 0","n/a","n/a"
    "M5P (M=506)","n/a","n/a","n/a","-160.99 ± 13.67","75 ± 1","n/a","n/a","n/a","n/a"
    "M5P (M=1637)","n/a","n/a","n/a","n/a","n/a","-478.90 ± 36.55","64 ± 2","n/a","n/a"
@@ -188,8 +188,8 @@ Rollout throughput
    :header-rows: 1
 
    "environment","one env, one oracle call per state (/s)","RolloutStream, 16 envs (/s)","ratio","the environment alone, random actions, no oracle (/s)","alone / one env"
-   "CartPole-v1","3539 ± 455","16013 ± 359","4.56 ± 0.46","25800 ± 4854","7.25 ± 0.41"
-   "LunarLander-v3","2514 ± 230","6254 ± 847","2.50 ± 0.39","7144 ± 121","2.85 ± 0.21"
+   "CartPole-v1","1489 ± 202","6868 ± 1216","4.65 ± 0.85","9795 ± 2723","6.55 ± 1.31"
+   "LunarLander-v3","1152 ± 195","2118 ± 425","1.85 ± 0.34","3786 ± 505","3.36 ± 0.84"
 
 
 
@@ -241,7 +241,7 @@ Notes
 Gameplay on held-out oracles (the zoo)
 --------------------------------------
 
-Tables from ``benchmarks/results/heldout.md``, stamp from ``benchmarks/results/heldout.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T18:27:06+00:00; suite run time 1333.56 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/heldout.md``, stamp from ``benchmarks/results/heldout.json``: sklearn-qbsp 0.1.0 at e0cb9024a6 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-19T23:48:31+00:00; suite run time 2087.67 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/heldout_aper.png
    :alt: heldout_aper.png
@@ -285,42 +285,58 @@ Members left out
    "CartPole-v1","64x2 s100","","development member"
    "CartPole-v1","64x2 s101","180.92","below the reward threshold 475"
    "CartPole-v1","64x2 s102","373.21","below the reward threshold 475"
+   "CartPole-v1","64x2 s105","","development member"
+   "CartPole-v1","64x2 s106","","development member"
    "CartPole-v1","256x2 s100","","development member"
    "CartPole-v1","256x2 s101","256.52","below the reward threshold 475"
+   "CartPole-v1","256x2 s105","","development member"
+   "CartPole-v1","256x2 s106","","development member"
    "MountainCar-v0","64x2 s100","","development member"
-   "MountainCar-v0","64x2 s101","-155.42","below the reward threshold -110"
-   "MountainCar-v0","64x2 s102","-148.64","below the reward threshold -110"
-   "MountainCar-v0","64x2 s103","-131.46","below the reward threshold -110"
+   "MountainCar-v0","64x2 s101","","not trained yet (python -m benchmarks.zoo --envs MountainCar-v0)"
+   "MountainCar-v0","64x2 s102","","not trained yet (python -m benchmarks.zoo --envs MountainCar-v0)"
+   "MountainCar-v0","64x2 s103","","not trained yet (python -m benchmarks.zoo --envs MountainCar-v0)"
+   "MountainCar-v0","64x2 s105","","development member"
+   "MountainCar-v0","64x2 s106","","development member"
    "MountainCar-v0","256x2 s100","","development member"
-   "MountainCar-v0","256x2 s102","","not trained on this machine (python -m benchmarks.zoo --envs MountainCar-v0)"
-   "MountainCar-v0","256x2 s103","","not trained on this machine (python -m benchmarks.zoo --envs MountainCar-v0)"
-   "MountainCar-v0","256x2 s104","","not trained on this machine (python -m benchmarks.zoo --envs MountainCar-v0)"
+   "MountainCar-v0","256x2 s102","","not trained yet (python -m benchmarks.zoo --envs MountainCar-v0)"
+   "MountainCar-v0","256x2 s103","","not trained yet (python -m benchmarks.zoo --envs MountainCar-v0)"
+   "MountainCar-v0","256x2 s104","","not trained yet (python -m benchmarks.zoo --envs MountainCar-v0)"
+   "MountainCar-v0","256x2 s105","","development member"
+   "MountainCar-v0","256x2 s106","","development member"
    "Acrobot-v1","64x2 s100","","development member"
-   "Acrobot-v1","64x2 s101","","not trained on this machine (python -m benchmarks.zoo --envs Acrobot-v1)"
-   "Acrobot-v1","64x2 s102","","not trained on this machine (python -m benchmarks.zoo --envs Acrobot-v1)"
-   "Acrobot-v1","64x2 s103","","not trained on this machine (python -m benchmarks.zoo --envs Acrobot-v1)"
-   "Acrobot-v1","64x2 s104","","not trained on this machine (python -m benchmarks.zoo --envs Acrobot-v1)"
+   "Acrobot-v1","64x2 s101","","not trained yet (python -m benchmarks.zoo --envs Acrobot-v1)"
+   "Acrobot-v1","64x2 s102","","not trained yet (python -m benchmarks.zoo --envs Acrobot-v1)"
+   "Acrobot-v1","64x2 s103","","not trained yet (python -m benchmarks.zoo --envs Acrobot-v1)"
+   "Acrobot-v1","64x2 s104","","not trained yet (python -m benchmarks.zoo --envs Acrobot-v1)"
+   "Acrobot-v1","64x2 s105","","development member"
+   "Acrobot-v1","64x2 s106","","development member"
    "Acrobot-v1","256x2 s100","","development member"
-   "Acrobot-v1","256x2 s101","","not trained on this machine (python -m benchmarks.zoo --envs Acrobot-v1)"
-   "Acrobot-v1","256x2 s102","","not trained on this machine (python -m benchmarks.zoo --envs Acrobot-v1)"
-   "Acrobot-v1","256x2 s103","","not trained on this machine (python -m benchmarks.zoo --envs Acrobot-v1)"
-   "Acrobot-v1","256x2 s104","","not trained on this machine (python -m benchmarks.zoo --envs Acrobot-v1)"
+   "Acrobot-v1","256x2 s101","","not trained yet (python -m benchmarks.zoo --envs Acrobot-v1)"
+   "Acrobot-v1","256x2 s102","","not trained yet (python -m benchmarks.zoo --envs Acrobot-v1)"
+   "Acrobot-v1","256x2 s103","","not trained yet (python -m benchmarks.zoo --envs Acrobot-v1)"
+   "Acrobot-v1","256x2 s104","","not trained yet (python -m benchmarks.zoo --envs Acrobot-v1)"
+   "Acrobot-v1","256x2 s105","","development member"
+   "Acrobot-v1","256x2 s106","","development member"
    "LunarLander-v3","64x2 s100","","development member"
-   "LunarLander-v3","64x2 s101","","not trained on this machine (python -m benchmarks.zoo --envs LunarLander-v3)"
-   "LunarLander-v3","64x2 s102","","not trained on this machine (python -m benchmarks.zoo --envs LunarLander-v3)"
-   "LunarLander-v3","64x2 s103","","not trained on this machine (python -m benchmarks.zoo --envs LunarLander-v3)"
-   "LunarLander-v3","64x2 s104","","not trained on this machine (python -m benchmarks.zoo --envs LunarLander-v3)"
+   "LunarLander-v3","64x2 s101","","not trained yet (python -m benchmarks.zoo --envs LunarLander-v3)"
+   "LunarLander-v3","64x2 s102","","not trained yet (python -m benchmarks.zoo --envs LunarLander-v3)"
+   "LunarLander-v3","64x2 s103","","not trained yet (python -m benchmarks.zoo --envs LunarLander-v3)"
+   "LunarLander-v3","64x2 s104","","not trained yet (python -m benchmarks.zoo --envs LunarLander-v3)"
+   "LunarLander-v3","64x2 s105","","development member"
+   "LunarLander-v3","64x2 s106","","development member"
    "LunarLander-v3","256x2 s100","","development member"
-   "LunarLander-v3","256x2 s101","","not trained on this machine (python -m benchmarks.zoo --envs LunarLander-v3)"
-   "LunarLander-v3","256x2 s102","","not trained on this machine (python -m benchmarks.zoo --envs LunarLander-v3)"
-   "LunarLander-v3","256x2 s103","","not trained on this machine (python -m benchmarks.zoo --envs LunarLander-v3)"
-   "LunarLander-v3","256x2 s104","","not trained on this machine (python -m benchmarks.zoo --envs LunarLander-v3)"
+   "LunarLander-v3","256x2 s101","","not trained yet (python -m benchmarks.zoo --envs LunarLander-v3)"
+   "LunarLander-v3","256x2 s102","","not trained yet (python -m benchmarks.zoo --envs LunarLander-v3)"
+   "LunarLander-v3","256x2 s103","","not trained yet (python -m benchmarks.zoo --envs LunarLander-v3)"
+   "LunarLander-v3","256x2 s104","","not trained yet (python -m benchmarks.zoo --envs LunarLander-v3)"
+   "LunarLander-v3","256x2 s105","","development member"
+   "LunarLander-v3","256x2 s106","","development member"
 
 
 Notes
 ~~~~~
 
-- Members: ``benchmarks.zoo`` (train_dqn with the environment's DEFAULTS at seeds 100, 101, 102, 103, 104 and hidden sizes 64x64, 256x256); seed(s) 100 are for choosing defaults, every other member is held out. A member's zoo return is its own evaluation (100 episodes from seed 20,000); the oracle APER column is the same member on this suite's episodes.
+- Members: ``benchmarks.zoo`` (train_dqn with the environment's DEFAULTS at seeds 100, 101, 102, 103, 104, 105, 106 and hidden sizes 64x64, 256x256); seed(s) 100, 105, 106 are for choosing defaults, every other member is held out. A member's zoo return is its own evaluation (100 episodes from seed 20,000); the oracle APER column is the same member on this suite's episodes.
 - Per member and seed: ``distill(env_id, oracle=member, seed=seed)``, 8 iterations of 5,000 steps, the package's defaults; VIPER at Q-BSP's leaf count with the same iterations; both played on 100 episodes seeded 10,000,000 + 1,000 seed + k.
 - Last iterate below best: (best - last) / \|best\| over distill's own per-iterate evaluations.
 
@@ -328,7 +344,7 @@ Notes
 Speed
 -----
 
-Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T19:07:25+00:00; suite run time 1047.43 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at e0cb9024a6 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-19T23:57:35+00:00; suite run time 1093.81 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/speed_throughput.png
    :alt: speed_throughput.png
@@ -340,15 +356,15 @@ Throughput and accuracy, every model on the same stream
    :header-rows: 1
 
    "Model","Fit 50,000x4 (s)","partial_fit / learn_one (samples/s)","Predict (rows/s)","R^2 after fit","R^2 after stream","Leaves"
-   "QBSPRegressor","4.820 ± 0.499","24,766 ± 8,475","30,532,932 ± 10,914,649","0.7059 ± 0.0402","0.6472 ± 0.0438","32 ± 0"
-   "QBSPRegressor n_threads=1","7.095 ± 1.111","16,082 ± 2,308","19,066,830 ± 1,116,699","0.7059 ± 0.0402","0.6472 ± 0.0438","32 ± 0"
-   "QBSPForestRegressor (4 trees)","19.457 ± 1.641","5,515 ± 1,923","3,349,825 ± 597,972","0.8191 ± 0.0090","0.7759 ± 0.0180","128 ± 0"
-   "CART (unrestricted)","0.686 ± 0.111","","2,033,205 ± 556,192","0.8734 ± 0.0062","","50,000 ± 0"
-   "CART (Q-BSP's leaves)","0.307 ± 0.065","","12,014,208 ± 923,753","0.4841 ± 0.0085","","32 ± 0"
-   "RandomForest (10 trees, n_jobs=1)","3.969 ± 1.042","","237,376 ± 35,411","0.9431 ± 0.0023","","316,059 ± 455"
-   "River HoeffdingTree (model leaves)","","7,408 ± 1,349","60,183 ± 1,080","","0.5481 ± 0.0354","132 ± 8"
-   "River AMF (10 trees)","","8,505 ± 1,155","16,472 ± 1,225","","0.8953 ± 0.0043","500,000 ± 0"
-   "Weka M5P (defaults)","129.818 ± 6.382","","18,862 ± 2,384","0.9335 ± 0.0013","","737 ± 13"
+   "QBSPRegressor","5.800 ± 4.157","27,625 ± 12,555","20,540,601 ± 10,204,093","0.7059 ± 0.0402","0.6472 ± 0.0438","32 ± 0"
+   "QBSPRegressor n_threads=1","9.941 ± 7.458","17,059 ± 9,739","23,967,996 ± 10,729,087","0.7059 ± 0.0402","0.6472 ± 0.0438","32 ± 0"
+   "QBSPForestRegressor (4 trees)","24.818 ± 18.848","6,377 ± 2,786","4,617,453 ± 2,814,040","0.8191 ± 0.0090","0.7759 ± 0.0180","128 ± 0"
+   "CART (unrestricted)","0.582 ± 0.315","","1,862,941 ± 1,225,197","0.8734 ± 0.0062","","50,000 ± 0"
+   "CART (Q-BSP's leaves)","0.265 ± 0.182","","17,480,771 ± 6,697,554","0.4841 ± 0.0085","","32 ± 0"
+   "RandomForest (10 trees, n_jobs=1)","4.041 ± 2.948","","256,779 ± 142,565","0.9431 ± 0.0023","","316,059 ± 455"
+   "River HoeffdingTree (model leaves)","","9,294 ± 5,931","93,763 ± 60,048","","0.5481 ± 0.0354","132 ± 8"
+   "River AMF (10 trees)","","8,215 ± 5,797","15,818 ± 11,108","","0.8953 ± 0.0043","500,000 ± 0"
+   "Weka M5P (defaults)","103.739 ± 19.105","","19,593 ± 4,099","0.9335 ± 0.0013","","737 ± 13"
 
 
 Mean ± standard deviation over 3 seed(s). Predict: 1,000,000 rows for the numpy models, ``predict_one`` on the 10,000 held-out rows for River, and those rows piped to a JVM for M5P (whose fit time is the model building inside the JVM, JVM start-up excluded). River's learn_one figures exclude the conversion of numpy rows to dicts (timed apart in the JSON). R^2 on 10,000 noiseless held-out rows over the whole drift; the best achievable (E[y \| x]) is 0.9668.
@@ -361,17 +377,17 @@ Ratios against a peer measured in the same run
    :header-rows: 1
 
    "Model","Peer (same run)","Figure","Model / peer"
-   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","1.25 ± 0.18"
-   "QBSPRegressor n_threads=1","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","1.83 ± 0.30"
-   "QBSPRegressor","CART (Q-BSP's leaves)","fit time; above 1: Q-BSP slower","15.90 ± 1.57"
-   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","5.06 ± 1.01"
-   "QBSPRegressor","Weka M5P (defaults)","fit time; above 1: Q-BSP slower","0.04 ± 0.00"
-   "QBSPRegressor","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","3.37 ± 1.01"
-   "QBSPRegressor","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","2.91 ± 0.83"
-   "QBSPRegressor n_threads=1","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","2.19 ± 0.16"
-   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","0.64 ± 0.18"
-   "QBSPRegressor","CART (Q-BSP's leaves)","predict rows/s; above 1: Q-BSP faster","2.50 ± 0.75"
-   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","predict rows/s; above 1: Q-BSP faster","14.11 ± 1.36"
+   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","1.45 ± 0.10"
+   "QBSPRegressor n_threads=1","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","2.45 ± 0.31"
+   "QBSPRegressor","CART (Q-BSP's leaves)","fit time; above 1: Q-BSP slower","21.58 ± 0.92"
+   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","6.05 ± 0.27"
+   "QBSPRegressor","Weka M5P (defaults)","fit time; above 1: Q-BSP slower","0.05 ± 0.03"
+   "QBSPRegressor","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","3.67 ± 1.73"
+   "QBSPRegressor","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","4.55 ± 2.68"
+   "QBSPRegressor n_threads=1","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","1.99 ± 0.38"
+   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","1.04 ± 0.57"
+   "QBSPRegressor","CART (Q-BSP's leaves)","predict rows/s; above 1: Q-BSP faster","1.13 ± 0.19"
+   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","predict rows/s; above 1: Q-BSP faster","17.31 ± 2.67"
    "QBSPRegressor","CART (Q-BSP's leaves)","held-out R^2 after fit; above 1: Q-BSP better","1.46 ± 0.08"
    "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","held-out R^2 after fit; above 1: Q-BSP better","0.75 ± 0.04"
    "QBSPRegressor","River HoeffdingTree (model leaves)","held-out R^2 after the stream; above 1: Q-BSP better","1.18 ± 0.06"
@@ -385,18 +401,18 @@ Peak memory (fresh interpreter per run, first seed)
    :header-rows: 1
 
    "Model","Run","Samples","Peak RSS growth (MiB)","Pickle (bytes)","Note"
-   "QBSPRegressor","stream","50,000","15.7","449,965",""
-   "QBSPRegressor","fit","50,000","64.3","253,652",""
-   "QBSPForestRegressor (4 trees)","stream","50,000","17.7","1,891,834",""
-   "QBSPForestRegressor (4 trees)","fit","50,000","72.3","1,011,434",""
-   "CART (unrestricted)","fit","50,000","9.6","7,201,007",""
-   "RandomForest (10 trees, n_jobs=1)","fit","50,000","44.2","45,525,489",""
-   "River HoeffdingTree (model leaves)","stream","50,000","6.8","983,345",""
+   "QBSPRegressor","stream","50,000","15.8","449,965",""
+   "QBSPRegressor","fit","50,000","63.3","253,652",""
+   "QBSPForestRegressor (4 trees)","stream","50,000","16.2","1,891,834",""
+   "QBSPForestRegressor (4 trees)","fit","50,000","68.7","1,011,434",""
+   "CART (unrestricted)","fit","50,000","9.1","7,201,007",""
+   "RandomForest (10 trees, n_jobs=1)","fit","50,000","44.4","45,525,489",""
+   "River HoeffdingTree (model leaves)","stream","50,000","6.9","983,345",""
    "River AMF (10 trees)","stream","50,000","189.3","136,044,123",""
-   "QBSPRegressor","stream (long)","1,000,000","18.1","462,230",""
-   "River HoeffdingTree (model leaves)","stream (long)","1,000,000","122.2","12,247,156",""
-   "QBSPRegressor","long / short (1,000,000 / 50,000)","","1.15","1.03","ratio"
-   "River HoeffdingTree (model leaves)","long / short (1,000,000 / 50,000)","","17.93","12.45","ratio"
+   "QBSPRegressor","stream (long)","1,000,000","17.1","462,230",""
+   "River HoeffdingTree (model leaves)","stream (long)","200,000","16.2","3,114,371",""
+   "QBSPRegressor","long / short (1,000,000 / 50,000)","","1.08","1.03","ratio"
+   "River HoeffdingTree (model leaves)","long / short (200,000 / 50,000)","","2.34","3.17","ratio"
 
 
 First-call latency
@@ -406,9 +422,9 @@ First-call latency
    :header-rows: 1
 
    "Figure (fresh interpreter)","QBSPRegressor","CART","qbsp / CART"
-   "Import, median of 3 warm runs (s)","4.224","3.233","1.3"
-   "First fit+predict, cold numba cache (s)","53.205","0.038","1398.4"
-   "First fit+predict, warm cache, median of 3 (s)","0.920","0.026","35.4"
+   "Import, median of 3 warm runs (s)","7.359","6.211","1.2"
+   "First fit+predict, cold numba cache (s)","206.471","0.048","4267.2"
+   "First fit+predict, warm cache, median of 3 (s)","1.757","0.055","31.9"
 
 
 Streaming (partial_fit)
@@ -509,7 +525,7 @@ A fresh model streams the rows in batches of 5,000, each run in a fresh interpre
 Scaling (curved stream, high dimension, Acrobot distillation)
 -------------------------------------------------------------
 
-Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at e6164133e5 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-18T18:49:51+00:00; suite run time 1413.42 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at 5ad1943fec + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T00:08:25+00:00; suite run time 921.2 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/scale_curve.png
    :alt: scale_curve.png
@@ -521,23 +537,23 @@ Targets and ratios of the scale suite
    :header-rows: 1
 
    "Figure","Value","Target","Met"
-   "Curved stream: seconds per partial_fit batch, mean of the last 5 / the first 5","0.4876 ± 0.06682","<= 1.3","yes"
+   "Curved stream: seconds per partial_fit batch, mean of the last 5 / the first 5","0.4269 ± 0.07541","<= 1.3","yes"
    "Curved stream: largest pickle of the last 5 batches / of the first 5","1.012 ± 0.009619","<= 1.3","yes"
    "Curved stream: pickle size after the last / the first batch","2.737 ± 0.148","(reported)",""
    "Curved stream: held-out MAE after the last batch","0.05755 ± 0.0005135","(reported)",""
    "Curved stream: held-out MAE after the last batch, Q-BSP / CART at its leaves (fit on the whole stream)","1.022 ± 0.0226","(reported)",""
-   "(a) x0 + sin(x1), d = 50: fit seconds, Q-BSP / RF(10)","0.889 ± 0.1259","<= 5","yes"
-   "(a) x0 + sin(x1), d = 50: peak RSS of the Q-BSP fit (GB)","0.6807 ± 0.008699","<= 2","yes"
+   "(a) x0 + sin(x1), d = 50: fit seconds, Q-BSP / RF(10)","1.281 ± 0.3964","<= 5","yes"
+   "(a) x0 + sin(x1), d = 50: peak RSS of the Q-BSP fit (GB)","0.7309 ± 0.0001325","<= 2","yes"
    "(a) x0 + sin(x1), d = 50: held-out MAE, Q-BSP / CART at its leaves","0.8392 ± 0.03212","<= 1","yes"
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: fit seconds, Q-BSP / RF(10)","0.3522 ± 0.04954","<= 5","yes"
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: peak RSS of the Q-BSP fit (GB)","0.6927 ± 0.02321","<= 2","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: fit seconds, Q-BSP / RF(10)","0.4421 ± 0.0879","<= 5","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: peak RSS of the Q-BSP fit (GB)","0.7262 ± 0.00619","<= 2","yes"
    "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: held-out MAE, Q-BSP / CART at its leaves","0.3025 ± 0.2183","<= 1","yes"
    "(a) x0 + sin(x1), d = 100: Q-BSP fit and predict succeed","3 of 3 seeds","succeeds","yes"
-   "(a) x0 + sin(x1), d = 100: fit seconds, Q-BSP / RF(10)","0.5757 ± 0.1396","(reported)",""
-   "(a) x0 + sin(x1), d = 100: peak RSS of the Q-BSP fit (GB)","0.7576 ± 0.02298","(reported)",""
-   "Acrobot-v1: distill wall time (s)","166.9 ± 3.412","<= 120","no"
+   "(a) x0 + sin(x1), d = 100: fit seconds, Q-BSP / RF(10)","0.5967 ± 0.03629","(reported)",""
+   "(a) x0 + sin(x1), d = 100: peak RSS of the Q-BSP fit (GB)","0.7793 ± 0.007194","(reported)",""
+   "Acrobot-v1: distill wall time (s)","106.3 ± 9.089","<= 120","yes"
    "Acrobot-v1: APER shortfall, (oracle - Q-BSP) / abs(oracle)","0.1208 ± 0.1589","<= 0.05","no"
-   "Acrobot-v1: wall time, distill / VIPER on the same budget","9.672 ± 0.963","(reported)",""
+   "Acrobot-v1: wall time, distill / VIPER on the same budget","9.189 ± 2.503","(reported)",""
 
 
 Mean ± standard deviation over 3 seed(s); met: every seed meets the target; each ratio is taken per seed between figures of the same run. Q-BSP uses every CPU, RF and CART one.
@@ -551,10 +567,10 @@ Curved stream (features on a circle)
 
    "Figure","Value"
    "Batches made","20 ± 0"
-   "Mean seconds per batch, first 5","0.1907 ± 0.0193"
-   "Mean seconds per batch, last 5","0.0921 ± 0.0038"
-   "Last / first","0.488 ± 0.067"
-   "Total seconds","2.5 ± 0.1"
+   "Mean seconds per batch, first 5","0.1549 ± 0.0106"
+   "Mean seconds per batch, last 5","0.0656 ± 0.0078"
+   "Last / first","0.427 ± 0.075"
+   "Total seconds","2.0 ± 0.1"
    "Pickle after the first batch (MiB)","0.107 ± 0.006"
    "Pickle after the last batch (MiB)","0.292 ± 0.002"
    "Last / first pickle","2.737 ± 0.148"
@@ -575,15 +591,15 @@ High dimension (fresh interpreter per fit)
    :header-rows: 1
 
    "Data","Model","Fit (s)","Predict (s)","Peak RSS (MiB)","RSS before fit (MiB)","Peak growth (MiB)","Held-out MAE","Leaves","Note"
-   "(a) x0 + sin(x1), d = 50","QBSPRegressor (defaults)","22.08 ± 3.99","0.001 ± 0.000","649 ± 8","320 ± 0","329 ± 8","0.1369 ± 0.0052","32 ± 0",""
-   "(a) x0 + sin(x1), d = 50","RandomForestRegressor(n_estimators=10)","25.00 ± 4.25","0.076 ± 0.020","241 ± 0","206 ± 0","35 ± 0","0.0380 ± 0.0003","189,614 ± 94",""
-   "(a) x0 + sin(x1), d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","2.28 ± 0.43","0.008 ± 0.006","211 ± 0","205 ± 0","6 ± 0","0.1632 ± 0.0005","32 ± 0",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","QBSPRegressor (defaults)","16.15 ± 1.74","0.001 ± 0.000","661 ± 22","320 ± 0","340 ± 22","0.0067 ± 0.0048","32 ± 0",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","RandomForestRegressor(n_estimators=10)","46.04 ± 2.91","0.080 ± 0.017","241 ± 0","206 ± 0","35 ± 0","0.0250 ± 0.0002","189,614 ± 94",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.92 ± 0.32","0.007 ± 0.002","210 ± 0","205 ± 0","6 ± 0","0.0225 ± 0.0006","32 ± 0",""
-   "(a) x0 + sin(x1), d = 100","QBSPRegressor (defaults)","29.64 ± 5.50","0.001 ± 0.000","723 ± 22","335 ± 0","387 ± 22","0.1369 ± 0.0072","32 ± 0",""
-   "(a) x0 + sin(x1), d = 100","RandomForestRegressor(n_estimators=10)","52.07 ± 3.67","0.075 ± 0.017","262 ± 0","222 ± 0","40 ± 0","0.0389 ± 0.0005","189,614 ± 94",""
-   "(a) x0 + sin(x1), d = 100","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","4.24 ± 1.08","0.006 ± 0.003","231 ± 0","220 ± 0","12 ± 0","0.1632 ± 0.0013","32 ± 0",""
+   "(a) x0 + sin(x1), d = 50","QBSPRegressor (defaults)","18.92 ± 6.19","0.004 ± 0.003","697 ± 0","331 ± 0","366 ± 0","0.1369 ± 0.0052","32 ± 0",""
+   "(a) x0 + sin(x1), d = 50","RandomForestRegressor(n_estimators=10)","14.77 ± 2.73","0.051 ± 0.015","243 ± 0","208 ± 0","35 ± 0","0.0380 ± 0.0003","189,614 ± 94",""
+   "(a) x0 + sin(x1), d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.34 ± 0.21","0.004 ± 0.001","212 ± 0","206 ± 0","6 ± 0","0.1632 ± 0.0005","32 ± 0",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","QBSPRegressor (defaults)","11.63 ± 4.60","0.003 ± 0.003","693 ± 6","331 ± 0","361 ± 6","0.0067 ± 0.0048","32 ± 0",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","RandomForestRegressor(n_estimators=10)","25.69 ± 5.06","0.064 ± 0.023","243 ± 0","208 ± 0","35 ± 0","0.0250 ± 0.0002","189,614 ± 94",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.15 ± 0.32","0.004 ± 0.002","212 ± 0","206 ± 0","6 ± 0","0.0225 ± 0.0006","32 ± 0",""
+   "(a) x0 + sin(x1), d = 100","QBSPRegressor (defaults)","17.15 ± 2.70","0.002 ± 0.000","743 ± 7","347 ± 1","396 ± 6","0.1369 ± 0.0072","32 ± 0",""
+   "(a) x0 + sin(x1), d = 100","RandomForestRegressor(n_estimators=10)","28.82 ± 4.89","0.053 ± 0.014","263 ± 0","223 ± 0","40 ± 0","0.0389 ± 0.0005","189,614 ± 94",""
+   "(a) x0 + sin(x1), d = 100","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","2.88 ± 0.89","0.005 ± 0.000","233 ± 0","221 ± 0","12 ± 0","0.1632 ± 0.0013","32 ± 0",""
 
 
 X ~ U(-2, 2)^d, 30,000 training rows (noise sd 0.1 for (a), 0.05 for (b)), 10,000 noise-free held-out rows. Every fit in a fresh interpreter after the data are drawn (and Q-BSP's kernels warmed up): the RSS before the fit, then the kernel's peak-RSS mark reset to it (``measure_peak_rss``), then the fit; peak RSS is the process's, growth the peak minus the RSS before. Timeout 3600 s per fit; a worker past the resident-memory cap stops itself (BENCH_SCALE_RSS_LIMIT_GB).
@@ -597,8 +613,8 @@ Acrobot-v1 distillation
 
    "Model","Wall time (s)","APER","Leaves","Peak RSS (MiB)","Note"
    "DQN oracle (shipped)","","-76.82 ± 1.39","","",""
-   "Q-BSP, distill (package defaults)","166.9 ± 3.4","-86.00 ± 11.09","64 ± 0","687 ± 9",""
-   "VIPER, same iterations and batch, Q-BSP's leaves","17.4 ± 2.0","-81.70 ± 4.21","64 ± 0","",""
+   "Q-BSP, distill (package defaults)","106.3 ± 9.1","-86.00 ± 11.09","64 ± 0","698 ± 6",""
+   "VIPER, same iterations and batch, Q-BSP's leaves","12.0 ± 2.4","-81.70 ± 4.21","64 ± 0","",""
 
 
 Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes': 20}. APER: mean return of 100 greedy episodes (the gameplay suite's seeds and ``play``). distill runs in a fresh interpreter after its kernels are warmed up, timeout 3600 s; VIPER in the suite's process.
