@@ -630,7 +630,8 @@ def value_gap_targets(Q: np.ndarray) -> np.ndarray:
     Column 0 is the state value ``V = mean_a Q``; then the gap ``Q_0 - Q_1`` (two actions) or
     the advantages ``A_a = Q_a - V`` (one column per action otherwise). They are
     :class:`sklearn_qbsp.DuelingQBSPRegressor`'s own targets, taken from it rather than
-    derived again, so a peer fitted on them differs from the student in the model only.
+    derived again, before the compression ``s * asinh(A / s)`` its advantage trees fit by
+    default (``advantage_scale``): a peer fitted on them fits the raw gap.
 
     Parameters
     ----------

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from numbers import Integral
+from numbers import Integral, Real
 
 import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin, _fit_context
 from sklearn.utils import check_random_state
-from sklearn.utils._param_validation import Interval
+from sklearn.utils._param_validation import Interval, StrOptions
 from sklearn.utils.validation import check_is_fitted, validate_data
 
 from ._online import STREAM_SETTINGS
@@ -17,6 +17,80 @@ from .tree import QBSPRegressor, undone_on_failure
 _SHARED = ("n_particles", "n_stages", "min_samples_split", "n_candidates", "n_bins",
            "n_sweeps", "n_moves", "prior_k", "selection", "reservoir_size", "refresh_every",
            "regrow_stages", "max_pairs", "n_threads", "leaf_model")
+#: ``advantage_scale="auto"`` takes this multiple of the median ``|A|``; chosen on the
+#: development oracles 256x2 s100 and s106 of CartPole-v1 of the benchmark zoo.
+_AUTO_SCALE_FACTOR = 2.0
+#: Below this ``|t|`` ``sinh(t)`` and ``cosh(t)`` are finite (they overflow past 710.5);
+#: beyond it they equal ``exp(|t|) / 2`` (up to sign) to double precision, which is taken in
+#: logarithms so that ``scale * sinh(t)`` stays finite wherever it is representable.
+_SINH_FINITE = 700.0
+#: Below this ``|t|``, ``asinh(t)`` and ``sinh(t)`` equal ``t`` to double precision (the cubic
+#: term is ``t**2 / 6 < 2e-17`` of it), so the map is the identity there, which also keeps
+#: the advantages that ``A / s`` would underflow.
+_IDENTITY_BELOW = 1e-8
+
+
+def _auto_scale(advantage: np.ndarray) -> float:
+    """``advantage_scale="auto"``'s scale: twice the median ``|A|`` over every output, the
+    mean ``|A|`` where the median is 0, and ``inf`` (no compression) where both are."""
+    magnitude = np.abs(advantage).ravel()
+    median = float(np.median(magnitude))
+    if median > 0:
+        return _AUTO_SCALE_FACTOR * median
+    top = float(magnitude.max())
+    if top == 0:
+        return np.inf
+    # Divided by the largest first, so that the sum cannot overflow.
+    return _AUTO_SCALE_FACTOR * float(np.mean(magnitude / top)) * top
+
+
+def _compress_advantage(advantage: np.ndarray, scale: float) -> np.ndarray:
+    """The advantage trees' target ``scale * asinh(advantage / scale)``; ``advantage`` itself
+    (the same array) for ``scale = inf``.
+
+    Near 0 the map is the identity and far out it grows as ``scale * log(2 |A| / scale)``, so
+    a heavy tail of large advantages is pulled in while the sign and the order are kept.
+    """
+    if np.isinf(scale):
+        return advantage
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+        t = advantage / scale
+        # Where A / scale overflows, asinh(t) = sign(t) (log 2 + log |t|) to double precision.
+        far = np.sign(advantage) * (np.log(2.0) + np.log(np.abs(advantage)) - np.log(scale))
+        return np.where(np.abs(t) < _IDENTITY_BELOW, advantage,
+                        scale * np.where(np.isfinite(t), np.arcsinh(t), far))
+
+
+def _expand_advantage(target: np.ndarray, scale: float) -> np.ndarray:
+    """Inverse of :func:`_compress_advantage`: ``scale * sinh(target / scale)``, in Q units;
+    ``target`` itself for ``scale = inf``."""
+    if np.isinf(scale):
+        return target
+    with np.errstate(over="ignore", divide="ignore"):
+        t = target / scale
+        far = np.sign(t) * np.exp(np.abs(t) + np.log(scale / 2))
+        return np.where(np.abs(t) < _IDENTITY_BELOW, target,
+                        np.where(np.abs(t) > _SINH_FINITE, far, scale * np.sinh(t)))
+
+
+def _expand_advantage_std(target: np.ndarray, std: np.ndarray, scale: float) -> np.ndarray:
+    """Standard deviation in Q units of a compressed target predicted as ``target`` with
+    standard deviation ``std``, by the delta method: ``cosh(target / scale) * std``."""
+    if np.isinf(scale):
+        return std
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+        t = np.abs(target / scale)
+        far = np.exp(t + np.log(std / 2))
+        return np.where(t > _SINH_FINITE, far, np.cosh(t) * std)
+
+
+def _expanded_equation(equation: str, scale: float, digits: int) -> str:
+    """How an export prints a linear leaf ``equation`` of the compressed target in Q units:
+    ``s*sinh((equation)/s)``, or ``equation`` itself for ``scale = inf``."""
+    if np.isinf(scale):
+        return equation
+    s = f"{scale:.{digits}g}"
+    return f"{s}*sinh(({equation})/{s})"
 
 
 class DuelingQBSPRegressor(RegressorMixin, BaseEstimator):
@@ -40,6 +114,23 @@ class DuelingQBSPRegressor(RegressorMixin, BaseEstimator):
         Ranking term of the advantage trees: across them with three or more actions; with
         two, on the gap tree's sign (a sample whose predicted gap has the wrong sign counts
         against the tree, in proportion to its weight). 0 turns it off.
+    advantage_scale : "auto", float or None, default="auto"
+        The advantage trees fit the compressed advantages ``s * asinh(A / s)`` rather than
+        ``A`` itself, with one scale ``s`` shared by all of them. Some DQN oracles have
+        heavy-tailed Q gaps: a few states whose gaps are tens of times the typical one. Fit
+        raw, those dominate the squared-error likelihood and the target's standardisation,
+        and the typical states, where the greedy action is decided, are lumped together. The
+        map is the identity for ``|A|`` well below ``s`` and logarithmic beyond, so it pulls
+        the tail in; it is odd, increasing and the same for every action, so the greedy
+        action (the argmax of the advantages) reads the same off the compressed values.
+        ``"auto"`` takes ``s`` as twice the median ``|A|`` of the first batch (all advantage
+        outputs pooled; the mean ``|A|`` if the median is 0, and no compression if that is 0
+        too); the factor 2 was chosen on the development oracles 256x2 s100 and s106 of
+        CartPole-v1 of the benchmark zoo. A float is ``s`` itself; None fits the raw
+        advantages. ``s`` is fixed by ``fit`` or the first ``partial_fit``, and later batches
+        reuse it, as they reuse the target's standardisation. Predictions and the exports
+        (:func:`~sklearn_qbsp.export_text` and the others) map the trees' values back to Q
+        units with ``s * sinh(g / s)``.
     random_state : int or None, default=None
         Seeds both regressors.
     n_particles, n_stages, min_samples_split, n_candidates, n_bins, n_sweeps, n_moves, \
@@ -52,7 +143,10 @@ leaf_model
     value_ : QBSPRegressor
         The tree of ``V``.
     advantage_ : QBSPRegressor
-        The tree of ``Q_0 - Q_1`` (two actions) or the trees of ``A_a``.
+        The tree of ``Q_0 - Q_1`` (two actions) or the trees of ``A_a``, compressed by
+        ``advantage_scale_``: its own ``predict`` returns ``s * asinh(A / s)``.
+    advantage_scale_ : float
+        The scale ``s`` of the compressed advantages; ``inf`` when they are not compressed.
     n_outputs_ : int
         Number of actions.
     """
@@ -62,17 +156,20 @@ leaf_model
         "value_leaves": [Interval(Integral, 1, None, closed="left")],
         "advantage_leaves": [Interval(Integral, 1, None, closed="left")],
         "rank_weight": QBSPRegressor._parameter_constraints["rank_weight"],
+        "advantage_scale": [StrOptions({"auto"}), Interval(Real, 0, None, closed="neither"),
+                            None],
         "random_state": ["random_state"],
     }
 
-    def __init__(self, value_leaves=22, advantage_leaves=22, *, rank_weight=1.0, n_particles=20,
-                 n_stages=8, min_samples_split=2, n_candidates=8, n_bins=32, n_sweeps=1,
-                 n_moves=0, prior_k=2.0, selection="map", reservoir_size=128,
-                 refresh_every="auto", regrow_stages=2, max_pairs="auto", n_threads=None,
-                 leaf_model="constant", random_state=None):
+    def __init__(self, value_leaves=22, advantage_leaves=22, *, rank_weight=1.0,
+                 advantage_scale="auto", n_particles=20, n_stages=8, min_samples_split=2,
+                 n_candidates=8, n_bins=32, n_sweeps=1, n_moves=0, prior_k=2.0,
+                 selection="map", reservoir_size=128, refresh_every="auto", regrow_stages=2,
+                 max_pairs="auto", n_threads=None, leaf_model="constant", random_state=None):
         self.value_leaves = value_leaves
         self.advantage_leaves = advantage_leaves
         self.rank_weight = rank_weight
+        self.advantage_scale = advantage_scale
         self.n_particles = n_particles
         self.n_stages = n_stages
         self.min_samples_split = min_samples_split
@@ -114,6 +211,14 @@ leaf_model
                              f"with {self.n_outputs_}.")
         return X, Q
 
+    def _scale(self, advantage: np.ndarray) -> float:
+        """The scale ``s`` that ``advantage_scale`` gives on the first batch's advantages."""
+        if self.advantage_scale is None:
+            return np.inf
+        if isinstance(self.advantage_scale, str):  # "auto", the only string allowed
+            return _auto_scale(advantage)
+        return float(self.advantage_scale)
+
     def _new(self) -> None:
         shared = {name: getattr(self, name) for name in _SHARED}
         seed = check_random_state(self.random_state).randint(2**31 - 1, size=2)
@@ -145,9 +250,11 @@ leaf_model
         self.n_outputs_ = Q.shape[1]
         self._new()
         value, advantage = self._targets(Q)
+        self.advantage_scale_ = self._scale(advantage)
         self.value_.fit(X, value, sample_weight)
         self.advantage_._rank_sign = self.n_outputs_ == 2
-        self.advantage_.fit(X, advantage, sample_weight)
+        self.advantage_.fit(X, _compress_advantage(advantage, self.advantage_scale_),
+                            sample_weight)
         return self
 
     @_fit_context(prefer_skip_nested_validation=True)
@@ -166,7 +273,8 @@ leaf_model
         Returns
         -------
         self : DuelingQBSPRegressor
-            The updated estimator; a batch that fails validation leaves it unchanged.
+            The updated estimator; a batch that fails validation leaves it unchanged. The
+            first batch fixes ``advantage_scale_``; later ones reuse it.
         """
         first = not hasattr(self, "value_")
         with undone_on_failure(self, first):
@@ -174,8 +282,10 @@ leaf_model
             value, advantage = self._targets(Q)
             if first:
                 self.n_outputs_ = Q.shape[1]
+                self.advantage_scale_ = self._scale(advantage)
                 self._new()
-            else:
+            advantage = _compress_advantage(advantage, self.advantage_scale_)
+            if not first:
                 self.value_._validate_batch(X, value, sample_weight, first=False)
                 self.advantage_._validate_batch(X, advantage, sample_weight, first=False)
                 stream = {name: getattr(self, name) for name in STREAM_SETTINGS}
@@ -187,9 +297,21 @@ leaf_model
         return self
 
     def predict_advantage(self, X) -> np.ndarray:
-        """Advantages ``A(s, a)`` of shape (n, n_actions); their argmax is the greedy action."""
+        """Advantages ``A(s, a)`` of shape (n, n_actions); their argmax is the greedy action.
+
+        Parameters
+        ----------
+        X : array-like of shape (n_samples, n_features)
+            States.
+
+        Returns
+        -------
+        A : ndarray of shape (n_samples, n_actions)
+            In Q units: the trees' compressed values mapped back with
+            ``s * sinh(g / s)``, ``s = advantage_scale_``, which keeps their argmax.
+        """
         check_is_fitted(self)
-        advantage = self.advantage_.predict(X)
+        advantage = _expand_advantage(self.advantage_.predict(X), self.advantage_scale_)
         if self.n_outputs_ == 2:
             return np.column_stack((advantage / 2, -advantage / 2))
         return advantage
@@ -203,7 +325,8 @@ leaf_model
             States.
         return_std : bool, default=False
             Also return the predictive standard deviation, the value and advantage trees'
-            taken as independent.
+            taken as independent; an advantage tree's, of its compressed target, is mapped
+            to Q units by the delta method, ``cosh(g / s) * std``.
 
         Returns
         -------
@@ -217,7 +340,8 @@ leaf_model
         if not return_std:
             return q
         _, value_std = self.value_.predict(X, return_std=True)
-        _, adv_std = self.advantage_.predict(X, return_std=True)
+        target, adv_std = self.advantage_.predict(X, return_std=True)
+        adv_std = _expand_advantage_std(target, adv_std, self.advantage_scale_)
         if self.n_outputs_ == 2:
             adv_std = np.column_stack((adv_std, adv_std)) / 2
         # hypot, not sqrt of squares: standard deviations above 1e154 would overflow.

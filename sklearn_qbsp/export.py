@@ -7,6 +7,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from sklearn.utils.validation import check_is_fitted
 
+from .dueling import _expand_advantage, _expanded_equation
+
 if TYPE_CHECKING:
     from .tree import QBSPRegressor
 
@@ -44,17 +46,18 @@ def _format_rule(terms, threshold: float, digits: int) -> tuple[str, str]:
     return (f"{name}{others} {satisfied} {bound}", f"{name}{others} {violated} {bound}")
 
 
-def _node_texts(regressor: QBSPRegressor, j: int, feature_names,
-                digits: int) -> list[tuple[str, str]]:
+def _node_texts(regressor: QBSPRegressor, j: int, feature_names, digits: int,
+                scale: float = np.inf) -> list[tuple[str, str]]:
     """Text of every node of output tree ``j``: an internal node's rules for its left and
     right rows (:func:`_format_rule`), a leaf's ``value: v`` and its weight.
 
     A leaf's weight reads ``samples: n`` when every leaf of the tree holds an integer weight
-    (unit or repeat-count sample weights) and ``weight: w`` otherwise.
+    (unit or repeat-count sample weights) and ``weight: w`` otherwise. ``scale`` is a dueling
+    model's ``advantage_scale_`` for its advantage trees (see :func:`_leaf_equations`).
     """
     tree = regressor.trees_[j]
     names = [*feature_names, "1"]
-    values = _leaf_equations(regressor, j, feature_names, digits)
+    values = _leaf_equations(regressor, j, feature_names, digits, scale)
     # The trees count weight in units of the first batch's smallest weight; print the user's.
     weights = tree.stats[:, 0] * regressor.weight_unit_
     counted = np.array_equal(weights, np.round(weights))
@@ -65,19 +68,31 @@ def _node_texts(regressor: QBSPRegressor, j: int, feature_names,
             for k in range(tree.n_nodes)]
 
 
-def _leaf_equations(regressor: QBSPRegressor, j: int, feature_names,
-                    digits: int) -> list[str]:
+def _leaf_values(regressor: QBSPRegressor, j: int, scale: float = np.inf) -> np.ndarray:
+    """Every node's posterior mean of output tree ``j`` in the user's units: a dueling
+    model's advantage trees (``scale`` its ``advantage_scale_``) mapped back to Q units."""
+    tree = regressor.trees_[j]
+    return _expand_advantage(regressor.y_center_[j] + regressor.y_scale_[j] * tree.node_mean(),
+                             scale)
+
+
+def _leaf_equations(regressor: QBSPRegressor, j: int, feature_names, digits: int,
+                    scale: float = np.inf) -> list[str]:
     """Every node's value of output tree ``j`` as printed: the posterior mean, or with linear
     leaves the equation ``b0 + b1*x1 - b2*x2 ...`` in original units (terms whose slope is
-    exactly zero left out)."""
+    exactly zero left out).
+
+    With a finite ``scale`` (a dueling model's compressed advantages) the mean is mapped back
+    to Q units, and an equation, affine in the compressed target but not in Q, prints as
+    ``s*sinh((b0 + b1*x1 ...)/s)``.
+    """
     tree = regressor.trees_[j]
     if not tree.linear:
-        values = regressor.y_center_[j] + regressor.y_scale_[j] * tree.node_mean()
-        return [f"{v:.{digits}g}" for v in values]
+        return [f"{v:.{digits}g}" for v in _leaf_values(regressor, j, scale)]
     intercept, slope = regressor.leaf_linear_models_[j]
-    return [f"{b0:.{digits}g}" + "".join(
+    return [_expanded_equation(f"{b0:.{digits}g}" + "".join(
         f" {'-' if c < 0 else '+'} {abs(c):.{digits}g}*{name}"
-        for c, name in zip(row, feature_names, strict=True) if c != 0.0)
+        for c, name in zip(row, feature_names, strict=True) if c != 0.0), scale, digits)
         for b0, row in zip(intercept, slope, strict=True)]
 
 
@@ -101,6 +116,13 @@ def export_text(model, feature_names=None, output_names=None, digits: int = 4) -
     ``value: 1.23 + 0.5*x0 - 2.1*x3``) and the weight of their training rows:
     ``samples: n`` when every leaf of the tree holds an integer weight, ``weight: w``
     otherwise.
+
+    A dueling model's advantage trees fit compressed advantages ``g = s * asinh(A / s)``
+    (``s = advantage_scale_``, see :class:`~sklearn_qbsp.DuelingQBSPRegressor`), and their
+    leaves print in Q units: a constant leaf its value mapped back, ``s * sinh(g / s)``; a
+    linear leaf, affine in ``g`` but not in ``A``, as ``value: s*sinh((b0 + b1*x1 ...)/s)``
+    with the number ``s`` written out. Without compression (``s = inf``) they print as any
+    other leaf.
 
     Parameters
     ----------
@@ -126,6 +148,13 @@ def export_text(model, feature_names=None, output_names=None, digits: int = 4) -
         return _export_dueling(model, feature_names, output_names, digits)
     if hasattr(model, "estimators_"):
         return _export_forest(model, feature_names, output_names, digits)
+    return _export_regressor(model, feature_names, output_names, digits)
+
+
+def _export_regressor(model: QBSPRegressor, feature_names, output_names, digits: int,
+                      scale: float = np.inf) -> str:
+    """:func:`export_text` of a regressor, its leaves mapped back by ``scale`` (a dueling
+    model's ``advantage_scale_``, for its advantage trees)."""
     output_names = _checked_names(output_names, model.n_outputs_, "output {}", "output_names",
                                   "outputs")
     lines = []
@@ -133,7 +162,7 @@ def export_text(model, feature_names=None, output_names=None, digits: int = 4) -
         if model.n_outputs_ > 1:
             lines.append(f"{output_names[j]}:")
         tree = model.trees_[j]
-        texts = _node_texts(model, j, feature_names, digits)
+        texts = _node_texts(model, j, feature_names, digits, scale)
         # Pending lines and nodes, last first: a right branch's line waits for the left
         # subtree, as in scikit-learn's export_text.
         stack: list[tuple[int, int] | str] = [(0, 0)]
@@ -160,12 +189,13 @@ def _export_dueling(model, feature_names, output_names, digits: int) -> str:
     output_names = _checked_names(output_names, n_actions, "action {}", "output_names", "actions")
     text = ["Q(s, a) = V(s) + A(s, a); the greedy action maximises A.\n",
             "V (state value):\n", export_text(model.value_, feature_names, digits=digits)]
+    scale = model.advantage_scale_
     if n_actions == 2:
         text += [f"{output_names[0]} - {output_names[1]} (the Q gap; A = +/- gap / 2):\n",
-                 export_text(model.advantage_, feature_names, digits=digits)]
+                 _export_regressor(model.advantage_, feature_names, None, digits, scale)]
     else:
-        text.append(export_text(model.advantage_, feature_names,
-                                [f"A({name})" for name in output_names], digits))
+        text.append(_export_regressor(model.advantage_, feature_names,
+                                      [f"A({name})" for name in output_names], digits, scale))
     return "".join(text)
 
 
@@ -190,7 +220,7 @@ def _checked_names(names, n: int, default: str, what: str, unit: str) -> list[st
     return names
 
 
-def _tree_blocks(model, output_names=None) -> list[tuple[str, QBSPRegressor, int]]:
+def _tree_blocks(model, output_names=None) -> list[tuple[str, QBSPRegressor, int, float]]:
     """Every tree of a fitted model, in the order :func:`export_text` prints them.
 
     Parameters
@@ -202,35 +232,41 @@ def _tree_blocks(model, output_names=None) -> list[tuple[str, QBSPRegressor, int
 
     Returns
     -------
-    blocks : list of (str, QBSPRegressor, int)
-        A title, the regressor that holds the tree and the tree's index in its ``trees_``:
-        for a regressor its output trees; for a dueling model the value tree, then the
-        advantage trees (one tree of the gap ``Q_0 - Q_1`` with two actions); for a forest
-        the trees of each estimator in turn.
+    blocks : list of (str, QBSPRegressor, int, float)
+        A title, the regressor that holds the tree, the tree's index in its ``trees_`` and
+        the scale its leaves are mapped back by (see :func:`_leaf_equations`): for a
+        regressor its output trees; for a dueling model the value tree, then the advantage
+        trees (one tree of the gap ``Q_0 - Q_1`` with two actions), those with the model's
+        ``advantage_scale_``; for a forest the trees of each estimator in turn. The scale is
+        ``inf`` (values as fitted) but for a dueling model's advantage trees.
     """
     check_is_fitted(model)
     if hasattr(model, "value_"):
         names = _checked_names(output_names, model.n_outputs_, "action {}", "output_names",
                                "actions")
+        scale = model.advantage_scale_
         if model.n_outputs_ == 2:
-            advantage = [(f"{names[0]} - {names[1]} (Q gap)", model.advantage_, 0)]
+            advantage = [(f"{names[0]} - {names[1]} (Q gap)", model.advantage_, 0, scale)]
         else:
-            advantage = [(f"A({name})", model.advantage_, a) for a, name in enumerate(names)]
-        return [("V (state value)", model.value_, 0), *advantage]
+            advantage = [(f"A({name})", model.advantage_, a, scale)
+                         for a, name in enumerate(names)]
+        return [("V (state value)", model.value_, 0, np.inf), *advantage]
     names = _checked_names(output_names, model.n_outputs_, "output {}", "output_names",
                            "outputs")
     if hasattr(model, "estimators_"):
-        return [(f"tree {i}" + (f": {name}" if model.n_outputs_ > 1 else ""), tree, j)
+        return [(f"tree {i}" + (f": {name}" if model.n_outputs_ > 1 else ""), tree, j, np.inf)
                 for i, tree in enumerate(model.estimators_) for j, name in enumerate(names)]
-    return [(name, model, j) for j, name in enumerate(names)]
+    return [(name, model, j, np.inf) for j, name in enumerate(names)]
 
 
-def _node_labels(regressor: QBSPRegressor, j: int, feature_names, digits: int) -> list[str]:
+def _node_labels(regressor: QBSPRegressor, j: int, feature_names, digits: int,
+                 scale: float = np.inf) -> list[str]:
     """Label of every node of output tree ``j``: an internal node's cut as the rule of its
-    left rows, a leaf's value and weight on two lines (see :func:`export_text`)."""
+    left rows, a leaf's value and weight on two lines (see :func:`export_text`; ``scale`` as
+    in :func:`_leaf_equations`)."""
     return [f"{first}\n{second}" if regressor.trees_[j].left[k] < 0 else first
             for k, (first, second) in enumerate(_node_texts(regressor, j, feature_names,
-                                                            digits))]
+                                                            digits, scale))]
 
 
 def _dot_string(text: str) -> str:
@@ -245,8 +281,9 @@ def export_graphviz(model, feature_names=None, output_names=None, digits: int = 
     Each tree is one cluster of the digraph: internal nodes show their cut as
     :func:`export_text` prints it, with the edge to the rows that satisfy it labelled
     ``yes`` and the other ``no``; leaves show the posterior mean and the weight of their
-    training rows. Render with ``dot -Tpng tree.dot -o tree.png``, or
-    ``graphviz.Source(text)``.
+    training rows, a dueling model's advantage leaves in Q units as :func:`export_text`
+    prints them (a linear leaf as ``s*sinh((b0 + b1*x1 ...)/s)``). Render with
+    ``dot -Tpng tree.dot -o tree.png``, or ``graphviz.Source(text)``.
 
     Parameters
     ----------
@@ -273,10 +310,10 @@ def export_graphviz(model, feature_names=None, output_names=None, digits: int = 
              '    node [shape=box, style="rounded,filled", fillcolor=white, '
              'fontname="Helvetica"];',
              '    edge [fontname="Helvetica"];']
-    for b, (title, regressor, j) in enumerate(blocks):
+    for b, (title, regressor, j, scale) in enumerate(blocks):
         tree = regressor.trees_[j]
         lines += [f"    subgraph cluster_{b} {{", f"        label={_dot_string(title)};"]
-        for k, label in enumerate(_node_labels(regressor, j, feature_names, digits)):
+        for k, label in enumerate(_node_labels(regressor, j, feature_names, digits, scale)):
             fill = ', fillcolor="#dbe9f6"' if tree.left[k] < 0 else ""
             lines.append(f"        t{b}_n{k} [label={_dot_string(label)}{fill}];")
         for k in np.flatnonzero(tree.left >= 0):

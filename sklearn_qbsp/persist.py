@@ -29,7 +29,10 @@ entry, strings of an object array are stored as a unicode array with ``"object":
 ``"generator"`` and ``"random_state"`` (``"state"``: a numpy ``Generator``'s bit generator
 state, a ``RandomState``'s state). The online learner's state (its memory of weighted points,
 exactness flags, pending points and random generator) is saved too, so a loaded model
-continues ``partial_fit`` exactly as the saved one would.
+continues ``partial_fit`` exactly as the saved one would. A
+:class:`~sklearn_qbsp.DuelingQBSPRegressor` written before ``advantage_scale`` existed loads
+with ``advantage_scale=None`` and ``advantage_scale_ = inf``: its advantage trees fit the raw
+advantages.
 """
 
 from __future__ import annotations
@@ -334,6 +337,11 @@ class _Decoder:
             est._validate_params()
         except (TypeError, ValueError) as exc:
             raise self.error(f"parameters of {where}: {_first_line(exc)}") from None
+        if cls is DuelingQBSPRegressor and "advantage_scale" not in params:
+            # Written before advantage_scale existed: the advantage trees fit the raw
+            # advantages, which advantage_scale=None reproduces on a refit too.
+            est.advantage_scale = None
+            est.advantage_scale_ = np.inf
         for name, value in self.attributes(node, "attributes", depth, where).items():
             setattr(est, name, value)
         return est
@@ -396,6 +404,10 @@ def _check_estimator(est) -> None:
         if n_out < 2 or advantage.n_outputs_ != (1 if n_out == 2 else n_out):
             raise ValueError(f"advantage_ has {advantage.n_outputs_} outputs for "
                              f"n_outputs_={n_out}")
+        # NaN fails the comparison too.
+        if not _need(est, "advantage_scale_", float) > 0:
+            raise ValueError("advantage_scale_ must be a positive float or inf, got "
+                             f"{est.advantage_scale_!r}")
         _same_shape(est, value, outputs=False)
     else:
         _check_regressor(est)

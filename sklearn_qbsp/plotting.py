@@ -19,7 +19,7 @@ from matplotlib.patches import Patch
 from sklearn.utils.validation import check_is_fitted
 
 from ._tree import FlatTree
-from .export import _checked_names, _feature_names, _node_labels, _tree_blocks
+from .export import _checked_names, _feature_names, _leaf_values, _node_labels, _tree_blocks
 from .inspection import action_scores
 from .tree import QBSPRegressor
 
@@ -39,7 +39,8 @@ def plot_tree(model, output: int = 0, feature_names=None, ax: Axes | None = None
     the middle of its children, one row per depth. Internal nodes show their cut as
     :func:`~sklearn_qbsp.export_text` prints it (broken over lines), the arrow to the rows
     that satisfy it labelled ``yes``; leaves show the posterior mean and the weight of their
-    training rows, shaded by the mean.
+    training rows, shaded by the mean (a dueling model's advantage leaves in Q units, as
+    :func:`~sklearn_qbsp.export_text` prints them).
 
     Parameters
     ----------
@@ -68,11 +69,11 @@ def plot_tree(model, output: int = 0, feature_names=None, ax: Axes | None = None
     if not 0 <= output < len(blocks):
         raise ValueError(f"output must be in [0, {len(blocks)}), got {output}.")
     feature_names = _feature_names(model, feature_names)
-    title, regressor, j = blocks[output]
+    title, regressor, j, scale = blocks[output]
     tree = regressor.trees_[j]
     x, depth = _tree_layout(tree)
     labels = [re.sub(r" (\+|-|<=|>=) ", r"\n\1 ", label)
-              for label in _node_labels(regressor, j, feature_names, digits)]
+              for label in _node_labels(regressor, j, feature_names, digits, scale)]
     n_leaves, max_depth = tree.n_leaves, int(depth.max())
     if ax is None:
         _, ax = plt.subplots(figsize=(max(6.0, 1.3 * n_leaves), 1.0 + 1.1 * (max_depth + 1)),
@@ -80,7 +81,7 @@ def plot_tree(model, output: int = 0, feature_names=None, ax: Axes | None = None
     is_leaf = tree.left < 0
     parent = np.full(tree.n_nodes, -1)
     parent[tree.left[~is_leaf]] = parent[tree.right[~is_leaf]] = np.flatnonzero(~is_leaf)
-    values = regressor.y_center_[j] + regressor.y_scale_[j] * tree.node_mean()
+    values = _leaf_values(regressor, j, scale)
     span = np.ptp(values[is_leaf])
     shade = (values - values[is_leaf].min()) / span if span > 0 else np.zeros_like(values)
     cmap = plt.get_cmap("Blues")

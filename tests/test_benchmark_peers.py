@@ -160,6 +160,7 @@ def test_value_gap_targets_and_q_reconstruction_on_a_tiny_example():
 
 def test_value_gap_peer_composes_q_as_the_dueling_student_does():
     from sklearn_qbsp import DuelingQBSPRegressor
+    from sklearn_qbsp.dueling import _expand_advantage
 
     rng = np.random.default_rng(0)
     S = rng.uniform(-1, 1, size=(60, 2))
@@ -173,9 +174,11 @@ def test_value_gap_peer_composes_q_as_the_dueling_student_does():
         assert len(peer.info["leaves_per_action"]) == n_targets
         assert peer.n_leaves == sum(peer.info["leaves_per_action"])
         assert peer.name == "CART (unrestricted) on (V, gap)"
-        # the student's own value and advantage trees, composed by the peers' function
+        # the student's own value and advantage trees (the advantages mapped back from the
+        # compressed target its trees fit), composed by the peers' function
         student = DuelingQBSPRegressor(2, 2, n_particles=2, random_state=0).fit(S, Q)
-        trees = np.column_stack((student.value_.predict(S), student.advantage_.predict(S)))
+        advantage = _expand_advantage(student.advantage_.predict(S), student.advantage_scale_)
+        trees = np.column_stack((student.value_.predict(S), advantage))
         np.testing.assert_allclose(peers.q_from_value_gap(trees, n_actions),
                                    student.predict(S), rtol=0, atol=1e-12)
 

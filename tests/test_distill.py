@@ -230,7 +230,10 @@ def test_the_sign_ranking_keeps_two_actions_greedy_action_under_a_heavy_tailed_g
     X_test, Q_test = _heavy_tailed_gap(rng, 5000)
 
     def agreement(rank_weight):
-        return np.mean([(DuelingQBSPRegressor(8, 8, rank_weight=rank_weight, random_state=s)
+        # Raw gaps: the default compression of the advantages pulls the tail in by itself
+        # (measured: 0.984 with either rank_weight), which would hide the ranking term's work.
+        return np.mean([(DuelingQBSPRegressor(8, 8, rank_weight=rank_weight,
+                                              advantage_scale=None, random_state=s)
                          .fit(X, Q).predict(X_test).argmax(axis=1)
                          == Q_test.argmax(axis=1)).mean() for s in (0, 1, 2)])
 

@@ -17,8 +17,10 @@ DIGITS = 4
 ROUNDING = 0.5 * 10.0 ** (1 - DIGITS)
 
 RULE = re.compile(r"(?P<lead>\S+)(?P<rest>(?: [+-] \S+\*\S+)*) (?P<op><=|>=|<|>) (?P<t>\S+)")
-#: A leaf: its value, or with linear leaves its equation ``b0 + b1*x1 - b2*x2 ...``.
-LEAF = re.compile(r"value: (?P<v>\S+)(?P<terms>(?: [+-] \S+\*\S+)*) "
+#: A leaf: its value, or with linear leaves its equation ``b0 + b1*x1 - b2*x2 ...``, which a
+#: dueling model's compressed advantage trees wrap as ``s*sinh((b0 + b1*x1 ...)/s)``.
+LEAF = re.compile(r"value: (?:(?P<s>[^\s*()]+)\*sinh\(\()?(?P<v>[^\s()]+)"
+                  r"(?P<terms>(?: [+-] [^\s()]+\*[^\s()]+)*)(?(s)\)/(?P=s)\)) "
                   r"\((?P<what>samples|weight): (?P<w>\S+)\)")
 TERM = re.compile(r" ([+-]) (\S+)\*(\S+)")
 OPS = {"<=": np.less_equal, ">=": np.greater_equal, "<": np.less, ">": np.greater}
@@ -61,9 +63,18 @@ def _evaluate(lines: list[str], X: pd.DataFrame) -> tuple[np.ndarray, np.ndarray
             for sign, c, name in TERM.findall(leaf["terms"]):
                 term = float(c) * (-1 if sign == "-" else 1) * X[name].to_numpy()
                 v, size = v + term, size + np.abs(term)
-            value[here] = v[here]
             # Every printed number is rounded: the bound adds up each term's rounding.
-            bound[here] = ROUNDING * size[here]
+            error = ROUNDING * size
+            if leaf["s"]:
+                # s*sinh(u/s) moves by cosh(u/s) per unit of u and by sinh(t) - t*cosh(t)
+                # per unit of s (t = u/s); the 1.01 covers the second-order terms.
+                s = float(leaf["s"])
+                t = v / s
+                error = 1.01 * (np.cosh(t) * error
+                                + ROUNDING * s * np.abs(np.sinh(t) - t * np.cosh(t)))
+                v = s * np.sinh(t)
+            value[here] = v[here]
+            bound[here] = error[here]
             continue
         rule = RULE.fullmatch(body)
         assert rule, body
@@ -134,6 +145,9 @@ def test_printed_rules_reproduce_predict(make, leaf_model):
     # Linear leaves print their equation, constant leaves a number.
     equations = [m["terms"] for m in LEAF.finditer(text)]
     assert all(equations) if leaf_model == "linear" else not any(equations)
+    # Only linear leaves of compressed advantages need the sinh to be read in Q units.
+    assert ("sinh" in text) == (isinstance(model, DuelingQBSPRegressor)
+                                and leaf_model == "linear")
     # The DataFrame's column names, not x0, x1, ...
     assert "x0" not in text and "pole_angle" in text
     assert ("weight: " in text) == (weight is not None) != ("samples: " in text)

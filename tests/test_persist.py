@@ -228,3 +228,43 @@ def test_archive_from_before_linear_leaves_loads_as_constant(models, tmp_path):
     X, _ = _data(seed=1)
     assert loaded.leaf_model == "constant"
     assert np.array_equal(loaded.predict(X), models["tree"].predict(X))
+
+
+@pytest.mark.parametrize("scale", ["auto", None])
+def test_advantage_scale_is_saved(models, tmp_path, scale):
+    X, Q = _data()
+    model = DuelingQBSPRegressor(4, 4, advantage_scale=scale, random_state=0, **FAST).fit(X, Q)
+    persist.save(model, tmp_path / "m.npz")
+    loaded = persist.load(tmp_path / "m.npz")
+    assert loaded.advantage_scale == scale
+    assert loaded.advantage_scale_ == model.advantage_scale_
+    assert np.isfinite(loaded.advantage_scale_) == (scale == "auto")
+    assert np.array_equal(loaded.predict_advantage(X), model.predict_advantage(X))
+
+
+@pytest.mark.parametrize("value", [-1.0, 0.0, float("nan"), "wide", None])
+def test_a_bad_advantage_scale_is_refused(models, tmp_path, value):
+    path = _tampered(models["dueling"], tmp_path,
+                     lambda m, a: _set(m, ("attributes", "advantage_scale_"), value))
+    with pytest.raises(ValueError, match="is not a valid sklearn-qbsp model file") as info:
+        persist.load(path)
+    assert "advantage_scale_" in str(info.value)
+
+
+def test_archive_from_before_advantage_scale_loads_uncompressed(tmp_path):
+    """Files written before ``advantage_scale`` existed lack it and ``advantage_scale_``; their
+    advantage trees fit raw advantages."""
+    X, Q = _data()
+    raw = DuelingQBSPRegressor(4, 4, advantage_scale=None, random_state=0, **FAST).fit(X, Q)
+
+    def strip(meta, arrays):
+        del meta["params"]["advantage_scale"], meta["attributes"]["advantage_scale_"]
+
+    loaded = persist.load(_tampered(raw, tmp_path, strip))
+    assert loaded.advantage_scale is None and loaded.advantage_scale_ == np.inf
+    X_test, _ = _data(seed=1)
+    assert np.array_equal(loaded.predict(X_test, return_std=True)[1],
+                          raw.predict(X_test, return_std=True)[1])
+    assert np.array_equal(loaded.predict(X_test), raw.predict(X_test))
+    # A refit of the loaded model fits raw advantages too, as the saved one did.
+    assert np.array_equal(loaded.fit(X, Q).predict(X_test), raw.predict(X_test))

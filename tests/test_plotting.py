@@ -92,7 +92,7 @@ def test_graphviz_holds_every_tree_with_the_text_rules(models, kind, tmp_path):
     nodes, edges = _check_dot(dot)
     blocks = _tree_blocks(model, names)
     assert dot.count("subgraph cluster_") == len(blocks)
-    trees = [regressor.trees_[j] for _, regressor, j in blocks]
+    trees = [regressor.trees_[j] for _, regressor, j, _ in blocks]
     assert len(nodes) == sum(tree.n_nodes for tree in trees)
     assert dot.count('label="value: ') == sum(tree.n_leaves for tree in trees)
     assert [label for *_, label in edges].count("yes") == len(edges) // 2
@@ -109,11 +109,21 @@ def test_graphviz_holds_every_tree_with_the_text_rules(models, kind, tmp_path):
                                           ("forest", 3)])
 def test_plot_tree_draws_every_node(models, kind, output, tmp_path):
     model = models[kind]
-    title, regressor, j = _tree_blocks(model)[output]
+    title, regressor, j, _ = _tree_blocks(model)[output]
     ax = plot_tree(model, output, feature_names=FEATURES)
     assert ax.get_title() == title
     boxes = [t for t in ax.texts if t.get_text() not in ("yes", "no")]
-    assert len(boxes) == regressor.trees_[j].n_nodes
+    tree = regressor.trees_[j]
+    assert len(boxes) == tree.n_nodes
+    if kind == "dueling" and output == 3:
+        # An advantage leaf shows A(s, a) in Q units, as predict_advantage gives it, not the
+        # compressed value its tree fits (which differs by several percent here).
+        X, _ = _data()
+        leaf = model.apply(X)[:, output]
+        shown = np.array([float(re.search(r"value: (\S+)", boxes[k].get_text())[1])
+                          for k in leaf])
+        np.testing.assert_allclose(shown, model.predict_advantage(X)[:, 2], rtol=1e-3)
+        assert not np.allclose(shown, model.advantage_.predict(X)[:, 2], rtol=1e-2)
     ax.figure.savefig(tmp_path / "tree.png")
     assert (tmp_path / "tree.png").stat().st_size > 0
     with pytest.raises(ValueError, match="output must be in"):

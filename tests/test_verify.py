@@ -408,3 +408,27 @@ def test_sampled_violation_returns_a_replayable_initial_state():
     assert step is not None and worst > 0.1 and np.all(np.abs(x0) <= 0.05)
     states, _ = simulate(model, A, B, forces, x0, step)
     assert abs(states[step, 2]) > 0.1 and np.all(np.abs(states[1:step, 2]) <= 0.1)
+
+
+@pytest.mark.parametrize("n_actions", [2, 3])
+def test_verifier_acts_as_a_compressed_dueling_student(n_actions):
+    # The advantage trees hold s * asinh(A / s), which the verifier reads as they are; the
+    # map back to Q units is odd, increasing and shared, so the encoded policy still takes
+    # the argmax of predict_advantage.
+    rng = np.random.default_rng(3)
+    X = rng.uniform(-0.2, 0.2, size=(1500, 4))
+    d = X[:, 2] + 0.3 * X[:, 3] - 0.2 * X[:, 0]
+    gap = np.where(rng.random(1500) < 0.04, 50.0, 1.0) * d  # a heavy tail of large gaps
+    Q = np.column_stack((-gap / 2, gap / 2, 0.08 - np.abs(gap)))[:, :n_actions]
+    model = DuelingQBSPRegressor(6, 8, random_state=0).fit(X, Q)
+    assert np.isfinite(model.advantage_scale_)
+    policy = as_policy(model)
+    states = _states(4, 2000)
+    expected = model.predict_advantage(states).argmax(axis=1)
+    assert len(np.unique(expected)) == n_actions
+    # The policy's scores are the compressed values, not predict_advantage's.
+    assert not np.allclose(policy.scores(states), model.predict_advantage(states))
+    np.testing.assert_array_equal(policy.act(states), expected)
+    encoder = PolicyEncoder(policy)
+    exact = [encoder.act([Fraction(v) for v in x]) for x in states[:300]]
+    np.testing.assert_array_equal(exact, expected[:300])

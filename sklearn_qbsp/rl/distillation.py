@@ -47,7 +47,10 @@ def default_student(n_actions: int, seed: int = 0,
 
     Value and advantage trees rather than one tree per action: a tree then splits on where
     the action changes, not on the state value the actions share (the fidelity suite's
-    "(V, gap)" rows compare the two parameterisations with the same peers).
+    "(V, gap)" rows compare the two parameterisations with the same peers). The advantage
+    trees fit compressed advantages (``advantage_scale="auto"``), so that the few states of
+    a heavy-tailed Q gap do not draw their cuts away from the typical states where the
+    action is decided.
 
     Unlike a stream's defaults, the student regrows its whole trees on every batch
     (``refresh_every=1``, ``regrow_stages=n_stages``): DAgger moves the state distribution

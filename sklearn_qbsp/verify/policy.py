@@ -240,7 +240,10 @@ def as_policy(model) -> TreePolicy:
     model : TreePolicy, QBSPRegressor, DuelingQBSPRegressor, QBSPForestRegressor, \
 DecisionTreeClassifier or DecisionTreeRegressor
         A regressor of two or more outputs (one per action); a dueling model acts on its
-        advantage trees alone; a forest on the mean or sum of its trees (the same argmax).
+        advantage trees alone, their leaf values read as fitted, in the compressed units of
+        ``advantage_scale_`` (the map back to Q units is odd, increasing and shared by the
+        actions, so the argmax is the same); a forest on the mean or sum of its trees (the
+        same argmax).
         A scikit-learn :class:`~sklearn.tree.DecisionTreeClassifier` (VIPER's policies)
         acts by ``predict``, so its ``classes_`` must be the action indices ``0..n-1``; a
         multi-output :class:`~sklearn.tree.DecisionTreeRegressor` by the argmax of its
