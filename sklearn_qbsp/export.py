@@ -58,8 +58,7 @@ def _node_texts(regressor: QBSPRegressor, j: int, feature_names, digits: int,
     tree = regressor.trees_[j]
     names = [*feature_names, "1"]
     values = _leaf_equations(regressor, j, feature_names, digits, scale)
-    # The trees count weight in units of the first batch's smallest weight; print the user's.
-    weights = tree.stats[:, 0] * regressor.weight_unit_
+    weights = tree.stats[:, 0]
     counted = np.array_equal(weights, np.round(weights))
     return [(f"value: {values[k]}",
              f"samples: {weights[k]:.0f}" if counted else f"weight: {weights[k]:.{digits}g}")

@@ -19,13 +19,13 @@ from .kernels.cut import route
 from .kernels.linear import regressors
 
 #: Attributes frozen at the first batch that every later batch is scaled with.
-_FROZEN = ("x_center_", "x_scale_", "y_center_", "y_scale_", "weight_unit_")
+_FROZEN = ("x_center_", "x_scale_", "y_center_", "y_scale_")
 #: A column whose standard deviation is at most this fraction of its largest magnitude is
 #: constant: a relative test, so ``c * x`` is constant exactly when ``x`` is, and far above the
 #: few ulps of spread that rounding leaves on a truly constant column.
 CONSTANT_SPREAD = 1e-12
-#: Largest magnitude of a scaled feature or standardised target, and largest total weight in
-#: units of ``weight_unit_``, that a batch may bring. Within them every sum of weighted squares
+#: Largest magnitude of a scaled feature or standardised target, and largest total sample
+#: weight of the stream, that a batch may bring. Within them every sum of weighted squares
 #: and every product the kernels form (cross products, projections, ``S^2`` in the leaf model)
 #: stays below about 1e200, far from overflow; past them the frozen scaling cannot represent
 #: the batch, which is refused.
@@ -96,8 +96,8 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         few more until the next refresh regrows it within the cap. Required when ``budget``
         is None.
     min_samples_split : float, default=2
-        Smallest total sample weight a leaf needs to be cut, in units of ``weight_unit_``
-        (with unit or integer weights, a count).
+        Smallest total sample weight a leaf needs to be cut (with unit or integer weights,
+        a count).
     rank_weight : float, default=1.0
         Weight ``alpha`` of the ranking term: a tree's target is multiplied by
         ``exp(-alpha * sum_i w_i * [argmax disagrees with the target's argmax on sample i])``.
@@ -186,9 +186,6 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         The frozen feature scaling ``(x - center) / scale``.
     y_center_, y_scale_ : ndarray of shape (n_outputs,)
         The frozen target standardisation.
-    weight_unit_ : float
-        The smallest positive sample weight of the first batch (1 without weights). Weights
-        are divided by it, so it counts as one observation; see ``fit``.
     sigma2_ : ndarray of shape (n_outputs,)
         Noise variance of each output, standardised units.
     leaf_linear_models_ : list of (ndarray, ndarray)
@@ -289,10 +286,12 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         y : array-like of shape (n_samples,) or (n_samples, n_outputs)
             Targets; one tree is fitted per column.
         sample_weight : array-like of shape (n_samples,), default=None
-            Non-negative weights, counted in units of the smallest positive one
-            (``weight_unit_``): scaling every weight by the same factor changes nothing, and
-            integer weights with a 1 among them act as that many copies of each sample. The
-            counts enter the leaf model, the noise prior and ``min_samples_split``.
+            Non-negative weights, each counted as that many observations, as scikit-learn's
+            Bayesian estimators count them: integer weights act exactly as repeated rows, and
+            scaling every weight by ``c`` scales the evidence by ``c``. The counts enter the
+            leaf model, the noise prior and ``min_samples_split``; weights normalised to mean
+            one (as :func:`~sklearn_qbsp.rl.distillation.q_gap_weights` are) keep a batch's
+            evidence at its row count.
 
         Returns
         -------
@@ -332,7 +331,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         y : array-like of shape (n_samples,) or (n_samples, n_outputs)
             Its targets, with the output count of the first batch.
         sample_weight : array-like of shape (n_samples,), default=None
-            Non-negative weights, in units of the first batch's ``weight_unit_``.
+            Non-negative weights, counted as observations as in ``fit``.
 
         Returns
         -------
@@ -344,7 +343,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         ValueError
             If the batch lies too far outside the frozen scaling to be represented: a scaled
             feature or standardised target above ``MAX_STANDARDISED`` in magnitude, or a
-            total weight above ``MAX_TOTAL_WEIGHT`` weight units; or if taking it in would
+            stream's total weight above ``MAX_TOTAL_WEIGHT``; or if taking it in would
             make a leaf value non-finite. The estimator is then left unchanged.
         """
         first = not hasattr(self, "trees_")
@@ -376,7 +375,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
             X, Y, w = X[keep], Y[keep], w[keep]
         if not first:
             # Callers validate a batch this way before any model changes, so check here too.
-            self._counts(w, self.weight_unit_, self._learner.n_seen)
+            self._check_total(w, self._learner.n_seen)
             self._standardised(X, Y, {name: getattr(self, name) for name in _FROZEN})
         return X, Y, w
 
@@ -386,9 +385,8 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         Returned as attributes to set, so that a first batch that fails leaves no trace.
         """
         rng = np.random.default_rng(check_random_state(self.random_state).randint(2**31 - 1))
-        unit = float(w.min())
-        w = self._counts(w, unit, 0.0)
-        state = {"n_outputs_": Y.shape[1], "weight_unit_": unit, **self._scalers(X, Y, w)}
+        self._check_total(w, 0.0)
+        state = {"n_outputs_": Y.shape[1], **self._scalers(X, Y, w)}
         XT, Ys = self._standardised(X, Y, state)
         XT = augmented(XT)
         pairs = draw_pairs(XT, Ys, w, self.max_pairs, rng)
@@ -414,7 +412,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     def _learn(self, X, Y, w, state: dict, refresh: bool = False) -> None:
         """Hand the scaled batch to the learner; set the new state only once it succeeded
         and its trees' leaf values are finite."""
-        w = self._counts(w, state["weight_unit_"], state["_learner"].n_seen)
+        self._check_total(w, state["_learner"].n_seen)
         XT, Ys = self._standardised(X, Y, state)
         offset = None
         if self._rank_offset is not None:
@@ -439,20 +437,14 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         self.n_batches_ = learner.n_batches
 
     @staticmethod
-    def _counts(w, unit: float, n_seen: float) -> np.ndarray:
-        """Sample weights in units of ``unit``, the first batch's smallest positive weight.
-
-        Raises a ValueError, before anything has changed, if the stream's total would then
-        exceed :data:`MAX_TOTAL_WEIGHT`: such counts cannot be represented.
-        """
-        with np.errstate(over="ignore"):
-            counts = w / unit
-        if not n_seen + counts.sum() <= MAX_TOTAL_WEIGHT:
+    def _check_total(w, n_seen: float) -> None:
+        """Raise a ValueError, before anything has changed, if the stream's total weight would
+        exceed :data:`MAX_TOTAL_WEIGHT`: such counts cannot be represented."""
+        if not n_seen + w.sum() <= MAX_TOTAL_WEIGHT:
             raise ValueError(
-                f"sample_weight sums to more than {MAX_TOTAL_WEIGHT:.0e} times the smallest "
-                "positive weight of the first batch (weight_unit_); weights are counted in "
-                "that unit and such counts cannot be represented.")
-        return counts
+                f"sample_weight would bring the stream's total weight above "
+                f"{MAX_TOTAL_WEIGHT:.0e}; weights are counted as observations and such counts "
+                "cannot be represented.")
 
     @staticmethod
     def _scalers(X, Y, w) -> dict:

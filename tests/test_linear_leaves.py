@@ -104,7 +104,7 @@ def _stream_model(**params):
 def _one_pass(model, tree, X, y, w):
     XT = ((X - model.x_center_) / model.x_scale_).T
     ys = (y - model.y_center_[0]) / model.y_scale_[0]
-    return linear_stats(tree, XT, ys, w / model.weight_unit_, model.feature_pairs_)
+    return linear_stats(tree, XT, ys, w, model.feature_pairs_)
 
 
 def test_streaming_without_refresh_keeps_exact_linear_stats():

@@ -2,8 +2,9 @@
 
 A fit on ``c * y`` predicts ``c`` times the fit on ``y``, a fit on ``c * X`` predicts on
 ``c * X`` what the fit on ``X`` predicts on ``X`` (its cuts' coefficients divided by ``c``),
-and scaling all weights changes nothing; batches the frozen scaling cannot represent, or that
-would make a leaf value non-finite, are refused with the model left as it was.
+sample weights count as observations (a tiny weight is a tiny observation), and batches the
+frozen scaling cannot represent, or that would make a leaf value non-finite, are refused with
+the model left as it was.
 """
 
 from dataclasses import replace
@@ -74,16 +75,33 @@ def test_feature_scale(c):
     np.testing.assert_allclose(threshold_c, threshold, rtol=RTOL, atol=1e-12)
 
 
-@pytest.mark.parametrize("c", SCALES)
-def test_weight_scale(c):
-    """Weights count in units of the smallest positive one, so a common factor is no change."""
+@pytest.mark.parametrize("c", [1e-200, 1e-13, 1e13, 1e40])
+def test_weights_count_as_observations(c):
+    """Weights are counts: ``c * w`` is ``c`` times the evidence, finite at every scale."""
     X, y = _data()
     w = np.random.default_rng(1).integers(1, 4, size=y.shape[0]).astype(float)
-    reference = _model().fit(X, y, sample_weight=w)
     scaled = _model().fit(X, y, sample_weight=c * w)
-    assert scaled.weight_unit_ == pytest.approx(c)
-    np.testing.assert_allclose(scaled.predict(X), reference.predict(X), rtol=RTOL)
-    assert scaled.n_seen_ == pytest.approx(w.sum(), rel=1e-12)
+    assert scaled.n_seen_ == pytest.approx(c * w.sum(), rel=1e-12)
+    assert np.isfinite(scaled.predict(X)).all()
+    if c * w.sum() < scaled.min_samples_split:
+        # Too little weight to cut even the root: the prior's one leaf, at the weighted mean.
+        assert scaled.get_n_leaves() == 1
+        np.testing.assert_allclose(scaled.predict(X), np.average(y, weights=w), rtol=1e-9)
+    else:
+        assert scaled.get_n_leaves() > 1
+
+
+def test_a_tiny_weight_is_a_tiny_observation():
+    """One row weighted 1e-60 changes the fit by rounding only; it does not make the other
+    rows count as 1e60 observations each."""
+    X, y = _data()
+    w = np.ones(y.shape[0])
+    w[0] = 1e-60
+    tiny = _model().fit(X, y, sample_weight=w)
+    assert tiny.n_seen_ == pytest.approx(y.shape[0] - 1, rel=1e-12)
+    w[0] = 0.0
+    dropped = _model().fit(X, y, sample_weight=w)
+    np.testing.assert_allclose(tiny.predict(X), dropped.predict(X), rtol=RTOL)
 
 
 @pytest.mark.parametrize("c", [1e-200, 1e200])
@@ -138,34 +156,25 @@ def test_constant_columns(value):
     assert _model().fit(X, noisy).y_scale_[0] == (np.abs(noisy).max() if value else 1.0)
 
 
-def test_huge_weights_fit_like_unit_weights():
-    """Issue 11: weights of 1e200 (all equal) gave one leaf; they now count as ones."""
-    X, y = _data()
-    reference = _model().fit(X, y)
-    model = _model().fit(X, y, sample_weight=np.full(y.shape[0], 1e200))
-    assert model.get_n_leaves() == reference.get_n_leaves() == 8
-    np.testing.assert_allclose(model.predict(X), reference.predict(X), rtol=RTOL)
-
-
 def test_integer_weights_are_repetitions():
-    """With a 1 among them, integer weights act exactly as repeated rows."""
+    """Integer weights act exactly as repeated rows."""
     X, y = _data(100)
     w = np.random.default_rng(2).integers(0, 4, size=100)
-    w[0] = 1
     weighted = _model().fit(X, y, sample_weight=w)
     repeated = _model().fit(np.repeat(X, w, axis=0), np.repeat(y, w))
     np.testing.assert_allclose(weighted.predict(X), repeated.predict(X), rtol=1e-7)
 
 
 def test_weights_beyond_the_count_limit_are_refused():
+    """Issue 11: weights of 1e200 gave one leaf, silently; a total weight that cannot be
+    represented is now refused, and a refused batch leaves the model as it was."""
     X, y = _data()
-    w = np.ones(y.shape[0])
-    w[0] = 1e-60  # the weight unit: every other row would count as 1e60 observations
-    with pytest.raises(ValueError, match="weight_unit_"):
+    w = np.full(y.shape[0], 1e200)
+    with pytest.raises(ValueError, match="total weight"):
         _model().fit(X, y, sample_weight=w)
     model = _model().partial_fit(X, y)
     before = _state(model)
-    with pytest.raises(ValueError, match="weight_unit_"):
+    with pytest.raises(ValueError, match="total weight"):
         model.partial_fit(X[:10], y[:10], sample_weight=np.full(10, MAX_TOTAL_WEIGHT))
     _assert_same_state(before, _state(model))
 
