@@ -141,6 +141,30 @@ def test_q_gap_weights():
     np.testing.assert_allclose(q_gap_weights(Q), [0.0, 1.5, 1.5])
 
 
+@pytest.mark.parametrize(("beta", "decay"), [(0.8, 0.8), (0.5, 1.0)])
+def test_the_oracle_share_follows_daggers_geometric_schedule(monkeypatch, beta, decay):
+    """Batch 0 is the oracle's alone, batch k >= 1 gives it the share beta * decay**(k-1)."""
+    shares = []
+    original = RolloutStream.batch
+
+    def recording(self, size, student=None, beta=1.0):
+        if size == 300:  # the training batches, not the held-out test set
+            shares.append(beta)
+        return original(self, size, student=student, beta=beta)
+
+    monkeypatch.setattr(RolloutStream, "batch", recording)
+    distill("CartPole-v1", iterations=4, batch_size=300, test_size=100, eval_episodes=0,
+            beta=beta, beta_decay=decay, progress=False, seed=0)
+    np.testing.assert_allclose(shares, [1.0, beta, beta * decay, beta * decay**2])
+
+
+@pytest.mark.parametrize(("name", "value"), [("beta", 1.5), ("beta", -0.1), ("beta_decay", 0.0),
+                                             ("beta_decay", 2.0), ("beta", True)])
+def test_bad_dagger_shares_are_refused(name, value):
+    with pytest.raises(ValueError, match=name):
+        distill("CartPole-v1", progress=False, **{name: value})
+
+
 def test_distill_short_run_records_history():
     model, history = distill("CartPole-v1", iterations=2, batch_size=800, test_size=500,
                              eval_episodes=2, progress=False, seed=0)

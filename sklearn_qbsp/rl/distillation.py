@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import numbers
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -87,7 +88,8 @@ def fidelity(model, S: np.ndarray, Q: np.ndarray) -> dict[str, float]:
 
 def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
             batch_size: int = 5000, acting: str = "dagger", beta: float = 0.8,
-            weight_by_gap: bool = True, aggregate: bool = True, test_size: int = 10_000,
+            beta_decay: float = 0.8, weight_by_gap: bool = True, aggregate: bool = True,
+            test_size: int = 10_000,
             eval_episodes: int = 20, max_episode_steps: int | None = None,
             keep_best: bool = True, seed: int = 0, progress: bool = True,
             n_envs: int = N_ENVS, verify=None):
@@ -115,7 +117,15 @@ def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
         Who acts after the first batch (always the oracle's): a mixture where the oracle acts
         with probability ``beta`` at each step, the oracle alone, or the student alone.
     beta : float, default=0.8
-        The oracle's share of the steps for ``acting="dagger"``.
+        The oracle's share of the steps of the first DAgger batch (the second batch) for
+        ``acting="dagger"``.
+    beta_decay : float, default=0.8
+        Factor by which the oracle's share shrinks with each later DAgger batch: batch
+        ``k >= 1`` is played with share ``beta * beta_decay ** (k - 1)``, DAgger's geometric
+        schedule (Ross, Gordon and Bagnell, 2011), so that the later iterates are trained
+        more and more on the states their own play visits; 1 keeps ``beta`` constant. Chosen
+        on development oracles of CartPole-v1 (zoo 256x2 seeds 100 and 106, run seeds 10 to
+        14) and the shipped MountainCar-v0 oracle (run seeds 10 to 12).
     weight_by_gap : bool, default=True
         Weight states by their Q-gap (see :func:`q_gap_weights`).
     aggregate : bool, default=True
@@ -167,6 +177,11 @@ def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
     """
     if acting not in ("dagger", "oracle", "student"):
         raise ValueError(f"acting must be 'dagger', 'oracle' or 'student', got {acting!r}")
+    for name, value, low_open in (("beta", beta, False), ("beta_decay", beta_decay, True)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Real) \
+                or not (0.0 < value <= 1.0 if low_open else 0.0 <= value <= 1.0):
+            interval = "(0, 1]" if low_open else "[0, 1]"
+            raise ValueError(f"{name} must be a number in {interval}, got {value!r}")
     # Checked before any play, so that a bad goal fails fast.
     goal = None if verify is None else as_verify_goal(verify, env_id)
     teacher = as_oracle(env_id if oracle is None else oracle)
@@ -196,7 +211,8 @@ def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
     bar = _progress(iterations, env_id) if progress else None
     for it in range(iterations):
         mode = "oracle" if it == 0 or acting == "oracle" else acting
-        share = {"oracle": 1.0, "dagger": beta, "student": 0.0}[mode]
+        share = {"oracle": 1.0, "dagger": beta * beta_decay ** max(it - 1, 0),
+                 "student": 0.0}[mode]
         batch = train.batch(batch_size, student=None if it == 0 else student.predict,
                             beta=share)
         weights = q_gap_weights(batch.Q) if weight_by_gap else None
