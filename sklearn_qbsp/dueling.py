@@ -311,7 +311,11 @@ leaf_model
             ``s * sinh(g / s)``, ``s = advantage_scale_``, which keeps their argmax.
         """
         check_is_fitted(self)
-        advantage = _expand_advantage(self.advantage_.predict(X), self.advantage_scale_)
+        return self._actions(_expand_advantage(self.advantage_.predict(X), self.advantage_scale_))
+
+    def _actions(self, advantage: np.ndarray) -> np.ndarray:
+        """Per-action advantages from the advantage trees' outputs in Q units: with two
+        actions the one tree is the gap ``A0 - A1``, split as ``(gap / 2, -gap / 2)``."""
         if self.n_outputs_ == 2:
             return np.column_stack((advantage / 2, -advantage / 2))
         return advantage
@@ -336,11 +340,11 @@ leaf_model
         """
         check_is_fitted(self)
         X = validate_data(self, X, reset=False, dtype=np.float64)
-        q = self.value_.predict(X)[:, None] + self.predict_advantage(X)
         if not return_std:
-            return q
-        _, value_std = self.value_.predict(X, return_std=True)
+            return self.value_.predict(X)[:, None] + self.predict_advantage(X)
+        value, value_std = self.value_.predict(X, return_std=True)
         target, adv_std = self.advantage_.predict(X, return_std=True)
+        q = value[:, None] + self._actions(_expand_advantage(target, self.advantage_scale_))
         adv_std = _expand_advantage_std(target, adv_std, self.advantage_scale_)
         if self.n_outputs_ == 2:
             adv_std = np.column_stack((adv_std, adv_std)) / 2
