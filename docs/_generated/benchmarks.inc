@@ -3,7 +3,7 @@
 Fidelity to the oracle
 ----------------------
 
-Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at e0cb9024a6; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-19T23:10:48+00:00; suite run time 2508.06 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at fd9d175c68 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T02:30:17+00:00; suite run time 1041.03 s. Measured on the current package source (checked when published): yes.
 
 Fidelity on CartPole-v1
 ~~~~~~~~~~~~~~~~~~~~~~~
@@ -12,20 +12,20 @@ Fidelity on CartPole-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","0.073 ± 0.004","0.110 ± 0.008","44 ± 0","0.942 ± 0.009","8.37 ± 0.79","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","0.009 ± 0.001","0.019 ± 0.005","44 ± 0","0.987 ± 0.003","28.05 ± 2.52","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.749 ± 0.005","0.26 ± 0.03","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","0.081 ± 0.003","0.120 ± 0.006","44 ± 0","0.935 ± 0.001","0.29 ± 0.10","measured, 3 seed(s)"
-   "CART (unrestricted)","0.019 ± 0.001","0.041 ± 0.003","59925 ± 2","0.881 ± 0.003","0.64 ± 0.22","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.018 ± 0.002","0.038 ± 0.003","59843 ± 7","0.972 ± 0.002","0.64 ± 0.14","measured, 3 seed(s)"
+   "Q-BSP (default student)","0.074 ± 0.004","0.110 ± 0.008","44 ± 0","0.945 ± 0.004","8.96 ± 1.11","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","0.009 ± 0.001","0.019 ± 0.005","44 ± 0","0.987 ± 0.004","25.37 ± 2.67","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.749 ± 0.005","0.28 ± 0.04","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","0.081 ± 0.003","0.120 ± 0.006","44 ± 0","0.935 ± 0.001","0.27 ± 0.04","measured, 3 seed(s)"
+   "CART (unrestricted)","0.019 ± 0.001","0.041 ± 0.003","59925 ± 2","0.881 ± 0.003","0.67 ± 0.11","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.018 ± 0.002","0.038 ± 0.003","59843 ± 7","0.972 ± 0.002","0.67 ± 0.11","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","0.012 ± 0.001","0.027 ± 0.003","347 ± 19","0.915 ± 0.003","142.22 ± 4.72","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","0.013 ± 0.001","0.027 ± 0.001","314 ± 25","0.975 ± 0.005","131.83 ± 21.58","measured, 3 seed(s)"
    "M5P (M=220)","0.026 ± 0.002","0.065 ± 0.002","55 ± 8","0.854 ± 0.035","148.90 ± 11.37","measured, 3 seed(s)"
    "M5P (M=220) on (V, gap)","0.023 ± 0.002","0.063 ± 0.002","72 ± 15","0.946 ± 0.008","133.14 ± 8.28","measured, 3 seed(s)"
-   "HTR (River, model leaves)","0.191 ± 0.112","0.283 ± 0.115","189 ± 14","0.675 ± 0.034","3.27 ± 0.90","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","0.190 ± 0.114","0.279 ± 0.129","179 ± 4","0.807 ± 0.006","3.39 ± 0.41","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.004","600000 ± 0","0.908 ± 0.002","6.16 ± 2.18","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.036 ± 0.002","0.057 ± 0.004","600000 ± 0","0.872 ± 0.023","4.17 ± 0.36","measured, 3 seed(s)"
+   "HTR (River, model leaves)","0.191 ± 0.112","0.283 ± 0.115","189 ± 14","0.675 ± 0.034","2.79 ± 0.26","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","0.190 ± 0.114","0.279 ± 0.129","179 ± 4","0.807 ± 0.006","3.18 ± 1.04","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.004","600000 ± 0","0.908 ± 0.002","5.97 ± 0.96","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.036 ± 0.002","0.057 ± 0.004","600000 ± 0","0.872 ± 0.023","5.03 ± 0.96","measured, 3 seed(s)"
    "FIMT-DD","32.744","62.862","2195","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","14.230","43.847","416","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","2.222","3.700","45","","","quoted, thesis; its own DQN so different Q scale"
@@ -38,20 +38,20 @@ Fidelity on MountainCar-v0
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","1.144 ± 0.025","1.532 ± 0.045","64 ± 0","0.942 ± 0.014","7.31 ± 1.05","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","0.294 ± 0.007","0.531 ± 0.057","64 ± 0","0.964 ± 0.009","27.43 ± 3.17","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.21 ± 0.09","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","1.509 ± 0.003","1.977 ± 0.003","64 ± 0","0.918 ± 0.000","0.24 ± 0.05","measured, 3 seed(s)"
-   "CART (unrestricted)","0.014 ± 0.000","0.070 ± 0.001","89717 ± 1","0.995 ± 0.000","0.46 ± 0.12","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.015 ± 0.000","0.072 ± 0.003","119246 ± 2","0.999 ± 0.000","0.60 ± 0.22","measured, 3 seed(s)"
+   "Q-BSP (default student)","1.145 ± 0.027","1.533 ± 0.046","64 ± 0","0.968 ± 0.002","8.37 ± 0.77","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","0.294 ± 0.013","0.548 ± 0.072","64 ± 0","0.979 ± 0.004","31.82 ± 4.74","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.18 ± 0.04","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","1.509 ± 0.003","1.977 ± 0.003","64 ± 0","0.918 ± 0.000","0.23 ± 0.03","measured, 3 seed(s)"
+   "CART (unrestricted)","0.014 ± 0.000","0.070 ± 0.001","89717 ± 1","0.995 ± 0.000","0.47 ± 0.11","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.015 ± 0.000","0.072 ± 0.003","119246 ± 2","0.999 ± 0.000","0.66 ± 0.21","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","0.219 ± 0.001","0.313 ± 0.002","247 ± 1","0.895 ± 0.005","168.54 ± 51.82","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","0.219 ± 0.001","0.310 ± 0.001","1537 ± 8","0.990 ± 0.000","204.21 ± 91.82","measured, 3 seed(s)"
    "M5P (M=506)","0.437 ± 0.005","0.632 ± 0.007","75 ± 1","0.847 ± 0.014","118.42 ± 33.76","measured, 3 seed(s)"
    "M5P (M=506) on (V, gap)","0.432 ± 0.001","0.623 ± 0.001","174 ± 2","0.973 ± 0.000","208.29 ± 62.59","measured, 3 seed(s)"
-   "HTR (River, model leaves)","4.303 ± 0.048","6.298 ± 0.093","258 ± 14","0.739 ± 0.027","3.47 ± 1.02","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","4.378 ± 0.172","6.353 ± 0.070","349 ± 28","0.841 ± 0.043","4.68 ± 0.33","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","5.88 ± 1.14","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.053 ± 0.000","0.075 ± 0.001","1200000 ± 0","0.974 ± 0.004","8.79 ± 0.98","measured, 3 seed(s)"
+   "HTR (River, model leaves)","4.303 ± 0.048","6.298 ± 0.093","258 ± 14","0.739 ± 0.027","4.45 ± 0.76","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","4.378 ± 0.172","6.353 ± 0.070","349 ± 28","0.841 ± 0.043","6.62 ± 1.28","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","7.37 ± 1.49","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.053 ± 0.000","0.075 ± 0.001","1200000 ± 0","0.974 ± 0.004","9.75 ± 2.46","measured, 3 seed(s)"
    "FIMT-DD","3.735","5.002","1021","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","0.475","1.015","453","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","0.461","0.984","68","","","quoted, thesis; its own DQN so different Q scale"
@@ -64,20 +64,20 @@ Fidelity on Acrobot-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","4.156 ± 0.121","5.767 ± 0.193","64 ± 0","0.868 ± 0.015","28.77 ± 2.53","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","1.758 ± 0.114","3.011 ± 0.166","64 ± 0","0.894 ± 0.001","77.02 ± 11.77","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","4.167 ± 0.021","5.819 ± 0.019","63 ± 0","0.563 ± 0.007","0.57 ± 0.16","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","4.716 ± 0.005","6.401 ± 0.011","64 ± 0","0.849 ± 0.014","0.59 ± 0.14","measured, 3 seed(s)"
-   "CART (unrestricted)","0.774 ± 0.004","2.252 ± 0.003","89997 ± 0","0.832 ± 0.006","1.30 ± 0.50","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.785 ± 0.012","2.266 ± 0.040","119990 ± 1","0.960 ± 0.002","1.76 ± 0.36","measured, 3 seed(s)"
+   "Q-BSP (default student)","4.151 ± 0.121","5.763 ± 0.190","64 ± 0","0.869 ± 0.011","27.22 ± 2.34","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","1.761 ± 0.118","3.022 ± 0.173","64 ± 0","0.902 ± 0.004","74.78 ± 1.53","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","4.167 ± 0.021","5.819 ± 0.019","63 ± 0","0.563 ± 0.007","0.63 ± 0.11","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","4.716 ± 0.005","6.401 ± 0.011","64 ± 0","0.849 ± 0.014","0.72 ± 0.16","measured, 3 seed(s)"
+   "CART (unrestricted)","0.774 ± 0.004","2.252 ± 0.003","89997 ± 0","0.832 ± 0.006","1.43 ± 0.55","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.785 ± 0.012","2.266 ± 0.040","119990 ± 1","0.960 ± 0.002","2.07 ± 0.55","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","1.186 ± 0.009","2.567 ± 0.011","2423 ± 32","0.675 ± 0.042","147.71 ± 7.06","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","1.135 ± 0.009","2.520 ± 0.017","3277 ± 63","0.945 ± 0.001","184.04 ± 24.91","measured, 3 seed(s)"
-   "M5P (M=1637)","3.737 ± 0.088","5.651 ± 0.075","64 ± 2","0.450 ± 0.070","159.66 ± 12.77","measured, 3 seed(s)"
+   "M5P (M=1637)","3.737 ± 0.088","5.651 ± 0.075","64 ± 2","0.450 ± 0.070","158.23 ± 12.76","measured, 3 seed(s)"
    "M5P (M=1637) on (V, gap)","3.629 ± 0.003","5.549 ± 0.006","57 ± 4","0.879 ± 0.001","218.07 ± 3.83","measured, 3 seed(s)"
-   "HTR (River, model leaves)","2.724 ± 0.096","5.203 ± 1.238","238 ± 10","0.501 ± 0.045","16.36 ± 3.24","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","2.887 ± 0.197","6.143 ± 1.120","329 ± 12","0.894 ± 0.007","19.62 ± 3.84","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.716 ± 0.015","1.656 ± 0.050","900000 ± 0","0.954 ± 0.001","11.59 ± 2.94","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.723 ± 0.014","1.659 ± 0.049","1200000 ± 0","0.924 ± 0.002","17.91 ± 2.25","measured, 3 seed(s)"
+   "HTR (River, model leaves)","2.724 ± 0.096","5.203 ± 1.238","238 ± 10","0.501 ± 0.045","15.50 ± 2.41","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","2.887 ± 0.197","6.143 ± 1.120","329 ± 12","0.894 ± 0.007","20.19 ± 3.09","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.716 ± 0.015","1.656 ± 0.050","900000 ± 0","0.954 ± 0.001","12.67 ± 2.95","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.723 ± 0.014","1.659 ± 0.049","1200000 ± 0","0.924 ± 0.002","17.41 ± 0.35","measured, 3 seed(s)"
 
 
 Where Q-BSP does not beat a peer
@@ -87,35 +87,35 @@ Where Q-BSP does not beat a peer
    :header-rows: 1
 
    "Environment","Peer better than Q-BSP","On","At matched or fewer leaves (<= 1.1x)","Leaves (peer vs Q-BSP)","MAE (peer vs Q-BSP)","RMSE (peer vs Q-BSP)"
-   "Acrobot-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","64 vs 64","1.758 vs 4.156","3.011 vs 5.767"
-   "Acrobot-v1","M5P (M=1637)","MAE and RMSE","yes","64 vs 64","3.737 vs 4.156","5.651 vs 5.767"
-   "Acrobot-v1","M5P (M=1637) on (V, gap)","MAE and RMSE","yes","57 vs 64","3.629 vs 4.156","5.549 vs 5.767"
-   "CartPole-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","44 vs 44","0.009 vs 0.073","0.019 vs 0.110"
-   "MountainCar-v0","Q-BSP (linear leaves)","MAE and RMSE","yes","64 vs 64","0.294 vs 1.144","0.531 vs 1.532"
-   "Acrobot-v1","CART (unrestricted)","MAE and RMSE","no","89997 vs 64","0.774 vs 4.156","2.252 vs 5.767"
-   "Acrobot-v1","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119990 vs 64","0.785 vs 4.156","2.266 vs 5.767"
-   "Acrobot-v1","M5P (Weka defaults, M=4)","MAE and RMSE","no","2423 vs 64","1.186 vs 4.156","2.567 vs 5.767"
-   "Acrobot-v1","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","3277 vs 64","1.135 vs 4.156","2.520 vs 5.767"
-   "Acrobot-v1","HTR (River, model leaves)","MAE and RMSE","no","238 vs 64","2.724 vs 4.156","5.203 vs 5.767"
-   "Acrobot-v1","HTR (River, model leaves) on (V, gap)","MAE","no","329 vs 64","2.887 vs 4.156","6.143 vs 5.767"
-   "Acrobot-v1","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.716 vs 4.156","1.656 vs 5.767"
-   "Acrobot-v1","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.723 vs 4.156","1.659 vs 5.767"
-   "CartPole-v1","CART (unrestricted)","MAE and RMSE","no","59925 vs 44","0.019 vs 0.073","0.041 vs 0.110"
-   "CartPole-v1","CART (unrestricted) on (V, gap)","MAE and RMSE","no","59843 vs 44","0.018 vs 0.073","0.038 vs 0.110"
-   "CartPole-v1","M5P (Weka defaults, M=4)","MAE and RMSE","no","347 vs 44","0.012 vs 0.073","0.027 vs 0.110"
-   "CartPole-v1","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","314 vs 44","0.013 vs 0.073","0.027 vs 0.110"
-   "CartPole-v1","M5P (M=220)","MAE and RMSE","no","55 vs 44","0.026 vs 0.073","0.065 vs 0.110"
-   "CartPole-v1","M5P (M=220) on (V, gap)","MAE and RMSE","no","72 vs 44","0.023 vs 0.073","0.063 vs 0.110"
-   "CartPole-v1","AMF (River, 10 trees)","MAE and RMSE","no","600000 vs 44","0.036 vs 0.073","0.056 vs 0.110"
-   "CartPole-v1","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","600000 vs 44","0.036 vs 0.073","0.057 vs 0.110"
-   "MountainCar-v0","CART (unrestricted)","MAE and RMSE","no","89717 vs 64","0.014 vs 1.144","0.070 vs 1.532"
-   "MountainCar-v0","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119246 vs 64","0.015 vs 1.144","0.072 vs 1.532"
-   "MountainCar-v0","M5P (Weka defaults, M=4)","MAE and RMSE","no","247 vs 64","0.219 vs 1.144","0.313 vs 1.532"
-   "MountainCar-v0","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","1537 vs 64","0.219 vs 1.144","0.310 vs 1.532"
-   "MountainCar-v0","M5P (M=506)","MAE and RMSE","no","75 vs 64","0.437 vs 1.144","0.632 vs 1.532"
-   "MountainCar-v0","M5P (M=506) on (V, gap)","MAE and RMSE","no","174 vs 64","0.432 vs 1.144","0.623 vs 1.532"
-   "MountainCar-v0","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.046 vs 1.144","0.064 vs 1.532"
-   "MountainCar-v0","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.053 vs 1.144","0.075 vs 1.532"
+   "Acrobot-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","64 vs 64","1.761 vs 4.151","3.022 vs 5.763"
+   "Acrobot-v1","M5P (M=1637)","MAE and RMSE","yes","64 vs 64","3.737 vs 4.151","5.651 vs 5.763"
+   "Acrobot-v1","M5P (M=1637) on (V, gap)","MAE and RMSE","yes","57 vs 64","3.629 vs 4.151","5.549 vs 5.763"
+   "CartPole-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","44 vs 44","0.009 vs 0.074","0.019 vs 0.110"
+   "MountainCar-v0","Q-BSP (linear leaves)","MAE and RMSE","yes","64 vs 64","0.294 vs 1.145","0.548 vs 1.533"
+   "Acrobot-v1","CART (unrestricted)","MAE and RMSE","no","89997 vs 64","0.774 vs 4.151","2.252 vs 5.763"
+   "Acrobot-v1","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119990 vs 64","0.785 vs 4.151","2.266 vs 5.763"
+   "Acrobot-v1","M5P (Weka defaults, M=4)","MAE and RMSE","no","2423 vs 64","1.186 vs 4.151","2.567 vs 5.763"
+   "Acrobot-v1","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","3277 vs 64","1.135 vs 4.151","2.520 vs 5.763"
+   "Acrobot-v1","HTR (River, model leaves)","MAE and RMSE","no","238 vs 64","2.724 vs 4.151","5.203 vs 5.763"
+   "Acrobot-v1","HTR (River, model leaves) on (V, gap)","MAE","no","329 vs 64","2.887 vs 4.151","6.143 vs 5.763"
+   "Acrobot-v1","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.716 vs 4.151","1.656 vs 5.763"
+   "Acrobot-v1","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.723 vs 4.151","1.659 vs 5.763"
+   "CartPole-v1","CART (unrestricted)","MAE and RMSE","no","59925 vs 44","0.019 vs 0.074","0.041 vs 0.110"
+   "CartPole-v1","CART (unrestricted) on (V, gap)","MAE and RMSE","no","59843 vs 44","0.018 vs 0.074","0.038 vs 0.110"
+   "CartPole-v1","M5P (Weka defaults, M=4)","MAE and RMSE","no","347 vs 44","0.012 vs 0.074","0.027 vs 0.110"
+   "CartPole-v1","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","314 vs 44","0.013 vs 0.074","0.027 vs 0.110"
+   "CartPole-v1","M5P (M=220)","MAE and RMSE","no","55 vs 44","0.026 vs 0.074","0.065 vs 0.110"
+   "CartPole-v1","M5P (M=220) on (V, gap)","MAE and RMSE","no","72 vs 44","0.023 vs 0.074","0.063 vs 0.110"
+   "CartPole-v1","AMF (River, 10 trees)","MAE and RMSE","no","600000 vs 44","0.036 vs 0.074","0.056 vs 0.110"
+   "CartPole-v1","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","600000 vs 44","0.036 vs 0.074","0.057 vs 0.110"
+   "MountainCar-v0","CART (unrestricted)","MAE and RMSE","no","89717 vs 64","0.014 vs 1.145","0.070 vs 1.533"
+   "MountainCar-v0","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119246 vs 64","0.015 vs 1.145","0.072 vs 1.533"
+   "MountainCar-v0","M5P (Weka defaults, M=4)","MAE and RMSE","no","247 vs 64","0.219 vs 1.145","0.313 vs 1.533"
+   "MountainCar-v0","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","1537 vs 64","0.219 vs 1.145","0.310 vs 1.533"
+   "MountainCar-v0","M5P (M=506)","MAE and RMSE","no","75 vs 64","0.437 vs 1.145","0.632 vs 1.533"
+   "MountainCar-v0","M5P (M=506) on (V, gap)","MAE and RMSE","no","174 vs 64","0.432 vs 1.145","0.623 vs 1.533"
+   "MountainCar-v0","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.046 vs 1.145","0.064 vs 1.533"
+   "MountainCar-v0","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.053 vs 1.145","0.075 vs 1.533"
 
 
 Notes
@@ -134,7 +134,7 @@ Notes
 Gameplay
 --------
 
-Tables from ``benchmarks/results/gameplay.md``, stamp from ``benchmarks/results/gameplay.json``: sklearn-qbsp 0.1.0 at e0cb9024a6 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-19T23:37:17+00:00; suite run time 4096.34 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/gameplay.md``, stamp from ``benchmarks/results/gameplay.json``: sklearn-qbsp 0.1.0 at fd9d175c68 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T02:21:04+00:00; suite run time 3315.09 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/gameplay_leaves.png
    :alt: gameplay_leaves.png
@@ -147,9 +147,9 @@ Average return per episode (APER)
 
    "Model","CartPole-v1 APER (3 seed(s))","CartPole-v1 APER @ 200-step cap","CartPole-v1 leaves","MountainCar-v0 APER (3 seed(s))","MountainCar-v0 leaves","Acrobot-v1 APER (3 seed(s))","Acrobot-v1 leaves","LunarLander-v3 APER (3 seed(s))","LunarLander-v3 leaves"
    "DQN oracle (shipped)","500.00 ± 0.00","200.00 ± 0.00","","-100.28 ± 1.34","","-76.82 ± 1.39","","256.14 ± 3.03",""
-   "Q-BSP (distill, DAgger)","500.00 ± 0.00","200.00 ± 0.00","44 ± 0","-127.17 ± 4.25","64 ± 0","-86.00 ± 11.09","64 ± 0","-104.85 ± 55.78","90 ± 0"
+   "Q-BSP (distill, DAgger)","498.49 ± 2.62","200.00 ± 0.00","44 ± 0","-108.49 ± 9.29","64 ± 0","-86.20 ± 0.68","64 ± 0","66.69 ± 91.27","90 ± 0"
    "VIPER (DAgger, Q-weighted)","490.89 ± 5.09","200.00 ± 0.00","27 ± 15","-100.35 ± 0.76","38 ± 11","-81.70 ± 4.21","64 ± 0","98.61 ± 11.28","90 ± 0"
-   "Q-BSP (streamed on oracle transitions)","479.84 ± 15.92","199.92 ± 0.14","44 ± 0","-114.37 ± 12.20","64 ± 0","-99.42 ± 28.74","64 ± 0","n/a","n/a"
+   "Q-BSP (streamed on oracle transitions)","439.48 ± 84.19","195.53 ± 7.75","44 ± 0","-111.54 ± 4.10","64 ± 0","-100.23 ± 19.29","64 ± 0","n/a","n/a"
    "CART @ Q-BSP leaves","149.07 ± 30.07","134.42 ± 22.17","44 ± 0","-183.90 ± 1.50","63 ± 0","-500.00 ± 0.00","63 ± 0","n/a","n/a"
    "CART (unrestricted)","394.12 ± 9.33","190.31 ± 2.77","59925 ± 2","-100.80 ± 1.45","89717 ± 1","-119.63 ± 0.61","89997 ± 0","n/a","n/a"
    "M5P (Weka defaults, M=4)","403.09 ± 15.20","185.85 ± 2.48","347 ± 19","-110.28 ± 0.40","247 ± 1","-204.05 ± 42.14","2423 ± 32","n/a","n/a"
@@ -167,18 +167,18 @@ Last and best iterate of distill
    :header-rows: 1
 
    "environment","seed","return per iterate","best","last","last below best"
-   "CartPole-v1","0","490.6, 453.2, 500.0, 500.0, 500.0, 500.0, 500.0, 425.9","500.00","425.95","14.8%"
-   "CartPole-v1","1","488.9, 496.4, 437.4, 454.9, 454.9, 454.9, 454.9, 500.0","500.00","500.00","0.0%"
-   "CartPole-v1","2","465.8, 466.8, 500.0, 500.0, 500.0, 500.0, 500.0, 500.0","500.00","500.00","0.0%"
-   "MountainCar-v0","0","-132.8, -141.1, -137.8, -137.8, -134.6, -140.1, -139.8, -139.5","-132.80","-139.50","5.0%"
-   "MountainCar-v0","1","-132.9, -145.4, -138.1, -135.2, -135.2, -140.1, -137.2, -137.2","-132.95","-137.15","3.2%"
-   "MountainCar-v0","2","-134.8, -135.7, -154.4, -131.3, -150.2, -152.2, -152.2, -136.1","-131.30","-136.05","3.6%"
-   "Acrobot-v1","0","-147.1, -113.6, -83.3, -90.0, -76.6, -73.6, -73.6, -73.6","-73.60","-73.60","0.0%"
-   "Acrobot-v1","1","-86.7, -80.0, -74.9, -87.1, -80.0, -84.8, -84.6, -87.2","-74.90","-87.25","16.5%"
-   "Acrobot-v1","2","-106.8, -81.1, -78.7, -78.7, -92.2, -97.5, -97.5, -83.1","-78.65","-83.10","5.7%"
-   "LunarLander-v3","0","-371.0, -279.2, -707.7, -161.7, -68.6, -213.8, -173.6, -125.7","-68.57","-125.71","83.3%"
-   "LunarLander-v3","1","-311.4, -159.5, -504.3, -167.6, -477.3, -181.8, -208.7, -235.6","-159.54","-235.62","47.7%"
-   "LunarLander-v3","2","-553.4, -523.6, -178.0, -123.1, -54.3, -21.0, -195.1, 34.9","34.87","34.87","0.0%"
+   "CartPole-v1","0","490.6, 500.0, 500.0, 500.0, 500.0, 500.0, 500.0, 490.0","500.00","490.00","2.0%"
+   "CartPole-v1","1","497.3, 500.0, 453.2, 500.0, 500.0, 500.0, 500.0, 500.0","500.00","500.00","0.0%"
+   "CartPole-v1","2","458.4, 500.0, 462.6, 462.6, 500.0, 500.0, 500.0, 499.0","500.00","499.00","0.2%"
+   "MountainCar-v0","0","-116.5, -119.5, -119.5, -130.7, -150.1, -130.5, -124.2, -131.5","-116.50","-131.50","12.9%"
+   "MountainCar-v0","1","-134.7, -100.2, -117.9, -100.8, -127.7, -124.8, -124.8, -118.1","-100.20","-118.10","17.9%"
+   "MountainCar-v0","2","-120.3, -111.1, -146.6, -142.4, -127.9, -125.2, -126.2, -127.0","-111.10","-127.00","14.3%"
+   "Acrobot-v1","0","-82.2, -78.6, -78.8, -80.3, -78.3, -79.0, -83.7, -81.6","-78.35","-81.60","4.1%"
+   "Acrobot-v1","1","-84.0, -112.7, -80.8, -85.3, -83.7, -85.0, -78.4, -77.5","-77.45","-77.45","0.0%"
+   "Acrobot-v1","2","-88.2, -77.7, -83.2, -83.8, -82.9, -77.5, -77.4, -86.7","-77.40","-86.70","12.0%"
+   "LunarLander-v3","0","-204.8, -350.8, 63.1, -331.7, -94.2, 120.0, -7.8, -43.8","120.01","-43.77","136.5%"
+   "LunarLander-v3","1","-140.6, -282.1, -99.3, -127.5, -132.0, -74.5, 78.0, 32.0","78.00","31.97","59.0%"
+   "LunarLander-v3","2","-308.9, 29.3, -325.8, -486.0, -173.9, -343.6, 51.0, 83.1","83.06","83.06","0.0%"
 
 
 Rollout throughput
@@ -188,8 +188,8 @@ Rollout throughput
    :header-rows: 1
 
    "environment","one env, one oracle call per state (/s)","RolloutStream, 16 envs (/s)","ratio","the environment alone, random actions, no oracle (/s)","alone / one env"
-   "CartPole-v1","1489 ± 202","6868 ± 1216","4.65 ± 0.85","9795 ± 2723","6.55 ± 1.31"
-   "LunarLander-v3","1152 ± 195","2118 ± 425","1.85 ± 0.34","3786 ± 505","3.36 ± 0.84"
+   "CartPole-v1","3892 ± 206","19473 ± 854","5.01 ± 0.35","26620 ± 1690","6.86 ± 0.69"
+   "LunarLander-v3","2351 ± 505","5032 ± 1139","2.19 ± 0.56","6094 ± 605","2.65 ± 0.43"
 
 
 
@@ -205,15 +205,15 @@ Leaf sweeps (first seed)
    "environment","method","leaves: APER","reward threshold","fewest leaves reaching it"
    "CartPole-v1","CART","8: 106.1, 16: 129.8, 32: 158.0, 64: 142.4, 128: 118.3, 256: 342.6, 1024: 379.7","475","none of these"
    "CartPole-v1","VIPER","8: 499.4, 32: 478.8, 128: 497.3, 150: 497.4","475","8"
-   "CartPole-v1","Q-BSP","8: 491.2, 16: 496.5","475","8"
+   "CartPole-v1","Q-BSP","8: 491.2, 16: 491.2","475","8"
    "MountainCar-v0","CART","6: -192.5, 15: -148.8, 30: -186.0, 63: -183.1, 126: -139.5, 255: -200.0, 1023: -134.1","-110","none of these"
    "MountainCar-v0","VIPER","8: -100.4, 30: -100.2, 30: -100.2, 30: -100.2","-110","8"
-   "MountainCar-v0","Q-BSP","16: -116.2, 32: -112.6, 128: -111.3","-110","none of these"
+   "MountainCar-v0","Q-BSP","16: -113.1, 32: -111.6, 128: -100.8","-110","128"
    "Acrobot-v1","CART","6: -500.0, 15: -500.0, 30: -500.0, 63: -500.0, 126: -500.0, 255: -465.3, 1023: -131.5","-100","none of these"
    "Acrobot-v1","VIPER","8: -81.9, 32: -80.8, 128: -79.7, 512: -76.3","-100","8"
-   "Acrobot-v1","Q-BSP","16: -84.6, 32: -89.6","-100","16"
+   "Acrobot-v1","Q-BSP","16: -90.5, 32: -85.2","-100","16"
    "LunarLander-v3","VIPER","8: -56.6, 32: 66.2, 128: 151.2, 512: 185.2","200","none of these"
-   "LunarLander-v3","Q-BSP","40: -320.7, 200: -135.1","200","none of these"
+   "LunarLander-v3","Q-BSP","40: -28.8, 200: -97.9","200","none of these"
 
 
 Thesis table 4.7 (quoted)
@@ -241,7 +241,7 @@ Notes
 Gameplay on held-out oracles (the zoo)
 --------------------------------------
 
-Tables from ``benchmarks/results/heldout.md``, stamp from ``benchmarks/results/heldout.json``: sklearn-qbsp 0.1.0 at e0cb9024a6 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-19T23:48:31+00:00; suite run time 2087.67 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/heldout.md``, stamp from ``benchmarks/results/heldout.json``: sklearn-qbsp 0.1.0 at fd9d175c68 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T03:06:56+00:00; suite run time 2731.4 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/heldout_aper.png
    :alt: heldout_aper.png
@@ -253,13 +253,17 @@ Held-out oracles
    :header-rows: 1
 
    "environment","member (held out)","member's zoo return","oracle APER","Q-BSP distill APER","Q-BSP leaves","VIPER APER (same budget)","VIPER leaves","last iterate below best, per seed"
-   "CartPole-v1","64x2 s103","500.00","500.00 ± 0.00","499.23 ± 0.88","44 ± 0","491.05 ± 15.50","44 ± 0","0.7%, 10.4%, 5.2%"
-   "CartPole-v1","64x2 s104","500.00","500.00 ± 0.00","444.00 ± 41.28","44 ± 0","497.13 ± 4.97","44 ± 0","0.0%, 28.3%, 79.4%"
-   "CartPole-v1","256x2 s102","500.00","500.00 ± 0.00","251.89 ± 214.93","44 ± 0","499.26 ± 1.28","44 ± 0","76.8%, 72.7%, 54.2%"
-   "CartPole-v1","256x2 s103","500.00","500.00 ± 0.00","146.78 ± 66.84","44 ± 0","500.00 ± 0.00","44 ± 0","68.2%, 80.7%, 31.1%"
-   "CartPole-v1","256x2 s104","500.00","500.00 ± 0.00","124.00 ± 6.82","44 ± 0","499.81 ± 0.33","44 ± 0","22.8%, 61.9%, 0.0%"
-   "MountainCar-v0","64x2 s104","-97.78","-97.64 ± 1.19","-105.46 ± 6.58","64 ± 0","-97.80 ± 1.07","42 ± 12","13.3%, 0.0%, 49.5%"
-   "MountainCar-v0","256x2 s101","-99.43","-99.42 ± 1.32","-99.43 ± 1.30","64 ± 0","-99.48 ± 1.31","33 ± 7","6.3%, 0.0%, 6.8%"
+   "CartPole-v1","64x2 s103","500.00","500.00 ± 0.00","500.00 ± 0.00","44 ± 0","491.05 ± 15.50","44 ± 0","0.0%, 0.0%, 0.0%"
+   "CartPole-v1","64x2 s104","500.00","500.00 ± 0.00","500.00 ± 0.00","44 ± 0","497.13 ± 4.97","44 ± 0","0.0%, 0.0%, 0.0%"
+   "CartPole-v1","256x2 s102","500.00","500.00 ± 0.00","500.00 ± 0.00","44 ± 0","499.26 ± 1.28","44 ± 0","0.0%, 0.0%, 13.4%"
+   "CartPole-v1","256x2 s103","500.00","500.00 ± 0.00","500.00 ± 0.00","44 ± 0","500.00 ± 0.00","44 ± 0","1.7%, 0.0%, 0.0%"
+   "CartPole-v1","256x2 s104","500.00","500.00 ± 0.00","494.47 ± 9.58","44 ± 0","499.81 ± 0.33","44 ± 0","0.0%, 0.0%, 15.9%"
+   "MountainCar-v0","64x2 s104","-97.78","-97.64 ± 1.19","-102.90 ± 0.98","64 ± 0","-97.80 ± 1.07","42 ± 12","5.0%, 0.0%, 0.3%"
+   "MountainCar-v0","256x2 s101","-99.43","-99.42 ± 1.32","-100.48 ± 3.13","64 ± 0","-99.48 ± 1.31","33 ± 7","0.8%, 2.1%, 1.3%"
+   "Acrobot-v1","64x2 s101","-80.01","-79.99 ± 1.18","-81.87 ± 1.88","64 ± 0","-82.42 ± 1.05","64 ± 0","8.9%, 4.2%, 0.0%"
+   "Acrobot-v1","64x2 s102","-89.59","-81.65 ± 0.31","-84.73 ± 3.71","64 ± 0","-84.30 ± 3.18","64 ± 0","1.4%, 11.1%, 5.4%"
+   "Acrobot-v1","64x2 s103","-82.12","-81.04 ± 0.65","-86.99 ± 1.72","64 ± 0","-84.96 ± 1.64","64 ± 0","8.3%, 10.8%, 0.6%"
+   "Acrobot-v1","64x2 s104","-78.60","-80.77 ± 3.69","-90.31 ± 6.92","64 ± 0","-82.90 ± 2.55","64 ± 0","340.4%, 21.3%, 21.4%"
 
 
 Targets on held-out oracles
@@ -269,9 +273,9 @@ Targets on held-out oracles
    :header-rows: 1
 
    "environment","return target","runs meeting it","Q-BSP vs VIPER, mean over members and seeds","last iterate within 2% of the best"
-   "CartPole-v1",">= 495 at <= 45 leaves","4 of 15","293.18 vs 497.45 (not met)","3 of 15"
-   "MountainCar-v0",">= oracle - 5","4 of 6","-102.44 vs -98.64 (not met)","2 of 6"
-   "Acrobot-v1","within 5% of the oracle","no member played","",""
+   "CartPole-v1",">= 495 at <= 45 leaves","14 of 15","498.89 vs 497.45 (met)","13 of 15"
+   "MountainCar-v0",">= oracle - 5","4 of 6","-101.69 vs -98.64 (not met)","4 of 6"
+   "Acrobot-v1","within 5% of the oracle","5 of 12","-85.98 vs -83.64 (not met)","3 of 12"
    "LunarLander-v3",">= 200","no member played","",""
 
 
@@ -304,10 +308,6 @@ Members left out
    "MountainCar-v0","256x2 s105","","development member"
    "MountainCar-v0","256x2 s106","","development member"
    "Acrobot-v1","64x2 s100","","development member"
-   "Acrobot-v1","64x2 s101","","not trained yet (python -m benchmarks.zoo --envs Acrobot-v1)"
-   "Acrobot-v1","64x2 s102","","not trained yet (python -m benchmarks.zoo --envs Acrobot-v1)"
-   "Acrobot-v1","64x2 s103","","not trained yet (python -m benchmarks.zoo --envs Acrobot-v1)"
-   "Acrobot-v1","64x2 s104","","not trained yet (python -m benchmarks.zoo --envs Acrobot-v1)"
    "Acrobot-v1","64x2 s105","","development member"
    "Acrobot-v1","64x2 s106","","development member"
    "Acrobot-v1","256x2 s100","","development member"
@@ -344,7 +344,7 @@ Notes
 Speed
 -----
 
-Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at e0cb9024a6 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-19T23:57:35+00:00; suite run time 1093.81 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at e0cb9024a6 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-19T23:57:35+00:00; suite run time 1093.81 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/speed_throughput.png
    :alt: speed_throughput.png
@@ -430,7 +430,7 @@ First-call latency
 Streaming (partial_fit)
 -----------------------
 
-Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at d862180248 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-19T21:31:13+00:00; suite run time 458.18 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at d862180248 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-19T21:31:13+00:00; suite run time 458.18 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/stream_cost.png
    :alt: stream_cost.png
@@ -525,7 +525,7 @@ A fresh model streams the rows in batches of 5,000, each run in a fresh interpre
 Scaling (curved stream, high dimension, Acrobot distillation)
 -------------------------------------------------------------
 
-Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at 5ad1943fec + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T00:08:25+00:00; suite run time 921.2 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at fd9d175c68 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T02:48:48+00:00; suite run time 1103.68 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/scale_curve.png
    :alt: scale_curve.png
@@ -537,23 +537,23 @@ Targets and ratios of the scale suite
    :header-rows: 1
 
    "Figure","Value","Target","Met"
-   "Curved stream: seconds per partial_fit batch, mean of the last 5 / the first 5","0.4269 ± 0.07541","<= 1.3","yes"
+   "Curved stream: seconds per partial_fit batch, mean of the last 5 / the first 5","0.4709 ± 0.1142","<= 1.3","yes"
    "Curved stream: largest pickle of the last 5 batches / of the first 5","1.012 ± 0.009619","<= 1.3","yes"
-   "Curved stream: pickle size after the last / the first batch","2.737 ± 0.148","(reported)",""
+   "Curved stream: pickle size after the last / the first batch","2.738 ± 0.148","(reported)",""
    "Curved stream: held-out MAE after the last batch","0.05755 ± 0.0005135","(reported)",""
    "Curved stream: held-out MAE after the last batch, Q-BSP / CART at its leaves (fit on the whole stream)","1.022 ± 0.0226","(reported)",""
-   "(a) x0 + sin(x1), d = 50: fit seconds, Q-BSP / RF(10)","1.281 ± 0.3964","<= 5","yes"
-   "(a) x0 + sin(x1), d = 50: peak RSS of the Q-BSP fit (GB)","0.7309 ± 0.0001325","<= 2","yes"
+   "(a) x0 + sin(x1), d = 50: fit seconds, Q-BSP / RF(10)","1.22 ± 0.2566","<= 5","yes"
+   "(a) x0 + sin(x1), d = 50: peak RSS of the Q-BSP fit (GB)","0.7184 ± 0.004412","<= 2","yes"
    "(a) x0 + sin(x1), d = 50: held-out MAE, Q-BSP / CART at its leaves","0.8392 ± 0.03212","<= 1","yes"
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: fit seconds, Q-BSP / RF(10)","0.4421 ± 0.0879","<= 5","yes"
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: peak RSS of the Q-BSP fit (GB)","0.7262 ± 0.00619","<= 2","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: fit seconds, Q-BSP / RF(10)","0.4528 ± 0.05084","<= 5","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: peak RSS of the Q-BSP fit (GB)","0.7254 ± 0.003417","<= 2","yes"
    "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: held-out MAE, Q-BSP / CART at its leaves","0.3025 ± 0.2183","<= 1","yes"
    "(a) x0 + sin(x1), d = 100: Q-BSP fit and predict succeed","3 of 3 seeds","succeeds","yes"
-   "(a) x0 + sin(x1), d = 100: fit seconds, Q-BSP / RF(10)","0.5967 ± 0.03629","(reported)",""
-   "(a) x0 + sin(x1), d = 100: peak RSS of the Q-BSP fit (GB)","0.7793 ± 0.007194","(reported)",""
-   "Acrobot-v1: distill wall time (s)","106.3 ± 9.089","<= 120","yes"
-   "Acrobot-v1: APER shortfall, (oracle - Q-BSP) / abs(oracle)","0.1208 ± 0.1589","<= 0.05","no"
-   "Acrobot-v1: wall time, distill / VIPER on the same budget","9.189 ± 2.503","(reported)",""
+   "(a) x0 + sin(x1), d = 100: fit seconds, Q-BSP / RF(10)","0.6127 ± 0.117","(reported)",""
+   "(a) x0 + sin(x1), d = 100: peak RSS of the Q-BSP fit (GB)","0.7768 ± 0.002999","(reported)",""
+   "Acrobot-v1: distill wall time (s)","149.2 ± 12.94","<= 120","no"
+   "Acrobot-v1: APER shortfall, (oracle - Q-BSP) / abs(oracle)","0.1225 ± 0.02609","<= 0.05","no"
+   "Acrobot-v1: wall time, distill / VIPER on the same budget","9.899 ± 0.894","(reported)",""
 
 
 Mean ± standard deviation over 3 seed(s); met: every seed meets the target; each ratio is taken per seed between figures of the same run. Q-BSP uses every CPU, RF and CART one.
@@ -567,13 +567,13 @@ Curved stream (features on a circle)
 
    "Figure","Value"
    "Batches made","20 ± 0"
-   "Mean seconds per batch, first 5","0.1549 ± 0.0106"
-   "Mean seconds per batch, last 5","0.0656 ± 0.0078"
-   "Last / first","0.427 ± 0.075"
-   "Total seconds","2.0 ± 0.1"
+   "Mean seconds per batch, first 5","0.1267 ± 0.0171"
+   "Mean seconds per batch, last 5","0.0585 ± 0.0089"
+   "Last / first","0.471 ± 0.114"
+   "Total seconds","1.6 ± 0.2"
    "Pickle after the first batch (MiB)","0.107 ± 0.006"
    "Pickle after the last batch (MiB)","0.292 ± 0.002"
-   "Last / first pickle","2.737 ± 0.148"
+   "Last / first pickle","2.738 ± 0.148"
    "Largest pickle, last 5 / first 5 batches","1.012 ± 0.010"
    "Leaves at the end","32 ± 0"
    "Held-out MAE, Q-BSP after the last batch","0.0575 ± 0.0005"
@@ -591,15 +591,15 @@ High dimension (fresh interpreter per fit)
    :header-rows: 1
 
    "Data","Model","Fit (s)","Predict (s)","Peak RSS (MiB)","RSS before fit (MiB)","Peak growth (MiB)","Held-out MAE","Leaves","Note"
-   "(a) x0 + sin(x1), d = 50","QBSPRegressor (defaults)","18.92 ± 6.19","0.004 ± 0.003","697 ± 0","331 ± 0","366 ± 0","0.1369 ± 0.0052","32 ± 0",""
-   "(a) x0 + sin(x1), d = 50","RandomForestRegressor(n_estimators=10)","14.77 ± 2.73","0.051 ± 0.015","243 ± 0","208 ± 0","35 ± 0","0.0380 ± 0.0003","189,614 ± 94",""
-   "(a) x0 + sin(x1), d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.34 ± 0.21","0.004 ± 0.001","212 ± 0","206 ± 0","6 ± 0","0.1632 ± 0.0005","32 ± 0",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","QBSPRegressor (defaults)","11.63 ± 4.60","0.003 ± 0.003","693 ± 6","331 ± 0","361 ± 6","0.0067 ± 0.0048","32 ± 0",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","RandomForestRegressor(n_estimators=10)","25.69 ± 5.06","0.064 ± 0.023","243 ± 0","208 ± 0","35 ± 0","0.0250 ± 0.0002","189,614 ± 94",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.15 ± 0.32","0.004 ± 0.002","212 ± 0","206 ± 0","6 ± 0","0.0225 ± 0.0006","32 ± 0",""
-   "(a) x0 + sin(x1), d = 100","QBSPRegressor (defaults)","17.15 ± 2.70","0.002 ± 0.000","743 ± 7","347 ± 1","396 ± 6","0.1369 ± 0.0072","32 ± 0",""
-   "(a) x0 + sin(x1), d = 100","RandomForestRegressor(n_estimators=10)","28.82 ± 4.89","0.053 ± 0.014","263 ± 0","223 ± 0","40 ± 0","0.0389 ± 0.0005","189,614 ± 94",""
-   "(a) x0 + sin(x1), d = 100","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","2.88 ± 0.89","0.005 ± 0.000","233 ± 0","221 ± 0","12 ± 0","0.1632 ± 0.0013","32 ± 0",""
+   "(a) x0 + sin(x1), d = 50","QBSPRegressor (defaults)","18.59 ± 1.99","0.001 ± 0.000","685 ± 4","330 ± 1","355 ± 3","0.1369 ± 0.0052","32 ± 0",""
+   "(a) x0 + sin(x1), d = 50","RandomForestRegressor(n_estimators=10)","15.50 ± 1.92","0.068 ± 0.035","241 ± 0","206 ± 0","35 ± 0","0.0380 ± 0.0003","189,614 ± 94",""
+   "(a) x0 + sin(x1), d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.21 ± 0.15","0.003 ± 0.000","211 ± 0","205 ± 0","6 ± 0","0.1632 ± 0.0005","32 ± 0",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","QBSPRegressor (defaults)","11.91 ± 0.70","0.002 ± 0.000","692 ± 3","331 ± 1","361 ± 4","0.0067 ± 0.0048","32 ± 0",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","RandomForestRegressor(n_estimators=10)","26.42 ± 1.69","0.060 ± 0.030","241 ± 0","207 ± 0","35 ± 0","0.0250 ± 0.0002","189,614 ± 94",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.10 ± 0.28","0.003 ± 0.001","210 ± 0","205 ± 0","6 ± 0","0.0225 ± 0.0006","32 ± 0",""
+   "(a) x0 + sin(x1), d = 100","QBSPRegressor (defaults)","20.69 ± 2.78","0.002 ± 0.001","741 ± 3","345 ± 0","395 ± 3","0.1369 ± 0.0072","32 ± 0",""
+   "(a) x0 + sin(x1), d = 100","RandomForestRegressor(n_estimators=10)","34.06 ± 3.30","0.055 ± 0.014","262 ± 0","222 ± 0","41 ± 0","0.0389 ± 0.0005","189,614 ± 94",""
+   "(a) x0 + sin(x1), d = 100","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","3.46 ± 0.18","0.006 ± 0.001","232 ± 0","220 ± 0","12 ± 0","0.1632 ± 0.0013","32 ± 0",""
 
 
 X ~ U(-2, 2)^d, 30,000 training rows (noise sd 0.1 for (a), 0.05 for (b)), 10,000 noise-free held-out rows. Every fit in a fresh interpreter after the data are drawn (and Q-BSP's kernels warmed up): the RSS before the fit, then the kernel's peak-RSS mark reset to it (``measure_peak_rss``), then the fit; peak RSS is the process's, growth the peak minus the RSS before. Timeout 3600 s per fit; a worker past the resident-memory cap stops itself (BENCH_SCALE_RSS_LIMIT_GB).
@@ -613,8 +613,8 @@ Acrobot-v1 distillation
 
    "Model","Wall time (s)","APER","Leaves","Peak RSS (MiB)","Note"
    "DQN oracle (shipped)","","-76.82 ± 1.39","","",""
-   "Q-BSP, distill (package defaults)","106.3 ± 9.1","-86.00 ± 11.09","64 ± 0","698 ± 6",""
-   "VIPER, same iterations and batch, Q-BSP's leaves","12.0 ± 2.4","-81.70 ± 4.21","64 ± 0","",""
+   "Q-BSP, distill (package defaults)","149.2 ± 12.9","-86.20 ± 0.68","64 ± 0","695 ± 6",""
+   "VIPER, same iterations and batch, Q-BSP's leaves","15.2 ± 2.4","-81.70 ± 4.21","64 ± 0","",""
 
 
 Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes': 20}. APER: mean return of 100 greedy episodes (the gameplay suite's seeds and ``play``). distill runs in a fresh interpreter after its kernels are warmed up, timeout 3600 s; VIPER in the suite's process.
@@ -623,7 +623,7 @@ Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes
 General regression
 ------------------
 
-Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at d862180248; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-19T21:22:19+00:00; suite run time 868.18 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at d862180248; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-19T21:22:19+00:00; suite run time 868.18 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/regression_r2.png
    :alt: regression_r2.png
@@ -740,7 +740,7 @@ Fit time against a peer on the same fold (model / peer; above 1: model slower)
 Formal verification
 -------------------
 
-Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at d862180248 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-19T21:34:37+00:00; suite run time 3425.04 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at fd9d175c68; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T02:12:39+00:00; suite run time 2810.46 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/verify_horizon.png
    :alt: verify_horizon.png
@@ -752,14 +752,14 @@ Verification time, 3 seeds (values per seed)
    :header-rows: 1
 
    "policy","dynamics","leaves","horizon 10","longest horizon within 60 s","sampled rollouts: linearised, first violation (step); real, violations to the proved horizon","return (real CartPole)"
-   "QBSP (default student)","linearised","44 ± 0","3/3 proved, 0.53 ± 0.16 s","28 (time limit); 32 (time limit); 27 (time limit)","97, 154, none in 200","497.9 ± 3.6"
-   "QBSP (default student)","real","44 ± 0","3/3 proved, 1.20 ± 0.32 s","22 (time limit); 24 (time limit); 21 (time limit)","0 of 100,000 to step 22 (max abs theta 0.0664), 0 of 100,000 to step 24 (max abs theta 0.0647), 0 of 100,000 to step 21 (max abs theta 0.0550)",""
-   "QBSP (linear leaves)","linearised","44 ± 0","3/3 proved, 16.40 ± 8.22 s","13 (time limit); 12 (time limit); counterexample at step 12","none in 200, none in 200, 12","500.0 ± 0.0"
-   "QBSP (linear leaves)","real","44 ± 0","3/3 proved, 20.67 ± 9.69 s","12 (time limit); 11 (time limit); counterexample at step 12","0 of 100,000 to step 12 (max abs theta 0.0510), 0 of 100,000 to step 11 (max abs theta 0.0510), 0 of 100,000 to step 11 (max abs theta 0.0887)",""
-   "VIPER (max_leaf_nodes=8)","linearised","8 ± 0","3/3 proved, 0.81 ± 0.04 s","34 (time limit); 36 (time limit); 31 (time limit)","none in 200, none in 200, none in 200","499.4 ± 1.1"
-   "VIPER (max_leaf_nodes=8)","real","8 ± 0","3/3 proved, 1.58 ± 0.29 s","24 (time limit); 28 (time limit); 24 (time limit)","0 of 100,000 to step 24 (max abs theta 0.0531), 0 of 100,000 to step 28 (max abs theta 0.0510), 0 of 100,000 to step 24 (max abs theta 0.0509)",""
-   "VIPER (max_leaf_nodes=44)","linearised","27 ± 15","3/3 proved, 5.44 ± 3.34 s","18 (time limit); 24 (time limit); 16 (time limit)","197, 124, none in 200","491.0 ± 6.8"
-   "VIPER (max_leaf_nodes=44)","real","27 ± 15","3/3 proved, 10.15 ± 4.00 s","15 (time limit); 18 (time limit); 14 (time limit)","0 of 100,000 to step 15 (max abs theta 0.0605), 0 of 100,000 to step 18 (max abs theta 0.0563), 0 of 100,000 to step 14 (max abs theta 0.0568)",""
+   "QBSP (default student)","linearised","44 ± 0","3/3 proved, 0.21 ± 0.07 s","32 (time limit); 36 (time limit); 33 (time limit)","116, none in 200, none in 200","499.0 ± 1.6"
+   "QBSP (default student)","real","44 ± 0","3/3 proved, 0.82 ± 0.03 s","24 (time limit); 26 (time limit); 26 (time limit)","0 of 100,000 to step 24 (max abs theta 0.0649), 0 of 100,000 to step 26 (max abs theta 0.0650), 0 of 100,000 to step 26 (max abs theta 0.0550)",""
+   "QBSP (linear leaves)","linearised","44 ± 0","3/3 proved, 7.42 ± 4.11 s","15 (time limit); 13 (time limit); 18 (time limit)","none in 200, none in 200, none in 200","500.0 ± 0.0"
+   "QBSP (linear leaves)","real","44 ± 0","3/3 proved, 14.96 ± 12.28 s","13 (time limit); 11 (time limit); 15 (time limit)","0 of 100,000 to step 13 (max abs theta 0.0510), 0 of 100,000 to step 11 (max abs theta 0.0510), 0 of 100,000 to step 15 (max abs theta 0.0509)",""
+   "VIPER (max_leaf_nodes=8)","linearised","8 ± 0","3/3 proved, 0.38 ± 0.10 s","36 (time limit); 44 (time limit); 37 (time limit)","none in 200, none in 200, none in 200","499.4 ± 1.1"
+   "VIPER (max_leaf_nodes=8)","real","8 ± 0","3/3 proved, 1.08 ± 0.67 s","24 (time limit); 34 (time limit); 27 (time limit)","0 of 100,000 to step 24 (max abs theta 0.0531), 0 of 100,000 to step 34 (max abs theta 0.0510), 0 of 100,000 to step 27 (max abs theta 0.0509)",""
+   "VIPER (max_leaf_nodes=44)","linearised","27 ± 15","3/3 proved, 2.64 ± 2.00 s","19 (time limit); 27 (time limit); 20 (time limit)","197, 124, none in 200","491.0 ± 6.8"
+   "VIPER (max_leaf_nodes=44)","real","27 ± 15","3/3 proved, 4.72 ± 1.47 s","16 (time limit); 20 (time limit); 16 (time limit)","0 of 100,000 to step 16 (max abs theta 0.0605), 0 of 100,000 to step 20 (max abs theta 0.0584), 0 of 100,000 to step 16 (max abs theta 0.0582)",""
    "QBSP tree (thesis, quoted)","linearised","45","8 steps proved in about 492 s","","",""
    "VIPER (paper, quoted)","linearised","3 nodes","10 steps proved in 1.5 s","","",""
 
@@ -771,18 +771,18 @@ Inductive invariant of grid cells on the real step
    :header-rows: 1
 
    "policy","seed","result","cells","seconds","where the search stopped","real rollouts to that horizon"
-   "QBSP (default student)","0","proved to horizon 8","5064","12.2","timeout","0 of 20,000 to step 8 (max abs theta 0.0547)"
-   "QBSP (linear leaves)","0","proved to horizon 4","1812","13.1","timeout","0 of 20,000 to step 4 (max abs theta 0.0509)"
-   "VIPER (max_leaf_nodes=8)","0","proved to horizon 4","2028","10.1","timeout","0 of 20,000 to step 4 (max abs theta 0.0509)"
-   "VIPER (max_leaf_nodes=44)","0","proved to horizon 4","2049","12.8","timeout","0 of 20,000 to step 4 (max abs theta 0.0595)"
-   "QBSP (default student)","1","proved to horizon 8","4928","10.5","timeout","0 of 20,000 to step 8 (max abs theta 0.0600)"
-   "QBSP (linear leaves)","1","proved to horizon 4","1820","11.2","timeout","0 of 20,000 to step 4 (max abs theta 0.0510)"
-   "VIPER (max_leaf_nodes=8)","1","proved to horizon 4","1858","11.5","timeout","0 of 20,000 to step 4 (max abs theta 0.0510)"
-   "VIPER (max_leaf_nodes=44)","1","proved to horizon 8","4846","12.6","timeout","0 of 20,000 to step 8 (max abs theta 0.0560)"
-   "QBSP (default student)","2","proved to horizon 4","1741","11.2","timeout","0 of 20,000 to step 4 (max abs theta 0.0550)"
-   "QBSP (linear leaves)","2","unknown","448","12.7","timeout","nothing proved"
-   "VIPER (max_leaf_nodes=8)","2","proved to horizon 16","3197","10.6","timeout","0 of 20,000 to step 16 (max abs theta 0.0509)"
-   "VIPER (max_leaf_nodes=44)","2","proved to horizon 8","4779","10.7","timeout","0 of 20,000 to step 8 (max abs theta 0.0566)"
+   "QBSP (default student)","0","proved to horizon 8","5139","13.2","timeout","0 of 20,000 to step 8 (max abs theta 0.0604)"
+   "QBSP (linear leaves)","0","proved to horizon 4","1850","10.8","timeout","0 of 20,000 to step 4 (max abs theta 0.0509)"
+   "VIPER (max_leaf_nodes=8)","0","proved to horizon 8","5805","10.5","timeout","0 of 20,000 to step 8 (max abs theta 0.0525)"
+   "VIPER (max_leaf_nodes=44)","0","proved to horizon 4","2049","11.9","timeout","0 of 20,000 to step 4 (max abs theta 0.0595)"
+   "QBSP (default student)","1","proved to horizon 8","4914","10.6","timeout","0 of 20,000 to step 8 (max abs theta 0.0606)"
+   "QBSP (linear leaves)","1","proved to horizon 4","1794","12.5","timeout","0 of 20,000 to step 4 (max abs theta 0.0510)"
+   "VIPER (max_leaf_nodes=8)","1","proved to horizon 8","4291","11.0","timeout","0 of 20,000 to step 8 (max abs theta 0.0510)"
+   "VIPER (max_leaf_nodes=44)","1","proved to horizon 12","12025","13.1","timeout","0 of 20,000 to step 12 (max abs theta 0.0560)"
+   "QBSP (default student)","2","proved to horizon 8","4993","12.8","timeout","0 of 20,000 to step 8 (max abs theta 0.0550)"
+   "QBSP (linear leaves)","2","proved to horizon 4","1800","10.0","timeout","0 of 20,000 to step 4 (max abs theta 0.0509)"
+   "VIPER (max_leaf_nodes=8)","2","proved to horizon 24","5671","10.8","timeout","0 of 20,000 to step 24 (max abs theta 0.0509)"
+   "VIPER (max_leaf_nodes=44)","2","proved to horizon 12","11374","12.3","timeout","0 of 20,000 to step 12 (max abs theta 0.0566)"
 
 
 Mountain Car: reaching the goal from the whole initial range
@@ -792,9 +792,9 @@ Mountain Car: reaching the goal from the whole initial range
    :header-rows: 1
 
    "policy","leaves","goal within 200 steps from every start in [-0.6, -0.4] (per seed)","return","shipped oracle's return, same episodes"
-   "QBSP (default student)","64 ± 0","counterexample: start -0.5246 needs > 2000 steps (0.9 s); proved in 24.6 s, all arrived by step 184; counterexample: start -0.4900 needs 201 steps (0.8 s)","-127.84 ± 3.26","-100.49 ± 0.12"
-   "QBSP (verification-guided distill)","64 ± 0","proved in 23.0 s, all arrived by step 175; proved in 29.1 s, all arrived by step 184; proved in 13.5 s, all arrived by step 165","-119.17 ± 7.15","-100.49 ± 0.12"
-   "VIPER (max_leaf_nodes=64)","38 ± 11","proved in 8.1 s, all arrived by step 107; proved in 9.6 s, all arrived by step 107; proved in 9.6 s, all arrived by step 108","-100.58 ± 0.75","-100.49 ± 0.12"
+   "QBSP (default student)","64 ± 0","counterexample: start -0.4828 needs 201 steps (0.7 s); proved in 8.1 s, all arrived by step 112; proved in 10.9 s, all arrived by step 179","-107.24 ± 7.05","-100.49 ± 0.12"
+   "QBSP (verification-guided distill)","64 ± 0","proved in 10.7 s, all arrived by step 175; proved in 7.7 s, all arrived by step 112; proved in 10.9 s, all arrived by step 179","-113.21 ± 16.47","-100.49 ± 0.12"
+   "VIPER (max_leaf_nodes=64)","38 ± 11","proved in 4.6 s, all arrived by step 107; proved in 5.3 s, all arrived by step 107; proved in 8.5 s, all arrived by step 108","-100.58 ± 0.75","-100.49 ± 0.12"
 
 
 
@@ -804,7 +804,7 @@ Real dynamics (gymnasium's MountainCarEnv step, cos(3x) and the clipping), veloc
 Formal verification of one CartPole student
 -------------------------------------------
 
-Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at d862180248 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-19T21:23:22+00:00; suite run time 633.91 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at fd9d175c68 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-20T03:11:29+00:00; suite run time 265.12 s. Measured on the current package source (checked when published): yes.
 
 Proofs on the linearised CartPole
 ~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
@@ -815,20 +815,21 @@ The default student of ``distill("CartPole-v1", iterations=6, seed=0)`` on the l
    :header-rows: 1
 
    "check","result","figures"
-   "distilled student","44 leaves (22 in the advantage tree that acts)","93 s; return 500.0, agreement 0.942"
-   "bounded safety, horizon 10 (pieces, the default)","proved","0.76 s"
-   "cumulative time per horizon (s)","1: 0.014, 2: 0.024, 3: 0.058, 4: 0.063, 5: 0.144, 6: 0.185, 7: 0.326, 8: 0.382, 9: 0.664, 10: 0.754","level by level"
-   "pieces alive per step","5, 5, 9, 9, 23, 23, 50, 50, 95, 96","convex sets of initial states with one action sequence"
-   "bounded safety, horizon 10 (method=""smt"", the former default)","proved","292.65 s, same machine"
-   "bounded safety, horizon 10","proved","0.55 s (cumulative); 96 pieces"
-   "bounded safety, horizon 20","proved","12.34 s (cumulative); 1182 pieces"
-   "longest horizon proved within 60 s","unknown (timeout) after proving 26 steps","26 steps, 60.74 s; longest multiple of 10: 20"
-   "growth of the pieces","x1.190 per step over the last 10","exponential: the cost of every exact enumeration of the action sequences"
-   "sampled rollouts (100,000 initial states, 200 steps)","first violation at step 97","max abs(theta) 0.1038; x0 = [-0.0286  0.0387  0.0487  0.0432]"
-   "exact rational replay of that initial state","breaks the bound at step 97","so bounded safety is false from this horizon on, and no inductive invariant containing the initial box lies inside abs(theta) <= 0.1"
-   "inductive invariant: the initial box","counterexample (leaves)","0.26 s"
-   "invariant search, octagon template (32 faces)","not found (iteration 26: candidate counterexample (leaves); image support: timeout)","26 iterations, 180 s"
-   "last state that leaves","[ 0.9417  1.2404 -0.1    -0.442 ]","to [ 0.9665  1.0467 -0.1088 -0.1809]"
+   "distilled student","44 leaves (22 in the advantage tree that acts)","21 s; return 500.0, agreement 0.943"
+   "bounded safety, horizon 10 (pieces, the default)","proved","0.12 s"
+   "cumulative time per horizon (s)","1: 0.005, 2: 0.006, 3: 0.012, 4: 0.014, 5: 0.026, 6: 0.033, 7: 0.058, 8: 0.066, 9: 0.106, 10: 0.121","level by level"
+   "pieces alive per step","5, 5, 10, 10, 24, 24, 48, 48, 91, 91","convex sets of initial states with one action sequence"
+   "bounded safety, horizon 10 (method=""smt"", the former default)","proved","69.26 s, same machine"
+   "bounded safety, horizon 10","proved","0.20 s (cumulative); 91 pieces"
+   "bounded safety, horizon 20","proved","2.72 s (cumulative); 956 pieces"
+   "bounded safety, horizon 30","proved","18.43 s (cumulative); 4739 pieces"
+   "longest horizon proved within 60 s","unknown (timeout) after proving 36 steps","36 steps, 60.09 s; longest multiple of 10: 30"
+   "growth of the pieces","x1.129 per step over the last 10","exponential: the cost of every exact enumeration of the action sequences"
+   "sampled rollouts (100,000 initial states, 200 steps)","first violation at step 116","max abs(theta) 0.1003; x0 = [-0.0019 -0.0396 -0.0467  0.0461]"
+   "exact rational replay of that initial state","breaks the bound at step 116","so bounded safety is false from this horizon on, and no inductive invariant containing the initial box lies inside abs(theta) <= 0.1"
+   "inductive invariant: the initial box","counterexample (leaves)","0.06 s"
+   "invariant search, octagon template (32 faces)","not found (iteration 40: candidate counterexample (leaves); the one-step image leaves the safe set)","40 iterations, 112 s"
+   "last state that leaves","[-2.2036 -2.2913  0.1     0.1807]","to [-2.2494 -2.4878  0.1036  0.505 ]"
 
 
 Bounded safety is decided over the closed loop's affine pieces (``sklearn_qbsp.verify.paths``): convex sets of initial states sharing an action sequence, split only where the action changes, each bounded by a certified dual bound. Their number grows exponentially with the horizon, which sets the longest horizon within the time limit; the SMT encoding (``method="smt"``) decides the same question by case splits over every leaf of every step.
@@ -839,7 +840,7 @@ No unbounded proof can exist when the exact rational replay confirms a sampled v
 Influence
 ---------
 
-Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at 12f2578372; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-19T21:45:06+00:00; suite run time 816.15 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at fd9d175c68 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T03:18:40+00:00; suite run time 423.82 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/influence_bars.png
    :alt: influence_bars.png
@@ -851,10 +852,10 @@ CartPole-v1: rank (relative importance, mean ± std over 3 seeds), student with 
    :header-rows: 1
 
    "feature","GI (tree impurity)","MDA (Q-fidelity)","MDA (action agreement)","IG (oracle, greedy Q)","IG (oracle, action gap)","thesis GI (quoted)","thesis MDA (quoted)","thesis IG (quoted)"
-   "cart_position","3 (0.011 ± 0.002)","1 (0.538 ± 0.054)","3 (0.028 ± 0.029)","3 (0.257 ± 0.001)","4 (0.072 ± 0.006)","2 (0.231)","1 (0.339)","1 (0.490)"
-   "cart_velocity","2 (0.093 ± 0.068)","3 (0.141 ± 0.039)","4 (0.008 ± 0.001)","2 (0.352 ± 0.003)","2 (0.196 ± 0.000)","3 (0.209)","3 (0.244)","3 (0.170)"
-   "pole_angle","4 (0.008 ± 0.004)","4 (0.071 ± 0.018)","2 (0.256 ± 0.007)","4 (0.014 ± 0.001)","3 (0.103 ± 0.006)","4 (0.106)","4 (0.123)","4 (0.060)"
-   "pole_angular_velocity","1 (0.888 ± 0.068)","2 (0.250 ± 0.031)","1 (0.708 ± 0.023)","1 (0.377 ± 0.005)","1 (0.629 ± 0.012)","1 (0.455)","2 (0.295)","2 (0.280)"
+   "cart_position","2 (0.042 ± 0.039)","1 (0.539 ± 0.056)","4 (0.008 ± 0.009)","3 (0.257 ± 0.001)","4 (0.072 ± 0.006)","2 (0.231)","1 (0.339)","1 (0.490)"
+   "cart_velocity","3 (0.014 ± 0.002)","3 (0.141 ± 0.040)","3 (0.156 ± 0.068)","2 (0.352 ± 0.003)","2 (0.196 ± 0.000)","3 (0.209)","3 (0.244)","3 (0.170)"
+   "pole_angle","4 (0.009 ± 0.005)","4 (0.072 ± 0.019)","2 (0.264 ± 0.002)","4 (0.014 ± 0.001)","3 (0.103 ± 0.006)","4 (0.106)","4 (0.123)","4 (0.060)"
+   "pole_angular_velocity","1 (0.935 ± 0.043)","2 (0.249 ± 0.032)","1 (0.572 ± 0.064)","1 (0.377 ± 0.005)","1 (0.629 ± 0.012)","1 (0.455)","2 (0.295)","2 (0.280)"
 
 
 MountainCar-v0: rank (relative importance, mean ± std over 3 seeds), student with 64 ± 0 leaves
@@ -864,8 +865,8 @@ MountainCar-v0: rank (relative importance, mean ± std over 3 seeds), student wi
    :header-rows: 1
 
    "feature","GI (tree impurity)","MDA (Q-fidelity)","MDA (action agreement)","IG (oracle, greedy Q)","IG (oracle, action gap)","thesis GI (quoted)","thesis MDA (quoted)","thesis IG (quoted)"
-   "position","2 (0.411 ± 0.018)","2 (0.439 ± 0.025)","2 (0.270 ± 0.019)","1 (0.515 ± 0.000)","2 (0.373 ± 0.001)","1 (0.784)","1 (0.521)","1 (0.530)"
-   "velocity","1 (0.589 ± 0.018)","1 (0.561 ± 0.025)","1 (0.730 ± 0.019)","2 (0.485 ± 0.000)","1 (0.627 ± 0.001)","2 (0.216)","2 (0.479)","2 (0.470)"
+   "position","2 (0.392 ± 0.019)","2 (0.439 ± 0.025)","2 (0.311 ± 0.038)","1 (0.515 ± 0.000)","2 (0.373 ± 0.001)","1 (0.784)","1 (0.521)","1 (0.530)"
+   "velocity","1 (0.608 ± 0.019)","1 (0.561 ± 0.025)","1 (0.689 ± 0.038)","2 (0.485 ± 0.000)","1 (0.627 ± 0.001)","2 (0.216)","2 (0.479)","2 (0.470)"
 
 
 Acrobot-v1: rank (relative importance, mean ± std over 3 seeds), student with 64 ± 0 leaves
@@ -875,12 +876,12 @@ Acrobot-v1: rank (relative importance, mean ± std over 3 seeds), student with 6
    :header-rows: 1
 
    "feature","GI (tree impurity)","MDA (Q-fidelity)","MDA (action agreement)","IG (oracle, greedy Q)","IG (oracle, action gap)"
-   "cos_theta1","6 (0.024 ± 0.004)","1 (0.374 ± 0.055)","4 (0.019 ± 0.012)","1 (0.317 ± 0.000)","6 (0.083 ± 0.000)"
-   "sin_theta1","4 (0.070 ± 0.016)","5 (0.000 ± 0.000)","3 (0.073 ± 0.055)","5 (0.094 ± 0.000)","3 (0.129 ± 0.000)"
-   "cos_theta2","3 (0.093 ± 0.021)","3 (0.209 ± 0.027)","5 (0.016 ± 0.008)","3 (0.147 ± 0.000)","5 (0.103 ± 0.000)"
-   "sin_theta2","5 (0.031 ± 0.022)","6 (0.000 ± 0.000)","6 (0.013 ± 0.014)","6 (0.074 ± 0.000)","4 (0.115 ± 0.000)"
-   "theta1_dot","2 (0.302 ± 0.083)","2 (0.259 ± 0.050)","2 (0.261 ± 0.140)","2 (0.222 ± 0.000)","2 (0.167 ± 0.001)"
-   "theta2_dot","1 (0.479 ± 0.034)","4 (0.159 ± 0.080)","1 (0.618 ± 0.059)","4 (0.146 ± 0.000)","1 (0.403 ± 0.000)"
+   "cos_theta1","6 (0.020 ± 0.006)","1 (0.373 ± 0.055)","6 (0.013 ± 0.011)","1 (0.317 ± 0.000)","6 (0.083 ± 0.000)"
+   "sin_theta1","3 (0.110 ± 0.012)","6 (0.000 ± 0.000)","3 (0.089 ± 0.021)","5 (0.094 ± 0.000)","3 (0.129 ± 0.000)"
+   "cos_theta2","4 (0.087 ± 0.008)","3 (0.209 ± 0.027)","4 (0.029 ± 0.024)","3 (0.147 ± 0.000)","5 (0.103 ± 0.000)"
+   "sin_theta2","5 (0.031 ± 0.014)","5 (0.001 ± 0.000)","5 (0.023 ± 0.015)","6 (0.074 ± 0.000)","4 (0.115 ± 0.000)"
+   "theta1_dot","2 (0.239 ± 0.008)","2 (0.258 ± 0.049)","2 (0.220 ± 0.087)","2 (0.222 ± 0.000)","2 (0.167 ± 0.001)"
+   "theta2_dot","1 (0.513 ± 0.014)","4 (0.159 ± 0.080)","1 (0.625 ± 0.065)","4 (0.146 ± 0.000)","1 (0.403 ± 0.000)"
 
 
 Rank agreement, tree against network
@@ -890,21 +891,21 @@ Rank agreement, tree against network
    :header-rows: 1
 
    "environment","tree","network","Spearman rho","same top feature","same order"
-   "CartPole-v1","GI (tree impurity)","IG (oracle, greedy Q)","0.93 ± 0.12","3/3","2/3"
-   "CartPole-v1","GI (tree impurity)","IG (oracle, action gap)","0.87 ± 0.12","3/3","1/3"
+   "CartPole-v1","GI (tree impurity)","IG (oracle, greedy Q)","0.73 ± 0.31","3/3","1/3"
+   "CartPole-v1","GI (tree impurity)","IG (oracle, action gap)","0.47 ± 0.31","3/3","0/3"
    "CartPole-v1","MDA (Q-fidelity)","IG (oracle, greedy Q)","0.40 ± 0.00","0/3","0/3"
    "CartPole-v1","MDA (Q-fidelity)","IG (oracle, action gap)","-0.20 ± 0.00","0/3","0/3"
-   "CartPole-v1","MDA (action agreement)","IG (oracle, greedy Q)","0.27 ± 0.12","3/3","0/3"
-   "CartPole-v1","MDA (action agreement)","IG (oracle, action gap)","0.53 ± 0.23","3/3","0/3"
+   "CartPole-v1","MDA (action agreement)","IG (oracle, greedy Q)","0.40 ± 0.00","3/3","0/3"
+   "CartPole-v1","MDA (action agreement)","IG (oracle, action gap)","0.80 ± 0.00","3/3","0/3"
    "MountainCar-v0","GI (tree impurity)","IG (oracle, greedy Q)","-1.00 ± 0.00","0/3","0/3"
    "MountainCar-v0","GI (tree impurity)","IG (oracle, action gap)","1.00 ± 0.00","3/3","3/3"
    "MountainCar-v0","MDA (Q-fidelity)","IG (oracle, greedy Q)","-1.00 ± 0.00","0/3","0/3"
    "MountainCar-v0","MDA (Q-fidelity)","IG (oracle, action gap)","1.00 ± 0.00","3/3","3/3"
    "MountainCar-v0","MDA (action agreement)","IG (oracle, greedy Q)","-1.00 ± 0.00","0/3","0/3"
    "MountainCar-v0","MDA (action agreement)","IG (oracle, action gap)","1.00 ± 0.00","3/3","3/3"
-   "Acrobot-v1","GI (tree impurity)","IG (oracle, greedy Q)","0.07 ± 0.16","0/3","0/3"
-   "Acrobot-v1","GI (tree impurity)","IG (oracle, action gap)","0.79 ± 0.07","3/3","0/3"
-   "Acrobot-v1","MDA (Q-fidelity)","IG (oracle, greedy Q)","0.92 ± 0.09","3/3","1/3"
-   "Acrobot-v1","MDA (Q-fidelity)","IG (oracle, action gap)","-0.24 ± 0.18","0/3","0/3"
-   "Acrobot-v1","MDA (action agreement)","IG (oracle, greedy Q)","0.05 ± 0.18","0/3","0/3"
-   "Acrobot-v1","MDA (action agreement)","IG (oracle, action gap)","0.79 ± 0.03","3/3","0/3"
+   "Acrobot-v1","GI (tree impurity)","IG (oracle, greedy Q)","-0.05 ± 0.16","0/3","0/3"
+   "Acrobot-v1","GI (tree impurity)","IG (oracle, action gap)","0.90 ± 0.07","3/3","0/3"
+   "Acrobot-v1","MDA (Q-fidelity)","IG (oracle, greedy Q)","0.89 ± 0.10","3/3","0/3"
+   "Acrobot-v1","MDA (Q-fidelity)","IG (oracle, action gap)","-0.31 ± 0.10","0/3","0/3"
+   "Acrobot-v1","MDA (action agreement)","IG (oracle, greedy Q)","-0.12 ± 0.24","0/3","0/3"
+   "Acrobot-v1","MDA (action agreement)","IG (oracle, action gap)","0.92 ± 0.09","3/3","1/3"
