@@ -344,7 +344,7 @@ Notes
 Speed
 -----
 
-Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at e0cb9024a6 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-19T23:57:35+00:00; suite run time 1093.81 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at 231eb21339 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T03:37:00+00:00; suite run time 874.7 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/speed_throughput.png
    :alt: speed_throughput.png
@@ -356,15 +356,15 @@ Throughput and accuracy, every model on the same stream
    :header-rows: 1
 
    "Model","Fit 50,000x4 (s)","partial_fit / learn_one (samples/s)","Predict (rows/s)","R^2 after fit","R^2 after stream","Leaves"
-   "QBSPRegressor","5.800 ± 4.157","27,625 ± 12,555","20,540,601 ± 10,204,093","0.7059 ± 0.0402","0.6472 ± 0.0438","32 ± 0"
-   "QBSPRegressor n_threads=1","9.941 ± 7.458","17,059 ± 9,739","23,967,996 ± 10,729,087","0.7059 ± 0.0402","0.6472 ± 0.0438","32 ± 0"
-   "QBSPForestRegressor (4 trees)","24.818 ± 18.848","6,377 ± 2,786","4,617,453 ± 2,814,040","0.8191 ± 0.0090","0.7759 ± 0.0180","128 ± 0"
-   "CART (unrestricted)","0.582 ± 0.315","","1,862,941 ± 1,225,197","0.8734 ± 0.0062","","50,000 ± 0"
-   "CART (Q-BSP's leaves)","0.265 ± 0.182","","17,480,771 ± 6,697,554","0.4841 ± 0.0085","","32 ± 0"
-   "RandomForest (10 trees, n_jobs=1)","4.041 ± 2.948","","256,779 ± 142,565","0.9431 ± 0.0023","","316,059 ± 455"
-   "River HoeffdingTree (model leaves)","","9,294 ± 5,931","93,763 ± 60,048","","0.5481 ± 0.0354","132 ± 8"
-   "River AMF (10 trees)","","8,215 ± 5,797","15,818 ± 11,108","","0.8953 ± 0.0043","500,000 ± 0"
-   "Weka M5P (defaults)","103.739 ± 19.105","","19,593 ± 4,099","0.9335 ± 0.0013","","737 ± 13"
+   "QBSPRegressor","4.090 ± 0.680","26,358 ± 5,975","30,876,701 ± 6,837,917","0.7059 ± 0.0402","0.6472 ± 0.0438","32 ± 0"
+   "QBSPRegressor n_threads=1","5.647 ± 1.475","22,078 ± 9,295","32,919,348 ± 3,933,255","0.7059 ± 0.0402","0.6472 ± 0.0438","32 ± 0"
+   "QBSPForestRegressor (4 trees)","18.151 ± 1.944","6,442 ± 972","4,187,196 ± 994,560","0.8191 ± 0.0090","0.7759 ± 0.0180","128 ± 0"
+   "CART (unrestricted)","0.520 ± 0.050","","1,956,587 ± 539,856","0.8734 ± 0.0062","","50,000 ± 0"
+   "CART (Q-BSP's leaves)","0.218 ± 0.022","","14,716,955 ± 3,110,290","0.4841 ± 0.0085","","32 ± 0"
+   "RandomForest (10 trees, n_jobs=1)","2.852 ± 0.421","","295,580 ± 60,548","0.9431 ± 0.0023","","316,059 ± 455"
+   "River HoeffdingTree (model leaves)","","10,071 ± 1,793","92,315 ± 48,248","","0.5481 ± 0.0354","132 ± 8"
+   "River AMF (10 trees)","","10,232 ± 1,554","17,659 ± 427","","0.8953 ± 0.0043","500,000 ± 0"
+   "Weka M5P (defaults)","91.477 ± 11.093","","24,043 ± 8,411","0.9335 ± 0.0013","","737 ± 13"
 
 
 Mean ± standard deviation over 3 seed(s). Predict: 1,000,000 rows for the numpy models, ``predict_one`` on the 10,000 held-out rows for River, and those rows piped to a JVM for M5P (whose fit time is the model building inside the JVM, JVM start-up excluded). River's learn_one figures exclude the conversion of numpy rows to dicts (timed apart in the JSON). R^2 on 10,000 noiseless held-out rows over the whole drift; the best achievable (E[y \| x]) is 0.9668.
@@ -377,17 +377,17 @@ Ratios against a peer measured in the same run
    :header-rows: 1
 
    "Model","Peer (same run)","Figure","Model / peer"
-   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","1.45 ± 0.10"
-   "QBSPRegressor n_threads=1","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","2.45 ± 0.31"
-   "QBSPRegressor","CART (Q-BSP's leaves)","fit time; above 1: Q-BSP slower","21.58 ± 0.92"
-   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","6.05 ± 0.27"
-   "QBSPRegressor","Weka M5P (defaults)","fit time; above 1: Q-BSP slower","0.05 ± 0.03"
-   "QBSPRegressor","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","3.67 ± 1.73"
-   "QBSPRegressor","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","4.55 ± 2.68"
-   "QBSPRegressor n_threads=1","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","1.99 ± 0.38"
-   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","1.04 ± 0.57"
-   "QBSPRegressor","CART (Q-BSP's leaves)","predict rows/s; above 1: Q-BSP faster","1.13 ± 0.19"
-   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","predict rows/s; above 1: Q-BSP faster","17.31 ± 2.67"
+   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","1.43 ± 0.05"
+   "QBSPRegressor n_threads=1","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","1.96 ± 0.27"
+   "QBSPRegressor","CART (Q-BSP's leaves)","fit time; above 1: Q-BSP slower","18.63 ± 1.28"
+   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","6.40 ± 0.41"
+   "QBSPRegressor","Weka M5P (defaults)","fit time; above 1: Q-BSP slower","0.05 ± 0.01"
+   "QBSPRegressor","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","2.61 ± 0.28"
+   "QBSPRegressor","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","2.58 ± 0.43"
+   "QBSPRegressor n_threads=1","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","2.16 ± 0.62"
+   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","0.63 ± 0.07"
+   "QBSPRegressor","CART (Q-BSP's leaves)","predict rows/s; above 1: Q-BSP faster","2.14 ± 0.61"
+   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","predict rows/s; above 1: Q-BSP faster","14.23 ± 2.43"
    "QBSPRegressor","CART (Q-BSP's leaves)","held-out R^2 after fit; above 1: Q-BSP better","1.46 ± 0.08"
    "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","held-out R^2 after fit; above 1: Q-BSP better","0.75 ± 0.04"
    "QBSPRegressor","River HoeffdingTree (model leaves)","held-out R^2 after the stream; above 1: Q-BSP better","1.18 ± 0.06"
@@ -401,18 +401,18 @@ Peak memory (fresh interpreter per run, first seed)
    :header-rows: 1
 
    "Model","Run","Samples","Peak RSS growth (MiB)","Pickle (bytes)","Note"
-   "QBSPRegressor","stream","50,000","15.8","449,965",""
-   "QBSPRegressor","fit","50,000","63.3","253,652",""
-   "QBSPForestRegressor (4 trees)","stream","50,000","16.2","1,891,834",""
-   "QBSPForestRegressor (4 trees)","fit","50,000","68.7","1,011,434",""
-   "CART (unrestricted)","fit","50,000","9.1","7,201,007",""
-   "RandomForest (10 trees, n_jobs=1)","fit","50,000","44.4","45,525,489",""
-   "River HoeffdingTree (model leaves)","stream","50,000","6.9","983,345",""
-   "River AMF (10 trees)","stream","50,000","189.3","136,044,123",""
-   "QBSPRegressor","stream (long)","1,000,000","17.1","462,230",""
-   "River HoeffdingTree (model leaves)","stream (long)","200,000","16.2","3,114,371",""
-   "QBSPRegressor","long / short (1,000,000 / 50,000)","","1.08","1.03","ratio"
-   "River HoeffdingTree (model leaves)","long / short (200,000 / 50,000)","","2.34","3.17","ratio"
+   "QBSPRegressor","stream","50,000","15.5","449,941",""
+   "QBSPRegressor","fit","50,000","68.3","253,628",""
+   "QBSPForestRegressor (4 trees)","stream","50,000","16.3","1,891,777",""
+   "QBSPForestRegressor (4 trees)","fit","50,000","70.0","1,011,377",""
+   "CART (unrestricted)","fit","50,000","9.2","7,201,007",""
+   "RandomForest (10 trees, n_jobs=1)","fit","50,000","44.3","45,525,489",""
+   "River HoeffdingTree (model leaves)","stream","50,000","6.8","983,345",""
+   "River AMF (10 trees)","stream","50,000","189.5","136,044,123",""
+   "QBSPRegressor","stream (long)","1,000,000","18.4","462,206",""
+   "River HoeffdingTree (model leaves)","stream (long)","1,000,000","122.2","12,247,156",""
+   "QBSPRegressor","long / short (1,000,000 / 50,000)","","1.19","1.03","ratio"
+   "River HoeffdingTree (model leaves)","long / short (1,000,000 / 50,000)","","18.09","12.45","ratio"
 
 
 First-call latency
@@ -422,15 +422,15 @@ First-call latency
    :header-rows: 1
 
    "Figure (fresh interpreter)","QBSPRegressor","CART","qbsp / CART"
-   "Import, median of 3 warm runs (s)","7.359","6.211","1.2"
-   "First fit+predict, cold numba cache (s)","206.471","0.048","4267.2"
-   "First fit+predict, warm cache, median of 3 (s)","1.757","0.055","31.9"
+   "Import, median of 3 warm runs (s)","4.139","2.345","1.8"
+   "First fit+predict, cold numba cache (s)","98.299","0.025","3886.9"
+   "First fit+predict, warm cache, median of 3 (s)","0.804","0.016","49.8"
 
 
 Streaming (partial_fit)
 -----------------------
 
-Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at d862180248 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-19T21:31:13+00:00; suite run time 458.18 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at 231eb21339; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T03:26:28+00:00; suite run time 242.87 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/stream_cost.png
    :alt: stream_cost.png
@@ -444,10 +444,10 @@ Targets of the online learner
    "Figure","Value","Target","Met"
    "Held-out MAE, last batch / first batch","0.9771 ± 0.01757","<= 1","yes"
    "Held-out MAE, last batch / fit on the whole stream (same leaves)","0.973 ± 0.06787","<= 1.03","no"
-   "Seconds per partial_fit batch, mean of the last 20 / the first 20","1.307 ± 0.1893","<= 1.3","no"
-   "One-row partial_fit rows/s, Q-BSP / SGDRegressor","0.987 ± 0.1947",">= 1","no"
+   "Seconds per partial_fit batch, mean of the last 20 / the first 20","0.8744 ± 0.05481","<= 1.3","yes"
+   "One-row partial_fit rows/s, Q-BSP / SGDRegressor","0.8833 ± 0.1805",">= 1","no"
    "Pickle size, 1,000,000 / 20,000 samples streamed","1.006 ± 0.0118","<= 1.5","yes"
-   "Peak RSS growth, 1,000,000 / 20,000 samples streamed","1.379 ± 0.143","<= 1.5","no"
+   "Peak RSS growth, 1,000,000 / 20,000 samples streamed","1.433 ± 0.07449","<= 1.5","no"
 
 
 Mean ± standard deviation over 3 seed(s); met: every seed meets the target. Each ratio is taken per seed between figures of the same run.
@@ -482,10 +482,10 @@ Seconds per partial_fit batch
    :header-rows: 1
 
    "Figure","Value"
-   "Mean seconds per batch, first 20","0.1933 ± 0.0339"
-   "Mean seconds per batch, last 20","0.2488 ± 0.0221"
-   "Last / first","1.307 ± 0.189"
-   "Total seconds","44.3 ± 0.6"
+   "Mean seconds per batch, first 20","0.1361 ± 0.0132"
+   "Mean seconds per batch, last 20","0.1187 ± 0.0100"
+   "Last / first","0.874 ± 0.055"
+   "Total seconds","24.2 ± 1.9"
    "Leaves at the end","32 ± 0"
 
 
@@ -499,9 +499,9 @@ One row at a time
    :header-rows: 1
 
    "Model","One-row calls","Rows/s","Median call (ms)","Slowest call (ms)"
-   "QBSPRegressor.partial_fit","5,000 ± 0","453 ± 36","1.169 ± 0.008","314.229 ± 249.709"
-   "SGDRegressor.partial_fit","5,000 ± 0","468 ± 67","1.194 ± 0.107","14.397 ± 4.243"
-   "Q-BSP / SGDRegressor","","0.987 ± 0.195","",""
+   "QBSPRegressor.partial_fit","5,000 ± 0","992 ± 40","0.932 ± 0.034","214.782 ± 186.033"
+   "SGDRegressor.partial_fit","5,000 ± 0","1,151 ± 207","0.789 ± 0.232","6.752 ± 2.455"
+   "Q-BSP / SGDRegressor","","0.883 ± 0.18","",""
 
 
 After a first partial_fit of 1,000 rows (untimed), 5,000 one-row calls; rows/s counts every call, refreshes included.
@@ -514,9 +514,9 @@ Memory (fresh interpreter per run)
    :header-rows: 1
 
    "Stream","Peak RSS growth (MiB)","Pickle (bytes)","Leaves","Note"
-   "20,000 samples","14.0 ± 1.2","480,636 ± 6,605","33 ± 1",""
-   "1,000,000 samples","19.2 ± 0.5","483,637 ± 10,225","32 ± 0",""
-   "long / short","1.379 ± 0.143","1.006 ± 0.012","","ratio"
+   "20,000 samples","13.0 ± 1.1","480,612 ± 6,605","33 ± 1",""
+   "1,000,000 samples","18.6 ± 0.6","483,613 ± 10,225","32 ± 0",""
+   "long / short","1.433 ± 0.074","1.006 ± 0.012","","ratio"
 
 
 A fresh model streams the rows in batches of 5,000, each run in a fresh interpreter after the imports and a warm-up; growth = the kernel's peak-RSS mark minus the RSS before streaming.
@@ -623,7 +623,7 @@ Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes
 General regression
 ------------------
 
-Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at d862180248; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-19T21:22:19+00:00; suite run time 868.18 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at 231eb21339 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T03:31:47+00:00; suite run time 314.83 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/regression_r2.png
    :alt: regression_r2.png
@@ -707,20 +707,20 @@ Fit time (s)
    :header-rows: 1
 
    "Model","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (8 leaves)","0.193 ± 0.038","0.532 ± 0.100","0.204 ± 0.037","0.181 ± 0.039","0.395 ± 0.076","0.193 ± 0.048"
-   "QBSPRegressor (default, 32 leaves)","0.376 ± 0.084","0.838 ± 0.118","0.364 ± 0.053","0.309 ± 0.074","0.697 ± 0.103","0.355 ± 0.055"
-   "QBSPRegressor (64 leaves)","0.555 ± 0.111","1.089 ± 0.158","0.491 ± 0.102","0.478 ± 0.099","0.963 ± 0.162","0.501 ± 0.057"
-   "QBSPRegressor (linear leaves, 32 leaves)","1.710 ± 0.247","2.614 ± 0.262","0.968 ± 0.197","0.868 ± 0.174","3.807 ± 0.415","1.137 ± 0.098"
-   "QBSPForestRegressor (default, 10 trees)","3.597 ± 0.561","9.313 ± 1.377","3.417 ± 0.633","3.232 ± 0.387","6.757 ± 0.918","3.519 ± 0.203"
-   "CART (leaves of QBSP 8)","0.008 ± 0.005","0.011 ± 0.004","0.008 ± 0.003","0.007 ± 0.004","0.011 ± 0.007","0.008 ± 0.002"
-   "CART (leaves of QBSP 32)","0.005 ± 0.003","0.015 ± 0.006","0.011 ± 0.006","0.007 ± 0.003","0.013 ± 0.007","0.011 ± 0.005"
-   "CART (leaves of QBSP 64)","0.007 ± 0.004","0.018 ± 0.008","0.014 ± 0.005","0.013 ± 0.005","0.013 ± 0.007","0.011 ± 0.005"
-   "CART (unrestricted)","0.010 ± 0.007","0.022 ± 0.008","0.015 ± 0.006","0.017 ± 0.005","0.018 ± 0.010","0.015 ± 0.009"
-   "RandomForest (100 trees)","0.882 ± 0.239","2.031 ± 0.421","1.260 ± 0.247","1.306 ± 0.222","1.674 ± 0.406","1.354 ± 0.223"
-   "ExtraTrees (100 trees)","0.519 ± 0.143","1.188 ± 0.242","0.842 ± 0.149","0.783 ± 0.151","1.110 ± 0.209","0.842 ± 0.187"
-   "River AMF (10 trees, one pass)","0.081 ± 0.108","0.208 ± 0.062","0.136 ± 0.029","0.142 ± 0.046","0.200 ± 0.038","0.141 ± 0.041"
-   "Weka M5P (defaults)","2.013 ± 0.292","4.001 ± 0.597","3.374 ± 0.349","3.494 ± 0.425","3.430 ± 0.488","3.328 ± 0.315"
-   "QBSPRegressor (linear leaves, M5P's leaves)","0.246 ± 0.035","1.161 ± 0.255","0.411 ± 0.089","0.592 ± 0.111","0.363 ± 0.049","1.235 ± 0.306"
+   "QBSPRegressor (8 leaves)","0.095 ± 0.023","0.285 ± 0.027","0.088 ± 0.014","0.088 ± 0.015","0.193 ± 0.030","0.105 ± 0.023"
+   "QBSPRegressor (default, 32 leaves)","0.177 ± 0.032","0.445 ± 0.048","0.164 ± 0.028","0.162 ± 0.030","0.358 ± 0.043","0.189 ± 0.028"
+   "QBSPRegressor (64 leaves)","0.259 ± 0.026","0.554 ± 0.050","0.234 ± 0.019","0.226 ± 0.036","0.501 ± 0.056","0.290 ± 0.048"
+   "QBSPRegressor (linear leaves, 32 leaves)","0.824 ± 0.139","1.206 ± 0.309","0.365 ± 0.046","0.405 ± 0.073","1.864 ± 0.280","0.615 ± 0.124"
+   "QBSPForestRegressor (default, 10 trees)","1.727 ± 0.136","4.200 ± 0.301","1.580 ± 0.224","1.571 ± 0.223","3.745 ± 0.492","2.066 ± 0.328"
+   "CART (leaves of QBSP 8)","0.003 ± 0.002","0.005 ± 0.001","0.003 ± 0.001","0.003 ± 0.000","0.005 ± 0.001","0.003 ± 0.001"
+   "CART (leaves of QBSP 32)","0.003 ± 0.002","0.006 ± 0.001","0.004 ± 0.002","0.003 ± 0.001","0.006 ± 0.001","0.005 ± 0.001"
+   "CART (leaves of QBSP 64)","0.004 ± 0.002","0.007 ± 0.002","0.003 ± 0.001","0.004 ± 0.001","0.007 ± 0.001","0.005 ± 0.002"
+   "CART (unrestricted)","0.004 ± 0.002","0.010 ± 0.002","0.005 ± 0.001","0.005 ± 0.001","0.010 ± 0.002","0.007 ± 0.002"
+   "RandomForest (100 trees)","0.296 ± 0.067","0.653 ± 0.131","0.390 ± 0.115","0.415 ± 0.080","0.696 ± 0.141","0.508 ± 0.116"
+   "ExtraTrees (100 trees)","0.189 ± 0.058","0.372 ± 0.075","0.246 ± 0.062","0.230 ± 0.039","0.371 ± 0.074","0.291 ± 0.058"
+   "River AMF (10 trees, one pass)","0.024 ± 0.028","0.055 ± 0.015","0.038 ± 0.023","0.037 ± 0.011","0.060 ± 0.018","0.049 ± 0.014"
+   "Weka M5P (defaults)","0.006 ± 0.004","0.014 ± 0.004","0.007 ± 0.002","0.008 ± 0.002","0.017 ± 0.007","0.010 ± 0.005"
+   "QBSPRegressor (linear leaves, M5P's leaves)","0.104 ± 0.021","0.531 ± 0.061","0.172 ± 0.021","0.255 ± 0.070","0.195 ± 0.038","0.572 ± 0.167"
 
 
 Fit time against a peer on the same fold (model / peer; above 1: model slower)
@@ -730,11 +730,11 @@ Fit time against a peer on the same fold (model / peer; above 1: model slower)
    :header-rows: 1
 
    "Model","Peer","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","100.0 ± 57.9","65.4 ± 28.9","39.8 ± 17.2","52.8 ± 31.1","71.9 ± 33.8","43.4 ± 27.7"
-   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.4 ± 0.1","0.4 ± 0.1","0.3 ± 0.1","0.2 ± 0.0","0.4 ± 0.1","0.3 ± 0.1"
-   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","38.0 ± 27.2","58.7 ± 24.7","31.4 ± 22.0","32.1 ± 23.3","49.1 ± 20.2","28.1 ± 11.7"
-   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","92.9 ± 42.2","69.8 ± 34.1","39.5 ± 13.2","45.2 ± 28.3","95.8 ± 45.3","57.5 ± 32.4"
-   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","4.2 ± 0.7","4.7 ± 0.5","2.7 ± 0.4","2.5 ± 0.3","4.2 ± 0.6","2.7 ± 0.5"
+   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","68.8 ± 36.6","72.4 ± 17.8","50.6 ± 17.4","50.5 ± 6.9","57.2 ± 8.5","42.3 ± 6.5"
+   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.6 ± 0.2","0.7 ± 0.2","0.5 ± 0.1","0.4 ± 0.1","0.5 ± 0.1","0.4 ± 0.0"
+   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","42.0 ± 22.4","55.9 ± 11.6","31.4 ± 7.8","31.3 ± 4.7","41.0 ± 7.2","31.5 ± 5.7"
+   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","83.1 ± 41.8","80.8 ± 22.5","73.4 ± 17.9","65.1 ± 9.7","73.5 ± 14.2","61.7 ± 15.7"
+   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","6.1 ± 1.3","6.7 ± 1.5","4.2 ± 0.9","3.9 ± 0.7","5.5 ± 0.8","4.2 ± 0.8"
 
 
 Formal verification
