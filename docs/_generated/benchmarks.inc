@@ -241,7 +241,7 @@ Notes
 Gameplay on held-out oracles (the zoo)
 --------------------------------------
 
-Tables from ``benchmarks/results/heldout.md``, stamp from ``benchmarks/results/heldout.json``: sklearn-qbsp 0.1.0 at fd9d175c68 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T03:06:56+00:00; suite run time 2731.4 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/heldout.md``, stamp from ``benchmarks/results/heldout.json``: sklearn-qbsp 0.1.0 at c0aa7f0c21; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T05:54:11+00:00; suite run time 3588.64 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/heldout_aper.png
    :alt: heldout_aper.png
@@ -260,10 +260,14 @@ Held-out oracles
    "CartPole-v1","256x2 s104","500.00","500.00 ± 0.00","494.47 ± 9.58","44 ± 0","499.81 ± 0.33","44 ± 0","0.0%, 0.0%, 15.9%"
    "MountainCar-v0","64x2 s104","-97.78","-97.64 ± 1.19","-102.90 ± 0.98","64 ± 0","-97.80 ± 1.07","42 ± 12","5.0%, 0.0%, 0.3%"
    "MountainCar-v0","256x2 s101","-99.43","-99.42 ± 1.32","-100.48 ± 3.13","64 ± 0","-99.48 ± 1.31","33 ± 7","0.8%, 2.1%, 1.3%"
+   "MountainCar-v0","256x2 s102","-101.50","-101.28 ± 1.37","-103.26 ± 2.31","64 ± 0","-101.33 ± 0.85","41 ± 13","0.1%, 16.0%, 21.3%"
+   "MountainCar-v0","256x2 s103","-98.36","-98.26 ± 1.19","-108.62 ± 2.07","64 ± 0","-98.20 ± 1.17","36 ± 3","24.6%, 1.0%, 0.8%"
+   "MountainCar-v0","256x2 s104","-105.72","-105.53 ± 1.53","-104.22 ± 3.14","64 ± 0","-105.51 ± 1.07","46 ± 18","2.4%, 0.0%, 8.4%"
    "Acrobot-v1","64x2 s101","-80.01","-79.99 ± 1.18","-81.87 ± 1.88","64 ± 0","-82.42 ± 1.05","64 ± 0","8.9%, 4.2%, 0.0%"
    "Acrobot-v1","64x2 s102","-89.59","-81.65 ± 0.31","-84.73 ± 3.71","64 ± 0","-84.30 ± 3.18","64 ± 0","1.4%, 11.1%, 5.4%"
    "Acrobot-v1","64x2 s103","-82.12","-81.04 ± 0.65","-86.99 ± 1.72","64 ± 0","-84.96 ± 1.64","64 ± 0","8.3%, 10.8%, 0.6%"
    "Acrobot-v1","64x2 s104","-78.60","-80.77 ± 3.69","-90.31 ± 6.92","64 ± 0","-82.90 ± 2.55","64 ± 0","340.4%, 21.3%, 21.4%"
+   "Acrobot-v1","256x2 s101","-74.17","-74.71 ± 1.20","-88.79 ± 2.48","64 ± 0","-84.78 ± 2.61","64 ± 0","6.7%, 16.9%, 2.0%"
 
 
 Targets on held-out oracles
@@ -274,8 +278,8 @@ Targets on held-out oracles
 
    "environment","return target","runs meeting it","Q-BSP vs VIPER, mean over members and seeds","last iterate within 2% of the best"
    "CartPole-v1",">= 495 at <= 45 leaves","14 of 15","498.89 vs 497.45 (met)","13 of 15"
-   "MountainCar-v0",">= oracle - 5","4 of 6","-101.69 vs -98.64 (not met)","4 of 6"
-   "Acrobot-v1","within 5% of the oracle","5 of 12","-85.98 vs -83.64 (not met)","3 of 12"
+   "MountainCar-v0",">= oracle - 5","10 of 15","-103.90 vs -100.46 (not met)","8 of 15"
+   "Acrobot-v1","within 5% of the oracle","5 of 15","-86.54 vs -83.87 (not met)","4 of 15"
    "LunarLander-v3",">= 200","no member played","",""
 
 
@@ -296,22 +300,18 @@ Members left out
    "CartPole-v1","256x2 s105","","development member"
    "CartPole-v1","256x2 s106","","development member"
    "MountainCar-v0","64x2 s100","","development member"
-   "MountainCar-v0","64x2 s101","","not trained yet (python -m benchmarks.zoo --envs MountainCar-v0)"
-   "MountainCar-v0","64x2 s102","","not trained yet (python -m benchmarks.zoo --envs MountainCar-v0)"
-   "MountainCar-v0","64x2 s103","","not trained yet (python -m benchmarks.zoo --envs MountainCar-v0)"
+   "MountainCar-v0","64x2 s101","-155.42","below the reward threshold -110"
+   "MountainCar-v0","64x2 s102","-148.64","below the reward threshold -110"
+   "MountainCar-v0","64x2 s103","-131.46","below the reward threshold -110"
    "MountainCar-v0","64x2 s105","","development member"
    "MountainCar-v0","64x2 s106","","development member"
    "MountainCar-v0","256x2 s100","","development member"
-   "MountainCar-v0","256x2 s102","","not trained yet (python -m benchmarks.zoo --envs MountainCar-v0)"
-   "MountainCar-v0","256x2 s103","","not trained yet (python -m benchmarks.zoo --envs MountainCar-v0)"
-   "MountainCar-v0","256x2 s104","","not trained yet (python -m benchmarks.zoo --envs MountainCar-v0)"
    "MountainCar-v0","256x2 s105","","development member"
    "MountainCar-v0","256x2 s106","","development member"
    "Acrobot-v1","64x2 s100","","development member"
    "Acrobot-v1","64x2 s105","","development member"
    "Acrobot-v1","64x2 s106","","development member"
    "Acrobot-v1","256x2 s100","","development member"
-   "Acrobot-v1","256x2 s101","","not trained yet (python -m benchmarks.zoo --envs Acrobot-v1)"
    "Acrobot-v1","256x2 s102","","not trained yet (python -m benchmarks.zoo --envs Acrobot-v1)"
    "Acrobot-v1","256x2 s103","","not trained yet (python -m benchmarks.zoo --envs Acrobot-v1)"
    "Acrobot-v1","256x2 s104","","not trained yet (python -m benchmarks.zoo --envs Acrobot-v1)"
