@@ -168,6 +168,9 @@ class Context:
     envs : tuple of str or None
         ``--envs``: restrict the suites that loop over environments to these (None: each
         suite's own list).
+    jobs : int
+        ``--jobs``: worker processes for the suites whose runs are independent of each other
+        (today ``heldout``); each worker uses one torch thread. Results do not depend on it.
     """
 
     quick: bool = False
@@ -177,6 +180,7 @@ class Context:
     digest: str = field(default_factory=source_digest)
     extra_stamp: dict[str, Any] = field(default_factory=dict)
     envs: tuple[str, ...] | None = None
+    jobs: int = 1
 
     def pick_envs(self, envs) -> tuple[str, ...]:
         """The environments of ``envs`` that ``--envs`` selects, in ``envs``' order."""
@@ -188,7 +192,8 @@ class Context:
 
     @classmethod
     def make(cls, quick: bool = False, seeds: tuple[int, ...] | None = None,
-             out: Path | str | None = None, envs: tuple[str, ...] | None = None) -> Context:
+             out: Path | str | None = None, envs: tuple[str, ...] | None = None,
+             jobs: int = 1) -> Context:
         """A context with the defaults filled in.
 
         ``--quick`` implies the seed ``(0,)`` and the results directory :data:`QUICK_OUT`;
@@ -199,7 +204,7 @@ class Context:
         if not out:
             out = QUICK_OUT if quick else DEFAULT_OUT
         return cls(quick=quick, seeds=tuple(seeds), out=Path(out),
-                   envs=tuple(envs) if envs else None)
+                   envs=tuple(envs) if envs else None, jobs=int(jobs))
 
     def fresh(self) -> Context:
         """A copy with a new start time and no extra stamp entries (one per suite)."""

@@ -157,6 +157,14 @@ def latest_runs_table(suites: dict[str, dict[str, Any]]) -> str:
                            "Error"], rows)
 
 
+def _positive_int(text: str) -> int:
+    """``--jobs``' type: an integer >= 1."""
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     """The command line."""
     parser = argparse.ArgumentParser(prog="python -m benchmarks.run",
@@ -173,6 +181,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                         help=f"results directory (default {DEFAULT_OUT}, with --quick "
                              f"{QUICK_OUT}); README and docs are published only from "
                              f"{DEFAULT_OUT}")
+    parser.add_argument("--jobs", type=_positive_int, default=1,
+                        help="worker processes for the suites whose runs are independent "
+                             "(heldout); the figures do not depend on it")
     parser.add_argument("--no-publish", action="store_true",
                         help="do not publish after a full 'all' run")
     return parser.parse_args(argv)
@@ -183,10 +194,11 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = parse_args(argv)
     os.environ.setdefault("MPLBACKEND", "Agg")
-    ctx = Context.make(quick=args.quick, seeds=args.seeds, out=args.out, envs=args.envs)
+    ctx = Context.make(quick=args.quick, seeds=args.seeds, out=args.out, envs=args.envs,
+                       jobs=args.jobs)
     names = SUITES if "all" in args.suite else tuple(dict.fromkeys(args.suite))
     log(f"suites {', '.join(names)}; quick={ctx.quick}; seeds={ctx.seeds}; envs={ctx.envs}; "
-        f"out={ctx.out}")
+        f"jobs={ctx.jobs}; out={ctx.out}")
     if ctx.quick and args.out is None:
         log(f"quick run: results go to {ctx.out}, not to the published {DEFAULT_OUT}")
     start = time.perf_counter()

@@ -60,3 +60,35 @@ def test_targets_are_issue_13s(env_id, oracle, qbsp, met):
 
 def test_heldout_is_a_published_suite():
     assert "heldout" in run.SUITES and "heldout" in publish.ORDER
+
+
+def _without_timings(result):
+    if isinstance(result, dict):
+        return {k: _without_timings(v) for k, v in result.items() if "seconds" not in k}
+    if isinstance(result, list):
+        return [_without_timings(v) for v in result]
+    return result
+
+
+def test_a_pool_of_workers_gives_the_sequential_runs(tmp_path):
+    from sklearn_qbsp.rl import load_oracle
+
+    env_id = "CartPole-v1"
+    _save_member(tmp_path / "member.pt", env_id, 500.0)
+    envs = {env_id: {"members": {"tiny": {"oracle": load_oracle(tmp_path / "member.pt")}}}}
+    size = {"episodes": 2, "iterations": 1, "batch": 300, "test_size": 100,
+            "select_episodes": 1}
+    tasks = [(env_id, "tiny", 0), (env_id, "tiny", 1)]
+    sequential = heldout.run_tasks(tasks, envs, size, jobs=1)
+    pooled = heldout.run_tasks(tasks, envs, size, jobs=2)
+    assert [r["seed"] for r in pooled] == [0, 1]
+    assert _without_timings(pooled) == _without_timings(sequential)
+    # The two seeds are different runs, so the comparison above could fail.
+    assert _without_timings(sequential[0]) != _without_timings(sequential[1])
+
+
+@pytest.mark.parametrize("jobs", ["0", "-1", "two"])
+def test_jobs_must_be_a_positive_integer(jobs, capsys):
+    with pytest.raises(SystemExit):
+        run.parse_args(["--suite", "heldout", "--jobs", jobs])
+    assert "--jobs" in capsys.readouterr().err

@@ -108,6 +108,47 @@ def run_member(env_id: str, member: dict, size: dict[str, Any], seed: int) -> di
     return out
 
 
+def _init_worker() -> None:
+    """One torch thread per worker process, so that ``--jobs`` workers share the cores."""
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def run_tasks(tasks: list[tuple[str, str, int]], envs: dict[str, Any],
+              size: dict[str, Any], jobs: int) -> list[dict[str, Any]]:
+    """:func:`run_member` of every ``(env_id, member name, seed)``, in ``tasks``' order.
+
+    With ``jobs > 1`` the runs go to a pool of that many fresh (spawned) processes. Each run
+    seeds everything it draws from its own seed, so the results are the same as a sequential
+    run's. The environments with the longest episodes are submitted first, so that the pool
+    does not end on one long run while the other workers idle.
+    """
+    def member(env_id: str, name: str) -> dict[str, Any]:
+        return {"name": name, "oracle": envs[env_id]["members"][name]["oracle"]}
+
+    if jobs <= 1:
+        return [run_member(env_id, member(env_id, name), size, seed)
+                for env_id, name, seed in tasks]
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    import gymnasium as gym
+
+    order = sorted(range(len(tasks)),
+                   key=lambda i: -(gym.spec(tasks[i][0]).max_episode_steps or 0))
+    results: list[dict[str, Any] | None] = [None] * len(tasks)
+    with ProcessPoolExecutor(max_workers=jobs, initializer=_init_worker,
+                             mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {}
+        for i in order:
+            env_id, name, seed = tasks[i]
+            futures[i] = pool.submit(run_member, env_id, member(env_id, name), size, seed)
+        for i, future in futures.items():
+            results[i] = future.result()
+    return results
+
+
 def run(ctx: Context) -> dict:
     """Distil and play every held-out member that solves its task; save tables and plot."""
     size = dict(QUICK if ctx.quick else FULL)
@@ -119,13 +160,17 @@ def run(ctx: Context) -> dict:
             envs[env_id] = {"members": {}, "left_out": [{"name": "all",
                                                            "reason": f"{exc}"}]}
             continue
-        runs = {}
-        for member in playing:
-            runs[member["name"]] = {
-                "zoo_return": member["zoo_return"],
-                "seeds": [run_member(env_id, member, size, seed) for seed in ctx.seeds]}
-        envs[env_id] = {"members": runs, "left_out": left_out,
-                        "reward_threshold": reward_threshold(env_id)}
+        envs[env_id] = {"members": {m["name"]: {"zoo_return": m["zoo_return"], "seeds": [],
+                                                "oracle": m["oracle"]} for m in playing},
+                        "left_out": left_out, "reward_threshold": reward_threshold(env_id)}
+    tasks = [(env_id, name, seed) for env_id, env in envs.items()
+             for name in env["members"] for seed in ctx.seeds]
+    for (env_id, name, _), result in zip(tasks, run_tasks(tasks, envs, size, ctx.jobs),
+                                         strict=True):
+        envs[env_id]["members"][name]["seeds"].append(result)
+    for env in envs.values():
+        for member in env["members"].values():
+            del member["oracle"]
     data = {"sizes": size, "envs": envs, "development_seeds": list(zoo.DEVELOPMENT_SEEDS),
             "zoo": {"seeds": list(zoo.SEEDS), "sizes": [list(s) for s in zoo.SIZES],
                     "eval_seed": zoo.EVAL_SEED, "episodes": zoo.N_EPISODES}}
