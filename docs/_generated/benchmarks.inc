@@ -241,7 +241,7 @@ Notes
 Gameplay on held-out oracles (the zoo)
 --------------------------------------
 
-Tables from ``benchmarks/results/heldout.md``, stamp from ``benchmarks/results/heldout.json``: sklearn-qbsp 0.1.0 at c0aa7f0c21; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T05:54:11+00:00; suite run time 3588.64 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/heldout.md``, stamp from ``benchmarks/results/heldout.json``: sklearn-qbsp 0.1.0 at 9627d7399b; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T08:55:02+00:00; suite run time 5474.14 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/heldout_aper.png
    :alt: heldout_aper.png
@@ -268,6 +268,13 @@ Held-out oracles
    "Acrobot-v1","64x2 s103","-82.12","-81.04 ± 0.65","-86.99 ± 1.72","64 ± 0","-84.96 ± 1.64","64 ± 0","8.3%, 10.8%, 0.6%"
    "Acrobot-v1","64x2 s104","-78.60","-80.77 ± 3.69","-90.31 ± 6.92","64 ± 0","-82.90 ± 2.55","64 ± 0","340.4%, 21.3%, 21.4%"
    "Acrobot-v1","256x2 s101","-74.17","-74.71 ± 1.20","-88.79 ± 2.48","64 ± 0","-84.78 ± 2.61","64 ± 0","6.7%, 16.9%, 2.0%"
+   "Acrobot-v1","256x2 s102","-77.19","-79.39 ± 1.26","-84.70 ± 5.38","64 ± 0","-81.81 ± 1.36","64 ± 0","5.7%, 0.0%, 11.4%"
+   "Acrobot-v1","256x2 s103","-77.47","-76.04 ± 0.81","-90.87 ± 11.14","64 ± 0","-80.90 ± 1.55","64 ± 0","1.5%, 15.2%, 4.0%"
+   "Acrobot-v1","256x2 s104","-76.45","-75.29 ± 2.23","-84.67 ± 5.37","64 ± 0","-81.40 ± 4.25","64 ± 0","15.4%, 31.3%, 10.4%"
+   "LunarLander-v3","64x2 s101","212.72","223.95 ± 3.76","68.90 ± 51.96","90 ± 0","-5.24 ± 49.13","90 ± 0","0.0%, 146.0%, 0.0%"
+   "LunarLander-v3","64x2 s102","240.99","193.38 ± 18.88","-76.28 ± 63.79","90 ± 0","-106.99 ± 64.06","90 ± 0","755.0%, 236.2%, 239.2%"
+   "LunarLander-v3","64x2 s103","239.66","256.53 ± 5.34","44.39 ± 100.66","90 ± 0","84.79 ± 33.93","90 ± 0","0.0%, 131.6%, 2783.7%"
+   "LunarLander-v3","64x2 s104","230.65","217.29 ± 8.05","-16.69 ± 102.56","90 ± 0","126.13 ± 14.98","90 ± 0","0.0%, 0.0%, 204.7%"
 
 
 Targets on held-out oracles
@@ -279,8 +286,8 @@ Targets on held-out oracles
    "environment","return target","runs meeting it","Q-BSP vs VIPER, mean over members and seeds","last iterate within 2% of the best"
    "CartPole-v1",">= 495 at <= 45 leaves","14 of 15","498.89 vs 497.45 (met)","13 of 15"
    "MountainCar-v0",">= oracle - 5","10 of 15","-103.90 vs -100.46 (not met)","8 of 15"
-   "Acrobot-v1","within 5% of the oracle","5 of 15","-86.54 vs -83.87 (not met)","4 of 15"
-   "LunarLander-v3",">= 200","no member played","",""
+   "Acrobot-v1","within 5% of the oracle","8 of 24","-86.62 vs -82.93 (not met)","6 of 24"
+   "LunarLander-v3",">= 200","0 of 12","5.08 vs 24.67 (not met)","5 of 12"
 
 
 Members left out
@@ -312,16 +319,9 @@ Members left out
    "Acrobot-v1","64x2 s105","","development member"
    "Acrobot-v1","64x2 s106","","development member"
    "Acrobot-v1","256x2 s100","","development member"
-   "Acrobot-v1","256x2 s102","","not trained yet (python -m benchmarks.zoo --envs Acrobot-v1)"
-   "Acrobot-v1","256x2 s103","","not trained yet (python -m benchmarks.zoo --envs Acrobot-v1)"
-   "Acrobot-v1","256x2 s104","","not trained yet (python -m benchmarks.zoo --envs Acrobot-v1)"
    "Acrobot-v1","256x2 s105","","development member"
    "Acrobot-v1","256x2 s106","","development member"
    "LunarLander-v3","64x2 s100","","development member"
-   "LunarLander-v3","64x2 s101","","not trained yet (python -m benchmarks.zoo --envs LunarLander-v3)"
-   "LunarLander-v3","64x2 s102","","not trained yet (python -m benchmarks.zoo --envs LunarLander-v3)"
-   "LunarLander-v3","64x2 s103","","not trained yet (python -m benchmarks.zoo --envs LunarLander-v3)"
-   "LunarLander-v3","64x2 s104","","not trained yet (python -m benchmarks.zoo --envs LunarLander-v3)"
    "LunarLander-v3","64x2 s105","","development member"
    "LunarLander-v3","64x2 s106","","development member"
    "LunarLander-v3","256x2 s100","","development member"
