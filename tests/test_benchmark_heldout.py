@@ -75,12 +75,12 @@ def test_a_pool_of_workers_gives_the_sequential_runs(tmp_path):
 
     env_id = "CartPole-v1"
     _save_member(tmp_path / "member.pt", env_id, 500.0)
-    envs = {env_id: {"members": {"tiny": {"oracle": load_oracle(tmp_path / "member.pt")}}}}
+    oracles = {(env_id, "tiny"): load_oracle(tmp_path / "member.pt")}
     size = {"episodes": 2, "iterations": 1, "batch": 300, "test_size": 100,
             "select_episodes": 1}
     tasks = [(env_id, "tiny", 0), (env_id, "tiny", 1)]
-    sequential = heldout.run_tasks(tasks, envs, size, jobs=1)
-    pooled = heldout.run_tasks(tasks, envs, size, jobs=2)
+    sequential = heldout.run_tasks(tasks, oracles, size, jobs=1)
+    pooled = heldout.run_tasks(tasks, oracles, size, jobs=2)
     assert [r["seed"] for r in pooled] == [0, 1]
     assert _without_timings(pooled) == _without_timings(sequential)
     # The two seeds are different runs, so the comparison above could fail.

@@ -115,9 +115,10 @@ def _init_worker() -> None:
     torch.set_num_threads(1)
 
 
-def run_tasks(tasks: list[tuple[str, str, int]], envs: dict[str, Any],
+def run_tasks(tasks: list[tuple[str, str, int]], oracles: dict[tuple[str, str], Any],
               size: dict[str, Any], jobs: int) -> list[dict[str, Any]]:
-    """:func:`run_member` of every ``(env_id, member name, seed)``, in ``tasks``' order.
+    """:func:`run_member` of every ``(env_id, member name, seed)``, in ``tasks``' order, the
+    member's oracle read from ``oracles[env_id, name]``.
 
     With ``jobs > 1`` the runs go to a pool of that many fresh (spawned) processes. Each run
     seeds everything it draws from its own seed, so the results are the same as a sequential
@@ -125,7 +126,7 @@ def run_tasks(tasks: list[tuple[str, str, int]], envs: dict[str, Any],
     does not end on one long run while the other workers idle.
     """
     def member(env_id: str, name: str) -> dict[str, Any]:
-        return {"name": name, "oracle": envs[env_id]["members"][name]["oracle"]}
+        return {"name": name, "oracle": oracles[env_id, name]}
 
     if jobs <= 1:
         return [run_member(env_id, member(env_id, name), size, seed)
@@ -153,6 +154,7 @@ def run(ctx: Context) -> dict:
     """Distil and play every held-out member that solves its task; save tables and plot."""
     size = dict(QUICK if ctx.quick else FULL)
     envs: dict[str, Any] = {}
+    oracles: dict[tuple[str, str], Any] = {}
     for env_id in ctx.pick_envs(size["envs"]):
         try:
             playing, left_out = members(env_id, size)
@@ -160,17 +162,14 @@ def run(ctx: Context) -> dict:
             envs[env_id] = {"members": {}, "left_out": [{"name": "all",
                                                            "reason": f"{exc}"}]}
             continue
-        envs[env_id] = {"members": {m["name"]: {"zoo_return": m["zoo_return"], "seeds": [],
-                                                "oracle": m["oracle"]} for m in playing},
+        envs[env_id] = {"members": {m["name"]: {"zoo_return": m["zoo_return"], "seeds": []}
+                                    for m in playing},
                         "left_out": left_out, "reward_threshold": reward_threshold(env_id)}
-    tasks = [(env_id, name, seed) for env_id, env in envs.items()
-             for name in env["members"] for seed in ctx.seeds]
-    for (env_id, name, _), result in zip(tasks, run_tasks(tasks, envs, size, ctx.jobs),
+        oracles.update({(env_id, m["name"]): m["oracle"] for m in playing})
+    tasks = [(env_id, name, seed) for env_id, name in oracles for seed in ctx.seeds]
+    for (env_id, name, _), result in zip(tasks, run_tasks(tasks, oracles, size, ctx.jobs),
                                          strict=True):
         envs[env_id]["members"][name]["seeds"].append(result)
-    for env in envs.values():
-        for member in env["members"].values():
-            del member["oracle"]
     data = {"sizes": size, "envs": envs, "development_seeds": list(zoo.DEVELOPMENT_SEEDS),
             "zoo": {"seeds": list(zoo.SEEDS), "sizes": [list(s) for s in zoo.SIZES],
                     "eval_seed": zoo.EVAL_SEED, "episodes": zoo.N_EPISODES}}
