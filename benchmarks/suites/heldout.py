@@ -138,16 +138,11 @@ def run_tasks(tasks: list[tuple[str, str, int]], oracles: dict[tuple[str, str], 
 
     order = sorted(range(len(tasks)),
                    key=lambda i: -(gym.spec(tasks[i][0]).max_episode_steps or 0))
-    results: list[dict[str, Any] | None] = [None] * len(tasks)
     with ProcessPoolExecutor(max_workers=jobs, initializer=_init_worker,
                              mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = {}
-        for i in order:
-            env_id, name, seed = tasks[i]
-            futures[i] = pool.submit(run_member, env_id, member(env_id, name), size, seed)
-        for i, future in futures.items():
-            results[i] = future.result()
-    return results
+        futures = {i: pool.submit(run_member, tasks[i][0], member(*tasks[i][:2]), size,
+                                  tasks[i][2]) for i in order}
+        return [futures[i].result() for i in range(len(tasks))]
 
 
 def run(ctx: Context) -> dict:
