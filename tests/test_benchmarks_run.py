@@ -313,6 +313,21 @@ def test_gameplay_iterate_table_measures_the_last_iterate_against_the_best():
     assert "| -110.00 | -121.00 | 10.0% |" in mountaincar
 
 
+@pytest.mark.parametrize("n_actions", [2, 3])
+def test_gameplay_sweep_varies_the_default_students_leaves_only(n_actions):
+    """A Q-BSP sweep point is distill's own default student with other tree sizes: the same
+    memory (every transition of the run), refresh and regrowth, not the stream defaults."""
+    from benchmarks.suites.gameplay import FULL, sweep_student
+    from sklearn_qbsp.rl.distillation import default_student
+
+    student = sweep_student(n_actions, 3, FULL, 8, 40).get_params()
+    default = default_student(n_actions, 3, FULL["iterations"] * FULL["batch"]).get_params()
+    assert (student.pop("value_leaves"), student.pop("advantage_leaves")) == (8, 40)
+    assert (default.pop("value_leaves"), default.pop("advantage_leaves")) != (8, 40)
+    assert student == default
+    assert student["reservoir_size"] == FULL["iterations"] * FULL["batch"]
+
+
 def test_single_env_rollout_labels_every_state_with_the_oracle():
     pytest.importorskip("gymnasium")
     from benchmarks.suites.gameplay import single_env_rollout

@@ -33,7 +33,7 @@ FULL = {"envs": (*ENVS, "LunarLander-v3"), "peer_envs": ENVS, "episodes": 100,
         "qbsp_sweep": {"CartPole-v1": ((4, 4), (8, 8)),
                        "MountainCar-v0": ((4, 4), (8, 8), (32, 32)),
                        "Acrobot-v1": ((4, 4), (8, 8)),
-                       "LunarLander-v3": ((8, 8), (40, 40))},
+                       "LunarLander-v3": ((8, 8), (40, 40), (100, 100))},
         "rollout_envs": ("CartPole-v1", "LunarLander-v3"), "rollout_steps": 20_000,
         "rollout_repeats": 3}
 QUICK = {"envs": ("CartPole-v1",), "peer_envs": ("CartPole-v1",), "episodes": 10,
@@ -86,7 +86,6 @@ def _record(rows: dict, name: str, result: dict[str, Any], leaves: int | None,
 
 def run(ctx: Context) -> dict:
     """Distil, train, play every model on every environment and seed; save tables and plot."""
-    from sklearn_qbsp.dueling import DuelingQBSPRegressor
     from sklearn_qbsp.rl import distill, load_oracle
 
     size = dict(QUICK if ctx.quick else FULL)
@@ -147,8 +146,7 @@ def run(ctx: Context) -> dict:
                             {"fit_seconds": model.fit_seconds})
                     model.close()
             if seed == ctx.seeds[0]:
-                sweeps.update(sweep(env_id, seed, size, data, n_actions,
-                                    DuelingQBSPRegressor, distill))
+                sweeps.update(sweep(env_id, seed, size, data, n_actions, distill))
         envs[env_id] = {"seeds": list(ctx.seeds), "models": rows, "sweeps": sweeps,
                         "unavailable": unavailable,
                         "summary": {n: {k: summary(r[k]) for k in ("mean", "mean_cap200",
@@ -168,11 +166,23 @@ def run(ctx: Context) -> dict:
     return data
 
 
+def sweep_student(n_actions: int, seed: int, size: dict[str, Any], value_leaves: int,
+                  advantage_leaves: int):
+    """The student of a Q-BSP sweep point: :func:`~sklearn_qbsp.rl.distillation.default_student`
+    as ``distill`` builds it for the suite's run (every transition kept, whole trees regrown on
+    every batch), with value and advantage trees of the given sizes, so that the sweep varies
+    the leaves and nothing else."""
+    from sklearn_qbsp.rl.distillation import default_student
+
+    student = default_student(n_actions, seed, size["iterations"] * size["batch"])
+    return student.set_params(value_leaves=value_leaves, advantage_leaves=advantage_leaves)
+
+
 def sweep(env_id: str, seed: int, size: dict[str, Any], data, n_actions: int,
-          dueling_cls, distill) -> dict[str, list]:
+          distill) -> dict[str, list]:
     """APER at a few leaf budgets (first seed only): CART on the fidelity transitions (on the
     peer environments, whose transitions ``data`` are), VIPER, and Q-BSP distilled with value
-    and advantage trees of other sizes."""
+    and advantage trees of other sizes (:func:`sweep_student`)."""
     from ..peers import CART
 
     out: dict[str, list] = {"CART": [], "VIPER": [], "Q-BSP": []}
@@ -189,7 +199,7 @@ def sweep(env_id: str, seed: int, size: dict[str, Any], data, n_actions: int,
                                  **play(env_id, TreePolicy(tree, n_actions), size, seed)})
             log(f"gameplay: {env_id} VIPER sweep {budget}: {out['VIPER'][-1]['mean']:.1f}")
     for value_leaves, advantage_leaves in size["qbsp_sweep"].get(env_id, ()):
-        est = dueling_cls(value_leaves, advantage_leaves, random_state=seed)
+        est = sweep_student(n_actions, seed, size, value_leaves, advantage_leaves)
         student, _ = distill(env_id, estimator=est, iterations=size["iterations"],
                              batch_size=size["batch"], test_size=size["test_size"],
                              eval_episodes=size["select_episodes"], seed=seed, progress=False)
@@ -402,7 +412,8 @@ def notes(size: dict[str, Any], envs: dict[str, Any], ctx: Context,
                      f"{', '.join(map(str, size['cart_sweep']))}; VIPER at "
                      f"{', '.join(map(str, size['viper_sweep']))} leaves on "
                      f"{', '.join(size['viper_sweep_envs'])}; Q-BSP distilled with other "
-                     "value+advantage tree sizes on " + ", ".join(size["qbsp_sweep"]) + ".")
+                     "value+advantage tree sizes on " + ", ".join(size["qbsp_sweep"]) + " (the "
+                     "default student's settings, other tree sizes).")
     else:
         lines.append("- **Quick run**: CartPole only, 2 short iterations, 10 episodes, one "
                      "seed; the figures only check that the suite works.")
