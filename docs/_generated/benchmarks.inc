@@ -134,7 +134,7 @@ Notes
 Gameplay
 --------
 
-Tables from ``benchmarks/results/gameplay.md``, stamp from ``benchmarks/results/gameplay.json``: sklearn-qbsp 0.1.0 at fd9d175c68 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T02:21:04+00:00; suite run time 3315.09 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/gameplay.md``, stamp from ``benchmarks/results/gameplay.json``: sklearn-qbsp 0.1.0 at d78b73f959; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T08:58:42+00:00; suite run time 4809.61 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/gameplay_leaves.png
    :alt: gameplay_leaves.png
@@ -188,8 +188,8 @@ Rollout throughput
    :header-rows: 1
 
    "environment","one env, one oracle call per state (/s)","RolloutStream, 16 envs (/s)","ratio","the environment alone, random actions, no oracle (/s)","alone / one env"
-   "CartPole-v1","3892 ± 206","19473 ± 854","5.01 ± 0.35","26620 ± 1690","6.86 ± 0.69"
-   "LunarLander-v3","2351 ± 505","5032 ± 1139","2.19 ± 0.56","6094 ± 605","2.65 ± 0.43"
+   "CartPole-v1","5315 ± 551","24123 ± 6081","4.52 ± 0.84","41407 ± 9251","7.93 ± 2.49"
+   "LunarLander-v3","4229 ± 465","12031 ± 595","2.86 ± 0.20","15430 ± 362","3.67 ± 0.34"
 
 
 
@@ -208,12 +208,12 @@ Leaf sweeps (first seed)
    "CartPole-v1","Q-BSP","8: 491.2, 16: 491.2","475","8"
    "MountainCar-v0","CART","6: -192.5, 15: -148.8, 30: -186.0, 63: -183.1, 126: -139.5, 255: -200.0, 1023: -134.1","-110","none of these"
    "MountainCar-v0","VIPER","8: -100.4, 30: -100.2, 30: -100.2, 30: -100.2","-110","8"
-   "MountainCar-v0","Q-BSP","16: -113.1, 32: -111.6, 128: -100.8","-110","128"
+   "MountainCar-v0","Q-BSP","16: -124.7, 32: -119.8, 128: -103.3","-110","128"
    "Acrobot-v1","CART","6: -500.0, 15: -500.0, 30: -500.0, 63: -500.0, 126: -500.0, 255: -465.3, 1023: -131.5","-100","none of these"
    "Acrobot-v1","VIPER","8: -81.9, 32: -80.8, 128: -79.7, 512: -76.3","-100","8"
-   "Acrobot-v1","Q-BSP","16: -90.5, 32: -85.2","-100","16"
+   "Acrobot-v1","Q-BSP","16: -84.8, 32: -77.1","-100","16"
    "LunarLander-v3","VIPER","8: -56.6, 32: 66.2, 128: 151.2, 512: 185.2","200","none of these"
-   "LunarLander-v3","Q-BSP","40: -28.8, 200: -97.9","200","none of these"
+   "LunarLander-v3","Q-BSP","40: 6.9, 200: 158.3, 500: 158.2","200","none of these"
 
 
 Thesis table 4.7 (quoted)
@@ -235,7 +235,7 @@ Notes
 - APER: mean return over 100 greedy episodes per seed (episode seeds 10,000,000 + 1,000 seed + k, used by no model to pick an iterate); mean ± sample std over the seeds' APERs. Per-episode standard deviations are in the JSON. Episode caps are gymnasium's (CartPole-v1: 500); CartPole is also played at the thesis' 200-step cap, the cap of its table 4.7.
 - Q-BSP (distill): ``distill(env_id, seed=seed)``: 8 DAgger iterations of 5,000 steps, the best iterate by return over 20 episodes of its own seeds. VIPER: 8 iterations of 5,000 steps (the first played by the oracle, the others by the previous tree), resampled with probability proportional to max_a Q - min_a Q, ``DecisionTreeClassifier(max_leaf_nodes=<Q-BSP's leaves>)``, best iterate by return over 20 episodes of its own seeds.
 - The other rows are the fidelity suite's models, on CartPole-v1, MountainCar-v0, Acrobot-v1 (trained on 30,000 oracle transitions, no DAgger) played greedily on their predicted Q-values. Leaves are summed over per-action models (AMF: over all trees of all forests).
-- Leaf sweeps (the plot and the sweep table, first seed): CART at total budgets 8, 16, 32, 64, 128, 256, 1024; VIPER at 8, 32, 128, 512 leaves on CartPole-v1, MountainCar-v0, Acrobot-v1, LunarLander-v3; Q-BSP distilled with other value+advantage tree sizes on CartPole-v1, MountainCar-v0, Acrobot-v1, LunarLander-v3.
+- Leaf sweeps (the plot and the sweep table, first seed): CART at total budgets 8, 16, 32, 64, 128, 256, 1024; VIPER at 8, 32, 128, 512 leaves on CartPole-v1, MountainCar-v0, Acrobot-v1, LunarLander-v3; Q-BSP distilled with other value+advantage tree sizes on CartPole-v1, MountainCar-v0, Acrobot-v1, LunarLander-v3 (the default student's settings, other tree sizes).
 
 
 Gameplay on held-out oracles (the zoo)
