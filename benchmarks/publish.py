@@ -48,7 +48,7 @@ HEADLINES = {
     "speed": ("Throughput and accuracy", "Ratios against a peer"),
     "stream": ("Targets of the online learner",),
     "scale": ("Targets and ratios of the scale suite",),
-    "regression": ("Held-out R^2",),
+    "regression": ("Held-out R^2", "Oblique step"),
     "verify": ("Verification time",),
 }
 #: Titles of the suites' sections in the README and the docs.

@@ -18,6 +18,12 @@ training fold's range, one pass of ``learn_one``), Weka's M5P (defaults) and the
 :math:`R^2` and RMSE, leaves, and fit time, as mean ± standard deviation over every fold of
 every seed; fit times are also given as ratios against CART with as many leaves and against
 the random forest, measured on the same fold.
+
+It also fits issue 14's oblique step (:func:`oblique_step`) with two leaves, where the one
+right cut gives :math:`R^2` of about 0.99: ``QBSPRegressor`` at its default (no move step),
+with ``n_moves=10`` (chosen on seeds 0, 1 and 2 of this problem; each seed ``s`` also runs
+a held-out seed ``s + 1000``) and CART. Figures per seed: held-out :math:`R^2`, the angle
+between the root cut's normal and the true one, and the fit time.
 """
 
 from __future__ import annotations
@@ -76,6 +82,95 @@ def oblique(n_samples: int, random_state: int) -> tuple[np.ndarray, np.ndarray]:
     y = (1.5 * (X[:, 0] + X[:, 1] > 0) + (X[:, 2] - X[:, 3] > 0.5)
          + np.sin(X[:, 0] - X[:, 2]) + 0.2 * rng.standard_normal(n_samples))
     return X, y
+
+
+#: True normal of :func:`oblique_step`'s boundary ``x0 + 0.8 x2 = 0.15``, unit length.
+STEP_NORMAL = np.array([1.0, 0.0, 0.8, 0.0]) / np.hypot(1.0, 0.8)
+#: Rows of the oblique step: the first half trains, the second half tests.
+STEP_ROWS = 12_000
+#: Offset of the held-out seed run beside each seed of the oblique step.
+STEP_HELDOUT_OFFSET = 1000
+#: Oblique-step model name -> table label, in table order.
+STEP_MODELS = {
+    "qbsp": "QBSPRegressor (2 leaves, default: no move step)",
+    "qbsp_moves": "QBSPRegressor (2 leaves, n_moves=10)",
+    "cart": "CART (2 leaves)",
+}
+
+
+def oblique_step(n_samples: int, random_state: int) -> tuple[np.ndarray, np.ndarray]:
+    """Issue 14's oblique step: ``y = 1[x0 + 0.8 x2 > 0.15] + N(0, 0.05^2)`` on ``[-1, 1]^4``."""
+    rng = np.random.default_rng(random_state)
+    X = rng.uniform(-1.0, 1.0, (n_samples, 4))
+    y = (X[:, 0] + 0.8 * X[:, 2] > 0.15).astype(float) + rng.normal(0.0, 0.05, n_samples)
+    return X, y
+
+
+def _root_normal(model: Any) -> np.ndarray:
+    """Unit normal of a fitted two-leaf model's root cut over the four features."""
+    from sklearn.tree import DecisionTreeRegressor
+
+    from sklearn_qbsp.export import oblique_rule
+
+    normal = np.zeros(4)
+    if isinstance(model, DecisionTreeRegressor):
+        normal[model.tree_.feature[0]] = 1.0
+        return normal
+    names = [str(k) for k in range(4)]
+    terms, _ = oblique_rule(model, model.trees_[0], 0, names)
+    for coef, name in terms:
+        normal[int(name)] += coef
+    return normal / np.linalg.norm(normal)
+
+
+def bench_step(seed: int) -> dict[str, dict[str, Any]]:
+    """Fit every model of :data:`STEP_MODELS` on one draw of the oblique step.
+
+    Returns
+    -------
+    result : dict
+        Per model: ``r2``, ``angle_deg`` (root cut normal against :data:`STEP_NORMAL`, either
+        sign), ``fit_s``.
+    """
+    from sklearn.tree import DecisionTreeRegressor
+
+    from sklearn_qbsp import QBSPRegressor
+
+    X, y = oblique_step(STEP_ROWS, seed)
+    half = STEP_ROWS // 2
+    models = {"qbsp": QBSPRegressor(max_leaf_nodes=2, random_state=seed),
+              "qbsp_moves": QBSPRegressor(max_leaf_nodes=2, n_moves=10, random_state=seed),
+              "cart": DecisionTreeRegressor(max_leaf_nodes=2, random_state=seed)}
+    out = {}
+    for name, model in models.items():
+        start = time.perf_counter()
+        model.fit(X[:half], y[:half])
+        fit_s = time.perf_counter() - start
+        cosine = min(abs(float(_root_normal(model) @ STEP_NORMAL)), 1.0)
+        out[name] = {"r2": float(model.score(X[half:], y[half:])),
+                     "angle_deg": float(np.degrees(np.arccos(cosine))), "fit_s": fit_s}
+    return out
+
+
+def step_table(steps: list[dict[str, Any]]) -> str:
+    """The oblique-step table: R^2 and cut angle per seed and model, and the 0.98 target."""
+    rows = []
+    for name, label in STEP_MODELS.items():
+        for role in ("development", "held out"):
+            runs = [s for s in steps if s["role"] == role]
+            r2 = [s["models"][name]["r2"] for s in runs]
+            rows.append([label, role,
+                         ", ".join(f"{s['seed']}: {s['models'][name]['r2']:.4f}" for s in runs),
+                         ", ".join(f"{s['models'][name]['angle_deg']:.1f}" for s in runs),
+                         "yes" if r2 and min(r2) >= 0.98 else "no",
+                         mean_std([s["models"][name]["fit_s"] for s in runs], ".3f")])
+    return markdown_table(["Model", "Seeds", "Held-out R^2 per seed", "Root cut angle (deg)",
+                           "R^2 >= 0.98 on every seed", "Fit time (s)"], rows) + (
+        f"\n`y = 1[x0 + 0.8 x2 > 0.15] + N(0, 0.05^2)` on `[-1, 1]^4`, {STEP_ROWS // 2:,} "
+        f"rows to fit and {STEP_ROWS // 2:,} to test per seed, `max_leaf_nodes=2`. "
+        "Development seeds are those `n_moves=10` was chosen on; each held-out seed is a "
+        f"development seed + {STEP_HELDOUT_OFFSET}. The angle is between the root cut's "
+        "normal and the true normal (0.781, 0, 0.625, 0).\n")
 
 
 #: Dataset name -> (description, loader(n_samples, seed) -> (X, y)).
@@ -152,9 +247,12 @@ def make_model(name: str, seed: int, leaves: dict[str, int]) -> Any:
 
 def warm_up() -> None:
     """Compile (or load) the Q-BSP kernels before anything is timed."""
+    from sklearn_qbsp import QBSPRegressor
+
     X, y = oblique(300, 12345)
     for name in ("qbsp", "qbsp_forest"):
         make_model(name, 0, {}).fit(X, y).predict(X)
+    QBSPRegressor(max_leaf_nodes=2, n_moves=1, random_state=0).fit(X, y)  # the move kernels
 
 
 def bench_fold(X_train: np.ndarray, y_train: np.ndarray, X_test: np.ndarray,
@@ -255,6 +353,7 @@ def tables(data: dict[str, Any]) -> dict[str, str]:
         "Fit time (s)": grid("fit_s", ".3f"),
         "Fit time against a peer on the same fold (model / peer; above 1: model slower)":
             markdown_table(["Model", "Peer", *names], ratio_rows),
+        "Oblique step at 2 leaves (issue 14)": step_table(data["oblique_step"]),
     }
 
 
@@ -302,7 +401,12 @@ def run(ctx: Context) -> None:
                               "n_features": X.shape[1],
                               "models": bench_fold(X[train], y[train], X[test], y[test],
                                                    seed)})
+    steps = []
+    for seed in ctx.seeds:
+        for role, step_seed in (("development", seed), ("held out", seed + STEP_HELDOUT_OFFSET)):
+            log(f"regression: oblique step, seed {step_seed} ({role})")
+            steps.append({"seed": step_seed, "role": role, "models": bench_step(step_seed)})
     data = {"sizes": asdict(sizes), "seeds": list(ctx.seeds),
             "datasets": {k: v[0] for k, v in DATASETS.items()}, "models": MODELS,
-            "folds": folds, "summary": summarise(folds)}
+            "folds": folds, "summary": summarise(folds), "oblique_step": steps}
     ctx.save("regression", data, tables(data), {"r2": r2_figure(data)})
