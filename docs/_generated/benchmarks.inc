@@ -623,7 +623,7 @@ Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes
 General regression
 ------------------
 
-Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at 231eb21339 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T03:31:47+00:00; suite run time 314.83 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at 17dd8436cb + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T09:25:42+00:00; suite run time 300.79 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/regression_r2.png
    :alt: regression_r2.png
@@ -707,20 +707,20 @@ Fit time (s)
    :header-rows: 1
 
    "Model","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (8 leaves)","0.095 ± 0.023","0.285 ± 0.027","0.088 ± 0.014","0.088 ± 0.015","0.193 ± 0.030","0.105 ± 0.023"
-   "QBSPRegressor (default, 32 leaves)","0.177 ± 0.032","0.445 ± 0.048","0.164 ± 0.028","0.162 ± 0.030","0.358 ± 0.043","0.189 ± 0.028"
-   "QBSPRegressor (64 leaves)","0.259 ± 0.026","0.554 ± 0.050","0.234 ± 0.019","0.226 ± 0.036","0.501 ± 0.056","0.290 ± 0.048"
-   "QBSPRegressor (linear leaves, 32 leaves)","0.824 ± 0.139","1.206 ± 0.309","0.365 ± 0.046","0.405 ± 0.073","1.864 ± 0.280","0.615 ± 0.124"
-   "QBSPForestRegressor (default, 10 trees)","1.727 ± 0.136","4.200 ± 0.301","1.580 ± 0.224","1.571 ± 0.223","3.745 ± 0.492","2.066 ± 0.328"
-   "CART (leaves of QBSP 8)","0.003 ± 0.002","0.005 ± 0.001","0.003 ± 0.001","0.003 ± 0.000","0.005 ± 0.001","0.003 ± 0.001"
-   "CART (leaves of QBSP 32)","0.003 ± 0.002","0.006 ± 0.001","0.004 ± 0.002","0.003 ± 0.001","0.006 ± 0.001","0.005 ± 0.001"
-   "CART (leaves of QBSP 64)","0.004 ± 0.002","0.007 ± 0.002","0.003 ± 0.001","0.004 ± 0.001","0.007 ± 0.001","0.005 ± 0.002"
-   "CART (unrestricted)","0.004 ± 0.002","0.010 ± 0.002","0.005 ± 0.001","0.005 ± 0.001","0.010 ± 0.002","0.007 ± 0.002"
-   "RandomForest (100 trees)","0.296 ± 0.067","0.653 ± 0.131","0.390 ± 0.115","0.415 ± 0.080","0.696 ± 0.141","0.508 ± 0.116"
-   "ExtraTrees (100 trees)","0.189 ± 0.058","0.372 ± 0.075","0.246 ± 0.062","0.230 ± 0.039","0.371 ± 0.074","0.291 ± 0.058"
-   "River AMF (10 trees, one pass)","0.024 ± 0.028","0.055 ± 0.015","0.038 ± 0.023","0.037 ± 0.011","0.060 ± 0.018","0.049 ± 0.014"
-   "Weka M5P (defaults)","0.006 ± 0.004","0.014 ± 0.004","0.007 ± 0.002","0.008 ± 0.002","0.017 ± 0.007","0.010 ± 0.005"
-   "QBSPRegressor (linear leaves, M5P's leaves)","0.104 ± 0.021","0.531 ± 0.061","0.172 ± 0.021","0.255 ± 0.070","0.195 ± 0.038","0.572 ± 0.167"
+   "QBSPRegressor (8 leaves)","0.081 ± 0.006","0.203 ± 0.054","0.071 ± 0.010","0.073 ± 0.010","0.130 ± 0.030","0.080 ± 0.012"
+   "QBSPRegressor (default, 32 leaves)","0.129 ± 0.019","0.278 ± 0.044","0.116 ± 0.020","0.115 ± 0.020","0.233 ± 0.055","0.135 ± 0.028"
+   "QBSPRegressor (64 leaves)","0.182 ± 0.037","0.319 ± 0.041","0.170 ± 0.031","0.171 ± 0.029","0.282 ± 0.039","0.186 ± 0.041"
+   "QBSPRegressor (linear leaves, 32 leaves)","4.544 ± 12.245","0.686 ± 0.102","0.293 ± 0.063","0.279 ± 0.053","0.949 ± 0.066","0.351 ± 0.031"
+   "QBSPForestRegressor (default, 10 trees)","1.366 ± 0.076","2.709 ± 0.308","1.283 ± 0.069","1.203 ± 0.043","2.048 ± 0.186","1.403 ± 0.088"
+   "CART (leaves of QBSP 8)","0.001 ± 0.000","0.004 ± 0.001","0.002 ± 0.001","0.002 ± 0.000","0.004 ± 0.000","0.003 ± 0.001"
+   "CART (leaves of QBSP 32)","0.002 ± 0.000","0.005 ± 0.001","0.002 ± 0.000","0.002 ± 0.000","0.005 ± 0.001","0.003 ± 0.000"
+   "CART (leaves of QBSP 64)","0.002 ± 0.000","0.006 ± 0.001","0.003 ± 0.001","0.004 ± 0.002","0.006 ± 0.002","0.004 ± 0.002"
+   "CART (unrestricted)","0.003 ± 0.002","0.007 ± 0.000","0.004 ± 0.001","0.004 ± 0.002","0.007 ± 0.001","0.005 ± 0.001"
+   "RandomForest (100 trees)","0.177 ± 0.008","0.472 ± 0.045","0.270 ± 0.024","0.283 ± 0.007","0.452 ± 0.012","0.336 ± 0.009"
+   "ExtraTrees (100 trees)","0.107 ± 0.002","0.260 ± 0.012","0.165 ± 0.013","0.159 ± 0.002","0.246 ± 0.004","0.191 ± 0.006"
+   "River AMF (10 trees, one pass)","0.023 ± 0.041","0.036 ± 0.003","0.024 ± 0.002","0.025 ± 0.002","0.039 ± 0.003","0.030 ± 0.001"
+   "Weka M5P (defaults)","0.757 ± 0.446","1.100 ± 0.227","1.085 ± 0.267","0.996 ± 0.067","1.033 ± 0.066","0.962 ± 0.084"
+   "QBSPRegressor (linear leaves, M5P's leaves)","0.087 ± 0.006","0.345 ± 0.093","0.145 ± 0.023","0.192 ± 0.032","0.128 ± 0.030","0.360 ± 0.056"
 
 
 Fit time against a peer on the same fold (model / peer; above 1: model slower)
@@ -730,11 +730,29 @@ Fit time against a peer on the same fold (model / peer; above 1: model slower)
    :header-rows: 1
 
    "Model","Peer","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","68.8 ± 36.6","72.4 ± 17.8","50.6 ± 17.4","50.5 ± 6.9","57.2 ± 8.5","42.3 ± 6.5"
-   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.6 ± 0.2","0.7 ± 0.2","0.5 ± 0.1","0.4 ± 0.1","0.5 ± 0.1","0.4 ± 0.0"
-   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","42.0 ± 22.4","55.9 ± 11.6","31.4 ± 7.8","31.3 ± 4.7","41.0 ± 7.2","31.5 ± 5.7"
-   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","83.1 ± 41.8","80.8 ± 22.5","73.4 ± 17.9","65.1 ± 9.7","73.5 ± 14.2","61.7 ± 15.7"
-   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","6.1 ± 1.3","6.7 ± 1.5","4.2 ± 0.9","3.9 ± 0.7","5.5 ± 0.8","4.2 ± 0.8"
+   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","84.0 ± 14.2","55.1 ± 12.8","52.4 ± 9.2","49.4 ± 9.6","48.6 ± 14.2","44.1 ± 9.3"
+   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.7 ± 0.1","0.6 ± 0.1","0.4 ± 0.1","0.4 ± 0.1","0.5 ± 0.1","0.4 ± 0.1"
+   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","57.3 ± 4.8","51.5 ± 14.3","33.3 ± 9.2","36.7 ± 5.2","36.0 ± 7.4","29.7 ± 7.2"
+   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","105.0 ± 24.6","58.8 ± 11.4","64.9 ± 19.5","56.4 ± 20.5","51.6 ± 14.2","47.1 ± 15.5"
+   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","7.7 ± 0.4","5.7 ± 0.3","4.8 ± 0.3","4.2 ± 0.1","4.5 ± 0.4","4.2 ± 0.3"
+
+
+Oblique step at 2 leaves (issue 14)
+~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
+
+.. csv-table:: Oblique step at 2 leaves (issue 14)
+   :header-rows: 1
+
+   "Model","Seeds","Held-out R^2 per seed","Root cut angle (deg)","R^2 >= 0.98 on every seed","Fit time (s)"
+   "QBSPRegressor (2 leaves, default: no move step)","development","0: 0.8925, 1: 0.9028, 2: 0.8007","3.2, 3.2, 7.4","no","0.130 ± 0.028"
+   "QBSPRegressor (2 leaves, default: no move step)","held out","1000: 0.7936, 1001: 0.9572, 1002: 0.8506","7.3, 1.1, 4.8","no","0.126 ± 0.036"
+   "QBSPRegressor (2 leaves, n_moves=10)","development","0: 0.9900, 1: 0.9883, 2: 0.9845","0.0, 0.1, 0.1","yes","0.201 ± 0.008"
+   "QBSPRegressor (2 leaves, n_moves=10)","held out","1000: 0.9780, 1001: 0.9867, 1002: 0.9860","0.3, 0.0, 0.1","no","0.185 ± 0.023"
+   "CART (2 leaves)","development","0: 0.3261, 1: 0.3593, 2: 0.3652","38.7, 38.7, 38.7","no","0.005 ± 0.000"
+   "CART (2 leaves)","held out","1000: 0.3493, 1001: 0.3382, 1002: 0.3326","38.7, 38.7, 38.7","no","0.005 ± 0.000"
+
+
+``y = 1[x0 + 0.8 x2 > 0.15] + N(0, 0.05^2)`` on ``[-1, 1]^4``, 6,000 rows to fit and 6,000 to test per seed, ``max_leaf_nodes=2``. Development seeds are those ``n_moves=10`` was chosen on; each held-out seed is a development seed + 1000. The angle is between the root cut's normal and the true normal (0.781, 0, 0.625, 0).
 
 
 Formal verification
