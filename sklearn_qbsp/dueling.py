@@ -136,7 +136,9 @@ class DuelingQBSPRegressor(RegressorMixin, BaseEstimator):
     n_particles, n_stages, min_samples_split, n_candidates, n_bins, n_sweeps, n_moves, \
 prior_k, selection, reservoir_size, refresh_every, regrow_stages, max_pairs, n_threads, \
 leaf_model
-        Passed to both :class:`QBSPRegressor` instances.
+        Passed to both :class:`QBSPRegressor` instances. ``n_candidates`` defaults to 8
+        here, not to the regressor's 32: :func:`~sklearn_qbsp.rl.distill`'s student and every
+        gameplay, fidelity and verification figure were measured with 8.
 
     Attributes
     ----------

@@ -79,6 +79,8 @@ class QBSPForestRegressor(RegressorMixin, BaseEstimator):
 rank_weight, n_candidates, n_bins, n_sweeps, n_moves, prior_k, selection, reservoir_size, \
 refresh_every, regrow_stages, max_pairs, leaf_model
         Passed to every :class:`QBSPRegressor` (each tree draws its own pairs).
+        ``n_candidates`` defaults to 8 here, not to the regressor's 32: the forest's defaults
+        were measured with 8, and 32 has not been measured on a forest.
 
     Attributes
     ----------

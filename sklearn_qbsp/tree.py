@@ -102,9 +102,12 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         Weight ``alpha`` of the ranking term: a tree's target is multiplied by
         ``exp(-alpha * sum_i w_i * [argmax disagrees with the target's argmax on sample i])``.
         Only used with two or more outputs; 0 turns it off.
-    n_candidates : int, default=8
+    n_candidates : int, default=32
         Directions drawn from the process per proposed cut (a multiple-try proposal; 1 is the
-        plain prior proposal).
+        plain prior proposal). 32 was chosen on development seeds 10 and 11 of the regression
+        suite's six data sets (the suite reports seeds 0, 1 and 2): at 32 leaves it gave a
+        higher held-out R^2 than 8 on every data set but diabetes, for about 1.5 to 2 times
+        the fit time. :class:`DuelingQBSPRegressor` and :class:`QBSPForestRegressor` keep 8.
     n_bins : int, default=32
         Bins of the offset approximation inside the proposal.
     n_sweeps : int, default=1
@@ -241,7 +244,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     }
 
     def __init__(self, *, n_particles=20, n_stages=8, budget=None, budget_scale=1.0,
-                 max_leaf_nodes=32, min_samples_split=2, rank_weight=1.0, n_candidates=8,
+                 max_leaf_nodes=32, min_samples_split=2, rank_weight=1.0, n_candidates=32,
                  n_bins=32, n_sweeps=1, n_moves=0, prior_k=2.0, selection="map",
                  reservoir_size=128, refresh_every="auto", regrow_stages=2, max_pairs="auto",
                  n_threads=None, leaf_model="constant", random_state=None):

@@ -158,3 +158,17 @@ def test_compression_recovers_the_greedy_action_under_heavy_tailed_gaps():
     # Light tails: measured +0.001 to +0.031 on seeds 0-19 (0.013 on 0-4), never negative;
     # the compression must not cost agreement there.
     assert _agreements(False, "auto").mean() >= _agreements(False, None).mean() - 0.01
+
+
+def test_inner_trees_take_the_duelling_defaults_not_the_regressors():
+    # distill's student is a DuelingQBSPRegressor; its trees must draw the candidates its own
+    # parameters say (default 8), whatever QBSPRegressor's own default is.
+    from sklearn_qbsp import QBSPRegressor
+
+    X, Q = _heavy(300, 0, heavy=False)
+    model = DuelingQBSPRegressor(4, 4, random_state=0, **FAST).fit(X, Q)
+    own = DuelingQBSPRegressor().get_params()["n_candidates"]
+    assert own != QBSPRegressor().get_params()["n_candidates"]
+    assert model.value_.n_candidates == model.advantage_.n_candidates == own
+    wider = DuelingQBSPRegressor(4, 4, n_candidates=3, random_state=0, **FAST).fit(X, Q)
+    assert wider.value_.n_candidates == wider.advantage_.n_candidates == 3
