@@ -3,7 +3,7 @@
 Fidelity to the oracle
 ----------------------
 
-Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at fd9d175c68 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T02:30:17+00:00; suite run time 1041.03 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at fd9d175c68 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T02:30:17+00:00; suite run time 1041.03 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 Fidelity on CartPole-v1
 ~~~~~~~~~~~~~~~~~~~~~~~
@@ -134,7 +134,7 @@ Notes
 Gameplay
 --------
 
-Tables from ``benchmarks/results/gameplay.md``, stamp from ``benchmarks/results/gameplay.json``: sklearn-qbsp 0.1.0 at d78b73f959; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T08:58:42+00:00; suite run time 4809.61 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/gameplay.md``, stamp from ``benchmarks/results/gameplay.json``: sklearn-qbsp 0.1.0 at d78b73f959; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T08:58:42+00:00; suite run time 4809.61 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/gameplay_leaves.png
    :alt: gameplay_leaves.png
@@ -241,7 +241,7 @@ Notes
 Gameplay on held-out oracles (the zoo)
 --------------------------------------
 
-Tables from ``benchmarks/results/heldout.md``, stamp from ``benchmarks/results/heldout.json``: sklearn-qbsp 0.1.0 at 9627d7399b; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T08:55:02+00:00; suite run time 5474.14 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/heldout.md``, stamp from ``benchmarks/results/heldout.json``: sklearn-qbsp 0.1.0 at 9627d7399b; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T08:55:02+00:00; suite run time 5474.14 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/heldout_aper.png
    :alt: heldout_aper.png
@@ -344,7 +344,7 @@ Notes
 Speed
 -----
 
-Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at 231eb21339 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T03:37:00+00:00; suite run time 874.7 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at 9d8eeb438a + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T10:15:41+00:00; suite run time 620.77 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/speed_throughput.png
    :alt: speed_throughput.png
@@ -356,15 +356,15 @@ Throughput and accuracy, every model on the same stream
    :header-rows: 1
 
    "Model","Fit 50,000x4 (s)","partial_fit / learn_one (samples/s)","Predict (rows/s)","R^2 after fit","R^2 after stream","Leaves"
-   "QBSPRegressor","4.090 ± 0.680","26,358 ± 5,975","30,876,701 ± 6,837,917","0.7059 ± 0.0402","0.6472 ± 0.0438","32 ± 0"
-   "QBSPRegressor n_threads=1","5.647 ± 1.475","22,078 ± 9,295","32,919,348 ± 3,933,255","0.7059 ± 0.0402","0.6472 ± 0.0438","32 ± 0"
-   "QBSPForestRegressor (4 trees)","18.151 ± 1.944","6,442 ± 972","4,187,196 ± 994,560","0.8191 ± 0.0090","0.7759 ± 0.0180","128 ± 0"
-   "CART (unrestricted)","0.520 ± 0.050","","1,956,587 ± 539,856","0.8734 ± 0.0062","","50,000 ± 0"
-   "CART (Q-BSP's leaves)","0.218 ± 0.022","","14,716,955 ± 3,110,290","0.4841 ± 0.0085","","32 ± 0"
-   "RandomForest (10 trees, n_jobs=1)","2.852 ± 0.421","","295,580 ± 60,548","0.9431 ± 0.0023","","316,059 ± 455"
-   "River HoeffdingTree (model leaves)","","10,071 ± 1,793","92,315 ± 48,248","","0.5481 ± 0.0354","132 ± 8"
-   "River AMF (10 trees)","","10,232 ± 1,554","17,659 ± 427","","0.8953 ± 0.0043","500,000 ± 0"
-   "Weka M5P (defaults)","91.477 ± 11.093","","24,043 ± 8,411","0.9335 ± 0.0013","","737 ± 13"
+   "QBSPRegressor","5.026 ± 0.267","23,577 ± 4,641","32,701,029 ± 2,341,700","0.7763 ± 0.0061","0.7574 ± 0.0111","32 ± 0"
+   "QBSPRegressor n_threads=1","9.696 ± 0.377","15,051 ± 2,380","36,171,837 ± 3,171,898","0.7763 ± 0.0061","0.7574 ± 0.0111","32 ± 0"
+   "QBSPForestRegressor (4 trees)","8.655 ± 0.597","10,708 ± 680","6,646,238 ± 1,835,338","0.8191 ± 0.0090","0.7759 ± 0.0180","128 ± 0"
+   "CART (unrestricted)","0.321 ± 0.010","","3,677,467 ± 33,887","0.8734 ± 0.0062","","50,000 ± 0"
+   "CART (Q-BSP's leaves)","0.155 ± 0.007","","23,380,052 ± 864,921","0.4841 ± 0.0085","","32 ± 0"
+   "RandomForest (10 trees, n_jobs=1)","1.957 ± 0.024","","436,945 ± 21,652","0.9431 ± 0.0023","","316,059 ± 455"
+   "River HoeffdingTree (model leaves)","","15,844 ± 836","139,798 ± 4,074","","0.5481 ± 0.0354","132 ± 8"
+   "River AMF (10 trees)","","15,465 ± 726","28,795 ± 1,321","","0.8953 ± 0.0043","500,000 ± 0"
+   "Weka M5P (defaults)","59.185 ± 4.508","","35,810 ± 6,155","0.9335 ± 0.0013","","737 ± 13"
 
 
 Mean ± standard deviation over 3 seed(s). Predict: 1,000,000 rows for the numpy models, ``predict_one`` on the 10,000 held-out rows for River, and those rows piped to a JVM for M5P (whose fit time is the model building inside the JVM, JVM start-up excluded). River's learn_one figures exclude the conversion of numpy rows to dicts (timed apart in the JSON). R^2 on 10,000 noiseless held-out rows over the whole drift; the best achievable (E[y \| x]) is 0.9668.
@@ -377,20 +377,20 @@ Ratios against a peer measured in the same run
    :header-rows: 1
 
    "Model","Peer (same run)","Figure","Model / peer"
-   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","1.43 ± 0.05"
-   "QBSPRegressor n_threads=1","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","1.96 ± 0.27"
-   "QBSPRegressor","CART (Q-BSP's leaves)","fit time; above 1: Q-BSP slower","18.63 ± 1.28"
-   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","6.40 ± 0.41"
-   "QBSPRegressor","Weka M5P (defaults)","fit time; above 1: Q-BSP slower","0.05 ± 0.01"
-   "QBSPRegressor","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","2.61 ± 0.28"
-   "QBSPRegressor","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","2.58 ± 0.43"
-   "QBSPRegressor n_threads=1","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","2.16 ± 0.62"
-   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","0.63 ± 0.07"
-   "QBSPRegressor","CART (Q-BSP's leaves)","predict rows/s; above 1: Q-BSP faster","2.14 ± 0.61"
-   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","predict rows/s; above 1: Q-BSP faster","14.23 ± 2.43"
-   "QBSPRegressor","CART (Q-BSP's leaves)","held-out R^2 after fit; above 1: Q-BSP better","1.46 ± 0.08"
-   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","held-out R^2 after fit; above 1: Q-BSP better","0.75 ± 0.04"
-   "QBSPRegressor","River HoeffdingTree (model leaves)","held-out R^2 after the stream; above 1: Q-BSP better","1.18 ± 0.06"
+   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","2.57 ± 0.12"
+   "QBSPRegressor n_threads=1","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","4.96 ± 0.24"
+   "QBSPRegressor","CART (Q-BSP's leaves)","fit time; above 1: Q-BSP slower","32.40 ± 2.78"
+   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","4.42 ± 0.32"
+   "QBSPRegressor","Weka M5P (defaults)","fit time; above 1: Q-BSP slower","0.09 ± 0.01"
+   "QBSPRegressor","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","1.48 ± 0.21"
+   "QBSPRegressor","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","1.52 ± 0.24"
+   "QBSPRegressor n_threads=1","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","0.95 ± 0.10"
+   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","0.69 ± 0.06"
+   "QBSPRegressor","CART (Q-BSP's leaves)","predict rows/s; above 1: Q-BSP faster","1.40 ± 0.06"
+   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","predict rows/s; above 1: Q-BSP faster","15.24 ± 4.28"
+   "QBSPRegressor","CART (Q-BSP's leaves)","held-out R^2 after fit; above 1: Q-BSP better","1.60 ± 0.03"
+   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","held-out R^2 after fit; above 1: Q-BSP better","0.82 ± 0.01"
+   "QBSPRegressor","River HoeffdingTree (model leaves)","held-out R^2 after the stream; above 1: Q-BSP better","1.39 ± 0.07"
    "QBSPForestRegressor (4 trees)","River AMF (10 trees)","held-out R^2 after the stream; above 1: Q-BSP better","0.87 ± 0.02"
 
 
@@ -401,18 +401,18 @@ Peak memory (fresh interpreter per run, first seed)
    :header-rows: 1
 
    "Model","Run","Samples","Peak RSS growth (MiB)","Pickle (bytes)","Note"
-   "QBSPRegressor","stream","50,000","15.5","449,941",""
-   "QBSPRegressor","fit","50,000","68.3","253,628",""
-   "QBSPForestRegressor (4 trees)","stream","50,000","16.3","1,891,777",""
-   "QBSPForestRegressor (4 trees)","fit","50,000","70.0","1,011,377",""
+   "QBSPRegressor","stream","50,000","15.7","483,852",""
+   "QBSPRegressor","fit","50,000","56.0","252,813",""
+   "QBSPForestRegressor (4 trees)","stream","50,000","17.0","1,891,777",""
+   "QBSPForestRegressor (4 trees)","fit","50,000","67.3","1,011,377",""
    "CART (unrestricted)","fit","50,000","9.2","7,201,007",""
-   "RandomForest (10 trees, n_jobs=1)","fit","50,000","44.3","45,525,489",""
-   "River HoeffdingTree (model leaves)","stream","50,000","6.8","983,345",""
-   "River AMF (10 trees)","stream","50,000","189.5","136,044,123",""
-   "QBSPRegressor","stream (long)","1,000,000","18.4","462,206",""
-   "River HoeffdingTree (model leaves)","stream (long)","1,000,000","122.2","12,247,156",""
-   "QBSPRegressor","long / short (1,000,000 / 50,000)","","1.19","1.03","ratio"
-   "River HoeffdingTree (model leaves)","long / short (1,000,000 / 50,000)","","18.09","12.45","ratio"
+   "RandomForest (10 trees, n_jobs=1)","fit","50,000","44.2","45,525,489",""
+   "River HoeffdingTree (model leaves)","stream","50,000","6.9","983,345",""
+   "River AMF (10 trees)","stream","50,000","190.3","136,044,123",""
+   "QBSPRegressor","stream (long)","1,000,000","16.3","442,427",""
+   "River HoeffdingTree (model leaves)","stream (long)","1,000,000","122.0","12,247,156",""
+   "QBSPRegressor","long / short (1,000,000 / 50,000)","","1.04","0.91","ratio"
+   "River HoeffdingTree (model leaves)","long / short (1,000,000 / 50,000)","","17.73","12.45","ratio"
 
 
 First-call latency
@@ -422,15 +422,15 @@ First-call latency
    :header-rows: 1
 
    "Figure (fresh interpreter)","QBSPRegressor","CART","qbsp / CART"
-   "Import, median of 3 warm runs (s)","4.139","2.345","1.8"
-   "First fit+predict, cold numba cache (s)","98.299","0.025","3886.9"
-   "First fit+predict, warm cache, median of 3 (s)","0.804","0.016","49.8"
+   "Import, median of 3 warm runs (s)","1.779","1.497","1.2"
+   "First fit+predict, cold numba cache (s)","53.948","0.011","4845.5"
+   "First fit+predict, warm cache, median of 3 (s)","0.413","0.011","36.3"
 
 
 Streaming (partial_fit)
 -----------------------
 
-Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at 231eb21339; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T03:26:28+00:00; suite run time 242.87 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at 2e9d9b661e; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T09:50:13+00:00; suite run time 197.35 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/stream_cost.png
    :alt: stream_cost.png
@@ -442,12 +442,12 @@ Targets of the online learner
    :header-rows: 1
 
    "Figure","Value","Target","Met"
-   "Held-out MAE, last batch / first batch","0.9771 ± 0.01757","<= 1","yes"
-   "Held-out MAE, last batch / fit on the whole stream (same leaves)","0.973 ± 0.06787","<= 1.03","no"
-   "Seconds per partial_fit batch, mean of the last 20 / the first 20","0.8744 ± 0.05481","<= 1.3","yes"
-   "One-row partial_fit rows/s, Q-BSP / SGDRegressor","0.8833 ± 0.1805",">= 1","no"
-   "Pickle size, 1,000,000 / 20,000 samples streamed","1.006 ± 0.0118","<= 1.5","yes"
-   "Peak RSS growth, 1,000,000 / 20,000 samples streamed","1.433 ± 0.07449","<= 1.5","no"
+   "Held-out MAE, last batch / first batch","0.9746 ± 0.01186","<= 1","yes"
+   "Held-out MAE, last batch / fit on the whole stream (same leaves)","0.943 ± 0.04359","<= 1.03","yes"
+   "Seconds per partial_fit batch, mean of the last 20 / the first 20","0.9086 ± 0.06714","<= 1.3","yes"
+   "One-row partial_fit rows/s, Q-BSP / SGDRegressor","0.8777 ± 0.03793",">= 1","no"
+   "Pickle size, 1,000,000 / 20,000 samples streamed","0.9814 ± 0.007127","<= 1.5","yes"
+   "Peak RSS growth, 1,000,000 / 20,000 samples streamed","1.298 ± 0.04893","<= 1.5","yes"
 
 
 Mean ± standard deviation over 3 seed(s); met: every seed meets the target. Each ratio is taken per seed between figures of the same run.
@@ -460,19 +460,19 @@ Held-out MAE along the stream
    :header-rows: 1
 
    "Model","Samples seen","Held-out MAE","Leaves"
-   "partial_fit, after batch 1","5,000","0.2318 ± 0.0025","32 ± 0"
-   "partial_fit, after batch 2","10,000","0.2305 ± 0.0019","33 ± 2"
-   "partial_fit, after batch 3","15,000","0.2291 ± 0.0086","32 ± 0"
-   "partial_fit, after batch 4","20,000","0.2288 ± 0.0086","32 ± 0"
-   "partial_fit, after batch 5","25,000","0.2262 ± 0.0057","32 ± 0"
-   "partial_fit, after batch 6","30,000","0.2259 ± 0.0057","32 ± 0"
-   "partial_fit, after batch 7","35,000","0.2268 ± 0.0057","32 ± 0"
-   "partial_fit, after batch 8","40,000","0.2265 ± 0.0057","32 ± 0"
-   "fit on the whole stream, the streamed tree's leaves","40,000","0.2333 ± 0.0103","32 ± 0"
+   "partial_fit, after batch 1","5,000","0.2021 ± 0.0090","32 ± 0"
+   "partial_fit, after batch 2","10,000","0.2012 ± 0.0092","33 ± 1"
+   "partial_fit, after batch 3","15,000","0.1994 ± 0.0086","32 ± 0"
+   "partial_fit, after batch 4","20,000","0.1993 ± 0.0085","32 ± 0"
+   "partial_fit, after batch 5","25,000","0.1998 ± 0.0095","32 ± 0"
+   "partial_fit, after batch 6","30,000","0.1995 ± 0.0094","32 ± 0"
+   "partial_fit, after batch 7","35,000","0.1972 ± 0.0083","32 ± 0"
+   "partial_fit, after batch 8","40,000","0.1969 ± 0.0083","32 ± 0"
+   "fit on the whole stream, the streamed tree's leaves","40,000","0.2089 ± 0.0013","32 ± 0"
    "River HoeffdingTreeRegressor (model leaves), learn_one","40,000","0.1837 ± 0.0186",""
 
 
-MAE on 20,000 noise-free held-out rows (the noise of the stream has standard deviation 0.3). Q-BSP last batch / River: 1.244 ± 0.164.
+MAE on 20,000 noise-free held-out rows (the noise of the stream has standard deviation 0.3). Q-BSP last batch / River: 1.082 ± 0.158.
 
 
 Seconds per partial_fit batch
@@ -482,10 +482,10 @@ Seconds per partial_fit batch
    :header-rows: 1
 
    "Figure","Value"
-   "Mean seconds per batch, first 20","0.1361 ± 0.0132"
-   "Mean seconds per batch, last 20","0.1187 ± 0.0100"
-   "Last / first","0.874 ± 0.055"
-   "Total seconds","24.2 ± 1.9"
+   "Mean seconds per batch, first 20","0.1207 ± 0.0065"
+   "Mean seconds per batch, last 20","0.1094 ± 0.0024"
+   "Last / first","0.909 ± 0.067"
+   "Total seconds","22.0 ± 0.7"
    "Leaves at the end","32 ± 0"
 
 
@@ -499,9 +499,9 @@ One row at a time
    :header-rows: 1
 
    "Model","One-row calls","Rows/s","Median call (ms)","Slowest call (ms)"
-   "QBSPRegressor.partial_fit","5,000 ± 0","992 ± 40","0.932 ± 0.034","214.782 ± 186.033"
-   "SGDRegressor.partial_fit","5,000 ± 0","1,151 ± 207","0.789 ± 0.232","6.752 ± 2.455"
-   "Q-BSP / SGDRegressor","","0.883 ± 0.18","",""
+   "QBSPRegressor.partial_fit","5,000 ± 0","1,659 ± 73","0.512 ± 0.018","207.620 ± 132.373"
+   "SGDRegressor.partial_fit","5,000 ± 0","1,890 ± 7","0.523 ± 0.002","1.111 ± 0.173"
+   "Q-BSP / SGDRegressor","","0.878 ± 0.0379","",""
 
 
 After a first partial_fit of 1,000 rows (untimed), 5,000 one-row calls; rows/s counts every call, refreshes included.
@@ -514,9 +514,9 @@ Memory (fresh interpreter per run)
    :header-rows: 1
 
    "Stream","Peak RSS growth (MiB)","Pickle (bytes)","Leaves","Note"
-   "20,000 samples","13.0 ± 1.1","480,612 ± 6,605","33 ± 1",""
-   "1,000,000 samples","18.6 ± 0.6","483,613 ± 10,225","32 ± 0",""
-   "long / short","1.433 ± 0.074","1.006 ± 0.012","","ratio"
+   "20,000 samples","13.9 ± 0.3","489,041 ± 3,403","33 ± 1",""
+   "1,000,000 samples","18.1 ± 0.4","479,916 ± 2,529","32 ± 0",""
+   "long / short","1.298 ± 0.049","0.981 ± 0.007","","ratio"
 
 
 A fresh model streams the rows in batches of 5,000, each run in a fresh interpreter after the imports and a warm-up; growth = the kernel's peak-RSS mark minus the RSS before streaming.
@@ -525,7 +525,7 @@ A fresh model streams the rows in batches of 5,000, each run in a fresh interpre
 Scaling (curved stream, high dimension, Acrobot distillation)
 -------------------------------------------------------------
 
-Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at fd9d175c68 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T02:48:48+00:00; suite run time 1103.68 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at 9d8eeb438a + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T10:05:20+00:00; suite run time 624.92 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/scale_curve.png
    :alt: scale_curve.png
@@ -537,23 +537,23 @@ Targets and ratios of the scale suite
    :header-rows: 1
 
    "Figure","Value","Target","Met"
-   "Curved stream: seconds per partial_fit batch, mean of the last 5 / the first 5","0.4709 ± 0.1142","<= 1.3","yes"
-   "Curved stream: largest pickle of the last 5 batches / of the first 5","1.012 ± 0.009619","<= 1.3","yes"
-   "Curved stream: pickle size after the last / the first batch","2.738 ± 0.148","(reported)",""
-   "Curved stream: held-out MAE after the last batch","0.05755 ± 0.0005135","(reported)",""
-   "Curved stream: held-out MAE after the last batch, Q-BSP / CART at its leaves (fit on the whole stream)","1.022 ± 0.0226","(reported)",""
-   "(a) x0 + sin(x1), d = 50: fit seconds, Q-BSP / RF(10)","1.22 ± 0.2566","<= 5","yes"
-   "(a) x0 + sin(x1), d = 50: peak RSS of the Q-BSP fit (GB)","0.7184 ± 0.004412","<= 2","yes"
-   "(a) x0 + sin(x1), d = 50: held-out MAE, Q-BSP / CART at its leaves","0.8392 ± 0.03212","<= 1","yes"
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: fit seconds, Q-BSP / RF(10)","0.4528 ± 0.05084","<= 5","yes"
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: peak RSS of the Q-BSP fit (GB)","0.7254 ± 0.003417","<= 2","yes"
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: held-out MAE, Q-BSP / CART at its leaves","0.3025 ± 0.2183","<= 1","yes"
+   "Curved stream: seconds per partial_fit batch, mean of the last 5 / the first 5","0.4534 ± 0.07289","<= 1.3","yes"
+   "Curved stream: largest pickle of the last 5 batches / of the first 5","1.008 ± 0.007211","<= 1.3","yes"
+   "Curved stream: pickle size after the last / the first batch","2.703 ± 0.05998","(reported)",""
+   "Curved stream: held-out MAE after the last batch","0.05525 ± 0.00122","(reported)",""
+   "Curved stream: held-out MAE after the last batch, Q-BSP / CART at its leaves (fit on the whole stream)","0.9806 ± 0.01114","(reported)",""
+   "(a) x0 + sin(x1), d = 50: fit seconds, Q-BSP / RF(10)","1.18 ± 0.04692","<= 5","yes"
+   "(a) x0 + sin(x1), d = 50: peak RSS of the Q-BSP fit (GB)","0.7325 ± 0.004215","<= 2","yes"
+   "(a) x0 + sin(x1), d = 50: held-out MAE, Q-BSP / CART at its leaves","0.7389 ± 0.01494","<= 1","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: fit seconds, Q-BSP / RF(10)","0.4401 ± 0.06268","<= 5","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: peak RSS of the Q-BSP fit (GB)","0.7246 ± 0.01011","<= 2","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: held-out MAE, Q-BSP / CART at its leaves","0.1373 ± 0.04397","<= 1","yes"
    "(a) x0 + sin(x1), d = 100: Q-BSP fit and predict succeed","3 of 3 seeds","succeeds","yes"
-   "(a) x0 + sin(x1), d = 100: fit seconds, Q-BSP / RF(10)","0.6127 ± 0.117","(reported)",""
-   "(a) x0 + sin(x1), d = 100: peak RSS of the Q-BSP fit (GB)","0.7768 ± 0.002999","(reported)",""
-   "Acrobot-v1: distill wall time (s)","149.2 ± 12.94","<= 120","no"
+   "(a) x0 + sin(x1), d = 100: fit seconds, Q-BSP / RF(10)","0.6177 ± 0.06211","(reported)",""
+   "(a) x0 + sin(x1), d = 100: peak RSS of the Q-BSP fit (GB)","0.7838 ± 0.006208","(reported)",""
+   "Acrobot-v1: distill wall time (s)","64.78 ± 6.718","<= 120","yes"
    "Acrobot-v1: APER shortfall, (oracle - Q-BSP) / abs(oracle)","0.1225 ± 0.02609","<= 0.05","no"
-   "Acrobot-v1: wall time, distill / VIPER on the same budget","9.899 ± 0.894","(reported)",""
+   "Acrobot-v1: wall time, distill / VIPER on the same budget","10.03 ± 2.016","(reported)",""
 
 
 Mean ± standard deviation over 3 seed(s); met: every seed meets the target; each ratio is taken per seed between figures of the same run. Q-BSP uses every CPU, RF and CART one.
@@ -567,18 +567,18 @@ Curved stream (features on a circle)
 
    "Figure","Value"
    "Batches made","20 ± 0"
-   "Mean seconds per batch, first 5","0.1267 ± 0.0171"
-   "Mean seconds per batch, last 5","0.0585 ± 0.0089"
-   "Last / first","0.471 ± 0.114"
-   "Total seconds","1.6 ± 0.2"
-   "Pickle after the first batch (MiB)","0.107 ± 0.006"
+   "Mean seconds per batch, first 5","0.2814 ± 0.0137"
+   "Mean seconds per batch, last 5","0.1279 ± 0.0243"
+   "Last / first","0.453 ± 0.073"
+   "Total seconds","3.5 ± 0.3"
+   "Pickle after the first batch (MiB)","0.108 ± 0.003"
    "Pickle after the last batch (MiB)","0.292 ± 0.002"
-   "Last / first pickle","2.738 ± 0.148"
-   "Largest pickle, last 5 / first 5 batches","1.012 ± 0.010"
+   "Last / first pickle","2.703 ± 0.060"
+   "Largest pickle, last 5 / first 5 batches","1.008 ± 0.007"
    "Leaves at the end","32 ± 0"
-   "Held-out MAE, Q-BSP after the last batch","0.0575 ± 0.0005"
+   "Held-out MAE, Q-BSP after the last batch","0.0553 ± 0.0012"
    "Held-out MAE, CART at Q-BSP's leaves on the whole stream","0.0563 ± 0.0007"
-   "Q-BSP / CART","1.022 ± 0.023"
+   "Q-BSP / CART","0.981 ± 0.011"
 
 
 20 partial_fit calls of 5,000 rows (x, y) = (cos t, sin t), t ~ U(0, 2 pi), target sin(2t) + 0.5 cos t + N(0, 0.1^2), after an untimed warm-up; streaming stops once the calls of a seed have taken 1800 s (seeds stopped early: 0). MAE on 10,000 noise-free fresh points. 
@@ -591,15 +591,15 @@ High dimension (fresh interpreter per fit)
    :header-rows: 1
 
    "Data","Model","Fit (s)","Predict (s)","Peak RSS (MiB)","RSS before fit (MiB)","Peak growth (MiB)","Held-out MAE","Leaves","Note"
-   "(a) x0 + sin(x1), d = 50","QBSPRegressor (defaults)","18.59 ± 1.99","0.001 ± 0.000","685 ± 4","330 ± 1","355 ± 3","0.1369 ± 0.0052","32 ± 0",""
-   "(a) x0 + sin(x1), d = 50","RandomForestRegressor(n_estimators=10)","15.50 ± 1.92","0.068 ± 0.035","241 ± 0","206 ± 0","35 ± 0","0.0380 ± 0.0003","189,614 ± 94",""
-   "(a) x0 + sin(x1), d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.21 ± 0.15","0.003 ± 0.000","211 ± 0","205 ± 0","6 ± 0","0.1632 ± 0.0005","32 ± 0",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","QBSPRegressor (defaults)","11.91 ± 0.70","0.002 ± 0.000","692 ± 3","331 ± 1","361 ± 4","0.0067 ± 0.0048","32 ± 0",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","RandomForestRegressor(n_estimators=10)","26.42 ± 1.69","0.060 ± 0.030","241 ± 0","207 ± 0","35 ± 0","0.0250 ± 0.0002","189,614 ± 94",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.10 ± 0.28","0.003 ± 0.001","210 ± 0","205 ± 0","6 ± 0","0.0225 ± 0.0006","32 ± 0",""
-   "(a) x0 + sin(x1), d = 100","QBSPRegressor (defaults)","20.69 ± 2.78","0.002 ± 0.001","741 ± 3","345 ± 0","395 ± 3","0.1369 ± 0.0072","32 ± 0",""
-   "(a) x0 + sin(x1), d = 100","RandomForestRegressor(n_estimators=10)","34.06 ± 3.30","0.055 ± 0.014","262 ± 0","222 ± 0","41 ± 0","0.0389 ± 0.0005","189,614 ± 94",""
-   "(a) x0 + sin(x1), d = 100","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","3.46 ± 0.18","0.006 ± 0.001","232 ± 0","220 ± 0","12 ± 0","0.1632 ± 0.0013","32 ± 0",""
+   "(a) x0 + sin(x1), d = 50","QBSPRegressor (defaults)","12.83 ± 1.40","0.001 ± 0.000","699 ± 4","334 ± 1","364 ± 4","0.1206 ± 0.0021","32 ± 0",""
+   "(a) x0 + sin(x1), d = 50","RandomForestRegressor(n_estimators=10)","10.86 ± 0.76","0.034 ± 0.003","243 ± 0","208 ± 0","35 ± 0","0.0380 ± 0.0003","189,614 ± 94",""
+   "(a) x0 + sin(x1), d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.02 ± 0.12","0.003 ± 0.000","212 ± 0","207 ± 0","6 ± 0","0.1632 ± 0.0005","32 ± 0",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","QBSPRegressor (defaults)","8.21 ± 0.09","0.001 ± 0.000","691 ± 10","334 ± 0","357 ± 9","0.0031 ± 0.0009","32 ± 0",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","RandomForestRegressor(n_estimators=10)","18.92 ± 2.72","0.039 ± 0.005","243 ± 0","208 ± 0","35 ± 0","0.0250 ± 0.0002","189,614 ± 94",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","0.79 ± 0.04","0.002 ± 0.000","212 ± 0","206 ± 0","6 ± 0","0.0225 ± 0.0006","32 ± 0",""
+   "(a) x0 + sin(x1), d = 100","QBSPRegressor (defaults)","14.20 ± 0.93","0.002 ± 0.000","747 ± 6","350 ± 0","398 ± 6","0.1208 ± 0.0026","32 ± 0",""
+   "(a) x0 + sin(x1), d = 100","RandomForestRegressor(n_estimators=10)","23.19 ± 3.43","0.040 ± 0.006","264 ± 0","224 ± 0","40 ± 0","0.0389 ± 0.0005","189,614 ± 94",""
+   "(a) x0 + sin(x1), d = 100","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","2.05 ± 0.29","0.005 ± 0.001","233 ± 0","222 ± 0","12 ± 0","0.1632 ± 0.0013","32 ± 0",""
 
 
 X ~ U(-2, 2)^d, 30,000 training rows (noise sd 0.1 for (a), 0.05 for (b)), 10,000 noise-free held-out rows. Every fit in a fresh interpreter after the data are drawn (and Q-BSP's kernels warmed up): the RSS before the fit, then the kernel's peak-RSS mark reset to it (``measure_peak_rss``), then the fit; peak RSS is the process's, growth the peak minus the RSS before. Timeout 3600 s per fit; a worker past the resident-memory cap stops itself (BENCH_SCALE_RSS_LIMIT_GB).
@@ -613,8 +613,8 @@ Acrobot-v1 distillation
 
    "Model","Wall time (s)","APER","Leaves","Peak RSS (MiB)","Note"
    "DQN oracle (shipped)","","-76.82 ± 1.39","","",""
-   "Q-BSP, distill (package defaults)","149.2 ± 12.9","-86.20 ± 0.68","64 ± 0","695 ± 6",""
-   "VIPER, same iterations and batch, Q-BSP's leaves","15.2 ± 2.4","-81.70 ± 4.21","64 ± 0","",""
+   "Q-BSP, distill (package defaults)","64.8 ± 6.7","-86.20 ± 0.68","64 ± 0","696 ± 9",""
+   "VIPER, same iterations and batch, Q-BSP's leaves","6.6 ± 1.0","-81.70 ± 4.21","64 ± 0","",""
 
 
 Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes': 20}. APER: mean return of 100 greedy episodes (the gameplay suite's seeds and ``play``). distill runs in a fresh interpreter after its kernels are warmed up, timeout 3600 s; VIPER in the suite's process.
@@ -623,7 +623,7 @@ Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes
 General regression
 ------------------
 
-Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at 17dd8436cb + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T09:25:42+00:00; suite run time 300.79 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at 9d8eeb438a + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T09:54:55+00:00; suite run time 281.42 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/regression_r2.png
    :alt: regression_r2.png
@@ -635,10 +635,10 @@ Held-out R^2
    :header-rows: 1
 
    "Model","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (8 leaves)","0.331 ± 0.113","0.606 ± 0.026","0.838 ± 0.013","0.746 ± 0.034","0.715 ± 0.032","0.756 ± 0.029"
-   "QBSPRegressor (default, 32 leaves)","0.273 ± 0.118","0.688 ± 0.029","0.855 ± 0.013","0.784 ± 0.029","0.822 ± 0.021","0.807 ± 0.025"
-   "QBSPRegressor (64 leaves)","0.210 ± 0.145","0.677 ± 0.010","0.853 ± 0.014","0.769 ± 0.024","0.845 ± 0.015","0.799 ± 0.042"
-   "QBSPRegressor (linear leaves, 32 leaves)","0.401 ± 0.054","0.856 ± 0.021","0.879 ± 0.011","0.829 ± 0.020","0.946 ± 0.019","0.850 ± 0.025"
+   "QBSPRegressor (8 leaves)","0.312 ± 0.099","0.613 ± 0.034","0.843 ± 0.007","0.770 ± 0.029","0.761 ± 0.028","0.828 ± 0.035"
+   "QBSPRegressor (default, 32 leaves)","0.257 ± 0.122","0.698 ± 0.027","0.865 ± 0.009","0.793 ± 0.027","0.860 ± 0.019","0.867 ± 0.014"
+   "QBSPRegressor (64 leaves)","0.196 ± 0.133","0.710 ± 0.034","0.864 ± 0.012","0.788 ± 0.034","0.875 ± 0.022","0.845 ± 0.019"
+   "QBSPRegressor (linear leaves, 32 leaves)","0.406 ± 0.103","0.871 ± 0.029","0.881 ± 0.008","0.832 ± 0.021","0.946 ± 0.019","0.900 ± 0.016"
    "QBSPForestRegressor (default, 10 trees)","0.420 ± 0.076","0.809 ± 0.014","0.887 ± 0.008","0.869 ± 0.019","0.928 ± 0.011","0.881 ± 0.012"
    "CART (leaves of QBSP 8)","0.309 ± 0.095","0.569 ± 0.033","0.793 ± 0.025","0.646 ± 0.047","0.613 ± 0.031","0.610 ± 0.015"
    "CART (leaves of QBSP 32)","0.032 ± 0.176","0.676 ± 0.018","0.862 ± 0.012","0.788 ± 0.014","0.780 ± 0.018","0.732 ± 0.024"
@@ -648,7 +648,7 @@ Held-out R^2
    "ExtraTrees (100 trees)","0.434 ± 0.068","0.864 ± 0.007","0.880 ± 0.010","0.879 ± 0.016","0.955 ± 0.005","0.878 ± 0.009"
    "River AMF (10 trees, one pass)","0.377 ± 0.063","0.599 ± 0.027","0.850 ± 0.009","0.590 ± 0.047","0.671 ± 0.038","0.691 ± 0.019"
    "Weka M5P (defaults)","0.486 ± 0.051","0.798 ± 0.021","0.892 ± 0.008","0.867 ± 0.014","0.992 ± 0.001","0.777 ± 0.018"
-   "QBSPRegressor (linear leaves, M5P's leaves)","0.478 ± 0.050","0.882 ± 0.019","0.885 ± 0.010","0.833 ± 0.027","0.990 ± 0.004","0.851 ± 0.025"
+   "QBSPRegressor (linear leaves, M5P's leaves)","0.473 ± 0.045","0.884 ± 0.029","0.885 ± 0.011","0.841 ± 0.023","0.990 ± 0.003","0.891 ± 0.012"
 
 
 Mean ± standard deviation over 3 folds x 3 seed(s) = 9 test folds per dataset. Datasets: ``diabetes``: load_diabetes (442 x 10, shipped); ``friedman1``: make_friedman1 (10 features, noise 1); ``friedman2``: make_friedman2 (4 features, noise 125); ``friedman3``: make_friedman3 (4 features, noise 0.1); ``make_regression``: make_regression (10 features, 5 informative, noise 10); ``oblique``: oblique steps and ridge (6 features, noise 0.2). Generated datasets have 1,500 rows, drawn anew for each seed.
@@ -661,10 +661,10 @@ Held-out RMSE
    :header-rows: 1
 
    "Model","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (8 leaves)","62.5 ± 2.93","3.13 ± 0.14","158 ± 5.46","0.169 ± 0.00676","61.3 ± 7.1","0.604 ± 0.0409"
-   "QBSPRegressor (default, 32 leaves)","65.2 ± 5.34","2.78 ± 0.113","149 ± 6.07","0.156 ± 0.00472","48.4 ± 5.72","0.537 ± 0.0354"
-   "QBSPRegressor (64 leaves)","67.8 ± 4.35","2.83 ± 0.105","150 ± 5.42","0.162 ± 0.00724","45.2 ± 4.96","0.546 ± 0.0579"
-   "QBSPRegressor (linear leaves, 32 leaves)","59.3 ± 2.3","1.89 ± 0.139","136 ± 4.62","0.139 ± 0.00733","26.1 ± 4.07","0.473 ± 0.0423"
+   "QBSPRegressor (8 leaves)","63.4 ± 2.4","3.1 ± 0.14","155 ± 3.82","0.161 ± 0.00897","56 ± 6.04","0.505 ± 0.0473"
+   "QBSPRegressor (default, 32 leaves)","65.9 ± 5.12","2.74 ± 0.119","144 ± 3.28","0.153 ± 0.00911","42.9 ± 5.71","0.446 ± 0.0269"
+   "QBSPRegressor (64 leaves)","68.5 ± 2.64","2.68 ± 0.141","144 ± 3.95","0.155 ± 0.00823","40.6 ± 5.52","0.482 ± 0.0332"
+   "QBSPRegressor (linear leaves, 32 leaves)","58.9 ± 4.24","1.77 ± 0.159","135 ± 4.48","0.138 ± 0.00467","26.1 ± 4.5","0.387 ± 0.0339"
    "QBSPForestRegressor (default, 10 trees)","58.3 ± 2.87","2.18 ± 0.0997","131 ± 2.99","0.122 ± 0.00548","30.7 ± 3.31","0.422 ± 0.0219"
    "CART (leaves of QBSP 8)","63.6 ± 3.99","3.27 ± 0.114","178 ± 7.83","0.2 ± 0.00956","71.4 ± 7.57","0.766 ± 0.0261"
    "CART (leaves of QBSP 32)","75.2 ± 6.65","2.84 ± 0.0774","145 ± 4.34","0.155 ± 0.00849","53.8 ± 5.04","0.634 ± 0.0282"
@@ -674,7 +674,7 @@ Held-out RMSE
    "ExtraTrees (100 trees)","57.6 ± 2.19","1.84 ± 0.0426","136 ± 3.23","0.117 ± 0.00452","24.3 ± 2.36","0.427 ± 0.0173"
    "River AMF (10 trees, one pass)","60.5 ± 2.66","3.15 ± 0.138","152 ± 2.66","0.216 ± 0.0139","65.7 ± 7.25","0.682 ± 0.0284"
    "Weka M5P (defaults)","54.9 ± 1.73","2.24 ± 0.0936","129 ± 3.07","0.123 ± 0.00264","10.1 ± 0.37","0.578 ± 0.0308"
-   "QBSPRegressor (linear leaves, M5P's leaves)","55.3 ± 1.9","1.71 ± 0.135","133 ± 4.58","0.137 ± 0.00793","11.2 ± 2.43","0.472 ± 0.0413"
+   "QBSPRegressor (linear leaves, M5P's leaves)","55.6 ± 1.84","1.68 ± 0.203","132 ± 3.97","0.134 ± 0.00804","11.1 ± 1.15","0.404 ± 0.0239"
 
 
 Leaves (summed over a forest's trees)
@@ -707,20 +707,20 @@ Fit time (s)
    :header-rows: 1
 
    "Model","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (8 leaves)","0.081 ± 0.006","0.203 ± 0.054","0.071 ± 0.010","0.073 ± 0.010","0.130 ± 0.030","0.080 ± 0.012"
-   "QBSPRegressor (default, 32 leaves)","0.129 ± 0.019","0.278 ± 0.044","0.116 ± 0.020","0.115 ± 0.020","0.233 ± 0.055","0.135 ± 0.028"
-   "QBSPRegressor (64 leaves)","0.182 ± 0.037","0.319 ± 0.041","0.170 ± 0.031","0.171 ± 0.029","0.282 ± 0.039","0.186 ± 0.041"
-   "QBSPRegressor (linear leaves, 32 leaves)","4.544 ± 12.245","0.686 ± 0.102","0.293 ± 0.063","0.279 ± 0.053","0.949 ± 0.066","0.351 ± 0.031"
-   "QBSPForestRegressor (default, 10 trees)","1.366 ± 0.076","2.709 ± 0.308","1.283 ± 0.069","1.203 ± 0.043","2.048 ± 0.186","1.403 ± 0.088"
-   "CART (leaves of QBSP 8)","0.001 ± 0.000","0.004 ± 0.001","0.002 ± 0.001","0.002 ± 0.000","0.004 ± 0.000","0.003 ± 0.001"
-   "CART (leaves of QBSP 32)","0.002 ± 0.000","0.005 ± 0.001","0.002 ± 0.000","0.002 ± 0.000","0.005 ± 0.001","0.003 ± 0.000"
-   "CART (leaves of QBSP 64)","0.002 ± 0.000","0.006 ± 0.001","0.003 ± 0.001","0.004 ± 0.002","0.006 ± 0.002","0.004 ± 0.002"
-   "CART (unrestricted)","0.003 ± 0.002","0.007 ± 0.000","0.004 ± 0.001","0.004 ± 0.002","0.007 ± 0.001","0.005 ± 0.001"
-   "RandomForest (100 trees)","0.177 ± 0.008","0.472 ± 0.045","0.270 ± 0.024","0.283 ± 0.007","0.452 ± 0.012","0.336 ± 0.009"
-   "ExtraTrees (100 trees)","0.107 ± 0.002","0.260 ± 0.012","0.165 ± 0.013","0.159 ± 0.002","0.246 ± 0.004","0.191 ± 0.006"
-   "River AMF (10 trees, one pass)","0.023 ± 0.041","0.036 ± 0.003","0.024 ± 0.002","0.025 ± 0.002","0.039 ± 0.003","0.030 ± 0.001"
-   "Weka M5P (defaults)","0.757 ± 0.446","1.100 ± 0.227","1.085 ± 0.267","0.996 ± 0.067","1.033 ± 0.066","0.962 ± 0.084"
-   "QBSPRegressor (linear leaves, M5P's leaves)","0.087 ± 0.006","0.345 ± 0.093","0.145 ± 0.023","0.192 ± 0.032","0.128 ± 0.030","0.360 ± 0.056"
+   "QBSPRegressor (8 leaves)","0.092 ± 0.037","0.260 ± 0.059","0.103 ± 0.030","0.101 ± 0.038","0.194 ± 0.035","0.137 ± 0.035"
+   "QBSPRegressor (default, 32 leaves)","0.168 ± 0.041","0.420 ± 0.094","0.191 ± 0.039","0.183 ± 0.048","0.366 ± 0.072","0.267 ± 0.093"
+   "QBSPRegressor (64 leaves)","0.257 ± 0.051","0.576 ± 0.136","0.292 ± 0.071","0.279 ± 0.073","0.520 ± 0.098","0.375 ± 0.096"
+   "QBSPRegressor (linear leaves, 32 leaves)","1.166 ± 0.241","1.827 ± 0.409","0.651 ± 0.133","0.601 ± 0.121","2.542 ± 0.384","1.017 ± 0.184"
+   "QBSPForestRegressor (default, 10 trees)","1.008 ± 0.265","2.821 ± 0.613","0.911 ± 0.244","0.933 ± 0.285","2.268 ± 0.375","1.354 ± 0.340"
+   "CART (leaves of QBSP 8)","0.002 ± 0.000","0.004 ± 0.001","0.002 ± 0.000","0.002 ± 0.000","0.004 ± 0.002","0.004 ± 0.001"
+   "CART (leaves of QBSP 32)","0.002 ± 0.000","0.005 ± 0.001","0.002 ± 0.001","0.003 ± 0.000","0.005 ± 0.000","0.004 ± 0.001"
+   "CART (leaves of QBSP 64)","0.002 ± 0.000","0.006 ± 0.001","0.003 ± 0.000","0.003 ± 0.001","0.005 ± 0.001","0.005 ± 0.002"
+   "CART (unrestricted)","0.002 ± 0.000","0.008 ± 0.002","0.004 ± 0.001","0.004 ± 0.001","0.007 ± 0.001","0.006 ± 0.001"
+   "RandomForest (100 trees)","0.178 ± 0.022","0.526 ± 0.123","0.285 ± 0.062","0.299 ± 0.032","0.486 ± 0.048","0.413 ± 0.087"
+   "ExtraTrees (100 trees)","0.116 ± 0.015","0.284 ± 0.048","0.182 ± 0.038","0.176 ± 0.027","0.254 ± 0.009","0.217 ± 0.052"
+   "River AMF (10 trees, one pass)","0.010 ± 0.002","0.054 ± 0.041","0.027 ± 0.009","0.027 ± 0.007","0.039 ± 0.002","0.034 ± 0.009"
+   "Weka M5P (defaults)","0.003 ± 0.000","0.010 ± 0.003","0.005 ± 0.002","0.005 ± 0.001","0.009 ± 0.001","0.008 ± 0.002"
+   "QBSPRegressor (linear leaves, M5P's leaves)","0.142 ± 0.055","0.780 ± 0.225","0.271 ± 0.066","0.389 ± 0.147","0.257 ± 0.054","1.099 ± 0.346"
 
 
 Fit time against a peer on the same fold (model / peer; above 1: model slower)
@@ -730,11 +730,11 @@ Fit time against a peer on the same fold (model / peer; above 1: model slower)
    :header-rows: 1
 
    "Model","Peer","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","84.0 ± 14.2","55.1 ± 12.8","52.4 ± 9.2","49.4 ± 9.6","48.6 ± 14.2","44.1 ± 9.3"
-   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.7 ± 0.1","0.6 ± 0.1","0.4 ± 0.1","0.4 ± 0.1","0.5 ± 0.1","0.4 ± 0.1"
-   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","57.3 ± 4.8","51.5 ± 14.3","33.3 ± 9.2","36.7 ± 5.2","36.0 ± 7.4","29.7 ± 7.2"
-   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","105.0 ± 24.6","58.8 ± 11.4","64.9 ± 19.5","56.4 ± 20.5","51.6 ± 14.2","47.1 ± 15.5"
-   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","7.7 ± 0.4","5.7 ± 0.3","4.8 ± 0.3","4.2 ± 0.1","4.5 ± 0.4","4.2 ± 0.3"
+   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","101.8 ± 12.6","82.2 ± 21.7","77.9 ± 17.4","71.7 ± 12.6","77.1 ± 14.5","68.7 ± 19.4"
+   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.9 ± 0.1","0.8 ± 0.2","0.7 ± 0.1","0.6 ± 0.1","0.8 ± 0.1","0.6 ± 0.1"
+   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","57.3 ± 20.2","61.3 ± 16.6","47.8 ± 13.6","47.0 ± 12.8","47.0 ± 11.1","41.9 ± 13.3"
+   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","146.0 ± 23.3","102.1 ± 28.1","110.6 ± 19.5","89.9 ± 21.0","97.4 ± 16.9","74.7 ± 16.3"
+   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","5.6 ± 1.0","5.4 ± 1.1","3.2 ± 0.6","3.1 ± 0.7","4.7 ± 0.5","3.3 ± 0.6"
 
 
 Oblique step at 2 leaves (issue 14)
@@ -744,12 +744,12 @@ Oblique step at 2 leaves (issue 14)
    :header-rows: 1
 
    "Model","Seeds","Held-out R^2 per seed","Root cut angle (deg)","R^2 >= 0.98 on every seed","Fit time (s)"
-   "QBSPRegressor (2 leaves, default: no move step)","development","0: 0.8925, 1: 0.9028, 2: 0.8007","3.2, 3.2, 7.4","no","0.130 ± 0.028"
-   "QBSPRegressor (2 leaves, default: no move step)","held out","1000: 0.7936, 1001: 0.9572, 1002: 0.8506","7.3, 1.1, 4.8","no","0.126 ± 0.036"
-   "QBSPRegressor (2 leaves, n_moves=10)","development","0: 0.9900, 1: 0.9883, 2: 0.9845","0.0, 0.1, 0.1","yes","0.201 ± 0.008"
-   "QBSPRegressor (2 leaves, n_moves=10)","held out","1000: 0.9780, 1001: 0.9867, 1002: 0.9860","0.3, 0.0, 0.1","no","0.185 ± 0.023"
-   "CART (2 leaves)","development","0: 0.3261, 1: 0.3593, 2: 0.3652","38.7, 38.7, 38.7","no","0.005 ± 0.000"
-   "CART (2 leaves)","held out","1000: 0.3493, 1001: 0.3382, 1002: 0.3326","38.7, 38.7, 38.7","no","0.005 ± 0.000"
+   "QBSPRegressor (2 leaves, default: no move step)","development","0: 0.9578, 1: 0.9493, 2: 0.9686","1.0, 1.7, 0.5","no","0.294 ± 0.006"
+   "QBSPRegressor (2 leaves, default: no move step)","held out","1000: 0.9842, 1001: 0.9876, 1002: 0.9807","0.2, 0.1, 0.2","yes","0.283 ± 0.031"
+   "QBSPRegressor (2 leaves, n_moves=10)","development","0: 0.9825, 1: 0.9883, 2: 0.9809","0.2, 0.0, 0.3","yes","0.360 ± 0.023"
+   "QBSPRegressor (2 leaves, n_moves=10)","held out","1000: 0.9868, 1001: 0.9877, 1002: 0.9801","0.0, 0.0, 0.2","yes","0.350 ± 0.041"
+   "CART (2 leaves)","development","0: 0.3261, 1: 0.3593, 2: 0.3652","38.7, 38.7, 38.7","no","0.008 ± 0.002"
+   "CART (2 leaves)","held out","1000: 0.3493, 1001: 0.3382, 1002: 0.3326","38.7, 38.7, 38.7","no","0.011 ± 0.000"
 
 
 ``y = 1[x0 + 0.8 x2 > 0.15] + N(0, 0.05^2)`` on ``[-1, 1]^4``, 6,000 rows to fit and 6,000 to test per seed, ``max_leaf_nodes=2``. Development seeds are those ``n_moves=10`` was chosen on; each held-out seed is a development seed + 1000. The angle is between the root cut's normal and the true normal (0.781, 0, 0.625, 0).
@@ -758,7 +758,7 @@ Oblique step at 2 leaves (issue 14)
 Formal verification
 -------------------
 
-Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at fd9d175c68; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T02:12:39+00:00; suite run time 2810.46 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at fd9d175c68; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T02:12:39+00:00; suite run time 2810.46 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/verify_horizon.png
    :alt: verify_horizon.png
@@ -822,7 +822,7 @@ Real dynamics (gymnasium's MountainCarEnv step, cos(3x) and the clipping), veloc
 Formal verification of one CartPole student
 -------------------------------------------
 
-Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at fd9d175c68 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-20T03:11:29+00:00; suite run time 265.12 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at fd9d175c68 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-20T03:11:29+00:00; suite run time 265.12 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 Proofs on the linearised CartPole
 ~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
@@ -858,7 +858,7 @@ No unbounded proof can exist when the exact rational replay confirms a sampled v
 Influence
 ---------
 
-Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at fd9d175c68 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T03:18:40+00:00; suite run time 423.82 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at fd9d175c68 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T03:18:40+00:00; suite run time 423.82 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/influence_bars.png
    :alt: influence_bars.png
