@@ -108,7 +108,8 @@ def write_summary(ctx: Context, suites: dict[str, dict[str, Any]], total: float,
 
     Suites run separately into the same directory accumulate: every suite keeps the entry of
     its latest run, with that run's command, so the table states the time of each result file
-    present.
+    present. :func:`main` calls it after every suite with the run's wall time so far, so a
+    run stopped part-way still records the suites it finished.
     """
     ctx.out.mkdir(parents=True, exist_ok=True)
     st = stamp(ctx)
@@ -202,9 +203,12 @@ def main(argv: list[str] | None = None) -> int:
     if ctx.quick and args.out is None:
         log(f"quick run: results go to {ctx.out}, not to the published {DEFAULT_OUT}")
     start = time.perf_counter()
-    results = {name: run_suite(name, ctx) for name in names}
+    results: dict[str, dict[str, Any]] = {}
+    for name in names:
+        results[name] = run_suite(name, ctx)
+        # Recorded as each suite ends, so a run stopped part-way keeps the finished ones'.
+        write_summary(ctx, {name: results[name]}, time.perf_counter() - start, argv)
     total = time.perf_counter() - start
-    write_summary(ctx, results, total, argv)
     bad = [n for n, e in results.items() if e["status"] != "ok"]
     log(f"done in {total:.1f} s; " + (f"not ok: {', '.join(bad)}" if bad else "all ok")
         + f"; results in {ctx.out}")

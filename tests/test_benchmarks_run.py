@@ -111,6 +111,20 @@ def test_run_reports_missing_and_failing_suites(monkeypatch, tmp_path, capsys):
     assert "FAILED" in capsys.readouterr().err
 
 
+def test_a_run_stopped_part_way_records_the_suites_it_finished(monkeypatch, tmp_path):
+    def stopped(ctx):
+        raise KeyboardInterrupt  # what stopping the run does to the suite in progress
+
+    _fake_suite(monkeypatch, "fake_ok", lambda ctx: None)
+    _fake_suite(monkeypatch, "fake_stopped", stopped)
+    monkeypatch.setattr(run, "SUITES", ("fake_ok", "fake_stopped"))
+    with pytest.raises(KeyboardInterrupt):
+        run.main(["--suite", "fake_ok", "fake_stopped", "--out", str(tmp_path)])
+    suites = json.loads((tmp_path / "run.json").read_text())["data"]["suites"]
+    assert list(suites) == ["fake_ok"] and suites["fake_ok"]["status"] == "ok"
+    assert "| fake_ok | ok |" in (tmp_path / "run.md").read_text()
+
+
 def test_run_single_ok_suite_exits_zero(monkeypatch, tmp_path):
     _fake_suite(monkeypatch, "fake_ok", lambda ctx: None)
     monkeypatch.setattr(run, "SUITES", ("fake_ok",))
