@@ -116,10 +116,10 @@ def _root_normal(model: Any) -> np.ndarray:
     if isinstance(model, DecisionTreeRegressor):
         normal[model.tree_.feature[0]] = 1.0
         return normal
-    names = [str(k) for k in range(4)]
-    terms, _ = oblique_rule(model, model.trees_[0], 0, names)
-    for coef, name in terms:
-        normal[int(name)] += coef
+    # Feature indices as the names, so that each term names its column of the normal.
+    terms, _ = oblique_rule(model, model.trees_[0], 0, range(4))
+    for coef, feature in terms:
+        normal[feature] += coef
     return normal / np.linalg.norm(normal)
 
 
@@ -170,7 +170,7 @@ def step_table(steps: list[dict[str, Any]]) -> str:
         f"rows to fit and {STEP_ROWS // 2:,} to test per seed, `max_leaf_nodes=2`. "
         "Development seeds are those `n_moves=10` was chosen on; each held-out seed is a "
         f"development seed + {STEP_HELDOUT_OFFSET}. The angle is between the root cut's "
-        "normal and the true normal (0.781, 0, 0.625, 0).\n")
+        f"normal and the true normal ({', '.join(f'{v:.3g}' for v in STEP_NORMAL)}).\n")
 
 
 #: Dataset name -> (description, loader(n_samples, seed) -> (X, y)).
