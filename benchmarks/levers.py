@@ -13,9 +13,10 @@ will be judged on::
 Per oracle and run seed: ``distill(env_id, oracle=..., estimator=<default student with the
 settings>, seed=seed)`` with the held-out suite's sizes, then the chosen iterate played on
 the suites' final evaluation episodes (:func:`benchmarks.suites.gameplay.play`). Each run
-appends one JSON line (settings, oracle, seed, APER, the iterates' returns, leaves, seconds,
-the git commit and the package source digest) to ``--out``; ``--set`` with nothing runs the
-defaults, the baseline to compare with on the same oracles and seeds.
+appends one JSON line (settings, oracle, seed, APER, the iterates' returns, MAE and action
+agreement on the held-out oracle transitions, leaves, seconds, the git commit and the
+package source digest) to ``--out``; ``--set`` with nothing runs the defaults, the baseline
+to compare with on the same oracles and seeds.
 """
 
 from __future__ import annotations
@@ -98,6 +99,8 @@ def run_one(env_id: str, oracle_name: str, seed: int, settings: dict[str, Any],
     return {"env": env_id, "oracle": oracle_name, "seed": seed, "settings": settings,
             "mean": aper["mean"], "std": aper["std"], "leaves": int(student.get_n_leaves()),
             "iterate_returns": [record["mean_return"] for record in history],
+            "iterate_mae": [record["mae"] for record in history],
+            "iterate_agreement": [record["agreement"] for record in history],
             "distill_seconds": seconds, "git": git_info(), "source_sha256": source_digest()}
 
 

@@ -67,6 +67,8 @@ def test_a_run_distils_the_changed_default_student_and_records_it(tmp_path):
     # Two actions: one value tree and one gap tree, at most 2 + 3 leaves.
     assert 2 <= result["leaves"] <= 5
     assert len(result["iterate_returns"]) == 1
+    assert len(result["iterate_mae"]) == len(result["iterate_agreement"]) == 1
+    assert result["iterate_mae"][0] >= 0 and 0 <= result["iterate_agreement"][0] <= 1
     assert 1.0 <= result["mean"] <= 500.0  # CartPole returns one per step, capped at 500
     assert result["source_sha256"] == source_digest()
     json.dumps(result)  # one JSON line per run
