@@ -7,6 +7,7 @@ from scipy.stats import multivariate_normal
 from sklearn_qbsp import DuelingQBSPRegressor, QBSPForestRegressor, QBSPRegressor
 from sklearn_qbsp._online import linear_stats
 from sklearn_qbsp.kernels.linear import (
+    effective_prior_var,
     linear_log_marginal,
     linear_posterior,
     node_linear_stats,
@@ -45,6 +46,33 @@ def test_log_marginal_is_the_gaussian_evidence():
                                    cov=sigma2 * np.eye(25) + prior_var * X @ X.T).logpdf(y)
     got = linear_log_marginal(xx[None], xy[None], np.array([q]), sigma2, prior_var)[0]
     assert got == pytest.approx(expected, rel=1e-10)
+
+
+def test_degenerate_leaf_with_an_exact_fit_stays_finite():
+    """Repeated states (no spread but along one line) fitted exactly: sigma2 at its floor and
+    a weak prior leave I / prior_var below the rounding of XX / sigma2. The capped prior
+    keeps the posterior and the evidence finite, and the fit exact."""
+    rng = np.random.default_rng(5)
+    direction = rng.normal(size=4)
+    Z = np.outer(rng.uniform(-1, 1, 200), direction)  # rank one
+    X = regressors(Z)
+    y = 0.5 + 0.05 * Z[:, 0]
+    w = rng.uniform(50.0, 60.0, 200)
+    xx, xy, q = _suff(X, y, w)
+    sigma2, prior_var = 1e-6, 4e7
+    with pytest.raises(np.linalg.LinAlgError):  # the uncapped precision is not definite
+        np.linalg.cholesky(xx / sigma2 + np.eye(5) / prior_var)
+    mean, root = linear_posterior(xx[None], xy[None], sigma2, prior_var)
+    log_ml = linear_log_marginal(xx[None], xy[None], np.array([q]), sigma2, prior_var)
+    assert np.isfinite(mean).all() and np.isfinite(root).all() and np.isfinite(log_ml).all()
+    np.testing.assert_allclose(X @ mean[0], y, atol=1e-6)
+
+
+def test_the_prior_cap_leaves_ordinary_leaves_alone():
+    rng = np.random.default_rng(6)
+    X = regressors(rng.normal(size=(100, 3)))
+    xx, _, _ = _suff(X, rng.normal(size=100), np.ones(100))
+    assert effective_prior_var(xx[None], 0.5, 2.0)[0] == 2.0
 
 
 def test_intercept_only_is_the_constant_leaf():

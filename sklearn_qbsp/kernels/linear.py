@@ -7,12 +7,24 @@ constant leaf's ``n`` and ``s``; ``q = sum w y^2`` is the constant leaf's too. W
 ``y_i | beta ~ N(x_i' beta, sigma2 / w_i)`` and ``beta ~ N(0, prior_var I)`` the posterior is
 ``N(m, S)`` with precision ``P = XX / sigma2 + I / prior_var`` and ``m = S Xy / sigma2``; it is
 the constant model of :mod:`.stats` when ``p = 1``. Every solve goes through the Cholesky
-factor of ``P``, which is symmetric positive definite thanks to the prior.
+factor of ``P``, which is symmetric positive definite thanks to the prior: in exact
+arithmetic. In floating point ``XX`` is positive semi-definite only up to rounding, a few ulps
+of its largest entry, and where the data leave a direction without spread (states repeated or
+on a line, as a replayed counterexample gives) and the fit is exact (``sigma2`` at its floor),
+that rounding can outweigh ``I / prior_var``; so each node's prior variance is capped at
+``sigma2 / (RIDGE_FLOOR * max diag XX)`` (:func:`effective_prior_var`), a prior precision
+``RIDGE_FLOOR`` times the data's largest, which keeps ``P`` numerically definite and leaves
+every node whose prior is not that weak as it was.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+#: Least prior precision of a coefficient, relative to the data precision ``max diag XX /
+#: sigma2`` of its node: ten thousand times the rounding of ``XX`` (about ``1e-16`` of its
+#: largest entry), and far below any prior the data priors set on ordinary data.
+RIDGE_FLOOR = 1e-12
 
 
 def regressors(Z: np.ndarray) -> np.ndarray:
@@ -95,11 +107,22 @@ def node_linear_stats(left: np.ndarray, right: np.ndarray, leaf: np.ndarray, X: 
     return xx, xy
 
 
-def _precision_factor(xx: np.ndarray, sigma2: float, prior_var: float) -> np.ndarray:
-    """Lower Cholesky factor ``L`` of every posterior precision ``XX / sigma2 + I / prior_var``."""
+def effective_prior_var(xx: np.ndarray, sigma2: float, prior_var: float) -> np.ndarray:
+    """Every node's coefficient prior variance: ``prior_var``, capped at
+    ``sigma2 / (RIDGE_FLOOR * max diag XX)`` (see the module docstring); shape ``xx.shape[:-2]``."""
+    scale = np.max(np.diagonal(xx, axis1=-2, axis2=-1), axis=-1)
+    with np.errstate(divide="ignore"):
+        cap = np.where(scale > 0, sigma2 / (RIDGE_FLOOR * scale), np.inf)
+    return np.minimum(prior_var, cap)
+
+
+def _precision_factor(xx: np.ndarray, sigma2: float, node_prior_var: np.ndarray) -> np.ndarray:
+    """Lower Cholesky factor ``L`` of every posterior precision ``XX / sigma2 + I / v``, ``v``
+    the node's prior variance (:func:`effective_prior_var`)."""
     p = xx.shape[-1]
     # Symmetrised: sums of outer products in a different order can differ in the last ulp.
-    precision = (xx + np.swapaxes(xx, -1, -2)) / (2.0 * sigma2) + np.eye(p) / prior_var
+    precision = (xx + np.swapaxes(xx, -1, -2)) / (2.0 * sigma2) \
+        + np.eye(p) / np.asarray(node_prior_var)[..., None, None]
     return np.linalg.cholesky(precision)
 
 
@@ -116,7 +139,8 @@ def linear_posterior(xx: np.ndarray, xy: np.ndarray, sigma2: float,
     sigma2 : float
         Noise variance (standardised units).
     prior_var : float
-        Prior variance of every coefficient.
+        Prior variance of every coefficient (capped per node by
+        :func:`effective_prior_var`).
 
     Returns
     -------
@@ -127,7 +151,7 @@ def linear_posterior(xx: np.ndarray, xy: np.ndarray, sigma2: float,
         ``S = root' root`` and a point's predictive variance of ``x' beta`` is
         ``|root x|^2``.
     """
-    factor = _precision_factor(xx, sigma2, prior_var)
+    factor = _precision_factor(xx, sigma2, effective_prior_var(xx, sigma2, prior_var))
     root = np.linalg.solve(factor, np.broadcast_to(np.eye(xx.shape[-1]), xx.shape))
     half = np.einsum("mij,mj->mi", root, xy / sigma2)
     return np.einsum("mji,mj->mi", root, half), root
@@ -151,16 +175,18 @@ def linear_log_marginal(xx: np.ndarray, xy: np.ndarray, q: np.ndarray, sigma2: f
     q : ndarray of shape (m,)
         Weighted ``sum w y^2`` per node.
     sigma2, prior_var : float
-        Noise variance and coefficient prior variance.
+        Noise variance and coefficient prior variance (capped per node by
+        :func:`effective_prior_var`).
 
     Returns
     -------
     log_ml : ndarray of shape (m,)
     """
     p = xx.shape[-1]
-    factor = _precision_factor(xx, sigma2, prior_var)
+    node_prior_var = effective_prior_var(xx, sigma2, prior_var)
+    factor = _precision_factor(xx, sigma2, node_prior_var)
     half = np.linalg.solve(factor, (xy / sigma2)[..., None])[..., 0]
     log_det = np.log(np.diagonal(factor, axis1=-2, axis2=-1)).sum(axis=-1)
     n = xx[:, 0, 0]
     return (-0.5 * n * np.log(2.0 * np.pi * sigma2) - q / (2.0 * sigma2)
-            + 0.5 * (half * half).sum(axis=-1) - 0.5 * p * np.log(prior_var) - log_det)
+            + 0.5 * (half * half).sum(axis=-1) - 0.5 * p * np.log(node_prior_var) - log_det)
