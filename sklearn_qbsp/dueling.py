@@ -131,6 +131,12 @@ class DuelingQBSPRegressor(RegressorMixin, BaseEstimator):
         reuse it, as they reuse the target's standardisation. Predictions and the exports
         (:func:`~sklearn_qbsp.export_text` and the others) map the trees' values back to Q
         units with ``s * sinh(g / s)``.
+    value_leaf_model : {"constant", "linear"} or None, default=None
+        ``leaf_model`` of the value tree alone; None gives it the advantage trees'
+        ``leaf_model``. The greedy action is read off the advantage trees, so the value
+        tree's leaf model changes the Q-values and not the actions: ``"linear"`` with
+        constant-leaf advantage trees keeps the policy's rules constant per cell while the
+        state value, the bulk of each Q-value, follows the data within its cells.
     random_state : int or None, default=None
         Seeds both regressors.
     n_particles, n_stages, min_samples_split, n_candidates, n_bins, n_sweeps, n_moves, \
@@ -160,6 +166,7 @@ leaf_model
         "rank_weight": QBSPRegressor._parameter_constraints["rank_weight"],
         "advantage_scale": [StrOptions({"auto"}), Interval(Real, 0, None, closed="neither"),
                             None],
+        "value_leaf_model": [StrOptions({"constant", "linear"}), None],
         "random_state": ["random_state"],
     }
 
@@ -167,7 +174,8 @@ leaf_model
                  advantage_scale="auto", n_particles=20, n_stages=8, min_samples_split=2,
                  n_candidates=8, n_bins=32, n_sweeps=1, n_moves=0, prior_k=2.0,
                  selection="map", reservoir_size=128, refresh_every="auto", regrow_stages=2,
-                 max_pairs="auto", n_threads=None, leaf_model="constant", random_state=None):
+                 max_pairs="auto", n_threads=None, leaf_model="constant",
+                 value_leaf_model=None, random_state=None):
         self.value_leaves = value_leaves
         self.advantage_leaves = advantage_leaves
         self.rank_weight = rank_weight
@@ -187,6 +195,7 @@ leaf_model
         self.max_pairs = max_pairs
         self.n_threads = n_threads
         self.leaf_model = leaf_model
+        self.value_leaf_model = value_leaf_model
         self.random_state = random_state
 
     def __sklearn_tags__(self):
@@ -224,8 +233,10 @@ leaf_model
     def _new(self) -> None:
         shared = {name: getattr(self, name) for name in _SHARED}
         seed = check_random_state(self.random_state).randint(2**31 - 1, size=2)
+        value_leaf_model = self.leaf_model if self.value_leaf_model is None \
+            else self.value_leaf_model
         self.value_ = QBSPRegressor(max_leaf_nodes=self.value_leaves, random_state=seed[0],
-                                    **shared)
+                                    **{**shared, "leaf_model": value_leaf_model})
         self.advantage_ = QBSPRegressor(max_leaf_nodes=self.advantage_leaves,
                                         rank_weight=self.rank_weight, random_state=seed[1],
                                         **shared)

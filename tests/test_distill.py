@@ -113,6 +113,14 @@ def test_default_student_shares_the_leaf_budget():
     assert 4 * three.get_params()["advantage_leaves"] <= 68
 
 
+def test_default_student_has_a_linear_value_tree_and_constant_advantage_trees():
+    student = default_student(3, seed=0, n_samples=600)
+    S = np.random.default_rng(0).uniform(-1, 1, (600, 4))
+    student.partial_fit(S, np.column_stack((S[:, 0], S[:, 1], -S[:, 0])) + 1.0)
+    assert student.value_.trees_[0].linear
+    assert not any(tree.linear for tree in student.advantage_.trees_)
+
+
 def test_an_aggregating_student_keeps_every_transition():
     rng = np.random.default_rng(0)
     student = default_student(2, seed=0, n_samples=1800)
@@ -134,6 +142,23 @@ def test_distill_aggregates_only_when_asked(aggregate):
                        eval_episodes=0, aggregate=aggregate, progress=False, seed=0)
     expected = 1000 if aggregate else DuelingQBSPRegressor().reservoir_size
     assert model.value_.reservoir_size == model.advantage_.reservoir_size == expected
+
+
+def test_the_value_trees_leaf_model_leaves_the_iterates_unchanged():
+    """distill's default student (linear value tree) and the same student with a constant
+    value tree, same seed: every iterate acts alike (same returns, agreement, advantage
+    trees), and only the Q-values differ."""
+    kwargs = {"iterations": 2, "batch_size": 400, "test_size": 200, "eval_episodes": 2,
+              "progress": False, "seed": 0}
+    student = default_student(2, seed=0, n_samples=800)
+    constant = default_student(2, seed=0, n_samples=800).set_params(value_leaf_model=None)
+    linear, linear_history = distill("CartPole-v1", estimator=student, **kwargs)
+    flat, flat_history = distill("CartPole-v1", estimator=constant, **kwargs)
+    for a, b in zip(linear_history, flat_history, strict=True):
+        assert (a["mean_return"], a["agreement"]) == (b["mean_return"], b["agreement"])
+        assert a["mae"] != b["mae"]
+    S = RolloutStream("CartPole-v1", load_oracle("CartPole-v1"), seed=5).batch(300).S
+    np.testing.assert_array_equal(linear.predict_advantage(S), flat.predict_advantage(S))
 
 
 def test_q_gap_weights():

@@ -229,9 +229,41 @@ def test_dueling_accepts_linear_leaves_and_keeps_streaming():
     assert np.abs(q - Q).mean() < 0.1 * np.abs(Q).mean()
 
 
+def test_dueling_value_leaf_model_changes_the_value_tree_alone():
+    """A linear value tree beside constant advantage trees: the value tree's leaves are
+    linear, the advantage trees' constant, and the advantage trees, so the actions, are the
+    same as those of the all-constant model with the same seed, while the Q-values fit
+    better (the target's value is piecewise linear)."""
+    X, y = _piecewise(1500, 12)
+    Q = np.column_stack((y, y + np.sign(X[:, 1])))
+    kwargs = {"random_state": 4, **FAST}
+    constant = DuelingQBSPRegressor(3, 2, **kwargs)
+    mixed = DuelingQBSPRegressor(3, 2, value_leaf_model="linear", **kwargs)
+    for model in (constant, mixed):
+        model.partial_fit(X[:1000], Q[:1000]).partial_fit(X[1000:], Q[1000:])
+    assert mixed.value_.leaf_model == "linear" and mixed.value_.trees_[0].linear
+    assert mixed.advantage_.leaf_model == "constant" and not mixed.advantage_.trees_[0].linear
+    np.testing.assert_array_equal(mixed.predict_advantage(X), constant.predict_advantage(X))
+    np.testing.assert_array_equal(mixed.predict(X).argmax(axis=1),
+                                  constant.predict(X).argmax(axis=1))
+    error = {name: np.abs(model.predict(X) - Q).mean()
+             for name, model in (("constant", constant), ("mixed", mixed))}
+    assert error["mixed"] < 0.5 * error["constant"]
+
+
+def test_dueling_value_leaf_model_none_follows_leaf_model():
+    X, y = _piecewise(300, 13)
+    model = DuelingQBSPRegressor(2, 2, leaf_model="linear", random_state=0, **FAST)
+    model.fit(X, np.column_stack((y, -y)))
+    assert model.value_.leaf_model == model.advantage_.leaf_model == "linear"
+
+
 @pytest.mark.parametrize("cls", [QBSPRegressor, QBSPForestRegressor, DuelingQBSPRegressor])
 def test_bad_leaf_model_is_refused(cls):
     X, y = _piecewise(50, 11)
     Y = np.column_stack((y, -y))
     with pytest.raises(ValueError, match="leaf_model"):
         cls(leaf_model="quadratic").fit(X, Y)
+    if cls is DuelingQBSPRegressor:
+        with pytest.raises(ValueError, match="value_leaf_model"):
+            cls(value_leaf_model="quadratic").fit(X, Y)

@@ -44,11 +44,14 @@ def models():
                                              **FAST).fit(X, Q),
         "dueling-linear": DuelingQBSPRegressor(4, 4, leaf_model="linear", random_state=0,
                                                **FAST).fit(X, Q),
+        "dueling-linear-value": DuelingQBSPRegressor(4, 4, value_leaf_model="linear",
+                                                     random_state=0, **FAST).fit(X, Q),
     }
 
 
 @pytest.mark.parametrize("name", ["tree", "tree-1d", "forest-mean", "forest-sum", "dueling",
-                                  "tree-linear", "forest-linear", "dueling-linear"])
+                                  "tree-linear", "forest-linear", "dueling-linear",
+                                  "dueling-linear-value"])
 def test_round_trip_predicts_bit_identically_and_continues_partial_fit(models, name, tmp_path):
     model = copy.deepcopy(models[name])
     path = tmp_path / "model.npz"

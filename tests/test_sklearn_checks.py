@@ -17,6 +17,7 @@ from sklearn_qbsp import DuelingQBSPRegressor, QBSPForestRegressor, QBSPRegresso
     QBSPForestRegressor(n_estimators=3, combine="sum", n_particles=5, random_state=0),
     # Multi-output only: the checks fit it Q-values of one action, shape (n, 1).
     DuelingQBSPRegressor(n_particles=5, random_state=0),
+    DuelingQBSPRegressor(n_particles=5, value_leaf_model="linear", random_state=0),
 ])
 def test_sklearn_compatible(estimator, check):
     check(estimator)

@@ -53,6 +53,16 @@ def default_student(n_actions: int, seed: int = 0,
     a heavy-tailed Q gap do not draw their cuts away from the typical states where the
     action is decided.
 
+    The value tree has linear leaves (``value_leaf_model="linear"``), the advantage trees
+    constant ones: the state value is the bulk of every Q-value and varies within any cell a
+    22-leaf tree can afford, while the actions, read off the advantage trees alone, keep one
+    rule per cell. The trees are fitted independently and seeded apart, so the value tree's
+    leaf model leaves the advantage trees, and with them the iterates, their returns and
+    the proofs, exactly as they are; only the Q-values move. Chosen on development seeds 10
+    to 12 of the fidelity suite's protocol on CartPole-v1, MountainCar-v0 and Acrobot-v1
+    (scratch runs; the suite reports seeds 0 to 2): constant value leaves fitted the
+    Q-values worse on all three with the same action agreement.
+
     Unlike a stream's defaults, the student regrows its whole trees on every batch
     (``refresh_every=1``, ``regrow_stages=n_stages``): DAgger moves the state distribution
     with every iterate, so the cuts chosen on the oracle's own states in the first batch are
@@ -63,7 +73,8 @@ def default_student(n_actions: int, seed: int = 0,
     """
     n_trees = 2 if n_actions == 2 else n_actions + 1
     leaves = round(LEAVES_PER_ACTION * n_actions / n_trees)
-    student = DuelingQBSPRegressor(leaves, leaves, random_state=seed, refresh_every=1)
+    student = DuelingQBSPRegressor(leaves, leaves, random_state=seed, refresh_every=1,
+                                   value_leaf_model="linear")
     if n_samples is not None:
         student.set_params(reservoir_size=max(int(n_samples), 1))
     return student.set_params(regrow_stages=student.n_stages)
