@@ -7,6 +7,7 @@ from scipy.stats import multivariate_normal
 from sklearn_qbsp import DuelingQBSPRegressor, QBSPForestRegressor, QBSPRegressor
 from sklearn_qbsp._online import linear_stats
 from sklearn_qbsp.kernels.linear import (
+    effective_prior_var,
     linear_log_marginal,
     linear_posterior,
     node_linear_stats,
@@ -45,6 +46,33 @@ def test_log_marginal_is_the_gaussian_evidence():
                                    cov=sigma2 * np.eye(25) + prior_var * X @ X.T).logpdf(y)
     got = linear_log_marginal(xx[None], xy[None], np.array([q]), sigma2, prior_var)[0]
     assert got == pytest.approx(expected, rel=1e-10)
+
+
+def test_degenerate_leaf_with_an_exact_fit_stays_finite():
+    """Repeated states (no spread but along one line) fitted exactly: sigma2 at its floor and
+    a weak prior leave I / prior_var below the rounding of XX / sigma2. The capped prior
+    keeps the posterior and the evidence finite, and the fit exact."""
+    rng = np.random.default_rng(5)
+    direction = rng.normal(size=4)
+    Z = np.outer(rng.uniform(-1, 1, 200), direction)  # rank one
+    X = regressors(Z)
+    y = 0.5 + 0.05 * Z[:, 0]
+    w = rng.uniform(50.0, 60.0, 200)
+    xx, xy, q = _suff(X, y, w)
+    sigma2, prior_var = 1e-6, 4e7
+    with pytest.raises(np.linalg.LinAlgError):  # the uncapped precision is not definite
+        np.linalg.cholesky(xx / sigma2 + np.eye(5) / prior_var)
+    mean, root = linear_posterior(xx[None], xy[None], sigma2, prior_var)
+    log_ml = linear_log_marginal(xx[None], xy[None], np.array([q]), sigma2, prior_var)
+    assert np.isfinite(mean).all() and np.isfinite(root).all() and np.isfinite(log_ml).all()
+    np.testing.assert_allclose(X @ mean[0], y, atol=1e-6)
+
+
+def test_the_prior_cap_leaves_ordinary_leaves_alone():
+    rng = np.random.default_rng(6)
+    X = regressors(rng.normal(size=(100, 3)))
+    xx, _, _ = _suff(X, rng.normal(size=100), np.ones(100))
+    assert effective_prior_var(xx[None], 0.5, 2.0)[0] == 2.0
 
 
 def test_intercept_only_is_the_constant_leaf():
@@ -201,9 +229,41 @@ def test_dueling_accepts_linear_leaves_and_keeps_streaming():
     assert np.abs(q - Q).mean() < 0.1 * np.abs(Q).mean()
 
 
+def test_dueling_value_leaf_model_changes_the_value_tree_alone():
+    """A linear value tree beside constant advantage trees: the value tree's leaves are
+    linear, the advantage trees' constant, and the advantage trees, so the actions, are the
+    same as those of the all-constant model with the same seed, while the Q-values fit
+    better (the target's value is piecewise linear)."""
+    X, y = _piecewise(1500, 12)
+    Q = np.column_stack((y, y + np.sign(X[:, 1])))
+    kwargs = {"random_state": 4, **FAST}
+    constant = DuelingQBSPRegressor(3, 2, **kwargs)
+    mixed = DuelingQBSPRegressor(3, 2, value_leaf_model="linear", **kwargs)
+    for model in (constant, mixed):
+        model.partial_fit(X[:1000], Q[:1000]).partial_fit(X[1000:], Q[1000:])
+    assert mixed.value_.leaf_model == "linear" and mixed.value_.trees_[0].linear
+    assert mixed.advantage_.leaf_model == "constant" and not mixed.advantage_.trees_[0].linear
+    np.testing.assert_array_equal(mixed.predict_advantage(X), constant.predict_advantage(X))
+    np.testing.assert_array_equal(mixed.predict(X).argmax(axis=1),
+                                  constant.predict(X).argmax(axis=1))
+    error = {name: np.abs(model.predict(X) - Q).mean()
+             for name, model in (("constant", constant), ("mixed", mixed))}
+    assert error["mixed"] < 0.5 * error["constant"]
+
+
+def test_dueling_value_leaf_model_none_follows_leaf_model():
+    X, y = _piecewise(300, 13)
+    model = DuelingQBSPRegressor(2, 2, leaf_model="linear", random_state=0, **FAST)
+    model.fit(X, np.column_stack((y, -y)))
+    assert model.value_.leaf_model == model.advantage_.leaf_model == "linear"
+
+
 @pytest.mark.parametrize("cls", [QBSPRegressor, QBSPForestRegressor, DuelingQBSPRegressor])
 def test_bad_leaf_model_is_refused(cls):
     X, y = _piecewise(50, 11)
     Y = np.column_stack((y, -y))
     with pytest.raises(ValueError, match="leaf_model"):
         cls(leaf_model="quadratic").fit(X, Y)
+    if cls is DuelingQBSPRegressor:
+        with pytest.raises(ValueError, match="value_leaf_model"):
+            cls(value_leaf_model="quadratic").fit(X, Y)
