@@ -3,7 +3,7 @@
 Fidelity to the oracle
 ----------------------
 
-Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at c244a74286 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T11:16:55+00:00; suite run time 2965.52 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at c2f3e8f989; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T13:51:01+00:00; suite run time 624.82 s. Measured on the current package source (checked when published): yes.
 
 Fidelity on CartPole-v1
 ~~~~~~~~~~~~~~~~~~~~~~~
@@ -12,20 +12,20 @@ Fidelity on CartPole-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","0.074 ± 0.004","0.110 ± 0.008","44 ± 0","0.945 ± 0.004","4.95 ± 0.91","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","0.009 ± 0.001","0.019 ± 0.005","44 ± 0","0.987 ± 0.004","10.56 ± 0.13","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.749 ± 0.005","0.16 ± 0.00","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","0.081 ± 0.003","0.120 ± 0.006","44 ± 0","0.935 ± 0.001","0.16 ± 0.00","measured, 3 seed(s)"
-   "CART (unrestricted)","0.019 ± 0.001","0.041 ± 0.003","59925 ± 2","0.881 ± 0.003","0.35 ± 0.01","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.018 ± 0.002","0.038 ± 0.003","59843 ± 7","0.972 ± 0.002","0.37 ± 0.01","measured, 3 seed(s)"
+   "Q-BSP (default student)","0.012 ± 0.001","0.023 ± 0.005","44 ± 0","0.945 ± 0.004","10.74 ± 1.22","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","0.009 ± 0.001","0.019 ± 0.005","44 ± 0","0.987 ± 0.004","13.98 ± 1.09","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.749 ± 0.005","0.18 ± 0.02","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","0.081 ± 0.003","0.120 ± 0.006","44 ± 0","0.935 ± 0.001","0.15 ± 0.00","measured, 3 seed(s)"
+   "CART (unrestricted)","0.019 ± 0.001","0.041 ± 0.003","59925 ± 2","0.881 ± 0.003","0.40 ± 0.08","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.018 ± 0.002","0.038 ± 0.003","59843 ± 7","0.972 ± 0.002","0.38 ± 0.04","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","0.012 ± 0.001","0.027 ± 0.003","347 ± 19","0.915 ± 0.003","43.98 ± 4.77","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","0.013 ± 0.001","0.027 ± 0.001","314 ± 25","0.975 ± 0.005","39.97 ± 5.11","measured, 3 seed(s)"
    "M5P (M=220)","0.026 ± 0.002","0.065 ± 0.002","55 ± 8","0.854 ± 0.035","46.94 ± 3.86","measured, 3 seed(s)"
    "M5P (M=220) on (V, gap)","0.023 ± 0.002","0.063 ± 0.002","72 ± 15","0.946 ± 0.008","42.00 ± 3.03","measured, 3 seed(s)"
-   "HTR (River, model leaves)","0.191 ± 0.112","0.283 ± 0.115","189 ± 14","0.675 ± 0.034","1.75 ± 0.17","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","0.190 ± 0.114","0.279 ± 0.129","179 ± 4","0.807 ± 0.006","1.59 ± 0.08","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.004","600000 ± 0","0.908 ± 0.002","2.56 ± 0.10","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.036 ± 0.002","0.057 ± 0.004","600000 ± 0","0.872 ± 0.023","2.96 ± 0.93","measured, 3 seed(s)"
+   "HTR (River, model leaves)","0.191 ± 0.112","0.283 ± 0.115","189 ± 14","0.675 ± 0.034","1.75 ± 0.45","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","0.190 ± 0.114","0.279 ± 0.129","179 ± 4","0.807 ± 0.006","1.68 ± 0.32","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.004","600000 ± 0","0.908 ± 0.002","2.66 ± 0.78","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.036 ± 0.002","0.057 ± 0.004","600000 ± 0","0.872 ± 0.023","2.69 ± 0.59","measured, 3 seed(s)"
    "FIMT-DD","32.744","62.862","2195","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","14.230","43.847","416","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","2.222","3.700","45","","","quoted, thesis; its own DQN so different Q scale"
@@ -38,20 +38,20 @@ Fidelity on MountainCar-v0
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","1.145 ± 0.027","1.533 ± 0.046","64 ± 0","0.968 ± 0.002","3.81 ± 0.13","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","0.294 ± 0.013","0.548 ± 0.072","64 ± 0","0.979 ± 0.004","10.58 ± 1.57","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.12 ± 0.02","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","1.509 ± 0.003","1.977 ± 0.003","64 ± 0","0.918 ± 0.000","0.15 ± 0.02","measured, 3 seed(s)"
+   "Q-BSP (default student)","0.304 ± 0.006","0.543 ± 0.054","64 ± 0","0.968 ± 0.002","7.42 ± 0.58","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","0.294 ± 0.013","0.548 ± 0.072","64 ± 0","0.979 ± 0.004","14.89 ± 1.24","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.09 ± 0.00","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","1.509 ± 0.003","1.977 ± 0.003","64 ± 0","0.918 ± 0.000","0.18 ± 0.05","measured, 3 seed(s)"
    "CART (unrestricted)","0.014 ± 0.000","0.070 ± 0.001","89717 ± 1","0.995 ± 0.000","0.24 ± 0.04","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.015 ± 0.000","0.072 ± 0.003","119246 ± 2","0.999 ± 0.000","0.35 ± 0.06","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.015 ± 0.000","0.072 ± 0.003","119246 ± 2","0.999 ± 0.000","0.39 ± 0.09","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","0.219 ± 0.001","0.313 ± 0.002","247 ± 1","0.895 ± 0.005","47.63 ± 3.20","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","0.219 ± 0.001","0.310 ± 0.001","1537 ± 8","0.990 ± 0.000","70.94 ± 3.32","measured, 3 seed(s)"
    "M5P (M=506)","0.437 ± 0.005","0.632 ± 0.007","75 ± 1","0.847 ± 0.014","50.14 ± 4.93","measured, 3 seed(s)"
    "M5P (M=506) on (V, gap)","0.432 ± 0.001","0.623 ± 0.001","174 ± 2","0.973 ± 0.000","88.14 ± 12.90","measured, 3 seed(s)"
-   "HTR (River, model leaves)","4.303 ± 0.048","6.298 ± 0.093","258 ± 14","0.739 ± 0.027","2.08 ± 0.33","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","4.378 ± 0.172","6.353 ± 0.070","349 ± 28","0.841 ± 0.043","2.66 ± 0.17","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","3.41 ± 0.10","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.053 ± 0.000","0.075 ± 0.001","1200000 ± 0","0.974 ± 0.004","4.71 ± 0.29","measured, 3 seed(s)"
+   "HTR (River, model leaves)","4.303 ± 0.048","6.298 ± 0.093","258 ± 14","0.739 ± 0.027","2.08 ± 0.35","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","4.378 ± 0.172","6.353 ± 0.070","349 ± 28","0.841 ± 0.043","2.92 ± 0.66","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","3.55 ± 0.97","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.053 ± 0.000","0.075 ± 0.001","1200000 ± 0","0.974 ± 0.004","4.50 ± 0.39","measured, 3 seed(s)"
    "FIMT-DD","3.735","5.002","1021","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","0.475","1.015","453","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","0.461","0.984","68","","","quoted, thesis; its own DQN so different Q scale"
@@ -64,20 +64,20 @@ Fidelity on Acrobot-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","4.151 ± 0.121","5.763 ± 0.190","64 ± 0","0.869 ± 0.011","12.56 ± 0.63","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","1.761 ± 0.118","3.022 ± 0.173","64 ± 0","0.902 ± 0.004","29.85 ± 2.00","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","4.167 ± 0.021","5.819 ± 0.019","63 ± 0","0.563 ± 0.007","0.36 ± 0.01","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","4.716 ± 0.005","6.401 ± 0.011","64 ± 0","0.849 ± 0.014","0.39 ± 0.01","measured, 3 seed(s)"
-   "CART (unrestricted)","0.774 ± 0.004","2.252 ± 0.003","89997 ± 0","0.832 ± 0.006","0.82 ± 0.00","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.785 ± 0.012","2.266 ± 0.040","119990 ± 1","0.960 ± 0.002","1.11 ± 0.11","measured, 3 seed(s)"
+   "Q-BSP (default student)","1.765 ± 0.112","3.025 ± 0.169","64 ± 0","0.869 ± 0.011","24.50 ± 0.99","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","1.761 ± 0.118","3.022 ± 0.173","64 ± 0","0.902 ± 0.004","45.65 ± 0.92","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","4.167 ± 0.021","5.819 ± 0.019","63 ± 0","0.563 ± 0.007","0.50 ± 0.03","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","4.716 ± 0.005","6.401 ± 0.011","64 ± 0","0.849 ± 0.014","0.49 ± 0.08","measured, 3 seed(s)"
+   "CART (unrestricted)","0.774 ± 0.004","2.252 ± 0.003","89997 ± 0","0.832 ± 0.006","1.04 ± 0.00","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.785 ± 0.012","2.266 ± 0.040","119990 ± 1","0.960 ± 0.002","1.50 ± 0.14","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","1.186 ± 0.009","2.567 ± 0.011","2423 ± 32","0.675 ± 0.042","85.09 ± 5.45","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","1.135 ± 0.009","2.520 ± 0.017","3277 ± 63","0.945 ± 0.001","110.93 ± 11.47","measured, 3 seed(s)"
    "M5P (M=1637)","3.737 ± 0.088","5.651 ± 0.075","64 ± 2","0.450 ± 0.070","80.44 ± 2.03","measured, 3 seed(s)"
    "M5P (M=1637) on (V, gap)","3.629 ± 0.003","5.549 ± 0.006","57 ± 4","0.879 ± 0.001","103.84 ± 2.03","measured, 3 seed(s)"
-   "HTR (River, model leaves)","2.724 ± 0.096","5.203 ± 1.238","238 ± 10","0.501 ± 0.045","8.09 ± 1.25","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","2.887 ± 0.197","6.143 ± 1.120","329 ± 12","0.894 ± 0.007","9.72 ± 0.61","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.716 ± 0.015","1.656 ± 0.050","900000 ± 0","0.954 ± 0.001","6.96 ± 1.33","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.723 ± 0.014","1.659 ± 0.049","1200000 ± 0","0.924 ± 0.002","8.99 ± 0.97","measured, 3 seed(s)"
+   "HTR (River, model leaves)","2.724 ± 0.096","5.203 ± 1.238","238 ± 10","0.501 ± 0.045","7.40 ± 0.80","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","2.887 ± 0.197","6.143 ± 1.120","329 ± 12","0.894 ± 0.007","11.64 ± 1.01","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.716 ± 0.015","1.656 ± 0.050","900000 ± 0","0.954 ± 0.001","6.83 ± 0.16","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.723 ± 0.014","1.659 ± 0.049","1200000 ± 0","0.924 ± 0.002","9.75 ± 2.20","measured, 3 seed(s)"
 
 
 Where Q-BSP does not beat a peer
@@ -87,35 +87,21 @@ Where Q-BSP does not beat a peer
    :header-rows: 1
 
    "Environment","Peer better than Q-BSP","On","At matched or fewer leaves (<= 1.1x)","Leaves (peer vs Q-BSP)","MAE (peer vs Q-BSP)","RMSE (peer vs Q-BSP)"
-   "Acrobot-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","64 vs 64","1.761 vs 4.151","3.022 vs 5.763"
-   "Acrobot-v1","M5P (M=1637)","MAE and RMSE","yes","64 vs 64","3.737 vs 4.151","5.651 vs 5.763"
-   "Acrobot-v1","M5P (M=1637) on (V, gap)","MAE and RMSE","yes","57 vs 64","3.629 vs 4.151","5.549 vs 5.763"
-   "CartPole-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","44 vs 44","0.009 vs 0.074","0.019 vs 0.110"
-   "MountainCar-v0","Q-BSP (linear leaves)","MAE and RMSE","yes","64 vs 64","0.294 vs 1.145","0.548 vs 1.533"
-   "Acrobot-v1","CART (unrestricted)","MAE and RMSE","no","89997 vs 64","0.774 vs 4.151","2.252 vs 5.763"
-   "Acrobot-v1","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119990 vs 64","0.785 vs 4.151","2.266 vs 5.763"
-   "Acrobot-v1","M5P (Weka defaults, M=4)","MAE and RMSE","no","2423 vs 64","1.186 vs 4.151","2.567 vs 5.763"
-   "Acrobot-v1","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","3277 vs 64","1.135 vs 4.151","2.520 vs 5.763"
-   "Acrobot-v1","HTR (River, model leaves)","MAE and RMSE","no","238 vs 64","2.724 vs 4.151","5.203 vs 5.763"
-   "Acrobot-v1","HTR (River, model leaves) on (V, gap)","MAE","no","329 vs 64","2.887 vs 4.151","6.143 vs 5.763"
-   "Acrobot-v1","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.716 vs 4.151","1.656 vs 5.763"
-   "Acrobot-v1","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.723 vs 4.151","1.659 vs 5.763"
-   "CartPole-v1","CART (unrestricted)","MAE and RMSE","no","59925 vs 44","0.019 vs 0.074","0.041 vs 0.110"
-   "CartPole-v1","CART (unrestricted) on (V, gap)","MAE and RMSE","no","59843 vs 44","0.018 vs 0.074","0.038 vs 0.110"
-   "CartPole-v1","M5P (Weka defaults, M=4)","MAE and RMSE","no","347 vs 44","0.012 vs 0.074","0.027 vs 0.110"
-   "CartPole-v1","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","314 vs 44","0.013 vs 0.074","0.027 vs 0.110"
-   "CartPole-v1","M5P (M=220)","MAE and RMSE","no","55 vs 44","0.026 vs 0.074","0.065 vs 0.110"
-   "CartPole-v1","M5P (M=220) on (V, gap)","MAE and RMSE","no","72 vs 44","0.023 vs 0.074","0.063 vs 0.110"
-   "CartPole-v1","AMF (River, 10 trees)","MAE and RMSE","no","600000 vs 44","0.036 vs 0.074","0.056 vs 0.110"
-   "CartPole-v1","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","600000 vs 44","0.036 vs 0.074","0.057 vs 0.110"
-   "MountainCar-v0","CART (unrestricted)","MAE and RMSE","no","89717 vs 64","0.014 vs 1.145","0.070 vs 1.533"
-   "MountainCar-v0","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119246 vs 64","0.015 vs 1.145","0.072 vs 1.533"
-   "MountainCar-v0","M5P (Weka defaults, M=4)","MAE and RMSE","no","247 vs 64","0.219 vs 1.145","0.313 vs 1.533"
-   "MountainCar-v0","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","1537 vs 64","0.219 vs 1.145","0.310 vs 1.533"
-   "MountainCar-v0","M5P (M=506)","MAE and RMSE","no","75 vs 64","0.437 vs 1.145","0.632 vs 1.533"
-   "MountainCar-v0","M5P (M=506) on (V, gap)","MAE and RMSE","no","174 vs 64","0.432 vs 1.145","0.623 vs 1.533"
-   "MountainCar-v0","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.046 vs 1.145","0.064 vs 1.533"
-   "MountainCar-v0","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.053 vs 1.145","0.075 vs 1.533"
+   "Acrobot-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","64 vs 64","1.761 vs 1.765","3.022 vs 3.025"
+   "CartPole-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","44 vs 44","0.009 vs 0.012","0.019 vs 0.023"
+   "MountainCar-v0","Q-BSP (linear leaves)","MAE","yes","64 vs 64","0.294 vs 0.304","0.548 vs 0.543"
+   "Acrobot-v1","CART (unrestricted)","MAE and RMSE","no","89997 vs 64","0.774 vs 1.765","2.252 vs 3.025"
+   "Acrobot-v1","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119990 vs 64","0.785 vs 1.765","2.266 vs 3.025"
+   "Acrobot-v1","M5P (Weka defaults, M=4)","MAE and RMSE","no","2423 vs 64","1.186 vs 1.765","2.567 vs 3.025"
+   "Acrobot-v1","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","3277 vs 64","1.135 vs 1.765","2.520 vs 3.025"
+   "Acrobot-v1","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.716 vs 1.765","1.656 vs 3.025"
+   "Acrobot-v1","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.723 vs 1.765","1.659 vs 3.025"
+   "MountainCar-v0","CART (unrestricted)","MAE and RMSE","no","89717 vs 64","0.014 vs 0.304","0.070 vs 0.543"
+   "MountainCar-v0","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119246 vs 64","0.015 vs 0.304","0.072 vs 0.543"
+   "MountainCar-v0","M5P (Weka defaults, M=4)","MAE and RMSE","no","247 vs 64","0.219 vs 0.304","0.313 vs 0.543"
+   "MountainCar-v0","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","1537 vs 64","0.219 vs 0.304","0.310 vs 0.543"
+   "MountainCar-v0","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.046 vs 0.304","0.064 vs 0.543"
+   "MountainCar-v0","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.053 vs 0.304","0.075 vs 0.543"
 
 
 Notes
@@ -134,7 +120,7 @@ Notes
 Gameplay
 --------
 
-Tables from ``benchmarks/results/gameplay.md``, stamp from ``benchmarks/results/gameplay.json``: sklearn-qbsp 0.1.0 at d78b73f959; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T08:58:42+00:00; suite run time 4809.61 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/gameplay.md``, stamp from ``benchmarks/results/gameplay.json``: sklearn-qbsp 0.1.0 at 1f12173afe; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T13:58:37+00:00; suite run time 2585.36 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/gameplay_leaves.png
    :alt: gameplay_leaves.png
@@ -188,8 +174,8 @@ Rollout throughput
    :header-rows: 1
 
    "environment","one env, one oracle call per state (/s)","RolloutStream, 16 envs (/s)","ratio","the environment alone, random actions, no oracle (/s)","alone / one env"
-   "CartPole-v1","5315 ± 551","24123 ± 6081","4.52 ± 0.84","41407 ± 9251","7.93 ± 2.49"
-   "LunarLander-v3","4229 ± 465","12031 ± 595","2.86 ± 0.20","15430 ± 362","3.67 ± 0.34"
+   "CartPole-v1","6604 ± 803","34682 ± 362","5.31 ± 0.75","46067 ± 14178","7.15 ± 2.74"
+   "LunarLander-v3","4766 ± 169","13271 ± 373","2.79 ± 0.02","17491 ± 552","3.67 ± 0.05"
 
 
 
@@ -344,7 +330,7 @@ Notes
 Speed
 -----
 
-Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at 9d8eeb438a + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T10:15:41+00:00; suite run time 620.77 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at 9d8eeb438a + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T10:15:41+00:00; suite run time 620.77 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/speed_throughput.png
    :alt: speed_throughput.png
@@ -430,7 +416,7 @@ First-call latency
 Streaming (partial_fit)
 -----------------------
 
-Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at 2e9d9b661e; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T09:50:13+00:00; suite run time 197.35 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at 2e9d9b661e; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T09:50:13+00:00; suite run time 197.35 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/stream_cost.png
    :alt: stream_cost.png
@@ -525,7 +511,7 @@ A fresh model streams the rows in batches of 5,000, each run in a fresh interpre
 Scaling (curved stream, high dimension, Acrobot distillation)
 -------------------------------------------------------------
 
-Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at 9d8eeb438a + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T10:05:20+00:00; suite run time 624.92 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at 9d8eeb438a + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T10:05:20+00:00; suite run time 624.92 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/scale_curve.png
    :alt: scale_curve.png
@@ -623,7 +609,7 @@ Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes
 General regression
 ------------------
 
-Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at 9d8eeb438a + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T09:54:55+00:00; suite run time 281.42 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at 9d8eeb438a + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T09:54:55+00:00; suite run time 281.42 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/regression_r2.png
    :alt: regression_r2.png
@@ -758,7 +744,7 @@ Oblique step at 2 leaves (issue 14)
 Formal verification
 -------------------
 
-Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at 924d752658; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T11:54:45+00:00; suite run time 2031.58 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at 924d752658; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T11:54:45+00:00; suite run time 2031.58 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/verify_horizon.png
    :alt: verify_horizon.png
@@ -822,7 +808,7 @@ Real dynamics (gymnasium's MountainCarEnv step, cos(3x) and the clipping), veloc
 Formal verification of one CartPole student
 -------------------------------------------
 
-Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at a9197d4792; AMD EPYC, 2 CPUs; seeds 0; 2026-12-22T10:20:42+00:00; suite run time 210.59 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at c2f3e8f989 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-22T13:59:08+00:00; suite run time 228.9 s. Measured on the current package source (checked when published): yes.
 
 Proofs on the linearised CartPole
 ~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
@@ -833,20 +819,20 @@ The default student of ``distill("CartPole-v1", iterations=6, seed=0)`` on the l
    :header-rows: 1
 
    "check","result","figures"
-   "distilled student","44 leaves (22 in the advantage tree that acts)","18 s; return 500.0, agreement 0.943"
-   "bounded safety, horizon 10 (pieces, the default)","proved","0.17 s"
-   "cumulative time per horizon (s)","1: 0.007, 2: 0.008, 3: 0.017, 4: 0.019, 5: 0.034, 6: 0.040, 7: 0.072, 8: 0.084, 9: 0.144, 10: 0.168","level by level"
+   "distilled student","44 leaves (22 in the advantage tree that acts)","35 s; return 500.0, agreement 0.943"
+   "bounded safety, horizon 10 (pieces, the default)","proved","0.10 s"
+   "cumulative time per horizon (s)","1: 0.003, 2: 0.004, 3: 0.009, 4: 0.011, 5: 0.020, 6: 0.024, 7: 0.043, 8: 0.050, 9: 0.086, 10: 0.100","level by level"
    "pieces alive per step","5, 5, 10, 10, 24, 24, 48, 48, 91, 91","convex sets of initial states with one action sequence"
-   "bounded safety, horizon 10 (method=""smt"", the former default)","proved","61.59 s, same machine"
-   "bounded safety, horizon 10","proved","0.18 s (cumulative); 91 pieces"
-   "bounded safety, horizon 20","proved","2.51 s (cumulative); 956 pieces"
-   "bounded safety, horizon 30","proved","15.82 s (cumulative); 4739 pieces"
-   "longest horizon proved within 60 s","unknown (timeout) after proving 38 steps","38 steps, 60.07 s; longest multiple of 10: 30"
+   "bounded safety, horizon 10 (method=""smt"", the former default)","proved","70.93 s, same machine"
+   "bounded safety, horizon 10","proved","0.12 s (cumulative); 91 pieces"
+   "bounded safety, horizon 20","proved","2.55 s (cumulative); 956 pieces"
+   "bounded safety, horizon 30","proved","17.37 s (cumulative); 4739 pieces"
+   "longest horizon proved within 60 s","unknown (timeout) after proving 38 steps","38 steps, 60.05 s; longest multiple of 10: 30"
    "growth of the pieces","x1.124 per step over the last 10","exponential: the cost of every exact enumeration of the action sequences"
    "sampled rollouts (100,000 initial states, 200 steps)","first violation at step 116","max abs(theta) 0.1003; x0 = [-0.0019 -0.0396 -0.0467  0.0461]"
    "exact rational replay of that initial state","breaks the bound at step 116","so bounded safety is false from this horizon on, and no inductive invariant containing the initial box lies inside abs(theta) <= 0.1"
-   "inductive invariant: the initial box","counterexample (leaves)","0.04 s"
-   "invariant search, octagon template (32 faces)","not found (iteration 40: candidate counterexample (leaves); the one-step image leaves the safe set)","40 iterations, 69 s"
+   "inductive invariant: the initial box","counterexample (leaves)","0.08 s"
+   "invariant search, octagon template (32 faces)","not found (iteration 40: candidate counterexample (leaves); the one-step image leaves the safe set)","40 iterations, 60 s"
    "last state that leaves","[-2.2036 -2.2913  0.1     0.1807]","to [-2.2494 -2.4878  0.1036  0.505 ]"
 
 
@@ -858,7 +844,7 @@ No unbounded proof can exist when the exact rational replay confirms a sampled v
 Influence
 ---------
 
-Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at c244a74286 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T10:27:29+00:00; suite run time 400.99 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at c2f3e8f989 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T13:55:14+00:00; suite run time 252.32 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/influence_bars.png
    :alt: influence_bars.png
@@ -870,10 +856,10 @@ CartPole-v1: rank (relative importance, mean ± std over 3 seeds), student with 
    :header-rows: 1
 
    "feature","GI (tree impurity)","MDA (Q-fidelity)","MDA (action agreement)","IG (oracle, greedy Q)","IG (oracle, action gap)","thesis GI (quoted)","thesis MDA (quoted)","thesis IG (quoted)"
-   "cart_position","2 (0.042 ± 0.039)","1 (0.539 ± 0.056)","4 (0.008 ± 0.009)","3 (0.257 ± 0.001)","4 (0.072 ± 0.006)","2 (0.231)","1 (0.339)","1 (0.490)"
-   "cart_velocity","3 (0.014 ± 0.002)","3 (0.141 ± 0.040)","3 (0.156 ± 0.068)","2 (0.352 ± 0.003)","2 (0.196 ± 0.000)","3 (0.209)","3 (0.244)","3 (0.170)"
-   "pole_angle","4 (0.009 ± 0.005)","4 (0.072 ± 0.019)","2 (0.264 ± 0.002)","4 (0.014 ± 0.001)","3 (0.103 ± 0.006)","4 (0.106)","4 (0.123)","4 (0.060)"
-   "pole_angular_velocity","1 (0.935 ± 0.043)","2 (0.249 ± 0.032)","1 (0.572 ± 0.064)","1 (0.377 ± 0.005)","1 (0.629 ± 0.012)","1 (0.455)","2 (0.295)","2 (0.280)"
+   "cart_position","2 (0.042 ± 0.039)","3 (0.275 ± 0.006)","4 (0.008 ± 0.009)","3 (0.257 ± 0.001)","4 (0.072 ± 0.006)","2 (0.231)","1 (0.339)","1 (0.490)"
+   "cart_velocity","3 (0.014 ± 0.002)","2 (0.337 ± 0.003)","3 (0.156 ± 0.068)","2 (0.352 ± 0.003)","2 (0.196 ± 0.000)","3 (0.209)","3 (0.244)","3 (0.170)"
+   "pole_angle","4 (0.009 ± 0.005)","4 (0.022 ± 0.002)","2 (0.264 ± 0.002)","4 (0.014 ± 0.001)","3 (0.103 ± 0.006)","4 (0.106)","4 (0.123)","4 (0.060)"
+   "pole_angular_velocity","1 (0.935 ± 0.043)","1 (0.366 ± 0.005)","1 (0.572 ± 0.064)","1 (0.377 ± 0.005)","1 (0.629 ± 0.012)","1 (0.455)","2 (0.295)","2 (0.280)"
 
 
 MountainCar-v0: rank (relative importance, mean ± std over 3 seeds), student with 64 ± 0 leaves
@@ -883,8 +869,8 @@ MountainCar-v0: rank (relative importance, mean ± std over 3 seeds), student wi
    :header-rows: 1
 
    "feature","GI (tree impurity)","MDA (Q-fidelity)","MDA (action agreement)","IG (oracle, greedy Q)","IG (oracle, action gap)","thesis GI (quoted)","thesis MDA (quoted)","thesis IG (quoted)"
-   "position","2 (0.392 ± 0.019)","2 (0.439 ± 0.025)","2 (0.311 ± 0.038)","1 (0.515 ± 0.000)","2 (0.373 ± 0.001)","1 (0.784)","1 (0.521)","1 (0.530)"
-   "velocity","1 (0.608 ± 0.019)","1 (0.561 ± 0.025)","1 (0.689 ± 0.038)","2 (0.485 ± 0.000)","1 (0.627 ± 0.001)","2 (0.216)","2 (0.479)","2 (0.470)"
+   "position","2 (0.392 ± 0.019)","1 (0.514 ± 0.010)","2 (0.311 ± 0.038)","1 (0.515 ± 0.000)","2 (0.373 ± 0.001)","1 (0.784)","1 (0.521)","1 (0.530)"
+   "velocity","1 (0.608 ± 0.019)","2 (0.486 ± 0.010)","1 (0.689 ± 0.038)","2 (0.485 ± 0.000)","1 (0.627 ± 0.001)","2 (0.216)","2 (0.479)","2 (0.470)"
 
 
 Acrobot-v1: rank (relative importance, mean ± std over 3 seeds), student with 64 ± 0 leaves
@@ -894,12 +880,12 @@ Acrobot-v1: rank (relative importance, mean ± std over 3 seeds), student with 6
    :header-rows: 1
 
    "feature","GI (tree impurity)","MDA (Q-fidelity)","MDA (action agreement)","IG (oracle, greedy Q)","IG (oracle, action gap)"
-   "cos_theta1","6 (0.020 ± 0.006)","1 (0.373 ± 0.055)","6 (0.013 ± 0.011)","1 (0.317 ± 0.000)","6 (0.083 ± 0.000)"
-   "sin_theta1","3 (0.110 ± 0.012)","6 (0.000 ± 0.000)","3 (0.089 ± 0.021)","5 (0.094 ± 0.000)","3 (0.129 ± 0.000)"
-   "cos_theta2","4 (0.087 ± 0.008)","3 (0.209 ± 0.027)","4 (0.029 ± 0.024)","3 (0.147 ± 0.000)","5 (0.103 ± 0.000)"
-   "sin_theta2","5 (0.031 ± 0.014)","5 (0.001 ± 0.000)","5 (0.023 ± 0.015)","6 (0.074 ± 0.000)","4 (0.115 ± 0.000)"
-   "theta1_dot","2 (0.239 ± 0.008)","2 (0.258 ± 0.049)","2 (0.220 ± 0.087)","2 (0.222 ± 0.000)","2 (0.167 ± 0.001)"
-   "theta2_dot","1 (0.513 ± 0.014)","4 (0.159 ± 0.080)","1 (0.625 ± 0.065)","4 (0.146 ± 0.000)","1 (0.403 ± 0.000)"
+   "cos_theta1","6 (0.020 ± 0.006)","3 (0.214 ± 0.016)","6 (0.013 ± 0.011)","1 (0.317 ± 0.000)","6 (0.083 ± 0.000)"
+   "sin_theta1","3 (0.110 ± 0.012)","5 (0.080 ± 0.012)","3 (0.089 ± 0.021)","5 (0.094 ± 0.000)","3 (0.129 ± 0.000)"
+   "cos_theta2","4 (0.087 ± 0.008)","4 (0.086 ± 0.025)","4 (0.029 ± 0.024)","3 (0.147 ± 0.000)","5 (0.103 ± 0.000)"
+   "sin_theta2","5 (0.031 ± 0.014)","6 (0.054 ± 0.002)","5 (0.023 ± 0.015)","6 (0.074 ± 0.000)","4 (0.115 ± 0.000)"
+   "theta1_dot","2 (0.239 ± 0.008)","1 (0.323 ± 0.019)","2 (0.220 ± 0.087)","2 (0.222 ± 0.000)","2 (0.167 ± 0.001)"
+   "theta2_dot","1 (0.513 ± 0.014)","2 (0.242 ± 0.029)","1 (0.625 ± 0.065)","4 (0.146 ± 0.000)","1 (0.403 ± 0.000)"
 
 
 Rank agreement, tree against network
@@ -911,19 +897,19 @@ Rank agreement, tree against network
    "environment","tree","network","Spearman rho","same top feature","same order"
    "CartPole-v1","GI (tree impurity)","IG (oracle, greedy Q)","0.73 ± 0.31","3/3","1/3"
    "CartPole-v1","GI (tree impurity)","IG (oracle, action gap)","0.47 ± 0.31","3/3","0/3"
-   "CartPole-v1","MDA (Q-fidelity)","IG (oracle, greedy Q)","0.40 ± 0.00","0/3","0/3"
-   "CartPole-v1","MDA (Q-fidelity)","IG (oracle, action gap)","-0.20 ± 0.00","0/3","0/3"
+   "CartPole-v1","MDA (Q-fidelity)","IG (oracle, greedy Q)","1.00 ± 0.00","3/3","3/3"
+   "CartPole-v1","MDA (Q-fidelity)","IG (oracle, action gap)","0.80 ± 0.00","3/3","0/3"
    "CartPole-v1","MDA (action agreement)","IG (oracle, greedy Q)","0.40 ± 0.00","3/3","0/3"
    "CartPole-v1","MDA (action agreement)","IG (oracle, action gap)","0.80 ± 0.00","3/3","0/3"
    "MountainCar-v0","GI (tree impurity)","IG (oracle, greedy Q)","-1.00 ± 0.00","0/3","0/3"
    "MountainCar-v0","GI (tree impurity)","IG (oracle, action gap)","1.00 ± 0.00","3/3","3/3"
-   "MountainCar-v0","MDA (Q-fidelity)","IG (oracle, greedy Q)","-1.00 ± 0.00","0/3","0/3"
-   "MountainCar-v0","MDA (Q-fidelity)","IG (oracle, action gap)","1.00 ± 0.00","3/3","3/3"
+   "MountainCar-v0","MDA (Q-fidelity)","IG (oracle, greedy Q)","1.00 ± 0.00","3/3","3/3"
+   "MountainCar-v0","MDA (Q-fidelity)","IG (oracle, action gap)","-1.00 ± 0.00","0/3","0/3"
    "MountainCar-v0","MDA (action agreement)","IG (oracle, greedy Q)","-1.00 ± 0.00","0/3","0/3"
    "MountainCar-v0","MDA (action agreement)","IG (oracle, action gap)","1.00 ± 0.00","3/3","3/3"
    "Acrobot-v1","GI (tree impurity)","IG (oracle, greedy Q)","-0.05 ± 0.16","0/3","0/3"
    "Acrobot-v1","GI (tree impurity)","IG (oracle, action gap)","0.90 ± 0.07","3/3","0/3"
-   "Acrobot-v1","MDA (Q-fidelity)","IG (oracle, greedy Q)","0.89 ± 0.10","3/3","0/3"
-   "Acrobot-v1","MDA (Q-fidelity)","IG (oracle, action gap)","-0.31 ± 0.10","0/3","0/3"
+   "Acrobot-v1","MDA (Q-fidelity)","IG (oracle, greedy Q)","0.73 ± 0.14","0/3","0/3"
+   "Acrobot-v1","MDA (Q-fidelity)","IG (oracle, action gap)","0.37 ± 0.21","0/3","0/3"
    "Acrobot-v1","MDA (action agreement)","IG (oracle, greedy Q)","-0.12 ± 0.24","0/3","0/3"
    "Acrobot-v1","MDA (action agreement)","IG (oracle, action gap)","0.92 ± 0.09","3/3","1/3"
