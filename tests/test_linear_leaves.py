@@ -13,7 +13,12 @@ from sklearn_qbsp.kernels.linear import (
     node_linear_stats,
     regressors,
 )
-from sklearn_qbsp.kernels.stats import leaf_log_marginal, posterior_mean, posterior_var
+from sklearn_qbsp.kernels.stats import (
+    leaf_log_marginal,
+    lin_log_marginal,
+    posterior_mean,
+    posterior_var,
+)
 
 FAST = {"n_particles": 5, "n_stages": 4}
 
@@ -66,6 +71,9 @@ def test_degenerate_leaf_with_an_exact_fit_stays_finite():
     log_ml = linear_log_marginal(xx[None], xy[None], np.array([q]), sigma2, prior_var)
     assert np.isfinite(mean).all() and np.isfinite(root).all() and np.isfinite(log_ml).all()
     np.testing.assert_allclose(X @ mean[0], y, atol=1e-6)
+    # The sampler's compiled score caps the prior alike (uncapped, it returned inf here).
+    np.testing.assert_allclose(lin_log_marginal(xx, xy, q, sigma2, prior_var), log_ml[0],
+                               rtol=1e-8)
 
 
 def test_the_prior_cap_leaves_ordinary_leaves_alone():
