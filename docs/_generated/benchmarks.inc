@@ -3,7 +3,7 @@
 Fidelity to the oracle
 ----------------------
 
-Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at c2f3e8f989; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T13:51:01+00:00; suite run time 624.82 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at 6f53f6fba7; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T14:21:50+00:00; suite run time 665.41 s. Measured on the current package source (checked when published): yes.
 
 Fidelity on CartPole-v1
 ~~~~~~~~~~~~~~~~~~~~~~~
@@ -12,20 +12,20 @@ Fidelity on CartPole-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","0.012 ± 0.001","0.023 ± 0.005","44 ± 0","0.945 ± 0.004","10.74 ± 1.22","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","0.009 ± 0.001","0.019 ± 0.005","44 ± 0","0.987 ± 0.004","13.98 ± 1.09","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.749 ± 0.005","0.18 ± 0.02","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","0.081 ± 0.003","0.120 ± 0.006","44 ± 0","0.935 ± 0.001","0.15 ± 0.00","measured, 3 seed(s)"
-   "CART (unrestricted)","0.019 ± 0.001","0.041 ± 0.003","59925 ± 2","0.881 ± 0.003","0.40 ± 0.08","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.018 ± 0.002","0.038 ± 0.003","59843 ± 7","0.972 ± 0.002","0.38 ± 0.04","measured, 3 seed(s)"
+   "Q-BSP (default student)","0.012 ± 0.001","0.023 ± 0.005","44 ± 0","0.945 ± 0.004","39.90 ± 51.73","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","0.009 ± 0.001","0.019 ± 0.005","44 ± 0","0.987 ± 0.004","14.62 ± 1.64","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.749 ± 0.005","0.22 ± 0.09","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","0.081 ± 0.003","0.120 ± 0.006","44 ± 0","0.935 ± 0.001","0.19 ± 0.02","measured, 3 seed(s)"
+   "CART (unrestricted)","0.019 ± 0.001","0.041 ± 0.003","59925 ± 2","0.881 ± 0.003","0.42 ± 0.10","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.018 ± 0.002","0.038 ± 0.003","59843 ± 7","0.972 ± 0.002","0.44 ± 0.06","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","0.012 ± 0.001","0.027 ± 0.003","347 ± 19","0.915 ± 0.003","43.98 ± 4.77","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","0.013 ± 0.001","0.027 ± 0.001","314 ± 25","0.975 ± 0.005","39.97 ± 5.11","measured, 3 seed(s)"
    "M5P (M=220)","0.026 ± 0.002","0.065 ± 0.002","55 ± 8","0.854 ± 0.035","46.94 ± 3.86","measured, 3 seed(s)"
    "M5P (M=220) on (V, gap)","0.023 ± 0.002","0.063 ± 0.002","72 ± 15","0.946 ± 0.008","42.00 ± 3.03","measured, 3 seed(s)"
-   "HTR (River, model leaves)","0.191 ± 0.112","0.283 ± 0.115","189 ± 14","0.675 ± 0.034","1.75 ± 0.45","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","0.190 ± 0.114","0.279 ± 0.129","179 ± 4","0.807 ± 0.006","1.68 ± 0.32","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.004","600000 ± 0","0.908 ± 0.002","2.66 ± 0.78","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.036 ± 0.002","0.057 ± 0.004","600000 ± 0","0.872 ± 0.023","2.69 ± 0.59","measured, 3 seed(s)"
+   "HTR (River, model leaves)","0.191 ± 0.112","0.283 ± 0.115","189 ± 14","0.675 ± 0.034","1.62 ± 0.11","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","0.190 ± 0.114","0.279 ± 0.129","179 ± 4","0.807 ± 0.006","1.53 ± 0.02","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.004","600000 ± 0","0.908 ± 0.002","2.47 ± 0.29","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.036 ± 0.002","0.057 ± 0.004","600000 ± 0","0.872 ± 0.023","2.43 ± 0.25","measured, 3 seed(s)"
    "FIMT-DD","32.744","62.862","2195","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","14.230","43.847","416","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","2.222","3.700","45","","","quoted, thesis; its own DQN so different Q scale"
@@ -38,20 +38,20 @@ Fidelity on MountainCar-v0
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","0.304 ± 0.006","0.543 ± 0.054","64 ± 0","0.968 ± 0.002","7.42 ± 0.58","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","0.294 ± 0.013","0.548 ± 0.072","64 ± 0","0.979 ± 0.004","14.89 ± 1.24","measured, 3 seed(s)"
+   "Q-BSP (default student)","0.304 ± 0.006","0.543 ± 0.054","64 ± 0","0.968 ± 0.002","6.98 ± 0.64","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","0.294 ± 0.013","0.548 ± 0.072","64 ± 0","0.979 ± 0.004","14.26 ± 1.58","measured, 3 seed(s)"
    "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.09 ± 0.00","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","1.509 ± 0.003","1.977 ± 0.003","64 ± 0","0.918 ± 0.000","0.18 ± 0.05","measured, 3 seed(s)"
-   "CART (unrestricted)","0.014 ± 0.000","0.070 ± 0.001","89717 ± 1","0.995 ± 0.000","0.24 ± 0.04","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.015 ± 0.000","0.072 ± 0.003","119246 ± 2","0.999 ± 0.000","0.39 ± 0.09","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","1.509 ± 0.003","1.977 ± 0.003","64 ± 0","0.918 ± 0.000","0.16 ± 0.05","measured, 3 seed(s)"
+   "CART (unrestricted)","0.014 ± 0.000","0.070 ± 0.001","89717 ± 1","0.995 ± 0.000","0.22 ± 0.01","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.015 ± 0.000","0.072 ± 0.003","119246 ± 2","0.999 ± 0.000","0.32 ± 0.01","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","0.219 ± 0.001","0.313 ± 0.002","247 ± 1","0.895 ± 0.005","47.63 ± 3.20","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","0.219 ± 0.001","0.310 ± 0.001","1537 ± 8","0.990 ± 0.000","70.94 ± 3.32","measured, 3 seed(s)"
    "M5P (M=506)","0.437 ± 0.005","0.632 ± 0.007","75 ± 1","0.847 ± 0.014","50.14 ± 4.93","measured, 3 seed(s)"
    "M5P (M=506) on (V, gap)","0.432 ± 0.001","0.623 ± 0.001","174 ± 2","0.973 ± 0.000","88.14 ± 12.90","measured, 3 seed(s)"
-   "HTR (River, model leaves)","4.303 ± 0.048","6.298 ± 0.093","258 ± 14","0.739 ± 0.027","2.08 ± 0.35","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","4.378 ± 0.172","6.353 ± 0.070","349 ± 28","0.841 ± 0.043","2.92 ± 0.66","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","3.55 ± 0.97","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.053 ± 0.000","0.075 ± 0.001","1200000 ± 0","0.974 ± 0.004","4.50 ± 0.39","measured, 3 seed(s)"
+   "HTR (River, model leaves)","4.303 ± 0.048","6.298 ± 0.093","258 ± 14","0.739 ± 0.027","1.94 ± 0.06","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","4.378 ± 0.172","6.353 ± 0.070","349 ± 28","0.841 ± 0.043","2.62 ± 0.20","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","2.90 ± 0.50","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.053 ± 0.000","0.075 ± 0.001","1200000 ± 0","0.974 ± 0.004","4.18 ± 0.45","measured, 3 seed(s)"
    "FIMT-DD","3.735","5.002","1021","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","0.475","1.015","453","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","0.461","0.984","68","","","quoted, thesis; its own DQN so different Q scale"
@@ -64,20 +64,20 @@ Fidelity on Acrobot-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","1.765 ± 0.112","3.025 ± 0.169","64 ± 0","0.869 ± 0.011","24.50 ± 0.99","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","1.761 ± 0.118","3.022 ± 0.173","64 ± 0","0.902 ± 0.004","45.65 ± 0.92","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","4.167 ± 0.021","5.819 ± 0.019","63 ± 0","0.563 ± 0.007","0.50 ± 0.03","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","4.716 ± 0.005","6.401 ± 0.011","64 ± 0","0.849 ± 0.014","0.49 ± 0.08","measured, 3 seed(s)"
-   "CART (unrestricted)","0.774 ± 0.004","2.252 ± 0.003","89997 ± 0","0.832 ± 0.006","1.04 ± 0.00","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.785 ± 0.012","2.266 ± 0.040","119990 ± 1","0.960 ± 0.002","1.50 ± 0.14","measured, 3 seed(s)"
+   "Q-BSP (default student)","1.765 ± 0.112","3.025 ± 0.169","64 ± 0","0.869 ± 0.011","23.67 ± 0.94","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","1.761 ± 0.118","3.022 ± 0.173","64 ± 0","0.902 ± 0.004","39.53 ± 4.81","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","4.167 ± 0.021","5.819 ± 0.019","63 ± 0","0.563 ± 0.007","0.35 ± 0.01","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","4.716 ± 0.005","6.401 ± 0.011","64 ± 0","0.849 ± 0.014","0.39 ± 0.02","measured, 3 seed(s)"
+   "CART (unrestricted)","0.774 ± 0.004","2.252 ± 0.003","89997 ± 0","0.832 ± 0.006","0.83 ± 0.04","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.785 ± 0.012","2.266 ± 0.040","119990 ± 1","0.960 ± 0.002","1.10 ± 0.09","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","1.186 ± 0.009","2.567 ± 0.011","2423 ± 32","0.675 ± 0.042","85.09 ± 5.45","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","1.135 ± 0.009","2.520 ± 0.017","3277 ± 63","0.945 ± 0.001","110.93 ± 11.47","measured, 3 seed(s)"
    "M5P (M=1637)","3.737 ± 0.088","5.651 ± 0.075","64 ± 2","0.450 ± 0.070","80.44 ± 2.03","measured, 3 seed(s)"
    "M5P (M=1637) on (V, gap)","3.629 ± 0.003","5.549 ± 0.006","57 ± 4","0.879 ± 0.001","103.84 ± 2.03","measured, 3 seed(s)"
-   "HTR (River, model leaves)","2.724 ± 0.096","5.203 ± 1.238","238 ± 10","0.501 ± 0.045","7.40 ± 0.80","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","2.887 ± 0.197","6.143 ± 1.120","329 ± 12","0.894 ± 0.007","11.64 ± 1.01","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.716 ± 0.015","1.656 ± 0.050","900000 ± 0","0.954 ± 0.001","6.83 ± 0.16","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.723 ± 0.014","1.659 ± 0.049","1200000 ± 0","0.924 ± 0.002","9.75 ± 2.20","measured, 3 seed(s)"
+   "HTR (River, model leaves)","2.724 ± 0.096","5.203 ± 1.238","238 ± 10","0.501 ± 0.045","7.87 ± 2.10","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","2.887 ± 0.197","6.143 ± 1.120","329 ± 12","0.894 ± 0.007","8.95 ± 0.46","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.716 ± 0.015","1.656 ± 0.050","900000 ± 0","0.954 ± 0.001","6.17 ± 0.88","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.723 ± 0.014","1.659 ± 0.049","1200000 ± 0","0.924 ± 0.002","8.75 ± 0.52","measured, 3 seed(s)"
 
 
 Where Q-BSP does not beat a peer
@@ -330,7 +330,7 @@ Notes
 Speed
 -----
 
-Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at 9d8eeb438a + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T10:15:41+00:00; suite run time 620.77 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at 81bf6419e4 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T14:50:29+00:00; suite run time 527.64 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/speed_throughput.png
    :alt: speed_throughput.png
@@ -342,15 +342,15 @@ Throughput and accuracy, every model on the same stream
    :header-rows: 1
 
    "Model","Fit 50,000x4 (s)","partial_fit / learn_one (samples/s)","Predict (rows/s)","R^2 after fit","R^2 after stream","Leaves"
-   "QBSPRegressor","5.026 ± 0.267","23,577 ± 4,641","32,701,029 ± 2,341,700","0.7763 ± 0.0061","0.7574 ± 0.0111","32 ± 0"
-   "QBSPRegressor n_threads=1","9.696 ± 0.377","15,051 ± 2,380","36,171,837 ± 3,171,898","0.7763 ± 0.0061","0.7574 ± 0.0111","32 ± 0"
-   "QBSPForestRegressor (4 trees)","8.655 ± 0.597","10,708 ± 680","6,646,238 ± 1,835,338","0.8191 ± 0.0090","0.7759 ± 0.0180","128 ± 0"
-   "CART (unrestricted)","0.321 ± 0.010","","3,677,467 ± 33,887","0.8734 ± 0.0062","","50,000 ± 0"
-   "CART (Q-BSP's leaves)","0.155 ± 0.007","","23,380,052 ± 864,921","0.4841 ± 0.0085","","32 ± 0"
-   "RandomForest (10 trees, n_jobs=1)","1.957 ± 0.024","","436,945 ± 21,652","0.9431 ± 0.0023","","316,059 ± 455"
-   "River HoeffdingTree (model leaves)","","15,844 ± 836","139,798 ± 4,074","","0.5481 ± 0.0354","132 ± 8"
-   "River AMF (10 trees)","","15,465 ± 726","28,795 ± 1,321","","0.8953 ± 0.0043","500,000 ± 0"
-   "Weka M5P (defaults)","59.185 ± 4.508","","35,810 ± 6,155","0.9335 ± 0.0013","","737 ± 13"
+   "QBSPRegressor","4.398 ± 0.096","28,262 ± 5,433","36,555,875 ± 2,167,646","0.7763 ± 0.0061","0.7574 ± 0.0111","32 ± 0"
+   "QBSPRegressor n_threads=1","8.791 ± 0.250","16,049 ± 3,120","37,154,756 ± 3,067,688","0.7763 ± 0.0061","0.7574 ± 0.0111","32 ± 0"
+   "QBSPForestRegressor (4 trees)","7.583 ± 0.162","13,350 ± 598","7,045,845 ± 1,787,228","0.8191 ± 0.0090","0.7759 ± 0.0180","128 ± 0"
+   "CART (unrestricted)","0.300 ± 0.002","","3,716,554 ± 390,299","0.8734 ± 0.0062","","50,000 ± 0"
+   "CART (Q-BSP's leaves)","0.138 ± 0.004","","24,366,300 ± 198,642","0.4841 ± 0.0085","","32 ± 0"
+   "RandomForest (10 trees, n_jobs=1)","1.958 ± 0.194","","455,909 ± 31,203","0.9431 ± 0.0023","","316,059 ± 455"
+   "River HoeffdingTree (model leaves)","","17,615 ± 1,579","149,313 ± 3,039","","0.5481 ± 0.0354","132 ± 8"
+   "River AMF (10 trees)","","17,126 ± 3,128","31,902 ± 4,351","","0.8953 ± 0.0043","500,000 ± 0"
+   "Weka M5P (defaults)","49.568 ± 0.688","","40,811 ± 3,497","0.9335 ± 0.0013","","737 ± 13"
 
 
 Mean ± standard deviation over 3 seed(s). Predict: 1,000,000 rows for the numpy models, ``predict_one`` on the 10,000 held-out rows for River, and those rows piped to a JVM for M5P (whose fit time is the model building inside the JVM, JVM start-up excluded). River's learn_one figures exclude the conversion of numpy rows to dicts (timed apart in the JSON). R^2 on 10,000 noiseless held-out rows over the whole drift; the best achievable (E[y \| x]) is 0.9668.
@@ -363,17 +363,17 @@ Ratios against a peer measured in the same run
    :header-rows: 1
 
    "Model","Peer (same run)","Figure","Model / peer"
-   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","2.57 ± 0.12"
-   "QBSPRegressor n_threads=1","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","4.96 ± 0.24"
-   "QBSPRegressor","CART (Q-BSP's leaves)","fit time; above 1: Q-BSP slower","32.40 ± 2.78"
-   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","4.42 ± 0.32"
-   "QBSPRegressor","Weka M5P (defaults)","fit time; above 1: Q-BSP slower","0.09 ± 0.01"
-   "QBSPRegressor","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","1.48 ± 0.21"
-   "QBSPRegressor","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","1.52 ± 0.24"
-   "QBSPRegressor n_threads=1","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","0.95 ± 0.10"
-   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","0.69 ± 0.06"
-   "QBSPRegressor","CART (Q-BSP's leaves)","predict rows/s; above 1: Q-BSP faster","1.40 ± 0.06"
-   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","predict rows/s; above 1: Q-BSP faster","15.24 ± 4.28"
+   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","2.26 ± 0.19"
+   "QBSPRegressor n_threads=1","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","4.52 ± 0.43"
+   "QBSPRegressor","CART (Q-BSP's leaves)","fit time; above 1: Q-BSP slower","31.83 ± 1.08"
+   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","3.90 ± 0.41"
+   "QBSPRegressor","Weka M5P (defaults)","fit time; above 1: Q-BSP slower","0.09 ± 0.00"
+   "QBSPRegressor","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","1.60 ± 0.19"
+   "QBSPRegressor","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","1.66 ± 0.20"
+   "QBSPRegressor n_threads=1","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","0.91 ± 0.10"
+   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","0.80 ± 0.13"
+   "QBSPRegressor","CART (Q-BSP's leaves)","predict rows/s; above 1: Q-BSP faster","1.50 ± 0.10"
+   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","predict rows/s; above 1: Q-BSP faster","15.32 ± 2.99"
    "QBSPRegressor","CART (Q-BSP's leaves)","held-out R^2 after fit; above 1: Q-BSP better","1.60 ± 0.03"
    "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","held-out R^2 after fit; above 1: Q-BSP better","0.82 ± 0.01"
    "QBSPRegressor","River HoeffdingTree (model leaves)","held-out R^2 after the stream; above 1: Q-BSP better","1.39 ± 0.07"
@@ -387,18 +387,18 @@ Peak memory (fresh interpreter per run, first seed)
    :header-rows: 1
 
    "Model","Run","Samples","Peak RSS growth (MiB)","Pickle (bytes)","Note"
-   "QBSPRegressor","stream","50,000","15.7","483,852",""
-   "QBSPRegressor","fit","50,000","56.0","252,813",""
-   "QBSPForestRegressor (4 trees)","stream","50,000","17.0","1,891,777",""
-   "QBSPForestRegressor (4 trees)","fit","50,000","67.3","1,011,377",""
-   "CART (unrestricted)","fit","50,000","9.2","7,201,007",""
+   "QBSPRegressor","stream","50,000","16.2","483,852",""
+   "QBSPRegressor","fit","50,000","58.3","252,813",""
+   "QBSPForestRegressor (4 trees)","stream","50,000","16.2","1,891,777",""
+   "QBSPForestRegressor (4 trees)","fit","50,000","67.1","1,011,377",""
+   "CART (unrestricted)","fit","50,000","9.3","7,201,007",""
    "RandomForest (10 trees, n_jobs=1)","fit","50,000","44.2","45,525,489",""
    "River HoeffdingTree (model leaves)","stream","50,000","6.9","983,345",""
-   "River AMF (10 trees)","stream","50,000","190.3","136,044,123",""
-   "QBSPRegressor","stream (long)","1,000,000","16.3","442,427",""
-   "River HoeffdingTree (model leaves)","stream (long)","1,000,000","122.0","12,247,156",""
-   "QBSPRegressor","long / short (1,000,000 / 50,000)","","1.04","0.91","ratio"
-   "River HoeffdingTree (model leaves)","long / short (1,000,000 / 50,000)","","17.73","12.45","ratio"
+   "River AMF (10 trees)","stream","50,000","190.2","136,044,123",""
+   "QBSPRegressor","stream (long)","1,000,000","17.3","442,427",""
+   "River HoeffdingTree (model leaves)","stream (long)","1,000,000","122.2","12,247,156",""
+   "QBSPRegressor","long / short (1,000,000 / 50,000)","","1.07","0.91","ratio"
+   "River HoeffdingTree (model leaves)","long / short (1,000,000 / 50,000)","","17.79","12.45","ratio"
 
 
 First-call latency
@@ -408,15 +408,15 @@ First-call latency
    :header-rows: 1
 
    "Figure (fresh interpreter)","QBSPRegressor","CART","qbsp / CART"
-   "Import, median of 3 warm runs (s)","1.779","1.497","1.2"
-   "First fit+predict, cold numba cache (s)","53.948","0.011","4845.5"
-   "First fit+predict, warm cache, median of 3 (s)","0.413","0.011","36.3"
+   "Import, median of 3 warm runs (s)","1.580","1.322","1.2"
+   "First fit+predict, cold numba cache (s)","44.391","0.011","4190.2"
+   "First fit+predict, warm cache, median of 3 (s)","0.334","0.011","31.2"
 
 
 Streaming (partial_fit)
 -----------------------
 
-Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at 2e9d9b661e; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T09:50:13+00:00; suite run time 197.35 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at 81bf6419e4 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T14:28:34+00:00; suite run time 191.13 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/stream_cost.png
    :alt: stream_cost.png
@@ -430,10 +430,10 @@ Targets of the online learner
    "Figure","Value","Target","Met"
    "Held-out MAE, last batch / first batch","0.9746 ± 0.01186","<= 1","yes"
    "Held-out MAE, last batch / fit on the whole stream (same leaves)","0.943 ± 0.04359","<= 1.03","yes"
-   "Seconds per partial_fit batch, mean of the last 20 / the first 20","0.9086 ± 0.06714","<= 1.3","yes"
-   "One-row partial_fit rows/s, Q-BSP / SGDRegressor","0.8777 ± 0.03793",">= 1","no"
+   "Seconds per partial_fit batch, mean of the last 20 / the first 20","0.8787 ± 0.01593","<= 1.3","yes"
+   "One-row partial_fit rows/s, Q-BSP / SGDRegressor","0.9377 ± 0.02675",">= 1","no"
    "Pickle size, 1,000,000 / 20,000 samples streamed","0.9814 ± 0.007127","<= 1.5","yes"
-   "Peak RSS growth, 1,000,000 / 20,000 samples streamed","1.298 ± 0.04893","<= 1.5","yes"
+   "Peak RSS growth, 1,000,000 / 20,000 samples streamed","1.339 ± 0.01517","<= 1.5","yes"
 
 
 Mean ± standard deviation over 3 seed(s); met: every seed meets the target. Each ratio is taken per seed between figures of the same run.
@@ -468,10 +468,10 @@ Seconds per partial_fit batch
    :header-rows: 1
 
    "Figure","Value"
-   "Mean seconds per batch, first 20","0.1207 ± 0.0065"
-   "Mean seconds per batch, last 20","0.1094 ± 0.0024"
-   "Last / first","0.909 ± 0.067"
-   "Total seconds","22.0 ± 0.7"
+   "Mean seconds per batch, first 20","0.1148 ± 0.0023"
+   "Mean seconds per batch, last 20","0.1009 ± 0.0014"
+   "Last / first","0.879 ± 0.016"
+   "Total seconds","20.5 ± 0.3"
    "Leaves at the end","32 ± 0"
 
 
@@ -485,9 +485,9 @@ One row at a time
    :header-rows: 1
 
    "Model","One-row calls","Rows/s","Median call (ms)","Slowest call (ms)"
-   "QBSPRegressor.partial_fit","5,000 ± 0","1,659 ± 73","0.512 ± 0.018","207.620 ± 132.373"
-   "SGDRegressor.partial_fit","5,000 ± 0","1,890 ± 7","0.523 ± 0.002","1.111 ± 0.173"
-   "Q-BSP / SGDRegressor","","0.878 ± 0.0379","",""
+   "QBSPRegressor.partial_fit","5,000 ± 0","1,763 ± 53","0.500 ± 0.003","185.088 ± 121.828"
+   "SGDRegressor.partial_fit","5,000 ± 0","1,880 ± 14","0.525 ± 0.004","0.965 ± 0.092"
+   "Q-BSP / SGDRegressor","","0.938 ± 0.0267","",""
 
 
 After a first partial_fit of 1,000 rows (untimed), 5,000 one-row calls; rows/s counts every call, refreshes included.
@@ -500,9 +500,9 @@ Memory (fresh interpreter per run)
    :header-rows: 1
 
    "Stream","Peak RSS growth (MiB)","Pickle (bytes)","Leaves","Note"
-   "20,000 samples","13.9 ± 0.3","489,041 ± 3,403","33 ± 1",""
-   "1,000,000 samples","18.1 ± 0.4","479,916 ± 2,529","32 ± 0",""
-   "long / short","1.298 ± 0.049","0.981 ± 0.007","","ratio"
+   "20,000 samples","13.2 ± 0.8","489,041 ± 3,403","33 ± 1",""
+   "1,000,000 samples","17.6 ± 1.2","479,916 ± 2,529","32 ± 0",""
+   "long / short","1.339 ± 0.015","0.981 ± 0.007","","ratio"
 
 
 A fresh model streams the rows in batches of 5,000, each run in a fresh interpreter after the imports and a warm-up; growth = the kernel's peak-RSS mark minus the RSS before streaming.
@@ -511,7 +511,7 @@ A fresh model streams the rows in batches of 5,000, each run in a fresh interpre
 Scaling (curved stream, high dimension, Acrobot distillation)
 -------------------------------------------------------------
 
-Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at 9d8eeb438a + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T10:05:20+00:00; suite run time 624.92 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at 81bf6419e4 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T14:41:41+00:00; suite run time 560.45 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/scale_curve.png
    :alt: scale_curve.png
@@ -523,23 +523,23 @@ Targets and ratios of the scale suite
    :header-rows: 1
 
    "Figure","Value","Target","Met"
-   "Curved stream: seconds per partial_fit batch, mean of the last 5 / the first 5","0.4534 ± 0.07289","<= 1.3","yes"
+   "Curved stream: seconds per partial_fit batch, mean of the last 5 / the first 5","0.4582 ± 0.02528","<= 1.3","yes"
    "Curved stream: largest pickle of the last 5 batches / of the first 5","1.008 ± 0.007211","<= 1.3","yes"
    "Curved stream: pickle size after the last / the first batch","2.703 ± 0.05998","(reported)",""
    "Curved stream: held-out MAE after the last batch","0.05525 ± 0.00122","(reported)",""
    "Curved stream: held-out MAE after the last batch, Q-BSP / CART at its leaves (fit on the whole stream)","0.9806 ± 0.01114","(reported)",""
-   "(a) x0 + sin(x1), d = 50: fit seconds, Q-BSP / RF(10)","1.18 ± 0.04692","<= 5","yes"
-   "(a) x0 + sin(x1), d = 50: peak RSS of the Q-BSP fit (GB)","0.7325 ± 0.004215","<= 2","yes"
+   "(a) x0 + sin(x1), d = 50: fit seconds, Q-BSP / RF(10)","0.8648 ± 0.09093","<= 5","yes"
+   "(a) x0 + sin(x1), d = 50: peak RSS of the Q-BSP fit (GB)","0.7265 ± 0.005315","<= 2","yes"
    "(a) x0 + sin(x1), d = 50: held-out MAE, Q-BSP / CART at its leaves","0.7389 ± 0.01494","<= 1","yes"
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: fit seconds, Q-BSP / RF(10)","0.4401 ± 0.06268","<= 5","yes"
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: peak RSS of the Q-BSP fit (GB)","0.7246 ± 0.01011","<= 2","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: fit seconds, Q-BSP / RF(10)","0.337 ± 0.0105","<= 5","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: peak RSS of the Q-BSP fit (GB)","0.7247 ± 0.01066","<= 2","yes"
    "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: held-out MAE, Q-BSP / CART at its leaves","0.1373 ± 0.04397","<= 1","yes"
    "(a) x0 + sin(x1), d = 100: Q-BSP fit and predict succeed","3 of 3 seeds","succeeds","yes"
-   "(a) x0 + sin(x1), d = 100: fit seconds, Q-BSP / RF(10)","0.6177 ± 0.06211","(reported)",""
-   "(a) x0 + sin(x1), d = 100: peak RSS of the Q-BSP fit (GB)","0.7838 ± 0.006208","(reported)",""
-   "Acrobot-v1: distill wall time (s)","64.78 ± 6.718","<= 120","yes"
+   "(a) x0 + sin(x1), d = 100: fit seconds, Q-BSP / RF(10)","0.4674 ± 0.02579","(reported)",""
+   "(a) x0 + sin(x1), d = 100: peak RSS of the Q-BSP fit (GB)","0.79 ± 0.0008788","(reported)",""
+   "Acrobot-v1: distill wall time (s)","72.43 ± 4.449","<= 120","yes"
    "Acrobot-v1: APER shortfall, (oracle - Q-BSP) / abs(oracle)","0.1225 ± 0.02609","<= 0.05","no"
-   "Acrobot-v1: wall time, distill / VIPER on the same budget","10.03 ± 2.016","(reported)",""
+   "Acrobot-v1: wall time, distill / VIPER on the same budget","12.46 ± 0.8589","(reported)",""
 
 
 Mean ± standard deviation over 3 seed(s); met: every seed meets the target; each ratio is taken per seed between figures of the same run. Q-BSP uses every CPU, RF and CART one.
@@ -553,10 +553,10 @@ Curved stream (features on a circle)
 
    "Figure","Value"
    "Batches made","20 ± 0"
-   "Mean seconds per batch, first 5","0.2814 ± 0.0137"
-   "Mean seconds per batch, last 5","0.1279 ± 0.0243"
-   "Last / first","0.453 ± 0.073"
-   "Total seconds","3.5 ± 0.3"
+   "Mean seconds per batch, first 5","0.1439 ± 0.0071"
+   "Mean seconds per batch, last 5","0.0660 ± 0.0061"
+   "Last / first","0.458 ± 0.025"
+   "Total seconds","1.9 ± 0.1"
    "Pickle after the first batch (MiB)","0.108 ± 0.003"
    "Pickle after the last batch (MiB)","0.292 ± 0.002"
    "Last / first pickle","2.703 ± 0.060"
@@ -577,15 +577,15 @@ High dimension (fresh interpreter per fit)
    :header-rows: 1
 
    "Data","Model","Fit (s)","Predict (s)","Peak RSS (MiB)","RSS before fit (MiB)","Peak growth (MiB)","Held-out MAE","Leaves","Note"
-   "(a) x0 + sin(x1), d = 50","QBSPRegressor (defaults)","12.83 ± 1.40","0.001 ± 0.000","699 ± 4","334 ± 1","364 ± 4","0.1206 ± 0.0021","32 ± 0",""
-   "(a) x0 + sin(x1), d = 50","RandomForestRegressor(n_estimators=10)","10.86 ± 0.76","0.034 ± 0.003","243 ± 0","208 ± 0","35 ± 0","0.0380 ± 0.0003","189,614 ± 94",""
-   "(a) x0 + sin(x1), d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.02 ± 0.12","0.003 ± 0.000","212 ± 0","207 ± 0","6 ± 0","0.1632 ± 0.0005","32 ± 0",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","QBSPRegressor (defaults)","8.21 ± 0.09","0.001 ± 0.000","691 ± 10","334 ± 0","357 ± 9","0.0031 ± 0.0009","32 ± 0",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","RandomForestRegressor(n_estimators=10)","18.92 ± 2.72","0.039 ± 0.005","243 ± 0","208 ± 0","35 ± 0","0.0250 ± 0.0002","189,614 ± 94",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","0.79 ± 0.04","0.002 ± 0.000","212 ± 0","206 ± 0","6 ± 0","0.0225 ± 0.0006","32 ± 0",""
-   "(a) x0 + sin(x1), d = 100","QBSPRegressor (defaults)","14.20 ± 0.93","0.002 ± 0.000","747 ± 6","350 ± 0","398 ± 6","0.1208 ± 0.0026","32 ± 0",""
-   "(a) x0 + sin(x1), d = 100","RandomForestRegressor(n_estimators=10)","23.19 ± 3.43","0.040 ± 0.006","264 ± 0","224 ± 0","40 ± 0","0.0389 ± 0.0005","189,614 ± 94",""
-   "(a) x0 + sin(x1), d = 100","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","2.05 ± 0.29","0.005 ± 0.001","233 ± 0","222 ± 0","12 ± 0","0.1632 ± 0.0013","32 ± 0",""
+   "(a) x0 + sin(x1), d = 50","QBSPRegressor (defaults)","8.96 ± 1.14","0.001 ± 0.000","693 ± 5","332 ± 0","360 ± 5","0.1206 ± 0.0021","32 ± 0",""
+   "(a) x0 + sin(x1), d = 50","RandomForestRegressor(n_estimators=10)","10.34 ± 0.21","0.032 ± 0.002","241 ± 0","206 ± 0","35 ± 0","0.0380 ± 0.0003","189,614 ± 94",""
+   "(a) x0 + sin(x1), d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","0.90 ± 0.01","0.002 ± 0.000","211 ± 0","205 ± 0","6 ± 0","0.1632 ± 0.0005","32 ± 0",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","QBSPRegressor (defaults)","5.62 ± 0.21","0.001 ± 0.000","691 ± 10","333 ± 0","358 ± 10","0.0031 ± 0.0009","32 ± 0",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","RandomForestRegressor(n_estimators=10)","16.68 ± 0.80","0.035 ± 0.001","241 ± 0","206 ± 0","35 ± 0","0.0250 ± 0.0002","189,614 ± 94",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","0.73 ± 0.01","0.002 ± 0.000","210 ± 0","204 ± 0","6 ± 0","0.0225 ± 0.0006","32 ± 0",""
+   "(a) x0 + sin(x1), d = 100","QBSPRegressor (defaults)","9.23 ± 0.48","0.002 ± 0.001","753 ± 1","348 ± 0","406 ± 1","0.1208 ± 0.0026","32 ± 0",""
+   "(a) x0 + sin(x1), d = 100","RandomForestRegressor(n_estimators=10)","19.76 ± 0.36","0.034 ± 0.002","262 ± 0","222 ± 0","41 ± 0","0.0389 ± 0.0005","189,614 ± 94",""
+   "(a) x0 + sin(x1), d = 100","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.82 ± 0.02","0.004 ± 0.000","231 ± 0","220 ± 0","12 ± 0","0.1632 ± 0.0013","32 ± 0",""
 
 
 X ~ U(-2, 2)^d, 30,000 training rows (noise sd 0.1 for (a), 0.05 for (b)), 10,000 noise-free held-out rows. Every fit in a fresh interpreter after the data are drawn (and Q-BSP's kernels warmed up): the RSS before the fit, then the kernel's peak-RSS mark reset to it (``measure_peak_rss``), then the fit; peak RSS is the process's, growth the peak minus the RSS before. Timeout 3600 s per fit; a worker past the resident-memory cap stops itself (BENCH_SCALE_RSS_LIMIT_GB).
@@ -599,8 +599,8 @@ Acrobot-v1 distillation
 
    "Model","Wall time (s)","APER","Leaves","Peak RSS (MiB)","Note"
    "DQN oracle (shipped)","","-76.82 ± 1.39","","",""
-   "Q-BSP, distill (package defaults)","64.8 ± 6.7","-86.20 ± 0.68","64 ± 0","696 ± 9",""
-   "VIPER, same iterations and batch, Q-BSP's leaves","6.6 ± 1.0","-81.70 ± 4.21","64 ± 0","",""
+   "Q-BSP, distill (package defaults)","72.4 ± 4.4","-86.20 ± 0.68","64 ± 0","714 ± 8",""
+   "VIPER, same iterations and batch, Q-BSP's leaves","5.8 ± 0.2","-81.70 ± 4.21","64 ± 0","",""
 
 
 Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes': 20}. APER: mean return of 100 greedy episodes (the gameplay suite's seeds and ``play``). distill runs in a fresh interpreter after its kernels are warmed up, timeout 3600 s; VIPER in the suite's process.
@@ -609,7 +609,7 @@ Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes
 General regression
 ------------------
 
-Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at 9d8eeb438a + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T09:54:55+00:00; suite run time 281.42 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at 81bf6419e4 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T14:32:21+00:00; suite run time 225.83 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/regression_r2.png
    :alt: regression_r2.png
@@ -693,20 +693,20 @@ Fit time (s)
    :header-rows: 1
 
    "Model","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (8 leaves)","0.092 ± 0.037","0.260 ± 0.059","0.103 ± 0.030","0.101 ± 0.038","0.194 ± 0.035","0.137 ± 0.035"
-   "QBSPRegressor (default, 32 leaves)","0.168 ± 0.041","0.420 ± 0.094","0.191 ± 0.039","0.183 ± 0.048","0.366 ± 0.072","0.267 ± 0.093"
-   "QBSPRegressor (64 leaves)","0.257 ± 0.051","0.576 ± 0.136","0.292 ± 0.071","0.279 ± 0.073","0.520 ± 0.098","0.375 ± 0.096"
-   "QBSPRegressor (linear leaves, 32 leaves)","1.166 ± 0.241","1.827 ± 0.409","0.651 ± 0.133","0.601 ± 0.121","2.542 ± 0.384","1.017 ± 0.184"
-   "QBSPForestRegressor (default, 10 trees)","1.008 ± 0.265","2.821 ± 0.613","0.911 ± 0.244","0.933 ± 0.285","2.268 ± 0.375","1.354 ± 0.340"
-   "CART (leaves of QBSP 8)","0.002 ± 0.000","0.004 ± 0.001","0.002 ± 0.000","0.002 ± 0.000","0.004 ± 0.002","0.004 ± 0.001"
-   "CART (leaves of QBSP 32)","0.002 ± 0.000","0.005 ± 0.001","0.002 ± 0.001","0.003 ± 0.000","0.005 ± 0.000","0.004 ± 0.001"
-   "CART (leaves of QBSP 64)","0.002 ± 0.000","0.006 ± 0.001","0.003 ± 0.000","0.003 ± 0.001","0.005 ± 0.001","0.005 ± 0.002"
-   "CART (unrestricted)","0.002 ± 0.000","0.008 ± 0.002","0.004 ± 0.001","0.004 ± 0.001","0.007 ± 0.001","0.006 ± 0.001"
-   "RandomForest (100 trees)","0.178 ± 0.022","0.526 ± 0.123","0.285 ± 0.062","0.299 ± 0.032","0.486 ± 0.048","0.413 ± 0.087"
-   "ExtraTrees (100 trees)","0.116 ± 0.015","0.284 ± 0.048","0.182 ± 0.038","0.176 ± 0.027","0.254 ± 0.009","0.217 ± 0.052"
-   "River AMF (10 trees, one pass)","0.010 ± 0.002","0.054 ± 0.041","0.027 ± 0.009","0.027 ± 0.007","0.039 ± 0.002","0.034 ± 0.009"
-   "Weka M5P (defaults)","0.003 ± 0.000","0.010 ± 0.003","0.005 ± 0.002","0.005 ± 0.001","0.009 ± 0.001","0.008 ± 0.002"
-   "QBSPRegressor (linear leaves, M5P's leaves)","0.142 ± 0.055","0.780 ± 0.225","0.271 ± 0.066","0.389 ± 0.147","0.257 ± 0.054","1.099 ± 0.346"
+   "QBSPRegressor (8 leaves)","0.068 ± 0.005","0.215 ± 0.009","0.080 ± 0.008","0.076 ± 0.006","0.167 ± 0.008","0.088 ± 0.005"
+   "QBSPRegressor (default, 32 leaves)","0.141 ± 0.007","0.346 ± 0.013","0.159 ± 0.015","0.145 ± 0.006","0.292 ± 0.009","0.164 ± 0.005"
+   "QBSPRegressor (64 leaves)","0.219 ± 0.012","0.472 ± 0.014","0.237 ± 0.019","0.227 ± 0.013","0.423 ± 0.014","0.247 ± 0.010"
+   "QBSPRegressor (linear leaves, 32 leaves)","1.002 ± 0.075","1.558 ± 0.094","0.549 ± 0.049","0.506 ± 0.019","2.086 ± 0.033","0.744 ± 0.032"
+   "QBSPForestRegressor (default, 10 trees)","0.792 ± 0.028","2.359 ± 0.049","0.757 ± 0.041","0.729 ± 0.034","1.901 ± 0.049","0.848 ± 0.043"
+   "CART (leaves of QBSP 8)","0.001 ± 0.000","0.004 ± 0.000","0.002 ± 0.000","0.002 ± 0.000","0.004 ± 0.000","0.002 ± 0.000"
+   "CART (leaves of QBSP 32)","0.001 ± 0.000","0.005 ± 0.000","0.002 ± 0.000","0.002 ± 0.000","0.004 ± 0.000","0.003 ± 0.000"
+   "CART (leaves of QBSP 64)","0.002 ± 0.000","0.005 ± 0.000","0.002 ± 0.000","0.003 ± 0.000","0.005 ± 0.000","0.003 ± 0.000"
+   "CART (unrestricted)","0.002 ± 0.000","0.007 ± 0.000","0.003 ± 0.000","0.004 ± 0.000","0.007 ± 0.000","0.005 ± 0.000"
+   "RandomForest (100 trees)","0.168 ± 0.005","0.451 ± 0.007","0.259 ± 0.019","0.280 ± 0.006","0.441 ± 0.004","0.331 ± 0.007"
+   "ExtraTrees (100 trees)","0.105 ± 0.001","0.253 ± 0.002","0.160 ± 0.005","0.159 ± 0.002","0.243 ± 0.002","0.190 ± 0.009"
+   "River AMF (10 trees, one pass)","0.009 ± 0.000","0.033 ± 0.001","0.022 ± 0.003","0.023 ± 0.001","0.036 ± 0.002","0.029 ± 0.001"
+   "Weka M5P (defaults)","0.003 ± 0.000","0.009 ± 0.000","0.005 ± 0.001","0.005 ± 0.000","0.009 ± 0.000","0.006 ± 0.000"
+   "QBSPRegressor (linear leaves, M5P's leaves)","0.105 ± 0.004","0.630 ± 0.058","0.216 ± 0.027","0.311 ± 0.035","0.201 ± 0.013","0.735 ± 0.121"
 
 
 Fit time against a peer on the same fold (model / peer; above 1: model slower)
@@ -716,11 +716,11 @@ Fit time against a peer on the same fold (model / peer; above 1: model slower)
    :header-rows: 1
 
    "Model","Peer","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","101.8 ± 12.6","82.2 ± 21.7","77.9 ± 17.4","71.7 ± 12.6","77.1 ± 14.5","68.7 ± 19.4"
-   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.9 ± 0.1","0.8 ± 0.2","0.7 ± 0.1","0.6 ± 0.1","0.8 ± 0.1","0.6 ± 0.1"
-   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","57.3 ± 20.2","61.3 ± 16.6","47.8 ± 13.6","47.0 ± 12.8","47.0 ± 11.1","41.9 ± 13.3"
-   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","146.0 ± 23.3","102.1 ± 28.1","110.6 ± 19.5","89.9 ± 21.0","97.4 ± 16.9","74.7 ± 16.3"
-   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","5.6 ± 1.0","5.4 ± 1.1","3.2 ± 0.6","3.1 ± 0.7","4.7 ± 0.5","3.3 ± 0.6"
+   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","95.0 ± 5.8","76.3 ± 3.4","70.4 ± 8.0","61.4 ± 3.5","65.4 ± 1.8","53.8 ± 2.3"
+   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.8 ± 0.1","0.8 ± 0.0","0.6 ± 0.1","0.5 ± 0.0","0.7 ± 0.0","0.5 ± 0.0"
+   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","49.0 ± 4.1","58.8 ± 3.8","40.1 ± 4.2","37.5 ± 3.0","47.1 ± 2.6","36.3 ± 2.0"
+   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","130.9 ± 8.5","91.3 ± 6.6","95.6 ± 8.5","85.5 ± 4.3","85.1 ± 2.7","72.8 ± 3.3"
+   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","4.7 ± 0.1","5.2 ± 0.1","2.9 ± 0.1","2.6 ± 0.1","4.3 ± 0.1","2.6 ± 0.1"
 
 
 Oblique step at 2 leaves (issue 14)
@@ -730,12 +730,12 @@ Oblique step at 2 leaves (issue 14)
    :header-rows: 1
 
    "Model","Seeds","Held-out R^2 per seed","Root cut angle (deg)","R^2 >= 0.98 on every seed","Fit time (s)"
-   "QBSPRegressor (2 leaves, default: no move step)","development","0: 0.9578, 1: 0.9493, 2: 0.9686","1.0, 1.7, 0.5","no","0.294 ± 0.006"
-   "QBSPRegressor (2 leaves, default: no move step)","held out","1000: 0.9842, 1001: 0.9876, 1002: 0.9807","0.2, 0.1, 0.2","yes","0.283 ± 0.031"
-   "QBSPRegressor (2 leaves, n_moves=10)","development","0: 0.9825, 1: 0.9883, 2: 0.9809","0.2, 0.0, 0.3","yes","0.360 ± 0.023"
-   "QBSPRegressor (2 leaves, n_moves=10)","held out","1000: 0.9868, 1001: 0.9877, 1002: 0.9801","0.0, 0.0, 0.2","yes","0.350 ± 0.041"
-   "CART (2 leaves)","development","0: 0.3261, 1: 0.3593, 2: 0.3652","38.7, 38.7, 38.7","no","0.008 ± 0.002"
-   "CART (2 leaves)","held out","1000: 0.3493, 1001: 0.3382, 1002: 0.3326","38.7, 38.7, 38.7","no","0.011 ± 0.000"
+   "QBSPRegressor (2 leaves, default: no move step)","development","0: 0.9578, 1: 0.9493, 2: 0.9686","1.0, 1.7, 0.5","no","0.151 ± 0.006"
+   "QBSPRegressor (2 leaves, default: no move step)","held out","1000: 0.9842, 1001: 0.9876, 1002: 0.9807","0.2, 0.1, 0.2","yes","0.150 ± 0.009"
+   "QBSPRegressor (2 leaves, n_moves=10)","development","0: 0.9825, 1: 0.9883, 2: 0.9809","0.2, 0.0, 0.3","yes","0.185 ± 0.007"
+   "QBSPRegressor (2 leaves, n_moves=10)","held out","1000: 0.9868, 1001: 0.9877, 1002: 0.9801","0.0, 0.0, 0.2","yes","0.178 ± 0.004"
+   "CART (2 leaves)","development","0: 0.3261, 1: 0.3593, 2: 0.3652","38.7, 38.7, 38.7","no","0.005 ± 0.000"
+   "CART (2 leaves)","held out","1000: 0.3493, 1001: 0.3382, 1002: 0.3326","38.7, 38.7, 38.7","no","0.005 ± 0.000"
 
 
 ``y = 1[x0 + 0.8 x2 > 0.15] + N(0, 0.05^2)`` on ``[-1, 1]^4``, 6,000 rows to fit and 6,000 to test per seed, ``max_leaf_nodes=2``. Development seeds are those ``n_moves=10`` was chosen on; each held-out seed is a development seed + 1000. The angle is between the root cut's normal and the true normal (0.781, 0, 0.625, 0).
@@ -808,7 +808,7 @@ Real dynamics (gymnasium's MountainCarEnv step, cos(3x) and the clipping), veloc
 Formal verification of one CartPole student
 -------------------------------------------
 
-Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at c2f3e8f989 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-22T13:59:08+00:00; suite run time 228.9 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at 6f53f6fba7 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-22T14:23:43+00:00; suite run time 248.3 s. Measured on the current package source (checked when published): yes.
 
 Proofs on the linearised CartPole
 ~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
@@ -819,20 +819,20 @@ The default student of ``distill("CartPole-v1", iterations=6, seed=0)`` on the l
    :header-rows: 1
 
    "check","result","figures"
-   "distilled student","44 leaves (22 in the advantage tree that acts)","35 s; return 500.0, agreement 0.943"
-   "bounded safety, horizon 10 (pieces, the default)","proved","0.10 s"
-   "cumulative time per horizon (s)","1: 0.003, 2: 0.004, 3: 0.009, 4: 0.011, 5: 0.020, 6: 0.024, 7: 0.043, 8: 0.050, 9: 0.086, 10: 0.100","level by level"
+   "distilled student","44 leaves (22 in the advantage tree that acts)","36 s; return 500.0, agreement 0.943"
+   "bounded safety, horizon 10 (pieces, the default)","proved","0.11 s"
+   "cumulative time per horizon (s)","1: 0.003, 2: 0.004, 3: 0.009, 4: 0.011, 5: 0.020, 6: 0.024, 7: 0.045, 8: 0.052, 9: 0.090, 10: 0.104","level by level"
    "pieces alive per step","5, 5, 10, 10, 24, 24, 48, 48, 91, 91","convex sets of initial states with one action sequence"
-   "bounded safety, horizon 10 (method=""smt"", the former default)","proved","70.93 s, same machine"
-   "bounded safety, horizon 10","proved","0.12 s (cumulative); 91 pieces"
-   "bounded safety, horizon 20","proved","2.55 s (cumulative); 956 pieces"
-   "bounded safety, horizon 30","proved","17.37 s (cumulative); 4739 pieces"
-   "longest horizon proved within 60 s","unknown (timeout) after proving 38 steps","38 steps, 60.05 s; longest multiple of 10: 30"
+   "bounded safety, horizon 10 (method=""smt"", the former default)","proved","70.81 s, same machine"
+   "bounded safety, horizon 10","proved","0.13 s (cumulative); 91 pieces"
+   "bounded safety, horizon 20","proved","2.20 s (cumulative); 956 pieces"
+   "bounded safety, horizon 30","proved","16.99 s (cumulative); 4739 pieces"
+   "longest horizon proved within 60 s","unknown (timeout) after proving 38 steps","38 steps, 60.02 s; longest multiple of 10: 30"
    "growth of the pieces","x1.124 per step over the last 10","exponential: the cost of every exact enumeration of the action sequences"
    "sampled rollouts (100,000 initial states, 200 steps)","first violation at step 116","max abs(theta) 0.1003; x0 = [-0.0019 -0.0396 -0.0467  0.0461]"
    "exact rational replay of that initial state","breaks the bound at step 116","so bounded safety is false from this horizon on, and no inductive invariant containing the initial box lies inside abs(theta) <= 0.1"
-   "inductive invariant: the initial box","counterexample (leaves)","0.08 s"
-   "invariant search, octagon template (32 faces)","not found (iteration 40: candidate counterexample (leaves); the one-step image leaves the safe set)","40 iterations, 60 s"
+   "inductive invariant: the initial box","counterexample (leaves)","0.06 s"
+   "invariant search, octagon template (32 faces)","not found (iteration 40: candidate counterexample (leaves); the one-step image leaves the safe set)","40 iterations, 78 s"
    "last state that leaves","[-2.2036 -2.2913  0.1     0.1807]","to [-2.2494 -2.4878  0.1036  0.505 ]"
 
 
@@ -844,7 +844,7 @@ No unbounded proof can exist when the exact rational replay confirms a sampled v
 Influence
 ---------
 
-Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at c2f3e8f989 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T13:55:14+00:00; suite run time 252.32 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at 6f53f6fba7 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T14:25:18+00:00; suite run time 207.66 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/influence_bars.png
    :alt: influence_bars.png
