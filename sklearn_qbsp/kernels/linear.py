@@ -20,6 +20,7 @@ every node whose prior is not that weak as it was.
 from __future__ import annotations
 
 import numpy as np
+from numba import vectorize
 
 #: Least prior precision of a coefficient, relative to the data precision ``max diag XX /
 #: sigma2`` of its node: ten thousand times the rounding of ``XX`` (about ``1e-16`` of its
@@ -107,13 +108,25 @@ def node_linear_stats(left: np.ndarray, right: np.ndarray, leaf: np.ndarray, X: 
     return xx, xy
 
 
+@vectorize(["float64(float64, float64, float64)"], cache=True)
+def capped_prior_var(scale: float, sigma2: float, prior_var: float) -> float:
+    """A node's coefficient prior variance: ``prior_var``, capped at
+    ``sigma2 / (RIDGE_FLOOR * scale)`` with ``scale = max diag XX`` (see the module docstring).
+
+    A ufunc, so that the posterior here (over arrays of nodes) and the sampler's compiled split
+    score (:func:`sklearn_qbsp.kernels.stats.lin_split_term`, one leaf at a time) apply the one
+    rule.
+    """
+    if scale > 0.0:
+        return min(prior_var, sigma2 / (RIDGE_FLOOR * scale))
+    return prior_var
+
+
 def effective_prior_var(xx: np.ndarray, sigma2: float, prior_var: float) -> np.ndarray:
-    """Every node's coefficient prior variance: ``prior_var``, capped at
-    ``sigma2 / (RIDGE_FLOOR * max diag XX)`` (see the module docstring); shape ``xx.shape[:-2]``."""
-    scale = np.max(np.diagonal(xx, axis1=-2, axis2=-1), axis=-1)
-    with np.errstate(divide="ignore"):
-        cap = np.where(scale > 0, sigma2 / (RIDGE_FLOOR * scale), np.inf)
-    return np.minimum(prior_var, cap)
+    """Every node's coefficient prior variance (:func:`capped_prior_var` of its
+    ``max diag XX``); shape ``xx.shape[:-2]``."""
+    return capped_prior_var(np.max(np.diagonal(xx, axis1=-2, axis2=-1), axis=-1), sigma2,
+                            prior_var)
 
 
 def _precision_factor(xx: np.ndarray, sigma2: float, node_prior_var: np.ndarray) -> np.ndarray:

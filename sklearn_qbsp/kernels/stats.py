@@ -9,7 +9,7 @@ the marginal likelihood is closed form; a split's log ratio (children over paren
 import numpy as np
 from numba import njit
 
-from .linear import RIDGE_FLOOR
+from .linear import capped_prior_var
 
 
 @njit(cache=True, nogil=True)
@@ -61,9 +61,8 @@ def lin_split_term(xx, xy, sigma2, prior_var):
     :func:`sklearn_qbsp.kernels.linear.linear_log_marginal`) that does not cancel in split
     ratios: ``|L^{-1} b|^2 / 2 - log|L| - p log(v) / 2`` with ``b = xy / sigma2`` and ``L``
     the Cholesky factor of the precision ``xx / sigma2 + I / v``, ``v`` the leaf's prior
-    variance: ``prior_var`` capped as :func:`sklearn_qbsp.kernels.linear.effective_prior_var`
-    caps it, so that the precision stays definite where rounding in ``xx`` would outweigh a
-    weak prior.
+    variance: ``prior_var`` capped by :func:`sklearn_qbsp.kernels.linear.capped_prior_var`,
+    so that the precision stays definite where rounding in ``xx`` would outweigh a weak prior.
 
     ``xx`` (p, p) and ``xy`` (p,) are a leaf's weighted ``sum w x x'`` and ``sum w y x``. One
     in-place Cholesky and forward solve of ``p^3 / 6`` flops; ``p = 1`` gives
@@ -73,8 +72,7 @@ def lin_split_term(xx, xy, sigma2, prior_var):
     scale = 0.0
     for i in range(p):
         scale = max(scale, xx[i, i])
-    if scale > 0.0:
-        prior_var = min(prior_var, sigma2 / (RIDGE_FLOOR * scale))
+    prior_var = capped_prior_var(scale, sigma2, prior_var)
     fac = np.empty((p, p))
     half = np.empty(p)
     log_det = 0.0
