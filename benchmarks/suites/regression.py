@@ -239,8 +239,9 @@ def make_model(name: str, seed: int, leaves: dict[str, int]) -> Any:
     if name == "m5p":
         return SingleOutput(M5P())
     if name == "qbsp_linear_at_m5p":
-        # The linear-leaf tree at the leaf count M5P grew on this fold: equal leaves.
-        return QBSPRegressor(max_leaf_nodes=max(leaves["m5p"], 2), leaf_model="linear",
+        # The linear-leaf tree at the leaf count M5P grew on this fold: equal leaves (one
+        # leaf, a single linear model, where M5P kept one).
+        return QBSPRegressor(max_leaf_nodes=leaves["m5p"], leaf_model="linear",
                              random_state=seed)
     raise ValueError(f"unknown model {name!r}")
 
