@@ -8,14 +8,14 @@ jitted loop.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from operator import attrgetter
 
 import numpy as np
 
 from .kernels import grow as K
 from .kernels._arrays import Candidates, Points, Ranking, Settings, TreeArrays
-from .kernels.linear import linear_posterior
+from .kernels.linear import best_path_prior, linear_posterior, path_posterior
 from .kernels.polygon import N_DIRECTIONS
 from .kernels.polygon import vertices as polygon_vertices
 from .kernels.stats import posterior_mean, posterior_var
@@ -236,7 +236,10 @@ class FlatTree:
     weighted ``sum w x x'`` and ``sum w y x`` of the regressors ``x = [1, z]``, ``z`` the
     ``p - 1`` scaled real features (:mod:`sklearn_qbsp.kernels.linear`); ``lin_xx[k, 0, 0]``
     and ``lin_xy[k, 0]`` equal ``stats[k, 0]`` and ``stats[k, 1]``. Both are None for constant
-    leaves.
+    leaves. ``path_rho`` ties each node's coefficients to its parent's in the posterior the
+    tree predicts with, whose prior variance is ``path_prior_scale * prior_var``
+    (:func:`sklearn_qbsp.kernels.linear.path_posterior`); 0 and 1, the sampler's model, leave
+    every node on its own data under the sampler's prior.
     """
 
     left: np.ndarray
@@ -251,6 +254,8 @@ class FlatTree:
     clock: float  # time of the process the tree stands at (its last cut, or the budget)
     lin_xx: np.ndarray | None = None
     lin_xy: np.ndarray | None = None
+    path_rho: float = 0.0
+    path_prior_scale: float = 1.0
 
     @classmethod
     def from_particle(cls, part: Particle, data: TreeData) -> FlatTree:
@@ -293,10 +298,25 @@ class FlatTree:
 
     def node_coef(self) -> tuple[np.ndarray, np.ndarray]:
         """Posterior of every node's linear coefficients (see
-        :func:`sklearn_qbsp.kernels.linear.linear_posterior`): the mean, shape (n_nodes, p),
-        intercept first, and the square root ``root`` of the covariance, shape
-        (n_nodes, p, p); standardised target units on scaled features."""
-        return linear_posterior(self.lin_xx, self.lin_xy, self.sigma2, self.prior_var)
+        :func:`sklearn_qbsp.kernels.linear.linear_posterior`, or
+        :func:`~sklearn_qbsp.kernels.linear.path_posterior` when ``path_rho > 0``): the mean,
+        shape (n_nodes, p), intercept first, and the square root ``root`` of the covariance,
+        shape (n_nodes, p, p); standardised target units on scaled features."""
+        prior_var = self.path_prior_scale * self.prior_var
+        if self.path_rho > 0.0:
+            return path_posterior(self.left, self.right, self.lin_xx, self.lin_xy, self.sigma2,
+                                  prior_var, self.path_rho)
+        return linear_posterior(self.lin_xx, self.lin_xy, self.sigma2, prior_var)
+
+    def with_path_prior(self) -> FlatTree:
+        """The tree with the path model of largest evidence (``path_rho`` and
+        ``path_prior_scale`` by :func:`sklearn_qbsp.kernels.linear.best_path_prior`); itself
+        with constant leaves."""
+        if not self.linear:
+            return self
+        rho, scale = best_path_prior(self.left, self.right, self.lin_xx, self.lin_xy,
+                                     self.sigma2, self.prior_var)
+        return replace(self, path_rho=rho, path_prior_scale=scale)
 
     def hull(self, node: int, pair: int) -> np.ndarray:
         """Vertices (counter-clockwise, scaled coordinates) of node ``node``'s bounded hull on

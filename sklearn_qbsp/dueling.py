@@ -172,7 +172,7 @@ leaf_model
 
     def __init__(self, value_leaves=22, advantage_leaves=22, *, rank_weight=1.0,
                  advantage_scale="auto", n_particles=20, n_stages=8, min_samples_split=2,
-                 n_candidates=8, n_bins=32, n_sweeps=1, n_moves=0, prior_k=2.0,
+                 n_candidates=8, n_bins=32, n_sweeps="auto", n_moves=0, prior_k=2.0,
                  selection="map", reservoir_size=128, refresh_every="auto", regrow_stages=2,
                  max_pairs="auto", n_threads=None, leaf_model="constant",
                  value_leaf_model=None, random_state=None):

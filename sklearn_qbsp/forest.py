@@ -103,7 +103,7 @@ refresh_every, regrow_stages, max_pairs, leaf_model
 
     def __init__(self, n_estimators=10, *, combine="mean", n_backfit_sweeps=2, n_jobs=None,
                  n_particles=20, n_stages=8, budget=None, budget_scale=1.0, max_leaf_nodes=32,
-                 min_samples_split=2, rank_weight=1.0, n_candidates=8, n_bins=32, n_sweeps=1,
+                 min_samples_split=2, rank_weight=1.0, n_candidates=8, n_bins=32, n_sweeps="auto",
                  n_moves=0, prior_k=2.0, selection="map", reservoir_size=128,
                  refresh_every="auto", regrow_stages=2, max_pairs="auto", leaf_model="constant",
                  random_state=None):

@@ -489,8 +489,13 @@ def _check_tree(tree, n_pairs: int, linear_features: int | None) -> None:
         raise ValueError(f"a tree's cut uses a pair outside 0..{n_pairs - 1}")
     if not np.isfinite(supports).all():
         raise ValueError("a tree's bounded hulls (supports) are not all finite")
-    for name in ("sigma2", "prior_var", "clock"):
+    for name in ("sigma2", "prior_var", "clock", "path_rho", "path_prior_scale"):
         _need(tree, name, float)
+    if not 0.0 <= tree.path_rho <= 1.0:
+        raise ValueError(f"a tree's path_rho is {tree.path_rho}, not in [0, 1]")
+    if not 0.0 < tree.path_prior_scale < np.inf:
+        raise ValueError(f"a tree's path_prior_scale is {tree.path_prior_scale}, not positive "
+                         "and finite")
     if linear_features is None:
         if tree.lin_xx is not None or tree.lin_xy is not None:
             raise ValueError("a tree of constant leaves holds linear leaf statistics")

@@ -43,6 +43,14 @@ def _finite(tree: FlatTree) -> bool:
     return finite
 
 
+def resolved_sweeps(n_sweeps: int | str, leaf_model: str) -> int:
+    """The sampler's passes that ``n_sweeps`` gives with ``leaf_model`` (see
+    :class:`QBSPRegressor`)."""
+    if n_sweeps == "auto":
+        return 2 if leaf_model == "linear" else 1
+    return int(n_sweeps)
+
+
 @contextmanager
 def undone_on_failure(estimator: BaseEstimator, active: bool) -> Iterator[None]:
     """Put ``estimator``'s attributes back as they were if the block fails (when ``active``).
@@ -110,9 +118,16 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         the fit time. :class:`DuelingQBSPRegressor` and :class:`QBSPForestRegressor` keep 8.
     n_bins : int, default=32
         Bins of the offset approximation inside the proposal.
-    n_sweeps : int, default=1
+    n_sweeps : int or "auto", default="auto"
         Passes of the sampler over the outputs; after each, the noise variance gets a Gibbs
         update and the next pass refines the trees with the current ones as reference.
+        ``"auto"``: 1 with constant leaves, 2 with linear leaves. The first pass scores cuts
+        at the noise variance of a least-squares fit to all the data, which with linear
+        leaves is the one-leaf model's own error: cuts are judged against a noise level that
+        only the tree's first cut explains, and the second pass scores them at the noise the
+        tree leaves (the regression suite's development seeds, 10 to 12: with linear leaves
+        at M5P's leaf count, held-out R^2 rose on friedman1, friedman3 and oblique and was
+        unchanged on the others; a third pass gave no more).
     n_moves : int, default=0
         Sweeps of Metropolis-Hastings moves (resample-move) over the cuts of each tree the
         sampler returns, each making 10 proposals per cut on its pair, angle and offset with
@@ -167,10 +182,11 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         a conjugate Bayesian linear regression on every scaled real feature with an
         intercept, coefficients ``N(0, prior_var I)`` (the leaf-mean prior on standardised
         features), known noise; its posterior mean is the prediction and its posterior
-        predictive the ``return_std``. The sampler chooses the cuts by the linear leaves'
-        marginal likelihood (the ranking term of several outputs excepted); ``partial_fit``
-        keeps each leaf's ``X'WX`` and ``X'Wy`` as exactly as the constant statistics (see
-        the docs).
+        predictive the ``return_std``, with each node's coefficients tied to its parent's as
+        strongly as the evidence says (see the docs: the path model). The sampler chooses
+        the cuts by the linear leaves' marginal likelihood (the ranking term of several
+        outputs excepted); ``partial_fit`` keeps each leaf's ``X'WX`` and ``X'Wy`` as
+        exactly as the constant statistics (see the docs).
     random_state : int, RandomState instance or None, default=None
         Seeds every random draw, in the kernels too.
 
@@ -228,7 +244,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         "rank_weight": [Interval(Real, 0, None, closed="left")],
         "n_candidates": [Interval(Integral, 1, None, closed="left")],
         "n_bins": [Interval(Integral, 1, None, closed="left")],
-        "n_sweeps": [Interval(Integral, 1, None, closed="left")],
+        "n_sweeps": [Interval(Integral, 1, None, closed="left"), StrOptions({"auto"})],
         "n_moves": [Interval(Integral, 0, None, closed="left")],
         "prior_k": [Interval(Real, 0, None, closed="neither")],
         "selection": [StrOptions({"map", "weight"})],
@@ -245,7 +261,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
 
     def __init__(self, *, n_particles=20, n_stages=8, budget=None, budget_scale=1.0,
                  max_leaf_nodes=32, min_samples_split=2, rank_weight=1.0, n_candidates=32,
-                 n_bins=32, n_sweeps=1, n_moves=0, prior_k=2.0, selection="map",
+                 n_bins=32, n_sweeps="auto", n_moves=0, prior_k=2.0, selection="map",
                  reservoir_size=128, refresh_every="auto", regrow_stages=2, max_pairs="auto",
                  n_threads=None, leaf_model="constant", random_state=None):
         self.n_particles = n_particles
@@ -398,7 +414,8 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
             n_particles=self.n_particles, n_stages=self.n_stages, budget=self.budget,
             budget_scale=self.budget_scale, max_leaf_nodes=self.max_leaf_nodes,
             min_split=float(self.min_samples_split), n_candidates=self.n_candidates,
-            n_bins=self.n_bins, n_sweeps=self.n_sweeps, n_moves=self.n_moves,
+            n_bins=self.n_bins, n_sweeps=resolved_sweeps(self.n_sweeps, self.leaf_model),
+            n_moves=self.n_moves,
             selection=self.selection,
             rank_weight=self.rank_weight, reservoir_size=self.reservoir_size,
             refresh_every=self.refresh_every, n_threads=self.n_threads, prior_k=self.prior_k,
@@ -426,7 +443,10 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         stream = {name: getattr(self, name) for name in STREAM_SETTINGS}
         learner = state["_learner"].update(XT, Ys, w, refresh=refresh, rank_offset=offset,
                                            stream=stream, rank_sign=self._rank_sign)
-        if not all(_finite(tree) for tree in learner.trees):
+        # Linear leaves predict with each node tied to its parent as the evidence says; the
+        # learner's trees keep the sampler's independent leaves.
+        trees = [tree.with_path_prior() for tree in learner.trees]
+        if not all(_finite(tree) for tree in trees):
             rng.bit_generator.state = saved
             raise ValueError("This batch would make the model's leaf values non-finite (its "
                              "targets are too large for the frozen standardisation); the "
@@ -434,7 +454,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         for name, value in state.items():
             setattr(self, name, value)
         self._learner = learner
-        self.trees_ = list(learner.trees)
+        self.trees_ = trees
         self.sigma2_ = learner.sigma2.copy()
         self.n_seen_ = learner.n_seen
         self.n_batches_ = learner.n_batches

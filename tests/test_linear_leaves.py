@@ -11,6 +11,7 @@ from sklearn_qbsp.kernels.linear import (
     linear_log_marginal,
     linear_posterior,
     node_linear_stats,
+    path_posterior,
     regressors,
 )
 from sklearn_qbsp.kernels.stats import (
@@ -159,9 +160,11 @@ def test_streaming_without_refresh_keeps_exact_linear_stats():
     np.testing.assert_allclose(tree.lin_xx, xx, rtol=1e-9, atol=1e-9 * np.abs(xx).max())
     np.testing.assert_allclose(tree.lin_xy, xy, rtol=1e-9, atol=1e-9 * np.abs(xy).max())
     np.testing.assert_allclose(tree.lin_xx[:, 0, 0], tree.stats[:, 0], rtol=1e-12)
-    # The streamed tree predicts as a fit of its leaves on all the data would.
-    coef = np.array([np.linalg.solve(xx[k] / tree.sigma2 + np.eye(4) / tree.prior_var,
-                                     xy[k] / tree.sigma2) for k in range(tree.n_nodes)])
+    # The streamed tree predicts as a fit of its leaves on all the data would, under the
+    # path model it chose (tests/test_path_posterior.py checks that model on its own).
+    assert tree.path_rho > 0.0
+    coef, _ = path_posterior(tree.left, tree.right, xx, xy, tree.sigma2,
+                             tree.path_prior_scale * tree.prior_var, tree.path_rho)
     design = regressors((X - model.x_center_) / model.x_scale_)
     leaf = model.apply(X)
     expected = model.y_center_[0] + model.y_scale_[0] * (coef[leaf] * design).sum(axis=1)

@@ -203,3 +203,138 @@ def linear_log_marginal(xx: np.ndarray, xy: np.ndarray, q: np.ndarray, sigma2: f
     n = xx[:, 0, 0]
     return (-0.5 * n * np.log(2.0 * np.pi * sigma2) - q / (2.0 * sigma2)
             + 0.5 * (half * half).sum(axis=-1) - 0.5 * p * np.log(node_prior_var) - log_det)
+
+
+def _levels(left: np.ndarray, right: np.ndarray) -> list[np.ndarray]:
+    """Nodes grouped by depth, root first."""
+    depth = np.zeros(left.shape[0], dtype=np.int64)
+    for k in range(left.shape[0]):  # children come after their parent
+        if left[k] >= 0:
+            depth[left[k]] = depth[right[k]] = depth[k] + 1
+    return [np.flatnonzero(depth == d) for d in range(int(depth.max()) + 1)]
+
+
+def _upward(left, right, xx, xy, sigma2, prior_var, rho):
+    """Upward pass of the path model (:func:`path_posterior`): every node's subtree
+    likelihood ``(J, h)`` in information form, the message ``(rho^2 M, rho a)`` it sends its
+    parent, and the log evidence up to the leaves' ``rho``-free constants."""
+    m, p = xy.shape
+    eye = np.eye(p)
+    lin = left >= 0
+    J = np.where(lin[:, None, None], 0.0, xx / sigma2)
+    h = np.where(lin[:, None], 0.0, xy / sigma2)
+    J = 0.5 * (J + np.swapaxes(J, -1, -2))
+    msg_J = np.zeros((m, p, p))
+    msg_h = np.zeros((m, p))
+    step = prior_var * (1.0 - rho * rho)
+    log_ev = 0.0
+    for nodes in reversed(_levels(left, right)):
+        inner = nodes[lin[nodes]]
+        J[inner] = msg_J[left[inner]] + msg_J[right[inner]]
+        h[inner] = msg_h[left[inner]] + msg_h[right[inner]]
+        # Link to the parent: beta = rho * beta_parent + N(0, step I); the root's link is the
+        # prior N(0, prior_var I).
+        s = np.where(nodes == 0, prior_var, step)[:, None, None]
+        A = eye + s * J[nodes]
+        a = np.linalg.solve(A, h[nodes][..., None])[..., 0]
+        M = np.linalg.solve(A, J[nodes])
+        msg_J[nodes] = rho * rho * 0.5 * (M + np.swapaxes(M, -1, -2))
+        msg_h[nodes] = rho * a
+        log_ev += float(np.sum(-0.5 * np.linalg.slogdet(A)[1]
+                               + 0.5 * s[:, 0, 0] * np.einsum("ki,ki->k", h[nodes], a)))
+    return J, h, msg_J, msg_h, log_ev
+
+
+def path_log_evidence(left: np.ndarray, right: np.ndarray, xx: np.ndarray, xy: np.ndarray,
+                      sigma2: float, prior_var: float, rho: float) -> float:
+    """Log marginal likelihood of the tree's targets under the path model of
+    :func:`path_posterior`, up to terms free of ``rho``; arguments as there."""
+    prior_var = float(effective_prior_var(xx[:1], sigma2, prior_var)[0])
+    return _upward(left, right, xx, xy, sigma2, prior_var, rho)[-1]
+
+
+def path_posterior(left: np.ndarray, right: np.ndarray, xx: np.ndarray, xy: np.ndarray,
+                   sigma2: float, prior_var: float,
+                   rho: float) -> tuple[np.ndarray, np.ndarray]:
+    """Posterior of every node's coefficients when each node's are tied to its parent's.
+
+    The path model: the root's coefficients are ``N(0, v I)``, a child's are
+    ``rho * beta_parent + N(0, v (1 - rho^2) I)`` (so every node's prior is ``N(0, v I)``,
+    as in :func:`linear_posterior`), and a leaf's points are ``y ~ N(x' beta_leaf, sigma2 /
+    w)``. ``rho = 0`` gives independent leaves (:func:`linear_posterior` at the leaves),
+    ``rho = 1`` one model for the whole tree. Exact Gaussian message passing: one upward pass
+    of subtree likelihoods, one downward pass of marginals, ``O(p^3)`` per node. ``v`` is
+    ``prior_var`` capped at the root's scale (:func:`effective_prior_var`), which is below
+    every node's cap.
+
+    Parameters
+    ----------
+    left, right : ndarray of shape (m,)
+        Children of every node (-1 at a leaf); node 0 is the root, children after parents.
+    xx, xy : ndarray of shape (m, p, p) and (m, p)
+        Every node's weighted statistics; only the leaves' are read.
+    sigma2, prior_var : float
+        Noise variance and coefficient prior variance.
+    rho : float
+        Correlation of a node's coefficients with its parent's, in ``[0, 1]``.
+
+    Returns
+    -------
+    mean, root : ndarray of shape (m, p) and (m, p, p)
+        As :func:`linear_posterior` returns them, for every node.
+    """
+    m, p = xy.shape
+    eye = np.eye(p)
+    prior_var = float(effective_prior_var(xx[:1], sigma2, prior_var)[0])
+    J, h, msg_J, msg_h, _ = _upward(left, right, xx, xy, sigma2, prior_var, rho)
+    step = prior_var * (1.0 - rho * rho)
+    precision = np.empty((m, p, p))
+    info = np.empty((m, p))
+    precision[0] = J[0] + eye / prior_var
+    info[0] = h[0]
+    for nodes in _levels(left, right)[1:]:
+        parent = np.empty(m, dtype=np.int64)
+        parent[left[left >= 0]] = np.flatnonzero(left >= 0)
+        parent[right[left >= 0]] = np.flatnonzero(left >= 0)
+        up = parent[nodes]
+        # The parent's belief without this child's subtree, carried over the link.
+        outside_cov = np.linalg.inv(precision[up] - msg_J[nodes])
+        outside_mean = np.einsum("kij,kj->ki", outside_cov, info[up] - msg_h[nodes])
+        prior_cov = rho * rho * outside_cov + step * eye
+        prior_prec = np.linalg.inv(0.5 * (prior_cov + np.swapaxes(prior_cov, -1, -2)))
+        precision[nodes] = prior_prec + J[nodes]
+        info[nodes] = rho * np.einsum("kij,kj->ki", prior_prec, outside_mean) + h[nodes]
+    factor = np.linalg.cholesky(0.5 * (precision + np.swapaxes(precision, -1, -2)))
+    root = np.linalg.solve(factor, np.broadcast_to(eye, (m, p, p)))
+    half = np.einsum("mij,mj->mi", root, info)
+    return np.einsum("mji,mj->mi", root, half), root
+
+
+#: Correlations ``rho`` that :func:`best_path_prior` compares: 0, then ``1 - rho`` log-spaced
+#: from 1 down to 1e-6, then 1.
+PATH_RHO_GRID = np.concatenate(([0.0], 1.0 - np.logspace(-0.05, -6.0, 24), [1.0]))
+#: Factors of the sampler's coefficient prior variance that :func:`best_path_prior` compares.
+PRIOR_SCALE_GRID = 4.0 ** np.arange(-4, 2)
+
+
+def best_path_prior(left: np.ndarray, right: np.ndarray, xx: np.ndarray, xy: np.ndarray,
+                    sigma2: float, prior_var: float) -> tuple[float, float]:
+    """The path model's ``rho`` (of :data:`PATH_RHO_GRID`) and prior-variance factor (of
+    :data:`PRIOR_SCALE_GRID`) of largest evidence (:func:`path_log_evidence`): empirical
+    Bayes on the fitted tree, by coordinate ascent (``rho`` at the factor 1, the factor at
+    that ``rho``, then ``rho`` again).
+
+    Returns
+    -------
+    rho, scale : float
+        The path model then has prior variance ``scale * prior_var``.
+    """
+    def evidence(rho, scale):
+        return path_log_evidence(left, right, xx, xy, sigma2, scale * prior_var, rho)
+
+    def best_rho(scale):
+        return max(PATH_RHO_GRID, key=lambda rho: evidence(rho, scale))
+
+    rho = best_rho(1.0)
+    scale = max(PRIOR_SCALE_GRID, key=lambda factor: evidence(rho, factor))
+    return float(best_rho(scale)), float(scale)
