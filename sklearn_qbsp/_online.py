@@ -41,7 +41,7 @@ from ._tree import FlatTree, Particle, TreeData, presort
 from .kernels import online as K
 from .kernels._arrays import DenseTree, PackedTree, Points
 from .kernels.cut import route
-from .kernels.linear import node_linear_stats, regressors, summed_up
+from .kernels.linear import node_linear_stats, node_parents, regressors, summed_up
 from .kernels.polygon import clipped
 from .kernels.stats import leaf_sse
 
@@ -174,14 +174,6 @@ def pps_sample(w: np.ndarray, size: int,
     return positive[chosen], wp[chosen] / pi[chosen]
 
 
-def _parents(left, right):
-    parent = np.full(left.shape[0], -1, dtype=np.int64)
-    internal = np.flatnonzero(left >= 0)
-    parent[left[internal]] = internal
-    parent[right[internal]] = internal
-    return parent
-
-
 def extend_tree(tree: FlatTree, exact: np.ndarray, inserted: np.ndarray, XT, y, w, pair_i,
                 pair_j, seed: int) -> tuple[FlatTree, np.ndarray, np.ndarray]:
     """The tree extended to the new points (scaled rows ``XT``, standardised ``y``).
@@ -219,7 +211,7 @@ def extend_tree(tree: FlatTree, exact: np.ndarray, inserted: np.ndarray, XT, y, 
         stats = np.zeros((cap, 3))
         supports = np.empty((cap, *tree.supports.shape[1:]))
         left[:n], right[:n], pair[:n] = tree.left, tree.right, tree.pair
-        parent = _parents(left, right)
+        parent = node_parents(left, right)
         cut[:n], times[:n], stats[:n] = tree.cut, tree.times, tree.stats
         supports[:n] = tree.supports
         n_nodes, status = K.extend(
@@ -356,7 +348,7 @@ def with_exact_cells(new: FlatTree, old: FlatTree,
         linear = {"lin_xx": new.lin_xx.copy(), "lin_xy": new.lin_xy.copy()}
         linear["lin_xx"][kept] = old.lin_xx[match[kept]]
         linear["lin_xy"][kept] = old.lin_xy[match[kept]]
-    parent = _parents(new.left, new.right)
+    parent = node_parents(new.left, new.right)
     for k in np.flatnonzero(~kept):
         up = parent[k]
         supports[k] = supports[up]

@@ -15,7 +15,7 @@ import numpy as np
 
 from .kernels import grow as K
 from .kernels._arrays import Candidates, Points, Ranking, Settings, TreeArrays
-from .kernels.linear import best_path_prior, linear_posterior, path_posterior
+from .kernels.linear import best_path_prior, linear_posterior, node_depths, path_posterior
 from .kernels.polygon import N_DIRECTIONS
 from .kernels.polygon import vertices as polygon_vertices
 from .kernels.stats import posterior_mean, posterior_var
@@ -277,11 +277,7 @@ class FlatTree:
         return int((self.left < 0).sum())
 
     def depth(self) -> int:
-        depth = np.zeros(self.n_nodes, dtype=np.int64)
-        for k in range(self.n_nodes):
-            if self.left[k] >= 0:
-                depth[self.left[k]] = depth[self.right[k]] = depth[k] + 1
-        return int(depth.max())
+        return int(node_depths(self.left, self.right).max())
 
     def node_mean(self) -> np.ndarray:
         """Posterior mean of every node's value, standardised units."""

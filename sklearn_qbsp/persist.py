@@ -354,8 +354,9 @@ class _Decoder:
         defaults = {}
         if dataclasses.is_dataclass(cls):
             expected = {f.name for f in dataclasses.fields(cls)}
-            # Fields added since an archive was written (leaf_model, the linear statistics)
-            # take their defaults: an older archive loads as the model it was.
+            # Fields added since an archive was written (leaf_model, the linear statistics,
+            # the path model's path_rho and path_prior_scale) take their defaults: an older
+            # archive loads as the model it was.
             defaults = {f.name: f.default for f in dataclasses.fields(cls)
                         if f.default is not dataclasses.MISSING and f.name not in fields}
             if set(fields) | set(defaults) != expected:

@@ -43,6 +43,24 @@ def _finite(tree: FlatTree) -> bool:
     return finite
 
 
+def _predicting_trees(trees: list[FlatTree]) -> list[FlatTree] | None:
+    """The learner's trees as the estimator predicts with them, or None if a leaf value would
+    not be finite.
+
+    Linear leaves predict with each node tied to its parent as the evidence says (the path
+    model); the learner keeps the sampler's independent leaves. The sampler's trees are
+    checked first, so the path model is only chosen on finite statistics, and a failure to
+    factorise its posterior counts as non-finite leaf values.
+    """
+    try:
+        if not all(_finite(tree) for tree in trees):
+            return None
+        predicting = [tree.with_path_prior() for tree in trees]
+        return predicting if all(_finite(tree) for tree in predicting) else None
+    except np.linalg.LinAlgError:
+        return None
+
+
 def resolved_sweeps(n_sweeps: int | str, leaf_model: str) -> int:
     """The sampler's passes that ``n_sweeps`` gives with ``leaf_model`` (see
     :class:`QBSPRegressor`)."""
@@ -121,13 +139,14 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     n_sweeps : int or "auto", default="auto"
         Passes of the sampler over the outputs; after each, the noise variance gets a Gibbs
         update and the next pass refines the trees with the current ones as reference.
-        ``"auto"``: 1 with constant leaves, 2 with linear leaves. The first pass scores cuts
-        at the noise variance of a least-squares fit to all the data, which with linear
-        leaves is the one-leaf model's own error: cuts are judged against a noise level that
-        only the tree's first cut explains, and the second pass scores them at the noise the
-        tree leaves (the regression suite's development seeds, 10 to 12: with linear leaves
-        at M5P's leaf count, held-out R^2 rose on friedman1, friedman3 and oblique and was
-        unchanged on the others; a third pass gave no more).
+        Every refresh of ``partial_fit`` makes as many passes. ``"auto"``: 1 with constant
+        leaves, 2 with linear leaves. A fit's first pass scores cuts at the noise variance
+        of a least-squares fit to all the data, which with linear leaves is the one-leaf
+        model's own error: cuts are judged against a noise level that only the tree's first
+        cut explains, and the second pass scores them at the noise the tree leaves. (Chosen
+        on the regression suite's development seeds 10 to 12, linear leaves at M5P's leaf
+        count: a second pass raised the held-out R^2 on the four data sets with more than
+        one leaf; a third raised it on friedman1 only.)
     n_moves : int, default=0
         Sweeps of Metropolis-Hastings moves (resample-move) over the cuts of each tree the
         sampler returns, each making 10 proposals per cut on its pair, angle and offset with
@@ -209,10 +228,11 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         Noise variance of each output, standardised units.
     leaf_linear_models_ : list of (ndarray, ndarray)
         Per output, ``(intercept, slope)`` of every node's posterior-mean model in original
-        feature and target units: ``intercept`` of shape (n_nodes,), ``slope`` of shape
-        (n_nodes, ``n_features_in_``), so a row ``x`` reaching leaf ``k`` is predicted
-        ``intercept[k] + slope[k] @ x``. Constant leaves have zero slopes and their value as
-        intercept.
+        feature and target units (with linear leaves, under the path model: see the docs;
+        where its ``path_rho`` is 0, each node's fit to its own points): ``intercept`` of
+        shape (n_nodes,), ``slope`` of shape (n_nodes, ``n_features_in_``), so a row ``x``
+        reaching leaf ``k`` is predicted ``intercept[k] + slope[k] @ x``. Constant leaves
+        have zero slopes and their value as intercept.
 
     Examples
     --------
@@ -415,8 +435,7 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
             budget_scale=self.budget_scale, max_leaf_nodes=self.max_leaf_nodes,
             min_split=float(self.min_samples_split), n_candidates=self.n_candidates,
             n_bins=self.n_bins, n_sweeps=resolved_sweeps(self.n_sweeps, self.leaf_model),
-            n_moves=self.n_moves,
-            selection=self.selection,
+            n_moves=self.n_moves, selection=self.selection,
             rank_weight=self.rank_weight, reservoir_size=self.reservoir_size,
             refresh_every=self.refresh_every, n_threads=self.n_threads, prior_k=self.prior_k,
             regrow_stages=self.regrow_stages, leaf_model=self.leaf_model)
@@ -443,10 +462,8 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         stream = {name: getattr(self, name) for name in STREAM_SETTINGS}
         learner = state["_learner"].update(XT, Ys, w, refresh=refresh, rank_offset=offset,
                                            stream=stream, rank_sign=self._rank_sign)
-        # Linear leaves predict with each node tied to its parent as the evidence says; the
-        # learner's trees keep the sampler's independent leaves.
-        trees = [tree.with_path_prior() for tree in learner.trees]
-        if not all(_finite(tree) for tree in trees):
+        trees = _predicting_trees(learner.trees)
+        if trees is None:
             rng.bit_generator.state = saved
             raise ValueError("This batch would make the model's leaf values non-finite (its "
                              "targets are too large for the frozen standardisation); the "

@@ -136,3 +136,26 @@ def test_the_learners_trees_keep_independent_leaves():
     constant = QBSPRegressor(max_leaf_nodes=8, n_particles=5, n_stages=4,
                              random_state=0).fit(X, y)
     assert constant.trees_[0].path_rho == 0.0
+
+
+def test_a_path_model_that_fails_to_factorise_leaves_the_model_unchanged(monkeypatch):
+    """A batch whose path posterior cannot be factorised is refused with a ValueError, and
+    the model, its random state included, is as before: the next batch gives what it would
+    have given without the refused one."""
+    X, y = _linear_data(600, 4)
+    params = {"max_leaf_nodes": 4, "leaf_model": "linear", "n_particles": 5, "n_stages": 4,
+              "refresh_every": 1, "random_state": 0}
+    model = QBSPRegressor(**params).partial_fit(X[:200], y[:200])
+    twin = QBSPRegressor(**params).partial_fit(X[:200], y[:200])
+
+    def fail(*args, **kwargs):
+        raise np.linalg.LinAlgError("Matrix is not positive definite")
+
+    with monkeypatch.context() as patch:
+        patch.setattr("sklearn_qbsp._tree.best_path_prior", fail)
+        with pytest.raises(ValueError, match="the model is unchanged"):
+            model.partial_fit(X[200:400], y[200:400])
+    assert model.n_batches_ == 1
+    model.partial_fit(X[400:], y[400:])
+    twin.partial_fit(X[400:], y[400:])
+    np.testing.assert_array_equal(model.predict(X), twin.predict(X))

@@ -210,6 +210,12 @@ def test_files_that_are_not_archives_are_refused_without_unpickling(tmp_path, co
      "linear leaf statistics are not all finite"),
     (lambda m, a: _set(m, ("params", "leaf_model"), "constant"),
      "tree of constant leaves holds linear leaf statistics"),
+    (lambda m, a: _set(m, ("attributes", "trees_", 0, "fields", "path_rho"), 2.0),
+     "path_rho is 2.0, not in [0, 1]"),
+    (lambda m, a: _set(m, ("attributes", "trees_", 0, "fields", "path_rho"), float("nan")),
+     "path_rho is nan, not in [0, 1]"),
+    (lambda m, a: _set(m, ("attributes", "trees_", 0, "fields", "path_prior_scale"), 0.0),
+     "path_prior_scale is 0.0, not positive and finite"),
 ])
 def test_tampered_linear_leaves_give_a_clear_error(models, tmp_path, edit, message):
     path = _tampered(models["tree-linear"], tmp_path, edit)
@@ -231,6 +237,25 @@ def test_archive_from_before_linear_leaves_loads_as_constant(models, tmp_path):
     X, _ = _data(seed=1)
     assert loaded.leaf_model == "constant"
     assert np.array_equal(loaded.predict(X), models["tree"].predict(X))
+
+
+def test_archive_from_before_the_path_model_predicts_with_independent_leaves(models,
+                                                                          tmp_path):
+    """Linear trees written before the path model lack ``path_rho`` and ``path_prior_scale``;
+    they load with the sampler's independent leaves, which is what such a file predicted."""
+    def strip(meta, arrays):
+        for tree in [*meta["attributes"]["trees_"],
+                     *meta["attributes"]["_learner"]["fields"]["trees"]]:
+            del tree["fields"]["path_rho"], tree["fields"]["path_prior_scale"]
+
+    model = models["tree-linear"]
+    loaded = persist.load(_tampered(model, tmp_path, strip))
+    X, _ = _data(seed=1)
+    independent = copy.deepcopy(model)
+    independent.trees_ = list(independent._learner.trees)
+    assert all((tree.path_rho, tree.path_prior_scale) == (0.0, 1.0) for tree in loaded.trees_)
+    assert np.array_equal(loaded.predict(X), independent.predict(X))
+    assert not np.array_equal(model.predict(X), independent.predict(X))  # so it tells
 
 
 @pytest.mark.parametrize("scale", ["auto", None])

@@ -205,31 +205,53 @@ def linear_log_marginal(xx: np.ndarray, xy: np.ndarray, q: np.ndarray, sigma2: f
             + 0.5 * (half * half).sum(axis=-1) - 0.5 * p * np.log(node_prior_var) - log_det)
 
 
-def _levels(left: np.ndarray, right: np.ndarray) -> list[np.ndarray]:
-    """Nodes grouped by depth, root first."""
+def node_depths(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """Depth of every node (the root's is 0); children come after their parent."""
     depth = np.zeros(left.shape[0], dtype=np.int64)
-    for k in range(left.shape[0]):  # children come after their parent
+    for k in range(left.shape[0]):
         if left[k] >= 0:
             depth[left[k]] = depth[right[k]] = depth[k] + 1
+    return depth
+
+
+def node_parents(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """Parent of every node (-1 at the root)."""
+    parent = np.full(left.shape[0], -1, dtype=np.int64)
+    internal = np.flatnonzero(left >= 0)
+    parent[left[internal]] = internal
+    parent[right[internal]] = internal
+    return parent
+
+
+def _levels(left: np.ndarray, right: np.ndarray) -> list[np.ndarray]:
+    """Nodes grouped by depth, root first."""
+    depth = node_depths(left, right)
     return [np.flatnonzero(depth == d) for d in range(int(depth.max()) + 1)]
 
 
-def _upward(left, right, xx, xy, sigma2, prior_var, rho):
-    """Upward pass of the path model (:func:`path_posterior`): every node's subtree
-    likelihood ``(J, h)`` in information form, the message ``(rho^2 M, rho a)`` it sends its
-    parent, and the log evidence up to the leaves' ``rho``-free constants."""
+def _path_prior_var(xx: np.ndarray, sigma2: float, prior_var: float) -> float:
+    """The path model's one prior variance: ``prior_var`` capped at every node's scale
+    (:func:`effective_prior_var`), so that no node's precision loses definiteness."""
+    return float(effective_prior_var(xx, sigma2, prior_var).min())
+
+
+def _upward(levels, left, right, xx, xy, sigma2, prior_var, rho):
+    """Upward pass of the path model (:func:`path_posterior`) over the depth ``levels``:
+    every node's subtree likelihood ``(J, h)`` in information form, the message
+    ``(rho^2 M, rho a)`` it sends its parent, and the log evidence up to the leaves' terms
+    free of ``rho`` and ``prior_var``."""
     m, p = xy.shape
     eye = np.eye(p)
-    lin = left >= 0
-    J = np.where(lin[:, None, None], 0.0, xx / sigma2)
-    h = np.where(lin[:, None], 0.0, xy / sigma2)
+    internal = left >= 0
+    J = np.where(internal[:, None, None], 0.0, xx / sigma2)
+    h = np.where(internal[:, None], 0.0, xy / sigma2)
     J = 0.5 * (J + np.swapaxes(J, -1, -2))
     msg_J = np.zeros((m, p, p))
     msg_h = np.zeros((m, p))
     step = prior_var * (1.0 - rho * rho)
     log_ev = 0.0
-    for nodes in reversed(_levels(left, right)):
-        inner = nodes[lin[nodes]]
+    for nodes in reversed(levels):
+        inner = nodes[internal[nodes]]
         J[inner] = msg_J[left[inner]] + msg_J[right[inner]]
         h[inner] = msg_h[left[inner]] + msg_h[right[inner]]
         # Link to the parent: beta = rho * beta_parent + N(0, step I); the root's link is the
@@ -248,9 +270,18 @@ def _upward(left, right, xx, xy, sigma2, prior_var, rho):
 def path_log_evidence(left: np.ndarray, right: np.ndarray, xx: np.ndarray, xy: np.ndarray,
                       sigma2: float, prior_var: float, rho: float) -> float:
     """Log marginal likelihood of the tree's targets under the path model of
-    :func:`path_posterior`, up to terms free of ``rho``; arguments as there."""
-    prior_var = float(effective_prior_var(xx[:1], sigma2, prior_var)[0])
-    return _upward(left, right, xx, xy, sigma2, prior_var, rho)[-1]
+    :func:`path_posterior` (arguments as there), up to the leaves' terms free of ``rho`` and
+    ``prior_var``: the ``-n/2 log(2 pi sigma2) - q / (2 sigma2)`` of their points.
+
+    Returns
+    -------
+    log_ev : float
+        A sum over the links (the root's is the prior) of ``-log|I + sJ| / 2 +
+        s h' (I + sJ)^{-1} h / 2``, with ``(J, h)`` the node's subtree likelihood and ``s``
+        the link's variance.
+    """
+    return _upward(_levels(left, right), left, right, xx, xy, sigma2,
+                   _path_prior_var(xx, sigma2, prior_var), rho)[-1]
 
 
 def path_posterior(left: np.ndarray, right: np.ndarray, xx: np.ndarray, xy: np.ndarray,
@@ -262,10 +293,11 @@ def path_posterior(left: np.ndarray, right: np.ndarray, xx: np.ndarray, xy: np.n
     ``rho * beta_parent + N(0, v (1 - rho^2) I)`` (so every node's prior is ``N(0, v I)``,
     as in :func:`linear_posterior`), and a leaf's points are ``y ~ N(x' beta_leaf, sigma2 /
     w)``. ``rho = 0`` gives independent leaves (:func:`linear_posterior` at the leaves),
-    ``rho = 1`` one model for the whole tree. Exact Gaussian message passing: one upward pass
-    of subtree likelihoods, one downward pass of marginals, ``O(p^3)`` per node. ``v`` is
-    ``prior_var`` capped at the root's scale (:func:`effective_prior_var`), which is below
-    every node's cap.
+    ``rho = 1`` one model for the whole tree. Exact Gaussian message passing, ``O(p^3)`` per
+    node: an upward pass of subtree likelihoods, then a downward pass of each node's prior
+    given the points outside its subtree, which are its parent's prior and its sibling's
+    subtree (the points sit in the leaves), carried over the link. ``v`` is ``prior_var``
+    capped at every node's scale (:func:`effective_prior_var`).
 
     Parameters
     ----------
@@ -285,33 +317,35 @@ def path_posterior(left: np.ndarray, right: np.ndarray, xx: np.ndarray, xy: np.n
     """
     m, p = xy.shape
     eye = np.eye(p)
-    prior_var = float(effective_prior_var(xx[:1], sigma2, prior_var)[0])
-    J, h, msg_J, msg_h, _ = _upward(left, right, xx, xy, sigma2, prior_var, rho)
+    levels = _levels(left, right)
+    prior_var = _path_prior_var(xx, sigma2, prior_var)
+    J, h, msg_J, msg_h, _ = _upward(levels, left, right, xx, xy, sigma2, prior_var, rho)
     step = prior_var * (1.0 - rho * rho)
-    precision = np.empty((m, p, p))
-    info = np.empty((m, p))
-    precision[0] = J[0] + eye / prior_var
-    info[0] = h[0]
-    for nodes in _levels(left, right)[1:]:
-        parent = np.empty(m, dtype=np.int64)
-        parent[left[left >= 0]] = np.flatnonzero(left >= 0)
-        parent[right[left >= 0]] = np.flatnonzero(left >= 0)
+    parent = node_parents(left, right)
+    # Each node's prior given the points outside its subtree, in information form.
+    prior_prec = np.empty((m, p, p))
+    prior_info = np.zeros((m, p))
+    prior_prec[0] = eye / prior_var
+    for nodes in levels[1:]:
         up = parent[nodes]
-        # The parent's belief without this child's subtree, carried over the link.
-        outside_cov = np.linalg.inv(precision[up] - msg_J[nodes])
-        outside_mean = np.einsum("kij,kj->ki", outside_cov, info[up] - msg_h[nodes])
-        prior_cov = rho * rho * outside_cov + step * eye
-        prior_prec = np.linalg.inv(0.5 * (prior_cov + np.swapaxes(prior_cov, -1, -2)))
-        precision[nodes] = prior_prec + J[nodes]
-        info[nodes] = rho * np.einsum("kij,kj->ki", prior_prec, outside_mean) + h[nodes]
-    factor = np.linalg.cholesky(0.5 * (precision + np.swapaxes(precision, -1, -2)))
+        sibling = left[up] + right[up] - nodes
+        outside_prec = prior_prec[up] + msg_J[sibling]
+        outside_info = prior_info[up] + msg_h[sibling]
+        # beta = rho * beta_parent + N(0, step I) with beta_parent ~ N(P^-1 eta, P^-1) has
+        # precision P (rho^2 I + step P)^-1 and information rho (rho^2 I + step P)^-1 eta:
+        # one solve, well conditioned as rho -> 1 (step -> 0).
+        link = rho * rho * eye + step * outside_prec
+        prec = np.linalg.solve(link, outside_prec)
+        prior_prec[nodes] = 0.5 * (prec + np.swapaxes(prec, -1, -2))
+        prior_info[nodes] = rho * np.linalg.solve(link, outside_info[..., None])[..., 0]
+    factor = np.linalg.cholesky(prior_prec + J)
     root = np.linalg.solve(factor, np.broadcast_to(eye, (m, p, p)))
-    half = np.einsum("mij,mj->mi", root, info)
+    half = np.einsum("mij,mj->mi", root, prior_info + h)
     return np.einsum("mji,mj->mi", root, half), root
 
 
-#: Correlations ``rho`` that :func:`best_path_prior` compares: 0, then ``1 - rho`` log-spaced
-#: from 1 down to 1e-6, then 1.
+#: Correlations ``rho`` that :func:`best_path_prior` compares: 0, then 24 values with
+#: ``1 - rho`` log-spaced from 0.89 down to 1e-6, then 1.
 PATH_RHO_GRID = np.concatenate(([0.0], 1.0 - np.logspace(-0.05, -6.0, 24), [1.0]))
 #: Factors of the sampler's coefficient prior variance that :func:`best_path_prior` compares.
 PRIOR_SCALE_GRID = 4.0 ** np.arange(-4, 2)
@@ -322,19 +356,29 @@ def best_path_prior(left: np.ndarray, right: np.ndarray, xx: np.ndarray, xy: np.
     """The path model's ``rho`` (of :data:`PATH_RHO_GRID`) and prior-variance factor (of
     :data:`PRIOR_SCALE_GRID`) of largest evidence (:func:`path_log_evidence`): empirical
     Bayes on the fitted tree, by coordinate ascent (``rho`` at the factor 1, the factor at
-    that ``rho``, then ``rho`` again).
+    that ``rho``, then ``rho`` again at that factor), at most 58 upward passes.
+
+    Parameters
+    ----------
+    left, right, xx, xy, sigma2, prior_var
+        As :func:`path_posterior` takes them; ``prior_var`` is the sampler's.
 
     Returns
     -------
     rho, scale : float
         The path model then has prior variance ``scale * prior_var``.
     """
+    levels = _levels(left, right)
+
     def evidence(rho, scale):
-        return path_log_evidence(left, right, xx, xy, sigma2, scale * prior_var, rho)
+        return _upward(levels, left, right, xx, xy, sigma2,
+                       _path_prior_var(xx, sigma2, scale * prior_var), rho)[-1]
 
     def best_rho(scale):
         return max(PATH_RHO_GRID, key=lambda rho: evidence(rho, scale))
 
     rho = best_rho(1.0)
     scale = max(PRIOR_SCALE_GRID, key=lambda factor: evidence(rho, factor))
-    return float(best_rho(scale)), float(scale)
+    if scale != 1.0:
+        rho = best_rho(scale)
+    return float(rho), float(scale)
