@@ -3,7 +3,7 @@
 Fidelity to the oracle
 ----------------------
 
-Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at 6f53f6fba7; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T14:21:50+00:00; suite run time 665.41 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at ae75a7df34 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T16:51:31+00:00; suite run time 3733.71 s. Measured on the current package source (checked when published): yes.
 
 Fidelity on CartPole-v1
 ~~~~~~~~~~~~~~~~~~~~~~~
@@ -12,20 +12,20 @@ Fidelity on CartPole-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","0.012 ± 0.001","0.023 ± 0.005","44 ± 0","0.945 ± 0.004","39.90 ± 51.73","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","0.009 ± 0.001","0.019 ± 0.005","44 ± 0","0.987 ± 0.004","14.62 ± 1.64","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.749 ± 0.005","0.22 ± 0.09","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","0.081 ± 0.003","0.120 ± 0.006","44 ± 0","0.935 ± 0.001","0.19 ± 0.02","measured, 3 seed(s)"
-   "CART (unrestricted)","0.019 ± 0.001","0.041 ± 0.003","59925 ± 2","0.881 ± 0.003","0.42 ± 0.10","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.018 ± 0.002","0.038 ± 0.003","59843 ± 7","0.972 ± 0.002","0.44 ± 0.06","measured, 3 seed(s)"
-   "M5P (Weka defaults, M=4)","0.012 ± 0.001","0.027 ± 0.003","347 ± 19","0.915 ± 0.003","43.98 ± 4.77","measured, 3 seed(s)"
-   "M5P (Weka defaults, M=4) on (V, gap)","0.013 ± 0.001","0.027 ± 0.001","314 ± 25","0.975 ± 0.005","39.97 ± 5.11","measured, 3 seed(s)"
-   "M5P (M=220)","0.026 ± 0.002","0.065 ± 0.002","55 ± 8","0.854 ± 0.035","46.94 ± 3.86","measured, 3 seed(s)"
-   "M5P (M=220) on (V, gap)","0.023 ± 0.002","0.063 ± 0.002","72 ± 15","0.946 ± 0.008","42.00 ± 3.03","measured, 3 seed(s)"
-   "HTR (River, model leaves)","0.191 ± 0.112","0.283 ± 0.115","189 ± 14","0.675 ± 0.034","1.62 ± 0.11","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","0.190 ± 0.114","0.279 ± 0.129","179 ± 4","0.807 ± 0.006","1.53 ± 0.02","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.004","600000 ± 0","0.908 ± 0.002","2.47 ± 0.29","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.036 ± 0.002","0.057 ± 0.004","600000 ± 0","0.872 ± 0.023","2.43 ± 0.25","measured, 3 seed(s)"
+   "Q-BSP (default student)","0.012 ± 0.001","0.029 ± 0.004","44 ± 0","0.945 ± 0.004","15.43 ± 0.49","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","0.008 ± 0.000","0.025 ± 0.006","44 ± 0","0.990 ± 0.004","24.78 ± 4.23","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.749 ± 0.005","0.18 ± 0.01","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","0.081 ± 0.003","0.120 ± 0.006","44 ± 0","0.935 ± 0.001","0.17 ± 0.00","measured, 3 seed(s)"
+   "CART (unrestricted)","0.019 ± 0.001","0.041 ± 0.003","59925 ± 2","0.881 ± 0.003","0.38 ± 0.01","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.018 ± 0.002","0.038 ± 0.003","59843 ± 7","0.972 ± 0.002","0.40 ± 0.00","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4)","0.012 ± 0.001","0.027 ± 0.003","347 ± 19","0.915 ± 0.003","50.25 ± 6.95","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4) on (V, gap)","0.013 ± 0.001","0.027 ± 0.001","314 ± 25","0.975 ± 0.005","42.81 ± 3.24","measured, 3 seed(s)"
+   "M5P (M=220)","0.026 ± 0.002","0.065 ± 0.002","55 ± 8","0.854 ± 0.035","52.63 ± 4.30","measured, 3 seed(s)"
+   "M5P (M=220) on (V, gap)","0.023 ± 0.002","0.063 ± 0.002","72 ± 15","0.946 ± 0.008","46.14 ± 2.66","measured, 3 seed(s)"
+   "HTR (River, model leaves)","0.191 ± 0.112","0.283 ± 0.115","189 ± 14","0.675 ± 0.034","1.84 ± 0.16","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","0.190 ± 0.114","0.279 ± 0.129","179 ± 4","0.807 ± 0.006","1.83 ± 0.14","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.004","600000 ± 0","0.908 ± 0.002","2.86 ± 0.16","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.036 ± 0.002","0.057 ± 0.004","600000 ± 0","0.872 ± 0.023","2.67 ± 0.25","measured, 3 seed(s)"
    "FIMT-DD","32.744","62.862","2195","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","14.230","43.847","416","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","2.222","3.700","45","","","quoted, thesis; its own DQN so different Q scale"
@@ -38,20 +38,20 @@ Fidelity on MountainCar-v0
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","0.304 ± 0.006","0.543 ± 0.054","64 ± 0","0.968 ± 0.002","6.98 ± 0.64","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","0.294 ± 0.013","0.548 ± 0.072","64 ± 0","0.979 ± 0.004","14.26 ± 1.58","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.09 ± 0.00","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","1.509 ± 0.003","1.977 ± 0.003","64 ± 0","0.918 ± 0.000","0.16 ± 0.05","measured, 3 seed(s)"
-   "CART (unrestricted)","0.014 ± 0.000","0.070 ± 0.001","89717 ± 1","0.995 ± 0.000","0.22 ± 0.01","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.015 ± 0.000","0.072 ± 0.003","119246 ± 2","0.999 ± 0.000","0.32 ± 0.01","measured, 3 seed(s)"
-   "M5P (Weka defaults, M=4)","0.219 ± 0.001","0.313 ± 0.002","247 ± 1","0.895 ± 0.005","47.63 ± 3.20","measured, 3 seed(s)"
-   "M5P (Weka defaults, M=4) on (V, gap)","0.219 ± 0.001","0.310 ± 0.001","1537 ± 8","0.990 ± 0.000","70.94 ± 3.32","measured, 3 seed(s)"
-   "M5P (M=506)","0.437 ± 0.005","0.632 ± 0.007","75 ± 1","0.847 ± 0.014","50.14 ± 4.93","measured, 3 seed(s)"
-   "M5P (M=506) on (V, gap)","0.432 ± 0.001","0.623 ± 0.001","174 ± 2","0.973 ± 0.000","88.14 ± 12.90","measured, 3 seed(s)"
-   "HTR (River, model leaves)","4.303 ± 0.048","6.298 ± 0.093","258 ± 14","0.739 ± 0.027","1.94 ± 0.06","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","4.378 ± 0.172","6.353 ± 0.070","349 ± 28","0.841 ± 0.043","2.62 ± 0.20","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","2.90 ± 0.50","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.053 ± 0.000","0.075 ± 0.001","1200000 ± 0","0.974 ± 0.004","4.18 ± 0.45","measured, 3 seed(s)"
+   "Q-BSP (default student)","0.277 ± 0.008","0.511 ± 0.105","64 ± 0","0.968 ± 0.002","10.54 ± 0.15","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","0.266 ± 0.007","0.504 ± 0.105","64 ± 0","0.981 ± 0.005","25.05 ± 2.20","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.10 ± 0.00","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","1.509 ± 0.003","1.977 ± 0.003","64 ± 0","0.918 ± 0.000","0.13 ± 0.00","measured, 3 seed(s)"
+   "CART (unrestricted)","0.014 ± 0.000","0.070 ± 0.001","89717 ± 1","0.995 ± 0.000","0.22 ± 0.00","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.015 ± 0.000","0.072 ± 0.003","119246 ± 2","0.999 ± 0.000","0.34 ± 0.03","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4)","0.219 ± 0.001","0.313 ± 0.002","247 ± 1","0.895 ± 0.005","50.82 ± 1.88","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4) on (V, gap)","0.219 ± 0.001","0.310 ± 0.001","1537 ± 8","0.990 ± 0.000","81.39 ± 8.36","measured, 3 seed(s)"
+   "M5P (M=506)","0.437 ± 0.005","0.632 ± 0.007","75 ± 1","0.847 ± 0.014","52.81 ± 3.89","measured, 3 seed(s)"
+   "M5P (M=506) on (V, gap)","0.432 ± 0.001","0.623 ± 0.001","174 ± 2","0.973 ± 0.000","99.00 ± 7.71","measured, 3 seed(s)"
+   "HTR (River, model leaves)","4.303 ± 0.048","6.298 ± 0.093","258 ± 14","0.739 ± 0.027","2.84 ± 0.42","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","4.378 ± 0.172","6.353 ± 0.070","349 ± 28","0.841 ± 0.043","3.21 ± 0.41","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","4.33 ± 1.11","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.053 ± 0.000","0.075 ± 0.001","1200000 ± 0","0.974 ± 0.004","4.92 ± 1.03","measured, 3 seed(s)"
    "FIMT-DD","3.735","5.002","1021","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","0.475","1.015","453","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","0.461","0.984","68","","","quoted, thesis; its own DQN so different Q scale"
@@ -64,20 +64,20 @@ Fidelity on Acrobot-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","1.765 ± 0.112","3.025 ± 0.169","64 ± 0","0.869 ± 0.011","23.67 ± 0.94","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","1.761 ± 0.118","3.022 ± 0.173","64 ± 0","0.902 ± 0.004","39.53 ± 4.81","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","4.167 ± 0.021","5.819 ± 0.019","63 ± 0","0.563 ± 0.007","0.35 ± 0.01","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","4.716 ± 0.005","6.401 ± 0.011","64 ± 0","0.849 ± 0.014","0.39 ± 0.02","measured, 3 seed(s)"
-   "CART (unrestricted)","0.774 ± 0.004","2.252 ± 0.003","89997 ± 0","0.832 ± 0.006","0.83 ± 0.04","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.785 ± 0.012","2.266 ± 0.040","119990 ± 1","0.960 ± 0.002","1.10 ± 0.09","measured, 3 seed(s)"
-   "M5P (Weka defaults, M=4)","1.186 ± 0.009","2.567 ± 0.011","2423 ± 32","0.675 ± 0.042","85.09 ± 5.45","measured, 3 seed(s)"
-   "M5P (Weka defaults, M=4) on (V, gap)","1.135 ± 0.009","2.520 ± 0.017","3277 ± 63","0.945 ± 0.001","110.93 ± 11.47","measured, 3 seed(s)"
-   "M5P (M=1637)","3.737 ± 0.088","5.651 ± 0.075","64 ± 2","0.450 ± 0.070","80.44 ± 2.03","measured, 3 seed(s)"
-   "M5P (M=1637) on (V, gap)","3.629 ± 0.003","5.549 ± 0.006","57 ± 4","0.879 ± 0.001","103.84 ± 2.03","measured, 3 seed(s)"
-   "HTR (River, model leaves)","2.724 ± 0.096","5.203 ± 1.238","238 ± 10","0.501 ± 0.045","7.87 ± 2.10","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","2.887 ± 0.197","6.143 ± 1.120","329 ± 12","0.894 ± 0.007","8.95 ± 0.46","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.716 ± 0.015","1.656 ± 0.050","900000 ± 0","0.954 ± 0.001","6.17 ± 0.88","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.723 ± 0.014","1.659 ± 0.049","1200000 ± 0","0.924 ± 0.002","8.75 ± 0.52","measured, 3 seed(s)"
+   "Q-BSP (default student)","1.726 ± 0.040","3.036 ± 0.170","64 ± 0","0.869 ± 0.011","25.94 ± 2.98","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","1.719 ± 0.041","3.033 ± 0.175","64 ± 0","0.905 ± 0.006","66.58 ± 9.40","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","4.167 ± 0.021","5.819 ± 0.019","63 ± 0","0.563 ± 0.007","0.42 ± 0.03","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","4.716 ± 0.005","6.401 ± 0.011","64 ± 0","0.849 ± 0.014","0.48 ± 0.04","measured, 3 seed(s)"
+   "CART (unrestricted)","0.774 ± 0.004","2.252 ± 0.003","89997 ± 0","0.832 ± 0.006","0.98 ± 0.10","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.785 ± 0.012","2.266 ± 0.040","119990 ± 1","0.960 ± 0.002","1.22 ± 0.09","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4)","1.186 ± 0.009","2.567 ± 0.011","2423 ± 32","0.675 ± 0.042","95.69 ± 8.17","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4) on (V, gap)","1.135 ± 0.009","2.520 ± 0.017","3277 ± 63","0.945 ± 0.001","112.71 ± 2.63","measured, 3 seed(s)"
+   "M5P (M=1637)","3.737 ± 0.088","5.651 ± 0.075","64 ± 2","0.450 ± 0.070","89.93 ± 4.56","measured, 3 seed(s)"
+   "M5P (M=1637) on (V, gap)","3.629 ± 0.003","5.549 ± 0.006","57 ± 4","0.879 ± 0.001","114.69 ± 7.12","measured, 3 seed(s)"
+   "HTR (River, model leaves)","2.724 ± 0.096","5.203 ± 1.238","238 ± 10","0.501 ± 0.045","9.02 ± 2.09","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","2.887 ± 0.197","6.143 ± 1.120","329 ± 12","0.894 ± 0.007","11.38 ± 1.59","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.716 ± 0.015","1.656 ± 0.050","900000 ± 0","0.954 ± 0.001","6.57 ± 0.60","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.723 ± 0.014","1.659 ± 0.049","1200000 ± 0","0.924 ± 0.002","8.99 ± 2.57","measured, 3 seed(s)"
 
 
 Where Q-BSP does not beat a peer
@@ -87,21 +87,23 @@ Where Q-BSP does not beat a peer
    :header-rows: 1
 
    "Environment","Peer better than Q-BSP","On","At matched or fewer leaves (<= 1.1x)","Leaves (peer vs Q-BSP)","MAE (peer vs Q-BSP)","RMSE (peer vs Q-BSP)"
-   "Acrobot-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","64 vs 64","1.761 vs 1.765","3.022 vs 3.025"
-   "CartPole-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","44 vs 44","0.009 vs 0.012","0.019 vs 0.023"
-   "MountainCar-v0","Q-BSP (linear leaves)","MAE","yes","64 vs 64","0.294 vs 0.304","0.548 vs 0.543"
-   "Acrobot-v1","CART (unrestricted)","MAE and RMSE","no","89997 vs 64","0.774 vs 1.765","2.252 vs 3.025"
-   "Acrobot-v1","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119990 vs 64","0.785 vs 1.765","2.266 vs 3.025"
-   "Acrobot-v1","M5P (Weka defaults, M=4)","MAE and RMSE","no","2423 vs 64","1.186 vs 1.765","2.567 vs 3.025"
-   "Acrobot-v1","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","3277 vs 64","1.135 vs 1.765","2.520 vs 3.025"
-   "Acrobot-v1","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.716 vs 1.765","1.656 vs 3.025"
-   "Acrobot-v1","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.723 vs 1.765","1.659 vs 3.025"
-   "MountainCar-v0","CART (unrestricted)","MAE and RMSE","no","89717 vs 64","0.014 vs 0.304","0.070 vs 0.543"
-   "MountainCar-v0","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119246 vs 64","0.015 vs 0.304","0.072 vs 0.543"
-   "MountainCar-v0","M5P (Weka defaults, M=4)","MAE and RMSE","no","247 vs 64","0.219 vs 0.304","0.313 vs 0.543"
-   "MountainCar-v0","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","1537 vs 64","0.219 vs 0.304","0.310 vs 0.543"
-   "MountainCar-v0","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.046 vs 0.304","0.064 vs 0.543"
-   "MountainCar-v0","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.053 vs 0.304","0.075 vs 0.543"
+   "Acrobot-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","64 vs 64","1.719 vs 1.726","3.033 vs 3.036"
+   "CartPole-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","44 vs 44","0.008 vs 0.012","0.025 vs 0.029"
+   "MountainCar-v0","Q-BSP (linear leaves)","MAE and RMSE","yes","64 vs 64","0.266 vs 0.277","0.504 vs 0.511"
+   "Acrobot-v1","CART (unrestricted)","MAE and RMSE","no","89997 vs 64","0.774 vs 1.726","2.252 vs 3.036"
+   "Acrobot-v1","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119990 vs 64","0.785 vs 1.726","2.266 vs 3.036"
+   "Acrobot-v1","M5P (Weka defaults, M=4)","MAE and RMSE","no","2423 vs 64","1.186 vs 1.726","2.567 vs 3.036"
+   "Acrobot-v1","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","3277 vs 64","1.135 vs 1.726","2.520 vs 3.036"
+   "Acrobot-v1","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.716 vs 1.726","1.656 vs 3.036"
+   "Acrobot-v1","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.723 vs 1.726","1.659 vs 3.036"
+   "CartPole-v1","M5P (Weka defaults, M=4)","RMSE","no","347 vs 44","0.012 vs 0.012","0.027 vs 0.029"
+   "CartPole-v1","M5P (Weka defaults, M=4) on (V, gap)","RMSE","no","314 vs 44","0.013 vs 0.012","0.027 vs 0.029"
+   "MountainCar-v0","CART (unrestricted)","MAE and RMSE","no","89717 vs 64","0.014 vs 0.277","0.070 vs 0.511"
+   "MountainCar-v0","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119246 vs 64","0.015 vs 0.277","0.072 vs 0.511"
+   "MountainCar-v0","M5P (Weka defaults, M=4)","MAE and RMSE","no","247 vs 64","0.219 vs 0.277","0.313 vs 0.511"
+   "MountainCar-v0","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","1537 vs 64","0.219 vs 0.277","0.310 vs 0.511"
+   "MountainCar-v0","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.046 vs 0.277","0.064 vs 0.511"
+   "MountainCar-v0","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.053 vs 0.277","0.075 vs 0.511"
 
 
 Notes
@@ -330,7 +332,7 @@ Notes
 Speed
 -----
 
-Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at 81bf6419e4 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T14:50:29+00:00; suite run time 527.64 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at 81bf6419e4 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T14:50:29+00:00; suite run time 527.64 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/speed_throughput.png
    :alt: speed_throughput.png
@@ -416,7 +418,7 @@ First-call latency
 Streaming (partial_fit)
 -----------------------
 
-Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at 81bf6419e4 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T14:28:34+00:00; suite run time 191.13 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at 81bf6419e4 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T14:28:34+00:00; suite run time 191.13 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/stream_cost.png
    :alt: stream_cost.png
@@ -511,7 +513,7 @@ A fresh model streams the rows in batches of 5,000, each run in a fresh interpre
 Scaling (curved stream, high dimension, Acrobot distillation)
 -------------------------------------------------------------
 
-Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at 81bf6419e4 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T14:41:41+00:00; suite run time 560.45 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at 81bf6419e4 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T14:41:41+00:00; suite run time 560.45 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/scale_curve.png
    :alt: scale_curve.png
@@ -609,7 +611,7 @@ Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes
 General regression
 ------------------
 
-Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at 81bf6419e4 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T14:32:21+00:00; suite run time 225.83 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at ae75a7df34; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T15:49:14+00:00; suite run time 375.67 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/regression_r2.png
    :alt: regression_r2.png
@@ -624,7 +626,7 @@ Held-out R^2
    "QBSPRegressor (8 leaves)","0.312 ± 0.099","0.613 ± 0.034","0.843 ± 0.007","0.770 ± 0.029","0.761 ± 0.028","0.828 ± 0.035"
    "QBSPRegressor (default, 32 leaves)","0.257 ± 0.122","0.698 ± 0.027","0.865 ± 0.009","0.793 ± 0.027","0.860 ± 0.019","0.867 ± 0.014"
    "QBSPRegressor (64 leaves)","0.196 ± 0.133","0.710 ± 0.034","0.864 ± 0.012","0.788 ± 0.034","0.875 ± 0.022","0.845 ± 0.019"
-   "QBSPRegressor (linear leaves, 32 leaves)","0.406 ± 0.103","0.871 ± 0.029","0.881 ± 0.008","0.832 ± 0.021","0.946 ± 0.019","0.900 ± 0.016"
+   "QBSPRegressor (linear leaves, 32 leaves)","0.452 ± 0.064","0.919 ± 0.009","0.888 ± 0.008","0.859 ± 0.023","0.992 ± 0.001","0.910 ± 0.018"
    "QBSPForestRegressor (default, 10 trees)","0.420 ± 0.076","0.809 ± 0.014","0.887 ± 0.008","0.869 ± 0.019","0.928 ± 0.011","0.881 ± 0.012"
    "CART (leaves of QBSP 8)","0.309 ± 0.095","0.569 ± 0.033","0.793 ± 0.025","0.646 ± 0.047","0.613 ± 0.031","0.610 ± 0.015"
    "CART (leaves of QBSP 32)","0.032 ± 0.176","0.676 ± 0.018","0.862 ± 0.012","0.788 ± 0.014","0.780 ± 0.018","0.732 ± 0.024"
@@ -634,7 +636,7 @@ Held-out R^2
    "ExtraTrees (100 trees)","0.434 ± 0.068","0.864 ± 0.007","0.880 ± 0.010","0.879 ± 0.016","0.955 ± 0.005","0.878 ± 0.009"
    "River AMF (10 trees, one pass)","0.377 ± 0.063","0.599 ± 0.027","0.850 ± 0.009","0.590 ± 0.047","0.671 ± 0.038","0.691 ± 0.019"
    "Weka M5P (defaults)","0.486 ± 0.051","0.798 ± 0.021","0.892 ± 0.008","0.867 ± 0.014","0.992 ± 0.001","0.777 ± 0.018"
-   "QBSPRegressor (linear leaves, M5P's leaves)","0.473 ± 0.045","0.884 ± 0.029","0.885 ± 0.011","0.841 ± 0.023","0.990 ± 0.003","0.891 ± 0.012"
+   "QBSPRegressor (linear leaves, M5P's leaves)","0.485 ± 0.049","0.906 ± 0.023","0.888 ± 0.009","0.866 ± 0.013","0.992 ± 0.001","0.912 ± 0.019"
 
 
 Mean ± standard deviation over 3 folds x 3 seed(s) = 9 test folds per dataset. Datasets: ``diabetes``: load_diabetes (442 x 10, shipped); ``friedman1``: make_friedman1 (10 features, noise 1); ``friedman2``: make_friedman2 (4 features, noise 125); ``friedman3``: make_friedman3 (4 features, noise 0.1); ``make_regression``: make_regression (10 features, 5 informative, noise 10); ``oblique``: oblique steps and ridge (6 features, noise 0.2). Generated datasets have 1,500 rows, drawn anew for each seed.
@@ -650,7 +652,7 @@ Held-out RMSE
    "QBSPRegressor (8 leaves)","63.4 ± 2.4","3.1 ± 0.14","155 ± 3.82","0.161 ± 0.00897","56 ± 6.04","0.505 ± 0.0473"
    "QBSPRegressor (default, 32 leaves)","65.9 ± 5.12","2.74 ± 0.119","144 ± 3.28","0.153 ± 0.00911","42.9 ± 5.71","0.446 ± 0.0269"
    "QBSPRegressor (64 leaves)","68.5 ± 2.64","2.68 ± 0.141","144 ± 3.95","0.155 ± 0.00823","40.6 ± 5.52","0.482 ± 0.0332"
-   "QBSPRegressor (linear leaves, 32 leaves)","58.9 ± 4.24","1.77 ± 0.159","135 ± 4.48","0.138 ± 0.00467","26.1 ± 4.5","0.387 ± 0.0339"
+   "QBSPRegressor (linear leaves, 32 leaves)","56.7 ± 3.07","1.41 ± 0.0721","131 ± 3.23","0.126 ± 0.0072","10.2 ± 0.386","0.366 ± 0.0376"
    "QBSPForestRegressor (default, 10 trees)","58.3 ± 2.87","2.18 ± 0.0997","131 ± 2.99","0.122 ± 0.00548","30.7 ± 3.31","0.422 ± 0.0219"
    "CART (leaves of QBSP 8)","63.6 ± 3.99","3.27 ± 0.114","178 ± 7.83","0.2 ± 0.00956","71.4 ± 7.57","0.766 ± 0.0261"
    "CART (leaves of QBSP 32)","75.2 ± 6.65","2.84 ± 0.0774","145 ± 4.34","0.155 ± 0.00849","53.8 ± 5.04","0.634 ± 0.0282"
@@ -660,7 +662,7 @@ Held-out RMSE
    "ExtraTrees (100 trees)","57.6 ± 2.19","1.84 ± 0.0426","136 ± 3.23","0.117 ± 0.00452","24.3 ± 2.36","0.427 ± 0.0173"
    "River AMF (10 trees, one pass)","60.5 ± 2.66","3.15 ± 0.138","152 ± 2.66","0.216 ± 0.0139","65.7 ± 7.25","0.682 ± 0.0284"
    "Weka M5P (defaults)","54.9 ± 1.73","2.24 ± 0.0936","129 ± 3.07","0.123 ± 0.00264","10.1 ± 0.37","0.578 ± 0.0308"
-   "QBSPRegressor (linear leaves, M5P's leaves)","55.6 ± 1.84","1.68 ± 0.203","132 ± 3.97","0.134 ± 0.00804","11.1 ± 1.15","0.404 ± 0.0239"
+   "QBSPRegressor (linear leaves, M5P's leaves)","55 ± 1.82","1.52 ± 0.161","131 ± 3.37","0.123 ± 0.00319","10.1 ± 0.354","0.362 ± 0.0357"
 
 
 Leaves (summed over a forest's trees)
@@ -683,7 +685,7 @@ Leaves (summed over a forest's trees)
    "ExtraTrees (100 trees)","29,139 ± 79","100,000 ± 0","100,000 ± 0","100,000 ± 0","100,000 ± 0","100,000 ± 0"
    "River AMF (10 trees, one pass)","2,947 ± 5","10,000 ± 0","10,000 ± 0","10,000 ± 0","10,000 ± 0","10,000 ± 0"
    "Weka M5P (defaults)","1 ± 0","7 ± 1","6 ± 1","12 ± 3","1 ± 0","32 ± 8"
-   "QBSPRegressor (linear leaves, M5P's leaves)","2 ± 0","7 ± 1","6 ± 1","12 ± 3","2 ± 0","32 ± 8"
+   "QBSPRegressor (linear leaves, M5P's leaves)","1 ± 0","7 ± 1","6 ± 1","12 ± 3","1 ± 0","32 ± 8"
 
 
 Fit time (s)
@@ -693,20 +695,20 @@ Fit time (s)
    :header-rows: 1
 
    "Model","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (8 leaves)","0.068 ± 0.005","0.215 ± 0.009","0.080 ± 0.008","0.076 ± 0.006","0.167 ± 0.008","0.088 ± 0.005"
-   "QBSPRegressor (default, 32 leaves)","0.141 ± 0.007","0.346 ± 0.013","0.159 ± 0.015","0.145 ± 0.006","0.292 ± 0.009","0.164 ± 0.005"
-   "QBSPRegressor (64 leaves)","0.219 ± 0.012","0.472 ± 0.014","0.237 ± 0.019","0.227 ± 0.013","0.423 ± 0.014","0.247 ± 0.010"
-   "QBSPRegressor (linear leaves, 32 leaves)","1.002 ± 0.075","1.558 ± 0.094","0.549 ± 0.049","0.506 ± 0.019","2.086 ± 0.033","0.744 ± 0.032"
-   "QBSPForestRegressor (default, 10 trees)","0.792 ± 0.028","2.359 ± 0.049","0.757 ± 0.041","0.729 ± 0.034","1.901 ± 0.049","0.848 ± 0.043"
-   "CART (leaves of QBSP 8)","0.001 ± 0.000","0.004 ± 0.000","0.002 ± 0.000","0.002 ± 0.000","0.004 ± 0.000","0.002 ± 0.000"
-   "CART (leaves of QBSP 32)","0.001 ± 0.000","0.005 ± 0.000","0.002 ± 0.000","0.002 ± 0.000","0.004 ± 0.000","0.003 ± 0.000"
-   "CART (leaves of QBSP 64)","0.002 ± 0.000","0.005 ± 0.000","0.002 ± 0.000","0.003 ± 0.000","0.005 ± 0.000","0.003 ± 0.000"
-   "CART (unrestricted)","0.002 ± 0.000","0.007 ± 0.000","0.003 ± 0.000","0.004 ± 0.000","0.007 ± 0.000","0.005 ± 0.000"
-   "RandomForest (100 trees)","0.168 ± 0.005","0.451 ± 0.007","0.259 ± 0.019","0.280 ± 0.006","0.441 ± 0.004","0.331 ± 0.007"
-   "ExtraTrees (100 trees)","0.105 ± 0.001","0.253 ± 0.002","0.160 ± 0.005","0.159 ± 0.002","0.243 ± 0.002","0.190 ± 0.009"
-   "River AMF (10 trees, one pass)","0.009 ± 0.000","0.033 ± 0.001","0.022 ± 0.003","0.023 ± 0.001","0.036 ± 0.002","0.029 ± 0.001"
-   "Weka M5P (defaults)","0.003 ± 0.000","0.009 ± 0.000","0.005 ± 0.001","0.005 ± 0.000","0.009 ± 0.000","0.006 ± 0.000"
-   "QBSPRegressor (linear leaves, M5P's leaves)","0.105 ± 0.004","0.630 ± 0.058","0.216 ± 0.027","0.311 ± 0.035","0.201 ± 0.013","0.735 ± 0.121"
+   "QBSPRegressor (8 leaves)","0.081 ± 0.021","0.225 ± 0.007","0.097 ± 0.019","0.096 ± 0.011","0.173 ± 0.020","0.107 ± 0.017"
+   "QBSPRegressor (default, 32 leaves)","0.166 ± 0.031","0.381 ± 0.017","0.189 ± 0.031","0.186 ± 0.025","0.336 ± 0.053","0.199 ± 0.023"
+   "QBSPRegressor (64 leaves)","0.278 ± 0.057","0.510 ± 0.040","0.302 ± 0.053","0.266 ± 0.028","0.481 ± 0.068","0.297 ± 0.036"
+   "QBSPRegressor (linear leaves, 32 leaves)","2.487 ± 0.362","3.597 ± 0.427","1.381 ± 0.224","1.346 ± 0.112","4.950 ± 0.414","2.146 ± 0.336"
+   "QBSPForestRegressor (default, 10 trees)","0.944 ± 0.121","2.624 ± 0.137","0.836 ± 0.076","0.891 ± 0.092","2.079 ± 0.231","1.100 ± 0.135"
+   "CART (leaves of QBSP 8)","0.002 ± 0.000","0.004 ± 0.001","0.002 ± 0.000","0.002 ± 0.000","0.004 ± 0.000","0.003 ± 0.000"
+   "CART (leaves of QBSP 32)","0.002 ± 0.000","0.005 ± 0.001","0.003 ± 0.000","0.003 ± 0.000","0.005 ± 0.001","0.004 ± 0.001"
+   "CART (leaves of QBSP 64)","0.002 ± 0.000","0.006 ± 0.001","0.003 ± 0.000","0.003 ± 0.000","0.006 ± 0.001","0.004 ± 0.001"
+   "CART (unrestricted)","0.002 ± 0.000","0.008 ± 0.001","0.004 ± 0.000","0.005 ± 0.001","0.008 ± 0.001","0.006 ± 0.001"
+   "RandomForest (100 trees)","0.187 ± 0.025","0.511 ± 0.067","0.288 ± 0.036","0.329 ± 0.047","0.488 ± 0.052","0.414 ± 0.078"
+   "ExtraTrees (100 trees)","0.120 ± 0.016","0.285 ± 0.039","0.177 ± 0.019","0.176 ± 0.013","0.267 ± 0.012","0.239 ± 0.040"
+   "River AMF (10 trees, one pass)","0.020 ± 0.028","0.036 ± 0.002","0.025 ± 0.004","0.026 ± 0.004","0.040 ± 0.004","0.039 ± 0.008"
+   "Weka M5P (defaults)","0.004 ± 0.001","0.009 ± 0.001","0.313 ± 0.464","0.346 ± 0.512","0.351 ± 0.515","0.389 ± 0.572"
+   "QBSPRegressor (linear leaves, M5P's leaves)","0.149 ± 0.031","1.530 ± 0.121","0.560 ± 0.106","0.859 ± 0.112","0.274 ± 0.047","2.009 ± 0.427"
 
 
 Fit time against a peer on the same fold (model / peer; above 1: model slower)
@@ -716,11 +718,11 @@ Fit time against a peer on the same fold (model / peer; above 1: model slower)
    :header-rows: 1
 
    "Model","Peer","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","95.0 ± 5.8","76.3 ± 3.4","70.4 ± 8.0","61.4 ± 3.5","65.4 ± 1.8","53.8 ± 2.3"
-   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.8 ± 0.1","0.8 ± 0.0","0.6 ± 0.1","0.5 ± 0.0","0.7 ± 0.0","0.5 ± 0.0"
-   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","49.0 ± 4.1","58.8 ± 3.8","40.1 ± 4.2","37.5 ± 3.0","47.1 ± 2.6","36.3 ± 2.0"
-   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","130.9 ± 8.5","91.3 ± 6.6","95.6 ± 8.5","85.5 ± 4.3","85.1 ± 2.7","72.8 ± 3.3"
-   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","4.7 ± 0.1","5.2 ± 0.1","2.9 ± 0.1","2.6 ± 0.1","4.3 ± 0.1","2.6 ± 0.1"
+   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","97.4 ± 13.7","73.3 ± 8.4","72.7 ± 15.6","67.2 ± 13.0","68.5 ± 11.2","52.2 ± 7.1"
+   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.9 ± 0.1","0.8 ± 0.1","0.7 ± 0.1","0.6 ± 0.1","0.7 ± 0.1","0.5 ± 0.1"
+   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","49.7 ± 5.8","52.7 ± 6.6","41.6 ± 9.0","40.9 ± 7.4","44.0 ± 5.0","35.9 ± 5.1"
+   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","152.4 ± 30.5","87.9 ± 13.3","106.4 ± 20.6","83.9 ± 16.7","87.4 ± 14.8","72.2 ± 7.8"
+   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","5.1 ± 0.5","5.2 ± 0.4","2.9 ± 0.3","2.7 ± 0.4","4.3 ± 0.2","2.7 ± 0.3"
 
 
 Oblique step at 2 leaves (issue 14)
@@ -730,12 +732,12 @@ Oblique step at 2 leaves (issue 14)
    :header-rows: 1
 
    "Model","Seeds","Held-out R^2 per seed","Root cut angle (deg)","R^2 >= 0.98 on every seed","Fit time (s)"
-   "QBSPRegressor (2 leaves, default: no move step)","development","0: 0.9578, 1: 0.9493, 2: 0.9686","1.0, 1.7, 0.5","no","0.151 ± 0.006"
-   "QBSPRegressor (2 leaves, default: no move step)","held out","1000: 0.9842, 1001: 0.9876, 1002: 0.9807","0.2, 0.1, 0.2","yes","0.150 ± 0.009"
-   "QBSPRegressor (2 leaves, n_moves=10)","development","0: 0.9825, 1: 0.9883, 2: 0.9809","0.2, 0.0, 0.3","yes","0.185 ± 0.007"
-   "QBSPRegressor (2 leaves, n_moves=10)","held out","1000: 0.9868, 1001: 0.9877, 1002: 0.9801","0.0, 0.0, 0.2","yes","0.178 ± 0.004"
-   "CART (2 leaves)","development","0: 0.3261, 1: 0.3593, 2: 0.3652","38.7, 38.7, 38.7","no","0.005 ± 0.000"
-   "CART (2 leaves)","held out","1000: 0.3493, 1001: 0.3382, 1002: 0.3326","38.7, 38.7, 38.7","no","0.005 ± 0.000"
+   "QBSPRegressor (2 leaves, default: no move step)","development","0: 0.9578, 1: 0.9493, 2: 0.9686","1.0, 1.7, 0.5","no","0.191 ± 0.019"
+   "QBSPRegressor (2 leaves, default: no move step)","held out","1000: 0.9842, 1001: 0.9876, 1002: 0.9807","0.2, 0.1, 0.2","yes","0.189 ± 0.004"
+   "QBSPRegressor (2 leaves, n_moves=10)","development","0: 0.9825, 1: 0.9883, 2: 0.9809","0.2, 0.0, 0.3","yes","0.240 ± 0.017"
+   "QBSPRegressor (2 leaves, n_moves=10)","held out","1000: 0.9868, 1001: 0.9877, 1002: 0.9801","0.0, 0.0, 0.2","yes","0.228 ± 0.038"
+   "CART (2 leaves)","development","0: 0.3261, 1: 0.3593, 2: 0.3652","38.7, 38.7, 38.7","no","0.007 ± 0.001"
+   "CART (2 leaves)","held out","1000: 0.3493, 1001: 0.3382, 1002: 0.3326","38.7, 38.7, 38.7","no","0.007 ± 0.001"
 
 
 ``y = 1[x0 + 0.8 x2 > 0.15] + N(0, 0.05^2)`` on ``[-1, 1]^4``, 6,000 rows to fit and 6,000 to test per seed, ``max_leaf_nodes=2``. Development seeds are those ``n_moves=10`` was chosen on; each held-out seed is a development seed + 1000. The angle is between the root cut's normal and the true normal (0.781, 0, 0.625, 0).
@@ -808,7 +810,7 @@ Real dynamics (gymnasium's MountainCarEnv step, cos(3x) and the clipping), veloc
 Formal verification of one CartPole student
 -------------------------------------------
 
-Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at 6f53f6fba7 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-22T14:23:43+00:00; suite run time 248.3 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at 6f53f6fba7 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-22T14:23:43+00:00; suite run time 248.3 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 Proofs on the linearised CartPole
 ~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
@@ -844,7 +846,7 @@ No unbounded proof can exist when the exact rational replay confirms a sampled v
 Influence
 ---------
 
-Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at 6f53f6fba7 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T14:25:18+00:00; suite run time 207.66 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at ae75a7df34 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T16:55:11+00:00; suite run time 218.97 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/influence_bars.png
    :alt: influence_bars.png
@@ -856,10 +858,10 @@ CartPole-v1: rank (relative importance, mean ± std over 3 seeds), student with 
    :header-rows: 1
 
    "feature","GI (tree impurity)","MDA (Q-fidelity)","MDA (action agreement)","IG (oracle, greedy Q)","IG (oracle, action gap)","thesis GI (quoted)","thesis MDA (quoted)","thesis IG (quoted)"
-   "cart_position","2 (0.042 ± 0.039)","3 (0.275 ± 0.006)","4 (0.008 ± 0.009)","3 (0.257 ± 0.001)","4 (0.072 ± 0.006)","2 (0.231)","1 (0.339)","1 (0.490)"
-   "cart_velocity","3 (0.014 ± 0.002)","2 (0.337 ± 0.003)","3 (0.156 ± 0.068)","2 (0.352 ± 0.003)","2 (0.196 ± 0.000)","3 (0.209)","3 (0.244)","3 (0.170)"
-   "pole_angle","4 (0.009 ± 0.005)","4 (0.022 ± 0.002)","2 (0.264 ± 0.002)","4 (0.014 ± 0.001)","3 (0.103 ± 0.006)","4 (0.106)","4 (0.123)","4 (0.060)"
-   "pole_angular_velocity","1 (0.935 ± 0.043)","1 (0.366 ± 0.005)","1 (0.572 ± 0.064)","1 (0.377 ± 0.005)","1 (0.629 ± 0.012)","1 (0.455)","2 (0.295)","2 (0.280)"
+   "cart_position","2 (0.042 ± 0.039)","3 (0.272 ± 0.010)","4 (0.008 ± 0.009)","3 (0.257 ± 0.001)","4 (0.072 ± 0.006)","2 (0.231)","1 (0.339)","1 (0.490)"
+   "cart_velocity","3 (0.014 ± 0.002)","2 (0.335 ± 0.006)","3 (0.156 ± 0.068)","2 (0.352 ± 0.003)","2 (0.196 ± 0.000)","3 (0.209)","3 (0.244)","3 (0.170)"
+   "pole_angle","4 (0.009 ± 0.005)","4 (0.030 ± 0.006)","2 (0.264 ± 0.002)","4 (0.014 ± 0.001)","3 (0.103 ± 0.006)","4 (0.106)","4 (0.123)","4 (0.060)"
+   "pole_angular_velocity","1 (0.935 ± 0.043)","1 (0.363 ± 0.009)","1 (0.572 ± 0.064)","1 (0.377 ± 0.005)","1 (0.629 ± 0.012)","1 (0.455)","2 (0.295)","2 (0.280)"
 
 
 MountainCar-v0: rank (relative importance, mean ± std over 3 seeds), student with 64 ± 0 leaves
@@ -869,8 +871,8 @@ MountainCar-v0: rank (relative importance, mean ± std over 3 seeds), student wi
    :header-rows: 1
 
    "feature","GI (tree impurity)","MDA (Q-fidelity)","MDA (action agreement)","IG (oracle, greedy Q)","IG (oracle, action gap)","thesis GI (quoted)","thesis MDA (quoted)","thesis IG (quoted)"
-   "position","2 (0.392 ± 0.019)","1 (0.514 ± 0.010)","2 (0.311 ± 0.038)","1 (0.515 ± 0.000)","2 (0.373 ± 0.001)","1 (0.784)","1 (0.521)","1 (0.530)"
-   "velocity","1 (0.608 ± 0.019)","2 (0.486 ± 0.010)","1 (0.689 ± 0.038)","2 (0.485 ± 0.000)","1 (0.627 ± 0.001)","2 (0.216)","2 (0.479)","2 (0.470)"
+   "position","2 (0.392 ± 0.019)","1 (0.511 ± 0.002)","2 (0.311 ± 0.038)","1 (0.515 ± 0.000)","2 (0.373 ± 0.001)","1 (0.784)","1 (0.521)","1 (0.530)"
+   "velocity","1 (0.608 ± 0.019)","2 (0.489 ± 0.002)","1 (0.689 ± 0.038)","2 (0.485 ± 0.000)","1 (0.627 ± 0.001)","2 (0.216)","2 (0.479)","2 (0.470)"
 
 
 Acrobot-v1: rank (relative importance, mean ± std over 3 seeds), student with 64 ± 0 leaves
@@ -880,12 +882,12 @@ Acrobot-v1: rank (relative importance, mean ± std over 3 seeds), student with 6
    :header-rows: 1
 
    "feature","GI (tree impurity)","MDA (Q-fidelity)","MDA (action agreement)","IG (oracle, greedy Q)","IG (oracle, action gap)"
-   "cos_theta1","6 (0.020 ± 0.006)","3 (0.214 ± 0.016)","6 (0.013 ± 0.011)","1 (0.317 ± 0.000)","6 (0.083 ± 0.000)"
-   "sin_theta1","3 (0.110 ± 0.012)","5 (0.080 ± 0.012)","3 (0.089 ± 0.021)","5 (0.094 ± 0.000)","3 (0.129 ± 0.000)"
-   "cos_theta2","4 (0.087 ± 0.008)","4 (0.086 ± 0.025)","4 (0.029 ± 0.024)","3 (0.147 ± 0.000)","5 (0.103 ± 0.000)"
-   "sin_theta2","5 (0.031 ± 0.014)","6 (0.054 ± 0.002)","5 (0.023 ± 0.015)","6 (0.074 ± 0.000)","4 (0.115 ± 0.000)"
-   "theta1_dot","2 (0.239 ± 0.008)","1 (0.323 ± 0.019)","2 (0.220 ± 0.087)","2 (0.222 ± 0.000)","2 (0.167 ± 0.001)"
-   "theta2_dot","1 (0.513 ± 0.014)","2 (0.242 ± 0.029)","1 (0.625 ± 0.065)","4 (0.146 ± 0.000)","1 (0.403 ± 0.000)"
+   "cos_theta1","6 (0.020 ± 0.006)","3 (0.209 ± 0.004)","6 (0.013 ± 0.011)","1 (0.317 ± 0.000)","6 (0.083 ± 0.000)"
+   "sin_theta1","3 (0.110 ± 0.012)","5 (0.075 ± 0.007)","3 (0.089 ± 0.021)","5 (0.094 ± 0.000)","3 (0.129 ± 0.000)"
+   "cos_theta2","4 (0.087 ± 0.008)","4 (0.087 ± 0.012)","4 (0.029 ± 0.024)","3 (0.147 ± 0.000)","5 (0.103 ± 0.000)"
+   "sin_theta2","5 (0.031 ± 0.014)","6 (0.050 ± 0.005)","5 (0.023 ± 0.015)","6 (0.074 ± 0.000)","4 (0.115 ± 0.000)"
+   "theta1_dot","2 (0.239 ± 0.008)","1 (0.315 ± 0.015)","2 (0.220 ± 0.087)","2 (0.222 ± 0.000)","2 (0.167 ± 0.001)"
+   "theta2_dot","1 (0.513 ± 0.014)","2 (0.264 ± 0.013)","1 (0.625 ± 0.065)","4 (0.146 ± 0.000)","1 (0.403 ± 0.000)"
 
 
 Rank agreement, tree against network
@@ -909,7 +911,7 @@ Rank agreement, tree against network
    "MountainCar-v0","MDA (action agreement)","IG (oracle, action gap)","1.00 ± 0.00","3/3","3/3"
    "Acrobot-v1","GI (tree impurity)","IG (oracle, greedy Q)","-0.05 ± 0.16","0/3","0/3"
    "Acrobot-v1","GI (tree impurity)","IG (oracle, action gap)","0.90 ± 0.07","3/3","0/3"
-   "Acrobot-v1","MDA (Q-fidelity)","IG (oracle, greedy Q)","0.73 ± 0.14","0/3","0/3"
-   "Acrobot-v1","MDA (Q-fidelity)","IG (oracle, action gap)","0.37 ± 0.21","0/3","0/3"
+   "Acrobot-v1","MDA (Q-fidelity)","IG (oracle, greedy Q)","0.71 ± 0.00","0/3","0/3"
+   "Acrobot-v1","MDA (Q-fidelity)","IG (oracle, action gap)","0.43 ± 0.00","0/3","0/3"
    "Acrobot-v1","MDA (action agreement)","IG (oracle, greedy Q)","-0.12 ± 0.24","0/3","0/3"
    "Acrobot-v1","MDA (action agreement)","IG (oracle, action gap)","0.92 ± 0.09","3/3","1/3"
