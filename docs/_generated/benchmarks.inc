@@ -746,7 +746,7 @@ Oblique step at 2 leaves (issue 14)
 Formal verification
 -------------------
 
-Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at 924d752658; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T11:54:45+00:00; suite run time 2031.58 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at 0faf8ef857; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T17:38:56+00:00; suite run time 2624.81 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/verify_horizon.png
    :alt: verify_horizon.png
@@ -758,14 +758,14 @@ Verification time, 3 seeds (values per seed)
    :header-rows: 1
 
    "policy","dynamics","leaves","horizon 10","longest horizon within 60 s","sampled rollouts: linearised, first violation (step); real, violations to the proved horizon","return (real CartPole)"
-   "QBSP (default student)","linearised","44 ± 0","3/3 proved, 0.13 ± 0.04 s","39 (time limit); 41 (time limit); 36 (time limit)","116, none in 200, none in 200","499.0 ± 1.6"
-   "QBSP (default student)","real","44 ± 0","3/3 proved, 0.35 ± 0.12 s","28 (time limit); 28 (time limit); 28 (time limit)","0 of 100,000 to step 28 (max abs theta 0.0649), 0 of 100,000 to step 28 (max abs theta 0.0650), 0 of 100,000 to step 28 (max abs theta 0.0551)",""
-   "QBSP (linear leaves)","linearised","44 ± 0","3/3 proved, 3.40 ± 2.25 s","19 (time limit); 16 (time limit); 20 (time limit)","none in 200, none in 200, none in 200","500.0 ± 0.0"
-   "QBSP (linear leaves)","real","44 ± 0","3/3 proved, 6.64 ± 3.18 s","15 (time limit); 13 (time limit); 16 (time limit)","0 of 100,000 to step 15 (max abs theta 0.0510), 0 of 100,000 to step 13 (max abs theta 0.0510), 0 of 100,000 to step 16 (max abs theta 0.0509)",""
-   "VIPER (max_leaf_nodes=8)","linearised","8 ± 0","3/3 proved, 0.18 ± 0.04 s","43 (time limit); 47 (time limit); 46 (time limit)","none in 200, none in 200, none in 200","499.4 ± 1.1"
-   "VIPER (max_leaf_nodes=8)","real","8 ± 0","3/3 proved, 0.49 ± 0.19 s","30 (time limit); 35 (time limit); 32 (time limit)","0 of 100,000 to step 30 (max abs theta 0.0531), 0 of 100,000 to step 35 (max abs theta 0.0510), 0 of 100,000 to step 32 (max abs theta 0.0509)",""
-   "VIPER (max_leaf_nodes=44)","linearised","27 ± 15","3/3 proved, 1.09 ± 0.40 s","23 (time limit); 32 (time limit); 24 (time limit)","197, 124, none in 200","491.0 ± 6.8"
-   "VIPER (max_leaf_nodes=44)","real","27 ± 15","3/3 proved, 2.02 ± 0.69 s","19 (time limit); 22 (time limit); 18 (time limit)","0 of 100,000 to step 19 (max abs theta 0.0605), 0 of 100,000 to step 22 (max abs theta 0.0616), 0 of 100,000 to step 18 (max abs theta 0.0582)",""
+   "QBSP (default student)","linearised","44 ± 0","3/3 proved, 0.15 ± 0.07 s","38 (time limit); 40 (time limit); 35 (time limit)","116, none in 200, none in 200","499.0 ± 1.6"
+   "QBSP (default student)","real","44 ± 0","3/3 proved, 0.38 ± 0.09 s","28 (time limit); 28 (time limit); 27 (time limit)","0 of 100,000 to step 28 (max abs theta 0.0649), 0 of 100,000 to step 28 (max abs theta 0.0650), 0 of 100,000 to step 27 (max abs theta 0.0550)",""
+   "QBSP (linear leaves)","linearised","44 ± 0","3/3 proved, 1.95 ± 0.09 s","21 (time limit); 23 (time limit); 24 (time limit)","108, none in 200, none in 200","500.0 ± 0.0"
+   "QBSP (linear leaves)","real","44 ± 0","3/3 proved, 2.93 ± 0.43 s","18 (time limit); 20 (time limit); 19 (time limit)","0 of 100,000 to step 18 (max abs theta 0.0510), 0 of 100,000 to step 20 (max abs theta 0.0510), 0 of 100,000 to step 19 (max abs theta 0.0509)",""
+   "VIPER (max_leaf_nodes=8)","linearised","8 ± 0","3/3 proved, 0.23 ± 0.05 s","45 (time limit); 46 (time limit); 43 (time limit)","none in 200, none in 200, none in 200","499.4 ± 1.1"
+   "VIPER (max_leaf_nodes=8)","real","8 ± 0","3/3 proved, 0.41 ± 0.07 s","30 (time limit); 34 (time limit); 30 (time limit)","0 of 100,000 to step 30 (max abs theta 0.0531), 0 of 100,000 to step 34 (max abs theta 0.0510), 0 of 100,000 to step 30 (max abs theta 0.0509)",""
+   "VIPER (max_leaf_nodes=44)","linearised","27 ± 15","3/3 proved, 1.51 ± 0.81 s","22 (time limit); 30 (time limit); 21 (time limit)","197, 124, none in 200","491.0 ± 6.8"
+   "VIPER (max_leaf_nodes=44)","real","27 ± 15","3/3 proved, 2.54 ± 1.21 s","18 (time limit); 22 (time limit); 17 (time limit)","0 of 100,000 to step 18 (max abs theta 0.0605), 0 of 100,000 to step 22 (max abs theta 0.0616), 0 of 100,000 to step 17 (max abs theta 0.0582)",""
    "QBSP tree (thesis, quoted)","linearised","45","8 steps proved in about 492 s","","",""
    "VIPER (paper, quoted)","linearised","3 nodes","10 steps proved in 1.5 s","","",""
 
@@ -777,18 +777,18 @@ Inductive invariant of grid cells on the real step
    :header-rows: 1
 
    "policy","seed","result","cells","seconds","where the search stopped","real rollouts to that horizon"
-   "QBSP (default student)","0","proved to horizon 12","12764","11.3","round 4, step 4: a box left the safe band","0 of 20,000 to step 12 (max abs theta 0.0604)"
-   "QBSP (linear leaves)","0","proved to horizon 8","9190","17.7","timeout","0 of 20,000 to step 8 (max abs theta 0.0509)"
-   "VIPER (max_leaf_nodes=8)","0","proved to horizon 12","12431","11.5","timeout","0 of 20,000 to step 12 (max abs theta 0.0531)"
-   "VIPER (max_leaf_nodes=44)","0","proved to horizon 8","5634","11.2","timeout","0 of 20,000 to step 8 (max abs theta 0.0599)"
-   "QBSP (default student)","1","proved to horizon 16","25648","11.9","round 5, step 1: a box left the safe band","0 of 20,000 to step 16 (max abs theta 0.0606)"
-   "QBSP (linear leaves)","1","proved to horizon 8","8703","7.5","round 3, step 2: a box left the domain","0 of 20,000 to step 8 (max abs theta 0.0510)"
-   "VIPER (max_leaf_nodes=8)","1","proved to horizon 12","8423","14.0","timeout","0 of 20,000 to step 12 (max abs theta 0.0510)"
-   "VIPER (max_leaf_nodes=44)","1","proved to horizon 12","12025","13.2","timeout","0 of 20,000 to step 12 (max abs theta 0.0560)"
-   "QBSP (default student)","2","proved to horizon 12","20486","10.1","timeout","0 of 20,000 to step 12 (max abs theta 0.0550)"
-   "QBSP (linear leaves)","2","proved to horizon 8","4978","16.9","timeout","0 of 20,000 to step 8 (max abs theta 0.0509)"
-   "VIPER (max_leaf_nodes=8)","2","proved to horizon 40","10120","8.0","round 11, step 2: a box left the domain","0 of 20,000 to step 40 (max abs theta 0.0509)"
-   "VIPER (max_leaf_nodes=44)","2","proved to horizon 16","23725","10.9","timeout","0 of 20,000 to step 16 (max abs theta 0.0577)"
+   "QBSP (default student)","0","proved to horizon 12","12764","10.8","round 4, step 4: a box left the safe band","0 of 20,000 to step 12 (max abs theta 0.0604)"
+   "QBSP (linear leaves)","0","proved to horizon 4","1819","10.3","timeout","0 of 20,000 to step 4 (max abs theta 0.0509)"
+   "VIPER (max_leaf_nodes=8)","0","proved to horizon 12","12431","12.5","timeout","0 of 20,000 to step 12 (max abs theta 0.0531)"
+   "VIPER (max_leaf_nodes=44)","0","proved to horizon 4","2049","10.3","timeout","0 of 20,000 to step 4 (max abs theta 0.0595)"
+   "QBSP (default student)","1","proved to horizon 16","25648","12.2","round 5, step 1: a box left the safe band","0 of 20,000 to step 16 (max abs theta 0.0606)"
+   "QBSP (linear leaves)","1","proved to horizon 4","2209","12.9","timeout","0 of 20,000 to step 4 (max abs theta 0.0510)"
+   "VIPER (max_leaf_nodes=8)","1","proved to horizon 12","8423","15.9","timeout","0 of 20,000 to step 12 (max abs theta 0.0510)"
+   "VIPER (max_leaf_nodes=44)","1","proved to horizon 12","12025","12.8","timeout","0 of 20,000 to step 12 (max abs theta 0.0560)"
+   "QBSP (default student)","2","proved to horizon 8","4993","13.0","timeout","0 of 20,000 to step 8 (max abs theta 0.0550)"
+   "QBSP (linear leaves)","2","proved to horizon 8","5685","17.8","timeout","0 of 20,000 to step 8 (max abs theta 0.0509)"
+   "VIPER (max_leaf_nodes=8)","2","proved to horizon 32","8245","10.0","timeout","0 of 20,000 to step 32 (max abs theta 0.0509)"
+   "VIPER (max_leaf_nodes=44)","2","proved to horizon 12","11374","10.9","timeout","0 of 20,000 to step 12 (max abs theta 0.0566)"
 
 
 Mountain Car: reaching the goal from the whole initial range
@@ -798,9 +798,9 @@ Mountain Car: reaching the goal from the whole initial range
    :header-rows: 1
 
    "policy","leaves","goal within 200 steps from every start in [-0.6, -0.4] (per seed)","return","shipped oracle's return, same episodes"
-   "QBSP (default student)","64 ± 0","counterexample: start -0.4828 needs 201 steps (0.3 s); proved in 4.0 s, all arrived by step 112; proved in 5.0 s, all arrived by step 179","-107.24 ± 7.05","-100.49 ± 0.12"
-   "QBSP (verification-guided distill)","64 ± 0","proved in 6.0 s, all arrived by step 175; proved in 4.2 s, all arrived by step 112; proved in 4.8 s, all arrived by step 179","-113.21 ± 16.47","-100.49 ± 0.12"
-   "VIPER (max_leaf_nodes=64)","38 ± 11","proved in 2.7 s, all arrived by step 107; proved in 2.8 s, all arrived by step 107; proved in 3.0 s, all arrived by step 108","-100.58 ± 0.75","-100.49 ± 0.12"
+   "QBSP (default student)","64 ± 0","counterexample: start -0.4828 needs 201 steps (0.6 s); proved in 5.4 s, all arrived by step 112; proved in 7.0 s, all arrived by step 179","-107.24 ± 7.05","-100.49 ± 0.12"
+   "QBSP (verification-guided distill)","64 ± 0","proved in 7.7 s, all arrived by step 175; proved in 7.0 s, all arrived by step 112; proved in 8.9 s, all arrived by step 179","-113.21 ± 16.47","-100.49 ± 0.12"
+   "VIPER (max_leaf_nodes=64)","38 ± 11","proved in 3.2 s, all arrived by step 107; proved in 4.6 s, all arrived by step 107; proved in 3.8 s, all arrived by step 108","-100.58 ± 0.75","-100.49 ± 0.12"
 
 
 
