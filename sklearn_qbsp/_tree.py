@@ -15,7 +15,17 @@ import numpy as np
 
 from .kernels import grow as K
 from .kernels._arrays import Candidates, Points, Ranking, Settings, TreeArrays
-from .kernels.linear import best_path_prior, linear_posterior, node_depths, path_posterior
+from .kernels.linear import (
+    best_path_prior,
+    effective_prior_var,
+    feature_subset_weights,
+    linear_posterior,
+    mixture_posterior,
+    node_depths,
+    path_posterior,
+    path_prior_var,
+    subset_stats,
+)
 from .kernels.polygon import N_DIRECTIONS
 from .kernels.polygon import vertices as polygon_vertices
 from .kernels.stats import posterior_mean, posterior_var
@@ -238,8 +248,12 @@ class FlatTree:
     and ``lin_xy[k, 0]`` equal ``stats[k, 0]`` and ``stats[k, 1]``. Both are None for constant
     leaves. ``path_rho`` ties each node's coefficients to its parent's in the posterior the
     tree predicts with, whose prior variance is ``path_prior_scale * prior_var``
-    (:func:`sklearn_qbsp.kernels.linear.path_posterior`); 0 and 1, the sampler's model, leave
-    every node on its own data under the sampler's prior.
+    (:func:`sklearn_qbsp.kernels.linear.path_posterior`); ``path_rho = 0`` with
+    ``path_prior_scale = 1`` and ``path_features`` None is the sampler's own model, every
+    node on its own data under the sampler's prior. ``path_features`` (k, p) of bool and
+    ``path_weights`` (k,) are the subsets of regressors the prediction averages over and
+    their posterior weights (:func:`sklearn_qbsp.kernels.linear.feature_subset_weights`);
+    None for both is every regressor, alone.
     """
 
     left: np.ndarray
@@ -256,6 +270,8 @@ class FlatTree:
     lin_xy: np.ndarray | None = None
     path_rho: float = 0.0
     path_prior_scale: float = 1.0
+    path_features: np.ndarray | None = None
+    path_weights: np.ndarray | None = None
 
     @classmethod
     def from_particle(cls, part: Particle, data: TreeData) -> FlatTree:
@@ -295,24 +311,49 @@ class FlatTree:
     def node_coef(self) -> tuple[np.ndarray, np.ndarray]:
         """Posterior of every node's linear coefficients (see
         :func:`sklearn_qbsp.kernels.linear.linear_posterior`, or
-        :func:`~sklearn_qbsp.kernels.linear.path_posterior` when ``path_rho > 0``): the mean,
-        shape (n_nodes, p), intercept first, and the square root ``root`` of the covariance,
-        shape (n_nodes, p, p); standardised target units on scaled features."""
+        :func:`~sklearn_qbsp.kernels.linear.path_posterior` when ``path_rho > 0``), averaged
+        over the feature subsets of ``path_features`` by ``path_weights``
+        (:func:`~sklearn_qbsp.kernels.linear.mixture_posterior`): the mean, shape
+        (n_nodes, p), intercept first, and a square root ``root`` of the covariance, shape
+        (n_nodes, p, p); standardised target units on scaled features."""
+        features, weights = self.path_features, self.path_weights
+        if features is None:
+            features = np.ones((1, self.lin_xx.shape[-1]), dtype=bool)
+            weights = np.ones(1)
+        # Every subset takes the prior variance capped on all the features, as its weight
+        # did (capping again on a subset leaves it as it is).
         prior_var = self.path_prior_scale * self.prior_var
         if self.path_rho > 0.0:
-            return path_posterior(self.left, self.right, self.lin_xx, self.lin_xy, self.sigma2,
-                                  prior_var, self.path_rho)
-        return linear_posterior(self.lin_xx, self.lin_xy, self.sigma2, prior_var)
+            prior_var = path_prior_var(self.lin_xx, self.sigma2, prior_var)
+        else:
+            prior_var = effective_prior_var(self.lin_xx, self.sigma2, prior_var)
+        means, roots = [], []
+        for mask in features:
+            xx, xy = subset_stats(self.lin_xx, self.lin_xy, mask)
+            if self.path_rho > 0.0:
+                mean, root = path_posterior(self.left, self.right, xx, xy, self.sigma2,
+                                            prior_var, self.path_rho)
+            else:
+                mean, root = linear_posterior(xx, xy, self.sigma2, prior_var)
+            means.append(mean)
+            roots.append(root)
+        return mixture_posterior(means, roots, features, weights)
 
     def with_path_prior(self) -> FlatTree:
         """The tree with the path model of largest evidence (``path_rho`` and
-        ``path_prior_scale`` by :func:`sklearn_qbsp.kernels.linear.best_path_prior`); itself
-        with constant leaves."""
+        ``path_prior_scale`` by :func:`sklearn_qbsp.kernels.linear.best_path_prior`) and the
+        posterior over feature subsets under it (``path_features`` and ``path_weights`` by
+        :func:`~sklearn_qbsp.kernels.linear.feature_subset_weights`); itself with constant
+        leaves."""
         if not self.linear:
             return self
         rho, scale = best_path_prior(self.left, self.right, self.lin_xx, self.lin_xy,
                                      self.sigma2, self.prior_var)
-        return replace(self, path_rho=rho, path_prior_scale=scale)
+        features, weights = feature_subset_weights(self.left, self.right, self.lin_xx,
+                                                   self.lin_xy, self.sigma2,
+                                                   scale * self.prior_var, rho)
+        return replace(self, path_rho=rho, path_prior_scale=scale, path_features=features,
+                       path_weights=weights)
 
     def hull(self, node: int, pair: int) -> np.ndarray:
         """Vertices (counter-clockwise, scaled coordinates) of node ``node``'s bounded hull on

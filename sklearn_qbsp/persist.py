@@ -355,8 +355,8 @@ class _Decoder:
         if dataclasses.is_dataclass(cls):
             expected = {f.name for f in dataclasses.fields(cls)}
             # Fields added since an archive was written (leaf_model, the linear statistics,
-            # the path model's path_rho and path_prior_scale) take their defaults: an older
-            # archive loads as the model it was.
+            # the path model's path_rho and path_prior_scale, its path_features and
+            # path_weights) take their defaults: an older archive loads as the model it was.
             defaults = {f.name: f.default for f in dataclasses.fields(cls)
                         if f.default is not dataclasses.MISSING and f.name not in fields}
             if set(fields) | set(defaults) != expected:
@@ -498,7 +498,8 @@ def _check_tree(tree, n_pairs: int, linear_features: int | None) -> None:
         raise ValueError(f"a tree's path_prior_scale is {tree.path_prior_scale}, not positive "
                          "and finite")
     if linear_features is None:
-        if tree.lin_xx is not None or tree.lin_xy is not None:
+        if any(getattr(tree, name, None) is not None
+               for name in ("lin_xx", "lin_xy", "path_features", "path_weights")):
             raise ValueError("a tree of constant leaves holds linear leaf statistics")
         return
     p = linear_features + 1
@@ -506,6 +507,23 @@ def _check_tree(tree, n_pairs: int, linear_features: int | None) -> None:
     xy = _array(tree, "lin_xy", np.float64, (n, p))
     if not (np.isfinite(xx).all() and np.isfinite(xy).all()):
         raise ValueError("a tree's linear leaf statistics are not all finite")
+    _check_feature_subsets(tree, p)
+
+
+def _check_feature_subsets(tree: FlatTree, p: int) -> None:
+    """Check a linear tree's ``path_features`` and ``path_weights`` over ``p`` regressors."""
+    if tree.path_features is None and tree.path_weights is None:
+        return
+    weights = _array(tree, "path_weights", np.float64, (None,))
+    if weights.shape[0] == 0:
+        raise ValueError("a tree's path_weights must weigh one or more feature subsets")
+    features = _array(tree, "path_features", np.bool_, (weights.shape[0], p))
+    if not features[:, 0].all():
+        raise ValueError("a tree's path_features must each hold the intercept")
+    if len(np.unique(features, axis=0)) != len(features):
+        raise ValueError("a tree's path_features repeat a subset")
+    if not (np.all(weights > 0.0) and abs(float(weights.sum()) - 1.0) <= 1e-9):
+        raise ValueError("a tree's path_weights must be positive and sum to 1")
 
 
 def _check_learner(learner, est: QBSPRegressor) -> None:

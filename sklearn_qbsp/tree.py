@@ -202,7 +202,8 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         intercept, coefficients ``N(0, prior_var I)`` (the leaf-mean prior on standardised
         features), known noise; its posterior mean is the prediction and its posterior
         predictive the ``return_std``, with each node's coefficients tied to its parent's as
-        strongly as the evidence says (see the docs: the path model). The sampler chooses
+        strongly as the evidence says, averaged over the subsets of features the evidence
+        keeps (see the docs: the path model, feature subsets). The sampler chooses
         the cuts by the linear leaves' marginal likelihood (the ranking term of several
         outputs excepted); ``partial_fit`` keeps each leaf's ``X'WX`` and ``X'Wy`` as
         exactly as the constant statistics (see the docs).
@@ -228,8 +229,9 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         Noise variance of each output, standardised units.
     leaf_linear_models_ : list of (ndarray, ndarray)
         Per output, ``(intercept, slope)`` of every node's posterior-mean model in original
-        feature and target units (with linear leaves, under the path model: see the docs;
-        where its ``path_rho`` is 0, each node's fit to its own points): ``intercept`` of
+        feature and target units (with linear leaves, under the path model and averaged over
+        its feature subsets: see the docs; where its ``path_rho`` is 0, each node's fit to
+        its own points): ``intercept`` of
         shape (n_nodes,), ``slope`` of shape (n_nodes, ``n_features_in_``), so a row ``x``
         reaching leaf ``k`` is predicted ``intercept[k] + slope[k] @ x``. Constant leaves
         have zero slopes and their value as intercept.

@@ -3,6 +3,7 @@
 import copy
 import json
 import pickle
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -139,6 +140,13 @@ def _object_array(meta, arrays):
     arrays[_tree_key(meta, "left")] = np.array([1, "x"], dtype=object)
 
 
+def _drop_field(node, arrays, name: str) -> None:
+    """Remove field ``name`` of an archived object, and the array it refers to if any."""
+    value = node["fields"].pop(name)
+    if isinstance(value, dict) and "key" in value:
+        del arrays[value["key"]]
+
+
 def _set(meta, path: tuple, value):
     target = meta
     for step in path[:-1]:
@@ -216,6 +224,18 @@ def test_files_that_are_not_archives_are_refused_without_unpickling(tmp_path, co
      "path_rho is nan, not in [0, 1]"),
     (lambda m, a: _set(m, ("attributes", "trees_", 0, "fields", "path_prior_scale"), 0.0),
      "path_prior_scale is 0.0, not positive and finite"),
+    (lambda m, a: a[_tree_key(m, "path_features")].__setitem__((0, 0), False),
+     "path_features must each hold the intercept"),
+    (lambda m, a: a.update({_tree_key(m, "path_features"):
+                            np.repeat(a[_tree_key(m, "path_features")][:1], 2, axis=0),
+                            _tree_key(m, "path_weights"): np.array([0.5, 0.5])}),
+     "path_features repeat a subset"),
+    (lambda m, a: a.update({_tree_key(m, "path_weights"):
+                            2.0 * a[_tree_key(m, "path_weights")]}),
+     "path_weights must be positive and sum to 1"),
+    (lambda m, a: a.update({_tree_key(m, "path_weights"):
+                            a[_tree_key(m, "path_weights")][:0]}),
+     "must weigh one or more feature subsets"),
 ])
 def test_tampered_linear_leaves_give_a_clear_error(models, tmp_path, edit, message):
     path = _tampered(models["tree-linear"], tmp_path, edit)
@@ -241,12 +261,14 @@ def test_archive_from_before_linear_leaves_loads_as_constant(models, tmp_path):
 
 def test_archive_from_before_the_path_model_predicts_with_independent_leaves(models,
                                                                           tmp_path):
-    """Linear trees written before the path model lack ``path_rho`` and ``path_prior_scale``;
-    they load with the sampler's independent leaves, which is what such a file predicted."""
+    """Linear trees written before the path model lack ``path_rho``, ``path_prior_scale`` and
+    the feature subsets; they load with the sampler's independent leaves on every feature,
+    which is what such a file predicted."""
     def strip(meta, arrays):
         for tree in [*meta["attributes"]["trees_"],
                      *meta["attributes"]["_learner"]["fields"]["trees"]]:
-            del tree["fields"]["path_rho"], tree["fields"]["path_prior_scale"]
+            for name in ("path_rho", "path_prior_scale", "path_features", "path_weights"):
+                _drop_field(tree, arrays, name)
 
     model = models["tree-linear"]
     loaded = persist.load(_tampered(model, tmp_path, strip))
@@ -296,3 +318,22 @@ def test_archive_from_before_advantage_scale_loads_uncompressed(tmp_path):
     assert np.array_equal(loaded.predict(X_test), raw.predict(X_test))
     # A refit of the loaded model fits raw advantages too, as the saved one did.
     assert np.array_equal(loaded.fit(X, Q).predict(X_test), raw.predict(X_test))
+
+
+def test_archive_from_before_feature_subsets_predicts_with_every_feature(models, tmp_path):
+    """Linear trees written before the feature subsets lack ``path_features`` and
+    ``path_weights``; they load with every regressor in every leaf, at their path model."""
+    def strip(meta, arrays):
+        for tree in [*meta["attributes"]["trees_"],
+                     *meta["attributes"]["_learner"]["fields"]["trees"]]:
+            _drop_field(tree, arrays, "path_features")
+            _drop_field(tree, arrays, "path_weights")
+
+    model = models["tree-linear"]
+    loaded = persist.load(_tampered(model, tmp_path, strip))
+    X, _ = _data(seed=1)
+    every = copy.deepcopy(model)
+    every.trees_ = [replace(tree, path_features=None, path_weights=None)
+                    for tree in every.trees_]
+    assert all(tree.path_features is None for tree in loaded.trees_)
+    assert np.array_equal(loaded.predict(X), every.predict(X))

@@ -19,6 +19,8 @@ every node whose prior is not that weak as it was.
 
 from __future__ import annotations
 
+from math import lgamma, log
+
 import numpy as np
 from numba import vectorize
 
@@ -151,8 +153,8 @@ def linear_posterior(xx: np.ndarray, xy: np.ndarray, sigma2: float,
         Weighted ``sum w y x`` per node.
     sigma2 : float
         Noise variance (standardised units).
-    prior_var : float
-        Prior variance of every coefficient (capped per node by
+    prior_var : float or ndarray of shape (m,)
+        Prior variance of every coefficient, or of each node's (capped per node by
         :func:`effective_prior_var`).
 
     Returns
@@ -229,41 +231,56 @@ def _levels(left: np.ndarray, right: np.ndarray) -> list[np.ndarray]:
     return [np.flatnonzero(depth == d) for d in range(int(depth.max()) + 1)]
 
 
-def _path_prior_var(xx: np.ndarray, sigma2: float, prior_var: float) -> float:
+def path_prior_var(xx: np.ndarray, sigma2: float, prior_var: float) -> float:
     """The path model's one prior variance: ``prior_var`` capped at every node's scale
-    (:func:`effective_prior_var`), so that no node's precision loses definiteness."""
+    (:func:`effective_prior_var`), so that no node's precision loses definiteness. Capping
+    the result again, on these statistics or on a subset of their regressors (whose scales
+    are no larger), leaves it as it is."""
     return float(effective_prior_var(xx, sigma2, prior_var).min())
 
 
-def _upward(levels, left, right, xx, xy, sigma2, prior_var, rho):
+def _upward(levels, left, right, xx, xy, sigma2, prior_var, rho, keep=None):
     """Upward pass of the path model (:func:`path_posterior`) over the depth ``levels``:
     every node's subtree likelihood ``(J, h)`` in information form, the message
     ``(rho^2 M, rho a)`` it sends its parent, and the log evidence up to the leaves' terms
-    free of ``rho`` and ``prior_var``."""
+    free of ``rho`` and ``prior_var``.
+
+    ``keep`` (k, p) of bool runs the pass for ``k`` subsets of the regressors at once, each a
+    model whose other coefficients are 0: their prior variance is 0, and their statistics are
+    0 so that they stay out of every solve (each node's matrices are then the subset's own,
+    beside an identity block). None is every regressor (``k = 1``). Every array returned has
+    a leading axis of subsets.
+    """
     m, p = xy.shape
+    keep = np.ones((1, p), dtype=bool) if keep is None else keep
+    k = keep.shape[0]
     eye = np.eye(p)
     internal = left >= 0
-    J = np.where(internal[:, None, None], 0.0, xx / sigma2)
-    h = np.where(internal[:, None], 0.0, xy / sigma2)
-    J = 0.5 * (J + np.swapaxes(J, -1, -2))
-    msg_J = np.zeros((m, p, p))
-    msg_h = np.zeros((m, p))
+    leaf_J = np.where(internal[:, None, None], 0.0, xx / sigma2)
+    leaf_J = 0.5 * (leaf_J + np.swapaxes(leaf_J, -1, -2))
+    leaf_h = np.where(internal[:, None], 0.0, xy / sigma2)
+    J = np.where((keep[:, :, None] & keep[:, None, :])[:, None], leaf_J[None], 0.0)
+    h = np.where(keep[:, None], leaf_h[None], 0.0)
+    msg_J = np.zeros((k, m, p, p))
+    msg_h = np.zeros((k, m, p))
     step = prior_var * (1.0 - rho * rho)
-    log_ev = 0.0
+    log_ev = np.zeros(k)
     for nodes in reversed(levels):
         inner = nodes[internal[nodes]]
-        J[inner] = msg_J[left[inner]] + msg_J[right[inner]]
-        h[inner] = msg_h[left[inner]] + msg_h[right[inner]]
-        # Link to the parent: beta = rho * beta_parent + N(0, step I); the root's link is the
-        # prior N(0, prior_var I).
-        s = np.where(nodes == 0, prior_var, step)[:, None, None]
-        A = eye + s * J[nodes]
-        a = np.linalg.solve(A, h[nodes][..., None])[..., 0]
-        M = np.linalg.solve(A, J[nodes])
-        msg_J[nodes] = rho * rho * 0.5 * (M + np.swapaxes(M, -1, -2))
-        msg_h[nodes] = rho * a
-        log_ev += float(np.sum(-0.5 * np.linalg.slogdet(A)[1]
-                               + 0.5 * s[:, 0, 0] * np.einsum("ki,ki->k", h[nodes], a)))
+        J[:, inner] = msg_J[:, left[inner]] + msg_J[:, right[inner]]
+        h[:, inner] = msg_h[:, left[inner]] + msg_h[:, right[inner]]
+        # Link to the parent: beta = rho * beta_parent + N(0, S) with S the link variance on
+        # the kept coefficients; the root's link is the prior N(0, prior_var I).
+        S = np.where(nodes == 0, prior_var, step)[None, :, None] * keep[:, None, :]
+        # (J^-1 + S)^-1 = (I + J S)^-1 J: the subtree seen through the link.
+        A = eye + J[:, nodes] * S[:, :, None, :]
+        # One factorisation solves for both: M = A^-1 J and a = A^-1 h.
+        solved = np.linalg.solve(A, np.concatenate((J[:, nodes], h[:, nodes][..., None]), -1))
+        M, a = solved[..., :p], solved[..., p]
+        msg_J[:, nodes] = rho * rho * 0.5 * (M + np.swapaxes(M, -1, -2))
+        msg_h[:, nodes] = rho * a
+        log_ev += np.sum(-0.5 * np.linalg.slogdet(A)[1]
+                         + 0.5 * np.einsum("kni,kni->kn", S * h[:, nodes], a), axis=1)
     return J, h, msg_J, msg_h, log_ev
 
 
@@ -280,8 +297,8 @@ def path_log_evidence(left: np.ndarray, right: np.ndarray, xx: np.ndarray, xy: n
         s h' (I + sJ)^{-1} h / 2``, with ``(J, h)`` the node's subtree likelihood and ``s``
         the link's variance.
     """
-    return _upward(_levels(left, right), left, right, xx, xy, sigma2,
-                   _path_prior_var(xx, sigma2, prior_var), rho)[-1]
+    return float(_upward(_levels(left, right), left, right, xx, xy, sigma2,
+                         path_prior_var(xx, sigma2, prior_var), rho)[-1][0])
 
 
 def path_posterior(left: np.ndarray, right: np.ndarray, xx: np.ndarray, xy: np.ndarray,
@@ -318,8 +335,9 @@ def path_posterior(left: np.ndarray, right: np.ndarray, xx: np.ndarray, xy: np.n
     m, p = xy.shape
     eye = np.eye(p)
     levels = _levels(left, right)
-    prior_var = _path_prior_var(xx, sigma2, prior_var)
-    J, h, msg_J, msg_h, _ = _upward(levels, left, right, xx, xy, sigma2, prior_var, rho)
+    prior_var = path_prior_var(xx, sigma2, prior_var)
+    J, h, msg_J, msg_h, _ = (part[0] for part in _upward(levels, left, right, xx, xy, sigma2,
+                                                         prior_var, rho))
     step = prior_var * (1.0 - rho * rho)
     parent = node_parents(left, right)
     # Each node's prior given the points outside its subtree, in information form.
@@ -372,7 +390,7 @@ def best_path_prior(left: np.ndarray, right: np.ndarray, xx: np.ndarray, xy: np.
 
     def evidence(rho, scale):
         return _upward(levels, left, right, xx, xy, sigma2,
-                       _path_prior_var(xx, sigma2, scale * prior_var), rho)[-1]
+                       path_prior_var(xx, sigma2, scale * prior_var), rho)[-1][0]
 
     def best_rho(scale):
         return max(PATH_RHO_GRID, key=lambda rho: evidence(rho, scale))
@@ -382,3 +400,137 @@ def best_path_prior(left: np.ndarray, right: np.ndarray, xx: np.ndarray, xy: np.
     if scale != 1.0:
         rho = best_rho(scale)
     return float(rho), float(scale)
+
+
+#: Most real features whose subsets :func:`feature_subset_weights` enumerates (``2^10 = 1024``
+#: models); with more, every leaf keeps all of them.
+SUBSET_MAX_FEATURES = 10
+#: Posterior mass the kept subsets must hold, most probable first ...
+SUBSET_MASS = 1.0 - 1e-4
+#: ... and the most subsets kept, which bounds the cost of a prediction.
+SUBSET_MAX_KEPT = 16
+#: Subsets whose evidence one upward pass computes together (larger chunks were no faster).
+SUBSET_CHUNK = 64
+
+
+def all_feature_subsets(p: int) -> np.ndarray:
+    """Every subset of the ``p - 1`` real regressors, each with the intercept, as masks over
+    the ``p`` regressors: shape ``(2^(p-1), p)``, the full model last; the full model alone
+    when ``p - 1 > SUBSET_MAX_FEATURES``."""
+    d = p - 1
+    if d > SUBSET_MAX_FEATURES:
+        return np.ones((1, p), dtype=bool)
+    codes = np.arange(2**d)
+    real = (codes[:, None] >> np.arange(d)) & 1 == 1
+    return np.column_stack((np.ones(2**d, dtype=bool), real))
+
+
+def subset_log_prior(features: np.ndarray) -> np.ndarray:
+    """Beta-binomial log prior of feature subsets (masks of :func:`all_feature_subsets`):
+    uniform over the number ``k`` of real features, then over the subsets of that size,
+    ``-log(d + 1) - log C(d, k)``, which does not favour the middle sizes as independent
+    inclusions would (Scott and Berger, *Bayes and empirical-Bayes multiplicity adjustment in
+    the variable-selection problem*, Annals of Statistics, 2010)."""
+    d = features.shape[1] - 1
+    k = features[:, 1:].sum(axis=1)
+    log_choose = np.array([lgamma(d + 1) - lgamma(j + 1) - lgamma(d - j + 1) for j in k])
+    return -log(d + 1) - log_choose
+
+
+def subset_stats(xx: np.ndarray, xy: np.ndarray,
+                 mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every node's ``(XX, Xy)`` on the regressors of ``mask`` (shape (p,) of bool)."""
+    return xx[:, mask][:, :, mask], xy[:, mask]
+
+
+def feature_subset_weights(left: np.ndarray, right: np.ndarray, xx: np.ndarray,
+                           xy: np.ndarray, sigma2: float, prior_var: float,
+                           rho: float) -> tuple[np.ndarray, np.ndarray]:
+    """Posterior weights of the subsets of features that enter every node's model.
+
+    Under the path model of :func:`path_posterior` at ``(rho, prior_var)`` the leaves'
+    regressors are the intercept and a subset of the features, one subset for the whole
+    tree, with the beta-binomial prior of :func:`subset_log_prior`; a subset's weight is its
+    prior times its evidence (:func:`path_log_evidence`, whose terms left out are the same
+    for every subset; every subset takes the prior variance capped on all the features,
+    :func:`path_prior_var`, as the prediction does).
+    This is Bayesian variable selection, the counterpart of M5's attribute elimination.
+
+    Parameters
+    ----------
+    left, right, xx, xy, sigma2, prior_var, rho
+        As :func:`path_posterior` takes them.
+
+    Returns
+    -------
+    features : ndarray of bool of shape (k, p)
+        The kept subsets as masks over the regressors (the intercept always in), most
+        probable first: the fewest most probable subsets whose weights sum to
+        :data:`SUBSET_MASS`, at most :data:`SUBSET_MAX_KEPT` of them (ties in the order of
+        :func:`all_feature_subsets`).
+    weights : ndarray of shape (k,)
+        Their posterior weights, renormalised over the kept subsets.
+    """
+    features = all_feature_subsets(xx.shape[-1])
+    if len(features) == 1:
+        return features, np.ones(1)
+    levels = _levels(left, right)
+    capped = path_prior_var(xx, sigma2, prior_var)
+    # Chunks of subsets bound the memory of one pass: (chunk, n_nodes, p, p) per array.
+    log_w = subset_log_prior(features) + np.concatenate([
+        _upward(levels, left, right, xx, xy, sigma2, capped, rho,
+                features[start:start + SUBSET_CHUNK])[-1]
+        for start in range(0, len(features), SUBSET_CHUNK)])
+    # A subset whose evidence is not finite (a failed factorisation) gets no weight, and
+    # cannot turn the others' into NaN; with none finite the full model stands alone, and
+    # the tree's own check refuses its posterior.
+    log_w[~np.isfinite(log_w)] = -np.inf
+    if np.isneginf(log_w).all():
+        return features[-1:], np.ones(1)
+    order = np.argsort(-log_w, kind="stable")
+    weights = np.exp(log_w[order] - log_w[order[0]])
+    weights /= weights.sum()
+    kept = min(int(np.searchsorted(np.cumsum(weights), SUBSET_MASS)) + 1, SUBSET_MAX_KEPT,
+               len(weights))
+    return features[order[:kept]], weights[:kept] / weights[:kept].sum()
+
+
+def mixture_posterior(means: list[np.ndarray], roots: list[np.ndarray], features: np.ndarray,
+                      weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and a square root of the covariance of every node's coefficients under a mixture
+    of feature subsets' posteriors.
+
+    Parameters
+    ----------
+    means, roots : lists of ndarrays of shapes (m, p_s) and (m, p_s, p_s)
+        Each subset's posterior (as :func:`linear_posterior` returns it) on its regressors.
+    features : ndarray of bool of shape (k, p)
+        The subsets' masks; a coefficient outside its subset is 0.
+    weights : ndarray of shape (k,)
+        The subsets' weights, summing to 1.
+
+    Returns
+    -------
+    mean, root : ndarray of shape (m, p) and (m, p, p)
+        The mixture's mean ``sum w_s m_s`` and a ``root`` with ``root' root`` its covariance
+        ``sum w_s (S_s + m_s m_s') - mean mean'``, so that ``x' mean`` and ``|root x|^2`` are
+        the mixture's exact mean and variance of ``x' beta``. One subset gives its posterior
+        back, padded with zeros.
+    """
+    m, p = means[0].shape[0], features.shape[1]
+    padded_means = np.zeros((len(means), m, p))
+    padded_roots = np.zeros((len(means), m, p, p))
+    for s, mask in enumerate(features):
+        padded_means[s][:, mask] = means[s]
+        padded_roots[s][:, mask[:, None] & mask[None, :]] = roots[s].reshape(m, -1)
+    if len(means) == 1:
+        return padded_means[0], padded_roots[0]
+    mean = np.einsum("s,smi->mi", weights, padded_means)
+    second = np.einsum("s,smki,smkj->mij", weights, padded_roots, padded_roots) \
+        + np.einsum("s,smi,smj->mij", weights, padded_means, padded_means)
+    cov = second - np.einsum("mi,mj->mij", mean, mean)
+    values, vectors = np.linalg.eigh(0.5 * (cov + np.swapaxes(cov, -1, -2)))
+    # cov = Q diag(values) Q', so root = diag(sqrt(values)) Q' has root' root = cov; rounding
+    # can leave the smallest eigenvalues a few ulps below zero.
+    root = np.sqrt(np.maximum(values, 0.0))[..., None] * np.swapaxes(vectors, -1, -2)
+    return mean, root
