@@ -8,6 +8,7 @@ from math import comb
 import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
+from test_path_posterior import DIST, LEFT, RIGHT  # the five-node tree of the path model
 
 from sklearn_qbsp import QBSPRegressor
 from sklearn_qbsp.kernels import linear
@@ -22,11 +23,6 @@ from sklearn_qbsp.kernels.linear import (
     subset_stats,
 )
 
-# Root 0 with children 1 and 2; node 1 with children 3 and 4. Leaves: 2, 3, 4.
-LEFT = np.array([1, 3, -1, -1, -1])
-RIGHT = np.array([2, 4, -1, -1, -1])
-DIST = np.array([[0, 1, 1, 2, 2], [1, 0, 2, 1, 1], [1, 2, 0, 3, 3], [2, 1, 3, 0, 2],
-                 [2, 1, 3, 2, 0]])
 SIGMA2, PRIOR_VAR, RHO = 0.5, 1.3, 0.8
 
 
