@@ -3,7 +3,7 @@
 Fidelity to the oracle
 ----------------------
 
-Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at ae75a7df34 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T16:51:31+00:00; suite run time 3733.71 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at 4533cc0d1d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T19:03:15+00:00; suite run time 739.3 s. Measured on the current package source (checked when published): yes.
 
 Fidelity on CartPole-v1
 ~~~~~~~~~~~~~~~~~~~~~~~
@@ -12,20 +12,20 @@ Fidelity on CartPole-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","0.012 ± 0.001","0.029 ± 0.004","44 ± 0","0.945 ± 0.004","15.43 ± 0.49","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","0.008 ± 0.000","0.025 ± 0.006","44 ± 0","0.990 ± 0.004","24.78 ± 4.23","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.749 ± 0.005","0.18 ± 0.01","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","0.081 ± 0.003","0.120 ± 0.006","44 ± 0","0.935 ± 0.001","0.17 ± 0.00","measured, 3 seed(s)"
+   "Q-BSP (default student)","0.012 ± 0.001","0.026 ± 0.001","44 ± 0","0.945 ± 0.004","14.27 ± 0.70","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","0.009 ± 0.000","0.022 ± 0.001","44 ± 0","0.990 ± 0.004","20.94 ± 1.29","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.749 ± 0.005","0.17 ± 0.00","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","0.081 ± 0.003","0.120 ± 0.006","44 ± 0","0.935 ± 0.001","0.16 ± 0.01","measured, 3 seed(s)"
    "CART (unrestricted)","0.019 ± 0.001","0.041 ± 0.003","59925 ± 2","0.881 ± 0.003","0.38 ± 0.01","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.018 ± 0.002","0.038 ± 0.003","59843 ± 7","0.972 ± 0.002","0.40 ± 0.00","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.018 ± 0.002","0.038 ± 0.003","59843 ± 7","0.972 ± 0.002","0.40 ± 0.02","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","0.012 ± 0.001","0.027 ± 0.003","347 ± 19","0.915 ± 0.003","50.25 ± 6.95","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","0.013 ± 0.001","0.027 ± 0.001","314 ± 25","0.975 ± 0.005","42.81 ± 3.24","measured, 3 seed(s)"
    "M5P (M=220)","0.026 ± 0.002","0.065 ± 0.002","55 ± 8","0.854 ± 0.035","52.63 ± 4.30","measured, 3 seed(s)"
    "M5P (M=220) on (V, gap)","0.023 ± 0.002","0.063 ± 0.002","72 ± 15","0.946 ± 0.008","46.14 ± 2.66","measured, 3 seed(s)"
-   "HTR (River, model leaves)","0.191 ± 0.112","0.283 ± 0.115","189 ± 14","0.675 ± 0.034","1.84 ± 0.16","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","0.190 ± 0.114","0.279 ± 0.129","179 ± 4","0.807 ± 0.006","1.83 ± 0.14","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.004","600000 ± 0","0.908 ± 0.002","2.86 ± 0.16","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.036 ± 0.002","0.057 ± 0.004","600000 ± 0","0.872 ± 0.023","2.67 ± 0.25","measured, 3 seed(s)"
+   "HTR (River, model leaves)","0.191 ± 0.112","0.283 ± 0.115","189 ± 14","0.675 ± 0.034","1.90 ± 0.27","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","0.190 ± 0.114","0.279 ± 0.129","179 ± 4","0.807 ± 0.006","1.70 ± 0.07","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.004","600000 ± 0","0.908 ± 0.002","2.97 ± 0.37","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.036 ± 0.002","0.057 ± 0.004","600000 ± 0","0.872 ± 0.023","3.01 ± 0.31","measured, 3 seed(s)"
    "FIMT-DD","32.744","62.862","2195","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","14.230","43.847","416","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","2.222","3.700","45","","","quoted, thesis; its own DQN so different Q scale"
@@ -38,20 +38,20 @@ Fidelity on MountainCar-v0
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","0.277 ± 0.008","0.511 ± 0.105","64 ± 0","0.968 ± 0.002","10.54 ± 0.15","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","0.266 ± 0.007","0.504 ± 0.105","64 ± 0","0.981 ± 0.005","25.05 ± 2.20","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.10 ± 0.00","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","1.509 ± 0.003","1.977 ± 0.003","64 ± 0","0.918 ± 0.000","0.13 ± 0.00","measured, 3 seed(s)"
-   "CART (unrestricted)","0.014 ± 0.000","0.070 ± 0.001","89717 ± 1","0.995 ± 0.000","0.22 ± 0.00","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.015 ± 0.000","0.072 ± 0.003","119246 ± 2","0.999 ± 0.000","0.34 ± 0.03","measured, 3 seed(s)"
+   "Q-BSP (default student)","0.277 ± 0.008","0.511 ± 0.105","64 ± 0","0.968 ± 0.002","8.15 ± 0.69","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","0.266 ± 0.007","0.504 ± 0.105","64 ± 0","0.981 ± 0.005","25.36 ± 1.91","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.11 ± 0.01","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","1.509 ± 0.003","1.977 ± 0.003","64 ± 0","0.918 ± 0.000","0.15 ± 0.02","measured, 3 seed(s)"
+   "CART (unrestricted)","0.014 ± 0.000","0.070 ± 0.001","89717 ± 1","0.995 ± 0.000","0.27 ± 0.04","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.015 ± 0.000","0.072 ± 0.003","119246 ± 2","0.999 ± 0.000","0.37 ± 0.03","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","0.219 ± 0.001","0.313 ± 0.002","247 ± 1","0.895 ± 0.005","50.82 ± 1.88","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","0.219 ± 0.001","0.310 ± 0.001","1537 ± 8","0.990 ± 0.000","81.39 ± 8.36","measured, 3 seed(s)"
    "M5P (M=506)","0.437 ± 0.005","0.632 ± 0.007","75 ± 1","0.847 ± 0.014","52.81 ± 3.89","measured, 3 seed(s)"
    "M5P (M=506) on (V, gap)","0.432 ± 0.001","0.623 ± 0.001","174 ± 2","0.973 ± 0.000","99.00 ± 7.71","measured, 3 seed(s)"
-   "HTR (River, model leaves)","4.303 ± 0.048","6.298 ± 0.093","258 ± 14","0.739 ± 0.027","2.84 ± 0.42","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","4.378 ± 0.172","6.353 ± 0.070","349 ± 28","0.841 ± 0.043","3.21 ± 0.41","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","4.33 ± 1.11","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.053 ± 0.000","0.075 ± 0.001","1200000 ± 0","0.974 ± 0.004","4.92 ± 1.03","measured, 3 seed(s)"
+   "HTR (River, model leaves)","4.303 ± 0.048","6.298 ± 0.093","258 ± 14","0.739 ± 0.027","2.13 ± 0.18","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","4.378 ± 0.172","6.353 ± 0.070","349 ± 28","0.841 ± 0.043","2.84 ± 0.16","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","3.33 ± 0.30","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.053 ± 0.000","0.075 ± 0.001","1200000 ± 0","0.974 ± 0.004","4.92 ± 0.30","measured, 3 seed(s)"
    "FIMT-DD","3.735","5.002","1021","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","0.475","1.015","453","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","0.461","0.984","68","","","quoted, thesis; its own DQN so different Q scale"
@@ -64,20 +64,20 @@ Fidelity on Acrobot-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","1.726 ± 0.040","3.036 ± 0.170","64 ± 0","0.869 ± 0.011","25.94 ± 2.98","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","1.719 ± 0.041","3.033 ± 0.175","64 ± 0","0.905 ± 0.006","66.58 ± 9.40","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","4.167 ± 0.021","5.819 ± 0.019","63 ± 0","0.563 ± 0.007","0.42 ± 0.03","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","4.716 ± 0.005","6.401 ± 0.011","64 ± 0","0.849 ± 0.014","0.48 ± 0.04","measured, 3 seed(s)"
-   "CART (unrestricted)","0.774 ± 0.004","2.252 ± 0.003","89997 ± 0","0.832 ± 0.006","0.98 ± 0.10","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.785 ± 0.012","2.266 ± 0.040","119990 ± 1","0.960 ± 0.002","1.22 ± 0.09","measured, 3 seed(s)"
+   "Q-BSP (default student)","1.726 ± 0.040","3.036 ± 0.170","64 ± 0","0.869 ± 0.011","25.08 ± 3.59","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","1.719 ± 0.041","3.033 ± 0.175","64 ± 0","0.905 ± 0.006","60.62 ± 4.57","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","4.167 ± 0.021","5.819 ± 0.019","63 ± 0","0.563 ± 0.007","0.37 ± 0.03","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","4.716 ± 0.005","6.401 ± 0.011","64 ± 0","0.849 ± 0.014","0.41 ± 0.02","measured, 3 seed(s)"
+   "CART (unrestricted)","0.774 ± 0.004","2.252 ± 0.003","89997 ± 0","0.832 ± 0.006","0.90 ± 0.04","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.785 ± 0.012","2.266 ± 0.040","119990 ± 1","0.960 ± 0.002","1.14 ± 0.02","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","1.186 ± 0.009","2.567 ± 0.011","2423 ± 32","0.675 ± 0.042","95.69 ± 8.17","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","1.135 ± 0.009","2.520 ± 0.017","3277 ± 63","0.945 ± 0.001","112.71 ± 2.63","measured, 3 seed(s)"
    "M5P (M=1637)","3.737 ± 0.088","5.651 ± 0.075","64 ± 2","0.450 ± 0.070","89.93 ± 4.56","measured, 3 seed(s)"
    "M5P (M=1637) on (V, gap)","3.629 ± 0.003","5.549 ± 0.006","57 ± 4","0.879 ± 0.001","114.69 ± 7.12","measured, 3 seed(s)"
-   "HTR (River, model leaves)","2.724 ± 0.096","5.203 ± 1.238","238 ± 10","0.501 ± 0.045","9.02 ± 2.09","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","2.887 ± 0.197","6.143 ± 1.120","329 ± 12","0.894 ± 0.007","11.38 ± 1.59","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.716 ± 0.015","1.656 ± 0.050","900000 ± 0","0.954 ± 0.001","6.57 ± 0.60","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.723 ± 0.014","1.659 ± 0.049","1200000 ± 0","0.924 ± 0.002","8.99 ± 2.57","measured, 3 seed(s)"
+   "HTR (River, model leaves)","2.724 ± 0.096","5.203 ± 1.238","238 ± 10","0.501 ± 0.045","8.00 ± 1.07","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","2.887 ± 0.197","6.143 ± 1.120","329 ± 12","0.894 ± 0.007","10.02 ± 1.04","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.716 ± 0.015","1.656 ± 0.050","900000 ± 0","0.954 ± 0.001","7.18 ± 2.06","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.723 ± 0.014","1.659 ± 0.049","1200000 ± 0","0.924 ± 0.002","12.04 ± 5.15","measured, 3 seed(s)"
 
 
 Where Q-BSP does not beat a peer
@@ -88,7 +88,7 @@ Where Q-BSP does not beat a peer
 
    "Environment","Peer better than Q-BSP","On","At matched or fewer leaves (<= 1.1x)","Leaves (peer vs Q-BSP)","MAE (peer vs Q-BSP)","RMSE (peer vs Q-BSP)"
    "Acrobot-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","64 vs 64","1.719 vs 1.726","3.033 vs 3.036"
-   "CartPole-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","44 vs 44","0.008 vs 0.012","0.025 vs 0.029"
+   "CartPole-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","44 vs 44","0.009 vs 0.012","0.022 vs 0.026"
    "MountainCar-v0","Q-BSP (linear leaves)","MAE and RMSE","yes","64 vs 64","0.266 vs 0.277","0.504 vs 0.511"
    "Acrobot-v1","CART (unrestricted)","MAE and RMSE","no","89997 vs 64","0.774 vs 1.726","2.252 vs 3.036"
    "Acrobot-v1","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119990 vs 64","0.785 vs 1.726","2.266 vs 3.036"
@@ -96,8 +96,6 @@ Where Q-BSP does not beat a peer
    "Acrobot-v1","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","3277 vs 64","1.135 vs 1.726","2.520 vs 3.036"
    "Acrobot-v1","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.716 vs 1.726","1.656 vs 3.036"
    "Acrobot-v1","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.723 vs 1.726","1.659 vs 3.036"
-   "CartPole-v1","M5P (Weka defaults, M=4)","RMSE","no","347 vs 44","0.012 vs 0.012","0.027 vs 0.029"
-   "CartPole-v1","M5P (Weka defaults, M=4) on (V, gap)","RMSE","no","314 vs 44","0.013 vs 0.012","0.027 vs 0.029"
    "MountainCar-v0","CART (unrestricted)","MAE and RMSE","no","89717 vs 64","0.014 vs 0.277","0.070 vs 0.511"
    "MountainCar-v0","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119246 vs 64","0.015 vs 0.277","0.072 vs 0.511"
    "MountainCar-v0","M5P (Weka defaults, M=4)","MAE and RMSE","no","247 vs 64","0.219 vs 0.277","0.313 vs 0.511"
@@ -332,7 +330,7 @@ Notes
 Speed
 -----
 
-Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at 81bf6419e4 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T14:50:29+00:00; suite run time 527.64 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at 4533cc0d1d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T20:31:02+00:00; suite run time 839.28 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/speed_throughput.png
    :alt: speed_throughput.png
@@ -344,15 +342,15 @@ Throughput and accuracy, every model on the same stream
    :header-rows: 1
 
    "Model","Fit 50,000x4 (s)","partial_fit / learn_one (samples/s)","Predict (rows/s)","R^2 after fit","R^2 after stream","Leaves"
-   "QBSPRegressor","4.398 ± 0.096","28,262 ± 5,433","36,555,875 ± 2,167,646","0.7763 ± 0.0061","0.7574 ± 0.0111","32 ± 0"
-   "QBSPRegressor n_threads=1","8.791 ± 0.250","16,049 ± 3,120","37,154,756 ± 3,067,688","0.7763 ± 0.0061","0.7574 ± 0.0111","32 ± 0"
-   "QBSPForestRegressor (4 trees)","7.583 ± 0.162","13,350 ± 598","7,045,845 ± 1,787,228","0.8191 ± 0.0090","0.7759 ± 0.0180","128 ± 0"
-   "CART (unrestricted)","0.300 ± 0.002","","3,716,554 ± 390,299","0.8734 ± 0.0062","","50,000 ± 0"
-   "CART (Q-BSP's leaves)","0.138 ± 0.004","","24,366,300 ± 198,642","0.4841 ± 0.0085","","32 ± 0"
-   "RandomForest (10 trees, n_jobs=1)","1.958 ± 0.194","","455,909 ± 31,203","0.9431 ± 0.0023","","316,059 ± 455"
-   "River HoeffdingTree (model leaves)","","17,615 ± 1,579","149,313 ± 3,039","","0.5481 ± 0.0354","132 ± 8"
-   "River AMF (10 trees)","","17,126 ± 3,128","31,902 ± 4,351","","0.8953 ± 0.0043","500,000 ± 0"
-   "Weka M5P (defaults)","49.568 ± 0.688","","40,811 ± 3,497","0.9335 ± 0.0013","","737 ± 13"
+   "QBSPRegressor","6.549 ± 0.331","18,334 ± 2,833","27,912,674 ± 4,041,882","0.7763 ± 0.0061","0.7574 ± 0.0111","32 ± 0"
+   "QBSPRegressor n_threads=1","13.322 ± 1.470","11,297 ± 4,365","28,215,517 ± 1,345,092","0.7763 ± 0.0061","0.7574 ± 0.0111","32 ± 0"
+   "QBSPForestRegressor (4 trees)","11.232 ± 0.638","7,961 ± 517","5,109,454 ± 1,440,939","0.8191 ± 0.0090","0.7759 ± 0.0180","128 ± 0"
+   "CART (unrestricted)","0.452 ± 0.005","","2,595,772 ± 625,808","0.8734 ± 0.0062","","50,000 ± 0"
+   "CART (Q-BSP's leaves)","0.198 ± 0.006","","20,768,753 ± 722,275","0.4841 ± 0.0085","","32 ± 0"
+   "RandomForest (10 trees, n_jobs=1)","2.728 ± 0.243","","317,223 ± 65,135","0.9431 ± 0.0023","","316,059 ± 455"
+   "River HoeffdingTree (model leaves)","","9,435 ± 3,058","73,141 ± 9,573","","0.5481 ± 0.0354","132 ± 8"
+   "River AMF (10 trees)","","8,467 ± 1,616","18,676 ± 4,686","","0.8953 ± 0.0043","500,000 ± 0"
+   "Weka M5P (defaults)","79.129 ± 3.951","","23,163 ± 944","0.9335 ± 0.0013","","737 ± 13"
 
 
 Mean ± standard deviation over 3 seed(s). Predict: 1,000,000 rows for the numpy models, ``predict_one`` on the 10,000 held-out rows for River, and those rows piped to a JVM for M5P (whose fit time is the model building inside the JVM, JVM start-up excluded). River's learn_one figures exclude the conversion of numpy rows to dicts (timed apart in the JSON). R^2 on 10,000 noiseless held-out rows over the whole drift; the best achievable (E[y \| x]) is 0.9668.
@@ -365,17 +363,17 @@ Ratios against a peer measured in the same run
    :header-rows: 1
 
    "Model","Peer (same run)","Figure","Model / peer"
-   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","2.26 ± 0.19"
-   "QBSPRegressor n_threads=1","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","4.52 ± 0.43"
-   "QBSPRegressor","CART (Q-BSP's leaves)","fit time; above 1: Q-BSP slower","31.83 ± 1.08"
-   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","3.90 ± 0.41"
-   "QBSPRegressor","Weka M5P (defaults)","fit time; above 1: Q-BSP slower","0.09 ± 0.00"
-   "QBSPRegressor","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","1.60 ± 0.19"
-   "QBSPRegressor","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","1.66 ± 0.20"
-   "QBSPRegressor n_threads=1","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","0.91 ± 0.10"
-   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","0.80 ± 0.13"
-   "QBSPRegressor","CART (Q-BSP's leaves)","predict rows/s; above 1: Q-BSP faster","1.50 ± 0.10"
-   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","predict rows/s; above 1: Q-BSP faster","15.32 ± 2.99"
+   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","2.41 ± 0.19"
+   "QBSPRegressor n_threads=1","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","4.88 ± 0.19"
+   "QBSPRegressor","CART (Q-BSP's leaves)","fit time; above 1: Q-BSP slower","33.02 ± 1.36"
+   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","4.14 ± 0.46"
+   "QBSPRegressor","Weka M5P (defaults)","fit time; above 1: Q-BSP slower","0.08 ± 0.01"
+   "QBSPRegressor","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","2.04 ± 0.52"
+   "QBSPRegressor","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","2.19 ± 0.31"
+   "QBSPRegressor n_threads=1","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","1.29 ± 0.61"
+   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","0.96 ± 0.12"
+   "QBSPRegressor","CART (Q-BSP's leaves)","predict rows/s; above 1: Q-BSP faster","1.35 ± 0.24"
+   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","predict rows/s; above 1: Q-BSP faster","15.94 ± 2.10"
    "QBSPRegressor","CART (Q-BSP's leaves)","held-out R^2 after fit; above 1: Q-BSP better","1.60 ± 0.03"
    "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","held-out R^2 after fit; above 1: Q-BSP better","0.82 ± 0.01"
    "QBSPRegressor","River HoeffdingTree (model leaves)","held-out R^2 after the stream; above 1: Q-BSP better","1.39 ± 0.07"
@@ -389,18 +387,18 @@ Peak memory (fresh interpreter per run, first seed)
    :header-rows: 1
 
    "Model","Run","Samples","Peak RSS growth (MiB)","Pickle (bytes)","Note"
-   "QBSPRegressor","stream","50,000","16.2","483,852",""
-   "QBSPRegressor","fit","50,000","58.3","252,813",""
-   "QBSPForestRegressor (4 trees)","stream","50,000","16.2","1,891,777",""
-   "QBSPForestRegressor (4 trees)","fit","50,000","67.1","1,011,377",""
-   "CART (unrestricted)","fit","50,000","9.3","7,201,007",""
-   "RandomForest (10 trees, n_jobs=1)","fit","50,000","44.2","45,525,489",""
-   "River HoeffdingTree (model leaves)","stream","50,000","6.9","983,345",""
-   "River AMF (10 trees)","stream","50,000","190.2","136,044,123",""
-   "QBSPRegressor","stream (long)","1,000,000","17.3","442,427",""
+   "QBSPRegressor","stream","50,000","16.0","483,933",""
+   "QBSPRegressor","fit","50,000","70.1","252,894",""
+   "QBSPForestRegressor (4 trees)","stream","50,000","16.2","1,891,963",""
+   "QBSPForestRegressor (4 trees)","fit","50,000","66.0","1,011,563",""
+   "CART (unrestricted)","fit","50,000","9.2","7,201,007",""
+   "RandomForest (10 trees, n_jobs=1)","fit","50,000","44.3","45,525,489",""
+   "River HoeffdingTree (model leaves)","stream","50,000","7.0","983,345",""
+   "River AMF (10 trees)","stream","50,000","189.4","136,044,123",""
+   "QBSPRegressor","stream (long)","1,000,000","17.0","442,508",""
    "River HoeffdingTree (model leaves)","stream (long)","1,000,000","122.2","12,247,156",""
-   "QBSPRegressor","long / short (1,000,000 / 50,000)","","1.07","0.91","ratio"
-   "River HoeffdingTree (model leaves)","long / short (1,000,000 / 50,000)","","17.79","12.45","ratio"
+   "QBSPRegressor","long / short (1,000,000 / 50,000)","","1.06","0.91","ratio"
+   "River HoeffdingTree (model leaves)","long / short (1,000,000 / 50,000)","","17.46","12.45","ratio"
 
 
 First-call latency
@@ -410,15 +408,15 @@ First-call latency
    :header-rows: 1
 
    "Figure (fresh interpreter)","QBSPRegressor","CART","qbsp / CART"
-   "Import, median of 3 warm runs (s)","1.580","1.322","1.2"
-   "First fit+predict, cold numba cache (s)","44.391","0.011","4190.2"
-   "First fit+predict, warm cache, median of 3 (s)","0.334","0.011","31.2"
+   "Import, median of 3 warm runs (s)","3.138","2.523","1.2"
+   "First fit+predict, cold numba cache (s)","68.887","0.022","3075.4"
+   "First fit+predict, warm cache, median of 3 (s)","0.298","0.022","13.4"
 
 
 Streaming (partial_fit)
 -----------------------
 
-Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at 81bf6419e4 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T14:28:34+00:00; suite run time 191.13 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at 4533cc0d1d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T20:00:45+00:00; suite run time 286.41 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/stream_cost.png
    :alt: stream_cost.png
@@ -432,10 +430,10 @@ Targets of the online learner
    "Figure","Value","Target","Met"
    "Held-out MAE, last batch / first batch","0.9746 ± 0.01186","<= 1","yes"
    "Held-out MAE, last batch / fit on the whole stream (same leaves)","0.943 ± 0.04359","<= 1.03","yes"
-   "Seconds per partial_fit batch, mean of the last 20 / the first 20","0.8787 ± 0.01593","<= 1.3","yes"
-   "One-row partial_fit rows/s, Q-BSP / SGDRegressor","0.9377 ± 0.02675",">= 1","no"
-   "Pickle size, 1,000,000 / 20,000 samples streamed","0.9814 ± 0.007127","<= 1.5","yes"
-   "Peak RSS growth, 1,000,000 / 20,000 samples streamed","1.339 ± 0.01517","<= 1.5","yes"
+   "Seconds per partial_fit batch, mean of the last 20 / the first 20","0.9208 ± 0.1414","<= 1.3","yes"
+   "One-row partial_fit rows/s, Q-BSP / SGDRegressor","0.9589 ± 0.1335",">= 1","no"
+   "Pickle size, 1,000,000 / 20,000 samples streamed","0.9814 ± 0.007126","<= 1.5","yes"
+   "Peak RSS growth, 1,000,000 / 20,000 samples streamed","1.262 ± 0.06601","<= 1.5","yes"
 
 
 Mean ± standard deviation over 3 seed(s); met: every seed meets the target. Each ratio is taken per seed between figures of the same run.
@@ -470,10 +468,10 @@ Seconds per partial_fit batch
    :header-rows: 1
 
    "Figure","Value"
-   "Mean seconds per batch, first 20","0.1148 ± 0.0023"
-   "Mean seconds per batch, last 20","0.1009 ± 0.0014"
-   "Last / first","0.879 ± 0.016"
-   "Total seconds","20.5 ± 0.3"
+   "Mean seconds per batch, first 20","0.1736 ± 0.0197"
+   "Mean seconds per batch, last 20","0.1580 ± 0.0084"
+   "Last / first","0.921 ± 0.141"
+   "Total seconds","31.4 ± 1.0"
    "Leaves at the end","32 ± 0"
 
 
@@ -487,9 +485,9 @@ One row at a time
    :header-rows: 1
 
    "Model","One-row calls","Rows/s","Median call (ms)","Slowest call (ms)"
-   "QBSPRegressor.partial_fit","5,000 ± 0","1,763 ± 53","0.500 ± 0.003","185.088 ± 121.828"
-   "SGDRegressor.partial_fit","5,000 ± 0","1,880 ± 14","0.525 ± 0.004","0.965 ± 0.092"
-   "Q-BSP / SGDRegressor","","0.938 ± 0.0267","",""
+   "QBSPRegressor.partial_fit","5,000 ± 0","1,185 ± 174","0.771 ± 0.181","235.193 ± 144.620"
+   "SGDRegressor.partial_fit","5,000 ± 0","1,262 ± 316","0.845 ± 0.246","1.558 ± 0.414"
+   "Q-BSP / SGDRegressor","","0.959 ± 0.133","",""
 
 
 After a first partial_fit of 1,000 rows (untimed), 5,000 one-row calls; rows/s counts every call, refreshes included.
@@ -502,9 +500,9 @@ Memory (fresh interpreter per run)
    :header-rows: 1
 
    "Stream","Peak RSS growth (MiB)","Pickle (bytes)","Leaves","Note"
-   "20,000 samples","13.2 ± 0.8","489,041 ± 3,403","33 ± 1",""
-   "1,000,000 samples","17.6 ± 1.2","479,916 ± 2,529","32 ± 0",""
-   "long / short","1.339 ± 0.015","0.981 ± 0.007","","ratio"
+   "20,000 samples","14.4 ± 0.5","489,122 ± 3,403","33 ± 1",""
+   "1,000,000 samples","18.1 ± 0.4","479,997 ± 2,529","32 ± 0",""
+   "long / short","1.262 ± 0.066","0.981 ± 0.007","","ratio"
 
 
 A fresh model streams the rows in batches of 5,000, each run in a fresh interpreter after the imports and a warm-up; growth = the kernel's peak-RSS mark minus the RSS before streaming.
@@ -513,7 +511,7 @@ A fresh model streams the rows in batches of 5,000, each run in a fresh interpre
 Scaling (curved stream, high dimension, Acrobot distillation)
 -------------------------------------------------------------
 
-Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at 81bf6419e4 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T14:41:41+00:00; suite run time 560.45 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at 4533cc0d1d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T20:17:02+00:00; suite run time 976.59 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/scale_curve.png
    :alt: scale_curve.png
@@ -525,23 +523,23 @@ Targets and ratios of the scale suite
    :header-rows: 1
 
    "Figure","Value","Target","Met"
-   "Curved stream: seconds per partial_fit batch, mean of the last 5 / the first 5","0.4582 ± 0.02528","<= 1.3","yes"
-   "Curved stream: largest pickle of the last 5 batches / of the first 5","1.008 ± 0.007211","<= 1.3","yes"
-   "Curved stream: pickle size after the last / the first batch","2.703 ± 0.05998","(reported)",""
+   "Curved stream: seconds per partial_fit batch, mean of the last 5 / the first 5","0.4604 ± 0.05426","<= 1.3","yes"
+   "Curved stream: largest pickle of the last 5 batches / of the first 5","1.008 ± 0.007209","<= 1.3","yes"
+   "Curved stream: pickle size after the last / the first batch","2.701 ± 0.05991","(reported)",""
    "Curved stream: held-out MAE after the last batch","0.05525 ± 0.00122","(reported)",""
    "Curved stream: held-out MAE after the last batch, Q-BSP / CART at its leaves (fit on the whole stream)","0.9806 ± 0.01114","(reported)",""
-   "(a) x0 + sin(x1), d = 50: fit seconds, Q-BSP / RF(10)","0.8648 ± 0.09093","<= 5","yes"
-   "(a) x0 + sin(x1), d = 50: peak RSS of the Q-BSP fit (GB)","0.7265 ± 0.005315","<= 2","yes"
+   "(a) x0 + sin(x1), d = 50: fit seconds, Q-BSP / RF(10)","0.9713 ± 0.1661","<= 5","yes"
+   "(a) x0 + sin(x1), d = 50: peak RSS of the Q-BSP fit (GB)","0.7305 ± 0.003952","<= 2","yes"
    "(a) x0 + sin(x1), d = 50: held-out MAE, Q-BSP / CART at its leaves","0.7389 ± 0.01494","<= 1","yes"
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: fit seconds, Q-BSP / RF(10)","0.337 ± 0.0105","<= 5","yes"
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: peak RSS of the Q-BSP fit (GB)","0.7247 ± 0.01066","<= 2","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: fit seconds, Q-BSP / RF(10)","0.4367 ± 0.03796","<= 5","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: peak RSS of the Q-BSP fit (GB)","0.7199 ± 0.02235","<= 2","yes"
    "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: held-out MAE, Q-BSP / CART at its leaves","0.1373 ± 0.04397","<= 1","yes"
    "(a) x0 + sin(x1), d = 100: Q-BSP fit and predict succeed","3 of 3 seeds","succeeds","yes"
-   "(a) x0 + sin(x1), d = 100: fit seconds, Q-BSP / RF(10)","0.4674 ± 0.02579","(reported)",""
-   "(a) x0 + sin(x1), d = 100: peak RSS of the Q-BSP fit (GB)","0.79 ± 0.0008788","(reported)",""
-   "Acrobot-v1: distill wall time (s)","72.43 ± 4.449","<= 120","yes"
+   "(a) x0 + sin(x1), d = 100: fit seconds, Q-BSP / RF(10)","0.6258 ± 0.02495","(reported)",""
+   "(a) x0 + sin(x1), d = 100: peak RSS of the Q-BSP fit (GB)","0.7777 ± 0.02306","(reported)",""
+   "Acrobot-v1: distill wall time (s)","156 ± 10.11","<= 120","no"
    "Acrobot-v1: APER shortfall, (oracle - Q-BSP) / abs(oracle)","0.1225 ± 0.02609","<= 0.05","no"
-   "Acrobot-v1: wall time, distill / VIPER on the same budget","12.46 ± 0.8589","(reported)",""
+   "Acrobot-v1: wall time, distill / VIPER on the same budget","15.54 ± 3.098","(reported)",""
 
 
 Mean ± standard deviation over 3 seed(s); met: every seed meets the target; each ratio is taken per seed between figures of the same run. Q-BSP uses every CPU, RF and CART one.
@@ -555,13 +553,13 @@ Curved stream (features on a circle)
 
    "Figure","Value"
    "Batches made","20 ± 0"
-   "Mean seconds per batch, first 5","0.1439 ± 0.0071"
-   "Mean seconds per batch, last 5","0.0660 ± 0.0061"
-   "Last / first","0.458 ± 0.025"
-   "Total seconds","1.9 ± 0.1"
+   "Mean seconds per batch, first 5","0.1974 ± 0.0196"
+   "Mean seconds per batch, last 5","0.0903 ± 0.0050"
+   "Last / first","0.460 ± 0.054"
+   "Total seconds","2.6 ± 0.2"
    "Pickle after the first batch (MiB)","0.108 ± 0.003"
-   "Pickle after the last batch (MiB)","0.292 ± 0.002"
-   "Last / first pickle","2.703 ± 0.060"
+   "Pickle after the last batch (MiB)","0.293 ± 0.002"
+   "Last / first pickle","2.701 ± 0.060"
    "Largest pickle, last 5 / first 5 batches","1.008 ± 0.007"
    "Leaves at the end","32 ± 0"
    "Held-out MAE, Q-BSP after the last batch","0.0553 ± 0.0012"
@@ -579,15 +577,15 @@ High dimension (fresh interpreter per fit)
    :header-rows: 1
 
    "Data","Model","Fit (s)","Predict (s)","Peak RSS (MiB)","RSS before fit (MiB)","Peak growth (MiB)","Held-out MAE","Leaves","Note"
-   "(a) x0 + sin(x1), d = 50","QBSPRegressor (defaults)","8.96 ± 1.14","0.001 ± 0.000","693 ± 5","332 ± 0","360 ± 5","0.1206 ± 0.0021","32 ± 0",""
-   "(a) x0 + sin(x1), d = 50","RandomForestRegressor(n_estimators=10)","10.34 ± 0.21","0.032 ± 0.002","241 ± 0","206 ± 0","35 ± 0","0.0380 ± 0.0003","189,614 ± 94",""
-   "(a) x0 + sin(x1), d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","0.90 ± 0.01","0.002 ± 0.000","211 ± 0","205 ± 0","6 ± 0","0.1632 ± 0.0005","32 ± 0",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","QBSPRegressor (defaults)","5.62 ± 0.21","0.001 ± 0.000","691 ± 10","333 ± 0","358 ± 10","0.0031 ± 0.0009","32 ± 0",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","RandomForestRegressor(n_estimators=10)","16.68 ± 0.80","0.035 ± 0.001","241 ± 0","206 ± 0","35 ± 0","0.0250 ± 0.0002","189,614 ± 94",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","0.73 ± 0.01","0.002 ± 0.000","210 ± 0","204 ± 0","6 ± 0","0.0225 ± 0.0006","32 ± 0",""
-   "(a) x0 + sin(x1), d = 100","QBSPRegressor (defaults)","9.23 ± 0.48","0.002 ± 0.001","753 ± 1","348 ± 0","406 ± 1","0.1208 ± 0.0026","32 ± 0",""
-   "(a) x0 + sin(x1), d = 100","RandomForestRegressor(n_estimators=10)","19.76 ± 0.36","0.034 ± 0.002","262 ± 0","222 ± 0","41 ± 0","0.0389 ± 0.0005","189,614 ± 94",""
-   "(a) x0 + sin(x1), d = 100","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.82 ± 0.02","0.004 ± 0.000","231 ± 0","220 ± 0","12 ± 0","0.1632 ± 0.0013","32 ± 0",""
+   "(a) x0 + sin(x1), d = 50","QBSPRegressor (defaults)","13.27 ± 1.10","0.002 ± 0.000","697 ± 4","334 ± 1","362 ± 4","0.1206 ± 0.0021","32 ± 0",""
+   "(a) x0 + sin(x1), d = 50","RandomForestRegressor(n_estimators=10)","13.81 ± 1.28","0.048 ± 0.007","238 ± 0","203 ± 0","35 ± 0","0.0380 ± 0.0003","189,614 ± 94",""
+   "(a) x0 + sin(x1), d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.22 ± 0.07","0.004 ± 0.000","207 ± 0","201 ± 0","6 ± 0","0.1632 ± 0.0005","32 ± 0",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","QBSPRegressor (defaults)","9.40 ± 0.60","0.002 ± 0.000","687 ± 21","335 ± 0","352 ± 21","0.0031 ± 0.0009","32 ± 0",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","RandomForestRegressor(n_estimators=10)","21.55 ± 0.60","0.048 ± 0.004","238 ± 0","203 ± 0","35 ± 0","0.0250 ± 0.0002","189,614 ± 94",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","0.91 ± 0.11","0.003 ± 0.000","207 ± 0","201 ± 0","6 ± 0","0.0225 ± 0.0006","32 ± 0",""
+   "(a) x0 + sin(x1), d = 100","QBSPRegressor (defaults)","14.91 ± 1.19","0.002 ± 0.001","742 ± 22","350 ± 0","392 ± 22","0.1208 ± 0.0026","32 ± 0",""
+   "(a) x0 + sin(x1), d = 100","RandomForestRegressor(n_estimators=10)","23.84 ± 1.81","0.053 ± 0.012","259 ± 0","218 ± 0","41 ± 0","0.0389 ± 0.0005","189,614 ± 94",""
+   "(a) x0 + sin(x1), d = 100","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","2.27 ± 0.27","0.006 ± 0.001","228 ± 0","217 ± 0","12 ± 0","0.1632 ± 0.0013","32 ± 0",""
 
 
 X ~ U(-2, 2)^d, 30,000 training rows (noise sd 0.1 for (a), 0.05 for (b)), 10,000 noise-free held-out rows. Every fit in a fresh interpreter after the data are drawn (and Q-BSP's kernels warmed up): the RSS before the fit, then the kernel's peak-RSS mark reset to it (``measure_peak_rss``), then the fit; peak RSS is the process's, growth the peak minus the RSS before. Timeout 3600 s per fit; a worker past the resident-memory cap stops itself (BENCH_SCALE_RSS_LIMIT_GB).
@@ -601,8 +599,8 @@ Acrobot-v1 distillation
 
    "Model","Wall time (s)","APER","Leaves","Peak RSS (MiB)","Note"
    "DQN oracle (shipped)","","-76.82 ± 1.39","","",""
-   "Q-BSP, distill (package defaults)","72.4 ± 4.4","-86.20 ± 0.68","64 ± 0","714 ± 8",""
-   "VIPER, same iterations and batch, Q-BSP's leaves","5.8 ± 0.2","-81.70 ± 4.21","64 ± 0","",""
+   "Q-BSP, distill (package defaults)","156.0 ± 10.1","-86.20 ± 0.68","64 ± 0","722 ± 7",""
+   "VIPER, same iterations and batch, Q-BSP's leaves","10.4 ± 2.6","-81.70 ± 4.21","64 ± 0","",""
 
 
 Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes': 20}. APER: mean return of 100 greedy episodes (the gameplay suite's seeds and ``play``). distill runs in a fresh interpreter after its kernels are warmed up, timeout 3600 s; VIPER in the suite's process.
@@ -611,7 +609,7 @@ Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes
 General regression
 ------------------
 
-Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at ae75a7df34; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T15:49:14+00:00; suite run time 375.67 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at 4533cc0d1d; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T18:50:54+00:00; suite run time 481.91 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/regression_r2.png
    :alt: regression_r2.png
@@ -626,7 +624,7 @@ Held-out R^2
    "QBSPRegressor (8 leaves)","0.312 ± 0.099","0.613 ± 0.034","0.843 ± 0.007","0.770 ± 0.029","0.761 ± 0.028","0.828 ± 0.035"
    "QBSPRegressor (default, 32 leaves)","0.257 ± 0.122","0.698 ± 0.027","0.865 ± 0.009","0.793 ± 0.027","0.860 ± 0.019","0.867 ± 0.014"
    "QBSPRegressor (64 leaves)","0.196 ± 0.133","0.710 ± 0.034","0.864 ± 0.012","0.788 ± 0.034","0.875 ± 0.022","0.845 ± 0.019"
-   "QBSPRegressor (linear leaves, 32 leaves)","0.452 ± 0.064","0.919 ± 0.009","0.888 ± 0.008","0.859 ± 0.023","0.992 ± 0.001","0.910 ± 0.018"
+   "QBSPRegressor (linear leaves, 32 leaves)","0.456 ± 0.062","0.923 ± 0.008","0.889 ± 0.008","0.862 ± 0.022","0.992 ± 0.001","0.914 ± 0.020"
    "QBSPForestRegressor (default, 10 trees)","0.420 ± 0.076","0.809 ± 0.014","0.887 ± 0.008","0.869 ± 0.019","0.928 ± 0.011","0.881 ± 0.012"
    "CART (leaves of QBSP 8)","0.309 ± 0.095","0.569 ± 0.033","0.793 ± 0.025","0.646 ± 0.047","0.613 ± 0.031","0.610 ± 0.015"
    "CART (leaves of QBSP 32)","0.032 ± 0.176","0.676 ± 0.018","0.862 ± 0.012","0.788 ± 0.014","0.780 ± 0.018","0.732 ± 0.024"
@@ -636,7 +634,7 @@ Held-out R^2
    "ExtraTrees (100 trees)","0.434 ± 0.068","0.864 ± 0.007","0.880 ± 0.010","0.879 ± 0.016","0.955 ± 0.005","0.878 ± 0.009"
    "River AMF (10 trees, one pass)","0.377 ± 0.063","0.599 ± 0.027","0.850 ± 0.009","0.590 ± 0.047","0.671 ± 0.038","0.691 ± 0.019"
    "Weka M5P (defaults)","0.486 ± 0.051","0.798 ± 0.021","0.892 ± 0.008","0.867 ± 0.014","0.992 ± 0.001","0.777 ± 0.018"
-   "QBSPRegressor (linear leaves, M5P's leaves)","0.485 ± 0.049","0.906 ± 0.023","0.888 ± 0.009","0.866 ± 0.013","0.992 ± 0.001","0.912 ± 0.019"
+   "QBSPRegressor (linear leaves, M5P's leaves)","0.485 ± 0.049","0.910 ± 0.021","0.889 ± 0.008","0.868 ± 0.011","0.992 ± 0.001","0.915 ± 0.019"
 
 
 Mean ± standard deviation over 3 folds x 3 seed(s) = 9 test folds per dataset. Datasets: ``diabetes``: load_diabetes (442 x 10, shipped); ``friedman1``: make_friedman1 (10 features, noise 1); ``friedman2``: make_friedman2 (4 features, noise 125); ``friedman3``: make_friedman3 (4 features, noise 0.1); ``make_regression``: make_regression (10 features, 5 informative, noise 10); ``oblique``: oblique steps and ridge (6 features, noise 0.2). Generated datasets have 1,500 rows, drawn anew for each seed.
@@ -652,7 +650,7 @@ Held-out RMSE
    "QBSPRegressor (8 leaves)","63.4 ± 2.4","3.1 ± 0.14","155 ± 3.82","0.161 ± 0.00897","56 ± 6.04","0.505 ± 0.0473"
    "QBSPRegressor (default, 32 leaves)","65.9 ± 5.12","2.74 ± 0.119","144 ± 3.28","0.153 ± 0.00911","42.9 ± 5.71","0.446 ± 0.0269"
    "QBSPRegressor (64 leaves)","68.5 ± 2.64","2.68 ± 0.141","144 ± 3.95","0.155 ± 0.00823","40.6 ± 5.52","0.482 ± 0.0332"
-   "QBSPRegressor (linear leaves, 32 leaves)","56.7 ± 3.07","1.41 ± 0.0721","131 ± 3.23","0.126 ± 0.0072","10.2 ± 0.386","0.366 ± 0.0376"
+   "QBSPRegressor (linear leaves, 32 leaves)","56.5 ± 2.9","1.38 ± 0.0713","130 ± 2.74","0.125 ± 0.00604","10.1 ± 0.375","0.358 ± 0.0422"
    "QBSPForestRegressor (default, 10 trees)","58.3 ± 2.87","2.18 ± 0.0997","131 ± 2.99","0.122 ± 0.00548","30.7 ± 3.31","0.422 ± 0.0219"
    "CART (leaves of QBSP 8)","63.6 ± 3.99","3.27 ± 0.114","178 ± 7.83","0.2 ± 0.00956","71.4 ± 7.57","0.766 ± 0.0261"
    "CART (leaves of QBSP 32)","75.2 ± 6.65","2.84 ± 0.0774","145 ± 4.34","0.155 ± 0.00849","53.8 ± 5.04","0.634 ± 0.0282"
@@ -662,7 +660,7 @@ Held-out RMSE
    "ExtraTrees (100 trees)","57.6 ± 2.19","1.84 ± 0.0426","136 ± 3.23","0.117 ± 0.00452","24.3 ± 2.36","0.427 ± 0.0173"
    "River AMF (10 trees, one pass)","60.5 ± 2.66","3.15 ± 0.138","152 ± 2.66","0.216 ± 0.0139","65.7 ± 7.25","0.682 ± 0.0284"
    "Weka M5P (defaults)","54.9 ± 1.73","2.24 ± 0.0936","129 ± 3.07","0.123 ± 0.00264","10.1 ± 0.37","0.578 ± 0.0308"
-   "QBSPRegressor (linear leaves, M5P's leaves)","55 ± 1.82","1.52 ± 0.161","131 ± 3.37","0.123 ± 0.00319","10.1 ± 0.354","0.362 ± 0.0357"
+   "QBSPRegressor (linear leaves, M5P's leaves)","55 ± 1.8","1.49 ± 0.148","131 ± 3.03","0.122 ± 0.0031","10 ± 0.37","0.355 ± 0.0361"
 
 
 Leaves (summed over a forest's trees)
@@ -695,20 +693,20 @@ Fit time (s)
    :header-rows: 1
 
    "Model","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (8 leaves)","0.081 ± 0.021","0.225 ± 0.007","0.097 ± 0.019","0.096 ± 0.011","0.173 ± 0.020","0.107 ± 0.017"
-   "QBSPRegressor (default, 32 leaves)","0.166 ± 0.031","0.381 ± 0.017","0.189 ± 0.031","0.186 ± 0.025","0.336 ± 0.053","0.199 ± 0.023"
-   "QBSPRegressor (64 leaves)","0.278 ± 0.057","0.510 ± 0.040","0.302 ± 0.053","0.266 ± 0.028","0.481 ± 0.068","0.297 ± 0.036"
-   "QBSPRegressor (linear leaves, 32 leaves)","2.487 ± 0.362","3.597 ± 0.427","1.381 ± 0.224","1.346 ± 0.112","4.950 ± 0.414","2.146 ± 0.336"
-   "QBSPForestRegressor (default, 10 trees)","0.944 ± 0.121","2.624 ± 0.137","0.836 ± 0.076","0.891 ± 0.092","2.079 ± 0.231","1.100 ± 0.135"
-   "CART (leaves of QBSP 8)","0.002 ± 0.000","0.004 ± 0.001","0.002 ± 0.000","0.002 ± 0.000","0.004 ± 0.000","0.003 ± 0.000"
-   "CART (leaves of QBSP 32)","0.002 ± 0.000","0.005 ± 0.001","0.003 ± 0.000","0.003 ± 0.000","0.005 ± 0.001","0.004 ± 0.001"
-   "CART (leaves of QBSP 64)","0.002 ± 0.000","0.006 ± 0.001","0.003 ± 0.000","0.003 ± 0.000","0.006 ± 0.001","0.004 ± 0.001"
-   "CART (unrestricted)","0.002 ± 0.000","0.008 ± 0.001","0.004 ± 0.000","0.005 ± 0.001","0.008 ± 0.001","0.006 ± 0.001"
-   "RandomForest (100 trees)","0.187 ± 0.025","0.511 ± 0.067","0.288 ± 0.036","0.329 ± 0.047","0.488 ± 0.052","0.414 ± 0.078"
-   "ExtraTrees (100 trees)","0.120 ± 0.016","0.285 ± 0.039","0.177 ± 0.019","0.176 ± 0.013","0.267 ± 0.012","0.239 ± 0.040"
-   "River AMF (10 trees, one pass)","0.020 ± 0.028","0.036 ± 0.002","0.025 ± 0.004","0.026 ± 0.004","0.040 ± 0.004","0.039 ± 0.008"
-   "Weka M5P (defaults)","0.004 ± 0.001","0.009 ± 0.001","0.313 ± 0.464","0.346 ± 0.512","0.351 ± 0.515","0.389 ± 0.572"
-   "QBSPRegressor (linear leaves, M5P's leaves)","0.149 ± 0.031","1.530 ± 0.121","0.560 ± 0.106","0.859 ± 0.112","0.274 ± 0.047","2.009 ± 0.427"
+   "QBSPRegressor (8 leaves)","0.110 ± 0.023","0.245 ± 0.020","0.096 ± 0.017","0.103 ± 0.019","0.187 ± 0.023","0.116 ± 0.012"
+   "QBSPRegressor (default, 32 leaves)","0.212 ± 0.051","0.431 ± 0.047","0.181 ± 0.020","0.185 ± 0.029","0.349 ± 0.041","0.224 ± 0.020"
+   "QBSPRegressor (64 leaves)","0.346 ± 0.083","0.584 ± 0.097","0.289 ± 0.043","0.289 ± 0.044","0.492 ± 0.050","0.314 ± 0.033"
+   "QBSPRegressor (linear leaves, 32 leaves)","3.574 ± 0.794","4.108 ± 0.397","1.440 ± 0.220","1.482 ± 0.335","6.160 ± 0.939","2.102 ± 0.246"
+   "QBSPForestRegressor (default, 10 trees)","1.235 ± 0.259","2.770 ± 0.153","0.994 ± 0.159","0.950 ± 0.173","2.208 ± 0.170","1.090 ± 0.142"
+   "CART (leaves of QBSP 8)","0.002 ± 0.000","0.004 ± 0.000","0.002 ± 0.000","0.002 ± 0.000","0.004 ± 0.001","0.003 ± 0.000"
+   "CART (leaves of QBSP 32)","0.002 ± 0.001","0.005 ± 0.000","0.003 ± 0.000","0.003 ± 0.000","0.006 ± 0.001","0.004 ± 0.001"
+   "CART (leaves of QBSP 64)","0.002 ± 0.001","0.006 ± 0.000","0.003 ± 0.001","0.003 ± 0.000","0.006 ± 0.001","0.004 ± 0.001"
+   "CART (unrestricted)","0.003 ± 0.001","0.008 ± 0.000","0.004 ± 0.001","0.004 ± 0.001","0.008 ± 0.001","0.006 ± 0.001"
+   "RandomForest (100 trees)","0.224 ± 0.060","0.513 ± 0.032","0.304 ± 0.055","0.318 ± 0.023","0.544 ± 0.062","0.376 ± 0.030"
+   "ExtraTrees (100 trees)","0.136 ± 0.032","0.283 ± 0.015","0.187 ± 0.036","0.186 ± 0.023","0.289 ± 0.029","0.215 ± 0.031"
+   "River AMF (10 trees, one pass)","0.021 ± 0.028","0.040 ± 0.007","0.030 ± 0.009","0.030 ± 0.008","0.046 ± 0.006","0.033 ± 0.004"
+   "Weka M5P (defaults)","0.004 ± 0.001","0.010 ± 0.002","0.007 ± 0.002","0.006 ± 0.002","0.011 ± 0.001","0.007 ± 0.002"
+   "QBSPRegressor (linear leaves, M5P's leaves)","0.222 ± 0.113","1.715 ± 0.209","0.586 ± 0.138","0.861 ± 0.204","0.308 ± 0.040","2.184 ± 0.470"
 
 
 Fit time against a peer on the same fold (model / peer; above 1: model slower)
@@ -718,11 +716,11 @@ Fit time against a peer on the same fold (model / peer; above 1: model slower)
    :header-rows: 1
 
    "Model","Peer","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","97.4 ± 13.7","73.3 ± 8.4","72.7 ± 15.6","67.2 ± 13.0","68.5 ± 11.2","52.2 ± 7.1"
-   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.9 ± 0.1","0.8 ± 0.1","0.7 ± 0.1","0.6 ± 0.1","0.7 ± 0.1","0.5 ± 0.1"
-   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","49.7 ± 5.8","52.7 ± 6.6","41.6 ± 9.0","40.9 ± 7.4","44.0 ± 5.0","35.9 ± 5.1"
-   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","152.4 ± 30.5","87.9 ± 13.3","106.4 ± 20.6","83.9 ± 16.7","87.4 ± 14.8","72.2 ± 7.8"
-   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","5.1 ± 0.5","5.2 ± 0.4","2.9 ± 0.3","2.7 ± 0.4","4.3 ± 0.2","2.7 ± 0.3"
+   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","102.9 ± 23.8","86.1 ± 8.6","70.1 ± 15.5","67.7 ± 6.3","62.1 ± 8.6","61.4 ± 7.1"
+   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","1.0 ± 0.3","0.8 ± 0.1","0.6 ± 0.1","0.6 ± 0.1","0.6 ± 0.1","0.6 ± 0.1"
+   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","57.8 ± 12.2","60.5 ± 4.1","41.3 ± 11.1","44.1 ± 5.1","42.4 ± 4.2","40.0 ± 3.8"
+   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","147.6 ± 32.2","105.0 ± 15.8","100.7 ± 22.4","96.3 ± 10.5","81.8 ± 13.3","79.4 ± 9.0"
+   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","5.6 ± 0.9","5.4 ± 0.3","3.3 ± 0.5","3.0 ± 0.4","4.1 ± 0.4","2.9 ± 0.3"
 
 
 Oblique step at 2 leaves (issue 14)
@@ -732,12 +730,12 @@ Oblique step at 2 leaves (issue 14)
    :header-rows: 1
 
    "Model","Seeds","Held-out R^2 per seed","Root cut angle (deg)","R^2 >= 0.98 on every seed","Fit time (s)"
-   "QBSPRegressor (2 leaves, default: no move step)","development","0: 0.9578, 1: 0.9493, 2: 0.9686","1.0, 1.7, 0.5","no","0.191 ± 0.019"
-   "QBSPRegressor (2 leaves, default: no move step)","held out","1000: 0.9842, 1001: 0.9876, 1002: 0.9807","0.2, 0.1, 0.2","yes","0.189 ± 0.004"
-   "QBSPRegressor (2 leaves, n_moves=10)","development","0: 0.9825, 1: 0.9883, 2: 0.9809","0.2, 0.0, 0.3","yes","0.240 ± 0.017"
-   "QBSPRegressor (2 leaves, n_moves=10)","held out","1000: 0.9868, 1001: 0.9877, 1002: 0.9801","0.0, 0.0, 0.2","yes","0.228 ± 0.038"
-   "CART (2 leaves)","development","0: 0.3261, 1: 0.3593, 2: 0.3652","38.7, 38.7, 38.7","no","0.007 ± 0.001"
-   "CART (2 leaves)","held out","1000: 0.3493, 1001: 0.3382, 1002: 0.3326","38.7, 38.7, 38.7","no","0.007 ± 0.001"
+   "QBSPRegressor (2 leaves, default: no move step)","development","0: 0.9578, 1: 0.9493, 2: 0.9686","1.0, 1.7, 0.5","no","0.172 ± 0.024"
+   "QBSPRegressor (2 leaves, default: no move step)","held out","1000: 0.9842, 1001: 0.9876, 1002: 0.9807","0.2, 0.1, 0.2","yes","0.170 ± 0.016"
+   "QBSPRegressor (2 leaves, n_moves=10)","development","0: 0.9825, 1: 0.9883, 2: 0.9809","0.2, 0.0, 0.3","yes","0.207 ± 0.004"
+   "QBSPRegressor (2 leaves, n_moves=10)","held out","1000: 0.9868, 1001: 0.9877, 1002: 0.9801","0.0, 0.0, 0.2","yes","0.208 ± 0.017"
+   "CART (2 leaves)","development","0: 0.3261, 1: 0.3593, 2: 0.3652","38.7, 38.7, 38.7","no","0.006 ± 0.000"
+   "CART (2 leaves)","held out","1000: 0.3493, 1001: 0.3382, 1002: 0.3326","38.7, 38.7, 38.7","no","0.006 ± 0.001"
 
 
 ``y = 1[x0 + 0.8 x2 > 0.15] + N(0, 0.05^2)`` on ``[-1, 1]^4``, 6,000 rows to fit and 6,000 to test per seed, ``max_leaf_nodes=2``. Development seeds are those ``n_moves=10`` was chosen on; each held-out seed is a development seed + 1000. The angle is between the root cut's normal and the true normal (0.781, 0, 0.625, 0).
@@ -746,7 +744,7 @@ Oblique step at 2 leaves (issue 14)
 Formal verification
 -------------------
 
-Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at 0faf8ef857; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T17:38:56+00:00; suite run time 2624.81 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at 4533cc0d1d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T19:51:03+00:00; suite run time 2611.03 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/verify_horizon.png
    :alt: verify_horizon.png
@@ -758,14 +756,14 @@ Verification time, 3 seeds (values per seed)
    :header-rows: 1
 
    "policy","dynamics","leaves","horizon 10","longest horizon within 60 s","sampled rollouts: linearised, first violation (step); real, violations to the proved horizon","return (real CartPole)"
-   "QBSP (default student)","linearised","44 ± 0","3/3 proved, 0.15 ± 0.07 s","38 (time limit); 40 (time limit); 35 (time limit)","116, none in 200, none in 200","499.0 ± 1.6"
-   "QBSP (default student)","real","44 ± 0","3/3 proved, 0.38 ± 0.09 s","28 (time limit); 28 (time limit); 27 (time limit)","0 of 100,000 to step 28 (max abs theta 0.0649), 0 of 100,000 to step 28 (max abs theta 0.0650), 0 of 100,000 to step 27 (max abs theta 0.0550)",""
-   "QBSP (linear leaves)","linearised","44 ± 0","3/3 proved, 1.95 ± 0.09 s","21 (time limit); 23 (time limit); 24 (time limit)","108, none in 200, none in 200","500.0 ± 0.0"
-   "QBSP (linear leaves)","real","44 ± 0","3/3 proved, 2.93 ± 0.43 s","18 (time limit); 20 (time limit); 19 (time limit)","0 of 100,000 to step 18 (max abs theta 0.0510), 0 of 100,000 to step 20 (max abs theta 0.0510), 0 of 100,000 to step 19 (max abs theta 0.0509)",""
-   "VIPER (max_leaf_nodes=8)","linearised","8 ± 0","3/3 proved, 0.23 ± 0.05 s","45 (time limit); 46 (time limit); 43 (time limit)","none in 200, none in 200, none in 200","499.4 ± 1.1"
-   "VIPER (max_leaf_nodes=8)","real","8 ± 0","3/3 proved, 0.41 ± 0.07 s","30 (time limit); 34 (time limit); 30 (time limit)","0 of 100,000 to step 30 (max abs theta 0.0531), 0 of 100,000 to step 34 (max abs theta 0.0510), 0 of 100,000 to step 30 (max abs theta 0.0509)",""
-   "VIPER (max_leaf_nodes=44)","linearised","27 ± 15","3/3 proved, 1.51 ± 0.81 s","22 (time limit); 30 (time limit); 21 (time limit)","197, 124, none in 200","491.0 ± 6.8"
-   "VIPER (max_leaf_nodes=44)","real","27 ± 15","3/3 proved, 2.54 ± 1.21 s","18 (time limit); 22 (time limit); 17 (time limit)","0 of 100,000 to step 18 (max abs theta 0.0605), 0 of 100,000 to step 22 (max abs theta 0.0616), 0 of 100,000 to step 17 (max abs theta 0.0582)",""
+   "QBSP (default student)","linearised","44 ± 0","3/3 proved, 0.19 ± 0.05 s","38 (time limit); 40 (time limit); 36 (time limit)","116, none in 200, none in 200","499.0 ± 1.6"
+   "QBSP (default student)","real","44 ± 0","3/3 proved, 0.32 ± 0.07 s","28 (time limit); 28 (time limit); 27 (time limit)","0 of 100,000 to step 28 (max abs theta 0.0649), 0 of 100,000 to step 28 (max abs theta 0.0650), 0 of 100,000 to step 27 (max abs theta 0.0550)",""
+   "QBSP (linear leaves)","linearised","44 ± 0","3/3 proved, 2.01 ± 0.50 s","20 (time limit); 24 (time limit); 24 (time limit)","108, none in 200, none in 200","500.0 ± 0.0"
+   "QBSP (linear leaves)","real","44 ± 0","3/3 proved, 2.98 ± 0.96 s","17 (time limit); 20 (time limit); 20 (time limit)","0 of 100,000 to step 17 (max abs theta 0.0510), 0 of 100,000 to step 20 (max abs theta 0.0510), 0 of 100,000 to step 20 (max abs theta 0.0509)",""
+   "VIPER (max_leaf_nodes=8)","linearised","8 ± 0","3/3 proved, 0.20 ± 0.03 s","44 (time limit); 47 (time limit); 43 (time limit)","none in 200, none in 200, none in 200","499.4 ± 1.1"
+   "VIPER (max_leaf_nodes=8)","real","8 ± 0","3/3 proved, 0.49 ± 0.19 s","30 (time limit); 35 (time limit); 30 (time limit)","0 of 100,000 to step 30 (max abs theta 0.0531), 0 of 100,000 to step 35 (max abs theta 0.0510), 0 of 100,000 to step 30 (max abs theta 0.0509)",""
+   "VIPER (max_leaf_nodes=44)","linearised","27 ± 15","3/3 proved, 1.40 ± 0.66 s","22 (time limit); 31 (time limit); 22 (time limit)","197, 124, none in 200","491.0 ± 6.8"
+   "VIPER (max_leaf_nodes=44)","real","27 ± 15","3/3 proved, 2.31 ± 0.52 s","19 (time limit); 22 (time limit); 18 (time limit)","0 of 100,000 to step 19 (max abs theta 0.0605), 0 of 100,000 to step 22 (max abs theta 0.0616), 0 of 100,000 to step 18 (max abs theta 0.0582)",""
    "QBSP tree (thesis, quoted)","linearised","45","8 steps proved in about 492 s","","",""
    "VIPER (paper, quoted)","linearised","3 nodes","10 steps proved in 1.5 s","","",""
 
@@ -777,18 +775,18 @@ Inductive invariant of grid cells on the real step
    :header-rows: 1
 
    "policy","seed","result","cells","seconds","where the search stopped","real rollouts to that horizon"
-   "QBSP (default student)","0","proved to horizon 12","12764","10.8","round 4, step 4: a box left the safe band","0 of 20,000 to step 12 (max abs theta 0.0604)"
-   "QBSP (linear leaves)","0","proved to horizon 4","1819","10.3","timeout","0 of 20,000 to step 4 (max abs theta 0.0509)"
-   "VIPER (max_leaf_nodes=8)","0","proved to horizon 12","12431","12.5","timeout","0 of 20,000 to step 12 (max abs theta 0.0531)"
-   "VIPER (max_leaf_nodes=44)","0","proved to horizon 4","2049","10.3","timeout","0 of 20,000 to step 4 (max abs theta 0.0595)"
-   "QBSP (default student)","1","proved to horizon 16","25648","12.2","round 5, step 1: a box left the safe band","0 of 20,000 to step 16 (max abs theta 0.0606)"
-   "QBSP (linear leaves)","1","proved to horizon 4","2209","12.9","timeout","0 of 20,000 to step 4 (max abs theta 0.0510)"
-   "VIPER (max_leaf_nodes=8)","1","proved to horizon 12","8423","15.9","timeout","0 of 20,000 to step 12 (max abs theta 0.0510)"
-   "VIPER (max_leaf_nodes=44)","1","proved to horizon 12","12025","12.8","timeout","0 of 20,000 to step 12 (max abs theta 0.0560)"
-   "QBSP (default student)","2","proved to horizon 8","4993","13.0","timeout","0 of 20,000 to step 8 (max abs theta 0.0550)"
-   "QBSP (linear leaves)","2","proved to horizon 8","5685","17.8","timeout","0 of 20,000 to step 8 (max abs theta 0.0509)"
-   "VIPER (max_leaf_nodes=8)","2","proved to horizon 32","8245","10.0","timeout","0 of 20,000 to step 32 (max abs theta 0.0509)"
-   "VIPER (max_leaf_nodes=44)","2","proved to horizon 12","11374","10.9","timeout","0 of 20,000 to step 12 (max abs theta 0.0566)"
+   "QBSP (default student)","0","proved to horizon 12","12764","13.7","round 4, step 4: a box left the safe band","0 of 20,000 to step 12 (max abs theta 0.0604)"
+   "QBSP (linear leaves)","0","proved to horizon 8","4942","18.5","timeout","0 of 20,000 to step 8 (max abs theta 0.0509)"
+   "VIPER (max_leaf_nodes=8)","0","proved to horizon 12","12431","12.1","timeout","0 of 20,000 to step 12 (max abs theta 0.0531)"
+   "VIPER (max_leaf_nodes=44)","0","proved to horizon 8","5634","13.7","timeout","0 of 20,000 to step 8 (max abs theta 0.0599)"
+   "QBSP (default student)","1","proved to horizon 16","25648","12.7","round 5, step 1: a box left the safe band","0 of 20,000 to step 16 (max abs theta 0.0606)"
+   "QBSP (linear leaves)","1","proved to horizon 4","2209","12.1","timeout","0 of 20,000 to step 4 (max abs theta 0.0510)"
+   "VIPER (max_leaf_nodes=8)","1","proved to horizon 12","8423","14.8","timeout","0 of 20,000 to step 12 (max abs theta 0.0510)"
+   "VIPER (max_leaf_nodes=44)","1","proved to horizon 12","12025","11.6","timeout","0 of 20,000 to step 12 (max abs theta 0.0560)"
+   "QBSP (default student)","2","proved to horizon 8","4993","10.2","timeout","0 of 20,000 to step 8 (max abs theta 0.0550)"
+   "QBSP (linear leaves)","2","proved to horizon 8","5685","18.1","timeout","0 of 20,000 to step 8 (max abs theta 0.0509)"
+   "VIPER (max_leaf_nodes=8)","2","proved to horizon 40","10120","9.3","round 11, step 2: a box left the domain","0 of 20,000 to step 40 (max abs theta 0.0509)"
+   "VIPER (max_leaf_nodes=44)","2","proved to horizon 16","23725","10.6","timeout","0 of 20,000 to step 16 (max abs theta 0.0577)"
 
 
 Mountain Car: reaching the goal from the whole initial range
@@ -798,9 +796,9 @@ Mountain Car: reaching the goal from the whole initial range
    :header-rows: 1
 
    "policy","leaves","goal within 200 steps from every start in [-0.6, -0.4] (per seed)","return","shipped oracle's return, same episodes"
-   "QBSP (default student)","64 ± 0","counterexample: start -0.4828 needs 201 steps (0.6 s); proved in 5.4 s, all arrived by step 112; proved in 7.0 s, all arrived by step 179","-107.24 ± 7.05","-100.49 ± 0.12"
-   "QBSP (verification-guided distill)","64 ± 0","proved in 7.7 s, all arrived by step 175; proved in 7.0 s, all arrived by step 112; proved in 8.9 s, all arrived by step 179","-113.21 ± 16.47","-100.49 ± 0.12"
-   "VIPER (max_leaf_nodes=64)","38 ± 11","proved in 3.2 s, all arrived by step 107; proved in 4.6 s, all arrived by step 107; proved in 3.8 s, all arrived by step 108","-100.58 ± 0.75","-100.49 ± 0.12"
+   "QBSP (default student)","64 ± 0","counterexample: start -0.4828 needs 201 steps (0.3 s); proved in 5.8 s, all arrived by step 112; proved in 5.5 s, all arrived by step 179","-107.24 ± 7.05","-100.49 ± 0.12"
+   "QBSP (verification-guided distill)","64 ± 0","proved in 5.9 s, all arrived by step 175; proved in 7.0 s, all arrived by step 112; proved in 6.2 s, all arrived by step 179","-113.21 ± 16.47","-100.49 ± 0.12"
+   "VIPER (max_leaf_nodes=64)","38 ± 11","proved in 2.9 s, all arrived by step 107; proved in 3.7 s, all arrived by step 107; proved in 3.8 s, all arrived by step 108","-100.58 ± 0.75","-100.49 ± 0.12"
 
 
 
@@ -810,7 +808,7 @@ Real dynamics (gymnasium's MountainCarEnv step, cos(3x) and the clipping), veloc
 Formal verification of one CartPole student
 -------------------------------------------
 
-Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at 6f53f6fba7 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-22T14:23:43+00:00; suite run time 248.3 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at 4533cc0d1d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-24T19:55:53+00:00; suite run time 278.0 s. Measured on the current package source (checked when published): yes.
 
 Proofs on the linearised CartPole
 ~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
@@ -821,20 +819,20 @@ The default student of ``distill("CartPole-v1", iterations=6, seed=0)`` on the l
    :header-rows: 1
 
    "check","result","figures"
-   "distilled student","44 leaves (22 in the advantage tree that acts)","36 s; return 500.0, agreement 0.943"
-   "bounded safety, horizon 10 (pieces, the default)","proved","0.11 s"
-   "cumulative time per horizon (s)","1: 0.003, 2: 0.004, 3: 0.009, 4: 0.011, 5: 0.020, 6: 0.024, 7: 0.045, 8: 0.052, 9: 0.090, 10: 0.104","level by level"
+   "distilled student","44 leaves (22 in the advantage tree that acts)","67 s; return 500.0, agreement 0.943"
+   "bounded safety, horizon 10 (pieces, the default)","proved","0.12 s"
+   "cumulative time per horizon (s)","1: 0.004, 2: 0.005, 3: 0.011, 4: 0.013, 5: 0.024, 6: 0.029, 7: 0.051, 8: 0.060, 9: 0.102, 10: 0.118","level by level"
    "pieces alive per step","5, 5, 10, 10, 24, 24, 48, 48, 91, 91","convex sets of initial states with one action sequence"
-   "bounded safety, horizon 10 (method=""smt"", the former default)","proved","70.81 s, same machine"
-   "bounded safety, horizon 10","proved","0.13 s (cumulative); 91 pieces"
-   "bounded safety, horizon 20","proved","2.20 s (cumulative); 956 pieces"
-   "bounded safety, horizon 30","proved","16.99 s (cumulative); 4739 pieces"
-   "longest horizon proved within 60 s","unknown (timeout) after proving 38 steps","38 steps, 60.02 s; longest multiple of 10: 30"
+   "bounded safety, horizon 10 (method=""smt"", the former default)","proved","69.23 s, same machine"
+   "bounded safety, horizon 10","proved","0.14 s (cumulative); 91 pieces"
+   "bounded safety, horizon 20","proved","2.49 s (cumulative); 956 pieces"
+   "bounded safety, horizon 30","proved","17.47 s (cumulative); 4739 pieces"
+   "longest horizon proved within 60 s","unknown (timeout) after proving 38 steps","38 steps, 60.03 s; longest multiple of 10: 30"
    "growth of the pieces","x1.124 per step over the last 10","exponential: the cost of every exact enumeration of the action sequences"
    "sampled rollouts (100,000 initial states, 200 steps)","first violation at step 116","max abs(theta) 0.1003; x0 = [-0.0019 -0.0396 -0.0467  0.0461]"
    "exact rational replay of that initial state","breaks the bound at step 116","so bounded safety is false from this horizon on, and no inductive invariant containing the initial box lies inside abs(theta) <= 0.1"
-   "inductive invariant: the initial box","counterexample (leaves)","0.06 s"
-   "invariant search, octagon template (32 faces)","not found (iteration 40: candidate counterexample (leaves); the one-step image leaves the safe set)","40 iterations, 78 s"
+   "inductive invariant: the initial box","counterexample (leaves)","0.04 s"
+   "invariant search, octagon template (32 faces)","not found (iteration 40: candidate counterexample (leaves); the one-step image leaves the safe set)","40 iterations, 80 s"
    "last state that leaves","[-2.2036 -2.2913  0.1     0.1807]","to [-2.2494 -2.4878  0.1036  0.505 ]"
 
 
@@ -846,7 +844,7 @@ No unbounded proof can exist when the exact rational replay confirms a sampled v
 Influence
 ---------
 
-Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at ae75a7df34 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T16:55:11+00:00; suite run time 218.97 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at 4533cc0d1d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T19:07:32+00:00; suite run time 254.99 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/influence_bars.png
    :alt: influence_bars.png
@@ -858,10 +856,10 @@ CartPole-v1: rank (relative importance, mean ± std over 3 seeds), student with 
    :header-rows: 1
 
    "feature","GI (tree impurity)","MDA (Q-fidelity)","MDA (action agreement)","IG (oracle, greedy Q)","IG (oracle, action gap)","thesis GI (quoted)","thesis MDA (quoted)","thesis IG (quoted)"
-   "cart_position","2 (0.042 ± 0.039)","3 (0.272 ± 0.010)","4 (0.008 ± 0.009)","3 (0.257 ± 0.001)","4 (0.072 ± 0.006)","2 (0.231)","1 (0.339)","1 (0.490)"
-   "cart_velocity","3 (0.014 ± 0.002)","2 (0.335 ± 0.006)","3 (0.156 ± 0.068)","2 (0.352 ± 0.003)","2 (0.196 ± 0.000)","3 (0.209)","3 (0.244)","3 (0.170)"
-   "pole_angle","4 (0.009 ± 0.005)","4 (0.030 ± 0.006)","2 (0.264 ± 0.002)","4 (0.014 ± 0.001)","3 (0.103 ± 0.006)","4 (0.106)","4 (0.123)","4 (0.060)"
-   "pole_angular_velocity","1 (0.935 ± 0.043)","1 (0.363 ± 0.009)","1 (0.572 ± 0.064)","1 (0.377 ± 0.005)","1 (0.629 ± 0.012)","1 (0.455)","2 (0.295)","2 (0.280)"
+   "cart_position","2 (0.042 ± 0.039)","3 (0.271 ± 0.011)","4 (0.008 ± 0.009)","3 (0.257 ± 0.001)","4 (0.072 ± 0.006)","2 (0.231)","1 (0.339)","1 (0.490)"
+   "cart_velocity","3 (0.014 ± 0.002)","2 (0.339 ± 0.002)","3 (0.156 ± 0.068)","2 (0.352 ± 0.003)","2 (0.196 ± 0.000)","3 (0.209)","3 (0.244)","3 (0.170)"
+   "pole_angle","4 (0.009 ± 0.005)","4 (0.024 ± 0.003)","2 (0.264 ± 0.002)","4 (0.014 ± 0.001)","3 (0.103 ± 0.006)","4 (0.106)","4 (0.123)","4 (0.060)"
+   "pole_angular_velocity","1 (0.935 ± 0.043)","1 (0.366 ± 0.011)","1 (0.572 ± 0.064)","1 (0.377 ± 0.005)","1 (0.629 ± 0.012)","1 (0.455)","2 (0.295)","2 (0.280)"
 
 
 MountainCar-v0: rank (relative importance, mean ± std over 3 seeds), student with 64 ± 0 leaves
