@@ -272,6 +272,16 @@ class FlatTree:
     path_prior_scale: float = 1.0
     path_features: np.ndarray | None = None
     path_weights: np.ndarray | None = None
+    # node_coef's result: predict asks for it at every call (an episode's every step), and
+    # the fields it reads are never changed after construction. Neither pickled nor saved
+    # (persist skips fields outside __init__); replace() starts a new tree without it.
+    _coef: tuple[np.ndarray, np.ndarray] | None = field(default=None, init=False, repr=False,
+                                                         compare=False)
+
+    def __getstate__(self) -> dict:
+        # A copy or an unpickled tree recomputes the cache: a pickle holds only what defines
+        # the tree, so that it does not depend on whether the tree has predicted yet.
+        return {k: v for k, v in self.__dict__.items() if k != "_coef"}
 
     @classmethod
     def from_particle(cls, part: Particle, data: TreeData) -> FlatTree:
@@ -315,7 +325,16 @@ class FlatTree:
         over the feature subsets of ``path_features`` by ``path_weights``
         (:func:`~sklearn_qbsp.kernels.linear.mixture_posterior`): the mean, shape
         (n_nodes, p), intercept first, and a square root ``root`` of the covariance, shape
-        (n_nodes, p, p); standardised target units on scaled features."""
+        (n_nodes, p, p); standardised target units on scaled features. Computed once per
+        tree; both arrays are read-only."""
+        if self._coef is None:
+            mean, root = self._mixture_coef()
+            mean.setflags(write=False)
+            root.setflags(write=False)
+            self._coef = mean, root
+        return self._coef
+
+    def _mixture_coef(self) -> tuple[np.ndarray, np.ndarray]:
         features, weights = self.path_features, self.path_weights
         if features is None:
             features = np.ones((1, self.lin_xx.shape[-1]), dtype=bool)

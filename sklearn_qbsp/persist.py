@@ -177,6 +177,14 @@ def _encode_estimator(est, arrays: dict) -> dict:
             "attributes": {k: _encode(v, arrays, k) for k, v in attributes.items()}}
 
 
+def _derived_fields(cls) -> set[str]:
+    """Names of a dataclass's fields outside ``__init__``: state derived from the others (a
+    cache), which an archive neither holds nor may set."""
+    if not dataclasses.is_dataclass(cls):
+        return set()
+    return {f.name for f in dataclasses.fields(cls) if not f.init}
+
+
 def _encode(value, arrays: dict, where: str):
     """``value`` as JSON, its arrays added to ``arrays``; ``where`` names it in errors."""
     if value is None or isinstance(value, bool | int | float | str):
@@ -196,9 +204,10 @@ def _encode(value, arrays: dict, where: str):
     if type(value) in ESTIMATORS.values():
         return _encode_estimator(value, arrays)
     if type(value) in _OBJECTS.values():
+        derived = _derived_fields(type(value))
         return {"type": "object", "class": type(value).__name__,
                 "fields": {k: _encode(v, arrays, f"{where}.{k}")
-                           for k, v in vars(value).items()}}
+                           for k, v in vars(value).items() if k not in derived}}
     if isinstance(value, np.random.Generator):
         return {"type": "generator",
                 "state": _encode(value.bit_generator.state, arrays, where)}
@@ -353,12 +362,14 @@ class _Decoder:
         fields = self.attributes(node, "fields", depth, where)
         defaults = {}
         if dataclasses.is_dataclass(cls):
-            expected = {f.name for f in dataclasses.fields(cls)}
+            derived = _derived_fields(cls)
+            expected = {f.name for f in dataclasses.fields(cls)} - derived
             # Fields added since an archive was written (leaf_model, the linear statistics,
             # the path model's path_rho and path_prior_scale, its path_features and
             # path_weights) take their defaults: an older archive loads as the model it was.
             defaults = {f.name: f.default for f in dataclasses.fields(cls)
-                        if f.default is not dataclasses.MISSING and f.name not in fields}
+                        if f.default is not dataclasses.MISSING and f.name not in fields
+                        and f.name in expected}
             if set(fields) | set(defaults) != expected:
                 raise self.error(f"{where}: a {cls.__name__} has fields "
                                  f"{sorted(expected)}, not {sorted(fields)}")

@@ -2,6 +2,8 @@
 subsets (:func:`sklearn_qbsp.kernels.linear.feature_subset_weights`) and the mixture the
 tree predicts with (:func:`~sklearn_qbsp.kernels.linear.mixture_posterior`)."""
 
+import copy
+import pickle
 from dataclasses import replace
 from math import comb
 
@@ -212,3 +214,25 @@ def test_node_coef_mixes_the_subsets_at_the_full_models_prior(rho):
                                  weights)
     np.testing.assert_array_equal(mean, expected[0])
     np.testing.assert_array_equal(root, expected[1])
+
+
+def test_node_coef_is_computed_once_per_tree_and_a_replaced_tree_recomputes():
+    """``predict`` asks for the posterior at every call; the tree keeps it, read-only, and a
+    tree made from it by ``replace`` (another path model) does not inherit it."""
+    rng = np.random.default_rng(2)
+    X = rng.normal(size=(200, 3))
+    tree = QBSPRegressor(max_leaf_nodes=4, leaf_model="linear", random_state=0).fit(
+        X, X @ np.array([1.0, -0.5, 0.0]) + rng.normal(scale=0.1, size=200)).trees_[0]
+    mean, root = tree.node_coef()
+    again = tree.node_coef()
+    assert again[0] is mean and again[1] is root
+    assert not mean.flags.writeable and not root.flags.writeable
+    other = replace(tree, path_rho=0.0, path_prior_scale=1.0, path_features=None,
+                    path_weights=None)
+    fresh = replace(other)
+    assert other.node_coef()[0] is not mean
+    np.testing.assert_array_equal(other.node_coef()[0], fresh.node_coef()[0])
+    assert not np.array_equal(other.node_coef()[0], mean)
+    # A copy or a pickle holds the tree, not the cache: the same bytes before and after.
+    assert copy.deepcopy(tree)._coef is None
+    assert pickle.dumps(tree) == pickle.dumps(replace(tree))

@@ -1,6 +1,8 @@
 """Linear leaves tied to their ancestors: the path model's exact message passing
 (:func:`sklearn_qbsp.kernels.linear.path_posterior`) and its evidence-chosen ``rho``."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy.stats import multivariate_normal
@@ -115,8 +117,7 @@ def test_a_target_linear_everywhere_is_pooled_across_leaves():
     tree = model.trees_[0]
     assert tree.path_rho > 0.99  # the evidence sees one model
     mse_path = np.mean((model.predict(X_test) - y_test) ** 2)
-    model.trees_ = [tree.__class__(**{**vars(tree), "path_rho": 0.0,
-                                      "path_prior_scale": 1.0})]
+    model.trees_ = [replace(tree, path_rho=0.0, path_prior_scale=1.0)]
     mse_alone = np.mean((model.predict(X_test) - y_test) ** 2)
     # The noise alone costs 0.09; with 16 leaves of about 50 points and 6 coefficients, each
     # leaf's estimation error adds about 0.09 * 6 / 50 = 0.011, pooled about 0.09 * 6 / 800.

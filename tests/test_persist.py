@@ -236,6 +236,9 @@ def test_files_that_are_not_archives_are_refused_without_unpickling(tmp_path, co
     (lambda m, a: a.update({_tree_key(m, "path_weights"):
                             a[_tree_key(m, "path_weights")][:0]}),
      "must weigh one or more feature subsets"),
+    # The cached posterior is derived state: a file may not supply it.
+    (lambda m, a: _set(m, ("attributes", "trees_", 0, "fields", "_coef"), None),
+     "has fields"),
 ])
 def test_tampered_linear_leaves_give_a_clear_error(models, tmp_path, edit, message):
     path = _tampered(models["tree-linear"], tmp_path, edit)
@@ -337,3 +340,16 @@ def test_archive_from_before_feature_subsets_predicts_with_every_feature(models,
                     for tree in every.trees_]
     assert all(tree.path_features is None for tree in loaded.trees_)
     assert np.array_equal(loaded.predict(X), every.predict(X))
+
+
+def test_cached_posterior_is_not_saved_and_is_recomputed_on_load(models, tmp_path):
+    model = copy.deepcopy(models["tree-linear"])
+    X, _ = _data(seed=1)
+    expected = model.predict(X)  # fills every tree's node_coef cache
+    assert all(tree._coef is not None for tree in model.trees_)
+    persist.save(model, tmp_path / "model.npz")
+    meta, _ = _entries(tmp_path / "model.npz")
+    assert all("_coef" not in tree["fields"] for tree in meta["attributes"]["trees_"])
+    loaded = persist.load(tmp_path / "model.npz")
+    assert all(tree._coef is None for tree in loaded.trees_)
+    assert np.array_equal(loaded.predict(X), expected)
