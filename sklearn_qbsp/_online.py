@@ -87,6 +87,9 @@ class Settings:
     regrow_stages: int
     prior_k: float
     leaf_model: str = "constant"
+    # Passes of every refresh after the first; None (an archive from before the field) is
+    # n_sweeps, as those learners refreshed.
+    refresh_sweeps: int | None = None
 
 
 @dataclass
@@ -543,7 +546,11 @@ class OnlineLearner:
         complete = self.complete
         n_threads = cpu_count() if s.n_threads is None else s.n_threads
         with ThreadPoolExecutor(n_threads) if n_threads > 1 else nullcontext() as pool:
-            for sweep in range(s.n_sweeps):
+            # Later refreshes start at the noise variance the previous tree left, the level a
+            # fit's second pass exists to reach (QBSPRegressor's n_sweeps).
+            n_sweeps = s.n_sweeps if self.n_refreshes == 0 or s.refresh_sweeps is None \
+                else s.refresh_sweeps
+            for sweep in range(n_sweeps):
                 for j in range(self.n_outputs):
                     data = self._tree_data(points[j], j)
                     if extended[j] is not None and reference[j] is None:
@@ -572,7 +579,7 @@ class OnlineLearner:
                     self.inserted[j] = np.zeros(tree.n_nodes, dtype=bool)
                     self.sigma2[j] = self._gibbs_sigma2(tree, j)
                     self.trees[j] = replace(tree, sigma2=float(self.sigma2[j]))
-                    if sweep == s.n_sweeps - 1:
+                    if sweep == n_sweeps - 1:
                         data.sigma2 = float(self.sigma2[j])
                         keep, weights, dropped = leaf_memory(part, data, s.reservoir_size,
                                                              self.rng)

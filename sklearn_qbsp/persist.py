@@ -432,6 +432,11 @@ def _same_shape(est, part, outputs: bool = True) -> None:
                          "its trees'")
 
 
+def _is_count(value) -> bool:
+    """Whether ``value`` is an int (not a bool) of at least 1."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 1
+
+
 def _need(obj, name: str, kind: type):
     value = getattr(obj, name, None)
     if not isinstance(value, kind) or (isinstance(value, bool) and kind is int):
@@ -558,6 +563,14 @@ def _check_learner(learner, est: QBSPRegressor) -> None:
     for name in ("y_center", "y_scale", "prior_var", "noise_scale", "sigma2"):
         _array(learner, name, np.float64, (m,))
     _need(learner, "rng", np.random.Generator)
+    # The passes a refresh makes: none would clear the pending rows without learning them.
+    settings = learner.settings
+    if not (_is_count(settings.n_sweeps)
+            and (settings.refresh_sweeps is None or _is_count(settings.refresh_sweeps))):
+        raise ValueError("the learner's sampler passes (n_sweeps, refresh_sweeps) are "
+                         "not positive integers")
+    if _need(learner, "n_refreshes", int) < 0:
+        raise ValueError("OnlineLearner.n_refreshes is negative")
     trees, exact, inserted = (_need(learner, name, list)
                               for name in ("trees", "exact", "inserted"))
     memories = _need(learner, "memories", list)

@@ -61,12 +61,13 @@ def _predicting_trees(trees: list[FlatTree]) -> list[FlatTree] | None:
         return None
 
 
-def resolved_sweeps(n_sweeps: int | str, leaf_model: str) -> int:
+def resolved_sweeps(n_sweeps: int | str, leaf_model: str) -> tuple[int, int]:
     """The sampler's passes that ``n_sweeps`` gives with ``leaf_model`` (see
-    :class:`QBSPRegressor`)."""
+    :class:`QBSPRegressor`): in a fit or a stream's first refresh, and in every later
+    refresh."""
     if n_sweeps == "auto":
-        return 2 if leaf_model == "linear" else 1
-    return int(n_sweeps)
+        return (2, 1) if leaf_model == "linear" else (1, 1)
+    return int(n_sweeps), int(n_sweeps)
 
 
 @contextmanager
@@ -139,14 +140,17 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
     n_sweeps : int or "auto", default="auto"
         Passes of the sampler over the outputs; after each, the noise variance gets a Gibbs
         update and the next pass refines the trees with the current ones as reference.
-        Every refresh of ``partial_fit`` makes as many passes. ``"auto"``: 1 with constant
-        leaves, 2 with linear leaves. A fit's first pass scores cuts at the noise variance
+        An integer applies to a fit and to every refresh of ``partial_fit``. ``"auto"``: 1
+        with constant leaves; with linear leaves, 2 in a fit (and a stream's first refresh)
+        and 1 in every later refresh. A fit's first pass scores cuts at the noise variance
         of a least-squares fit to all the data, which with linear leaves is the one-leaf
         model's own error: cuts are judged against a noise level that only the tree's first
         cut explains, and the second pass scores them at the noise the tree leaves. (Chosen
         on the regression suite's development seeds 10 to 12, linear leaves at M5P's leaf
         count: a second pass raised the held-out R^2 on the four data sets with more than
-        one leaf; a third raised it on friedman1 only.)
+        one leaf; a third raised it on friedman1 only.) A later refresh starts at the noise
+        variance the previous tree left, so its first pass already scores at that level;
+        a stream whose first batch is too small to cut should pass an integer instead.
     n_moves : int, default=0
         Sweeps of Metropolis-Hastings moves (resample-move) over the cuts of each tree the
         sampler returns, each making 10 proposals per cut on its pair, angle and offset with
@@ -432,15 +436,17 @@ class QBSPRegressor(RegressorMixin, BaseEstimator):
         XT = augmented(XT)
         pairs = draw_pairs(XT, Ys, w, self.max_pairs, rng)
         prior_var, noise_scale, sigma2_hat = data_priors(XT, Ys, w, self.prior_k)
+        first_sweeps, refresh_sweeps = resolved_sweeps(self.n_sweeps, self.leaf_model)
         settings = Settings(
             n_particles=self.n_particles, n_stages=self.n_stages, budget=self.budget,
             budget_scale=self.budget_scale, max_leaf_nodes=self.max_leaf_nodes,
             min_split=float(self.min_samples_split), n_candidates=self.n_candidates,
-            n_bins=self.n_bins, n_sweeps=resolved_sweeps(self.n_sweeps, self.leaf_model),
+            n_bins=self.n_bins,
             n_moves=self.n_moves, selection=self.selection,
             rank_weight=self.rank_weight, reservoir_size=self.reservoir_size,
             refresh_every=self.refresh_every, n_threads=self.n_threads, prior_k=self.prior_k,
-            regrow_stages=self.regrow_stages, leaf_model=self.leaf_model)
+            regrow_stages=self.regrow_stages, leaf_model=self.leaf_model,
+            n_sweeps=first_sweeps, refresh_sweeps=refresh_sweeps)
         state["feature_pairs_"] = pairs
         state["_learner"] = OnlineLearner(
             settings, pairs, X.shape[1], state["y_center_"], state["y_scale_"], prior_var,

@@ -121,6 +121,27 @@ def test_a_failure_inside_the_update_leaves_the_model_bit_identical(monkeypatch)
     np.testing.assert_array_equal(model.predict(X1), fresh.predict(X1))
 
 
+@pytest.mark.parametrize(("leaf_model", "n_sweeps", "expected"), [
+    ("linear", "auto", [2, 1, 1]), ("constant", "auto", [1, 1, 1]), ("linear", 3, [3, 3, 3])])
+def test_sampler_passes_per_refresh(monkeypatch, leaf_model, n_sweeps, expected):
+    """``n_sweeps="auto"`` gives linear leaves a second pass only where the noise variance
+    starts at the one-leaf fit's (the first refresh); an integer holds for every refresh."""
+    calls = []
+    sampler = _online.conditional_smc
+
+    def counted(*args, **kwargs):
+        calls[-1] += 1
+        return sampler(*args, **kwargs)
+
+    monkeypatch.setattr(_online, "conditional_smc", counted)
+    model = QBSPRegressor(max_leaf_nodes=4, refresh_every=1, leaf_model=leaf_model,
+                          n_sweeps=n_sweeps, n_particles=3, random_state=0)
+    for X, y in _batches(2, 3, 300):
+        calls.append(0)
+        model.partial_fit(X, y)
+    assert calls == expected
+
+
 def test_one_row_batches_are_extension_only_until_a_refresh_is_due():
     batches = _batches(1, 1, 1200)
     (X, y), = batches

@@ -178,6 +178,12 @@ def _set(meta, path: tuple, value):
     (lambda m, a: _set(m, ("attributes", "_learner", "fields", "memories"), []),
      "learner does not hold state for 2 outputs"),
     (_object_array, "Object arrays cannot be loaded when allow_pickle=False"),
+    (lambda m, a: _set(m, ("attributes", "_learner", "fields", "settings", "fields",
+                           "n_sweeps"), 0), "sampler passes"),
+    (lambda m, a: _set(m, ("attributes", "_learner", "fields", "settings", "fields",
+                           "refresh_sweeps"), True), "sampler passes"),
+    (lambda m, a: _set(m, ("attributes", "_learner", "fields", "n_refreshes"), -1),
+     "n_refreshes is negative"),
 ])
 def test_tampered_files_give_a_clear_error(models, tmp_path, edit, message):
     path = _tampered(models["tree"], tmp_path, edit)
