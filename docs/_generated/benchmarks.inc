@@ -3,7 +3,7 @@
 Fidelity to the oracle
 ----------------------
 
-Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at 4533cc0d1d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T19:03:15+00:00; suite run time 739.3 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T21:49:13+00:00; suite run time 598.69 s. Measured on the current package source (checked when published): yes.
 
 Fidelity on CartPole-v1
 ~~~~~~~~~~~~~~~~~~~~~~~
@@ -12,20 +12,20 @@ Fidelity on CartPole-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","0.012 ± 0.001","0.026 ± 0.001","44 ± 0","0.945 ± 0.004","14.27 ± 0.70","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","0.009 ± 0.000","0.022 ± 0.001","44 ± 0","0.990 ± 0.004","20.94 ± 1.29","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.749 ± 0.005","0.17 ± 0.00","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","0.081 ± 0.003","0.120 ± 0.006","44 ± 0","0.935 ± 0.001","0.16 ± 0.01","measured, 3 seed(s)"
-   "CART (unrestricted)","0.019 ± 0.001","0.041 ± 0.003","59925 ± 2","0.881 ± 0.003","0.38 ± 0.01","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.018 ± 0.002","0.038 ± 0.003","59843 ± 7","0.972 ± 0.002","0.40 ± 0.02","measured, 3 seed(s)"
+   "Q-BSP (default student)","0.012 ± 0.001","0.022 ± 0.002","44 ± 0","0.945 ± 0.004","14.30 ± 10.16","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","0.008 ± 0.001","0.017 ± 0.001","44 ± 0","0.986 ± 0.001","12.78 ± 1.77","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.749 ± 0.005","0.19 ± 0.04","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","0.081 ± 0.003","0.120 ± 0.006","44 ± 0","0.935 ± 0.001","0.20 ± 0.06","measured, 3 seed(s)"
+   "CART (unrestricted)","0.019 ± 0.001","0.041 ± 0.003","59925 ± 2","0.881 ± 0.003","0.43 ± 0.09","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.018 ± 0.002","0.038 ± 0.003","59843 ± 7","0.972 ± 0.002","0.41 ± 0.03","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","0.012 ± 0.001","0.027 ± 0.003","347 ± 19","0.915 ± 0.003","50.25 ± 6.95","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","0.013 ± 0.001","0.027 ± 0.001","314 ± 25","0.975 ± 0.005","42.81 ± 3.24","measured, 3 seed(s)"
    "M5P (M=220)","0.026 ± 0.002","0.065 ± 0.002","55 ± 8","0.854 ± 0.035","52.63 ± 4.30","measured, 3 seed(s)"
    "M5P (M=220) on (V, gap)","0.023 ± 0.002","0.063 ± 0.002","72 ± 15","0.946 ± 0.008","46.14 ± 2.66","measured, 3 seed(s)"
-   "HTR (River, model leaves)","0.191 ± 0.112","0.283 ± 0.115","189 ± 14","0.675 ± 0.034","1.90 ± 0.27","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","0.190 ± 0.114","0.279 ± 0.129","179 ± 4","0.807 ± 0.006","1.70 ± 0.07","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.004","600000 ± 0","0.908 ± 0.002","2.97 ± 0.37","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.036 ± 0.002","0.057 ± 0.004","600000 ± 0","0.872 ± 0.023","3.01 ± 0.31","measured, 3 seed(s)"
+   "HTR (River, model leaves)","0.191 ± 0.112","0.283 ± 0.115","189 ± 14","0.675 ± 0.034","1.67 ± 0.16","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","0.190 ± 0.114","0.279 ± 0.129","179 ± 4","0.807 ± 0.006","1.69 ± 0.07","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.004","600000 ± 0","0.908 ± 0.002","2.68 ± 0.06","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.036 ± 0.002","0.057 ± 0.004","600000 ± 0","0.872 ± 0.023","2.69 ± 0.24","measured, 3 seed(s)"
    "FIMT-DD","32.744","62.862","2195","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","14.230","43.847","416","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","2.222","3.700","45","","","quoted, thesis; its own DQN so different Q scale"
@@ -38,20 +38,20 @@ Fidelity on MountainCar-v0
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","0.277 ± 0.008","0.511 ± 0.105","64 ± 0","0.968 ± 0.002","8.15 ± 0.69","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","0.266 ± 0.007","0.504 ± 0.105","64 ± 0","0.981 ± 0.005","25.36 ± 1.91","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.11 ± 0.01","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","1.509 ± 0.003","1.977 ± 0.003","64 ± 0","0.918 ± 0.000","0.15 ± 0.02","measured, 3 seed(s)"
-   "CART (unrestricted)","0.014 ± 0.000","0.070 ± 0.001","89717 ± 1","0.995 ± 0.000","0.27 ± 0.04","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.015 ± 0.000","0.072 ± 0.003","119246 ± 2","0.999 ± 0.000","0.37 ± 0.03","measured, 3 seed(s)"
+   "Q-BSP (default student)","0.300 ± 0.015","0.581 ± 0.140","64 ± 0","0.968 ± 0.002","5.62 ± 0.45","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","0.290 ± 0.013","0.643 ± 0.116","64 ± 0","0.975 ± 0.016","12.52 ± 0.59","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.11 ± 0.00","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","1.509 ± 0.003","1.977 ± 0.003","64 ± 0","0.918 ± 0.000","0.15 ± 0.01","measured, 3 seed(s)"
+   "CART (unrestricted)","0.014 ± 0.000","0.070 ± 0.001","89717 ± 1","0.995 ± 0.000","0.24 ± 0.01","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.015 ± 0.000","0.072 ± 0.003","119246 ± 2","0.999 ± 0.000","0.36 ± 0.04","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","0.219 ± 0.001","0.313 ± 0.002","247 ± 1","0.895 ± 0.005","50.82 ± 1.88","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","0.219 ± 0.001","0.310 ± 0.001","1537 ± 8","0.990 ± 0.000","81.39 ± 8.36","measured, 3 seed(s)"
    "M5P (M=506)","0.437 ± 0.005","0.632 ± 0.007","75 ± 1","0.847 ± 0.014","52.81 ± 3.89","measured, 3 seed(s)"
    "M5P (M=506) on (V, gap)","0.432 ± 0.001","0.623 ± 0.001","174 ± 2","0.973 ± 0.000","99.00 ± 7.71","measured, 3 seed(s)"
-   "HTR (River, model leaves)","4.303 ± 0.048","6.298 ± 0.093","258 ± 14","0.739 ± 0.027","2.13 ± 0.18","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","4.378 ± 0.172","6.353 ± 0.070","349 ± 28","0.841 ± 0.043","2.84 ± 0.16","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","3.33 ± 0.30","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.053 ± 0.000","0.075 ± 0.001","1200000 ± 0","0.974 ± 0.004","4.92 ± 0.30","measured, 3 seed(s)"
+   "HTR (River, model leaves)","4.303 ± 0.048","6.298 ± 0.093","258 ± 14","0.739 ± 0.027","2.03 ± 0.05","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","4.378 ± 0.172","6.353 ± 0.070","349 ± 28","0.841 ± 0.043","2.69 ± 0.23","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","3.48 ± 0.26","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.053 ± 0.000","0.075 ± 0.001","1200000 ± 0","0.974 ± 0.004","4.79 ± 0.36","measured, 3 seed(s)"
    "FIMT-DD","3.735","5.002","1021","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","0.475","1.015","453","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","0.461","0.984","68","","","quoted, thesis; its own DQN so different Q scale"
@@ -64,20 +64,20 @@ Fidelity on Acrobot-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","1.726 ± 0.040","3.036 ± 0.170","64 ± 0","0.869 ± 0.011","25.08 ± 3.59","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","1.719 ± 0.041","3.033 ± 0.175","64 ± 0","0.905 ± 0.006","60.62 ± 4.57","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","4.167 ± 0.021","5.819 ± 0.019","63 ± 0","0.563 ± 0.007","0.37 ± 0.03","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","4.716 ± 0.005","6.401 ± 0.011","64 ± 0","0.849 ± 0.014","0.41 ± 0.02","measured, 3 seed(s)"
-   "CART (unrestricted)","0.774 ± 0.004","2.252 ± 0.003","89997 ± 0","0.832 ± 0.006","0.90 ± 0.04","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.785 ± 0.012","2.266 ± 0.040","119990 ± 1","0.960 ± 0.002","1.14 ± 0.02","measured, 3 seed(s)"
+   "Q-BSP (default student)","1.745 ± 0.057","2.988 ± 0.155","64 ± 0","0.869 ± 0.011","20.56 ± 0.71","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","1.744 ± 0.057","2.991 ± 0.159","64 ± 0","0.902 ± 0.007","41.40 ± 4.81","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","4.167 ± 0.021","5.819 ± 0.019","63 ± 0","0.563 ± 0.007","0.40 ± 0.03","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","4.716 ± 0.005","6.401 ± 0.011","64 ± 0","0.849 ± 0.014","0.43 ± 0.02","measured, 3 seed(s)"
+   "CART (unrestricted)","0.774 ± 0.004","2.252 ± 0.003","89997 ± 0","0.832 ± 0.006","1.00 ± 0.11","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.785 ± 0.012","2.266 ± 0.040","119990 ± 1","0.960 ± 0.002","1.23 ± 0.09","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","1.186 ± 0.009","2.567 ± 0.011","2423 ± 32","0.675 ± 0.042","95.69 ± 8.17","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","1.135 ± 0.009","2.520 ± 0.017","3277 ± 63","0.945 ± 0.001","112.71 ± 2.63","measured, 3 seed(s)"
    "M5P (M=1637)","3.737 ± 0.088","5.651 ± 0.075","64 ± 2","0.450 ± 0.070","89.93 ± 4.56","measured, 3 seed(s)"
    "M5P (M=1637) on (V, gap)","3.629 ± 0.003","5.549 ± 0.006","57 ± 4","0.879 ± 0.001","114.69 ± 7.12","measured, 3 seed(s)"
-   "HTR (River, model leaves)","2.724 ± 0.096","5.203 ± 1.238","238 ± 10","0.501 ± 0.045","8.00 ± 1.07","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","2.887 ± 0.197","6.143 ± 1.120","329 ± 12","0.894 ± 0.007","10.02 ± 1.04","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.716 ± 0.015","1.656 ± 0.050","900000 ± 0","0.954 ± 0.001","7.18 ± 2.06","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.723 ± 0.014","1.659 ± 0.049","1200000 ± 0","0.924 ± 0.002","12.04 ± 5.15","measured, 3 seed(s)"
+   "HTR (River, model leaves)","2.724 ± 0.096","5.203 ± 1.238","238 ± 10","0.501 ± 0.045","9.02 ± 0.49","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","2.887 ± 0.197","6.143 ± 1.120","329 ± 12","0.894 ± 0.007","11.35 ± 1.13","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.716 ± 0.015","1.656 ± 0.050","900000 ± 0","0.954 ± 0.001","7.16 ± 0.90","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.723 ± 0.014","1.659 ± 0.049","1200000 ± 0","0.924 ± 0.002","10.22 ± 2.18","measured, 3 seed(s)"
 
 
 Where Q-BSP does not beat a peer
@@ -87,21 +87,21 @@ Where Q-BSP does not beat a peer
    :header-rows: 1
 
    "Environment","Peer better than Q-BSP","On","At matched or fewer leaves (<= 1.1x)","Leaves (peer vs Q-BSP)","MAE (peer vs Q-BSP)","RMSE (peer vs Q-BSP)"
-   "Acrobot-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","64 vs 64","1.719 vs 1.726","3.033 vs 3.036"
-   "CartPole-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","44 vs 44","0.009 vs 0.012","0.022 vs 0.026"
-   "MountainCar-v0","Q-BSP (linear leaves)","MAE and RMSE","yes","64 vs 64","0.266 vs 0.277","0.504 vs 0.511"
-   "Acrobot-v1","CART (unrestricted)","MAE and RMSE","no","89997 vs 64","0.774 vs 1.726","2.252 vs 3.036"
-   "Acrobot-v1","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119990 vs 64","0.785 vs 1.726","2.266 vs 3.036"
-   "Acrobot-v1","M5P (Weka defaults, M=4)","MAE and RMSE","no","2423 vs 64","1.186 vs 1.726","2.567 vs 3.036"
-   "Acrobot-v1","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","3277 vs 64","1.135 vs 1.726","2.520 vs 3.036"
-   "Acrobot-v1","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.716 vs 1.726","1.656 vs 3.036"
-   "Acrobot-v1","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.723 vs 1.726","1.659 vs 3.036"
-   "MountainCar-v0","CART (unrestricted)","MAE and RMSE","no","89717 vs 64","0.014 vs 0.277","0.070 vs 0.511"
-   "MountainCar-v0","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119246 vs 64","0.015 vs 0.277","0.072 vs 0.511"
-   "MountainCar-v0","M5P (Weka defaults, M=4)","MAE and RMSE","no","247 vs 64","0.219 vs 0.277","0.313 vs 0.511"
-   "MountainCar-v0","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","1537 vs 64","0.219 vs 0.277","0.310 vs 0.511"
-   "MountainCar-v0","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.046 vs 0.277","0.064 vs 0.511"
-   "MountainCar-v0","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.053 vs 0.277","0.075 vs 0.511"
+   "Acrobot-v1","Q-BSP (linear leaves)","MAE","yes","64 vs 64","1.744 vs 1.745","2.991 vs 2.988"
+   "CartPole-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","44 vs 44","0.008 vs 0.012","0.017 vs 0.022"
+   "MountainCar-v0","Q-BSP (linear leaves)","MAE","yes","64 vs 64","0.290 vs 0.300","0.643 vs 0.581"
+   "Acrobot-v1","CART (unrestricted)","MAE and RMSE","no","89997 vs 64","0.774 vs 1.745","2.252 vs 2.988"
+   "Acrobot-v1","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119990 vs 64","0.785 vs 1.745","2.266 vs 2.988"
+   "Acrobot-v1","M5P (Weka defaults, M=4)","MAE and RMSE","no","2423 vs 64","1.186 vs 1.745","2.567 vs 2.988"
+   "Acrobot-v1","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","3277 vs 64","1.135 vs 1.745","2.520 vs 2.988"
+   "Acrobot-v1","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.716 vs 1.745","1.656 vs 2.988"
+   "Acrobot-v1","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.723 vs 1.745","1.659 vs 2.988"
+   "MountainCar-v0","CART (unrestricted)","MAE and RMSE","no","89717 vs 64","0.014 vs 0.300","0.070 vs 0.581"
+   "MountainCar-v0","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119246 vs 64","0.015 vs 0.300","0.072 vs 0.581"
+   "MountainCar-v0","M5P (Weka defaults, M=4)","MAE and RMSE","no","247 vs 64","0.219 vs 0.300","0.313 vs 0.581"
+   "MountainCar-v0","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","1537 vs 64","0.219 vs 0.300","0.310 vs 0.581"
+   "MountainCar-v0","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.046 vs 0.300","0.064 vs 0.581"
+   "MountainCar-v0","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.053 vs 0.300","0.075 vs 0.581"
 
 
 Notes
@@ -330,7 +330,7 @@ Notes
 Speed
 -----
 
-Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at 4533cc0d1d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T20:31:02+00:00; suite run time 839.28 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T22:25:56+00:00; suite run time 866.16 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/speed_throughput.png
    :alt: speed_throughput.png
@@ -342,15 +342,15 @@ Throughput and accuracy, every model on the same stream
    :header-rows: 1
 
    "Model","Fit 50,000x4 (s)","partial_fit / learn_one (samples/s)","Predict (rows/s)","R^2 after fit","R^2 after stream","Leaves"
-   "QBSPRegressor","6.549 ± 0.331","18,334 ± 2,833","27,912,674 ± 4,041,882","0.7763 ± 0.0061","0.7574 ± 0.0111","32 ± 0"
-   "QBSPRegressor n_threads=1","13.322 ± 1.470","11,297 ± 4,365","28,215,517 ± 1,345,092","0.7763 ± 0.0061","0.7574 ± 0.0111","32 ± 0"
-   "QBSPForestRegressor (4 trees)","11.232 ± 0.638","7,961 ± 517","5,109,454 ± 1,440,939","0.8191 ± 0.0090","0.7759 ± 0.0180","128 ± 0"
-   "CART (unrestricted)","0.452 ± 0.005","","2,595,772 ± 625,808","0.8734 ± 0.0062","","50,000 ± 0"
-   "CART (Q-BSP's leaves)","0.198 ± 0.006","","20,768,753 ± 722,275","0.4841 ± 0.0085","","32 ± 0"
-   "RandomForest (10 trees, n_jobs=1)","2.728 ± 0.243","","317,223 ± 65,135","0.9431 ± 0.0023","","316,059 ± 455"
-   "River HoeffdingTree (model leaves)","","9,435 ± 3,058","73,141 ± 9,573","","0.5481 ± 0.0354","132 ± 8"
-   "River AMF (10 trees)","","8,467 ± 1,616","18,676 ± 4,686","","0.8953 ± 0.0043","500,000 ± 0"
-   "Weka M5P (defaults)","79.129 ± 3.951","","23,163 ± 944","0.9335 ± 0.0013","","737 ± 13"
+   "QBSPRegressor","6.990 ± 0.979","17,657 ± 2,761","27,189,791 ± 1,729,351","0.7763 ± 0.0061","0.7574 ± 0.0111","32 ± 0"
+   "QBSPRegressor n_threads=1","11.858 ± 1.330","11,551 ± 2,285","30,664,711 ± 3,755,612","0.7763 ± 0.0061","0.7574 ± 0.0111","32 ± 0"
+   "QBSPForestRegressor (4 trees)","10.800 ± 1.271","8,749 ± 1,262","5,802,479 ± 2,032,818","0.8191 ± 0.0090","0.7759 ± 0.0180","128 ± 0"
+   "CART (unrestricted)","0.408 ± 0.064","","2,469,327 ± 274,046","0.8734 ± 0.0062","","50,000 ± 0"
+   "CART (Q-BSP's leaves)","0.178 ± 0.020","","20,228,715 ± 1,495,700","0.4841 ± 0.0085","","32 ± 0"
+   "RandomForest (10 trees, n_jobs=1)","2.381 ± 0.229","","342,114 ± 11,543","0.9431 ± 0.0023","","316,059 ± 455"
+   "River HoeffdingTree (model leaves)","","9,758 ± 2,622","94,566 ± 20,931","","0.5481 ± 0.0354","132 ± 8"
+   "River AMF (10 trees)","","9,739 ± 2,611","14,554 ± 1,599","","0.8953 ± 0.0043","500,000 ± 0"
+   "Weka M5P (defaults)","90.838 ± 1.571","","20,501 ± 1,111","0.9335 ± 0.0013","","737 ± 13"
 
 
 Mean ± standard deviation over 3 seed(s). Predict: 1,000,000 rows for the numpy models, ``predict_one`` on the 10,000 held-out rows for River, and those rows piped to a JVM for M5P (whose fit time is the model building inside the JVM, JVM start-up excluded). River's learn_one figures exclude the conversion of numpy rows to dicts (timed apart in the JSON). R^2 on 10,000 noiseless held-out rows over the whole drift; the best achievable (E[y \| x]) is 0.9668.
@@ -363,17 +363,17 @@ Ratios against a peer measured in the same run
    :header-rows: 1
 
    "Model","Peer (same run)","Figure","Model / peer"
-   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","2.41 ± 0.19"
-   "QBSPRegressor n_threads=1","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","4.88 ± 0.19"
-   "QBSPRegressor","CART (Q-BSP's leaves)","fit time; above 1: Q-BSP slower","33.02 ± 1.36"
-   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","4.14 ± 0.46"
+   "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","2.93 ± 0.21"
+   "QBSPRegressor n_threads=1","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","4.99 ± 0.42"
+   "QBSPRegressor","CART (Q-BSP's leaves)","fit time; above 1: Q-BSP slower","39.26 ± 3.64"
+   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","fit time; above 1: Q-BSP slower","4.57 ± 0.72"
    "QBSPRegressor","Weka M5P (defaults)","fit time; above 1: Q-BSP slower","0.08 ± 0.01"
-   "QBSPRegressor","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","2.04 ± 0.52"
-   "QBSPRegressor","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","2.19 ± 0.31"
-   "QBSPRegressor n_threads=1","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","1.29 ± 0.61"
-   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","0.96 ± 0.12"
-   "QBSPRegressor","CART (Q-BSP's leaves)","predict rows/s; above 1: Q-BSP faster","1.35 ± 0.24"
-   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","predict rows/s; above 1: Q-BSP faster","15.94 ± 2.10"
+   "QBSPRegressor","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","1.88 ± 0.52"
+   "QBSPRegressor","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","1.87 ± 0.37"
+   "QBSPRegressor n_threads=1","River HoeffdingTree (model leaves)","partial_fit samples/s; above 1: Q-BSP faster","1.22 ± 0.32"
+   "QBSPForestRegressor (4 trees)","River AMF (10 trees)","partial_fit samples/s; above 1: Q-BSP faster","0.93 ± 0.17"
+   "QBSPRegressor","CART (Q-BSP's leaves)","predict rows/s; above 1: Q-BSP faster","1.34 ± 0.02"
+   "QBSPForestRegressor (4 trees)","RandomForest (10 trees, n_jobs=1)","predict rows/s; above 1: Q-BSP faster","17.10 ± 6.38"
    "QBSPRegressor","CART (Q-BSP's leaves)","held-out R^2 after fit; above 1: Q-BSP better","1.60 ± 0.03"
    "QBSPRegressor","RandomForest (10 trees, n_jobs=1)","held-out R^2 after fit; above 1: Q-BSP better","0.82 ± 0.01"
    "QBSPRegressor","River HoeffdingTree (model leaves)","held-out R^2 after the stream; above 1: Q-BSP better","1.39 ± 0.07"
@@ -387,18 +387,18 @@ Peak memory (fresh interpreter per run, first seed)
    :header-rows: 1
 
    "Model","Run","Samples","Peak RSS growth (MiB)","Pickle (bytes)","Note"
-   "QBSPRegressor","stream","50,000","16.0","483,933",""
-   "QBSPRegressor","fit","50,000","70.1","252,894",""
-   "QBSPForestRegressor (4 trees)","stream","50,000","16.2","1,891,963",""
-   "QBSPForestRegressor (4 trees)","fit","50,000","66.0","1,011,563",""
+   "QBSPRegressor","stream","50,000","15.3","483,952",""
+   "QBSPRegressor","fit","50,000","55.4","252,913",""
+   "QBSPForestRegressor (4 trees)","stream","50,000","16.5","1,891,994",""
+   "QBSPForestRegressor (4 trees)","fit","50,000","70.8","1,011,594",""
    "CART (unrestricted)","fit","50,000","9.2","7,201,007",""
    "RandomForest (10 trees, n_jobs=1)","fit","50,000","44.3","45,525,489",""
-   "River HoeffdingTree (model leaves)","stream","50,000","7.0","983,345",""
-   "River AMF (10 trees)","stream","50,000","189.4","136,044,123",""
-   "QBSPRegressor","stream (long)","1,000,000","17.0","442,508",""
-   "River HoeffdingTree (model leaves)","stream (long)","1,000,000","122.2","12,247,156",""
-   "QBSPRegressor","long / short (1,000,000 / 50,000)","","1.06","0.91","ratio"
-   "River HoeffdingTree (model leaves)","long / short (1,000,000 / 50,000)","","17.46","12.45","ratio"
+   "River HoeffdingTree (model leaves)","stream","50,000","6.9","983,345",""
+   "River AMF (10 trees)","stream","50,000","190.2","136,044,123",""
+   "QBSPRegressor","stream (long)","1,000,000","16.6","442,527",""
+   "River HoeffdingTree (model leaves)","stream (long)","1,000,000","122.1","12,247,156",""
+   "QBSPRegressor","long / short (1,000,000 / 50,000)","","1.09","0.91","ratio"
+   "River HoeffdingTree (model leaves)","long / short (1,000,000 / 50,000)","","17.61","12.45","ratio"
 
 
 First-call latency
@@ -408,15 +408,15 @@ First-call latency
    :header-rows: 1
 
    "Figure (fresh interpreter)","QBSPRegressor","CART","qbsp / CART"
-   "Import, median of 3 warm runs (s)","3.138","2.523","1.2"
-   "First fit+predict, cold numba cache (s)","68.887","0.022","3075.4"
-   "First fit+predict, warm cache, median of 3 (s)","0.298","0.022","13.4"
+   "Import, median of 3 warm runs (s)","3.465","2.136","1.6"
+   "First fit+predict, cold numba cache (s)","64.868","0.013","4806.2"
+   "First fit+predict, warm cache, median of 3 (s)","0.344","0.013","25.9"
 
 
 Streaming (partial_fit)
 -----------------------
 
-Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at 4533cc0d1d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T20:00:45+00:00; suite run time 286.41 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T22:11:30+00:00; suite run time 304.5 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/stream_cost.png
    :alt: stream_cost.png
@@ -430,10 +430,10 @@ Targets of the online learner
    "Figure","Value","Target","Met"
    "Held-out MAE, last batch / first batch","0.9746 ± 0.01186","<= 1","yes"
    "Held-out MAE, last batch / fit on the whole stream (same leaves)","0.943 ± 0.04359","<= 1.03","yes"
-   "Seconds per partial_fit batch, mean of the last 20 / the first 20","0.9208 ± 0.1414","<= 1.3","yes"
-   "One-row partial_fit rows/s, Q-BSP / SGDRegressor","0.9589 ± 0.1335",">= 1","no"
+   "Seconds per partial_fit batch, mean of the last 20 / the first 20","0.9844 ± 0.1337","<= 1.3","yes"
+   "One-row partial_fit rows/s, Q-BSP / SGDRegressor","0.7283 ± 0.08693",">= 1","no"
    "Pickle size, 1,000,000 / 20,000 samples streamed","0.9814 ± 0.007126","<= 1.5","yes"
-   "Peak RSS growth, 1,000,000 / 20,000 samples streamed","1.262 ± 0.06601","<= 1.5","yes"
+   "Peak RSS growth, 1,000,000 / 20,000 samples streamed","1.305 ± 0.04369","<= 1.5","yes"
 
 
 Mean ± standard deviation over 3 seed(s); met: every seed meets the target. Each ratio is taken per seed between figures of the same run.
@@ -468,10 +468,10 @@ Seconds per partial_fit batch
    :header-rows: 1
 
    "Figure","Value"
-   "Mean seconds per batch, first 20","0.1736 ± 0.0197"
-   "Mean seconds per batch, last 20","0.1580 ± 0.0084"
-   "Last / first","0.921 ± 0.141"
-   "Total seconds","31.4 ± 1.0"
+   "Mean seconds per batch, first 20","0.1727 ± 0.0193"
+   "Mean seconds per batch, last 20","0.1684 ± 0.0077"
+   "Last / first","0.984 ± 0.134"
+   "Total seconds","32.1 ± 1.0"
    "Leaves at the end","32 ± 0"
 
 
@@ -485,9 +485,9 @@ One row at a time
    :header-rows: 1
 
    "Model","One-row calls","Rows/s","Median call (ms)","Slowest call (ms)"
-   "QBSPRegressor.partial_fit","5,000 ± 0","1,185 ± 174","0.771 ± 0.181","235.193 ± 144.620"
-   "SGDRegressor.partial_fit","5,000 ± 0","1,262 ± 316","0.845 ± 0.246","1.558 ± 0.414"
-   "Q-BSP / SGDRegressor","","0.959 ± 0.133","",""
+   "QBSPRegressor.partial_fit","5,000 ± 0","975 ± 239","0.951 ± 0.300","312.356 ± 181.157"
+   "SGDRegressor.partial_fit","5,000 ± 0","1,338 ± 270","0.787 ± 0.265","1.492 ± 0.312"
+   "Q-BSP / SGDRegressor","","0.728 ± 0.0869","",""
 
 
 After a first partial_fit of 1,000 rows (untimed), 5,000 one-row calls; rows/s counts every call, refreshes included.
@@ -500,9 +500,9 @@ Memory (fresh interpreter per run)
    :header-rows: 1
 
    "Stream","Peak RSS growth (MiB)","Pickle (bytes)","Leaves","Note"
-   "20,000 samples","14.4 ± 0.5","489,122 ± 3,403","33 ± 1",""
-   "1,000,000 samples","18.1 ± 0.4","479,997 ± 2,529","32 ± 0",""
-   "long / short","1.262 ± 0.066","0.981 ± 0.007","","ratio"
+   "20,000 samples","14.0 ± 0.3","489,141 ± 3,403","33 ± 1",""
+   "1,000,000 samples","18.3 ± 0.3","480,016 ± 2,529","32 ± 0",""
+   "long / short","1.305 ± 0.044","0.981 ± 0.007","","ratio"
 
 
 A fresh model streams the rows in batches of 5,000, each run in a fresh interpreter after the imports and a warm-up; growth = the kernel's peak-RSS mark minus the RSS before streaming.
@@ -511,7 +511,7 @@ A fresh model streams the rows in batches of 5,000, each run in a fresh interpre
 Scaling (curved stream, high dimension, Acrobot distillation)
 -------------------------------------------------------------
 
-Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at 4533cc0d1d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T20:17:02+00:00; suite run time 976.59 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T22:06:25+00:00; suite run time 769.58 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/scale_curve.png
    :alt: scale_curve.png
@@ -523,23 +523,23 @@ Targets and ratios of the scale suite
    :header-rows: 1
 
    "Figure","Value","Target","Met"
-   "Curved stream: seconds per partial_fit batch, mean of the last 5 / the first 5","0.4604 ± 0.05426","<= 1.3","yes"
-   "Curved stream: largest pickle of the last 5 batches / of the first 5","1.008 ± 0.007209","<= 1.3","yes"
-   "Curved stream: pickle size after the last / the first batch","2.701 ± 0.05991","(reported)",""
+   "Curved stream: seconds per partial_fit batch, mean of the last 5 / the first 5","0.4345 ± 0.1238","<= 1.3","yes"
+   "Curved stream: largest pickle of the last 5 batches / of the first 5","1.008 ± 0.007208","<= 1.3","yes"
+   "Curved stream: pickle size after the last / the first batch","2.701 ± 0.05989","(reported)",""
    "Curved stream: held-out MAE after the last batch","0.05525 ± 0.00122","(reported)",""
    "Curved stream: held-out MAE after the last batch, Q-BSP / CART at its leaves (fit on the whole stream)","0.9806 ± 0.01114","(reported)",""
-   "(a) x0 + sin(x1), d = 50: fit seconds, Q-BSP / RF(10)","0.9713 ± 0.1661","<= 5","yes"
-   "(a) x0 + sin(x1), d = 50: peak RSS of the Q-BSP fit (GB)","0.7305 ± 0.003952","<= 2","yes"
+   "(a) x0 + sin(x1), d = 50: fit seconds, Q-BSP / RF(10)","0.9557 ± 0.09832","<= 5","yes"
+   "(a) x0 + sin(x1), d = 50: peak RSS of the Q-BSP fit (GB)","0.7238 ± 0.01956","<= 2","yes"
    "(a) x0 + sin(x1), d = 50: held-out MAE, Q-BSP / CART at its leaves","0.7389 ± 0.01494","<= 1","yes"
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: fit seconds, Q-BSP / RF(10)","0.4367 ± 0.03796","<= 5","yes"
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: peak RSS of the Q-BSP fit (GB)","0.7199 ± 0.02235","<= 2","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: fit seconds, Q-BSP / RF(10)","0.4636 ± 0.02566","<= 5","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: peak RSS of the Q-BSP fit (GB)","0.7203 ± 0.02213","<= 2","yes"
    "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: held-out MAE, Q-BSP / CART at its leaves","0.1373 ± 0.04397","<= 1","yes"
    "(a) x0 + sin(x1), d = 100: Q-BSP fit and predict succeed","3 of 3 seeds","succeeds","yes"
-   "(a) x0 + sin(x1), d = 100: fit seconds, Q-BSP / RF(10)","0.6258 ± 0.02495","(reported)",""
-   "(a) x0 + sin(x1), d = 100: peak RSS of the Q-BSP fit (GB)","0.7777 ± 0.02306","(reported)",""
-   "Acrobot-v1: distill wall time (s)","156 ± 10.11","<= 120","no"
+   "(a) x0 + sin(x1), d = 100: fit seconds, Q-BSP / RF(10)","0.5541 ± 0.06277","(reported)",""
+   "(a) x0 + sin(x1), d = 100: peak RSS of the Q-BSP fit (GB)","0.7922 ± 0.001002","(reported)",""
+   "Acrobot-v1: distill wall time (s)","97.28 ± 2.475","<= 120","yes"
    "Acrobot-v1: APER shortfall, (oracle - Q-BSP) / abs(oracle)","0.1225 ± 0.02609","<= 0.05","no"
-   "Acrobot-v1: wall time, distill / VIPER on the same budget","15.54 ± 3.098","(reported)",""
+   "Acrobot-v1: wall time, distill / VIPER on the same budget","10.89 ± 3.166","(reported)",""
 
 
 Mean ± standard deviation over 3 seed(s); met: every seed meets the target; each ratio is taken per seed between figures of the same run. Q-BSP uses every CPU, RF and CART one.
@@ -553,10 +553,10 @@ Curved stream (features on a circle)
 
    "Figure","Value"
    "Batches made","20 ± 0"
-   "Mean seconds per batch, first 5","0.1974 ± 0.0196"
-   "Mean seconds per batch, last 5","0.0903 ± 0.0050"
-   "Last / first","0.460 ± 0.054"
-   "Total seconds","2.6 ± 0.2"
+   "Mean seconds per batch, first 5","0.2289 ± 0.0338"
+   "Mean seconds per batch, last 5","0.0976 ± 0.0195"
+   "Last / first","0.434 ± 0.124"
+   "Total seconds","2.8 ± 0.1"
    "Pickle after the first batch (MiB)","0.108 ± 0.003"
    "Pickle after the last batch (MiB)","0.293 ± 0.002"
    "Last / first pickle","2.701 ± 0.060"
@@ -577,15 +577,15 @@ High dimension (fresh interpreter per fit)
    :header-rows: 1
 
    "Data","Model","Fit (s)","Predict (s)","Peak RSS (MiB)","RSS before fit (MiB)","Peak growth (MiB)","Held-out MAE","Leaves","Note"
-   "(a) x0 + sin(x1), d = 50","QBSPRegressor (defaults)","13.27 ± 1.10","0.002 ± 0.000","697 ± 4","334 ± 1","362 ± 4","0.1206 ± 0.0021","32 ± 0",""
-   "(a) x0 + sin(x1), d = 50","RandomForestRegressor(n_estimators=10)","13.81 ± 1.28","0.048 ± 0.007","238 ± 0","203 ± 0","35 ± 0","0.0380 ± 0.0003","189,614 ± 94",""
-   "(a) x0 + sin(x1), d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.22 ± 0.07","0.004 ± 0.000","207 ± 0","201 ± 0","6 ± 0","0.1632 ± 0.0005","32 ± 0",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","QBSPRegressor (defaults)","9.40 ± 0.60","0.002 ± 0.000","687 ± 21","335 ± 0","352 ± 21","0.0031 ± 0.0009","32 ± 0",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","RandomForestRegressor(n_estimators=10)","21.55 ± 0.60","0.048 ± 0.004","238 ± 0","203 ± 0","35 ± 0","0.0250 ± 0.0002","189,614 ± 94",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","0.91 ± 0.11","0.003 ± 0.000","207 ± 0","201 ± 0","6 ± 0","0.0225 ± 0.0006","32 ± 0",""
-   "(a) x0 + sin(x1), d = 100","QBSPRegressor (defaults)","14.91 ± 1.19","0.002 ± 0.001","742 ± 22","350 ± 0","392 ± 22","0.1208 ± 0.0026","32 ± 0",""
-   "(a) x0 + sin(x1), d = 100","RandomForestRegressor(n_estimators=10)","23.84 ± 1.81","0.053 ± 0.012","259 ± 0","218 ± 0","41 ± 0","0.0389 ± 0.0005","189,614 ± 94",""
-   "(a) x0 + sin(x1), d = 100","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","2.27 ± 0.27","0.006 ± 0.001","228 ± 0","217 ± 0","12 ± 0","0.1632 ± 0.0013","32 ± 0",""
+   "(a) x0 + sin(x1), d = 50","QBSPRegressor (defaults)","12.00 ± 2.20","0.002 ± 0.001","690 ± 19","334 ± 0","356 ± 18","0.1206 ± 0.0021","32 ± 0",""
+   "(a) x0 + sin(x1), d = 50","RandomForestRegressor(n_estimators=10)","12.51 ± 1.37","0.043 ± 0.004","238 ± 0","203 ± 0","35 ± 0","0.0380 ± 0.0003","189,614 ± 94",""
+   "(a) x0 + sin(x1), d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.13 ± 0.11","0.003 ± 0.001","207 ± 0","201 ± 0","6 ± 0","0.1632 ± 0.0005","32 ± 0",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","QBSPRegressor (defaults)","9.30 ± 0.21","0.002 ± 0.000","687 ± 21","334 ± 0","353 ± 21","0.0031 ± 0.0009","32 ± 0",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","RandomForestRegressor(n_estimators=10)","20.10 ± 1.07","0.042 ± 0.004","238 ± 0","203 ± 0","35 ± 0","0.0250 ± 0.0002","189,614 ± 94",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","0.91 ± 0.12","0.003 ± 0.001","207 ± 0","201 ± 0","6 ± 0","0.0225 ± 0.0006","32 ± 0",""
+   "(a) x0 + sin(x1), d = 100","QBSPRegressor (defaults)","13.33 ± 0.72","0.003 ± 0.001","756 ± 1","349 ± 1","406 ± 2","0.1208 ± 0.0026","32 ± 0",""
+   "(a) x0 + sin(x1), d = 100","RandomForestRegressor(n_estimators=10)","24.17 ± 1.41","0.049 ± 0.012","259 ± 0","218 ± 0","41 ± 0","0.0389 ± 0.0005","189,614 ± 94",""
+   "(a) x0 + sin(x1), d = 100","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","2.19 ± 0.11","0.005 ± 0.000","228 ± 0","216 ± 0","12 ± 0","0.1632 ± 0.0013","32 ± 0",""
 
 
 X ~ U(-2, 2)^d, 30,000 training rows (noise sd 0.1 for (a), 0.05 for (b)), 10,000 noise-free held-out rows. Every fit in a fresh interpreter after the data are drawn (and Q-BSP's kernels warmed up): the RSS before the fit, then the kernel's peak-RSS mark reset to it (``measure_peak_rss``), then the fit; peak RSS is the process's, growth the peak minus the RSS before. Timeout 3600 s per fit; a worker past the resident-memory cap stops itself (BENCH_SCALE_RSS_LIMIT_GB).
@@ -599,8 +599,8 @@ Acrobot-v1 distillation
 
    "Model","Wall time (s)","APER","Leaves","Peak RSS (MiB)","Note"
    "DQN oracle (shipped)","","-76.82 ± 1.39","","",""
-   "Q-BSP, distill (package defaults)","156.0 ± 10.1","-86.20 ± 0.68","64 ± 0","722 ± 7",""
-   "VIPER, same iterations and batch, Q-BSP's leaves","10.4 ± 2.6","-81.70 ± 4.21","64 ± 0","",""
+   "Q-BSP, distill (package defaults)","97.3 ± 2.5","-86.20 ± 0.68","64 ± 0","714 ± 4",""
+   "VIPER, same iterations and batch, Q-BSP's leaves","9.4 ± 2.5","-81.70 ± 4.21","64 ± 0","",""
 
 
 Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes': 20}. APER: mean return of 100 greedy episodes (the gameplay suite's seeds and ``play``). distill runs in a fresh interpreter after its kernels are warmed up, timeout 3600 s; VIPER in the suite's process.
@@ -609,7 +609,7 @@ Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes
 General regression
 ------------------
 
-Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at 4533cc0d1d; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T18:50:54+00:00; suite run time 481.91 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at d7a3414d75; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T21:39:12+00:00; suite run time 543.13 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/regression_r2.png
    :alt: regression_r2.png
@@ -693,20 +693,20 @@ Fit time (s)
    :header-rows: 1
 
    "Model","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (8 leaves)","0.110 ± 0.023","0.245 ± 0.020","0.096 ± 0.017","0.103 ± 0.019","0.187 ± 0.023","0.116 ± 0.012"
-   "QBSPRegressor (default, 32 leaves)","0.212 ± 0.051","0.431 ± 0.047","0.181 ± 0.020","0.185 ± 0.029","0.349 ± 0.041","0.224 ± 0.020"
-   "QBSPRegressor (64 leaves)","0.346 ± 0.083","0.584 ± 0.097","0.289 ± 0.043","0.289 ± 0.044","0.492 ± 0.050","0.314 ± 0.033"
-   "QBSPRegressor (linear leaves, 32 leaves)","3.574 ± 0.794","4.108 ± 0.397","1.440 ± 0.220","1.482 ± 0.335","6.160 ± 0.939","2.102 ± 0.246"
-   "QBSPForestRegressor (default, 10 trees)","1.235 ± 0.259","2.770 ± 0.153","0.994 ± 0.159","0.950 ± 0.173","2.208 ± 0.170","1.090 ± 0.142"
-   "CART (leaves of QBSP 8)","0.002 ± 0.000","0.004 ± 0.000","0.002 ± 0.000","0.002 ± 0.000","0.004 ± 0.001","0.003 ± 0.000"
-   "CART (leaves of QBSP 32)","0.002 ± 0.001","0.005 ± 0.000","0.003 ± 0.000","0.003 ± 0.000","0.006 ± 0.001","0.004 ± 0.001"
-   "CART (leaves of QBSP 64)","0.002 ± 0.001","0.006 ± 0.000","0.003 ± 0.001","0.003 ± 0.000","0.006 ± 0.001","0.004 ± 0.001"
-   "CART (unrestricted)","0.003 ± 0.001","0.008 ± 0.000","0.004 ± 0.001","0.004 ± 0.001","0.008 ± 0.001","0.006 ± 0.001"
-   "RandomForest (100 trees)","0.224 ± 0.060","0.513 ± 0.032","0.304 ± 0.055","0.318 ± 0.023","0.544 ± 0.062","0.376 ± 0.030"
-   "ExtraTrees (100 trees)","0.136 ± 0.032","0.283 ± 0.015","0.187 ± 0.036","0.186 ± 0.023","0.289 ± 0.029","0.215 ± 0.031"
-   "River AMF (10 trees, one pass)","0.021 ± 0.028","0.040 ± 0.007","0.030 ± 0.009","0.030 ± 0.008","0.046 ± 0.006","0.033 ± 0.004"
-   "Weka M5P (defaults)","0.004 ± 0.001","0.010 ± 0.002","0.007 ± 0.002","0.006 ± 0.002","0.011 ± 0.001","0.007 ± 0.002"
-   "QBSPRegressor (linear leaves, M5P's leaves)","0.222 ± 0.113","1.715 ± 0.209","0.586 ± 0.138","0.861 ± 0.204","0.308 ± 0.040","2.184 ± 0.470"
+   "QBSPRegressor (8 leaves)","0.090 ± 0.013","0.253 ± 0.027","0.113 ± 0.021","0.108 ± 0.011","0.191 ± 0.029","0.113 ± 0.020"
+   "QBSPRegressor (default, 32 leaves)","0.193 ± 0.040","0.449 ± 0.040","0.213 ± 0.038","0.208 ± 0.032","0.355 ± 0.048","0.219 ± 0.039"
+   "QBSPRegressor (64 leaves)","0.292 ± 0.067","0.591 ± 0.055","0.326 ± 0.054","0.324 ± 0.054","0.534 ± 0.074","0.318 ± 0.048"
+   "QBSPRegressor (linear leaves, 32 leaves)","8.099 ± 15.183","4.458 ± 0.331","1.629 ± 0.209","1.642 ± 0.251","6.031 ± 0.866","2.155 ± 0.336"
+   "QBSPForestRegressor (default, 10 trees)","1.116 ± 0.104","2.978 ± 0.157","1.045 ± 0.086","1.056 ± 0.144","2.264 ± 0.235","1.112 ± 0.222"
+   "CART (leaves of QBSP 8)","0.002 ± 0.000","0.005 ± 0.001","0.002 ± 0.000","0.003 ± 0.001","0.004 ± 0.000","0.003 ± 0.000"
+   "CART (leaves of QBSP 32)","0.002 ± 0.000","0.006 ± 0.001","0.003 ± 0.000","0.003 ± 0.001","0.005 ± 0.001","0.004 ± 0.001"
+   "CART (leaves of QBSP 64)","0.002 ± 0.001","0.006 ± 0.001","0.003 ± 0.000","0.003 ± 0.001","0.006 ± 0.001","0.004 ± 0.001"
+   "CART (unrestricted)","0.003 ± 0.001","0.009 ± 0.001","0.004 ± 0.001","0.005 ± 0.001","0.008 ± 0.001","0.006 ± 0.001"
+   "RandomForest (100 trees)","0.225 ± 0.054","0.550 ± 0.059","0.309 ± 0.033","0.340 ± 0.069","0.497 ± 0.037","0.365 ± 0.017"
+   "ExtraTrees (100 trees)","0.140 ± 0.037","0.298 ± 0.020","0.197 ± 0.036","0.190 ± 0.033","0.298 ± 0.052","0.204 ± 0.008"
+   "River AMF (10 trees, one pass)","0.022 ± 0.029","0.047 ± 0.010","0.027 ± 0.004","0.029 ± 0.007","0.044 ± 0.005","0.032 ± 0.002"
+   "Weka M5P (defaults)","0.004 ± 0.001","0.012 ± 0.003","0.006 ± 0.001","0.006 ± 0.001","0.011 ± 0.001","0.007 ± 0.000"
+   "QBSPRegressor (linear leaves, M5P's leaves)","0.231 ± 0.135","1.877 ± 0.225","0.682 ± 0.149","0.893 ± 0.102","0.313 ± 0.058","2.005 ± 0.336"
 
 
 Fit time against a peer on the same fold (model / peer; above 1: model slower)
@@ -716,11 +716,11 @@ Fit time against a peer on the same fold (model / peer; above 1: model slower)
    :header-rows: 1
 
    "Model","Peer","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","102.9 ± 23.8","86.1 ± 8.6","70.1 ± 15.5","67.7 ± 6.3","62.1 ± 8.6","61.4 ± 7.1"
-   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","1.0 ± 0.3","0.8 ± 0.1","0.6 ± 0.1","0.6 ± 0.1","0.6 ± 0.1","0.6 ± 0.1"
-   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","57.8 ± 12.2","60.5 ± 4.1","41.3 ± 11.1","44.1 ± 5.1","42.4 ± 4.2","40.0 ± 3.8"
-   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","147.6 ± 32.2","105.0 ± 15.8","100.7 ± 22.4","96.3 ± 10.5","81.8 ± 13.3","79.4 ± 9.0"
-   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","5.6 ± 0.9","5.4 ± 0.3","3.3 ± 0.5","3.0 ± 0.4","4.1 ± 0.4","2.9 ± 0.3"
+   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","96.1 ± 31.0","80.4 ± 12.1","79.3 ± 15.5","71.6 ± 18.6","68.7 ± 13.5","61.1 ± 10.0"
+   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.9 ± 0.3","0.8 ± 0.1","0.7 ± 0.1","0.6 ± 0.1","0.7 ± 0.1","0.6 ± 0.1"
+   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","48.7 ± 9.0","56.8 ± 10.4","46.1 ± 9.0","43.4 ± 10.9","45.6 ± 8.7","39.0 ± 7.6"
+   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","128.1 ± 41.6","94.9 ± 18.3","110.3 ± 23.6","100.3 ± 28.7","96.3 ± 17.9","79.4 ± 13.0"
+   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","5.2 ± 0.9","5.4 ± 0.4","3.4 ± 0.4","3.2 ± 0.5","4.6 ± 0.3","3.0 ± 0.5"
 
 
 Oblique step at 2 leaves (issue 14)
@@ -730,12 +730,12 @@ Oblique step at 2 leaves (issue 14)
    :header-rows: 1
 
    "Model","Seeds","Held-out R^2 per seed","Root cut angle (deg)","R^2 >= 0.98 on every seed","Fit time (s)"
-   "QBSPRegressor (2 leaves, default: no move step)","development","0: 0.9578, 1: 0.9493, 2: 0.9686","1.0, 1.7, 0.5","no","0.172 ± 0.024"
-   "QBSPRegressor (2 leaves, default: no move step)","held out","1000: 0.9842, 1001: 0.9876, 1002: 0.9807","0.2, 0.1, 0.2","yes","0.170 ± 0.016"
-   "QBSPRegressor (2 leaves, n_moves=10)","development","0: 0.9825, 1: 0.9883, 2: 0.9809","0.2, 0.0, 0.3","yes","0.207 ± 0.004"
-   "QBSPRegressor (2 leaves, n_moves=10)","held out","1000: 0.9868, 1001: 0.9877, 1002: 0.9801","0.0, 0.0, 0.2","yes","0.208 ± 0.017"
+   "QBSPRegressor (2 leaves, default: no move step)","development","0: 0.9578, 1: 0.9493, 2: 0.9686","1.0, 1.7, 0.5","no","0.181 ± 0.017"
+   "QBSPRegressor (2 leaves, default: no move step)","held out","1000: 0.9842, 1001: 0.9876, 1002: 0.9807","0.2, 0.1, 0.2","yes","0.176 ± 0.009"
+   "QBSPRegressor (2 leaves, n_moves=10)","development","0: 0.9825, 1: 0.9883, 2: 0.9809","0.2, 0.0, 0.3","yes","0.217 ± 0.016"
+   "QBSPRegressor (2 leaves, n_moves=10)","held out","1000: 0.9868, 1001: 0.9877, 1002: 0.9801","0.0, 0.0, 0.2","yes","0.219 ± 0.021"
    "CART (2 leaves)","development","0: 0.3261, 1: 0.3593, 2: 0.3652","38.7, 38.7, 38.7","no","0.006 ± 0.000"
-   "CART (2 leaves)","held out","1000: 0.3493, 1001: 0.3382, 1002: 0.3326","38.7, 38.7, 38.7","no","0.006 ± 0.001"
+   "CART (2 leaves)","held out","1000: 0.3493, 1001: 0.3382, 1002: 0.3326","38.7, 38.7, 38.7","no","0.007 ± 0.000"
 
 
 ``y = 1[x0 + 0.8 x2 > 0.15] + N(0, 0.05^2)`` on ``[-1, 1]^4``, 6,000 rows to fit and 6,000 to test per seed, ``max_leaf_nodes=2``. Development seeds are those ``n_moves=10`` was chosen on; each held-out seed is a development seed + 1000. The angle is between the root cut's normal and the true normal (0.781, 0, 0.625, 0).
@@ -744,7 +744,7 @@ Oblique step at 2 leaves (issue 14)
 Formal verification
 -------------------
 
-Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at 4533cc0d1d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T19:51:03+00:00; suite run time 2611.03 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T23:03:24+00:00; suite run time 2240.07 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/verify_horizon.png
    :alt: verify_horizon.png
@@ -756,14 +756,14 @@ Verification time, 3 seeds (values per seed)
    :header-rows: 1
 
    "policy","dynamics","leaves","horizon 10","longest horizon within 60 s","sampled rollouts: linearised, first violation (step); real, violations to the proved horizon","return (real CartPole)"
-   "QBSP (default student)","linearised","44 ± 0","3/3 proved, 0.19 ± 0.05 s","38 (time limit); 40 (time limit); 36 (time limit)","116, none in 200, none in 200","499.0 ± 1.6"
-   "QBSP (default student)","real","44 ± 0","3/3 proved, 0.32 ± 0.07 s","28 (time limit); 28 (time limit); 27 (time limit)","0 of 100,000 to step 28 (max abs theta 0.0649), 0 of 100,000 to step 28 (max abs theta 0.0650), 0 of 100,000 to step 27 (max abs theta 0.0550)",""
-   "QBSP (linear leaves)","linearised","44 ± 0","3/3 proved, 2.01 ± 0.50 s","20 (time limit); 24 (time limit); 24 (time limit)","108, none in 200, none in 200","500.0 ± 0.0"
-   "QBSP (linear leaves)","real","44 ± 0","3/3 proved, 2.98 ± 0.96 s","17 (time limit); 20 (time limit); 20 (time limit)","0 of 100,000 to step 17 (max abs theta 0.0510), 0 of 100,000 to step 20 (max abs theta 0.0510), 0 of 100,000 to step 20 (max abs theta 0.0509)",""
-   "VIPER (max_leaf_nodes=8)","linearised","8 ± 0","3/3 proved, 0.20 ± 0.03 s","44 (time limit); 47 (time limit); 43 (time limit)","none in 200, none in 200, none in 200","499.4 ± 1.1"
-   "VIPER (max_leaf_nodes=8)","real","8 ± 0","3/3 proved, 0.49 ± 0.19 s","30 (time limit); 35 (time limit); 30 (time limit)","0 of 100,000 to step 30 (max abs theta 0.0531), 0 of 100,000 to step 35 (max abs theta 0.0510), 0 of 100,000 to step 30 (max abs theta 0.0509)",""
-   "VIPER (max_leaf_nodes=44)","linearised","27 ± 15","3/3 proved, 1.40 ± 0.66 s","22 (time limit); 31 (time limit); 22 (time limit)","197, 124, none in 200","491.0 ± 6.8"
-   "VIPER (max_leaf_nodes=44)","real","27 ± 15","3/3 proved, 2.31 ± 0.52 s","19 (time limit); 22 (time limit); 18 (time limit)","0 of 100,000 to step 19 (max abs theta 0.0605), 0 of 100,000 to step 22 (max abs theta 0.0616), 0 of 100,000 to step 18 (max abs theta 0.0582)",""
+   "QBSP (default student)","linearised","44 ± 0","3/3 proved, 0.14 ± 0.03 s","36 (time limit); 38 (time limit); 36 (time limit)","116, none in 200, none in 200","499.0 ± 1.6"
+   "QBSP (default student)","real","44 ± 0","3/3 proved, 0.46 ± 0.10 s","27 (time limit); 28 (time limit); 27 (time limit)","0 of 100,000 to step 27 (max abs theta 0.0649), 0 of 100,000 to step 28 (max abs theta 0.0650), 0 of 100,000 to step 27 (max abs theta 0.0550)",""
+   "QBSP (linear leaves)","linearised","44 ± 0","3/3 proved, 1.47 ± 1.13 s","20 (time limit); 32 (time limit); 25 (time limit)","108, 80, none in 200","490.4 ± 16.6"
+   "QBSP (linear leaves)","real","44 ± 0","3/3 proved, 2.87 ± 2.43 s","17 (time limit); 27 (time limit); 21 (time limit)","0 of 100,000 to step 17 (max abs theta 0.0510), 0 of 100,000 to step 27 (max abs theta 0.0510), 0 of 100,000 to step 21 (max abs theta 0.0509)",""
+   "VIPER (max_leaf_nodes=8)","linearised","8 ± 0","3/3 proved, 0.24 ± 0.06 s","42 (time limit); 45 (time limit); 44 (time limit)","none in 200, none in 200, none in 200","499.4 ± 1.1"
+   "VIPER (max_leaf_nodes=8)","real","8 ± 0","3/3 proved, 0.51 ± 0.18 s","29 (time limit); 35 (time limit); 31 (time limit)","0 of 100,000 to step 29 (max abs theta 0.0531), 0 of 100,000 to step 35 (max abs theta 0.0510), 0 of 100,000 to step 31 (max abs theta 0.0509)",""
+   "VIPER (max_leaf_nodes=44)","linearised","27 ± 15","3/3 proved, 1.21 ± 0.27 s","22 (time limit); 30 (time limit); 23 (time limit)","197, 124, none in 200","491.0 ± 6.8"
+   "VIPER (max_leaf_nodes=44)","real","27 ± 15","3/3 proved, 2.95 ± 0.56 s","18 (time limit); 21 (time limit); 18 (time limit)","0 of 100,000 to step 18 (max abs theta 0.0605), 0 of 100,000 to step 21 (max abs theta 0.0612), 0 of 100,000 to step 18 (max abs theta 0.0582)",""
    "QBSP tree (thesis, quoted)","linearised","45","8 steps proved in about 492 s","","",""
    "VIPER (paper, quoted)","linearised","3 nodes","10 steps proved in 1.5 s","","",""
 
@@ -775,18 +775,18 @@ Inductive invariant of grid cells on the real step
    :header-rows: 1
 
    "policy","seed","result","cells","seconds","where the search stopped","real rollouts to that horizon"
-   "QBSP (default student)","0","proved to horizon 12","12764","13.7","round 4, step 4: a box left the safe band","0 of 20,000 to step 12 (max abs theta 0.0604)"
-   "QBSP (linear leaves)","0","proved to horizon 8","4942","18.5","timeout","0 of 20,000 to step 8 (max abs theta 0.0509)"
-   "VIPER (max_leaf_nodes=8)","0","proved to horizon 12","12431","12.1","timeout","0 of 20,000 to step 12 (max abs theta 0.0531)"
-   "VIPER (max_leaf_nodes=44)","0","proved to horizon 8","5634","13.7","timeout","0 of 20,000 to step 8 (max abs theta 0.0599)"
-   "QBSP (default student)","1","proved to horizon 16","25648","12.7","round 5, step 1: a box left the safe band","0 of 20,000 to step 16 (max abs theta 0.0606)"
-   "QBSP (linear leaves)","1","proved to horizon 4","2209","12.1","timeout","0 of 20,000 to step 4 (max abs theta 0.0510)"
-   "VIPER (max_leaf_nodes=8)","1","proved to horizon 12","8423","14.8","timeout","0 of 20,000 to step 12 (max abs theta 0.0510)"
-   "VIPER (max_leaf_nodes=44)","1","proved to horizon 12","12025","11.6","timeout","0 of 20,000 to step 12 (max abs theta 0.0560)"
-   "QBSP (default student)","2","proved to horizon 8","4993","10.2","timeout","0 of 20,000 to step 8 (max abs theta 0.0550)"
-   "QBSP (linear leaves)","2","proved to horizon 8","5685","18.1","timeout","0 of 20,000 to step 8 (max abs theta 0.0509)"
-   "VIPER (max_leaf_nodes=8)","2","proved to horizon 40","10120","9.3","round 11, step 2: a box left the domain","0 of 20,000 to step 40 (max abs theta 0.0509)"
-   "VIPER (max_leaf_nodes=44)","2","proved to horizon 16","23725","10.6","timeout","0 of 20,000 to step 16 (max abs theta 0.0577)"
+   "QBSP (default student)","0","proved to horizon 12","12764","10.3","timeout","0 of 20,000 to step 12 (max abs theta 0.0604)"
+   "QBSP (linear leaves)","0","proved to horizon 4","1819","10.9","timeout","0 of 20,000 to step 4 (max abs theta 0.0509)"
+   "VIPER (max_leaf_nodes=8)","0","proved to horizon 12","12431","12.4","timeout","0 of 20,000 to step 12 (max abs theta 0.0531)"
+   "VIPER (max_leaf_nodes=44)","0","proved to horizon 4","2049","11.3","timeout","0 of 20,000 to step 4 (max abs theta 0.0595)"
+   "QBSP (default student)","1","proved to horizon 12","12044","10.1","timeout","0 of 20,000 to step 12 (max abs theta 0.0606)"
+   "QBSP (linear leaves)","1","proved to horizon 8","5038","16.5","timeout","0 of 20,000 to step 8 (max abs theta 0.0510)"
+   "VIPER (max_leaf_nodes=8)","1","proved to horizon 8","4291","10.1","timeout","0 of 20,000 to step 8 (max abs theta 0.0510)"
+   "VIPER (max_leaf_nodes=44)","1","proved to horizon 12","12025","10.2","timeout","0 of 20,000 to step 12 (max abs theta 0.0560)"
+   "QBSP (default student)","2","proved to horizon 8","4993","12.1","timeout","0 of 20,000 to step 8 (max abs theta 0.0550)"
+   "QBSP (linear leaves)","2","proved to horizon 4","1951","11.0","timeout","0 of 20,000 to step 4 (max abs theta 0.0509)"
+   "VIPER (max_leaf_nodes=8)","2","proved to horizon 40","10120","9.1","round 11, step 2: a box left the domain","0 of 20,000 to step 40 (max abs theta 0.0509)"
+   "VIPER (max_leaf_nodes=44)","2","proved to horizon 16","23725","11.2","timeout","0 of 20,000 to step 16 (max abs theta 0.0577)"
 
 
 Mountain Car: reaching the goal from the whole initial range
@@ -796,9 +796,9 @@ Mountain Car: reaching the goal from the whole initial range
    :header-rows: 1
 
    "policy","leaves","goal within 200 steps from every start in [-0.6, -0.4] (per seed)","return","shipped oracle's return, same episodes"
-   "QBSP (default student)","64 ± 0","counterexample: start -0.4828 needs 201 steps (0.3 s); proved in 5.8 s, all arrived by step 112; proved in 5.5 s, all arrived by step 179","-107.24 ± 7.05","-100.49 ± 0.12"
-   "QBSP (verification-guided distill)","64 ± 0","proved in 5.9 s, all arrived by step 175; proved in 7.0 s, all arrived by step 112; proved in 6.2 s, all arrived by step 179","-113.21 ± 16.47","-100.49 ± 0.12"
-   "VIPER (max_leaf_nodes=64)","38 ± 11","proved in 2.9 s, all arrived by step 107; proved in 3.7 s, all arrived by step 107; proved in 3.8 s, all arrived by step 108","-100.58 ± 0.75","-100.49 ± 0.12"
+   "QBSP (default student)","64 ± 0","counterexample: start -0.4828 needs 201 steps (0.3 s); proved in 4.2 s, all arrived by step 112; proved in 5.4 s, all arrived by step 179","-107.24 ± 7.05","-100.49 ± 0.12"
+   "QBSP (verification-guided distill)","64 ± 0","proved in 6.1 s, all arrived by step 175; proved in 4.2 s, all arrived by step 112; proved in 5.4 s, all arrived by step 179","-113.21 ± 16.47","-100.49 ± 0.12"
+   "VIPER (max_leaf_nodes=64)","38 ± 11","proved in 2.7 s, all arrived by step 107; proved in 2.9 s, all arrived by step 107; proved in 3.6 s, all arrived by step 108","-100.58 ± 0.75","-100.49 ± 0.12"
 
 
 
@@ -808,7 +808,7 @@ Real dynamics (gymnasium's MountainCarEnv step, cos(3x) and the clipping), veloc
 Formal verification of one CartPole student
 -------------------------------------------
 
-Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at 4533cc0d1d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-24T19:55:53+00:00; suite run time 278.0 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-24T23:07:17+00:00; suite run time 226.81 s. Measured on the current package source (checked when published): yes.
 
 Proofs on the linearised CartPole
 ~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
@@ -819,20 +819,20 @@ The default student of ``distill("CartPole-v1", iterations=6, seed=0)`` on the l
    :header-rows: 1
 
    "check","result","figures"
-   "distilled student","44 leaves (22 in the advantage tree that acts)","67 s; return 500.0, agreement 0.943"
+   "distilled student","44 leaves (22 in the advantage tree that acts)","29 s; return 500.0, agreement 0.943"
    "bounded safety, horizon 10 (pieces, the default)","proved","0.12 s"
-   "cumulative time per horizon (s)","1: 0.004, 2: 0.005, 3: 0.011, 4: 0.013, 5: 0.024, 6: 0.029, 7: 0.051, 8: 0.060, 9: 0.102, 10: 0.118","level by level"
+   "cumulative time per horizon (s)","1: 0.003, 2: 0.005, 3: 0.010, 4: 0.012, 5: 0.023, 6: 0.027, 7: 0.049, 8: 0.058, 9: 0.100, 10: 0.117","level by level"
    "pieces alive per step","5, 5, 10, 10, 24, 24, 48, 48, 91, 91","convex sets of initial states with one action sequence"
-   "bounded safety, horizon 10 (method=""smt"", the former default)","proved","69.23 s, same machine"
-   "bounded safety, horizon 10","proved","0.14 s (cumulative); 91 pieces"
-   "bounded safety, horizon 20","proved","2.49 s (cumulative); 956 pieces"
-   "bounded safety, horizon 30","proved","17.47 s (cumulative); 4739 pieces"
-   "longest horizon proved within 60 s","unknown (timeout) after proving 38 steps","38 steps, 60.03 s; longest multiple of 10: 30"
-   "growth of the pieces","x1.124 per step over the last 10","exponential: the cost of every exact enumeration of the action sequences"
+   "bounded safety, horizon 10 (method=""smt"", the former default)","proved","63.00 s, same machine"
+   "bounded safety, horizon 10","proved","0.13 s (cumulative); 91 pieces"
+   "bounded safety, horizon 20","proved","2.35 s (cumulative); 956 pieces"
+   "bounded safety, horizon 30","proved","15.77 s (cumulative); 4739 pieces"
+   "longest horizon proved within 60 s","unknown (timeout) after proving 39 steps","39 steps, 60.02 s; longest multiple of 10: 30"
+   "growth of the pieces","x1.151 per step over the last 10","exponential: the cost of every exact enumeration of the action sequences"
    "sampled rollouts (100,000 initial states, 200 steps)","first violation at step 116","max abs(theta) 0.1003; x0 = [-0.0019 -0.0396 -0.0467  0.0461]"
    "exact rational replay of that initial state","breaks the bound at step 116","so bounded safety is false from this horizon on, and no inductive invariant containing the initial box lies inside abs(theta) <= 0.1"
    "inductive invariant: the initial box","counterexample (leaves)","0.04 s"
-   "invariant search, octagon template (32 faces)","not found (iteration 40: candidate counterexample (leaves); the one-step image leaves the safe set)","40 iterations, 80 s"
+   "invariant search, octagon template (32 faces)","not found (iteration 40: candidate counterexample (leaves); the one-step image leaves the safe set)","40 iterations, 73 s"
    "last state that leaves","[-2.2036 -2.2913  0.1     0.1807]","to [-2.2494 -2.4878  0.1036  0.505 ]"
 
 
@@ -844,7 +844,7 @@ No unbounded proof can exist when the exact rational replay confirms a sampled v
 Influence
 ---------
 
-Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at 4533cc0d1d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T19:07:32+00:00; suite run time 254.99 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T21:53:28+00:00; suite run time 254.45 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/influence_bars.png
    :alt: influence_bars.png
@@ -856,10 +856,10 @@ CartPole-v1: rank (relative importance, mean ± std over 3 seeds), student with 
    :header-rows: 1
 
    "feature","GI (tree impurity)","MDA (Q-fidelity)","MDA (action agreement)","IG (oracle, greedy Q)","IG (oracle, action gap)","thesis GI (quoted)","thesis MDA (quoted)","thesis IG (quoted)"
-   "cart_position","2 (0.042 ± 0.039)","3 (0.271 ± 0.011)","4 (0.008 ± 0.009)","3 (0.257 ± 0.001)","4 (0.072 ± 0.006)","2 (0.231)","1 (0.339)","1 (0.490)"
-   "cart_velocity","3 (0.014 ± 0.002)","2 (0.339 ± 0.002)","3 (0.156 ± 0.068)","2 (0.352 ± 0.003)","2 (0.196 ± 0.000)","3 (0.209)","3 (0.244)","3 (0.170)"
-   "pole_angle","4 (0.009 ± 0.005)","4 (0.024 ± 0.003)","2 (0.264 ± 0.002)","4 (0.014 ± 0.001)","3 (0.103 ± 0.006)","4 (0.106)","4 (0.123)","4 (0.060)"
-   "pole_angular_velocity","1 (0.935 ± 0.043)","1 (0.366 ± 0.011)","1 (0.572 ± 0.064)","1 (0.377 ± 0.005)","1 (0.629 ± 0.012)","1 (0.455)","2 (0.295)","2 (0.280)"
+   "cart_position","2 (0.042 ± 0.039)","3 (0.272 ± 0.018)","4 (0.008 ± 0.009)","3 (0.257 ± 0.001)","4 (0.072 ± 0.006)","2 (0.231)","1 (0.339)","1 (0.490)"
+   "cart_velocity","3 (0.014 ± 0.002)","2 (0.337 ± 0.017)","3 (0.156 ± 0.068)","2 (0.352 ± 0.003)","2 (0.196 ± 0.000)","3 (0.209)","3 (0.244)","3 (0.170)"
+   "pole_angle","4 (0.009 ± 0.005)","4 (0.022 ± 0.001)","2 (0.264 ± 0.002)","4 (0.014 ± 0.001)","3 (0.103 ± 0.006)","4 (0.106)","4 (0.123)","4 (0.060)"
+   "pole_angular_velocity","1 (0.935 ± 0.043)","1 (0.369 ± 0.002)","1 (0.572 ± 0.064)","1 (0.377 ± 0.005)","1 (0.629 ± 0.012)","1 (0.455)","2 (0.295)","2 (0.280)"
 
 
 MountainCar-v0: rank (relative importance, mean ± std over 3 seeds), student with 64 ± 0 leaves
@@ -869,8 +869,8 @@ MountainCar-v0: rank (relative importance, mean ± std over 3 seeds), student wi
    :header-rows: 1
 
    "feature","GI (tree impurity)","MDA (Q-fidelity)","MDA (action agreement)","IG (oracle, greedy Q)","IG (oracle, action gap)","thesis GI (quoted)","thesis MDA (quoted)","thesis IG (quoted)"
-   "position","2 (0.392 ± 0.019)","1 (0.511 ± 0.002)","2 (0.311 ± 0.038)","1 (0.515 ± 0.000)","2 (0.373 ± 0.001)","1 (0.784)","1 (0.521)","1 (0.530)"
-   "velocity","1 (0.608 ± 0.019)","2 (0.489 ± 0.002)","1 (0.689 ± 0.038)","2 (0.485 ± 0.000)","1 (0.627 ± 0.001)","2 (0.216)","2 (0.479)","2 (0.470)"
+   "position","2 (0.392 ± 0.019)","1 (0.509 ± 0.009)","2 (0.311 ± 0.038)","1 (0.515 ± 0.000)","2 (0.373 ± 0.001)","1 (0.784)","1 (0.521)","1 (0.530)"
+   "velocity","1 (0.608 ± 0.019)","2 (0.491 ± 0.009)","1 (0.689 ± 0.038)","2 (0.485 ± 0.000)","1 (0.627 ± 0.001)","2 (0.216)","2 (0.479)","2 (0.470)"
 
 
 Acrobot-v1: rank (relative importance, mean ± std over 3 seeds), student with 64 ± 0 leaves
@@ -880,12 +880,12 @@ Acrobot-v1: rank (relative importance, mean ± std over 3 seeds), student with 6
    :header-rows: 1
 
    "feature","GI (tree impurity)","MDA (Q-fidelity)","MDA (action agreement)","IG (oracle, greedy Q)","IG (oracle, action gap)"
-   "cos_theta1","6 (0.020 ± 0.006)","3 (0.209 ± 0.004)","6 (0.013 ± 0.011)","1 (0.317 ± 0.000)","6 (0.083 ± 0.000)"
-   "sin_theta1","3 (0.110 ± 0.012)","5 (0.075 ± 0.007)","3 (0.089 ± 0.021)","5 (0.094 ± 0.000)","3 (0.129 ± 0.000)"
-   "cos_theta2","4 (0.087 ± 0.008)","4 (0.087 ± 0.012)","4 (0.029 ± 0.024)","3 (0.147 ± 0.000)","5 (0.103 ± 0.000)"
-   "sin_theta2","5 (0.031 ± 0.014)","6 (0.050 ± 0.005)","5 (0.023 ± 0.015)","6 (0.074 ± 0.000)","4 (0.115 ± 0.000)"
-   "theta1_dot","2 (0.239 ± 0.008)","1 (0.315 ± 0.015)","2 (0.220 ± 0.087)","2 (0.222 ± 0.000)","2 (0.167 ± 0.001)"
-   "theta2_dot","1 (0.513 ± 0.014)","2 (0.264 ± 0.013)","1 (0.625 ± 0.065)","4 (0.146 ± 0.000)","1 (0.403 ± 0.000)"
+   "cos_theta1","6 (0.020 ± 0.006)","3 (0.191 ± 0.025)","6 (0.013 ± 0.011)","1 (0.317 ± 0.000)","6 (0.083 ± 0.000)"
+   "sin_theta1","3 (0.110 ± 0.012)","5 (0.086 ± 0.014)","3 (0.089 ± 0.021)","5 (0.094 ± 0.000)","3 (0.129 ± 0.000)"
+   "cos_theta2","4 (0.087 ± 0.008)","4 (0.090 ± 0.013)","4 (0.029 ± 0.024)","3 (0.147 ± 0.000)","5 (0.103 ± 0.000)"
+   "sin_theta2","5 (0.031 ± 0.014)","6 (0.058 ± 0.010)","5 (0.023 ± 0.015)","6 (0.074 ± 0.000)","4 (0.115 ± 0.000)"
+   "theta1_dot","2 (0.239 ± 0.008)","1 (0.316 ± 0.010)","2 (0.220 ± 0.087)","2 (0.222 ± 0.000)","2 (0.167 ± 0.001)"
+   "theta2_dot","1 (0.513 ± 0.014)","2 (0.259 ± 0.028)","1 (0.625 ± 0.065)","4 (0.146 ± 0.000)","1 (0.403 ± 0.000)"
 
 
 Rank agreement, tree against network
@@ -903,13 +903,13 @@ Rank agreement, tree against network
    "CartPole-v1","MDA (action agreement)","IG (oracle, action gap)","0.80 ± 0.00","3/3","0/3"
    "MountainCar-v0","GI (tree impurity)","IG (oracle, greedy Q)","-1.00 ± 0.00","0/3","0/3"
    "MountainCar-v0","GI (tree impurity)","IG (oracle, action gap)","1.00 ± 0.00","3/3","3/3"
-   "MountainCar-v0","MDA (Q-fidelity)","IG (oracle, greedy Q)","1.00 ± 0.00","3/3","3/3"
-   "MountainCar-v0","MDA (Q-fidelity)","IG (oracle, action gap)","-1.00 ± 0.00","0/3","0/3"
+   "MountainCar-v0","MDA (Q-fidelity)","IG (oracle, greedy Q)","0.33 ± 1.15","2/3","2/3"
+   "MountainCar-v0","MDA (Q-fidelity)","IG (oracle, action gap)","-0.33 ± 1.15","1/3","1/3"
    "MountainCar-v0","MDA (action agreement)","IG (oracle, greedy Q)","-1.00 ± 0.00","0/3","0/3"
    "MountainCar-v0","MDA (action agreement)","IG (oracle, action gap)","1.00 ± 0.00","3/3","3/3"
    "Acrobot-v1","GI (tree impurity)","IG (oracle, greedy Q)","-0.05 ± 0.16","0/3","0/3"
    "Acrobot-v1","GI (tree impurity)","IG (oracle, action gap)","0.90 ± 0.07","3/3","0/3"
-   "Acrobot-v1","MDA (Q-fidelity)","IG (oracle, greedy Q)","0.71 ± 0.00","0/3","0/3"
-   "Acrobot-v1","MDA (Q-fidelity)","IG (oracle, action gap)","0.43 ± 0.00","0/3","0/3"
+   "Acrobot-v1","MDA (Q-fidelity)","IG (oracle, greedy Q)","0.68 ± 0.07","0/3","0/3"
+   "Acrobot-v1","MDA (Q-fidelity)","IG (oracle, action gap)","0.47 ± 0.07","0/3","0/3"
    "Acrobot-v1","MDA (action agreement)","IG (oracle, greedy Q)","-0.12 ± 0.24","0/3","0/3"
    "Acrobot-v1","MDA (action agreement)","IG (oracle, action gap)","0.92 ± 0.09","3/3","1/3"
