@@ -227,7 +227,7 @@ Notes
 Gameplay on held-out oracles (the zoo)
 --------------------------------------
 
-Tables from ``benchmarks/results/heldout.md``, stamp from ``benchmarks/results/heldout.json``: sklearn-qbsp 0.1.0 at 9627d7399b; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-20T08:55:02+00:00; suite run time 5474.14 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/heldout.md``, stamp from ``benchmarks/results/heldout.json``: sklearn-qbsp 0.1.0 at d2f2be37d2; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T02:42:37+00:00; suite run time 9109.55 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/heldout_aper.png
    :alt: heldout_aper.png
@@ -261,6 +261,10 @@ Held-out oracles
    "LunarLander-v3","64x2 s102","240.99","193.38 ± 18.88","-76.28 ± 63.79","90 ± 0","-106.99 ± 64.06","90 ± 0","755.0%, 236.2%, 239.2%"
    "LunarLander-v3","64x2 s103","239.66","256.53 ± 5.34","44.39 ± 100.66","90 ± 0","84.79 ± 33.93","90 ± 0","0.0%, 131.6%, 2783.7%"
    "LunarLander-v3","64x2 s104","230.65","217.29 ± 8.05","-16.69 ± 102.56","90 ± 0","126.13 ± 14.98","90 ± 0","0.0%, 0.0%, 204.7%"
+   "LunarLander-v3","256x2 s101","240.34","245.20 ± 0.62","93.42 ± 66.91","90 ± 0","77.62 ± 20.39","90 ± 0","28.1%, 155.1%, 113.0%"
+   "LunarLander-v3","256x2 s102","230.07","200.64 ± 15.79","29.56 ± 113.47","90 ± 0","28.73 ± 28.20","90 ± 0","4045.1%, 325.3%, 151.0%"
+   "LunarLander-v3","256x2 s103","266.32","265.40 ± 3.78","151.30 ± 27.08","90 ± 0","138.08 ± 45.25","90 ± 0","82.5%, 124.4%, 0.0%"
+   "LunarLander-v3","256x2 s104","267.36","260.30 ± 4.92","111.85 ± 24.11","90 ± 0","61.61 ± 15.56","90 ± 0","161.4%, 182.6%, 0.0%"
 
 
 Targets on held-out oracles
@@ -273,7 +277,7 @@ Targets on held-out oracles
    "CartPole-v1",">= 495 at <= 45 leaves","14 of 15","498.89 vs 497.45 (met)","13 of 15"
    "MountainCar-v0",">= oracle - 5","10 of 15","-103.90 vs -100.46 (not met)","8 of 15"
    "Acrobot-v1","within 5% of the oracle","8 of 24","-86.62 vs -82.93 (not met)","6 of 24"
-   "LunarLander-v3",">= 200","0 of 12","5.08 vs 24.67 (not met)","5 of 12"
+   "LunarLander-v3",">= 200","0 of 24","50.81 vs 50.59 (met)","7 of 24"
 
 
 Members left out
@@ -311,10 +315,6 @@ Members left out
    "LunarLander-v3","64x2 s105","","development member"
    "LunarLander-v3","64x2 s106","","development member"
    "LunarLander-v3","256x2 s100","","development member"
-   "LunarLander-v3","256x2 s101","","not trained yet (python -m benchmarks.zoo --envs LunarLander-v3)"
-   "LunarLander-v3","256x2 s102","","not trained yet (python -m benchmarks.zoo --envs LunarLander-v3)"
-   "LunarLander-v3","256x2 s103","","not trained yet (python -m benchmarks.zoo --envs LunarLander-v3)"
-   "LunarLander-v3","256x2 s104","","not trained yet (python -m benchmarks.zoo --envs LunarLander-v3)"
    "LunarLander-v3","256x2 s105","","development member"
    "LunarLander-v3","256x2 s106","","development member"
 
