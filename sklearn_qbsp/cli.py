@@ -150,8 +150,10 @@ def _report_guided(result) -> int:
     saved student."""
     if result.status == "proved":
         # The loop stops at the first proof: its round is the number of refits it took.
+        which = ("" if result.chosen_iteration is None
+                 else f" (iterate {result.chosen_iteration} of the loop)")
         print(f"verification-guided: proved on {result.dynamics} to horizon {result.horizon} "
-              f"after {result.chosen_round} refits on counterexamples")
+              f"after {result.chosen_round} refits on counterexamples{which}")
         return EXIT_OK
     print(f"verification-guided: budget ran out ({result.reason}); saved round "
           f"{result.chosen_round}'s iterate, the one with the best return")
@@ -457,10 +459,12 @@ def parser() -> argparse.ArgumentParser:
                 description="Distil a DQN oracle into Q-BSP trees by playing ENV; save the "
                 "student to OUT/ENV.npz and its rules to OUT/ENV.rules.txt. With --verify, "
                 "then prove the student's property (the preset of 'qbsp verify', on the "
-                "real dynamics); on a counterexample, replay it in gymnasium, label its "
-                "states and the oracle's rollouts from its initial state with the oracle's "
-                "Q-values, refit the student on them and verify again, until a proof at "
-                "--verify-horizon or --verify-rounds refits.")
+                "real dynamics); if it is not proved, check the loop's other iterates, "
+                "best return first, and keep the first proved one; if none is, on a "
+                "counterexample replay it in gymnasium, label its states and the oracle's "
+                "rollouts from its initial state with the oracle's Q-values, refit the "
+                "student on them and verify again, until a proof at --verify-horizon or "
+                "--verify-rounds refits.")
     d.add_argument("env", nargs="?", default="CartPole-v1", metavar="ENV",
                    help="gymnasium environment id")
     d.add_argument("--oracle", default=None,

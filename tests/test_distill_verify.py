@@ -16,6 +16,7 @@ from sklearn_qbsp.rl.guided import (
     STATUSES,
     GuidedResult,
     History,
+    Iterate,
     VerifyGoal,
     as_verify_goal,
     guide,
@@ -54,28 +55,35 @@ def test_counterexample_states_are_added_oracle_labelled_and_weighted(fits):
     oracle = load_oracle(ENV)
     goal = {"horizon": 5, "max_rounds": 2, "timeout": 30, "perturbations": 2,
             "options": {"init": 0.15}}
-    model, history = distill(ENV, iterations=1, batch_size=300, test_size=200,
+    model, history = distill(ENV, iterations=2, batch_size=300, test_size=200,
                              eval_episodes=2, n_envs=2, progress=False, seed=0, verify=goal)
     result = history.verification
     assert isinstance(history, History) and isinstance(result, GuidedResult)
     assert result.status == "budget" and result.reason == "2 rounds"
     assert [r["status"] for r in result.rounds] == ["counterexample"] * 3
-    assert [h["acting"] for h in history] == ["oracle", "guided", "guided"]
-    # One DAgger batch, then one fit per refit, each of exactly the states that round added.
-    assert len(fits) == 3 and len(fits[0][0]) == 300
-    for (S, Q, w), r, record in zip(fits[1:], result.rounds[:-1], history[1:], strict=True):
+    assert [h["acting"] for h in history] == ["oracle", "dagger", "guided", "guided"]
+    # The screen checked the loop's other iterate, which has a counterexample too.
+    start = result.chosen_iteration
+    assert start == max(range(2), key=lambda i: (history[i]["mean_return"],
+                                                 history[i]["agreement"], -i))
+    assert [(x["iteration"], x["status"]) for x in result.screened] == [(1 - start,
+                                                                         "counterexample")]
+    # Two DAgger batches, then one fit per refit, each of exactly the states that round added.
+    seen = (start + 1) * 300
+    assert len(fits) == 4 and [len(f[0]) for f in fits[:2]] == [300, 300]
+    for (S, Q, w), r, record in zip(fits[2:], result.rounds[:-1], history[2:], strict=True):
         assert len(S) == r["n_added"] > 0
         np.testing.assert_allclose(Q, oracle(S))
         # The replay starts at the counterexample (as the float32 observation the policy sees).
         np.testing.assert_allclose(S[0], np.float32(r["initial_state"]), rtol=0, atol=1e-7)
         # Together as heavy as one batch of 300 states (weight=1).
         assert w.sum() == pytest.approx(300.0)
-        assert record["n_samples"] == 300 + sum(x["n_added"] for x in result.rounds[:r["round"]
-                                                                                    + 1])
+        assert record["n_samples"] == seen + sum(x["n_added"]
+                                                 for x in result.rounds[:r["round"] + 1])
     # Returned: the best return among the three iterates, each verified once; its memory
-    # (the default student's aggregates) holds the batch and the rounds before it.
+    # (the default student's aggregates) holds its batches and the rounds before it.
     chosen = result.chosen_round
-    assert _held(model) == 300 + sum(r["n_added"] for r in result.rounds[:chosen])
+    assert _held(model) == seen + sum(r["n_added"] for r in result.rounds[:chosen])
     returns = [r["mean_return"] for r in result.rounds]
     assert returns[chosen] == max(returns)
     independent = PRESETS[ENV].run(model, 5, "cartpole", 30, init=0.15)
@@ -112,12 +120,67 @@ def test_guided_status_agrees_with_an_independent_check():
         assert after.status == result.rounds[result.chosen_round]["status"] != "proved"
 
 
+def _pushes_right(seed: int):
+    """A student that always pushes right: the pole tips past 0.1 rad within 10 steps."""
+    X = np.random.default_rng(seed).uniform(-0.1, 0.1, size=(300, 4))
+    student = default_student(2, seed=seed, n_samples=5000)
+    return student.partial_fit(X, np.column_stack((np.zeros(300), 1.0 + 0.1 * X[:, 0])))
+
+
+def _oracle_fitted(seed: int):
+    """A student fitted on the oracle's Q-values around the upright state."""
+    X = np.random.default_rng(seed).uniform(-0.2, 0.2, size=(2000, 4))
+    student = default_student(2, seed=seed, n_samples=5000)
+    return student.partial_fit(X, np.asarray(load_oracle(ENV)(X)))
+
+
+def _no_return(model, rnd, n_added):
+    return {"mean_return": 0.0}
+
+
+def test_the_screen_returns_the_first_proved_iterate_without_refits(fits):
+    horizon = 10
+    best, worse = _pushes_right(0), _pushes_right(1)
+    good, also_good = _oracle_fitted(2), _oracle_fitted(3)
+    for model, status in ((best, "counterexample"), (worse, "counterexample"),
+                          (good, "proved"), (also_good, "proved")):
+        assert PRESETS[ENV].run(model, horizon, "cartpole", 30).status == status
+    held = _held(best)
+    fits.clear()
+    goal = as_verify_goal({"horizon": horizon, "timeout": 30}, ENV)
+    alternatives = [Iterate(worse, 30.0, 5), Iterate(good, 20.0, 2),
+                    Iterate(also_good, 10.0, 0)]
+    model, result, records = guide(best, load_oracle(ENV), goal, batch_size=300,
+                                   weight_by_gap=True, measure=_no_return, iteration=7,
+                                   alternatives=alternatives, progress=False)
+    assert model is good and result.status == "proved"
+    assert (result.chosen_round, result.chosen_iteration) == (0, 2)
+    # Checked in the given order, up to the first proof; nothing refitted.
+    assert [(x["iteration"], x["status"], x["mean_return"]) for x in result.screened] == [
+        (5, "counterexample", 30.0), (2, "proved", 20.0)]
+    assert [r["status"] for r in result.rounds] == ["counterexample"]
+    assert fits == [] and records == [] and _held(best) == held
+
+
+def test_without_the_screen_the_best_iterate_is_refitted(fits):
+    best, good = _pushes_right(0), _oracle_fitted(2)
+    fits.clear()
+    goal = as_verify_goal({"horizon": 10, "timeout": 30, "max_rounds": 1, "screen": False},
+                          ENV)
+    model, result, records = guide(best, load_oracle(ENV), goal, batch_size=300,
+                                   weight_by_gap=True, measure=_no_return, iteration=7,
+                                   alternatives=[Iterate(good, 20.0, 2)], progress=False)
+    assert model is not good and result.screened == [] and result.chosen_iteration == 7
+    assert len(fits) == len(records) == 1 and len(result.rounds) == 2
+
+
 @pytest.mark.parametrize(("verify", "error", "message"), [
     ("acrobot", ValueError, "no preset 'acrobot'"),
     ("mountaincar", ValueError, "another environment"),
     ({"horizon": 0}, ValueError, "VerifyGoal.horizon must be >= 1"),
     ({"timeout": float("nan")}, ValueError, "VerifyGoal.timeout must be a finite number"),
     ({"max_rounds": 1.5}, TypeError, "VerifyGoal.max_rounds must be an int"),
+    ({"screen": 1}, TypeError, "VerifyGoal.screen must be a bool"),
     ({"dynamics": "mountaincar"}, ValueError, "dynamics of CartPole-v1 must be one of"),
     ({"horizn": 5}, TypeError, "unknown keys ['horizn']"),
     (3, TypeError, "verify must be a preset name, a dict, a VerifyGoal or True, got int"),
@@ -153,7 +216,7 @@ def _fake_distill(status, seen):
                      "counterexample", "proved_horizon": 3, "time": 0.1, "mean_return": 9.0,
                      "n_added": 0, "initial_state": [0.0] * 4}],
             counterexample=None if status == "proved" else np.zeros(4),
-            reason="" if status == "proved" else "2 rounds")
+            reason="" if status == "proved" else "2 rounds", chosen_iteration=3)
         return model, history
 
     return fake
@@ -170,8 +233,8 @@ def test_cli_verify_flags_reach_distill(status, exit_status, monkeypatch, tmp_pa
     assert (goal.preset, goal.horizon, goal.max_rounds, goal.dynamics) == (ENV, 7, 2,
                                                                             "cartpole")
     out = capsys.readouterr().out
-    assert ("proved on cartpole to horizon 7 after 0 refits" if status == "proved"
-            else "last counterexample") in out
+    assert ("proved on cartpole to horizon 7 after 0 refits on counterexamples (iterate 3 "
+            "of the loop)" if status == "proved" else "last counterexample") in out
     # Without --verify, no goal reaches distill.
     seen.clear()
     assert main(argv[:2] + argv[7:]) == 0 and seen["verify"] is None

@@ -193,22 +193,29 @@ def _mc_policies(seed: int, quick: bool, limit: float):
     iterations, batch, episodes = (2, 1000, 5) if quick else (8, 5000, 20)
     student, _ = distill(MC_ENV, iterations=iterations, batch_size=batch, progress=False,
                          eval_episodes=episodes, seed=seed)
-    yield "QBSP (default student)", student
+    yield "QBSP (default student)", student, None
     guided, history = distill(MC_ENV, iterations=iterations, batch_size=batch, progress=False,
                               eval_episodes=episodes, seed=seed,
                               verify=VerifyGoal(horizon=MC_HORIZON, timeout=limit,
                                                 max_rounds=GUIDED_ROUNDS))
-    log(f"verify Mountain Car seed {seed}: guided distill {history.verification.status} "
-        f"after {len(history.verification.rounds)} round(s)")
-    yield "QBSP (verification-guided distill)", guided
+    result = history.verification
+    log(f"verify Mountain Car seed {seed}: guided distill {result.status} with iterate "
+        f"{result.chosen_iteration} after {len(result.screened)} screened, "
+        f"{result.chosen_round} refit(s)")
+    guide = {"status": result.status, "chosen_iteration": result.chosen_iteration,
+             "refits": result.chosen_round, "screened": result.screened,
+             "iterate_returns": [h["mean_return"] for h in history if h["acting"] != "guided"],
+             "refit_returns": [h["mean_return"] for h in history if h["acting"] == "guided"]}
+    yield "QBSP (verification-guided distill)", guided, guide
     tree = viper(MC_ENV, max_leaf_nodes=student.get_n_leaves(), iterations=iterations,
                  batch_size=batch, eval_episodes=episodes, seed=seed)
-    yield f"VIPER (max_leaf_nodes={student.get_n_leaves()})", tree
+    yield f"VIPER (max_leaf_nodes={student.get_n_leaves()})", tree, None
 
 
-def _reach(name: str, model, seed: int, limit: float, quick: bool) -> dict:
+def _reach(name: str, model, guide: dict | None, seed: int, limit: float,
+           quick: bool) -> dict:
     """The reach check of one Mountain Car policy, its counterexample's replay and its
-    return."""
+    return; ``guide``, how a guided distillation ended, is kept with it."""
     from sklearn_qbsp.rl import load_oracle
     from sklearn_qbsp.verify import mountain_car_reach, mountain_car_rollout
 
@@ -218,7 +225,7 @@ def _reach(name: str, model, seed: int, limit: float, quick: bool) -> dict:
     result = mountain_car_reach(policy, MC_HORIZON, timeout=limit, seed=seed)
     row = {"policy": name, "seed": seed, "leaves": leaves, "status": result.status,
            "seconds": result.time, "reached_by": result.reached_by, "pieces": result.pieces,
-           "reason": result.reason}
+           "reason": result.reason, "guide": guide}
     if result.status == "counterexample":
         start = float(result.initial_state[0])
         # How many steps that start needs: the same policy played past the horizon.
@@ -261,6 +268,28 @@ def _reach_table(rows: list[dict]) -> str:
             + "\n\nReal dynamics (gymnasium's MountainCarEnv step, cos(3x) and the clipping), "
             "velocity 0 at the start; a counterexample is replayed in gymnasium, and its start "
             "is played on to say how many steps it needs.")
+
+
+def _guided_table(rows: list[dict]) -> str:
+    """Per guided run: the loop's iterates' returns, the iterate returned, the screen's
+    checks and the refits."""
+    table = []
+    for r in rows:
+        guide = r["guide"]
+        if guide is None:
+            continue
+        screened = ", ".join(f"{x['iteration']}: {x['status']}" for x in guide["screened"])
+        table.append([r["seed"], " ".join(f"{v:.1f}" for v in guide["iterate_returns"]),
+                      guide["status"], guide["chosen_iteration"], screened or "none",
+                      guide["refits"],
+                      " ".join(f"{v:.1f}" for v in guide["refit_returns"]) or "none",
+                      f"{r['return']:.2f}"])
+    return (markdown_table(["seed", "iterates' returns (distill's episodes, iterate 0 first)",
+                            "status", "iterate returned", "other iterates screened",
+                            "refits", "refits' returns", "return"], table)
+            + "\n\nThe iterate with the best return is verified first; if it is not proved, "
+            "the screen checks the others, best return first, and a refit on counterexamples "
+            "follows only if none is proved.")
 
 
 def _figure(rows: list[dict], limit: float):
@@ -338,9 +367,12 @@ def run(ctx: Context) -> dict:
             "dynamics": list(DYNAMICS),
             "property": {"init_box": INIT.tolist(), "angle_index": ANGLE, "bound": BOUND}}
     tables["Inductive invariant of grid cells on the real step"] = _invariant_table(rows)
-    reach = [_reach(name, model, seed, limit, ctx.quick)
-             for seed in ctx.seeds for name, model in _mc_policies(seed, ctx.quick, limit)]
+    reach = [_reach(name, model, guide, seed, limit, ctx.quick)
+             for seed in ctx.seeds
+             for name, model, guide in _mc_policies(seed, ctx.quick, limit)]
     tables["Mountain Car: reaching the goal from the whole initial range"] = _reach_table(
+        reach)
+    tables["Mountain Car: how each verification-guided distillation ended"] = _guided_table(
         reach)
     data["mountain_car"] = {"rows": reach, "horizon": MC_HORIZON}
     ctx.save("verify", data, tables, {"horizon": _figure(rows, limit)})

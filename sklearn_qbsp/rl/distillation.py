@@ -10,7 +10,7 @@ import numpy as np
 
 from ..dueling import DuelingQBSPRegressor
 from .evaluate import evaluate_policy
-from .guided import History, added_capacity, as_verify_goal, guide
+from .guided import History, Iterate, added_capacity, as_verify_goal, guide
 from .oracle import as_oracle
 from .rollouts import N_ENVS, RolloutStream
 
@@ -167,15 +167,16 @@ def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
     verify : VerifyGoal, str, dict, True or None, default=None
         Verification-guided distillation (needs the ``verify`` extra): after the iterations,
         prove the student's property (:data:`sklearn_qbsp.verify.PRESETS`) at the goal's
-        horizon; on a counterexample, replay it in gymnasium with the student acting, label
-        the visited states and those of the oracle's rollouts from the counterexample's
-        initial state and perturbations of it with the oracle's Q-values, ``partial_fit``
-        them (with the weight of ``VerifyGoal.weight`` batches), and verify again, until a
-        proof or the budget's end (see :class:`~sklearn_qbsp.rl.guided.VerifyGoal`, which a
-        preset name such as ``"cartpole"``, a dict of its fields or True stand for). The
-        guided phase refits the iterate the loop would return, and returns the proved
-        iterate, or with no proof the one with the best return; ``history.verification``
-        says which.
+        horizon. If it is not proved (and ``keep_best``), check the loop's other iterates,
+        best return first, and return the first one proved (``VerifyGoal.screen``). If none
+        is, on a counterexample replay it in gymnasium with the student acting, label the
+        visited states and those of the oracle's rollouts from the counterexample's initial
+        state and perturbations of it with the oracle's Q-values, ``partial_fit`` them (with
+        the weight of ``VerifyGoal.weight`` batches), and verify again, until a proof or the
+        budget's end (see :class:`~sklearn_qbsp.rl.guided.VerifyGoal`, which a preset name
+        such as ``"cartpole"``, a dict of its fields or True stand for). The refits start
+        from the iterate the loop would return; the proved iterate is returned, or with no
+        proof the one with the best return; ``history.verification`` says which.
 
     Returns
     -------
@@ -219,6 +220,9 @@ def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
 
     history = History()
     best, best_key, best_record = student, None, None
+    # With a goal to screen every iterate is kept, as (key, iterate); else only the best.
+    screen = goal is not None and goal.screen and keep_best
+    kept: list[tuple[tuple, Iterate]] = []
     bar = _progress(iterations, env_id) if progress else None
     for it in range(iterations):
         mode = "oracle" if it == 0 or acting == "oracle" else acting
@@ -231,8 +235,13 @@ def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
         record = measure(student, it, mode, (it + 1) * batch_size)
         history.append(record)
         key = (np.nan_to_num(record["mean_return"], nan=-np.inf), record["agreement"])
+        snapshot = None
+        if screen:
+            snapshot = copy.deepcopy(student)
+            kept.append((key, Iterate(snapshot, record["mean_return"], it)))
         if keep_best and (best_key is None or key > best_key):
-            best, best_key, best_record = copy.deepcopy(student), key, record
+            best = snapshot if snapshot is not None else copy.deepcopy(student)
+            best_key, best_record = key, record
         if bar is not None:
             bar.set_postfix(ret=f"{record['mean_return']:.1f}",
                             agree=f"{record['agreement']:.3f}", leaves=record["leaves"])
@@ -249,9 +258,14 @@ def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
         n_seen += n_added
         return measure(model, iterations - 1 + rnd, "guided", n_seen)
 
+    # Best key first; sorted is stable, so among equal keys the earlier iterate comes first,
+    # as keep-best chose it.
+    alternatives = [iterate for _, iterate in sorted(kept, key=lambda item: item[0],
+                                                     reverse=True) if iterate.model is not chosen]
     chosen, history.verification, records = guide(
         chosen, teacher, goal, batch_size=batch_size, weight_by_gap=weight_by_gap,
-        measure=measure_guided, initial_return=chosen_record["mean_return"], seed=seed,
+        measure=measure_guided, initial_return=chosen_record["mean_return"],
+        iteration=chosen_record["iteration"], alternatives=alternatives, seed=seed,
         progress=progress)
     history.extend(records)
     return chosen, history

@@ -6,8 +6,9 @@ from __future__ import annotations
 import copy
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
+from typing import NamedTuple
 
 import numpy as np
 from sklearn.base import BaseEstimator, RegressorMixin
@@ -16,8 +17,8 @@ from sklearn.base import BaseEstimator, RegressorMixin
 PRESET_ALIASES = {"cartpole": "CartPole-v1", "mountaincar": "MountainCar-v0"}
 
 #: How a guided run ended: a proof at the goal's horizon, or the budget spent without one.
-#: (An inductive invariant, a third ending, is not searched: the verification layer checks
-#: invariants of the linearised CartPole loop only, not of the real dynamics.)
+#: (An inductive invariant, a third ending, is not searched: the real step's grid-cell search,
+#: :func:`~sklearn_qbsp.verify.cartpole_invariant`, has found none for a distilled student.)
 STATUSES = ("proved", "budget")
 
 
@@ -53,6 +54,12 @@ class VerifyGoal:
         The states a round adds weigh together as much as ``weight`` DAgger batches: a
         counterexample and its rollouts are a few hundred states among tens of thousands,
         and at the batches' mean weight of one they would move no cut of the trees.
+    screen : bool, default=True
+        When the iterate with the best return has a counterexample, first check the loop's
+        other iterates, best return first, and return the first one proved; refit only if
+        none is. An iterate the loop made keeps the return it was measured at, while a
+        refit is one more draw of the iterates' swing, which on Mountain Car development
+        seeds mostly cost return (user guide, *Verification-guided distillation*).
     options : dict, default={}
         Keyword options of the preset's property, such as ``bound`` and ``init`` for
         CartPole-v1 (the pole-angle bound and the initial box's half-width).
@@ -67,6 +74,7 @@ class VerifyGoal:
     perturbations: int = 8
     perturbation: float = 0.01
     weight: float = 1.0
+    screen: bool = True
     options: dict = field(default_factory=dict)
 
     def __post_init__(self):
@@ -90,6 +98,8 @@ class VerifyGoal:
             if not (np.isfinite(value) and (value >= low if closed else value > low)):
                 raise ValueError(f"VerifyGoal.{name} must be a finite number "
                                  f"{'>=' if closed else '>'} {low}, got {value}")
+        if not isinstance(self.screen, bool | np.bool_):
+            raise TypeError(f"VerifyGoal.screen must be a bool, got {self.screen!r}")
         if not isinstance(self.options, dict):
             raise TypeError(f"VerifyGoal.options must be a dict, got {self.options!r}")
 
@@ -105,6 +115,14 @@ class VerifyRound:
     mean_return: float
     n_added: int
     initial_state: list[float] | None
+
+
+class Iterate(NamedTuple):
+    """An iterate of the distillation loop that the guided phase may screen."""
+
+    model: object
+    mean_return: float
+    iteration: int
 
 
 @dataclass
@@ -131,7 +149,14 @@ class GuidedResult:
         With ``"budget"``, what ran out.
     chosen_round : int
         The round whose iterate is returned: the proved one, or with ``"budget"`` the one
-        with the best return (then the latest).
+        with the best return (then the latest); 0 for an iterate proved by the screen.
+    chosen_iteration : int or None
+        The loop's iteration the returned student is, or was refitted from (None when
+        :func:`guide` was not told).
+    screened : list of dict
+        With :attr:`VerifyGoal.screen`, one check per other iterate of the loop, in the
+        order checked (best return first): ``iteration``, ``status``, ``time`` and
+        ``mean_return``. The screen stops at the first proved one.
     time : float
         Seconds of the guided phase.
     """
@@ -144,6 +169,8 @@ class GuidedResult:
     counterexample: np.ndarray | None = None
     reason: str = ""
     chosen_round: int = 0
+    chosen_iteration: int | None = None
+    screened: list[dict] = field(default_factory=list)
     time: float = 0.0
 
     def to_dict(self) -> dict:
@@ -289,10 +316,11 @@ def counterexample_states(student, oracle, goal: VerifyGoal, result,
 
 def guide(student, oracle, goal: VerifyGoal, *, batch_size: int, weight_by_gap: bool,
           measure: Callable[[object, int, int], dict], initial_return: float = np.nan,
-          seed: int = 0,
+          iteration: int | None = None, alternatives: Sequence[Iterate] = (), seed: int = 0,
           progress: bool = True) -> tuple[object, GuidedResult, list[dict]]:
-    """Verify ``student``; on each counterexample, teach it the counterexample's states
-    labelled by the oracle and verify again, until a proof or the budget's end.
+    """Verify ``student``; if it is not proved, check ``alternatives`` (with
+    ``goal.screen``), then teach it each counterexample's states labelled by the oracle and
+    verify again, until a proof or the budget's end.
 
     Parameters
     ----------
@@ -312,6 +340,11 @@ def guide(student, oracle, goal: VerifyGoal, *, batch_size: int, weight_by_gap: 
         ``distill`` records its iterations.
     initial_return : float, default=nan
         The distilled student's return, which round 0 reports.
+    iteration : int or None, default=None
+        The loop's iteration ``student`` is, reported as ``chosen_iteration``.
+    alternatives : sequence of Iterate, default=()
+        The loop's other iterates in the order to screen them (best return first); they are
+        checked, never refitted.
     seed : int, default=0
         Seeds the perturbations.
     progress : bool, default=True
@@ -328,11 +361,11 @@ def guide(student, oracle, goal: VerifyGoal, *, batch_size: int, weight_by_gap: 
     # Here, not at the top: distillation imports this module.
     from .distillation import q_gap_weights
 
-    presets = _presets()
-    preset = presets[goal.preset]
+    preset = _presets()[goal.preset]
     start = time.perf_counter()
     rng = np.random.default_rng(seed)
-    outcome = GuidedResult("budget", goal.preset, goal.dynamics, goal.horizon)
+    outcome = GuidedResult("budget", goal.preset, goal.dynamics, goal.horizon,
+                           chosen_iteration=iteration)
     records: list[dict] = []
     # The iterates that may be returned, as (return, round, model): the budget's answer.
     iterates: list[tuple[float, int, object]] = []
@@ -353,6 +386,12 @@ def guide(student, oracle, goal: VerifyGoal, *, batch_size: int, weight_by_gap: 
             outcome.status, outcome.chosen_round = "proved", r
             outcome.time = time.perf_counter() - start
             return current, outcome, records
+        if r == 0 and goal.screen:
+            found = _screen(alternatives, preset, goal, outcome, start, progress)
+            if found is not None:
+                outcome.status, outcome.chosen_iteration = "proved", found.iteration
+                outcome.time = time.perf_counter() - start
+                return found.model, outcome, records
         iterates.append((np.nan_to_num(mean_return, nan=-np.inf), r, copy.deepcopy(current)))
         outcome.counterexample = np.asarray(result.initial_state) if cex else None
         if not cex:
@@ -361,7 +400,7 @@ def guide(student, oracle, goal: VerifyGoal, *, batch_size: int, weight_by_gap: 
         if r == goal.max_rounds:
             outcome.reason = f"{goal.max_rounds} rounds"
             break
-        if goal.max_seconds is not None and time.perf_counter() - start > goal.max_seconds:
+        if _out_of_time(goal, start):
             outcome.reason = f"{goal.max_seconds} s"
             break
         S = counterexample_states(current, oracle, goal, result, rng)
@@ -376,6 +415,30 @@ def guide(student, oracle, goal: VerifyGoal, *, batch_size: int, weight_by_gap: 
     outcome.chosen_round = best[1]
     outcome.time = time.perf_counter() - start
     return best[2], outcome, records
+
+
+def _out_of_time(goal: VerifyGoal, start: float) -> bool:
+    return goal.max_seconds is not None and time.perf_counter() - start > goal.max_seconds
+
+
+def _screen(alternatives: Sequence[Iterate], preset, goal: VerifyGoal, outcome: GuidedResult,
+            start: float, progress: bool) -> Iterate | None:
+    """Check ``alternatives`` in order, each recorded in ``outcome.screened``; the first
+    proved one, or None (also when ``goal.max_seconds`` runs out first)."""
+    for alternative in alternatives:
+        if _out_of_time(goal, start):
+            return None
+        result = preset.run(alternative.model, goal.horizon, goal.dynamics, goal.timeout,
+                            **goal.options)
+        outcome.screened.append({"iteration": int(alternative.iteration),
+                                 "status": result.status, "time": float(result.time),
+                                 "mean_return": float(alternative.mean_return)})
+        if progress:
+            print(f"verify iterate {alternative.iteration}: {_verdict(result, goal)} in "
+                  f"{result.time:.2f} s", file=sys.stderr)
+        if result.status == "proved":
+            return alternative
+    return None
 
 
 def _verdict(result, goal: VerifyGoal) -> str:
