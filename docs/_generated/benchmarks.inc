@@ -3,7 +3,7 @@
 Fidelity to the oracle
 ----------------------
 
-Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T21:49:13+00:00; suite run time 598.69 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T21:49:13+00:00; suite run time 598.69 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 Fidelity on CartPole-v1
 ~~~~~~~~~~~~~~~~~~~~~~~
@@ -227,7 +227,7 @@ Notes
 Gameplay on held-out oracles (the zoo)
 --------------------------------------
 
-Tables from ``benchmarks/results/heldout.md``, stamp from ``benchmarks/results/heldout.json``: sklearn-qbsp 0.1.0 at d2f2be37d2; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T02:42:37+00:00; suite run time 9109.55 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/heldout.md``, stamp from ``benchmarks/results/heldout.json``: sklearn-qbsp 0.1.0 at d2f2be37d2; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T02:42:37+00:00; suite run time 9109.55 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/heldout_aper.png
    :alt: heldout_aper.png
@@ -330,7 +330,7 @@ Notes
 Speed
 -----
 
-Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T22:25:56+00:00; suite run time 866.16 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/speed.md``, stamp from ``benchmarks/results/speed.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T22:25:56+00:00; suite run time 866.16 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/speed_throughput.png
    :alt: speed_throughput.png
@@ -416,7 +416,7 @@ First-call latency
 Streaming (partial_fit)
 -----------------------
 
-Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T22:11:30+00:00; suite run time 304.5 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T22:11:30+00:00; suite run time 304.5 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/stream_cost.png
    :alt: stream_cost.png
@@ -511,7 +511,7 @@ A fresh model streams the rows in batches of 5,000, each run in a fresh interpre
 Scaling (curved stream, high dimension, Acrobot distillation)
 -------------------------------------------------------------
 
-Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T22:06:25+00:00; suite run time 769.58 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T22:06:25+00:00; suite run time 769.58 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/scale_curve.png
    :alt: scale_curve.png
@@ -609,7 +609,7 @@ Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes
 General regression
 ------------------
 
-Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at d7a3414d75; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T21:39:12+00:00; suite run time 543.13 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at d7a3414d75; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T21:39:12+00:00; suite run time 543.13 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/regression_r2.png
    :alt: regression_r2.png
@@ -744,7 +744,7 @@ Oblique step at 2 leaves (issue 14)
 Formal verification
 -------------------
 
-Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T23:03:24+00:00; suite run time 2240.07 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at e34bc57ef8; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T04:22:44+00:00; suite run time 2195.99 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/verify_horizon.png
    :alt: verify_horizon.png
@@ -756,14 +756,14 @@ Verification time, 3 seeds (values per seed)
    :header-rows: 1
 
    "policy","dynamics","leaves","horizon 10","longest horizon within 60 s","sampled rollouts: linearised, first violation (step); real, violations to the proved horizon","return (real CartPole)"
-   "QBSP (default student)","linearised","44 ± 0","3/3 proved, 0.14 ± 0.03 s","36 (time limit); 38 (time limit); 36 (time limit)","116, none in 200, none in 200","499.0 ± 1.6"
-   "QBSP (default student)","real","44 ± 0","3/3 proved, 0.46 ± 0.10 s","27 (time limit); 28 (time limit); 27 (time limit)","0 of 100,000 to step 27 (max abs theta 0.0649), 0 of 100,000 to step 28 (max abs theta 0.0650), 0 of 100,000 to step 27 (max abs theta 0.0550)",""
-   "QBSP (linear leaves)","linearised","44 ± 0","3/3 proved, 1.47 ± 1.13 s","20 (time limit); 32 (time limit); 25 (time limit)","108, 80, none in 200","490.4 ± 16.6"
-   "QBSP (linear leaves)","real","44 ± 0","3/3 proved, 2.87 ± 2.43 s","17 (time limit); 27 (time limit); 21 (time limit)","0 of 100,000 to step 17 (max abs theta 0.0510), 0 of 100,000 to step 27 (max abs theta 0.0510), 0 of 100,000 to step 21 (max abs theta 0.0509)",""
-   "VIPER (max_leaf_nodes=8)","linearised","8 ± 0","3/3 proved, 0.24 ± 0.06 s","42 (time limit); 45 (time limit); 44 (time limit)","none in 200, none in 200, none in 200","499.4 ± 1.1"
-   "VIPER (max_leaf_nodes=8)","real","8 ± 0","3/3 proved, 0.51 ± 0.18 s","29 (time limit); 35 (time limit); 31 (time limit)","0 of 100,000 to step 29 (max abs theta 0.0531), 0 of 100,000 to step 35 (max abs theta 0.0510), 0 of 100,000 to step 31 (max abs theta 0.0509)",""
-   "VIPER (max_leaf_nodes=44)","linearised","27 ± 15","3/3 proved, 1.21 ± 0.27 s","22 (time limit); 30 (time limit); 23 (time limit)","197, 124, none in 200","491.0 ± 6.8"
-   "VIPER (max_leaf_nodes=44)","real","27 ± 15","3/3 proved, 2.95 ± 0.56 s","18 (time limit); 21 (time limit); 18 (time limit)","0 of 100,000 to step 18 (max abs theta 0.0605), 0 of 100,000 to step 21 (max abs theta 0.0612), 0 of 100,000 to step 18 (max abs theta 0.0582)",""
+   "QBSP (default student)","linearised","44 ± 0","3/3 proved, 0.15 ± 0.06 s","38 (time limit); 40 (time limit); 35 (time limit)","116, none in 200, none in 200","499.0 ± 1.6"
+   "QBSP (default student)","real","44 ± 0","3/3 proved, 0.29 ± 0.05 s","28 (time limit); 28 (time limit); 27 (time limit)","0 of 100,000 to step 28 (max abs theta 0.0649), 0 of 100,000 to step 28 (max abs theta 0.0650), 0 of 100,000 to step 27 (max abs theta 0.0550)",""
+   "QBSP (linear leaves)","linearised","44 ± 0","3/3 proved, 1.34 ± 0.90 s","21 (time limit); 32 (time limit); 24 (time limit)","108, 80, none in 200","490.4 ± 16.6"
+   "QBSP (linear leaves)","real","44 ± 0","3/3 proved, 2.26 ± 1.66 s","18 (time limit); 27 (time limit); 21 (time limit)","0 of 100,000 to step 18 (max abs theta 0.0510), 0 of 100,000 to step 27 (max abs theta 0.0510), 0 of 100,000 to step 21 (max abs theta 0.0509)",""
+   "VIPER (max_leaf_nodes=8)","linearised","8 ± 0","3/3 proved, 0.23 ± 0.05 s","44 (time limit); 45 (time limit); 45 (time limit)","none in 200, none in 200, none in 200","499.4 ± 1.1"
+   "VIPER (max_leaf_nodes=8)","real","8 ± 0","3/3 proved, 0.37 ± 0.08 s","30 (time limit); 35 (time limit); 31 (time limit)","0 of 100,000 to step 30 (max abs theta 0.0531), 0 of 100,000 to step 35 (max abs theta 0.0510), 0 of 100,000 to step 31 (max abs theta 0.0509)",""
+   "VIPER (max_leaf_nodes=44)","linearised","27 ± 15","3/3 proved, 1.36 ± 0.09 s","23 (time limit); 30 (time limit); 23 (time limit)","197, 124, none in 200","491.0 ± 6.8"
+   "VIPER (max_leaf_nodes=44)","real","27 ± 15","3/3 proved, 2.22 ± 0.53 s","18 (time limit); 22 (time limit); 18 (time limit)","0 of 100,000 to step 18 (max abs theta 0.0605), 0 of 100,000 to step 22 (max abs theta 0.0616), 0 of 100,000 to step 18 (max abs theta 0.0582)",""
    "QBSP tree (thesis, quoted)","linearised","45","8 steps proved in about 492 s","","",""
    "VIPER (paper, quoted)","linearised","3 nodes","10 steps proved in 1.5 s","","",""
 
@@ -775,18 +775,18 @@ Inductive invariant of grid cells on the real step
    :header-rows: 1
 
    "policy","seed","result","cells","seconds","where the search stopped","real rollouts to that horizon"
-   "QBSP (default student)","0","proved to horizon 12","12764","10.3","timeout","0 of 20,000 to step 12 (max abs theta 0.0604)"
-   "QBSP (linear leaves)","0","proved to horizon 4","1819","10.9","timeout","0 of 20,000 to step 4 (max abs theta 0.0509)"
-   "VIPER (max_leaf_nodes=8)","0","proved to horizon 12","12431","12.4","timeout","0 of 20,000 to step 12 (max abs theta 0.0531)"
-   "VIPER (max_leaf_nodes=44)","0","proved to horizon 4","2049","11.3","timeout","0 of 20,000 to step 4 (max abs theta 0.0595)"
-   "QBSP (default student)","1","proved to horizon 12","12044","10.1","timeout","0 of 20,000 to step 12 (max abs theta 0.0606)"
-   "QBSP (linear leaves)","1","proved to horizon 8","5038","16.5","timeout","0 of 20,000 to step 8 (max abs theta 0.0510)"
-   "VIPER (max_leaf_nodes=8)","1","proved to horizon 8","4291","10.1","timeout","0 of 20,000 to step 8 (max abs theta 0.0510)"
-   "VIPER (max_leaf_nodes=44)","1","proved to horizon 12","12025","10.2","timeout","0 of 20,000 to step 12 (max abs theta 0.0560)"
-   "QBSP (default student)","2","proved to horizon 8","4993","12.1","timeout","0 of 20,000 to step 8 (max abs theta 0.0550)"
-   "QBSP (linear leaves)","2","proved to horizon 4","1951","11.0","timeout","0 of 20,000 to step 4 (max abs theta 0.0509)"
-   "VIPER (max_leaf_nodes=8)","2","proved to horizon 40","10120","9.1","round 11, step 2: a box left the domain","0 of 20,000 to step 40 (max abs theta 0.0509)"
-   "VIPER (max_leaf_nodes=44)","2","proved to horizon 16","23725","11.2","timeout","0 of 20,000 to step 16 (max abs theta 0.0577)"
+   "QBSP (default student)","0","proved to horizon 12","12764","12.3","round 4, step 4: a box left the safe band","0 of 20,000 to step 12 (max abs theta 0.0604)"
+   "QBSP (linear leaves)","0","proved to horizon 4","1819","11.4","timeout","0 of 20,000 to step 4 (max abs theta 0.0509)"
+   "VIPER (max_leaf_nodes=8)","0","proved to horizon 12","12431","11.4","timeout","0 of 20,000 to step 12 (max abs theta 0.0531)"
+   "VIPER (max_leaf_nodes=44)","0","proved to horizon 4","2049","10.6","timeout","0 of 20,000 to step 4 (max abs theta 0.0595)"
+   "QBSP (default student)","1","proved to horizon 16","25648","13.7","round 5, step 1: a box left the safe band","0 of 20,000 to step 16 (max abs theta 0.0606)"
+   "QBSP (linear leaves)","1","proved to horizon 8","5038","17.7","timeout","0 of 20,000 to step 8 (max abs theta 0.0510)"
+   "VIPER (max_leaf_nodes=8)","1","proved to horizon 8","4291","11.1","timeout","0 of 20,000 to step 8 (max abs theta 0.0510)"
+   "VIPER (max_leaf_nodes=44)","1","proved to horizon 12","12025","12.2","timeout","0 of 20,000 to step 12 (max abs theta 0.0560)"
+   "QBSP (default student)","2","proved to horizon 8","4993","12.6","timeout","0 of 20,000 to step 8 (max abs theta 0.0550)"
+   "QBSP (linear leaves)","2","proved to horizon 4","1951","15.2","timeout","0 of 20,000 to step 4 (max abs theta 0.0509)"
+   "VIPER (max_leaf_nodes=8)","2","proved to horizon 40","10120","9.4","round 11, step 2: a box left the domain","0 of 20,000 to step 40 (max abs theta 0.0509)"
+   "VIPER (max_leaf_nodes=44)","2","proved to horizon 12","11374","10.4","timeout","0 of 20,000 to step 12 (max abs theta 0.0566)"
 
 
 Mountain Car: reaching the goal from the whole initial range
@@ -796,19 +796,35 @@ Mountain Car: reaching the goal from the whole initial range
    :header-rows: 1
 
    "policy","leaves","goal within 200 steps from every start in [-0.6, -0.4] (per seed)","return","shipped oracle's return, same episodes"
-   "QBSP (default student)","64 ± 0","counterexample: start -0.4828 needs 201 steps (0.3 s); proved in 4.2 s, all arrived by step 112; proved in 5.4 s, all arrived by step 179","-107.24 ± 7.05","-100.49 ± 0.12"
-   "QBSP (verification-guided distill)","64 ± 0","proved in 6.1 s, all arrived by step 175; proved in 4.2 s, all arrived by step 112; proved in 5.4 s, all arrived by step 179","-113.21 ± 16.47","-100.49 ± 0.12"
-   "VIPER (max_leaf_nodes=64)","38 ± 11","proved in 2.7 s, all arrived by step 107; proved in 2.9 s, all arrived by step 107; proved in 3.6 s, all arrived by step 108","-100.58 ± 0.75","-100.49 ± 0.12"
+   "QBSP (default student)","64 ± 0","counterexample: start -0.4828 needs 201 steps (0.6 s); proved in 5.2 s, all arrived by step 112; proved in 5.2 s, all arrived by step 179","-107.24 ± 7.05","-100.49 ± 0.12"
+   "QBSP (verification-guided distill)","64 ± 0","proved in 8.8 s, all arrived by step 164; proved in 4.5 s, all arrived by step 112; proved in 5.2 s, all arrived by step 179","-112.71 ± 15.63","-100.49 ± 0.12"
+   "VIPER (max_leaf_nodes=64)","38 ± 11","proved in 2.8 s, all arrived by step 107; proved in 3.3 s, all arrived by step 107; proved in 3.1 s, all arrived by step 108","-100.58 ± 0.75","-100.49 ± 0.12"
 
 
 
 Real dynamics (gymnasium's MountainCarEnv step, cos(3x) and the clipping), velocity 0 at the start; a counterexample is replayed in gymnasium, and its start is played on to say how many steps it needs.
 
 
+Mountain Car: how each verification-guided distillation ended
+~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
+
+.. csv-table:: Mountain Car: how each verification-guided distillation ended
+   :header-rows: 1
+
+   "seed","iterates' returns (distill's episodes, iterate 0 first)","status","iterate returned","other iterates screened","refits","refits' returns","return"
+   "0","-116.5 -119.5 -119.5 -130.7 -150.1 -130.5 -124.2 -131.5","proved","5","2: counterexample, 1: counterexample, 6: counterexample, 5: proved","0","none","-130.03"
+   "1","-134.7 -100.2 -117.9 -100.8 -127.7 -124.8 -124.8 -118.1","proved","1","none","0","none","-99.67"
+   "2","-120.3 -111.1 -146.6 -142.4 -127.9 -125.2 -126.2 -127.0","proved","1","none","0","none","-108.42"
+
+
+
+The iterate with the best return is verified first; if it is not proved, the screen checks the others, best return first, and a refit on counterexamples follows only if none is proved.
+
+
 Formal verification of one CartPole student
 -------------------------------------------
 
-Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-24T23:07:17+00:00; suite run time 226.81 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-24T23:07:17+00:00; suite run time 226.81 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 Proofs on the linearised CartPole
 ~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
@@ -844,7 +860,7 @@ No unbounded proof can exist when the exact rational replay confirms a sampled v
 Influence
 ---------
 
-Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T21:53:28+00:00; suite run time 254.45 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T21:53:28+00:00; suite run time 254.45 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/influence_bars.png
    :alt: influence_bars.png
