@@ -17,9 +17,16 @@ from .tree import QBSPRegressor, undone_on_failure
 _SHARED = ("n_particles", "n_stages", "min_samples_split", "n_candidates", "n_bins",
            "n_sweeps", "n_moves", "prior_k", "selection", "reservoir_size", "refresh_every",
            "regrow_stages", "max_pairs", "n_threads", "leaf_model")
-#: ``advantage_scale="auto"`` takes this multiple of the median ``|A|``; chosen on the
-#: development oracles 256x2 s100 and s106 of CartPole-v1 of the benchmark zoo.
-_AUTO_SCALE_FACTOR = 2.0
+#: ``advantage_scale="auto"`` takes this multiple of the median ``|A|`` with two actions (one
+#: tree of the gap ``Q_0 - Q_1``); chosen on the development oracles 256x2 s100 and s106 of
+#: CartPole-v1 of the benchmark zoo, where smaller factors lost return.
+_AUTO_SCALE_FACTOR_GAP = 2.0
+#: The multiple with three or more actions (one tree of ``Q_a - mean_b Q_b`` per action):
+#: a stronger compression, closer to fitting which actions are above the mean than by how
+#: much. Chosen with ``benchmarks.levers`` on development oracles of MountainCar-v0,
+#: Acrobot-v1 and LunarLander-v3, where the gap factor's trees, fitted better in squared
+#: error, played worse as the data grew.
+_AUTO_SCALE_FACTOR_ACTIONS = 0.1
 #: Below this ``|t|`` ``sinh(t)`` and ``cosh(t)`` are finite (they overflow past 710.5);
 #: beyond it they equal ``exp(|t|) / 2`` (up to sign) to double precision, which is taken in
 #: logarithms so that ``scale * sinh(t)`` stays finite wherever it is representable.
@@ -30,18 +37,19 @@ _SINH_FINITE = 700.0
 _IDENTITY_BELOW = 1e-8
 
 
-def _auto_scale(advantage: np.ndarray) -> float:
-    """``advantage_scale="auto"``'s scale: twice the median ``|A|`` over every output, the
-    mean ``|A|`` where the median is 0, and ``inf`` (no compression) where both are."""
+def _auto_scale(advantage: np.ndarray, factor: float) -> float:
+    """``advantage_scale="auto"``'s scale: ``factor`` times the median ``|A|`` over every
+    output, times the mean ``|A|`` where the median is 0, and ``inf`` (no compression) where
+    both are."""
     magnitude = np.abs(advantage).ravel()
     median = float(np.median(magnitude))
     if median > 0:
-        return _AUTO_SCALE_FACTOR * median
+        return factor * median
     top = float(magnitude.max())
     if top == 0:
         return np.inf
     # Divided by the largest first, so that the sum cannot overflow.
-    return _AUTO_SCALE_FACTOR * float(np.mean(magnitude / top)) * top
+    return factor * float(np.mean(magnitude / top)) * top
 
 
 def _compress_advantage(advantage: np.ndarray, scale: float) -> np.ndarray:
@@ -123,10 +131,13 @@ class DuelingQBSPRegressor(RegressorMixin, BaseEstimator):
         map is the identity for ``|A|`` well below ``s`` and logarithmic beyond, so it pulls
         the tail in; it is odd, increasing and the same for every action, so the greedy
         action (the argmax of the advantages) reads the same off the compressed values.
-        ``"auto"`` takes ``s`` as twice the median ``|A|`` of the first batch (all advantage
-        outputs pooled; the mean ``|A|`` if the median is 0, and no compression if that is 0
-        too); the factor 2 was chosen on the development oracles 256x2 s100 and s106 of
-        CartPole-v1 of the benchmark zoo. A float is ``s`` itself; None fits the raw
+        ``"auto"`` takes ``s`` as a multiple of the median ``|A|`` of the first batch (all
+        advantage outputs pooled; the mean ``|A|`` if the median is 0, and no compression if
+        that is 0 too): twice it with two actions, chosen on the development oracles 256x2
+        s100 and s106 of CartPole-v1 of the benchmark zoo; a tenth of it with three or more,
+        chosen on development oracles of MountainCar-v0, Acrobot-v1 and LunarLander-v3,
+        where the tree fitting the advantages more closely in squared error played worse.
+        A float is ``s`` itself; None fits the raw
         advantages. ``s`` is fixed by ``fit`` or the first ``partial_fit``, and later batches
         reuse it, as they reuse the target's standardisation. Predictions and the exports
         (:func:`~sklearn_qbsp.export_text` and the others) map the trees' values back to Q
@@ -227,7 +238,8 @@ leaf_model
         if self.advantage_scale is None:
             return np.inf
         if isinstance(self.advantage_scale, str):  # "auto", the only string allowed
-            return _auto_scale(advantage)
+            return _auto_scale(advantage, _AUTO_SCALE_FACTOR_GAP if self.n_outputs_ == 2
+                               else _AUTO_SCALE_FACTOR_ACTIONS)
         return float(self.advantage_scale)
 
     def _new(self) -> None:

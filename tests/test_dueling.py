@@ -5,6 +5,8 @@ import pytest
 
 from sklearn_qbsp import DuelingQBSPRegressor
 from sklearn_qbsp.dueling import (
+    _AUTO_SCALE_FACTOR_ACTIONS,
+    _AUTO_SCALE_FACTOR_GAP,
     _auto_scale,
     _compress_advantage,
     _expand_advantage,
@@ -63,12 +65,25 @@ def test_the_std_is_mapped_by_the_delta_method():
                                -np.exp(800.0 - 300 * np.log(10)) / 2, rtol=1e-9)
 
 
-def test_auto_scale_is_twice_the_median_else_the_mean():
-    assert _auto_scale(np.array([[-1.0, 3.0], [2.0, -100.0]])) == 2 * 2.5
-    assert _auto_scale(np.array([0.0, 0.0, 0.0, 4.0])) == 2 * 1.0
-    assert _auto_scale(np.zeros((5, 3))) == np.inf
+def test_auto_scale_is_a_multiple_of_the_median_else_the_mean():
+    assert _auto_scale(np.array([[-1.0, 3.0], [2.0, -100.0]]), 2.0) == 2 * 2.5
+    assert _auto_scale(np.array([0.0, 0.0, 0.0, 4.0]), 3.0) == 3 * 1.0
+    assert _auto_scale(np.zeros((5, 3)), 2.0) == np.inf
     # The mean is taken without overflow.
-    assert _auto_scale(np.array([0.0, 0.0, 0.0, 1e308, 1e308])) == pytest.approx(0.8e308)
+    assert _auto_scale(np.array([0.0, 0.0, 0.0, 1e308, 1e308]), 2.0) == pytest.approx(0.8e308)
+
+
+@pytest.mark.parametrize(("n_actions", "factor"), [(2, _AUTO_SCALE_FACTOR_GAP),
+                                                   (3, _AUTO_SCALE_FACTOR_ACTIONS),
+                                                   (4, _AUTO_SCALE_FACTOR_ACTIONS)])
+def test_auto_scale_factor_depends_on_the_number_of_actions(n_actions, factor):
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(200, 2))
+    Q = rng.normal(size=(200, n_actions)) * np.arange(1, n_actions + 1)
+    model = DuelingQBSPRegressor(2, 2, random_state=0).fit(X, Q)
+    advantage = Q[:, 0] - Q[:, 1] if n_actions == 2 else Q - Q.mean(axis=1, keepdims=True)
+    assert model.advantage_scale_ == pytest.approx(factor * np.median(np.abs(advantage)))
+    assert _AUTO_SCALE_FACTOR_ACTIONS != _AUTO_SCALE_FACTOR_GAP
 
 
 @pytest.mark.parametrize("n_actions", [2, 3])
@@ -77,7 +92,8 @@ def test_scale_is_fixed_on_the_first_batch_and_predictions_are_in_q_units(n_acti
     value = Q.mean(axis=1, keepdims=True)
     A = Q[:, 0] - Q[:, 1] if n_actions == 2 else Q - value
     model = DuelingQBSPRegressor(6, 6, random_state=0, **FAST).fit(X, Q)
-    assert model.advantage_scale_ == 2 * np.median(np.abs(A))
+    factor = _AUTO_SCALE_FACTOR_GAP if n_actions == 2 else _AUTO_SCALE_FACTOR_ACTIONS
+    assert model.advantage_scale_ == factor * np.median(np.abs(A))
     g = model.advantage_.predict(X)
     s = model.advantage_scale_
     adv = model.predict_advantage(X)
@@ -103,7 +119,7 @@ def test_scale_is_fixed_on_the_first_batch_and_predictions_are_in_q_units(n_acti
     first = stream.advantage_scale_
     # A later batch with ten times the gaps reuses the first batch's scale.
     stream.partial_fit(X[300:], 10 * Q[300:])
-    assert stream.advantage_scale_ == first == 2 * np.median(np.abs(A[:300]))
+    assert stream.advantage_scale_ == first == factor * np.median(np.abs(A[:300]))
 
 
 def test_a_float_scale_and_none():
