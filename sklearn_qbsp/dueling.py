@@ -23,9 +23,9 @@ _SHARED = ("n_particles", "n_stages", "min_samples_split", "n_candidates", "n_bi
 _AUTO_SCALE_FACTOR_GAP = 2.0
 #: The multiple with three or more actions (one tree of ``Q_a - mean_b Q_b`` per action):
 #: a stronger compression, closer to fitting which actions are above the mean than by how
-#: much. Chosen with ``benchmarks.levers`` on development oracles of MountainCar-v0,
-#: Acrobot-v1 and LunarLander-v3, where the gap factor's trees, fitted better in squared
-#: error, played worse as the data grew.
+#: much. Chosen with ``benchmarks.levers`` on development oracles of MountainCar-v0 and
+#: LunarLander-v3, where the gap factor's trees, fitted better in squared error, played
+#: worse as the data grew; on Acrobot-v1's it was within a point of the gap factor.
 _AUTO_SCALE_FACTOR_ACTIONS = 0.1
 #: Below this ``|t|`` ``sinh(t)`` and ``cosh(t)`` are finite (they overflow past 710.5);
 #: beyond it they equal ``exp(|t|) / 2`` (up to sign) to double precision, which is taken in
@@ -135,8 +135,9 @@ class DuelingQBSPRegressor(RegressorMixin, BaseEstimator):
         advantage outputs pooled; the mean ``|A|`` if the median is 0, and no compression if
         that is 0 too): twice it with two actions, chosen on the development oracles 256x2
         s100 and s106 of CartPole-v1 of the benchmark zoo; a tenth of it with three or more,
-        chosen on development oracles of MountainCar-v0, Acrobot-v1 and LunarLander-v3,
-        where the tree fitting the advantages more closely in squared error played worse.
+        chosen on development oracles of MountainCar-v0 and LunarLander-v3, where with the
+        factor 2 the trees fitting the advantages more closely in squared error played worse
+        (on Acrobot-v1's the two factors were within a point).
         A float is ``s`` itself; None fits the raw
         advantages. ``s`` is fixed by ``fit`` or the first ``partial_fit``, and later batches
         reuse it, as they reuse the target's standardisation. Predictions and the exports
