@@ -82,7 +82,8 @@ def _check_student(saved: dict, path: str) -> None:
 
 def _distill(args) -> int:
     _check_at_least(args, iterations=1, batch_size=1, eval_episodes=0, episodes=1, max_steps=1,
-                    seed=0, n_envs=1, verify_horizon=1, verify_rounds=0)
+                    seed=0, n_envs=1, verify_horizon=1, verify_rounds=0, verify_samples=0,
+                    verify_sample_horizon=1)
     if not (math.isfinite(args.verify_timeout) and args.verify_timeout > 0):
         raise UsageError(f"--verify-timeout must be a finite number > 0, got "
                          f"{args.verify_timeout}")
@@ -109,7 +110,9 @@ def _distill(args) -> int:
         with _user_input():
             goal = as_verify_goal({"horizon": args.verify_horizon,
                                    "max_rounds": args.verify_rounds,
-                                   "timeout": args.verify_timeout}, args.env)
+                                   "timeout": args.verify_timeout,
+                                   "samples": args.verify_samples,
+                                   "sample_horizon": args.verify_sample_horizon}, args.env)
     model, history = distill(args.env, oracle, iterations=args.iterations,
                              batch_size=args.batch_size, eval_episodes=args.eval_episodes,
                              max_episode_steps=args.max_steps, seed=args.seed,
@@ -160,6 +163,12 @@ def _report_guided(result) -> int:
     if result.counterexample is None:
         return EXIT_UNKNOWN
     state = np.array2string(result.counterexample, precision=6)
+    last = result.rounds[-1]
+    if last["status"] == "sampled":
+        print(f"last sampled violation: initial state {state}, at step "
+              f"{last['violation_step']}")
+        # Past the horizon it breaks only the sampled rollouts' longer one, not the property.
+        return EXIT_COUNTEREXAMPLE if last["violation_step"] <= result.horizon else EXIT_UNKNOWN
     print(f"last counterexample: initial state {state}")
     return EXIT_COUNTEREXAMPLE
 
@@ -494,6 +503,13 @@ def parser() -> argparse.ArgumentParser:
                    help="with --verify: refits on counterexamples at most (>= 0)")
     d.add_argument("--verify-timeout", type=float, default=60.0, metavar="SECONDS",
                    help="with --verify: seconds for each check (> 0)")
+    d.add_argument("--verify-samples", type=int, default=0, metavar="N",
+                   help="with --verify: before each check, roll the student out from N "
+                   "sampled initial states in the real environment and learn from those "
+                   "that break the property (CartPole; 0: no sampling)")
+    d.add_argument("--verify-sample-horizon", type=int, default=None, metavar="H",
+                   help="with --verify-samples: steps of each rollout (>= the horizon); "
+                   "none: the horizon")
 
     e = command("evaluate", "play a saved student", _evaluate)
     _model_arguments(e)

@@ -1,5 +1,7 @@
 """Verification-guided distillation: distill(..., verify=...) and qbsp distill --verify."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -10,7 +12,7 @@ pytest.importorskip("z3")
 import sklearn_qbsp.rl
 from sklearn_qbsp import DuelingQBSPRegressor
 from sklearn_qbsp.cli import main, parser
-from sklearn_qbsp.rl import distill, evaluate_policy
+from sklearn_qbsp.rl import distill, evaluate_policy, guided
 from sklearn_qbsp.rl.distillation import default_student
 from sklearn_qbsp.rl.guided import (
     STATUSES,
@@ -18,6 +20,7 @@ from sklearn_qbsp.rl.guided import (
     History,
     Iterate,
     VerifyGoal,
+    added_capacity,
     as_verify_goal,
     guide,
 )
@@ -162,6 +165,71 @@ def test_the_screen_returns_the_first_proved_iterate_without_refits(fits):
     assert fits == [] and records == [] and _held(best) == held
 
 
+@pytest.fixture
+def runs(monkeypatch):
+    """The students the CartPole preset's verifier is called on (the sampler is the real
+    one)."""
+    called = []
+    preset = PRESETS[ENV]
+
+    def run(model, *args, **kwargs):
+        called.append(model)
+        return preset.run(model, *args, **kwargs)
+
+    monkeypatch.setattr(guided, "_presets", lambda: {ENV: replace(preset, run=run)})
+    return called
+
+
+def test_sampled_violations_are_taught_before_the_verifier_is_called(fits, runs):
+    """A student that pushes right breaks the property from every sampled start: round 0
+    learns from the earliest starts without a verifier call, each oracle rollout as long as
+    the sample horizon."""
+    oracle = load_oracle(ENV)
+    student = _pushes_right(0)
+    fits.clear()
+    goal = as_verify_goal({"horizon": 10, "max_rounds": 1, "timeout": 30, "samples": 200,
+                           "sample_horizon": 20, "perturbations": 2}, ENV)
+    _, result, records = guide(student, oracle, goal, batch_size=300, weight_by_gap=True,
+                               measure=_no_return, progress=False)
+    first = result.rounds[0]
+    assert first["status"] == "sampled" and 1 <= first["violation_step"] <= 10
+    assert np.all(np.abs(first["initial_state"]) <= 0.05)
+    assert first["n_added"] == first["violation_step"] + 1 + 3 * (20 + 1)
+    (S, Q, w), = fits
+    assert len(S) == first["n_added"]
+    np.testing.assert_allclose(S[0], np.float32(first["initial_state"]), rtol=0, atol=1e-7)
+    np.testing.assert_allclose(Q, oracle(S))
+    assert w.sum() == pytest.approx(300.0)
+    # The verifier ran only in the rounds whose samples found nothing.
+    assert len(runs) == sum(r["status"] != "sampled" for r in result.rounds)
+    assert result.status in STATUSES and len(records) == 1
+
+
+def test_the_screen_samples_each_iterate_before_verifying_it(fits, runs):
+    best, worse, good = _pushes_right(0), _pushes_right(1), _oracle_fitted(2)
+    fits.clear()
+    goal = as_verify_goal({"horizon": 10, "timeout": 30, "samples": 200}, ENV)
+    model, result, _ = guide(best, load_oracle(ENV), goal, batch_size=300, weight_by_gap=True,
+                             measure=_no_return, alternatives=[Iterate(worse, 2.0, 1),
+                                                               Iterate(good, 1.0, 0)],
+                             progress=False)
+    assert model is good and result.status == "proved" and fits == []
+    assert [(x["iteration"], x["status"]) for x in result.screened] == [(1, "sampled"),
+                                                                         (0, "proved")]
+    assert runs == [good]  # the pushers were refuted by their samples alone
+
+
+def test_a_sampling_goal_is_filled_in_and_sized():
+    goal = as_verify_goal({"horizon": 30, "samples": 100}, ENV)
+    assert goal.sample_horizon == 30
+    plain = as_verify_goal({"horizon": 30}, ENV)
+    long = as_verify_goal({"horizon": 30, "samples": 100, "sample_horizon": 500}, ENV)
+    assert added_capacity(plain) == plain.max_rounds * (plain.perturbations + 2) * 31
+    assert added_capacity(long) == long.max_rounds * (long.perturbations + 2) * 501
+    with pytest.raises(ValueError, match="MountainCar-v0 has none"):
+        as_verify_goal({"samples": 100}, "MountainCar-v0")
+
+
 def test_without_the_screen_the_best_iterate_is_refitted(fits):
     best, good = _pushes_right(0), _oracle_fitted(2)
     fits.clear()
@@ -183,6 +251,9 @@ def test_without_the_screen_the_best_iterate_is_refitted(fits):
     ({"screen": 1}, TypeError, "VerifyGoal.screen must be a bool"),
     ({"dynamics": "mountaincar"}, ValueError, "dynamics of CartPole-v1 must be one of"),
     ({"horizn": 5}, TypeError, "unknown keys ['horizn']"),
+    ({"samples": -1}, ValueError, "VerifyGoal.samples must be >= 0"),
+    ({"samples": 10, "sample_horizon": 2.0}, TypeError, "VerifyGoal.sample_horizon must be"),
+    ({"horizon": 10, "sample_horizon": 5}, ValueError, "sample_horizon must be >= the horizon"),
     (3, TypeError, "verify must be a preset name, a dict, a VerifyGoal or True, got int"),
 ])
 def test_bad_verify_values_are_named_before_any_play(verify, error, message):
@@ -191,7 +262,8 @@ def test_bad_verify_values_are_named_before_any_play(verify, error, message):
 
 
 def test_a_goal_is_filled_in_from_the_preset():
-    assert as_verify_goal(True, ENV) == VerifyGoal(preset=ENV, horizon=10, dynamics="cartpole")
+    assert as_verify_goal(True, ENV) == VerifyGoal(preset=ENV, horizon=10, dynamics="cartpole",
+                                                   sample_horizon=10)
     assert as_verify_goal("cartpole", ENV).horizon == PRESETS[ENV].horizon
     goal = as_verify_goal(VerifyGoal(horizon=30, dynamics="linear"), ENV)
     assert (goal.preset, goal.horizon, goal.dynamics) == (ENV, 30, "linear")
@@ -232,6 +304,10 @@ def test_cli_verify_flags_reach_distill(status, exit_status, monkeypatch, tmp_pa
     goal = seen["verify"]
     assert (goal.preset, goal.horizon, goal.max_rounds, goal.dynamics) == (ENV, 7, 2,
                                                                             "cartpole")
+    assert (goal.samples, goal.sample_horizon) == (0, 7)
+    assert main([*argv, "--verify-samples", "50", "--verify-sample-horizon", "40"]) == (
+        exit_status)
+    assert (seen["verify"].samples, seen["verify"].sample_horizon) == (50, 40)
     out = capsys.readouterr().out
     assert ("proved on cartpole to horizon 7 after 0 refits on counterexamples (iterate 3 "
             "of the loop)" if status == "proved" else "last counterexample") in out
@@ -243,5 +319,21 @@ def test_cli_verify_flags_reach_distill(status, exit_status, monkeypatch, tmp_pa
 def test_cli_verify_options_are_checked_and_described(capsys):
     assert main(["distill", ENV, "--verify", "--verify-horizon", "0"]) == 2
     assert "--verify-horizon must be >= 1" in capsys.readouterr().err
+    assert main(["distill", ENV, "--verify", "--verify-samples", "-1"]) == 2
+    assert "--verify-samples must be >= 0" in capsys.readouterr().err
     text = parser()._subparsers._group_actions[0].choices["distill"].format_help()
     assert "--verify-rounds" in text and "counterexample" in text
+
+
+@pytest.mark.parametrize(("step", "exit_status"), [(7, 1), (40, 3)])
+def test_cli_reports_a_last_sampled_violation(step, exit_status, capsys):
+    """A sampled violation within the horizon is a counterexample of the property (exit 1);
+    past it, the property is only not proved (exit 3)."""
+    from sklearn_qbsp.cli import _report_guided
+
+    result = GuidedResult("budget", ENV, "cartpole", 10, reason="1 rounds",
+                          rounds=[{"round": 0, "status": "sampled", "violation_step": step}],
+                          counterexample=np.zeros(4))
+    assert _report_guided(result) == exit_status
+    assert f"last sampled violation: initial state [0. 0. 0. 0.], at step {step}" in (
+        capsys.readouterr().out)

@@ -173,7 +173,9 @@ def distill(env_id: str, oracle=None, estimator=None, *, iterations: int = 8,
         visited states and those of the oracle's rollouts from the counterexample's initial
         state and perturbations of it with the oracle's Q-values, ``partial_fit`` them (with
         the weight of ``VerifyGoal.weight`` batches), and verify again, until a proof or the
-        budget's end (see :class:`~sklearn_qbsp.rl.guided.VerifyGoal`, which a preset name
+        budget's end. With ``VerifyGoal.samples``, sampled rollouts in the real environment
+        come before each verification, and their failures are taught the same way
+        (see :class:`~sklearn_qbsp.rl.guided.VerifyGoal`, which a preset name
         such as ``"cartpole"``, a dict of its fields or True stand for). The refits start
         from the iterate the loop would return; the proved iterate is returned, or with no
         proof the one with the best return; ``history.verification`` says which.

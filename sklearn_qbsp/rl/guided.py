@@ -60,6 +60,19 @@ class VerifyGoal:
         none is. An iterate the loop made keeps the return it was measured at, while a
         refit is one more draw of the iterates' swing, which on Mountain Car development
         seeds mostly cost return (user guide, *Verification-guided distillation*).
+    samples : int, default=0
+        Before each verification (and each screened iterate's), roll the student out from
+        this many initial states sampled from the property's initial set, in the real
+        environment (:func:`~sklearn_qbsp.verify.cartpole_falsify`); when some break the
+        property within ``sample_horizon`` steps, the round learns from those starts
+        instead of calling the verifier. 0: no sampling. Only presets with a sampler
+        (:attr:`~sklearn_qbsp.verify.Preset.falsify`: CartPole-v1) take it.
+    sample_horizon : int or None, default=None
+        Steps of each sampled rollout, at least ``horizon``; None: ``horizon``. Longer than
+        the horizon, the samples find where the student fails after the horizon too, and
+        teach it the margin a proof at the horizon needs (user guide,
+        *Verification-guided distillation*); such a failure is not a counterexample of the
+        goal, so a round that finds only those is reported as ``"sampled"``.
     options : dict, default={}
         Keyword options of the preset's property, such as ``bound`` and ``init`` for
         CartPole-v1 (the pole-angle bound and the initial box's half-width).
@@ -75,13 +88,16 @@ class VerifyGoal:
     perturbation: float = 0.01
     weight: float = 1.0
     screen: bool = True
+    samples: int = 0
+    sample_horizon: int | None = None
     options: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        # None is "the default" for the optional fields horizon and max_seconds.
-        for name, low in (("horizon", 1), ("max_rounds", 0), ("perturbations", 0)):
+        # None is "the default" for the optional fields horizon, sample_horizon, max_seconds.
+        for name, low in (("horizon", 1), ("max_rounds", 0), ("perturbations", 0),
+                          ("samples", 0), ("sample_horizon", 1)):
             value = getattr(self, name)
-            if value is None and name == "horizon":
+            if value is None and name in ("horizon", "sample_horizon"):
                 continue
             if isinstance(value, bool) or not isinstance(value, int | np.integer):
                 raise TypeError(f"VerifyGoal.{name} must be an int, got {value!r}")
@@ -106,7 +122,12 @@ class VerifyGoal:
 
 @dataclass
 class VerifyRound:
-    """One verification of :func:`~sklearn_qbsp.rl.distill`'s guided phase."""
+    """One verification of :func:`~sklearn_qbsp.rl.distill`'s guided phase.
+
+    ``status`` is the verifier's (``"proved"``, ``"counterexample"``, ``"unknown"``) or, with
+    :attr:`VerifyGoal.samples`, ``"sampled"`` when sampled rollouts broke the property (then
+    ``initial_state`` is the earliest such start and ``violation_step`` its step; within the
+    goal's horizon it is a counterexample of the goal too)."""
 
     round: int
     status: str
@@ -115,6 +136,7 @@ class VerifyRound:
     mean_return: float
     n_added: int
     initial_state: list[float] | None
+    violation_step: int | None = None
 
 
 class Iterate(NamedTuple):
@@ -143,8 +165,8 @@ class GuidedResult:
         One :class:`VerifyRound` (as a dict) per verification, round 0 that of the distilled
         student.
     counterexample : ndarray or None
-        With ``"budget"``, the initial state of the last counterexample (None if the last
-        check found none).
+        With ``"budget"``, the initial state of the last counterexample or sampled violation
+        (None if the last check found none).
     reason : str
         With ``"budget"``, what ran out.
     chosen_round : int
@@ -240,7 +262,15 @@ def as_verify_goal(verify, env_id: str) -> VerifyGoal:
         raise ValueError(f"verify dynamics of {name} must be one of {preset.dynamics}, got "
                          f"{dynamics!r}")
     horizon = preset.horizon if goal.horizon is None else goal.horizon
-    return replace(goal, preset=name, horizon=horizon, dynamics=dynamics)
+    sample_horizon = horizon if goal.sample_horizon is None else goal.sample_horizon
+    if sample_horizon < horizon:
+        raise ValueError(f"VerifyGoal.sample_horizon must be >= the horizon {horizon}, got "
+                         f"{sample_horizon}")
+    if goal.samples and preset.falsify is None:
+        raise ValueError(f"VerifyGoal.samples needs a preset that samples; {name} has none "
+                         f"(its verifier finds counterexamples itself)")
+    return replace(goal, preset=name, horizon=horizon, dynamics=dynamics,
+                   sample_horizon=sample_horizon)
 
 
 def _presets() -> dict:
@@ -255,8 +285,10 @@ def _presets() -> dict:
 
 def added_capacity(goal: VerifyGoal) -> int:
     """States the guided phase adds at most: per round, the counterexample's replay and the
-    oracle rollouts, each at most ``horizon + 1`` states."""
-    return goal.max_rounds * (goal.perturbations + 2) * (goal.horizon + 1)
+    oracle rollouts, each at most ``horizon + 1`` states (``sample_horizon + 1`` when the
+    goal samples)."""
+    steps = max(goal.horizon, goal.sample_horizon or 0) if goal.samples else goal.horizon
+    return goal.max_rounds * (goal.perturbations + 2) * (steps + 1)
 
 
 class _Greedy(RegressorMixin, BaseEstimator):
@@ -312,6 +344,59 @@ def counterexample_states(student, oracle, goal: VerifyGoal, result,
         visited = [replay] + [mountain_car_rollout(teacher, s, goal.horizon)[0]
                               for s in starts]
     return np.concatenate(visited).astype(np.float32).astype(np.float64)
+
+
+def sampled_states(student, oracle, goal: VerifyGoal, starts: np.ndarray,
+                   steps: np.ndarray) -> np.ndarray:
+    """The states a round of sampled violations teaches (CartPole): the student's replay of
+    the earliest one to its violation, and the oracle's rollouts of ``goal.sample_horizon``
+    steps from the ``goal.perturbations + 1`` earliest starts (sampled starts are many real
+    failures, so they stand in for the perturbations of a verifier's counterexample).
+
+    Parameters
+    ----------
+    student : fitted model
+    oracle : callable
+        Maps (n, d) states to (n, n_actions) Q-values.
+    goal : VerifyGoal
+        A goal filled in by :func:`as_verify_goal`.
+    starts : ndarray of shape (n, 4)
+        The violating starts, earliest violation first.
+    steps : ndarray of shape (n,)
+        Their violation steps.
+
+    Returns
+    -------
+    states : ndarray of shape (n_states, 4)
+        The float32 observations of the visited states.
+    """
+    from ..verify import cartpole_rollout
+
+    teacher = _Greedy(oracle)
+    visited = [cartpole_rollout(student, starts[0], int(steps[0]))[0]]
+    visited += [cartpole_rollout(teacher, x0, goal.sample_horizon)[0]
+                for x0 in starts[:goal.perturbations + 1]]
+    return np.concatenate(visited).astype(np.float32).astype(np.float64)
+
+
+class _Sampled(NamedTuple):
+    """Sampled violations of a goal: the starts (earliest first), their steps, the seconds."""
+
+    starts: np.ndarray
+    steps: np.ndarray
+    time: float
+
+
+def _sample(preset, model, goal: VerifyGoal, seed: int) -> _Sampled | None:
+    """The goal's sampled violations by ``model``, or None (none found, or no sampling)."""
+    if not goal.samples:
+        return None
+    start = time.perf_counter()
+    starts, steps = preset.falsify(model, goal.sample_horizon, goal.samples, seed,
+                                   **goal.options)
+    if not len(starts):
+        return None
+    return _Sampled(np.asarray(starts), np.asarray(steps), time.perf_counter() - start)
 
 
 def guide(student, oracle, goal: VerifyGoal, *, batch_size: int, weight_by_gap: bool,
@@ -371,29 +456,38 @@ def guide(student, oracle, goal: VerifyGoal, *, batch_size: int, weight_by_gap: 
     iterates: list[tuple[float, int, object]] = []
     current, mean_return = student, initial_return
     for r in range(goal.max_rounds + 1):
-        result = preset.run(current, goal.horizon, goal.dynamics, goal.timeout, **goal.options)
-        cex = result.status == "counterexample"
-        proved_horizon = getattr(result, "proved_horizon", goal.horizon
-                                 if result.status == "proved" else None)
-        round_ = VerifyRound(r, result.status, proved_horizon, float(result.time),
-                             mean_return, 0,
-                             [float(v) for v in result.initial_state] if cex else None)
+        sampled = _sample(preset, current, goal, seed + r)
+        if sampled is not None:
+            result = sampled
+            round_ = VerifyRound(r, "sampled", None, sampled.time, mean_return, 0,
+                                 [float(v) for v in sampled.starts[0]], int(sampled.steps[0]))
+        else:
+            result = preset.run(current, goal.horizon, goal.dynamics, goal.timeout,
+                                **goal.options)
+            proved_horizon = getattr(result, "proved_horizon", goal.horizon
+                                     if result.status == "proved" else None)
+            broken = result.status == "counterexample"
+            round_ = VerifyRound(r, result.status, proved_horizon, float(result.time),
+                                 mean_return, 0,
+                                 [float(v) for v in result.initial_state] if broken else None,
+                                 getattr(result, "violation_step", None) if broken else None)
+        cex = round_.status in ("counterexample", "sampled")
         outcome.rounds.append(asdict(round_))
         if progress:
-            print(f"verify round {r}: {_verdict(result, goal)} in {result.time:.2f} s",
+            print(f"verify round {r}: {_verdict(result, goal)} in {round_.time:.2f} s",
                   file=sys.stderr)
-        if result.status == "proved":
+        if round_.status == "proved":
             outcome.status, outcome.chosen_round = "proved", r
             outcome.time = time.perf_counter() - start
             return current, outcome, records
         if r == 0 and goal.screen:
-            found = _screen(alternatives, preset, goal, outcome, start, progress)
+            found = _screen(alternatives, preset, goal, outcome, start, progress, seed)
             if found is not None:
                 outcome.status, outcome.chosen_iteration = "proved", found.iteration
                 outcome.time = time.perf_counter() - start
                 return found.model, outcome, records
         iterates.append((np.nan_to_num(mean_return, nan=-np.inf), r, copy.deepcopy(current)))
-        outcome.counterexample = np.asarray(result.initial_state) if cex else None
+        outcome.counterexample = np.asarray(round_.initial_state) if cex else None
         if not cex:
             outcome.reason = f"round {r}'s check ended {result.status}: {result.reason}"
             break
@@ -403,7 +497,8 @@ def guide(student, oracle, goal: VerifyGoal, *, batch_size: int, weight_by_gap: 
         if _out_of_time(goal, start):
             outcome.reason = f"{goal.max_seconds} s"
             break
-        S = counterexample_states(current, oracle, goal, result, rng)
+        S = (sampled_states(current, oracle, goal, sampled.starts, sampled.steps)
+             if sampled is not None else counterexample_states(current, oracle, goal, result, rng))
         Q = np.asarray(oracle(S), dtype=np.float64)
         w = q_gap_weights(Q) if weight_by_gap else np.ones(len(S))
         current.partial_fit(S, Q, sample_weight=w * (goal.weight * batch_size / len(S)))
@@ -422,26 +517,35 @@ def _out_of_time(goal: VerifyGoal, start: float) -> bool:
 
 
 def _screen(alternatives: Sequence[Iterate], preset, goal: VerifyGoal, outcome: GuidedResult,
-            start: float, progress: bool) -> Iterate | None:
-    """Check ``alternatives`` in order, each recorded in ``outcome.screened``; the first
-    proved one, or None (also when ``goal.max_seconds`` runs out first)."""
+            start: float, progress: bool, seed: int) -> Iterate | None:
+    """Check ``alternatives`` in order (sampled rollouts first when the goal samples), each
+    recorded in ``outcome.screened``; the first proved one, or None (also when
+    ``goal.max_seconds`` runs out first)."""
     for alternative in alternatives:
         if _out_of_time(goal, start):
             return None
-        result = preset.run(alternative.model, goal.horizon, goal.dynamics, goal.timeout,
-                            **goal.options)
+        result = _sample(preset, alternative.model, goal, seed)
+        if result is None:
+            result = preset.run(alternative.model, goal.horizon, goal.dynamics, goal.timeout,
+                                **goal.options)
+        status = "sampled" if isinstance(result, _Sampled) else result.status
         outcome.screened.append({"iteration": int(alternative.iteration),
-                                 "status": result.status, "time": float(result.time),
+                                 "status": status, "time": float(result.time),
                                  "mean_return": float(alternative.mean_return)})
         if progress:
             print(f"verify iterate {alternative.iteration}: {_verdict(result, goal)} in "
                   f"{result.time:.2f} s", file=sys.stderr)
-        if result.status == "proved":
+        if status == "proved":
             return alternative
     return None
 
 
 def _verdict(result, goal: VerifyGoal) -> str:
+    if isinstance(result, _Sampled):
+        state = np.array2string(result.starts[0], precision=4)
+        return (f"{len(result.starts)} of {goal.samples} sampled starts break it within "
+                f"{goal.sample_horizon} steps, the first from {state} at step "
+                f"{int(result.steps[0])}")
     if result.status == "proved":
         return f"proved to horizon {goal.horizon}"
     if result.status == "counterexample":

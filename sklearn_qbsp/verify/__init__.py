@@ -18,7 +18,8 @@ Proofs about the real environments: ``bounded_safety(..., dynamics="cartpole")``
 gymnasium's CartPole step by ``A x + B u`` plus a rigorous remainder
 (:class:`~sklearn_qbsp.verify.real.CartPoleRemainder`), and :func:`mountain_car_reach` proves
 that Mountain Car reaches its goal on its real step; their counterexamples replay in
-gymnasium (:func:`cartpole_rollout`, :func:`mountain_car_rollout`). :func:`cartpole_invariant`
+gymnasium (:func:`cartpole_rollout`, :func:`mountain_car_rollout`); :func:`cartpole_falsify`
+samples starts to refute CartPole's property quickly. :func:`cartpole_invariant`
 proves CartPole's property for every horizon on the real step, from an inductive invariant of
 grid cells (:mod:`sklearn_qbsp.verify.invariant`), or to the horizon its search reached.
 :data:`PRESETS` holds the property and dynamics of each environment's students, as
@@ -31,7 +32,7 @@ from .invariant import CellInvariantResult, cartpole_invariant
 from .policy import LinearTree, TreePolicy, as_policy, policy_greedy_actions
 from .presets import PRESETS, Preset
 from .reach import ReachResult, mountain_car_reach, mountain_car_rollout
-from .real import CartPoleRemainder, cartpole_rollout
+from .real import CartPoleRemainder, cartpole_falsify, cartpole_rollout
 from .safety import (
     InvariantResult,
     InvariantSearch,
@@ -59,6 +60,7 @@ __all__ = [
     "TreePolicy",
     "as_policy",
     "bounded_safety",
+    "cartpole_falsify",
     "cartpole_invariant",
     "cartpole_linear",
     "cartpole_rollout",

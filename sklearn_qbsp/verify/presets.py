@@ -30,6 +30,11 @@ class Preset:
         :class:`~sklearn_qbsp.verify.SafetyResult` or
         :class:`~sklearn_qbsp.verify.reach.ReachResult` (both have ``status``, ``time`` and
         ``dynamics``).
+    falsify : callable or None, default=None
+        ``falsify(policy, horizon, n_samples, seed, **options)``: the initial states (n, d)
+        from which sampled rollouts in the real environment break the property within
+        ``horizon`` steps, earliest first, and those steps (n,); None where the preset has
+        no sampler.
     """
 
     env_id: str
@@ -39,6 +44,7 @@ class Preset:
     horizon: int
     describe: Callable[..., str]
     run: Callable
+    falsify: Callable | None = None
 
 
 def _check_dynamics(preset: str, dynamics: str, allowed: tuple[str, ...]) -> None:
@@ -69,6 +75,15 @@ def _cartpole_run(policy, horizon: int, dynamics: str = "cartpole", timeout: flo
                           dynamics=dynamics)
 
 
+def _cartpole_falsify(policy, horizon: int, n_samples: int, seed: int, *, bound: float = 0.1,
+                      init: float = 0.05):
+    """Sampled violations of :func:`_cartpole_run`'s property on gymnasium's real step."""
+    from .real import cartpole_falsify
+
+    return cartpole_falsify(policy, horizon, bound=bound, init=init, n_samples=n_samples,
+                            seed=seed)
+
+
 def _mountain_car_describe(horizon: int, dynamics: str) -> str:
     return (f"the goal (position >= 0.5) within {horizon} steps from every position in "
             "[-0.6, -0.4] at velocity 0, on gymnasium's real MountainCar step")
@@ -86,7 +101,7 @@ def _mountain_car_run(policy, horizon: int, dynamics: str = "mountaincar",
 #: The verification preset of every environment ``qbsp verify`` knows, by gymnasium id.
 PRESETS: dict[str, Preset] = {
     "CartPole-v1": Preset("CartPole-v1", 4, 2, ("cartpole", "linear"), 10,
-                          _cartpole_describe, _cartpole_run),
+                          _cartpole_describe, _cartpole_run, _cartpole_falsify),
     "MountainCar-v0": Preset("MountainCar-v0", 2, 3, ("mountaincar",), 200,
                              _mountain_car_describe, _mountain_car_run),
 }

@@ -265,3 +265,80 @@ def cartpole_rollout(policy, x0, horizon: int, env=None) -> tuple[np.ndarray, np
         env.step(a)
         states.append(np.array(env.state, dtype=np.float64))
     return np.array(states), np.array(actions, dtype=np.int64)
+
+
+def _cartpole_steps(env, X: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """:meth:`CartPoleEnv.step`'s Euler update on every row of ``X`` at once, written with the
+    env's operations in its order, so that a row follows the env's own trajectory."""
+    x, x_dot, theta, theta_dot = X.T
+    force = np.where(actions == 1, env.force_mag, -env.force_mag)
+    costheta, sintheta = np.cos(theta), np.sin(theta)
+    temp = (force + env.polemass_length * np.square(theta_dot) * sintheta) / env.total_mass
+    thetaacc = (env.gravity * sintheta - costheta * temp) / (
+        env.length * (4.0 / 3.0 - env.masspole * np.square(costheta) / env.total_mass))
+    xacc = temp - env.polemass_length * thetaacc * costheta / env.total_mass
+    return np.column_stack((x + env.tau * x_dot, x_dot + env.tau * xacc,
+                            theta + env.tau * theta_dot, theta_dot + env.tau * thetaacc))
+
+
+def cartpole_falsify(policy, horizon: int, *, bound: float = 0.1, init: float = 0.05,
+                     n_samples: int = 5000, seed: int = 0, env=None
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Initial states from which the policy breaks CartPole's property in gymnasium, found by
+    rollouts from uniformly sampled ones.
+
+    All samples of ``[-init, init]^4`` step in lockstep through the env's own Euler update,
+    the policy acting on their float32 observations; every start whose pole angle leaves
+    ``[-bound, bound]`` within ``horizon`` steps is replayed in the environment itself
+    (:func:`cartpole_rollout`) and kept only if the replay breaks the bound too. A quick way
+    to refute a property, or to find where a policy fails long after the horizon a proof
+    reaches; it proves nothing when it finds nothing.
+
+    Parameters
+    ----------
+    policy : TreePolicy or fitted model
+        The controller.
+    horizon : int
+        Steps simulated.
+    bound : float, default=0.1
+        The pole-angle bound, in radians.
+    init : float, default=0.05
+        Half-width of the initial box.
+    n_samples : int, default=5000
+        Initial states drawn.
+    seed : int, default=0
+        Seeds the draw.
+    env : gymnasium CartPoleEnv or None, default=None
+        Where to read the constants and replay; None makes a default ``CartPoleEnv()``.
+
+    Returns
+    -------
+    initial_states : ndarray of shape (n_violations, 4)
+        The confirmed starts, earliest violation first (ties in the order drawn).
+    violation_steps : ndarray of shape (n_violations,)
+        The first step at which each breaks the bound.
+    """
+    for name, value in (("horizon", horizon), ("n_samples", n_samples)):
+        if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    for name, value in (("bound", bound), ("init", init)):
+        if not (isinstance(value, int | float | np.number) and np.isfinite(value)
+                and value > 0):
+            raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    env = _cartpole_env(env)
+    X0 = np.random.default_rng(seed).uniform(-init, init, size=(int(n_samples), 4))
+    X = X0.copy()
+    first = np.zeros(len(X0), dtype=np.int64)  # 0: not broken yet
+    for t in range(1, int(horizon) + 1):
+        actions = policy_greedy_actions(policy, X.astype(np.float32).astype(np.float64))
+        X = _cartpole_steps(env, X, actions)
+        first[(first == 0) & (np.abs(X[:, 2]) > bound)] = t
+    order = np.flatnonzero(first)
+    order = order[np.argsort(first[order], kind="stable")]
+    keep = []
+    for i in order:
+        states = cartpole_rollout(policy, X0[i], int(first[i]), env)[0]
+        if np.abs(states[int(first[i]), 2]) > bound:
+            keep.append(i)
+    keep = np.array(keep, dtype=np.int64)
+    return X0[keep], first[keep]
