@@ -342,6 +342,38 @@ def test_gameplay_sweep_varies_the_default_students_leaves_only(n_actions):
     assert student["reservoir_size"] == FULL["iterations"] * FULL["batch"]
 
 
+@pytest.mark.parametrize("env_id", ["CartPole-v1", "LunarLander-v3"])
+def test_gameplay_viper_sweep_runs_each_environments_own_budgets(env_id, monkeypatch):
+    """The VIPER sweep fits one tree per budget of the environment's own list (LunarLander's
+    goes on to 2048 leaves), and the notes name the budgets of every environment."""
+    from benchmarks.suites import gameplay
+
+    class Tree:
+        def __init__(self, budget):
+            self.budget = budget
+
+        def get_n_leaves(self):
+            return self.budget
+
+    asked = []
+    monkeypatch.setattr(gameplay, "viper",
+                        lambda env, max_leaf_nodes, **kw: asked.append(max_leaf_nodes)
+                        or Tree(max_leaf_nodes))
+    monkeypatch.setattr(gameplay, "play", lambda *a: {"mean": 0.0})
+    size = {**gameplay.FULL, "qbsp_sweep": {}}
+    out = gameplay.sweep(env_id, 0, size, None, 2, distill=None)
+    assert asked == list(gameplay.FULL["viper_sweep"][env_id])
+    assert [p["leaves"] for p in out["VIPER"]] == asked
+    assert (2048 in asked) == (env_id == "LunarLander-v3")
+
+    class Ctx:
+        quick = False
+
+    text = gameplay.notes(gameplay.FULL, {}, Ctx(), {})
+    assert "8, 32, 128, 512, 2048 leaves on LunarLander-v3" in text
+    assert "8, 32, 128, 512 leaves on CartPole-v1" in text
+
+
 def test_single_env_rollout_labels_every_state_with_the_oracle():
     pytest.importorskip("gymnasium")
     from benchmarks.suites.gameplay import single_env_rollout

@@ -28,19 +28,22 @@ FULL = {"envs": (*ENVS, "LunarLander-v3"), "peer_envs": ENVS, "episodes": 100,
         "iterations": 8, "batch": 5000, "test_size": 10_000,
         "select_episodes": 20,
         "fidelity": fidelity.FULL, "m5p_matched": True,
-        "cart_sweep": (8, 16, 32, 64, 128, 256, 1024), "viper_sweep": (8, 32, 128, 512),
-        "viper_sweep_envs": (*ENVS, "LunarLander-v3"),
+        "cart_sweep": (8, 16, 32, 64, 128, 256, 1024),
+        # LunarLander goes further: issue 13 asks at how many leaves each method reaches its
+        # reward threshold (200), which neither did by about 500.
+        "viper_sweep": {**dict.fromkeys(ENVS, (8, 32, 128, 512)),
+                        "LunarLander-v3": (8, 32, 128, 512, 2048)},
         "qbsp_sweep": {"CartPole-v1": ((4, 4), (8, 8)),
                        "MountainCar-v0": ((4, 4), (8, 8), (32, 32)),
                        "Acrobot-v1": ((4, 4), (8, 8)),
-                       "LunarLander-v3": ((8, 8), (40, 40), (100, 100))},
+                       "LunarLander-v3": ((8, 8), (40, 40), (100, 100), (200, 200))},
         "rollout_envs": ("CartPole-v1", "LunarLander-v3"), "rollout_steps": 20_000,
         "rollout_repeats": 3}
 QUICK = {"envs": ("CartPole-v1",), "peer_envs": ("CartPole-v1",), "episodes": 10,
          "iterations": 2, "batch": 2000,
          "test_size": 1000, "select_episodes": 5,
          "fidelity": fidelity.QUICK, "m5p_matched": False,
-         "cart_sweep": (8, 32), "viper_sweep": (), "viper_sweep_envs": (), "qbsp_sweep": {},
+         "cart_sweep": (8, 32), "viper_sweep": {}, "qbsp_sweep": {},
          "rollout_envs": ("CartPole-v1",), "rollout_steps": 2000, "rollout_repeats": 1}
 #: Episode cap of the thesis' CartPole; CartPole is also evaluated at it.
 THESIS_CAP = 200
@@ -190,14 +193,12 @@ def sweep(env_id: str, seed: int, size: dict[str, Any], data, n_actions: int,
         cart = CART(budget, seed).fit(data.S_train, data.Q_train)
         out["CART"].append({"budget": budget, "leaves": cart.n_leaves,
                             **play(env_id, cart, size, seed)})
-    if env_id in size["viper_sweep_envs"]:
-        for budget in size["viper_sweep"]:
-            tree = viper(env_id, max_leaf_nodes=budget, iterations=size["iterations"],
-                         batch_size=size["batch"], seed=seed,
-                         eval_episodes=size["select_episodes"])
-            out["VIPER"].append({"budget": budget, "leaves": int(tree.get_n_leaves()),
-                                 **play(env_id, TreePolicy(tree, n_actions), size, seed)})
-            log(f"gameplay: {env_id} VIPER sweep {budget}: {out['VIPER'][-1]['mean']:.1f}")
+    for budget in size["viper_sweep"].get(env_id, ()):
+        tree = viper(env_id, max_leaf_nodes=budget, iterations=size["iterations"],
+                     batch_size=size["batch"], seed=seed, eval_episodes=size["select_episodes"])
+        out["VIPER"].append({"budget": budget, "leaves": int(tree.get_n_leaves()),
+                             **play(env_id, TreePolicy(tree, n_actions), size, seed)})
+        log(f"gameplay: {env_id} VIPER sweep {budget}: {out['VIPER'][-1]['mean']:.1f}")
     for value_leaves, advantage_leaves in size["qbsp_sweep"].get(env_id, ()):
         est = sweep_student(n_actions, seed, size, value_leaves, advantage_leaves)
         student, _ = distill(env_id, estimator=est, iterations=size["iterations"],
@@ -410,10 +411,11 @@ def notes(size: dict[str, Any], envs: dict[str, Any], ctx: Context,
         lines.append("- Leaf sweeps (the plot and the sweep table, first seed): CART at total "
                      "budgets "
                      f"{', '.join(map(str, size['cart_sweep']))}; VIPER at "
-                     f"{', '.join(map(str, size['viper_sweep']))} leaves on "
-                     f"{', '.join(size['viper_sweep_envs'])}; Q-BSP distilled with other "
-                     "value+advantage tree sizes on " + ", ".join(size["qbsp_sweep"]) + " (the "
-                     "default student's settings, other tree sizes).")
+                     + "; ".join(f"{', '.join(map(str, budgets))} leaves on {env_id}"
+                                 for env_id, budgets in size["viper_sweep"].items())
+                     + "; Q-BSP distilled with other value+advantage tree sizes on "
+                     + ", ".join(size["qbsp_sweep"]) + " (the default student's settings, "
+                     "other tree sizes).")
     else:
         lines.append("- **Quick run**: CartPole only, 2 short iterations, 10 episodes, one "
                      "seed; the figures only check that the suite works.")
