@@ -7,7 +7,9 @@ step (``bounded_safety(..., dynamics="cartpole")``: the linear step plus a rigor
 the rest, so the proof is about ``CartPoleEnv.step``), side by side. For every seed the suite
 distils the package's default CartPole student (``distill(..., iterations=6)``, 44 leaves, as
 :mod:`benchmarks.cartpole_proof` does), the same student with ``leaf_model="linear"`` (affine
-leaves, verified exactly as such), and fits VIPER's decision-tree policy
+leaves, verified exactly as such), a verification-guided student whose rounds first sample
+rollouts of the real environment far past the proved horizon (:data:`GUIDED_CARTPOLE`), and
+fits VIPER's decision-tree policy
 (:func:`benchmarks.peers.viper`) at a small and at the student's leaf count, then proves
 horizon after horizon with one incremental :func:`~sklearn_qbsp.verify.bounded_safety` call
 limited to :data:`TIME_LIMIT` seconds per dynamics. Reported per policy and dynamics: the
@@ -69,8 +71,13 @@ MAX_HORIZON = 200
 MC_ENV = "MountainCar-v0"
 #: Steps the Mountain Car reach property allows: MountainCar-v0's time limit.
 MC_HORIZON = 200
-#: Refits the verification-guided Mountain Car student may spend on counterexamples.
+#: Refits a verification-guided student may spend on counterexamples.
 GUIDED_ROUNDS = 5
+#: The sampled-guided CartPole student's goal: a horizon the real-step proof reaches within
+#: the time limit, and sampled rollouts far past it (CartPole's episodes are 500 steps), which
+#: teach the student the margin a longer proof needs (user guide, *Sampled rounds*).
+GUIDED_CARTPOLE = {"horizon": 25, "samples": 5000, "sample_horizon": 500}
+GUIDED_CARTPOLE_QUICK = {"horizon": 5, "samples": 500, "sample_horizon": 50}
 #: Real-environment rollouts that check every real-dynamics proof, to its proved horizon.
 REAL_ROLLOUTS = 100_000
 #: Seconds of the invariant search (:func:`~sklearn_qbsp.verify.cartpole_invariant`) per
@@ -182,6 +189,16 @@ def _policies(seed: int, quick: bool):
     linear, _ = distill(ENV, estimator=linear, iterations=iterations, batch_size=batch,
                         progress=False, eval_episodes=episodes, seed=seed)
     yield "QBSP (linear leaves)", linear, linear.get_n_leaves()
+    goal = GUIDED_CARTPOLE_QUICK if quick else GUIDED_CARTPOLE
+    guided, history = distill(ENV, iterations=iterations, batch_size=batch, progress=False,
+                              eval_episodes=episodes, seed=seed,
+                              verify=VerifyGoal(**goal, timeout=TIME_LIMIT,
+                                                max_rounds=GUIDED_ROUNDS))
+    result = history.verification
+    log(f"verify CartPole seed {seed}: sampled-guided distill {result.status} after "
+        f"{len(result.rounds)} rounds ({', '.join(r['status'] for r in result.rounds)})")
+    yield (f"QBSP (guided, sampled to {goal['sample_horizon']} steps)", guided,
+           guided.get_n_leaves())
     for leaves in ((8,) if quick else (8, student.get_n_leaves())):
         tree = viper(ENV, max_leaf_nodes=leaves, iterations=iterations, batch_size=batch,
                      eval_episodes=episodes, seed=seed)
