@@ -134,10 +134,12 @@ class DuelingQBSPRegressor(RegressorMixin, BaseEstimator):
         ``"auto"`` takes ``s`` as a multiple of the median ``|A|`` of the first batch (all
         advantage outputs pooled; the mean ``|A|`` if the median is 0, and no compression if
         that is 0 too): twice it with two actions, chosen on the development oracles 256x2
-        s100 and s106 of CartPole-v1 of the benchmark zoo; a tenth of it with three or more,
-        chosen on development oracles of MountainCar-v0 and LunarLander-v3, where with the
-        factor 2 the trees fitting the advantages more closely in squared error played worse
-        (on Acrobot-v1's the two factors were within a point).
+        s100 and s106 of CartPole-v1 of the benchmark zoo; a tenth of it with three or more
+        and constant leaves, chosen on development oracles of MountainCar-v0 and
+        LunarLander-v3, where with the factor 2 the trees fitting the advantages more closely
+        in squared error played worse (on Acrobot-v1's the two factors were within a point).
+        Linear leaves keep twice the median: an affine leaf extrapolates, and the map back
+        grows exponentially in ``g / s``.
         A float is ``s`` itself; None fits the raw
         advantages. ``s`` is fixed by ``fit`` or the first ``partial_fit``, and later batches
         reuse it, as they reuse the target's standardisation. Predictions and the exports
@@ -239,7 +241,11 @@ leaf_model
         if self.advantage_scale is None:
             return np.inf
         if isinstance(self.advantage_scale, str):  # "auto", the only string allowed
-            return _auto_scale(advantage, _AUTO_SCALE_FACTOR_GAP if self.n_outputs_ == 2
+            # Linear leaves keep the gap factor: their affine g extrapolates past the data,
+            # and s * sinh(g / s) grows like exp(|g| / s), so a small s turns a modest
+            # extrapolation into a huge Q (held-out Acrobot states reached 10^6 with 0.1).
+            few = self.n_outputs_ == 2 or self.leaf_model == "linear"
+            return _auto_scale(advantage, _AUTO_SCALE_FACTOR_GAP if few
                                else _AUTO_SCALE_FACTOR_ACTIONS)
         return float(self.advantage_scale)
 

@@ -73,14 +73,17 @@ def test_auto_scale_is_a_multiple_of_the_median_else_the_mean():
     assert _auto_scale(np.array([0.0, 0.0, 0.0, 1e308, 1e308]), 2.0) == pytest.approx(0.8e308)
 
 
-@pytest.mark.parametrize(("n_actions", "factor"), [(2, _AUTO_SCALE_FACTOR_GAP),
-                                                   (3, _AUTO_SCALE_FACTOR_ACTIONS),
-                                                   (4, _AUTO_SCALE_FACTOR_ACTIONS)])
-def test_auto_scale_factor_depends_on_the_number_of_actions(n_actions, factor):
+@pytest.mark.parametrize(("n_actions", "leaf_model", "factor"), [
+    (2, "constant", _AUTO_SCALE_FACTOR_GAP), (3, "constant", _AUTO_SCALE_FACTOR_ACTIONS),
+    (4, "constant", _AUTO_SCALE_FACTOR_ACTIONS), (2, "linear", _AUTO_SCALE_FACTOR_GAP),
+    (3, "linear", _AUTO_SCALE_FACTOR_GAP)])
+def test_auto_scale_factor_depends_on_the_actions_and_leaves(n_actions, leaf_model, factor):
+    """The small factor only with three or more actions and constant leaves: linear leaves
+    extrapolate, and the map back grows exponentially in g / s."""
     rng = np.random.default_rng(0)
     X = rng.normal(size=(200, 2))
     Q = rng.normal(size=(200, n_actions)) * np.arange(1, n_actions + 1)
-    model = DuelingQBSPRegressor(2, 2, random_state=0).fit(X, Q)
+    model = DuelingQBSPRegressor(2, 2, random_state=0, leaf_model=leaf_model).fit(X, Q)
     advantage = Q[:, 0] - Q[:, 1] if n_actions == 2 else Q - Q.mean(axis=1, keepdims=True)
     assert model.advantage_scale_ == pytest.approx(factor * np.median(np.abs(advantage)))
     assert _AUTO_SCALE_FACTOR_ACTIONS != _AUTO_SCALE_FACTOR_GAP
