@@ -3,7 +3,7 @@
 Fidelity to the oracle
 ----------------------
 
-Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T21:49:13+00:00; suite run time 598.69 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at 742929a4e5; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T08:26:15+00:00; suite run time 703.15 s. Measured on the current package source (checked when published): yes.
 
 Fidelity on CartPole-v1
 ~~~~~~~~~~~~~~~~~~~~~~~
@@ -12,20 +12,20 @@ Fidelity on CartPole-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","0.012 ± 0.001","0.022 ± 0.002","44 ± 0","0.945 ± 0.004","14.30 ± 10.16","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","0.008 ± 0.001","0.017 ± 0.001","44 ± 0","0.986 ± 0.001","12.78 ± 1.77","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.749 ± 0.005","0.19 ± 0.04","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","0.081 ± 0.003","0.120 ± 0.006","44 ± 0","0.935 ± 0.001","0.20 ± 0.06","measured, 3 seed(s)"
-   "CART (unrestricted)","0.019 ± 0.001","0.041 ± 0.003","59925 ± 2","0.881 ± 0.003","0.43 ± 0.09","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.018 ± 0.002","0.038 ± 0.003","59843 ± 7","0.972 ± 0.002","0.41 ± 0.03","measured, 3 seed(s)"
+   "Q-BSP (default student)","0.012 ± 0.001","0.022 ± 0.002","44 ± 0","0.945 ± 0.004","43.33 ± 52.70","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","0.008 ± 0.001","0.017 ± 0.001","44 ± 0","0.986 ± 0.001","19.15 ± 0.26","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.749 ± 0.005","0.16 ± 0.00","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","0.081 ± 0.003","0.120 ± 0.006","44 ± 0","0.935 ± 0.001","0.16 ± 0.00","measured, 3 seed(s)"
+   "CART (unrestricted)","0.019 ± 0.001","0.041 ± 0.003","59925 ± 2","0.881 ± 0.003","0.35 ± 0.00","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.018 ± 0.002","0.038 ± 0.003","59843 ± 7","0.972 ± 0.002","0.37 ± 0.01","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","0.012 ± 0.001","0.027 ± 0.003","347 ± 19","0.915 ± 0.003","50.25 ± 6.95","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","0.013 ± 0.001","0.027 ± 0.001","314 ± 25","0.975 ± 0.005","42.81 ± 3.24","measured, 3 seed(s)"
    "M5P (M=220)","0.026 ± 0.002","0.065 ± 0.002","55 ± 8","0.854 ± 0.035","52.63 ± 4.30","measured, 3 seed(s)"
    "M5P (M=220) on (V, gap)","0.023 ± 0.002","0.063 ± 0.002","72 ± 15","0.946 ± 0.008","46.14 ± 2.66","measured, 3 seed(s)"
-   "HTR (River, model leaves)","0.191 ± 0.112","0.283 ± 0.115","189 ± 14","0.675 ± 0.034","1.67 ± 0.16","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","0.190 ± 0.114","0.279 ± 0.129","179 ± 4","0.807 ± 0.006","1.69 ± 0.07","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.004","600000 ± 0","0.908 ± 0.002","2.68 ± 0.06","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.036 ± 0.002","0.057 ± 0.004","600000 ± 0","0.872 ± 0.023","2.69 ± 0.24","measured, 3 seed(s)"
+   "HTR (River, model leaves)","0.191 ± 0.112","0.283 ± 0.115","189 ± 14","0.675 ± 0.034","1.59 ± 0.07","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","0.190 ± 0.114","0.279 ± 0.129","179 ± 4","0.807 ± 0.006","1.57 ± 0.04","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.004","600000 ± 0","0.908 ± 0.002","2.42 ± 0.16","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.036 ± 0.002","0.057 ± 0.004","600000 ± 0","0.872 ± 0.023","2.42 ± 0.09","measured, 3 seed(s)"
    "FIMT-DD","32.744","62.862","2195","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","14.230","43.847","416","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","2.222","3.700","45","","","quoted, thesis; its own DQN so different Q scale"
@@ -38,20 +38,20 @@ Fidelity on MountainCar-v0
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","0.300 ± 0.015","0.581 ± 0.140","64 ± 0","0.968 ± 0.002","5.62 ± 0.45","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","0.290 ± 0.013","0.643 ± 0.116","64 ± 0","0.975 ± 0.016","12.52 ± 0.59","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.11 ± 0.00","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","1.509 ± 0.003","1.977 ± 0.003","64 ± 0","0.918 ± 0.000","0.15 ± 0.01","measured, 3 seed(s)"
-   "CART (unrestricted)","0.014 ± 0.000","0.070 ± 0.001","89717 ± 1","0.995 ± 0.000","0.24 ± 0.01","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.015 ± 0.000","0.072 ± 0.003","119246 ± 2","0.999 ± 0.000","0.36 ± 0.04","measured, 3 seed(s)"
+   "Q-BSP (default student)","0.305 ± 0.016","0.591 ± 0.137","64 ± 0","0.980 ± 0.001","8.55 ± 0.44","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","0.290 ± 0.013","0.643 ± 0.116","64 ± 0","0.975 ± 0.016","19.46 ± 0.74","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.10 ± 0.00","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","1.509 ± 0.003","1.977 ± 0.003","64 ± 0","0.918 ± 0.000","0.13 ± 0.00","measured, 3 seed(s)"
+   "CART (unrestricted)","0.014 ± 0.000","0.070 ± 0.001","89717 ± 1","0.995 ± 0.000","0.22 ± 0.00","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.015 ± 0.000","0.072 ± 0.003","119246 ± 2","0.999 ± 0.000","0.31 ± 0.01","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","0.219 ± 0.001","0.313 ± 0.002","247 ± 1","0.895 ± 0.005","50.82 ± 1.88","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","0.219 ± 0.001","0.310 ± 0.001","1537 ± 8","0.990 ± 0.000","81.39 ± 8.36","measured, 3 seed(s)"
    "M5P (M=506)","0.437 ± 0.005","0.632 ± 0.007","75 ± 1","0.847 ± 0.014","52.81 ± 3.89","measured, 3 seed(s)"
    "M5P (M=506) on (V, gap)","0.432 ± 0.001","0.623 ± 0.001","174 ± 2","0.973 ± 0.000","99.00 ± 7.71","measured, 3 seed(s)"
-   "HTR (River, model leaves)","4.303 ± 0.048","6.298 ± 0.093","258 ± 14","0.739 ± 0.027","2.03 ± 0.05","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","4.378 ± 0.172","6.353 ± 0.070","349 ± 28","0.841 ± 0.043","2.69 ± 0.23","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","3.48 ± 0.26","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.053 ± 0.000","0.075 ± 0.001","1200000 ± 0","0.974 ± 0.004","4.79 ± 0.36","measured, 3 seed(s)"
+   "HTR (River, model leaves)","4.303 ± 0.048","6.298 ± 0.093","258 ± 14","0.739 ± 0.027","1.86 ± 0.10","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","4.378 ± 0.172","6.353 ± 0.070","349 ± 28","0.841 ± 0.043","2.51 ± 0.07","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","2.69 ± 0.19","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.053 ± 0.000","0.075 ± 0.001","1200000 ± 0","0.974 ± 0.004","3.83 ± 0.39","measured, 3 seed(s)"
    "FIMT-DD","3.735","5.002","1021","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","0.475","1.015","453","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","0.461","0.984","68","","","quoted, thesis; its own DQN so different Q scale"
@@ -64,20 +64,20 @@ Fidelity on Acrobot-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","1.745 ± 0.057","2.988 ± 0.155","64 ± 0","0.869 ± 0.011","20.56 ± 0.71","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","1.744 ± 0.057","2.991 ± 0.159","64 ± 0","0.902 ± 0.007","41.40 ± 4.81","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","4.167 ± 0.021","5.819 ± 0.019","63 ± 0","0.563 ± 0.007","0.40 ± 0.03","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","4.716 ± 0.005","6.401 ± 0.011","64 ± 0","0.849 ± 0.014","0.43 ± 0.02","measured, 3 seed(s)"
-   "CART (unrestricted)","0.774 ± 0.004","2.252 ± 0.003","89997 ± 0","0.832 ± 0.006","1.00 ± 0.11","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.785 ± 0.012","2.266 ± 0.040","119990 ± 1","0.960 ± 0.002","1.23 ± 0.09","measured, 3 seed(s)"
+   "Q-BSP (default student)","1.753 ± 0.060","2.994 ± 0.159","64 ± 0","0.886 ± 0.010","24.05 ± 7.37","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","1.744 ± 0.057","2.991 ± 0.159","64 ± 0","0.902 ± 0.007","45.44 ± 13.84","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","4.167 ± 0.021","5.819 ± 0.019","63 ± 0","0.563 ± 0.007","0.34 ± 0.00","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","4.716 ± 0.005","6.401 ± 0.011","64 ± 0","0.849 ± 0.014","0.38 ± 0.00","measured, 3 seed(s)"
+   "CART (unrestricted)","0.774 ± 0.004","2.252 ± 0.003","89997 ± 0","0.832 ± 0.006","0.80 ± 0.01","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.785 ± 0.012","2.266 ± 0.040","119990 ± 1","0.960 ± 0.002","1.03 ± 0.01","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4)","1.186 ± 0.009","2.567 ± 0.011","2423 ± 32","0.675 ± 0.042","95.69 ± 8.17","measured, 3 seed(s)"
    "M5P (Weka defaults, M=4) on (V, gap)","1.135 ± 0.009","2.520 ± 0.017","3277 ± 63","0.945 ± 0.001","112.71 ± 2.63","measured, 3 seed(s)"
    "M5P (M=1637)","3.737 ± 0.088","5.651 ± 0.075","64 ± 2","0.450 ± 0.070","89.93 ± 4.56","measured, 3 seed(s)"
    "M5P (M=1637) on (V, gap)","3.629 ± 0.003","5.549 ± 0.006","57 ± 4","0.879 ± 0.001","114.69 ± 7.12","measured, 3 seed(s)"
-   "HTR (River, model leaves)","2.724 ± 0.096","5.203 ± 1.238","238 ± 10","0.501 ± 0.045","9.02 ± 0.49","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","2.887 ± 0.197","6.143 ± 1.120","329 ± 12","0.894 ± 0.007","11.35 ± 1.13","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.716 ± 0.015","1.656 ± 0.050","900000 ± 0","0.954 ± 0.001","7.16 ± 0.90","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.723 ± 0.014","1.659 ± 0.049","1200000 ± 0","0.924 ± 0.002","10.22 ± 2.18","measured, 3 seed(s)"
+   "HTR (River, model leaves)","2.724 ± 0.096","5.203 ± 1.238","238 ± 10","0.501 ± 0.045","6.46 ± 0.32","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","2.887 ± 0.197","6.143 ± 1.120","329 ± 12","0.894 ± 0.007","8.48 ± 0.24","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.716 ± 0.015","1.656 ± 0.050","900000 ± 0","0.954 ± 0.001","4.56 ± 0.44","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.723 ± 0.014","1.659 ± 0.049","1200000 ± 0","0.924 ± 0.002","6.62 ± 0.54","measured, 3 seed(s)"
 
 
 Where Q-BSP does not beat a peer
@@ -87,21 +87,21 @@ Where Q-BSP does not beat a peer
    :header-rows: 1
 
    "Environment","Peer better than Q-BSP","On","At matched or fewer leaves (<= 1.1x)","Leaves (peer vs Q-BSP)","MAE (peer vs Q-BSP)","RMSE (peer vs Q-BSP)"
-   "Acrobot-v1","Q-BSP (linear leaves)","MAE","yes","64 vs 64","1.744 vs 1.745","2.991 vs 2.988"
+   "Acrobot-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","64 vs 64","1.744 vs 1.753","2.991 vs 2.994"
    "CartPole-v1","Q-BSP (linear leaves)","MAE and RMSE","yes","44 vs 44","0.008 vs 0.012","0.017 vs 0.022"
-   "MountainCar-v0","Q-BSP (linear leaves)","MAE","yes","64 vs 64","0.290 vs 0.300","0.643 vs 0.581"
-   "Acrobot-v1","CART (unrestricted)","MAE and RMSE","no","89997 vs 64","0.774 vs 1.745","2.252 vs 2.988"
-   "Acrobot-v1","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119990 vs 64","0.785 vs 1.745","2.266 vs 2.988"
-   "Acrobot-v1","M5P (Weka defaults, M=4)","MAE and RMSE","no","2423 vs 64","1.186 vs 1.745","2.567 vs 2.988"
-   "Acrobot-v1","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","3277 vs 64","1.135 vs 1.745","2.520 vs 2.988"
-   "Acrobot-v1","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.716 vs 1.745","1.656 vs 2.988"
-   "Acrobot-v1","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.723 vs 1.745","1.659 vs 2.988"
-   "MountainCar-v0","CART (unrestricted)","MAE and RMSE","no","89717 vs 64","0.014 vs 0.300","0.070 vs 0.581"
-   "MountainCar-v0","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119246 vs 64","0.015 vs 0.300","0.072 vs 0.581"
-   "MountainCar-v0","M5P (Weka defaults, M=4)","MAE and RMSE","no","247 vs 64","0.219 vs 0.300","0.313 vs 0.581"
-   "MountainCar-v0","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","1537 vs 64","0.219 vs 0.300","0.310 vs 0.581"
-   "MountainCar-v0","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.046 vs 0.300","0.064 vs 0.581"
-   "MountainCar-v0","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.053 vs 0.300","0.075 vs 0.581"
+   "MountainCar-v0","Q-BSP (linear leaves)","MAE","yes","64 vs 64","0.290 vs 0.305","0.643 vs 0.591"
+   "Acrobot-v1","CART (unrestricted)","MAE and RMSE","no","89997 vs 64","0.774 vs 1.753","2.252 vs 2.994"
+   "Acrobot-v1","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119990 vs 64","0.785 vs 1.753","2.266 vs 2.994"
+   "Acrobot-v1","M5P (Weka defaults, M=4)","MAE and RMSE","no","2423 vs 64","1.186 vs 1.753","2.567 vs 2.994"
+   "Acrobot-v1","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","3277 vs 64","1.135 vs 1.753","2.520 vs 2.994"
+   "Acrobot-v1","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.716 vs 1.753","1.656 vs 2.994"
+   "Acrobot-v1","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.723 vs 1.753","1.659 vs 2.994"
+   "MountainCar-v0","CART (unrestricted)","MAE and RMSE","no","89717 vs 64","0.014 vs 0.305","0.070 vs 0.591"
+   "MountainCar-v0","CART (unrestricted) on (V, gap)","MAE and RMSE","no","119246 vs 64","0.015 vs 0.305","0.072 vs 0.591"
+   "MountainCar-v0","M5P (Weka defaults, M=4)","MAE and RMSE","no","247 vs 64","0.219 vs 0.305","0.313 vs 0.591"
+   "MountainCar-v0","M5P (Weka defaults, M=4) on (V, gap)","MAE and RMSE","no","1537 vs 64","0.219 vs 0.305","0.310 vs 0.591"
+   "MountainCar-v0","AMF (River, 10 trees)","MAE and RMSE","no","900000 vs 64","0.046 vs 0.305","0.064 vs 0.591"
+   "MountainCar-v0","AMF (River, 10 trees) on (V, gap)","MAE and RMSE","no","1200000 vs 64","0.053 vs 0.305","0.075 vs 0.591"
 
 
 Notes
@@ -227,7 +227,7 @@ Notes
 Gameplay on held-out oracles (the zoo)
 --------------------------------------
 
-Tables from ``benchmarks/results/heldout.md``, stamp from ``benchmarks/results/heldout.json``: sklearn-qbsp 0.1.0 at 47f95f2b27; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T07:54:33+00:00; suite run time 7166.36 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/heldout.md``, stamp from ``benchmarks/results/heldout.json``: sklearn-qbsp 0.1.0 at 47f95f2b27; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T07:54:33+00:00; suite run time 7166.36 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/heldout_aper.png
    :alt: heldout_aper.png
@@ -609,7 +609,7 @@ Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes
 General regression
 ------------------
 
-Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at d7a3414d75; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T21:39:12+00:00; suite run time 543.13 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at 040d29053d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T08:12:42+00:00; suite run time 345.57 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/regression_r2.png
    :alt: regression_r2.png
@@ -693,20 +693,20 @@ Fit time (s)
    :header-rows: 1
 
    "Model","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (8 leaves)","0.090 ± 0.013","0.253 ± 0.027","0.113 ± 0.021","0.108 ± 0.011","0.191 ± 0.029","0.113 ± 0.020"
-   "QBSPRegressor (default, 32 leaves)","0.193 ± 0.040","0.449 ± 0.040","0.213 ± 0.038","0.208 ± 0.032","0.355 ± 0.048","0.219 ± 0.039"
-   "QBSPRegressor (64 leaves)","0.292 ± 0.067","0.591 ± 0.055","0.326 ± 0.054","0.324 ± 0.054","0.534 ± 0.074","0.318 ± 0.048"
-   "QBSPRegressor (linear leaves, 32 leaves)","8.099 ± 15.183","4.458 ± 0.331","1.629 ± 0.209","1.642 ± 0.251","6.031 ± 0.866","2.155 ± 0.336"
-   "QBSPForestRegressor (default, 10 trees)","1.116 ± 0.104","2.978 ± 0.157","1.045 ± 0.086","1.056 ± 0.144","2.264 ± 0.235","1.112 ± 0.222"
-   "CART (leaves of QBSP 8)","0.002 ± 0.000","0.005 ± 0.001","0.002 ± 0.000","0.003 ± 0.001","0.004 ± 0.000","0.003 ± 0.000"
-   "CART (leaves of QBSP 32)","0.002 ± 0.000","0.006 ± 0.001","0.003 ± 0.000","0.003 ± 0.001","0.005 ± 0.001","0.004 ± 0.001"
-   "CART (leaves of QBSP 64)","0.002 ± 0.001","0.006 ± 0.001","0.003 ± 0.000","0.003 ± 0.001","0.006 ± 0.001","0.004 ± 0.001"
-   "CART (unrestricted)","0.003 ± 0.001","0.009 ± 0.001","0.004 ± 0.001","0.005 ± 0.001","0.008 ± 0.001","0.006 ± 0.001"
-   "RandomForest (100 trees)","0.225 ± 0.054","0.550 ± 0.059","0.309 ± 0.033","0.340 ± 0.069","0.497 ± 0.037","0.365 ± 0.017"
-   "ExtraTrees (100 trees)","0.140 ± 0.037","0.298 ± 0.020","0.197 ± 0.036","0.190 ± 0.033","0.298 ± 0.052","0.204 ± 0.008"
-   "River AMF (10 trees, one pass)","0.022 ± 0.029","0.047 ± 0.010","0.027 ± 0.004","0.029 ± 0.007","0.044 ± 0.005","0.032 ± 0.002"
-   "Weka M5P (defaults)","0.004 ± 0.001","0.012 ± 0.003","0.006 ± 0.001","0.006 ± 0.001","0.011 ± 0.001","0.007 ± 0.000"
-   "QBSPRegressor (linear leaves, M5P's leaves)","0.231 ± 0.135","1.877 ± 0.225","0.682 ± 0.149","0.893 ± 0.102","0.313 ± 0.058","2.005 ± 0.336"
+   "QBSPRegressor (8 leaves)","0.069 ± 0.006","0.214 ± 0.015","0.080 ± 0.008","0.085 ± 0.007","0.168 ± 0.013","0.086 ± 0.004"
+   "QBSPRegressor (default, 32 leaves)","0.145 ± 0.009","0.351 ± 0.006","0.152 ± 0.008","0.155 ± 0.017","0.306 ± 0.022","0.169 ± 0.007"
+   "QBSPRegressor (64 leaves)","0.225 ± 0.014","0.470 ± 0.018","0.227 ± 0.004","0.231 ± 0.012","0.456 ± 0.037","0.257 ± 0.019"
+   "QBSPRegressor (linear leaves, 32 leaves)","2.502 ± 0.115","3.374 ± 0.083","1.118 ± 0.036","1.159 ± 0.028","5.042 ± 0.361","1.740 ± 0.086"
+   "QBSPForestRegressor (default, 10 trees)","0.824 ± 0.036","2.357 ± 0.047","0.746 ± 0.035","0.733 ± 0.032","2.000 ± 0.237","0.902 ± 0.045"
+   "CART (leaves of QBSP 8)","0.001 ± 0.000","0.004 ± 0.000","0.002 ± 0.000","0.002 ± 0.000","0.004 ± 0.001","0.002 ± 0.000"
+   "CART (leaves of QBSP 32)","0.002 ± 0.000","0.005 ± 0.000","0.002 ± 0.000","0.002 ± 0.000","0.005 ± 0.001","0.003 ± 0.000"
+   "CART (leaves of QBSP 64)","0.002 ± 0.000","0.005 ± 0.000","0.002 ± 0.000","0.003 ± 0.000","0.005 ± 0.001","0.004 ± 0.001"
+   "CART (unrestricted)","0.002 ± 0.000","0.007 ± 0.000","0.003 ± 0.000","0.004 ± 0.000","0.007 ± 0.001","0.005 ± 0.001"
+   "RandomForest (100 trees)","0.171 ± 0.005","0.459 ± 0.009","0.253 ± 0.004","0.288 ± 0.020","0.481 ± 0.072","0.346 ± 0.021"
+   "ExtraTrees (100 trees)","0.108 ± 0.002","0.261 ± 0.008","0.162 ± 0.007","0.163 ± 0.005","0.261 ± 0.027","0.196 ± 0.012"
+   "River AMF (10 trees, one pass)","0.010 ± 0.001","0.035 ± 0.002","0.023 ± 0.002","0.025 ± 0.002","0.038 ± 0.003","0.030 ± 0.002"
+   "Weka M5P (defaults)","0.003 ± 0.000","0.009 ± 0.001","0.005 ± 0.000","0.005 ± 0.000","0.009 ± 0.000","0.007 ± 0.001"
+   "QBSPRegressor (linear leaves, M5P's leaves)","0.172 ± 0.112","1.402 ± 0.122","0.462 ± 0.051","0.723 ± 0.088","0.251 ± 0.026","1.692 ± 0.286"
 
 
 Fit time against a peer on the same fold (model / peer; above 1: model slower)
@@ -716,11 +716,11 @@ Fit time against a peer on the same fold (model / peer; above 1: model slower)
    :header-rows: 1
 
    "Model","Peer","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","96.1 ± 31.0","80.4 ± 12.1","79.3 ± 15.5","71.6 ± 18.6","68.7 ± 13.5","61.1 ± 10.0"
-   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.9 ± 0.3","0.8 ± 0.1","0.7 ± 0.1","0.6 ± 0.1","0.7 ± 0.1","0.6 ± 0.1"
-   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","48.7 ± 9.0","56.8 ± 10.4","46.1 ± 9.0","43.4 ± 10.9","45.6 ± 8.7","39.0 ± 7.6"
-   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","128.1 ± 41.6","94.9 ± 18.3","110.3 ± 23.6","100.3 ± 28.7","96.3 ± 17.9","79.4 ± 13.0"
-   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","5.2 ± 0.9","5.4 ± 0.4","3.4 ± 0.4","3.2 ± 0.5","4.6 ± 0.3","3.0 ± 0.5"
+   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","92.5 ± 11.7","74.3 ± 4.3","69.1 ± 3.2","65.3 ± 6.3","64.6 ± 7.1","53.0 ± 5.6"
+   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.8 ± 0.1","0.8 ± 0.0","0.6 ± 0.0","0.5 ± 0.0","0.6 ± 0.1","0.5 ± 0.0"
+   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","48.4 ± 4.4","55.9 ± 5.8","41.3 ± 3.6","42.5 ± 5.1","43.4 ± 4.6","34.6 ± 2.1"
+   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","130.9 ± 9.6","89.8 ± 4.1","93.0 ± 4.7","86.0 ± 4.7","87.4 ± 9.6","71.9 ± 9.1"
+   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","4.8 ± 0.2","5.1 ± 0.1","2.9 ± 0.1","2.6 ± 0.1","4.2 ± 0.3","2.6 ± 0.1"
 
 
 Oblique step at 2 leaves (issue 14)
@@ -730,12 +730,12 @@ Oblique step at 2 leaves (issue 14)
    :header-rows: 1
 
    "Model","Seeds","Held-out R^2 per seed","Root cut angle (deg)","R^2 >= 0.98 on every seed","Fit time (s)"
-   "QBSPRegressor (2 leaves, default: no move step)","development","0: 0.9578, 1: 0.9493, 2: 0.9686","1.0, 1.7, 0.5","no","0.181 ± 0.017"
-   "QBSPRegressor (2 leaves, default: no move step)","held out","1000: 0.9842, 1001: 0.9876, 1002: 0.9807","0.2, 0.1, 0.2","yes","0.176 ± 0.009"
-   "QBSPRegressor (2 leaves, n_moves=10)","development","0: 0.9825, 1: 0.9883, 2: 0.9809","0.2, 0.0, 0.3","yes","0.217 ± 0.016"
-   "QBSPRegressor (2 leaves, n_moves=10)","held out","1000: 0.9868, 1001: 0.9877, 1002: 0.9801","0.0, 0.0, 0.2","yes","0.219 ± 0.021"
+   "QBSPRegressor (2 leaves, default: no move step)","development","0: 0.9578, 1: 0.9493, 2: 0.9686","1.0, 1.7, 0.5","no","0.152 ± 0.010"
+   "QBSPRegressor (2 leaves, default: no move step)","held out","1000: 0.9842, 1001: 0.9876, 1002: 0.9807","0.2, 0.1, 0.2","yes","0.153 ± 0.010"
+   "QBSPRegressor (2 leaves, n_moves=10)","development","0: 0.9825, 1: 0.9883, 2: 0.9809","0.2, 0.0, 0.3","yes","0.191 ± 0.007"
+   "QBSPRegressor (2 leaves, n_moves=10)","held out","1000: 0.9868, 1001: 0.9877, 1002: 0.9801","0.0, 0.0, 0.2","yes","0.186 ± 0.008"
    "CART (2 leaves)","development","0: 0.3261, 1: 0.3593, 2: 0.3652","38.7, 38.7, 38.7","no","0.006 ± 0.000"
-   "CART (2 leaves)","held out","1000: 0.3493, 1001: 0.3382, 1002: 0.3326","38.7, 38.7, 38.7","no","0.007 ± 0.000"
+   "CART (2 leaves)","held out","1000: 0.3493, 1001: 0.3382, 1002: 0.3326","38.7, 38.7, 38.7","no","0.005 ± 0.000"
 
 
 ``y = 1[x0 + 0.8 x2 > 0.15] + N(0, 0.05^2)`` on ``[-1, 1]^4``, 6,000 rows to fit and 6,000 to test per seed, ``max_leaf_nodes=2``. Development seeds are those ``n_moves=10`` was chosen on; each held-out seed is a development seed + 1000. The angle is between the root cut's normal and the true normal (0.781, 0, 0.625, 0).
@@ -860,7 +860,7 @@ No unbounded proof can exist when the exact rational replay confirms a sampled v
 Influence
 ---------
 
-Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T21:53:28+00:00; suite run time 254.45 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at 040d29053d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T08:06:56+00:00; suite run time 161.63 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/influence_bars.png
    :alt: influence_bars.png
@@ -885,8 +885,8 @@ MountainCar-v0: rank (relative importance, mean ± std over 3 seeds), student wi
    :header-rows: 1
 
    "feature","GI (tree impurity)","MDA (Q-fidelity)","MDA (action agreement)","IG (oracle, greedy Q)","IG (oracle, action gap)","thesis GI (quoted)","thesis MDA (quoted)","thesis IG (quoted)"
-   "position","2 (0.392 ± 0.019)","1 (0.509 ± 0.009)","2 (0.311 ± 0.038)","1 (0.515 ± 0.000)","2 (0.373 ± 0.001)","1 (0.784)","1 (0.521)","1 (0.530)"
-   "velocity","1 (0.608 ± 0.019)","2 (0.491 ± 0.009)","1 (0.689 ± 0.038)","2 (0.485 ± 0.000)","1 (0.627 ± 0.001)","2 (0.216)","2 (0.479)","2 (0.470)"
+   "position","2 (0.372 ± 0.031)","1 (0.510 ± 0.008)","2 (0.300 ± 0.011)","1 (0.515 ± 0.000)","2 (0.373 ± 0.001)","1 (0.784)","1 (0.521)","1 (0.530)"
+   "velocity","1 (0.628 ± 0.031)","2 (0.490 ± 0.008)","1 (0.700 ± 0.011)","2 (0.485 ± 0.000)","1 (0.627 ± 0.001)","2 (0.216)","2 (0.479)","2 (0.470)"
 
 
 Acrobot-v1: rank (relative importance, mean ± std over 3 seeds), student with 64 ± 0 leaves
@@ -896,12 +896,12 @@ Acrobot-v1: rank (relative importance, mean ± std over 3 seeds), student with 6
    :header-rows: 1
 
    "feature","GI (tree impurity)","MDA (Q-fidelity)","MDA (action agreement)","IG (oracle, greedy Q)","IG (oracle, action gap)"
-   "cos_theta1","6 (0.020 ± 0.006)","3 (0.191 ± 0.025)","6 (0.013 ± 0.011)","1 (0.317 ± 0.000)","6 (0.083 ± 0.000)"
-   "sin_theta1","3 (0.110 ± 0.012)","5 (0.086 ± 0.014)","3 (0.089 ± 0.021)","5 (0.094 ± 0.000)","3 (0.129 ± 0.000)"
-   "cos_theta2","4 (0.087 ± 0.008)","4 (0.090 ± 0.013)","4 (0.029 ± 0.024)","3 (0.147 ± 0.000)","5 (0.103 ± 0.000)"
-   "sin_theta2","5 (0.031 ± 0.014)","6 (0.058 ± 0.010)","5 (0.023 ± 0.015)","6 (0.074 ± 0.000)","4 (0.115 ± 0.000)"
-   "theta1_dot","2 (0.239 ± 0.008)","1 (0.316 ± 0.010)","2 (0.220 ± 0.087)","2 (0.222 ± 0.000)","2 (0.167 ± 0.001)"
-   "theta2_dot","1 (0.513 ± 0.014)","2 (0.259 ± 0.028)","1 (0.625 ± 0.065)","4 (0.146 ± 0.000)","1 (0.403 ± 0.000)"
+   "cos_theta1","6 (0.030 ± 0.014)","3 (0.191 ± 0.025)","6 (0.015 ± 0.010)","1 (0.317 ± 0.000)","6 (0.083 ± 0.000)"
+   "sin_theta1","3 (0.141 ± 0.049)","5 (0.086 ± 0.014)","3 (0.120 ± 0.032)","5 (0.094 ± 0.000)","3 (0.129 ± 0.000)"
+   "cos_theta2","4 (0.061 ± 0.019)","4 (0.090 ± 0.013)","5 (0.025 ± 0.020)","3 (0.147 ± 0.000)","5 (0.103 ± 0.000)"
+   "sin_theta2","5 (0.054 ± 0.040)","6 (0.058 ± 0.010)","4 (0.058 ± 0.020)","6 (0.074 ± 0.000)","4 (0.115 ± 0.000)"
+   "theta1_dot","2 (0.157 ± 0.091)","1 (0.316 ± 0.009)","2 (0.174 ± 0.069)","2 (0.222 ± 0.000)","2 (0.167 ± 0.001)"
+   "theta2_dot","1 (0.557 ± 0.067)","2 (0.259 ± 0.029)","1 (0.607 ± 0.081)","4 (0.146 ± 0.000)","1 (0.403 ± 0.000)"
 
 
 Rank agreement, tree against network
@@ -919,13 +919,13 @@ Rank agreement, tree against network
    "CartPole-v1","MDA (action agreement)","IG (oracle, action gap)","0.80 ± 0.00","3/3","0/3"
    "MountainCar-v0","GI (tree impurity)","IG (oracle, greedy Q)","-1.00 ± 0.00","0/3","0/3"
    "MountainCar-v0","GI (tree impurity)","IG (oracle, action gap)","1.00 ± 0.00","3/3","3/3"
-   "MountainCar-v0","MDA (Q-fidelity)","IG (oracle, greedy Q)","0.33 ± 1.15","2/3","2/3"
-   "MountainCar-v0","MDA (Q-fidelity)","IG (oracle, action gap)","-0.33 ± 1.15","1/3","1/3"
+   "MountainCar-v0","MDA (Q-fidelity)","IG (oracle, greedy Q)","1.00 ± 0.00","3/3","3/3"
+   "MountainCar-v0","MDA (Q-fidelity)","IG (oracle, action gap)","-1.00 ± 0.00","0/3","0/3"
    "MountainCar-v0","MDA (action agreement)","IG (oracle, greedy Q)","-1.00 ± 0.00","0/3","0/3"
    "MountainCar-v0","MDA (action agreement)","IG (oracle, action gap)","1.00 ± 0.00","3/3","3/3"
-   "Acrobot-v1","GI (tree impurity)","IG (oracle, greedy Q)","-0.05 ± 0.16","0/3","0/3"
-   "Acrobot-v1","GI (tree impurity)","IG (oracle, action gap)","0.90 ± 0.07","3/3","0/3"
+   "Acrobot-v1","GI (tree impurity)","IG (oracle, greedy Q)","-0.22 ± 0.16","0/3","0/3"
+   "Acrobot-v1","GI (tree impurity)","IG (oracle, action gap)","0.92 ± 0.13","3/3","2/3"
    "Acrobot-v1","MDA (Q-fidelity)","IG (oracle, greedy Q)","0.68 ± 0.07","0/3","0/3"
    "Acrobot-v1","MDA (Q-fidelity)","IG (oracle, action gap)","0.47 ± 0.07","0/3","0/3"
-   "Acrobot-v1","MDA (action agreement)","IG (oracle, greedy Q)","-0.12 ± 0.24","0/3","0/3"
-   "Acrobot-v1","MDA (action agreement)","IG (oracle, action gap)","0.92 ± 0.09","3/3","1/3"
+   "Acrobot-v1","MDA (action agreement)","IG (oracle, greedy Q)","-0.33 ± 0.14","0/3","0/3"
+   "Acrobot-v1","MDA (action agreement)","IG (oracle, action gap)","0.96 ± 0.03","3/3","1/3"
