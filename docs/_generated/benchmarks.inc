@@ -824,7 +824,7 @@ The iterate with the best return is verified first; if it is not proved, the scr
 Formal verification of one CartPole student
 -------------------------------------------
 
-Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-24T23:07:17+00:00; suite run time 226.81 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at e694515494; AMD EPYC, 2 CPUs; seeds 0; 2026-12-25T08:30:18+00:00; suite run time 199.73 s. Measured on the current package source (checked when published): yes.
 
 Proofs on the linearised CartPole
 ~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
@@ -835,20 +835,21 @@ The default student of ``distill("CartPole-v1", iterations=6, seed=0)`` on the l
    :header-rows: 1
 
    "check","result","figures"
-   "distilled student","44 leaves (22 in the advantage tree that acts)","29 s; return 500.0, agreement 0.943"
-   "bounded safety, horizon 10 (pieces, the default)","proved","0.12 s"
-   "cumulative time per horizon (s)","1: 0.003, 2: 0.005, 3: 0.010, 4: 0.012, 5: 0.023, 6: 0.027, 7: 0.049, 8: 0.058, 9: 0.100, 10: 0.117","level by level"
+   "distilled student","44 leaves (22 in the advantage tree that acts)","22 s; return 500.0, agreement 0.943"
+   "bounded safety, horizon 10 (pieces, the default)","proved","0.10 s"
+   "cumulative time per horizon (s)","1: 0.003, 2: 0.004, 3: 0.009, 4: 0.011, 5: 0.020, 6: 0.024, 7: 0.043, 8: 0.050, 9: 0.087, 10: 0.101","level by level"
    "pieces alive per step","5, 5, 10, 10, 24, 24, 48, 48, 91, 91","convex sets of initial states with one action sequence"
-   "bounded safety, horizon 10 (method=""smt"", the former default)","proved","63.00 s, same machine"
-   "bounded safety, horizon 10","proved","0.13 s (cumulative); 91 pieces"
-   "bounded safety, horizon 20","proved","2.35 s (cumulative); 956 pieces"
-   "bounded safety, horizon 30","proved","15.77 s (cumulative); 4739 pieces"
-   "longest horizon proved within 60 s","unknown (timeout) after proving 39 steps","39 steps, 60.02 s; longest multiple of 10: 30"
-   "growth of the pieces","x1.151 per step over the last 10","exponential: the cost of every exact enumeration of the action sequences"
+   "bounded safety, horizon 10 (method=""smt"", the former default)","proved","53.82 s, same machine"
+   "bounded safety, horizon 10","proved","0.10 s (cumulative); 91 pieces"
+   "bounded safety, horizon 20","proved","1.76 s (cumulative); 956 pieces"
+   "bounded safety, horizon 30","proved","12.75 s (cumulative); 4739 pieces"
+   "bounded safety, horizon 40","proved","57.59 s (cumulative); 17022 pieces"
+   "longest horizon proved within 60 s","unknown (timeout) after proving 40 steps","40 steps, 60.01 s; longest multiple of 10: 40"
+   "growth of the pieces","x1.119 per step over the last 10","exponential: the cost of every exact enumeration of the action sequences"
    "sampled rollouts (100,000 initial states, 200 steps)","first violation at step 116","max abs(theta) 0.1003; x0 = [-0.0019 -0.0396 -0.0467  0.0461]"
    "exact rational replay of that initial state","breaks the bound at step 116","so bounded safety is false from this horizon on, and no inductive invariant containing the initial box lies inside abs(theta) <= 0.1"
-   "inductive invariant: the initial box","counterexample (leaves)","0.04 s"
-   "invariant search, octagon template (32 faces)","not found (iteration 40: candidate counterexample (leaves); the one-step image leaves the safe set)","40 iterations, 73 s"
+   "inductive invariant: the initial box","counterexample (leaves)","0.03 s"
+   "invariant search, octagon template (32 faces)","not found (iteration 40: candidate counterexample (leaves); the one-step image leaves the safe set)","40 iterations, 62 s"
    "last state that leaves","[-2.2036 -2.2913  0.1     0.1807]","to [-2.2494 -2.4878  0.1036  0.505 ]"
 
 
