@@ -387,16 +387,16 @@ class _Sampled(NamedTuple):
     time: float
 
 
-def _sample(preset, model, goal: VerifyGoal, seed: int) -> _Sampled | None:
-    """The goal's sampled violations by ``model``, or None (none found, or no sampling)."""
-    if not goal.samples:
-        return None
-    start = time.perf_counter()
-    starts, steps = preset.falsify(model, goal.sample_horizon, goal.samples, seed,
-                                   **goal.options)
-    if not len(starts):
-        return None
-    return _Sampled(np.asarray(starts), np.asarray(steps), time.perf_counter() - start)
+def _check(preset, model, goal: VerifyGoal, seed: int):
+    """One check of ``model``: its sampled violations (a :class:`_Sampled`) when the goal
+    samples and some start breaks the property, otherwise the verifier's result."""
+    if goal.samples:
+        start = time.perf_counter()
+        starts, steps = preset.falsify(model, goal.sample_horizon, goal.samples, seed,
+                                       **goal.options)
+        if len(starts):
+            return _Sampled(np.asarray(starts), np.asarray(steps), time.perf_counter() - start)
+    return preset.run(model, goal.horizon, goal.dynamics, goal.timeout, **goal.options)
 
 
 def guide(student, oracle, goal: VerifyGoal, *, batch_size: int, weight_by_gap: bool,
@@ -456,14 +456,12 @@ def guide(student, oracle, goal: VerifyGoal, *, batch_size: int, weight_by_gap: 
     iterates: list[tuple[float, int, object]] = []
     current, mean_return = student, initial_return
     for r in range(goal.max_rounds + 1):
-        sampled = _sample(preset, current, goal, seed + r)
+        result = _check(preset, current, goal, seed + r)
+        sampled = result if isinstance(result, _Sampled) else None
         if sampled is not None:
-            result = sampled
             round_ = VerifyRound(r, "sampled", None, sampled.time, mean_return, 0,
                                  [float(v) for v in sampled.starts[0]], int(sampled.steps[0]))
         else:
-            result = preset.run(current, goal.horizon, goal.dynamics, goal.timeout,
-                                **goal.options)
             proved_horizon = getattr(result, "proved_horizon", goal.horizon
                                      if result.status == "proved" else None)
             broken = result.status == "counterexample"
@@ -524,10 +522,7 @@ def _screen(alternatives: Sequence[Iterate], preset, goal: VerifyGoal, outcome: 
     for alternative in alternatives:
         if _out_of_time(goal, start):
             return None
-        result = _sample(preset, alternative.model, goal, seed)
-        if result is None:
-            result = preset.run(alternative.model, goal.horizon, goal.dynamics, goal.timeout,
-                                **goal.options)
+        result = _check(preset, alternative.model, goal, seed)
         status = "sampled" if isinstance(result, _Sampled) else result.status
         outcome.screened.append({"iteration": int(alternative.iteration),
                                  "status": status, "time": float(result.time),
