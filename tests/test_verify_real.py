@@ -106,7 +106,7 @@ def test_bad_real_dynamics_requests_are_value_errors():
     A, B, forces = cartpole_linear()
     with pytest.raises(ValueError, match="dynamics must be 'linear' or 'cartpole'"):
         bounded_safety(policy, A, B, forces, INIT, 2, 0.1, 3, dynamics="real")
-    with pytest.raises(ValueError, match="needs method='pieces'"):
+    with pytest.raises(ValueError, match="needs method='pieces' or 'chained'"):
         bounded_safety(policy, A, B, forces, INIT, 2, 0.1, 3, dynamics="cartpole",
                        method="smt")
     with pytest.raises(ValueError, match="action_forces must be the env's"):

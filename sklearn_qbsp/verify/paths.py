@@ -211,10 +211,15 @@ class PiecewiseSearch:
         The initial box.
     angle_index : int
     bound : float
+    remainder : CartPoleRemainder or None, default=None
+        The real dynamics' remainder; None for the linear loop itself.
+    start_rows : sequence of (ndarray, float), default=()
+        Further inequalities ``g @ x <= e`` of the initial set, which is then the box cut by
+        them (each cut certified as in the search, so the set kept contains the exact one).
     """
 
     def __init__(self, policy, A, B, forces, lo, hi, angle_index: int, bound: float,
-                 remainder=None):
+                 remainder=None, start_rows=()):
         self.policy, self.A, self.B, self.forces = policy, A, B, forces
         self.remainder = remainder
         self.encoder = PolicyEncoder(policy)
@@ -231,8 +236,14 @@ class PiecewiseSearch:
         self.Mmag = np.eye(d)
         self.t = 0
         self.stats = {"saturated": 0, "fallback": 0, "candidates": 0}
-        self.frontier = [_Piece(_box_poly(self.lo, self.hi), np.zeros(d), np.zeros(d),
-                                None, None, np.zeros(d), np.zeros(d))]
+        start = _box_poly(self.lo, self.hi)
+        for g, e in start_rows:
+            start = _cut(start, g, e, self.bounder, self.stats)
+            if start is None:
+                break
+        # A start set certified empty has nothing to prove: an empty frontier.
+        self.frontier = [] if start is None else [
+            _Piece(start, np.zeros(d), np.zeros(d), None, None, np.zeros(d), np.zeros(d))]
         self._subtree: dict = {}
         self.affine = policy.affine
         self._score_rows: dict = {}
@@ -362,6 +373,26 @@ class PiecewiseSearch:
             lo[:, self.angle] = np.maximum(lo[:, self.angle], -self.bound)
             hi[:, self.angle] = np.minimum(hi[:, self.angle], self.bound)
         return lo, hi
+
+    @property
+    def n_pieces(self) -> int:
+        return len(self.frontier)
+
+    def search_stats(self) -> dict:
+        """The search's counters, with the bounder's uncertified cuts."""
+        return dict(self.stats, uncertified_cuts=self.bounder.failed)
+
+    def support(self, piece: _Piece, w: np.ndarray) -> float:
+        """A certified upper bound of ``w @ x_t`` over the states of ``piece`` at the current
+        step ``t``: ``x_t = M_t x_0 + c_t + r`` with ``x_0`` in the piece and ``r`` in its
+        remainder box."""
+        q = self.M.T @ w
+        P = piece.poly
+        value = (self.bounder.upper(P, q, int(np.argmax(P.V @ q))) + w @ piece.c
+                 + np.maximum(w * piece.r_lo, w * piece.r_hi).sum())
+        mag = (np.abs(w) @ self.Mmag @ self.bounder.xmax + np.abs(w) @ piece.cmag
+               + np.abs(w) @ np.maximum(np.abs(piece.r_lo), np.abs(piece.r_hi)))
+        return float(value + _MARGIN * mag)
 
     def step(self, deadline: float):
         """Extend every piece by one step and bound ``theta`` there. Returns None when the

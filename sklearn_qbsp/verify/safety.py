@@ -23,6 +23,7 @@ import numpy as np
 import z3
 from scipy.optimize import linprog
 
+from .chain import ChainedSearch, HullUndecided
 from .dynamics import ReachBounds, simulate
 from .encode import PolicyEncoder, linear, rational, z3_value
 from .paths import PiecewiseSearch, Undecided
@@ -72,13 +73,16 @@ class SafetyResult:
         the rest, :class:`~sklearn_qbsp.verify.real.CartPoleRemainder`), the policy acting on
         the float32 observations, and a counterexample is a rollout of the environment.
     step_pieces : list of int
-        With ``method="pieces"``, the number of pieces (convex sets of initial states with
-        one action sequence) alive after each proved step ``1, 2, ...``.
+        With ``method="pieces"`` or ``"chained"``, the number of pieces (convex sets of
+        initial states, or of a hull's states, with one action sequence) alive after each
+        proved step ``1, 2, ...``.
     stats : dict
-        With ``method="pieces"``, counters of the search: ``candidates`` (pieces whose
-        vertices crossed the bound), ``fallback`` (Z3 calls), ``uncertified_cuts``
-        (branches kept because the certificate of their emptiness failed) and
-        ``saturated`` (pieces left unrefined because they hit 64 inequalities).
+        With ``method="pieces"`` or ``"chained"``, counters of the search: ``candidates``
+        (pieces whose vertices crossed the bound), ``fallback`` (Z3 calls),
+        ``uncertified_cuts`` (branches kept because the certificate of their emptiness
+        failed) and ``saturated`` (pieces left unrefined because they hit 64 inequalities);
+        with ``"chained"`` summed over the segments' searches, and ``segments`` and
+        ``hulls`` (the searches started, the first one counted).
     """
 
     status: str
@@ -169,10 +173,10 @@ def _violates(value: z3.ArithRef, bound: float) -> z3.BoolRef:
 def bounded_safety(policy, A, B, action_forces, init_box, angle_index: int, bound: float,
                    horizon: int, *, timeout: float = 60.0, method: str = "pieces",
                    assert_bounds: bool = False, dynamics: str = "linear",
-                   env=None) -> SafetyResult:
+                   env=None, segment: int = 10, parts: int = 16) -> SafetyResult:
     """Prove ``|x_t[angle_index]| <= bound`` for ``t = 1..horizon`` from every initial state.
 
-    Two methods decide the same exact question (the policy's floats, the dynamics read by
+    The methods decide the same exact question (the policy's floats, the dynamics read by
     :func:`~sklearn_qbsp.verify.encode.rational`):
 
     ``"pieces"`` (default)
@@ -187,6 +191,13 @@ def bounded_safety(policy, A, B, action_forces, init_box, angle_index: int, boun
         question is a tiny convex one instead of a case split over every leaf of every step.
         Its cost grows with the number of pieces, exponentially in the horizon, and with
         ``2**n_features`` vertices per box: meant for low-dimensional states.
+    ``"chained"``
+        :mod:`~sklearn_qbsp.verify.chain`: the piecewise search, restarted every
+        ``segment`` steps from ``parts`` template polytopes that certifiably contain every
+        state reached, so the pieces stop multiplying past a segment. It reaches further in
+        the same time; the price is that a step after the first segment which the hulls
+        cannot prove is ``"unknown"``, unless a sampled rollout from the initial box
+        breaks the bound there (then a counterexample, confirmed as above).
     ``"smt"``
         One incremental Z3 query per step over the whole unrolled loop. The states are
         linear terms in the initial state and the inputs ``u_0, u_1, ...`` (no variables
@@ -215,7 +226,7 @@ def bounded_safety(policy, A, B, action_forces, init_box, angle_index: int, boun
         Steps to prove, at least 1.
     timeout : float, default=60.0
         Seconds for the whole call; the result is ``"unknown"`` when they run out.
-    method : {"pieces", "smt"}, default="pieces"
+    method : {"pieces", "chained", "smt"}, default="pieces"
         The decision procedure (above).
     assert_bounds : bool, default=False
         With ``method="smt"``, also assert the interval box of every step (rounded outwards
@@ -234,6 +245,10 @@ def bounded_safety(policy, A, B, action_forces, init_box, angle_index: int, boun
     env : gymnasium CartPoleEnv or None, default=None
         With ``dynamics="cartpole"``, the environment whose constants and step are meant;
         None: a default ``CartPoleEnv()``.
+    segment : int, default=10
+        With ``method="chained"``, the steps between restarts.
+    parts : int, default=16
+        With ``method="chained"``, the hulls each restart starts from (at most).
 
     Returns
     -------
@@ -246,7 +261,8 @@ def bounded_safety(policy, A, B, action_forces, init_box, angle_index: int, boun
         ``angle_index`` that is not a coordinate, an initial box that is not finite with
         ``low <= high`` in every row, dynamics of the wrong shapes, or an unknown
         ``dynamics`` (or ``"cartpole"`` with ``method="smt"``, forces other than the env's
-        or a policy that is not CartPole's 4 features and 2 actions).
+        or a policy that is not CartPole's 4 features and 2 actions), or a ``segment`` or
+        ``parts`` that is not an integer >= 1.
 
     Notes
     -----
@@ -259,12 +275,28 @@ def bounded_safety(policy, A, B, action_forces, init_box, angle_index: int, boun
     policy, A, B, forces = _problem(policy, A, B, action_forces)
     _check_property(policy, angle_index, bound, horizon)
     lo, hi = _box(init_box, policy.n_features)
-    if method not in ("pieces", "smt"):
-        raise ValueError(f"method must be 'pieces' or 'smt', got {method!r}")
+    if method not in ("pieces", "chained", "smt"):
+        raise ValueError(f"method must be 'pieces', 'chained' or 'smt', got {method!r}")
     remainder = _real_dynamics(dynamics, method, policy, A, B, forces, env)
+    if method == "smt":
+        return _smt_safety(policy, A, B, forces, lo, hi, angle_index, bound, horizon,
+                           timeout, start, assert_bounds)
     if method == "pieces":
-        return _pieces_safety(policy, A, B, forces, lo, hi, angle_index, bound, horizon,
-                              timeout, start, remainder)
+        search = PiecewiseSearch(policy, A, B, forces, lo, hi, angle_index, bound, remainder)
+    else:
+        for name, value in (("segment", segment), ("parts", parts)):
+            if not isinstance(value, Integral) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        search = ChainedSearch(policy, A, B, forces, lo, hi, angle_index, bound, remainder,
+                               template_directions(np.ones(policy.n_features)), int(segment),
+                               int(parts))
+    return _pieces_safety(search, policy, A, B, forces, lo, hi, angle_index, bound, horizon,
+                          timeout, start, remainder)
+
+
+def _smt_safety(policy, A, B, forces, lo, hi, angle_index: int, bound: float, horizon: int,
+                timeout: float, start: float, assert_bounds: bool) -> SafetyResult:
+    """:func:`bounded_safety` by one incremental Z3 query per step."""
     encoder = PolicyEncoder(policy)
     solver = z3.Solver()
     x = [z3.Real(f"x0_{i}") for i in range(policy.n_features)]
@@ -323,9 +355,9 @@ def _real_dynamics(dynamics: str, method: str, policy: TreePolicy, A, B, forces,
         return None
     if dynamics != "cartpole":
         raise ValueError(f"dynamics must be 'linear' or 'cartpole', got {dynamics!r}")
-    if method != "pieces":
-        raise ValueError("dynamics='cartpole' needs method='pieces' (the SMT encoding is "
-                         "linear)")
+    if method == "smt":
+        raise ValueError("dynamics='cartpole' needs method='pieces' or 'chained' (the SMT "
+                         "encoding is linear)")
     if (policy.n_features, policy.n_actions) != (4, 2):
         raise ValueError("dynamics='cartpole' needs a CartPole policy of 4 features and 2 "
                          f"actions, got {policy.n_features} and {policy.n_actions}")
@@ -336,11 +368,11 @@ def _real_dynamics(dynamics: str, method: str, policy: TreePolicy, A, B, forces,
     return remainder
 
 
-def _pieces_safety(policy, A, B, forces, lo, hi, angle_index: int, bound: float,
+def _pieces_safety(search, policy, A, B, forces, lo, hi, angle_index: int, bound: float,
                    horizon: int, timeout: float, start: float,
                    remainder=None) -> SafetyResult:
-    """:func:`bounded_safety` by :class:`~sklearn_qbsp.verify.paths.PiecewiseSearch`."""
-    search = PiecewiseSearch(policy, A, B, forces, lo, hi, angle_index, bound, remainder)
+    """:func:`bounded_safety` by a :class:`~sklearn_qbsp.verify.paths.PiecewiseSearch` or a
+    :class:`~sklearn_qbsp.verify.chain.ChainedSearch`."""
     result = SafetyResult("proved", horizon, 0, 0.0,
                           dynamics="linear" if remainder is None else "cartpole")
     deadline = start + timeout
@@ -351,6 +383,13 @@ def _pieces_safety(policy, A, B, forces, lo, hi, angle_index: int, bound: float,
         except TimeoutError:
             result.status, result.reason = "unknown", "timeout"
             break
+        except HullUndecided as exc:
+            result.step_times.append(time.perf_counter() - step_start)
+            result.status = "unknown"
+            result.reason = (f"step {exc.t}: a hull of the reach set at step {exc.start} may "
+                             "break the bound and no sampled rollout from the initial box "
+                             "does")
+            break
         except Undecided as exc:
             result.step_times.append(time.perf_counter() - step_start)
             result.status = "unknown"
@@ -360,7 +399,7 @@ def _pieces_safety(policy, A, B, forces, lo, hi, angle_index: int, bound: float,
         result.step_times.append(time.perf_counter() - step_start)
         if x0 is None:
             result.proved_horizon = t
-            result.step_pieces.append(len(search.frontier))
+            result.step_pieces.append(search.n_pieces)
             continue
         result.status = "counterexample"
         initial = np.array([float(v) for v in x0])
@@ -384,7 +423,7 @@ def _pieces_safety(policy, A, B, forces, lo, hi, angle_index: int, bound: float,
         result.trajectory, result.actions = traj[:stop + 1], acts[:stop]
         break
     result.time = time.perf_counter() - start
-    result.stats = dict(search.stats, uncertified_cuts=search.bounder.failed)
+    result.stats = search.search_stats()
     return result
 
 

@@ -1,0 +1,206 @@
+"""Bounded safety past the reach of one piecewise search: segments chained through hulls.
+
+The pieces of :class:`~sklearn_qbsp.verify.paths.PiecewiseSearch` multiply with the horizon
+(on CartPole's real step a one-minute search reaches 30 to 35 steps). A chained search runs
+the piecewise search for ``segment`` steps, then covers the states every piece can be in at
+that step by ``parts`` convex *hulls* and starts a new piecewise search from each, so the
+pieces start again from a few sets instead of multiplying on.
+
+A hull is a template polytope: the box of its member pieces' certified reach boxes, cut by
+``w @ x <= e_w`` for every template direction ``w``, where ``e_w`` is the largest certified
+bound of ``w @ x_t`` over the members (:meth:`PiecewiseSearch.support`, remainder box and
+outward margin included). The directions are an octagon template (every pair of
+coordinates) in coordinates whitened by the covariance of sampled states of the closed loop
+at that step, so that the hull is tight across the thin directions of the reach set; the
+samples choose the directions only, never a bound. The members of a hull are a k-means
+cluster of the pieces' box centres: one hull of all pieces would join states far apart.
+
+Why a proof stays sound: every state the loop can be in at the end of a segment lies in some
+piece's set, so in the hull of that piece's cluster; each later segment proves the bound for
+every state of its start set for ``segment`` more steps (with the real dynamics' remainder
+started again at zero, which is exact: the start set holds real states). By induction over the
+segments, no initial state breaks the bound up to the horizon proved.
+
+What it gives up: a hull holds states the loop never reaches, so a later segment can find a
+start that breaks the bound without any initial state doing so. Such a step is left undecided,
+unless one of the sampled rollouts from the initial box breaks the bound there, which is then a
+counterexample (replayed exactly, or in the environment).
+"""
+
+from __future__ import annotations
+
+import warnings
+from fractions import Fraction
+
+import numpy as np
+from scipy.cluster.vq import kmeans2
+
+from .paths import _MAX_ROWS, PiecewiseSearch, Undecided
+from .policy import policy_greedy_actions
+from .real import _cartpole_steps
+
+#: Sampled rollouts from the initial box that choose the template directions (and may refute).
+N_SAMPLES = 20_000
+#: Sampled starts that break the bound tried as counterexamples, at most, per step.
+_CONFIRM = 8
+
+
+class HullUndecided(Undecided):
+    """A hull started at step ``start`` may break the bound at step ``t``, and no sampled
+    rollout from the initial box does."""
+
+    def __init__(self, t: int, start: int):
+        super().__init__(t)
+        self.start = start
+
+
+def whitened_template(X: np.ndarray, template: np.ndarray) -> np.ndarray:
+    """Unit rows ``w`` such that ``w @ x`` is ``u @ z`` for every row ``u`` of ``template``,
+    ``z`` the coordinates of ``x`` whitened by the covariance of the samples ``X``."""
+    lam, U = np.linalg.eigh(np.cov(X.T))
+    T = U * np.sqrt(np.maximum(lam, 1e-12 * max(lam.max(), 1e-300)))  # x - mean = T z
+    W = np.linalg.solve(T.T, template.T).T
+    return W / np.linalg.norm(W, axis=1, keepdims=True)
+
+
+class ChainedSearch:
+    """Piecewise searches chained every ``segment`` steps through ``parts`` hulls (see the
+    module docstring).
+
+    Parameters
+    ----------
+    policy, A, B, forces, lo, hi, angle_index, bound, remainder
+        As for :class:`~sklearn_qbsp.verify.paths.PiecewiseSearch`.
+    template : ndarray of shape (n_directions, n_features)
+        Directions in whitened coordinates (an octagon:
+        :func:`~sklearn_qbsp.verify.template_directions` of unit scale).
+    segment : int
+        Steps of each piecewise search.
+    parts : int
+        Hulls at the end of each segment.
+    seed : int, default=0
+        Seeds the sampled initial states (they choose directions only).
+    """
+
+    def __init__(self, policy, A, B, forces, lo, hi, angle_index: int, bound: float,
+                 remainder, template: np.ndarray, segment: int, parts: int, seed: int = 0):
+        self._args = (policy, A, B, forces)
+        self.angle, self.bound = angle_index, float(bound)
+        self.remainder = remainder
+        self.template = template[: _MAX_ROWS - 2 * lo.shape[0]]
+        self.segment, self.parts = segment, parts
+        self.first = PiecewiseSearch(policy, A, B, forces, lo, hi, angle_index, bound,
+                                     remainder)
+        self.searches = [self.first]
+        self.t = 0
+        self.start = 0  # the step the current searches started from
+        self.initial = np.random.default_rng(seed).uniform(lo, hi, (N_SAMPLES, lo.shape[0]))
+        self.states = self.initial.copy()
+        self.stats = {"segments": 1, "hulls": 1}
+        self._finished: dict = {}  # the counters of the earlier segments' searches
+
+    @property
+    def n_pieces(self) -> int:
+        return sum(len(s.frontier) for s in self.searches)
+
+    def search_stats(self) -> dict:
+        """The counters of every piecewise search so far, summed, with the chain's own."""
+        out = dict(self._finished)
+        for s in self.searches:
+            for key, value in s.search_stats().items():
+                out[key] = out.get(key, 0) + value
+        return {**out, **self.stats}
+
+    def replay_exact(self, x0, horizon: int) -> int | None:
+        """:meth:`PiecewiseSearch.replay_exact` of the initial box's search."""
+        return self.first.replay_exact(x0, horizon)
+
+    def _advance_samples(self) -> None:
+        policy, A, B, forces = self._args
+        if self.remainder is None:
+            actions = policy_greedy_actions(policy, self.states)
+            self.states = self.states @ A.T + np.outer(forces[actions], B)
+        else:  # the env's own float update on the float32 observation, as in cartpole_falsify
+            obs = self.states.astype(np.float32).astype(np.float64)
+            self.states = _cartpole_steps(self.remainder.env, self.states,
+                                          policy_greedy_actions(policy, obs))
+
+    def _restart(self) -> None:
+        """New searches from the hulls of the current pieces."""
+        policy, A, B, forces = self._args
+        items, lo, hi = [], [], []
+        for s in self.searches:
+            box_lo, box_hi = s._reach_boxes(s.bounder.xmax)
+            items += [(s, piece) for piece in s.frontier]
+            lo.append(box_lo)
+            hi.append(box_hi)
+        self._finished = {key: value for key, value in self.search_stats().items()
+                          if key not in self.stats}
+        self.start = self.t
+        self.stats["segments"] += 1
+        if not items:  # every start set certified empty: nothing is reached
+            self.searches = []
+            return
+        lo, hi = np.vstack(lo), np.vstack(hi)
+        centres = (lo + hi) / 2
+        k = min(self.parts, len(items))
+        with warnings.catch_warnings():  # an empty cluster only means fewer hulls
+            warnings.simplefilter("ignore")
+            _, label = kmeans2(centres / (centres.std(axis=0) + 1e-12), k, seed=0,
+                               minit="++")
+        directions = whitened_template(self.states, self.template)
+        searches = []
+        for c in range(k):
+            members = np.flatnonzero(label == c)
+            if not members.size:
+                continue
+            rows = [(w, max(s.support(piece, w) for s, piece in (items[i] for i in members)))
+                    for w in directions]
+            search = PiecewiseSearch(policy, A, B, forces, lo[members].min(axis=0),
+                                     hi[members].max(axis=0), self.angle, self.bound,
+                                     self.remainder, rows)
+            if search.frontier:
+                searches.append(search)
+        self.searches = searches
+        self.stats["hulls"] += len(searches)
+
+    def _sampled_violation(self, t: int):
+        """A sampled initial state whose rollout breaks the bound at step ``t``, confirmed
+        by the exact replay of the linear loop or by a rollout of the environment."""
+        policy = self._args[0]
+        for i in np.flatnonzero(np.abs(self.states[:, self.angle]) > self.bound)[:_CONFIRM]:
+            x0 = self.initial[i]
+            if self.remainder is None:
+                if self.first.replay_exact(x0, t) is not None:
+                    return [Fraction(v) for v in x0]
+            elif np.any(np.abs(self.remainder.rollout(policy, x0, t)[1:, self.angle])
+                        > self.bound):
+                return x0
+        return None
+
+    def step(self, deadline: float):
+        """Prove step ``t + 1``: None when proved; an initial state (exact Fractions in the
+        first segment, floats of a sampled start later) whose rollout breaks the bound; or
+        raises TimeoutError, :class:`~sklearn_qbsp.verify.paths.Undecided` (first segment)
+        or :class:`HullUndecided`."""
+        if self.t and self.t % self.segment == 0:
+            self._restart()
+        self._advance_samples()
+        t = self.t + 1
+        if self.start:
+            x0 = self._sampled_violation(t)
+            if x0 is not None:
+                return x0
+        for search in self.searches:
+            try:
+                x0 = search.step(deadline)
+            except Undecided as exc:
+                if search is self.first:
+                    raise
+                raise HullUndecided(t, self.start) from exc
+            if x0 is not None:
+                if search is self.first:
+                    return x0
+                raise HullUndecided(t, self.start)
+        self.t = t
+        return None

@@ -1,0 +1,114 @@
+"""Chained piecewise searches (``bounded_safety(..., method="chained")``)."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("z3")
+pytest.importorskip("gymnasium")
+
+from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+
+from sklearn_qbsp.verify import (
+    CartPoleRemainder,
+    TreePolicy,
+    bounded_safety,
+    cartpole_falsify,
+    cartpole_linear,
+    cartpole_rollout,
+    template_directions,
+)
+from sklearn_qbsp.verify.chain import whitened_template
+from sklearn_qbsp.verify.paths import PiecewiseSearch
+from sklearn_qbsp.verify.real import _cartpole_steps
+
+INIT = np.array([[-0.05, 0.05]] * 4)
+#: A stabilising bang-bang rule: push right (action 1) when theta + theta_dot / 4 > 0.
+GAIN = (0.0, 0.0, 1.0, 0.25)
+
+
+def test_support_bounds_every_real_state_of_the_pieces():
+    """The hulls rest on PiecewiseSearch.support: it must bound ``w @ x_t`` over every state
+    the real step reaches from the box, in every direction."""
+    policy = TreePolicy.linear_switch(GAIN)
+    A, B, forces = cartpole_linear()
+    env = CartPoleEnv()
+    search = PiecewiseSearch(policy, A, B, forces, INIT[:, 0], INIT[:, 1], 2, 0.1,
+                             CartPoleRemainder(A, B, env))
+    for _ in range(6):
+        assert search.step(np.inf) is None
+    # Uniform starts and the pieces' vertices (where the extremes of the linear part are).
+    X = np.vstack([np.random.default_rng(0).uniform(INIT[:, 0], INIT[:, 1], (5000, 4))]
+                  + [np.clip(p.poly.V, INIT[:, 0], INIT[:, 1]) for p in search.frontier])
+    for _ in range(6):
+        obs = X.astype(np.float32).astype(np.float64)
+        X = _cartpole_steps(env, X, policy.act(obs))
+    W = whitened_template(X, template_directions(np.ones(4)))
+    bounds = np.array([max(search.support(p, w) for p in search.frontier) for w in W])
+    values = X @ W.T
+    reached = values.max(axis=0)
+    assert np.all(reached <= bounds)
+    # ... and not vacuously: within a tenth of the spread of the states reached.
+    assert np.all(bounds - reached <= 0.1 * (reached - values.min(axis=0)))
+
+
+def test_whitened_template_rows_are_unit_and_follow_the_samples():
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(4000, 2)) * [1.0, 0.01]  # thin along the second coordinate
+    R = np.array([[np.cos(0.3), -np.sin(0.3)], [np.sin(0.3), np.cos(0.3)]])
+    W = whitened_template(X @ R.T, template_directions(np.ones(2)))
+    np.testing.assert_allclose(np.linalg.norm(W, axis=1), 1.0)
+    # The rows that bound the thin direction are normal to it: along R's second column.
+    thin = R[:, 1]
+    assert np.max(np.abs(W @ thin)) == pytest.approx(1.0, abs=1e-3)
+
+
+@pytest.mark.parametrize("dynamics", ["linear", "cartpole"])
+def test_a_chained_proof_holds_in_rollouts(dynamics):
+    policy = TreePolicy.linear_switch(GAIN)
+    A, B, forces = cartpole_linear()
+    result = bounded_safety(policy, A, B, forces, INIT, 2, 0.1, 30, dynamics=dynamics,
+                            method="chained", segment=5, parts=4, timeout=120)
+    assert result.status == "proved" and result.proved_horizon == 30
+    assert result.stats["segments"] == 6 and result.stats["hulls"] > 6
+    assert len(result.step_pieces) == 30
+    if dynamics == "cartpole":
+        starts, _ = cartpole_falsify(policy, 30, n_samples=20_000, seed=5)
+        assert starts.shape[0] == 0
+
+
+def test_chained_and_plain_searches_agree_within_the_first_segment():
+    policy = TreePolicy.linear_switch(GAIN)
+    A, B, forces = cartpole_linear()
+    plain = bounded_safety(policy, A, B, forces, INIT, 2, 0.1, 8, dynamics="cartpole")
+    chained = bounded_safety(policy, A, B, forces, INIT, 2, 0.1, 8, dynamics="cartpole",
+                             method="chained", segment=8)
+    assert plain.status == chained.status == "proved"
+    assert plain.step_pieces == chained.step_pieces
+
+
+@pytest.mark.parametrize("dynamics", ["linear", "cartpole"])
+def test_a_violation_after_the_first_segment_is_a_replayed_counterexample(dynamics):
+    """Always pushing right from one state: the pole leaves the bound after the first
+    segment, so the chain must find it among its sampled rollouts, not call it unknown."""
+    policy = TreePolicy.constant(1, 2, 4)
+    A, B, forces = cartpole_linear()
+    point = np.zeros((4, 2))
+    plain = bounded_safety(policy, A, B, forces, point, 2, 0.1, 40, dynamics=dynamics)
+    chained = bounded_safety(policy, A, B, forces, point, 2, 0.1, 40, dynamics=dynamics,
+                             method="chained", segment=3, parts=2)
+    assert plain.status == chained.status == "counterexample" and chained.replayed
+    assert chained.violation_step == plain.violation_step > 3
+    if dynamics == "cartpole":
+        states, _ = cartpole_rollout(policy, chained.initial_state, chained.violation_step)
+        np.testing.assert_array_equal(states, chained.trajectory)
+
+
+def test_bad_chain_settings_are_value_errors():
+    policy = TreePolicy.linear_switch(GAIN)
+    A, B, forces = cartpole_linear()
+    for name, value in (("segment", 0), ("parts", 1.5), ("segment", True)):
+        with pytest.raises(ValueError, match=f"{name} must be an integer >= 1"):
+            bounded_safety(policy, A, B, forces, INIT, 2, 0.1, 3, method="chained",
+                           **{name: value})
+    with pytest.raises(ValueError, match="'pieces', 'chained' or 'smt'"):
+        bounded_safety(policy, A, B, forces, INIT, 2, 0.1, 3, method="chain")
