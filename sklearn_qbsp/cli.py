@@ -112,7 +112,8 @@ def _distill(args) -> int:
                                    "max_rounds": args.verify_rounds,
                                    "timeout": args.verify_timeout,
                                    "samples": args.verify_samples,
-                                   "sample_horizon": args.verify_sample_horizon}, args.env)
+                                   "sample_horizon": args.verify_sample_horizon,
+                                   "method": args.verify_method}, args.env)
     model, history = distill(args.env, oracle, iterations=args.iterations,
                              batch_size=args.batch_size, eval_episodes=args.eval_episodes,
                              max_episode_steps=args.max_steps, seed=args.seed,
@@ -334,7 +335,9 @@ def _verify(args) -> int:
     options = {"bound": args.bound, "init": args.init} if env_id == "CartPole-v1" else {}
     print(f"{env_id}, {model.get_n_leaves()} leaves: "
           f"{preset.describe(horizon, dynamics, **options)}")
-    result = preset.run(model, horizon, dynamics, args.timeout, **options)
+    if args.method is not None and args.method not in preset.methods:
+        raise UsageError(f"--method {args.method}: {env_id} is proved by its one method")
+    result = preset.run(model, horizon, dynamics, args.timeout, args.method, **options)
     if env_id == "CartPole-v1":
         _report_safety(result)
     else:
@@ -510,6 +513,10 @@ def parser() -> argparse.ArgumentParser:
     d.add_argument("--verify-sample-horizon", type=int, default=None, metavar="H",
                    help="with --verify-samples: steps of each rollout (>= the horizon); "
                    "none: the horizon")
+    d.add_argument("--verify-method", choices=("pieces", "chained"), default=None,
+                   metavar="METHOD",
+                   help="with --verify: CartPole's proof method, pieces (the default) or "
+                   "chained (reaches further on the real step)")
 
     e = command("evaluate", "play a saved student", _evaluate)
     _model_arguments(e)
@@ -555,6 +562,10 @@ def parser() -> argparse.ArgumentParser:
                    help="CartPole: half-width of the initial box (>= 0)")
     v.add_argument("--timeout", type=float, default=600.0,
                    help="seconds for the proof (> 0); then the result is unknown")
+    v.add_argument("--method", choices=("pieces", "chained"), default=None, metavar="METHOD",
+                   help="CartPole: pieces (the default) splits the initial box into pieces "
+                   "that share an action sequence; chained restarts that search every 10 "
+                   "steps from certified hulls of its pieces, and reaches further")
     v.add_argument("--invariant", action="store_true",
                    help="CartPole: also search an inductive invariant (a proof for every "
                    "horizon): of grid cells on the real step (cartpole_invariant), of "

@@ -133,6 +133,26 @@ def test_verify_exit_statuses(student, capsys, monkeypatch):
         assert status in capsys.readouterr().out
 
 
+def test_verify_method_picks_the_search(student, capsys, monkeypatch):
+    pytest.importorskip("z3")
+    import sklearn_qbsp.verify as verify
+
+    seen = []
+
+    def fake(*args, **kwargs):
+        seen.append(kwargs["method"])
+        return verify.SafetyResult("proved", 10, 10, 0.1)
+
+    monkeypatch.setattr(verify, "bounded_safety", fake)
+    assert main(["verify", str(student)]) == 0
+    assert main(["verify", str(student), "--method", "chained"]) == 0
+    assert seen == ["pieces", "chained"]
+    with pytest.raises(SystemExit) as exit_info:  # argparse's own usage error
+        main(["verify", str(student), "--method", "smt"])
+    assert exit_info.value.code == 2
+    assert "invalid choice: 'smt'" in capsys.readouterr().err
+
+
 def test_unexpected_errors_are_crash_reports(student, capsys, monkeypatch):
     import sklearn_qbsp.export as export
 

@@ -25,7 +25,7 @@ from sklearn_qbsp.rl.guided import (
     guide,
 )
 from sklearn_qbsp.rl.oracle import load_oracle
-from sklearn_qbsp.verify import PRESETS
+from sklearn_qbsp.verify import PRESETS, TreePolicy
 
 ENV = "CartPole-v1"
 
@@ -254,6 +254,8 @@ def test_without_the_screen_the_best_iterate_is_refitted(fits):
     ({"samples": -1}, ValueError, "VerifyGoal.samples must be >= 0"),
     ({"samples": 10, "sample_horizon": 2.0}, TypeError, "VerifyGoal.sample_horizon must be"),
     ({"horizon": 10, "sample_horizon": 5}, ValueError, "sample_horizon must be >= the horizon"),
+    ({"method": "smt"}, ValueError, "verify method of CartPole-v1 must be one of"),
+    ({"method": 1}, TypeError, "VerifyGoal.method must be a str or None"),
     (3, TypeError, "verify must be a preset name, a dict, a VerifyGoal or True, got int"),
 ])
 def test_bad_verify_values_are_named_before_any_play(verify, error, message):
@@ -267,6 +269,25 @@ def test_a_goal_is_filled_in_from_the_preset():
     assert as_verify_goal("cartpole", ENV).horizon == PRESETS[ENV].horizon
     goal = as_verify_goal(VerifyGoal(horizon=30, dynamics="linear"), ENV)
     assert (goal.preset, goal.horizon, goal.dynamics) == (ENV, 30, "linear")
+    assert as_verify_goal({"method": "chained"}, ENV).method == "chained"
+    with pytest.raises(ValueError, match="MountainCar-v0 has one proof method"):
+        as_verify_goal({"method": "pieces"}, "MountainCar-v0")
+
+
+def test_the_goals_method_reaches_the_verifier(monkeypatch):
+    """``VerifyGoal.method`` is the method bounded_safety runs, and a result of it."""
+    import sklearn_qbsp.verify as verify
+
+    seen = []
+    real = verify.bounded_safety
+    monkeypatch.setattr(verify, "bounded_safety",
+                        lambda *a, **k: seen.append(k["method"]) or real(*a, **k))
+    model = TreePolicy.linear_switch((0.0, 0.0, 1.0, 0.25))
+    for method in ("pieces", "chained"):
+        goal = as_verify_goal({"horizon": 12, "method": method}, ENV)
+        result = guided._check(PRESETS[ENV], model, goal, 0)
+        assert result.status == "proved" and result.proved_horizon == 12
+    assert seen == ["pieces", "chained"]
 
 
 def _fake_distill(status, seen):
@@ -308,6 +329,9 @@ def test_cli_verify_flags_reach_distill(status, exit_status, monkeypatch, tmp_pa
     assert main([*argv, "--verify-samples", "50", "--verify-sample-horizon", "40"]) == (
         exit_status)
     assert (seen["verify"].samples, seen["verify"].sample_horizon) == (50, 40)
+    assert goal.method is None
+    assert main([*argv, "--verify-method", "chained"]) == exit_status
+    assert seen["verify"].method == "chained"
     out = capsys.readouterr().out
     assert ("proved on cartpole to horizon 7 after 0 refits on counterexamples (iterate 3 "
             "of the loop)" if status == "proved" else "last counterexample") in out

@@ -76,6 +76,10 @@ class VerifyGoal:
     options : dict, default={}
         Keyword options of the preset's property, such as ``bound`` and ``init`` for
         CartPole-v1 (the pole-angle bound and the initial box's half-width).
+    method : str or None, default=None
+        The proof method, one of the preset's :attr:`~sklearn_qbsp.verify.Preset.methods`
+        (CartPole-v1: ``"pieces"`` or ``"chained"``, which reaches horizons of 100 on the
+        real step); None: the preset's default.
     """
 
     preset: str | None = None
@@ -91,6 +95,7 @@ class VerifyGoal:
     samples: int = 0
     sample_horizon: int | None = None
     options: dict = field(default_factory=dict)
+    method: str | None = None
 
     def __post_init__(self):
         # None is "the default" for the optional fields horizon, sample_horizon, max_seconds.
@@ -118,6 +123,8 @@ class VerifyGoal:
             raise TypeError(f"VerifyGoal.screen must be a bool, got {self.screen!r}")
         if not isinstance(self.options, dict):
             raise TypeError(f"VerifyGoal.options must be a dict, got {self.options!r}")
+        if self.method is not None and not isinstance(self.method, str):
+            raise TypeError(f"VerifyGoal.method must be a str or None, got {self.method!r}")
 
 
 @dataclass
@@ -261,6 +268,11 @@ def as_verify_goal(verify, env_id: str) -> VerifyGoal:
     if dynamics not in preset.dynamics:
         raise ValueError(f"verify dynamics of {name} must be one of {preset.dynamics}, got "
                          f"{dynamics!r}")
+    if goal.method is not None and goal.method not in preset.methods:
+        raise ValueError(f"verify method of {name} must be one of {preset.methods}, got "
+                         f"{goal.method!r}" if preset.methods else
+                         f"{name} has one proof method; VerifyGoal.method must be None, got "
+                         f"{goal.method!r}")
     horizon = preset.horizon if goal.horizon is None else goal.horizon
     sample_horizon = horizon if goal.sample_horizon is None else goal.sample_horizon
     if sample_horizon < horizon:
@@ -396,7 +408,8 @@ def _check(preset, model, goal: VerifyGoal, seed: int):
                                        **goal.options)
         if len(starts):
             return _Sampled(np.asarray(starts), np.asarray(steps), time.perf_counter() - start)
-    return preset.run(model, goal.horizon, goal.dynamics, goal.timeout, **goal.options)
+    return preset.run(model, goal.horizon, goal.dynamics, goal.timeout, goal.method,
+                      **goal.options)
 
 
 def guide(student, oracle, goal: VerifyGoal, *, batch_size: int, weight_by_gap: bool,

@@ -26,15 +26,18 @@ class Preset:
     describe : callable
         ``describe(horizon, dynamics, **options) -> str``: the property in one line.
     run : callable
-        ``run(policy, horizon, dynamics, timeout, **options)``: a
+        ``run(policy, horizon, dynamics, timeout, method=None, **options)``: a
         :class:`~sklearn_qbsp.verify.SafetyResult` or
         :class:`~sklearn_qbsp.verify.reach.ReachResult` (both have ``status``, ``time`` and
-        ``dynamics``).
+        ``dynamics``); ``method`` one of :attr:`methods`, None for the first.
     falsify : callable or None, default=None
         ``falsify(policy, horizon, n_samples, seed, **options)``: the initial states (n, d)
         from which sampled rollouts in the real environment break the property within
         ``horizon`` steps, earliest first, and those steps (n,); None where the preset has
         no sampler.
+    methods : tuple of str, default=()
+        The proof methods ``run`` can use, the default first; empty where there is one
+        method only.
     """
 
     env_id: str
@@ -45,6 +48,7 @@ class Preset:
     describe: Callable[..., str]
     run: Callable
     falsify: Callable | None = None
+    methods: tuple[str, ...] = ()
 
 
 def _check_dynamics(preset: str, dynamics: str, allowed: tuple[str, ...]) -> None:
@@ -61,18 +65,31 @@ def _cartpole_describe(horizon: int, dynamics: str, *, bound: float = 0.1,
             f"{where}")
 
 
+def _check_method(preset: str, method: str | None, allowed: tuple[str, ...]) -> str | None:
+    if method is None:
+        return allowed[0] if allowed else None
+    if method not in allowed:
+        raise ValueError(f"{preset} is proved by method {' or '.join(map(repr, allowed))}"
+                         f", got {method!r}" if allowed else
+                         f"{preset} has one proof method; method must be None, got "
+                         f"{method!r}")
+    return method
+
+
 def _cartpole_run(policy, horizon: int, dynamics: str = "cartpole", timeout: float = 600.0,
-                  *, bound: float = 0.1, init: float = 0.05):
+                  method: str | None = None, *, bound: float = 0.1, init: float = 0.05):
     """VIPER's CartPole property: the pole angle stays within ``bound`` rad from every state
-    of ``[-init, init]^4``."""
+    of ``[-init, init]^4``, by :func:`~sklearn_qbsp.verify.bounded_safety`'s ``"pieces"``
+    (the default) or ``"chained"`` search."""
     # Looked up at call time, so that a patched bounded_safety (the CLI's tests) is used.
     from . import bounded_safety, cartpole_linear
 
     _check_dynamics("CartPole-v1", dynamics, ("cartpole", "linear"))
+    method = _check_method("CartPole-v1", method, _CARTPOLE_METHODS)
     A, B, forces = cartpole_linear()
     box = np.array([[-init, init]] * 4)
     return bounded_safety(policy, A, B, forces, box, 2, bound, horizon, timeout=timeout,
-                          dynamics=dynamics)
+                          dynamics=dynamics, method=method)
 
 
 def _cartpole_falsify(policy, horizon: int, n_samples: int, seed: int, *, bound: float = 0.1,
@@ -90,18 +107,25 @@ def _mountain_car_describe(horizon: int, dynamics: str) -> str:
 
 
 def _mountain_car_run(policy, horizon: int, dynamics: str = "mountaincar",
-                      timeout: float = 600.0):
+                      timeout: float = 600.0, method: str | None = None):
     """Mountain Car's reach property from gymnasium's reset range."""
     from .reach import mountain_car_reach
 
     _check_dynamics("MountainCar-v0", dynamics, ("mountaincar",))
+    _check_method("MountainCar-v0", method, ())
     return mountain_car_reach(policy, horizon, timeout=timeout)
 
+
+#: CartPole's proof methods (:func:`~sklearn_qbsp.verify.bounded_safety`): the plain
+#: piecewise search, exact on the linear loop and the default, then the chained one, which
+#: reaches further but leaves undecided what a hull of a later segment cannot prove.
+_CARTPOLE_METHODS = ("pieces", "chained")
 
 #: The verification preset of every environment ``qbsp verify`` knows, by gymnasium id.
 PRESETS: dict[str, Preset] = {
     "CartPole-v1": Preset("CartPole-v1", 4, 2, ("cartpole", "linear"), 10,
-                          _cartpole_describe, _cartpole_run, _cartpole_falsify),
+                          _cartpole_describe, _cartpole_run, _cartpole_falsify,
+                          _CARTPOLE_METHODS),
     "MountainCar-v0": Preset("MountainCar-v0", 2, 3, ("mountaincar",), 200,
                              _mountain_car_describe, _mountain_car_run),
 }
