@@ -17,7 +17,10 @@ time to prove horizon 10, the longest horizon proved within the limit (or the fi
 counterexample); per policy, the first violation among sampled rollouts of the linear
 dynamics, the return in the real environment, and :data:`REAL_ROLLOUTS` rollouts of
 gymnasium's (vectorised) CartPole from the initial box to the horizon proved on the real
-step, which must never break the bound.
+step, which must never break the bound. The default and the sampled-guided students are
+proved once more on the real step by the chained search (``method="chained"``, for
+:data:`CHAINED_LIMIT` seconds), which restarts the piecewise search from certified hulls and
+reaches further; its horizons are checked by the same rollouts.
 
 Mountain Car, the thesis' second environment: per seed, the package's default MountainCar
 student (``distill("MountainCar-v0", seed=seed)``), the verification-guided one
@@ -42,6 +45,8 @@ Quick mode: one seed, a 2-iteration student of 1,000-step batches, VIPER at 8 le
 """
 
 from __future__ import annotations
+
+import inspect
 
 import numpy as np
 from sklearn.tree import DecisionTreeClassifier
@@ -78,6 +83,12 @@ GUIDED_ROUNDS = 5
 #: teach the student the margin a longer proof needs (user guide, *Sampled rounds*).
 GUIDED_CARTPOLE = {"horizon": 25, "samples": 5000, "sample_horizon": 500}
 GUIDED_CARTPOLE_QUICK = {"horizon": 5, "samples": 500, "sample_horizon": 50}
+#: Seconds of the chained search (``bounded_safety(..., method="chained")``, its default
+#: segments and hulls) on the real step, for the Q-BSP students in :data:`CHAINED`.
+CHAINED_LIMIT = 300.0
+#: The policies also proved by the chained search (name prefixes): the default and the
+#: sampled-guided students (its time limit is five times the others').
+CHAINED = ("QBSP (default student)", "QBSP (guided")
 #: Real-environment rollouts that check every real-dynamics proof, to its proved horizon.
 REAL_ROLLOUTS = 100_000
 #: Seconds of the invariant search (:func:`~sklearn_qbsp.verify.cartpole_invariant`) per
@@ -91,24 +102,29 @@ QUOTED = [
 ]
 
 
+def _proof(policy, dynamics: str, limit: float, method: str = "pieces") -> dict:
+    """One incremental bounded_safety call to :data:`MAX_HORIZON`, summarised."""
+    A, B, forces = cartpole_linear()
+    result = bounded_safety(policy, A, B, forces, INIT, ANGLE, BOUND, MAX_HORIZON,
+                            timeout=limit, dynamics=dynamics, method=method)
+    cumulative = result.cumulative_times.tolist()
+    reached = result.proved_horizon
+    return {"status": result.status, "proved_horizon": reached,
+            "cumulative_seconds": cumulative,
+            "horizon10_seconds": cumulative[9] if reached >= 10 else None,
+            "violation_step": result.violation_step, "reason": result.reason,
+            "seconds": result.time, "stats": result.stats}
+
+
 def _measure(name: str, model, leaves: int, seed: int, limit: float, quick: bool) -> dict:
-    """Verification figures of one policy, on the linear and on the real dynamics."""
+    """Verification figures of one policy, on the linear and on the real dynamics (and by
+    the chained search on the real step, for the policies in :data:`CHAINED`)."""
     A, B, forces = cartpole_linear()
     log(f"verify {name} ({leaves} leaves) seed {seed}")
     policy = as_policy(model)
     row = {"policy": name, "seed": seed, "leaves": leaves}
     for dynamics in DYNAMICS:
-        result = bounded_safety(policy, A, B, forces, INIT, ANGLE, BOUND, MAX_HORIZON,
-                                timeout=limit, dynamics=dynamics)
-        cumulative = result.cumulative_times.tolist()
-        reached = result.proved_horizon
-        row[dynamics] = {
-            "status": result.status, "proved_horizon": reached,
-            "cumulative_seconds": cumulative,
-            "horizon10_seconds": cumulative[9] if reached >= 10 else None,
-            "violation_step": result.violation_step, "reason": result.reason,
-            "seconds": result.time,
-        }
+        row[dynamics] = _proof(policy, dynamics, limit)
     player = TreePolicy(model, 2) if isinstance(model, DecisionTreeClassifier) else model
     mean_return, _ = evaluate_policy(ENV, player, n_episodes=10 if quick else 50,
                                      seed=50_000 + seed)
@@ -119,6 +135,14 @@ def _measure(name: str, model, leaves: int, seed: int, limit: float, quick: bool
     proved = row["cartpole"]["proved_horizon"]
     row["real_rollouts"] = real_rollouts(policy, proved, 10_000 if quick else REAL_ROLLOUTS,
                                          seed) if proved > 0 else None
+    if name.startswith(CHAINED):
+        chained = _proof(policy, "cartpole", limit if quick else CHAINED_LIMIT, "chained")
+        log(f"verify {name} seed {seed}: chained search proved {chained['proved_horizon']} "
+            f"steps ({chained['status']}, {chained['seconds']:.0f} s)")
+        proved = chained["proved_horizon"]
+        chained["real_rollouts"] = real_rollouts(
+            policy, proved, 10_000 if quick else REAL_ROLLOUTS, seed) if proved > 0 else None
+        row["chained"] = chained
     row["invariant"] = _invariant(policy, 3.0 if quick else INVARIANT_LIMIT, seed, quick)
     return row
 
@@ -150,6 +174,33 @@ def _invariant_table(rows: list[dict]) -> str:
     return markdown_table(["policy", "seed", "result", "cells", "seconds",
                            "where the search stopped", "real rollouts to that horizon"],
                           table)
+
+
+def _chained_table(rows: list[dict], limit: float) -> str:
+    """Per policy proved by the chained search: how far it got and how fast, beside the
+    plain search's reach on the same step, and the rollouts that check it."""
+    defaults = inspect.signature(bounded_safety).parameters
+    table = []
+    for r in rows:
+        chained = r.get("chained")
+        if chained is None:
+            continue
+        times = chained["cumulative_seconds"]
+        at = [f"{times[h - 1]:.1f}" if len(times) >= h else "" for h in (50, 100)]
+        table.append([r["policy"], str(r["seed"]), str(r["leaves"]), _outcome(chained),
+                      *at, str(r["cartpole"]["proved_horizon"]),
+                      f"{chained['stats'].get('segments', 0)} / "
+                      f"{chained['stats'].get('hulls', 0)}",
+                      _rollout_outcome(chained["real_rollouts"])])
+    return (markdown_table(["policy", "seed", "leaves", f"longest horizon within {limit:.0f} s",
+                            "seconds to 50", "seconds to 100",
+                            "plain search's horizon (other limit)", "segments / hulls",
+                            "real rollouts to that horizon"], table)
+            + f"\n\nThe chained search (``bounded_safety(..., dynamics=\"cartpole\", "
+            f"method=\"chained\")``, {defaults['segment'].default}-step segments, at most "
+            f"{defaults['parts'].default} hulls each) restarts the piecewise search from "
+            "certified hulls of its pieces; past the first segment, a step the hulls cannot "
+            "prove is unknown, and the reason names the hull.")
 
 
 def real_rollouts(policy, horizon: int, n_samples: int, seed: int) -> dict:
@@ -309,7 +360,7 @@ def _guided_table(rows: list[dict]) -> str:
             "follows only if none is proved.")
 
 
-def _figure(rows: list[dict], limit: float):
+def _figure(rows: list[dict], limit: float, chained_limit: float):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -319,13 +370,19 @@ def _figure(rows: list[dict], limit: float):
     colours = {}
     for row in rows:
         colour = colours.setdefault(row["policy"], f"C{len(colours)}")
-        for dynamics, style in zip(DYNAMICS, ("-", "--"), strict=True):
-            times = row[dynamics]["cumulative_seconds"]
-            label = (f"{row['policy']}, {DYNAMICS_NAME[dynamics]}"
-                     if row["seed"] == rows[0]["seed"] else None)
+        curves = [(row[dynamics], DYNAMICS_NAME[dynamics], style)
+                  for dynamics, style in zip(DYNAMICS, ("-", "--"), strict=True)]
+        if "chained" in row:
+            curves.append((row["chained"], "real, chained", "-."))
+        for proof, what, style in curves:
+            times = proof["cumulative_seconds"]
+            label = f"{row['policy']}, {what}" if row["seed"] == rows[0]["seed"] else None
             ax.plot(np.arange(1, len(times) + 1), np.maximum(times, 1e-3), color=colour,
                     linestyle=style, label=label)
     ax.axhline(limit, color="grey", linestyle=":", label=f"{limit:.0f} s limit")
+    if chained_limit != limit and any("chained" in row for row in rows):
+        ax.axhline(chained_limit, color="black", linestyle=":",
+                   label=f"{chained_limit:.0f} s limit (chained)")
     ax.set_yscale("log")
     ax.set_xlabel("horizon (steps proved)")
     ax.set_ylabel("cumulative solver time (s)")
@@ -383,6 +440,10 @@ def run(ctx: Context) -> dict:
     data = {"rows": rows, "time_limit": limit, "max_horizon": MAX_HORIZON,
             "dynamics": list(DYNAMICS),
             "property": {"init_box": INIT.tolist(), "angle_index": ANGLE, "bound": BOUND}}
+    chained_limit = limit if ctx.quick else CHAINED_LIMIT
+    tables[f"Longer horizons on the real step: the chained search ({chained_limit:.0f} s)"] = (
+        _chained_table(rows, chained_limit))
+    data["chained_time_limit"] = chained_limit
     tables["Inductive invariant of grid cells on the real step"] = _invariant_table(rows)
     reach = [_reach(name, model, guide, seed, limit, ctx.quick)
              for seed in ctx.seeds
@@ -392,5 +453,5 @@ def run(ctx: Context) -> dict:
     tables["Mountain Car: how each verification-guided distillation ended"] = _guided_table(
         reach)
     data["mountain_car"] = {"rows": reach, "horizon": MC_HORIZON}
-    ctx.save("verify", data, tables, {"horizon": _figure(rows, limit)})
+    ctx.save("verify", data, tables, {"horizon": _figure(rows, limit, chained_limit)})
     return data
