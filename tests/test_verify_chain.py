@@ -17,7 +17,7 @@ from sklearn_qbsp.verify import (
     cartpole_rollout,
     template_directions,
 )
-from sklearn_qbsp.verify.chain import whitened_template
+from sklearn_qbsp.verify.chain import facet_directions, whitened_template
 from sklearn_qbsp.verify.paths import PiecewiseSearch
 from sklearn_qbsp.verify.real import _cartpole_steps
 
@@ -60,6 +60,24 @@ def test_whitened_template_rows_are_unit_and_follow_the_samples():
     # The rows that bound the thin direction are normal to it: along R's second column.
     thin = R[:, 1]
     assert np.max(np.abs(W @ thin)) == pytest.approx(1.0, abs=1e-3)
+
+
+def test_facet_directions_are_the_largest_faces_first():
+    import itertools
+
+    sides = np.array([1.0, 2.0, 3.0, 4.0])
+    corners = np.array(list(itertools.product((0, 1), repeat=4))) * sides
+    rng = np.random.default_rng(0)
+    points = np.vstack((corners, rng.uniform(0, sides, (200, 4))))  # inner points: no faces
+    W = facet_directions(points, 8)
+    # The faces normal to e_i have 3-volume prod(sides) / sides[i]: e_0's the largest.
+    np.testing.assert_allclose(np.abs(W[:2]), np.tile(np.eye(4)[0], (2, 1)), atol=1e-12)
+    np.testing.assert_allclose(W[0] + W[1], 0.0, atol=1e-12)  # both faces, outward
+    np.testing.assert_allclose(np.abs(W).max(axis=1), 1.0, atol=1e-12)
+    assert sorted(np.argmax(np.abs(W), axis=1).tolist()) == [0, 0, 1, 1, 2, 2, 3, 3]
+    assert facet_directions(points, 3).shape == (3, 4)
+    flat = np.column_stack((points[:, :3], np.zeros(len(points))))
+    assert facet_directions(flat, 8).shape == (0, 4)
 
 
 @pytest.mark.parametrize("dynamics", ["linear", "cartpole"])

@@ -7,13 +7,15 @@ that step by ``parts`` convex *hulls* and starts a new piecewise search from eac
 pieces start again from a few sets instead of multiplying on.
 
 A hull is a template polytope: the box of its member pieces' certified reach boxes, cut by
-``w @ x <= e_w`` for every template direction ``w``, where ``e_w`` is the largest certified
-bound of ``w @ x_t`` over the members (:meth:`PiecewiseSearch.support`, remainder box and
-outward margin included). The directions are an octagon template (every pair of
-coordinates) in coordinates whitened by the covariance of sampled states of the closed loop
-at that step, so that the hull is tight across the thin directions of the reach set; the
-samples choose the directions only, never a bound. The members of a hull are a k-means
-cluster of the pieces' box centres: one hull of all pieces would join states far apart.
+``w @ x <= e_w`` for every direction ``w``, where ``e_w`` is the largest certified bound of
+``w @ x_t`` over the members (:meth:`PiecewiseSearch.support`, remainder box and outward
+margin included). The directions are the normals of the largest facets of the convex hull
+(Qhull, through :class:`scipy.spatial.ConvexHull`) of the members' vertex images, so each
+hull's faces follow its own members; where Qhull gives fewer (a flat set), an octagon
+template (every pair of coordinates) in coordinates whitened by the covariance of sampled
+states fills them up. Directions only choose the faces, never a bound. The members of a hull
+are a k-means cluster of the pieces' box centres: one hull of all pieces would join states
+far apart.
 
 Why a proof stays sound: every state the loop can be in at the end of a segment lies in some
 piece's set, so in the hull of that piece's cluster; each later segment proves the bound for
@@ -34,6 +36,7 @@ from fractions import Fraction
 
 import numpy as np
 from scipy.cluster.vq import kmeans2
+from scipy.spatial import ConvexHull, QhullError
 
 from .paths import _MAX_ROWS, PiecewiseSearch, Undecided
 from .policy import policy_greedy_actions
@@ -43,6 +46,10 @@ from .real import _cartpole_steps
 N_SAMPLES = 20_000
 #: Sampled starts that break the bound tried as counterexamples, at most, per step.
 _CONFIRM = 8
+#: Directions of a hull: half of a polytope's rows, so that the next segment's cuts fit.
+N_DIRECTIONS = _MAX_ROWS // 2
+#: Facets whose normals are closer than this cosine count as one direction.
+_SAME_DIRECTION = 0.995
 
 
 class HullUndecided(Undecided):
@@ -63,6 +70,32 @@ def whitened_template(X: np.ndarray, template: np.ndarray) -> np.ndarray:
     return W / np.linalg.norm(W, axis=1, keepdims=True)
 
 
+def facet_directions(points: np.ndarray, k: int) -> np.ndarray:
+    """Unit outward normals of the ``k`` largest facets of the convex hull of ``points``
+    (coplanar simplices summed, near-parallel normals kept once); fewer, or none, when the
+    hull has fewer facets or the points are flat."""
+    d = points.shape[1]
+    try:
+        hull = ConvexHull(points)
+    except (QhullError, ValueError):
+        return np.empty((0, d))
+    normals = hull.equations[:, :d]
+    simplices = points[hull.simplices]  # (m, d, d): each facet's vertices
+    # d-volume of the edges and the unit normal: (d - 1)! times the facet's (d - 1)-volume.
+    sizes = np.abs(np.linalg.det(np.concatenate(
+        (simplices[:, 1:] - simplices[:, :1], normals[:, None]), axis=1)))
+    planes, which = np.unique(np.round(hull.equations, 9), axis=0, return_inverse=True)
+    area = np.bincount(which.ravel(), sizes, minlength=len(planes))
+    chosen: list[np.ndarray] = []
+    for i in np.argsort(-area):
+        n = planes[i, :d] / np.linalg.norm(planes[i, :d])
+        if all(n @ c < _SAME_DIRECTION for c in chosen):
+            chosen.append(n)
+            if len(chosen) == k:
+                break
+    return np.array(chosen).reshape(-1, d)
+
+
 class ChainedSearch:
     """Piecewise searches chained every ``segment`` steps through ``parts`` hulls (see the
     module docstring).
@@ -73,13 +106,16 @@ class ChainedSearch:
         As for :class:`~sklearn_qbsp.verify.paths.PiecewiseSearch`.
     template : ndarray of shape (n_directions, n_features)
         Directions in whitened coordinates (an octagon:
-        :func:`~sklearn_qbsp.verify.template_directions` of unit scale).
+        :func:`~sklearn_qbsp.verify.template_directions` of unit scale) that fill up a
+        hull's directions where its facets (:func:`facet_directions`) are fewer than
+        :data:`N_DIRECTIONS`.
     segment : int
         Steps of each piecewise search.
     parts : int
         Hulls at the end of each segment.
     seed : int, default=0
-        Seeds the sampled initial states (they choose directions only).
+        Seeds the sampled initial states (they whiten the template and may refute; they
+        bound nothing).
     """
 
     def __init__(self, policy, A, B, forces, lo, hi, angle_index: int, bound: float,
@@ -87,7 +123,7 @@ class ChainedSearch:
         self._args = (policy, A, B, forces)
         self.angle, self.bound = angle_index, float(bound)
         self.remainder = remainder
-        self.template = template[: _MAX_ROWS - 2 * lo.shape[0]]
+        self.template = template[:N_DIRECTIONS]
         self.segment, self.parts = segment, parts
         self.first = PiecewiseSearch(policy, A, B, forces, lo, hi, angle_index, bound,
                                      remainder)
@@ -148,16 +184,22 @@ class ChainedSearch:
             warnings.simplefilter("ignore")
             _, label = kmeans2(centres / (centres.std(axis=0) + 1e-12), k, seed=0,
                                minit="++")
-        directions = whitened_template(self.states, self.template)
+        filler = whitened_template(self.states, self.template)
         searches = []
         for c in range(k):
-            members = np.flatnonzero(label == c)
-            if not members.size:
+            index = np.flatnonzero(label == c)
+            if not index.size:
                 continue
-            rows = [(w, max(s.support(piece, w) for s, piece in (items[i] for i in members)))
-                    for w in directions]
-            search = PiecewiseSearch(policy, A, B, forces, lo[members].min(axis=0),
-                                     hi[members].max(axis=0), self.angle, self.bound,
+            members = [items[i] for i in index]
+            # Where the members' affine parts take their polytopes' vertices (remainder
+            # boxes at their centres): the shape whose faces the hull should follow.
+            points = np.vstack([piece.poly.V @ s.M.T + piece.c + (piece.r_lo + piece.r_hi) / 2
+                                for s, piece in members])
+            directions = facet_directions(points, N_DIRECTIONS)
+            directions = np.vstack((directions, filler[:N_DIRECTIONS - len(directions)]))
+            rows = [(w, max(s.support(piece, w) for s, piece in members)) for w in directions]
+            search = PiecewiseSearch(policy, A, B, forces, lo[index].min(axis=0),
+                                     hi[index].max(axis=0), self.angle, self.bound,
                                      self.remainder, rows)
             if search.frontier:
                 searches.append(search)
