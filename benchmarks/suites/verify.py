@@ -85,9 +85,9 @@ GUIDED_CARTPOLE = {"horizon": 25, "samples": 5000, "sample_horizon": 500}
 GUIDED_CARTPOLE_QUICK = {"horizon": 5, "samples": 500, "sample_horizon": 50}
 #: Seconds of the chained search (``bounded_safety(..., method="chained")``, its default
 #: segments and hulls) on the real step, for the Q-BSP students in :data:`CHAINED`.
-CHAINED_LIMIT = 300.0
+CHAINED_LIMIT = 240.0
 #: The policies also proved by the chained search (name prefixes): the default and the
-#: sampled-guided students (its time limit is five times the others').
+#: sampled-guided students (its time limit is four times the others').
 CHAINED = ("QBSP (default student)", "QBSP (guided")
 #: Real-environment rollouts that check every real-dynamics proof, to its proved horizon.
 REAL_ROLLOUTS = 100_000
