@@ -121,6 +121,20 @@ def test_a_violation_after_the_first_segment_is_a_replayed_counterexample(dynami
         np.testing.assert_array_equal(states, chained.trajectory)
 
 
+def test_a_restart_past_the_deadline_is_a_timeout():
+    from sklearn_qbsp.verify.chain import ChainedSearch
+
+    policy = TreePolicy.linear_switch(GAIN)
+    A, B, forces = cartpole_linear()
+    search = ChainedSearch(policy, A, B, forces, INIT[:, 0], INIT[:, 1], 2, 0.1, None,
+                           template_directions(np.ones(4)), 3, 4)
+    for _ in range(3):
+        assert search.step(np.inf) is None
+    with pytest.raises(TimeoutError):
+        search.step(0.0)  # the hulls of step 3 are built first, and the clock has run out
+    assert search.searches == [search.first]  # the restart itself stopped, not a search
+
+
 def test_bad_chain_settings_are_value_errors():
     policy = TreePolicy.linear_switch(GAIN)
     A, B, forces = cartpole_linear()

@@ -1,7 +1,8 @@
 """Bounded safety past the reach of one piecewise search: segments chained through hulls.
 
 The pieces of :class:`~sklearn_qbsp.verify.paths.PiecewiseSearch` multiply with the horizon
-(on CartPole's real step a one-minute search reaches 30 to 35 steps). A chained search runs
+(on CartPole's real step a minute's search reaches a few dozen steps: the verify suite's
+tables). A chained search runs
 the piecewise search for ``segment`` steps, then covers the states every piece can be in at
 that step by ``parts`` convex *hulls* and starts a new piecewise search from each, so the
 pieces start again from a few sets instead of multiplying on.
@@ -31,6 +32,7 @@ counterexample (replayed exactly, or in the environment).
 
 from __future__ import annotations
 
+import time
 import warnings
 from fractions import Fraction
 
@@ -42,7 +44,7 @@ from .paths import _MAX_ROWS, PiecewiseSearch, Undecided
 from .policy import policy_greedy_actions
 from .real import _cartpole_steps
 
-#: Sampled rollouts from the initial box that choose the template directions (and may refute).
+#: Sampled rollouts from the initial box: they whiten the filling template, and may refute.
 N_SAMPLES = 20_000
 #: Sampled starts that break the bound tried as counterexamples, at most, per step.
 _CONFIRM = 8
@@ -161,8 +163,9 @@ class ChainedSearch:
             self.states = _cartpole_steps(self.remainder.env, self.states,
                                           policy_greedy_actions(policy, obs))
 
-    def _restart(self) -> None:
-        """New searches from the hulls of the current pieces."""
+    def _restart(self, deadline: float) -> None:
+        """New searches from the hulls of the current pieces; raises TimeoutError past
+        ``deadline`` (the bounds of thousands of pieces take a while)."""
         policy, A, B, forces = self._args
         items, lo, hi = [], [], []
         for s in self.searches:
@@ -187,6 +190,8 @@ class ChainedSearch:
         filler = whitened_template(self.states, self.template)
         searches = []
         for c in range(k):
+            if time.perf_counter() > deadline:
+                raise TimeoutError
             index = np.flatnonzero(label == c)
             if not index.size:
                 continue
@@ -226,7 +231,7 @@ class ChainedSearch:
         raises TimeoutError, :class:`~sklearn_qbsp.verify.paths.Undecided` (first segment)
         or :class:`HullUndecided`."""
         if self.t and self.t % self.segment == 0:
-            self._restart()
+            self._restart(deadline)
         self._advance_samples()
         t = self.t + 1
         if self.start:
