@@ -3,7 +3,7 @@
 Fidelity to the oracle
 ----------------------
 
-Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at 742929a4e5; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T08:26:15+00:00; suite run time 703.15 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at 742929a4e5; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T08:26:15+00:00; suite run time 703.15 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 Fidelity on CartPole-v1
 ~~~~~~~~~~~~~~~~~~~~~~~
@@ -120,7 +120,7 @@ Notes
 Gameplay
 --------
 
-Tables from ``benchmarks/results/gameplay.md``, stamp from ``benchmarks/results/gameplay.json``: sklearn-qbsp 0.1.0 at 1f12173afe; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-22T13:58:37+00:00; suite run time 2585.36 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/gameplay.md``, stamp from ``benchmarks/results/gameplay.json``: sklearn-qbsp 0.1.0 at 8bfce2eccb + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T10:23:05+00:00; suite run time 5749.98 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/gameplay_leaves.png
    :alt: gameplay_leaves.png
@@ -133,9 +133,9 @@ Average return per episode (APER)
 
    "Model","CartPole-v1 APER (3 seed(s))","CartPole-v1 APER @ 200-step cap","CartPole-v1 leaves","MountainCar-v0 APER (3 seed(s))","MountainCar-v0 leaves","Acrobot-v1 APER (3 seed(s))","Acrobot-v1 leaves","LunarLander-v3 APER (3 seed(s))","LunarLander-v3 leaves"
    "DQN oracle (shipped)","500.00 ± 0.00","200.00 ± 0.00","","-100.28 ± 1.34","","-76.82 ± 1.39","","256.14 ± 3.03",""
-   "Q-BSP (distill, DAgger)","498.49 ± 2.62","200.00 ± 0.00","44 ± 0","-108.49 ± 9.29","64 ± 0","-86.20 ± 0.68","64 ± 0","66.69 ± 91.27","90 ± 0"
+   "Q-BSP (distill, DAgger)","498.49 ± 2.62","200.00 ± 0.00","44 ± 0","-100.17 ± 0.70","64 ± 0","-87.40 ± 6.54","64 ± 0","117.88 ± 45.42","90 ± 0"
    "VIPER (DAgger, Q-weighted)","490.89 ± 5.09","200.00 ± 0.00","27 ± 15","-100.35 ± 0.76","38 ± 11","-81.70 ± 4.21","64 ± 0","98.61 ± 11.28","90 ± 0"
-   "Q-BSP (streamed on oracle transitions)","439.48 ± 84.19","195.53 ± 7.75","44 ± 0","-111.54 ± 4.10","64 ± 0","-100.23 ± 19.29","64 ± 0","n/a","n/a"
+   "Q-BSP (streamed on oracle transitions)","439.48 ± 84.19","195.53 ± 7.75","44 ± 0","-104.59 ± 2.33","64 ± 0","-83.13 ± 4.18","64 ± 0","n/a","n/a"
    "CART @ Q-BSP leaves","149.07 ± 30.07","134.42 ± 22.17","44 ± 0","-183.90 ± 1.50","63 ± 0","-500.00 ± 0.00","63 ± 0","n/a","n/a"
    "CART (unrestricted)","394.12 ± 9.33","190.31 ± 2.77","59925 ± 2","-100.80 ± 1.45","89717 ± 1","-119.63 ± 0.61","89997 ± 0","n/a","n/a"
    "M5P (Weka defaults, M=4)","403.09 ± 15.20","185.85 ± 2.48","347 ± 19","-110.28 ± 0.40","247 ± 1","-204.05 ± 42.14","2423 ± 32","n/a","n/a"
@@ -156,15 +156,15 @@ Last and best iterate of distill
    "CartPole-v1","0","490.6, 500.0, 500.0, 500.0, 500.0, 500.0, 500.0, 490.0","500.00","490.00","2.0%"
    "CartPole-v1","1","497.3, 500.0, 453.2, 500.0, 500.0, 500.0, 500.0, 500.0","500.00","500.00","0.0%"
    "CartPole-v1","2","458.4, 500.0, 462.6, 462.6, 500.0, 500.0, 500.0, 499.0","500.00","499.00","0.2%"
-   "MountainCar-v0","0","-116.5, -119.5, -119.5, -130.7, -150.1, -130.5, -124.2, -131.5","-116.50","-131.50","12.9%"
-   "MountainCar-v0","1","-134.7, -100.2, -117.9, -100.8, -127.7, -124.8, -124.8, -118.1","-100.20","-118.10","17.9%"
-   "MountainCar-v0","2","-120.3, -111.1, -146.6, -142.4, -127.9, -125.2, -126.2, -127.0","-111.10","-127.00","14.3%"
-   "Acrobot-v1","0","-82.2, -78.6, -78.8, -80.3, -78.3, -79.0, -83.7, -81.6","-78.35","-81.60","4.1%"
-   "Acrobot-v1","1","-84.0, -112.7, -80.8, -85.3, -83.7, -85.0, -78.4, -77.5","-77.45","-77.45","0.0%"
-   "Acrobot-v1","2","-88.2, -77.7, -83.2, -83.8, -82.9, -77.5, -77.4, -86.7","-77.40","-86.70","12.0%"
-   "LunarLander-v3","0","-204.8, -350.8, 63.1, -331.7, -94.2, 120.0, -7.8, -43.8","120.01","-43.77","136.5%"
-   "LunarLander-v3","1","-140.6, -282.1, -99.3, -127.5, -132.0, -74.5, 78.0, 32.0","78.00","31.97","59.0%"
-   "LunarLander-v3","2","-308.9, 29.3, -325.8, -486.0, -173.9, -343.6, 51.0, 83.1","83.06","83.06","0.0%"
+   "MountainCar-v0","0","-101.7, -107.2, -101.7, -109.5, -110.6, -101.5, -101.5, -102.2","-101.45","-102.15","0.7%"
+   "MountainCar-v0","1","-107.0, -101.7, -105.7, -102.2, -102.2, -102.2, -100.6, -101.7","-100.60","-101.65","1.0%"
+   "MountainCar-v0","2","-106.8, -119.7, -101.0, -100.5, -100.8, -100.7, -100.7, -100.7","-100.45","-100.65","0.2%"
+   "Acrobot-v1","0","-79.2, -78.9, -80.7, -78.0, -76.7, -81.8, -77.0, -77.1","-76.65","-77.10","0.6%"
+   "Acrobot-v1","1","-75.3, -81.5, -83.1, -77.2, -83.4, -85.0, -76.5, -81.5","-75.35","-81.55","8.2%"
+   "Acrobot-v1","2","-89.5, -74.8, -81.2, -86.5, -76.4, -81.3, -78.3, -79.7","-74.75","-79.65","6.6%"
+   "LunarLander-v3","0","-331.7, -277.9, 0.4, -311.1, 118.9, 52.4, -64.3, 11.8","118.89","11.76","90.1%"
+   "LunarLander-v3","1","-148.7, -315.4, -533.2, -159.4, -139.2, -115.2, 75.6, -204.3","75.61","-204.31","370.2%"
+   "LunarLander-v3","2","-551.9, -290.9, -68.8, -183.4, 151.2, 8.2, 196.5, 150.2","196.46","150.22","23.5%"
 
 
 Rollout throughput
@@ -174,8 +174,8 @@ Rollout throughput
    :header-rows: 1
 
    "environment","one env, one oracle call per state (/s)","RolloutStream, 16 envs (/s)","ratio","the environment alone, random actions, no oracle (/s)","alone / one env"
-   "CartPole-v1","6604 ± 803","34682 ± 362","5.31 ± 0.75","46067 ± 14178","7.15 ± 2.74"
-   "LunarLander-v3","4766 ± 169","13271 ± 373","2.79 ± 0.02","17491 ± 552","3.67 ± 0.05"
+   "CartPole-v1","5416 ± 140","27082 ± 2710","4.99 ± 0.37","41194 ± 11176","7.60 ± 2.03"
+   "LunarLander-v3","3444 ± 306","9228 ± 1496","2.67 ± 0.21","7959 ± 4716","2.31 ± 1.36"
 
 
 
@@ -194,12 +194,12 @@ Leaf sweeps (first seed)
    "CartPole-v1","Q-BSP","8: 491.2, 16: 491.2","475","8"
    "MountainCar-v0","CART","6: -192.5, 15: -148.8, 30: -186.0, 63: -183.1, 126: -139.5, 255: -200.0, 1023: -134.1","-110","none of these"
    "MountainCar-v0","VIPER","8: -100.4, 30: -100.2, 30: -100.2, 30: -100.2","-110","8"
-   "MountainCar-v0","Q-BSP","16: -124.7, 32: -119.8, 128: -103.3","-110","128"
+   "MountainCar-v0","Q-BSP","16: -118.1, 32: -105.0, 128: -100.3","-110","32"
    "Acrobot-v1","CART","6: -500.0, 15: -500.0, 30: -500.0, 63: -500.0, 126: -500.0, 255: -465.3, 1023: -131.5","-100","none of these"
    "Acrobot-v1","VIPER","8: -81.9, 32: -80.8, 128: -79.7, 512: -76.3","-100","8"
-   "Acrobot-v1","Q-BSP","16: -84.8, 32: -77.1","-100","16"
-   "LunarLander-v3","VIPER","8: -56.6, 32: 66.2, 128: 151.2, 512: 185.2","200","none of these"
-   "LunarLander-v3","Q-BSP","40: 6.9, 200: 158.3, 500: 158.2","200","none of these"
+   "Acrobot-v1","Q-BSP","16: -80.7, 32: -94.4","-100","16"
+   "LunarLander-v3","VIPER","8: -56.6, 32: 66.2, 128: 151.2, 512: 185.2, 1021: 95.6","200","none of these"
+   "LunarLander-v3","Q-BSP","40: -0.8, 200: 94.1, 500: 153.4, 1000: 94.8","200","none of these"
 
 
 Thesis table 4.7 (quoted)
@@ -221,7 +221,7 @@ Notes
 - APER: mean return over 100 greedy episodes per seed (episode seeds 10,000,000 + 1,000 seed + k, used by no model to pick an iterate); mean ± sample std over the seeds' APERs. Per-episode standard deviations are in the JSON. Episode caps are gymnasium's (CartPole-v1: 500); CartPole is also played at the thesis' 200-step cap, the cap of its table 4.7.
 - Q-BSP (distill): ``distill(env_id, seed=seed)``: 8 DAgger iterations of 5,000 steps, the best iterate by return over 20 episodes of its own seeds. VIPER: 8 iterations of 5,000 steps (the first played by the oracle, the others by the previous tree), resampled with probability proportional to max_a Q - min_a Q, ``DecisionTreeClassifier(max_leaf_nodes=<Q-BSP's leaves>)``, best iterate by return over 20 episodes of its own seeds.
 - The other rows are the fidelity suite's models, on CartPole-v1, MountainCar-v0, Acrobot-v1 (trained on 30,000 oracle transitions, no DAgger) played greedily on their predicted Q-values. Leaves are summed over per-action models (AMF: over all trees of all forests).
-- Leaf sweeps (the plot and the sweep table, first seed): CART at total budgets 8, 16, 32, 64, 128, 256, 1024; VIPER at 8, 32, 128, 512 leaves on CartPole-v1, MountainCar-v0, Acrobot-v1, LunarLander-v3; Q-BSP distilled with other value+advantage tree sizes on CartPole-v1, MountainCar-v0, Acrobot-v1, LunarLander-v3 (the default student's settings, other tree sizes).
+- Leaf sweeps (the plot and the sweep table, first seed): CART at total budgets 8, 16, 32, 64, 128, 256, 1024; VIPER at 8, 32, 128, 512 leaves on CartPole-v1; 8, 32, 128, 512 leaves on MountainCar-v0; 8, 32, 128, 512 leaves on Acrobot-v1; 8, 32, 128, 512, 2048 leaves on LunarLander-v3; Q-BSP distilled with other value+advantage tree sizes on CartPole-v1, MountainCar-v0, Acrobot-v1, LunarLander-v3 (the default student's settings, other tree sizes).
 
 
 Gameplay on held-out oracles (the zoo)
@@ -511,7 +511,7 @@ A fresh model streams the rows in batches of 5,000, each run in a fresh interpre
 Scaling (curved stream, high dimension, Acrobot distillation)
 -------------------------------------------------------------
 
-Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T22:06:25+00:00; suite run time 769.58 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at 9a96bfc0f6 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T09:51:32+00:00; suite run time 1522.24 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/scale_curve.png
    :alt: scale_curve.png
@@ -523,23 +523,23 @@ Targets and ratios of the scale suite
    :header-rows: 1
 
    "Figure","Value","Target","Met"
-   "Curved stream: seconds per partial_fit batch, mean of the last 5 / the first 5","0.4345 ± 0.1238","<= 1.3","yes"
+   "Curved stream: seconds per partial_fit batch, mean of the last 5 / the first 5","0.388 ± 0.03904","<= 1.3","yes"
    "Curved stream: largest pickle of the last 5 batches / of the first 5","1.008 ± 0.007208","<= 1.3","yes"
    "Curved stream: pickle size after the last / the first batch","2.701 ± 0.05989","(reported)",""
    "Curved stream: held-out MAE after the last batch","0.05525 ± 0.00122","(reported)",""
    "Curved stream: held-out MAE after the last batch, Q-BSP / CART at its leaves (fit on the whole stream)","0.9806 ± 0.01114","(reported)",""
-   "(a) x0 + sin(x1), d = 50: fit seconds, Q-BSP / RF(10)","0.9557 ± 0.09832","<= 5","yes"
-   "(a) x0 + sin(x1), d = 50: peak RSS of the Q-BSP fit (GB)","0.7238 ± 0.01956","<= 2","yes"
+   "(a) x0 + sin(x1), d = 50: fit seconds, Q-BSP / RF(10)","1.909 ± 0.2102","<= 5","yes"
+   "(a) x0 + sin(x1), d = 50: peak RSS of the Q-BSP fit (GB)","0.732 ± 0.0042","<= 2","yes"
    "(a) x0 + sin(x1), d = 50: held-out MAE, Q-BSP / CART at its leaves","0.7389 ± 0.01494","<= 1","yes"
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: fit seconds, Q-BSP / RF(10)","0.4636 ± 0.02566","<= 5","yes"
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: peak RSS of the Q-BSP fit (GB)","0.7203 ± 0.02213","<= 2","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: fit seconds, Q-BSP / RF(10)","0.7984 ± 0.08527","<= 5","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: peak RSS of the Q-BSP fit (GB)","0.7256 ± 0.01223","<= 2","yes"
    "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: held-out MAE, Q-BSP / CART at its leaves","0.1373 ± 0.04397","<= 1","yes"
    "(a) x0 + sin(x1), d = 100: Q-BSP fit and predict succeed","3 of 3 seeds","succeeds","yes"
-   "(a) x0 + sin(x1), d = 100: fit seconds, Q-BSP / RF(10)","0.5541 ± 0.06277","(reported)",""
-   "(a) x0 + sin(x1), d = 100: peak RSS of the Q-BSP fit (GB)","0.7922 ± 0.001002","(reported)",""
-   "Acrobot-v1: distill wall time (s)","97.28 ± 2.475","<= 120","yes"
-   "Acrobot-v1: APER shortfall, (oracle - Q-BSP) / abs(oracle)","0.1225 ± 0.02609","<= 0.05","no"
-   "Acrobot-v1: wall time, distill / VIPER on the same budget","10.89 ± 3.166","(reported)",""
+   "(a) x0 + sin(x1), d = 100: fit seconds, Q-BSP / RF(10)","1.318 ± 0.2487","(reported)",""
+   "(a) x0 + sin(x1), d = 100: peak RSS of the Q-BSP fit (GB)","0.7864 ± 0.003321","(reported)",""
+   "Acrobot-v1: distill wall time (s)","211.2 ± 65.2","<= 120","no"
+   "Acrobot-v1: APER shortfall, (oracle - Q-BSP) / abs(oracle)","0.137 ± 0.065","<= 0.05","no"
+   "Acrobot-v1: wall time, distill / VIPER on the same budget","20.22 ± 2.124","(reported)",""
 
 
 Mean ± standard deviation over 3 seed(s); met: every seed meets the target; each ratio is taken per seed between figures of the same run. Q-BSP uses every CPU, RF and CART one.
@@ -553,10 +553,10 @@ Curved stream (features on a circle)
 
    "Figure","Value"
    "Batches made","20 ± 0"
-   "Mean seconds per batch, first 5","0.2289 ± 0.0338"
-   "Mean seconds per batch, last 5","0.0976 ± 0.0195"
-   "Last / first","0.434 ± 0.124"
-   "Total seconds","2.8 ± 0.1"
+   "Mean seconds per batch, first 5","0.4782 ± 0.0260"
+   "Mean seconds per batch, last 5","0.1862 ± 0.0285"
+   "Last / first","0.388 ± 0.039"
+   "Total seconds","5.8 ± 0.4"
    "Pickle after the first batch (MiB)","0.108 ± 0.003"
    "Pickle after the last batch (MiB)","0.293 ± 0.002"
    "Last / first pickle","2.701 ± 0.060"
@@ -577,15 +577,15 @@ High dimension (fresh interpreter per fit)
    :header-rows: 1
 
    "Data","Model","Fit (s)","Predict (s)","Peak RSS (MiB)","RSS before fit (MiB)","Peak growth (MiB)","Held-out MAE","Leaves","Note"
-   "(a) x0 + sin(x1), d = 50","QBSPRegressor (defaults)","12.00 ± 2.20","0.002 ± 0.001","690 ± 19","334 ± 0","356 ± 18","0.1206 ± 0.0021","32 ± 0",""
-   "(a) x0 + sin(x1), d = 50","RandomForestRegressor(n_estimators=10)","12.51 ± 1.37","0.043 ± 0.004","238 ± 0","203 ± 0","35 ± 0","0.0380 ± 0.0003","189,614 ± 94",""
-   "(a) x0 + sin(x1), d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.13 ± 0.11","0.003 ± 0.001","207 ± 0","201 ± 0","6 ± 0","0.1632 ± 0.0005","32 ± 0",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","QBSPRegressor (defaults)","9.30 ± 0.21","0.002 ± 0.000","687 ± 21","334 ± 0","353 ± 21","0.0031 ± 0.0009","32 ± 0",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","RandomForestRegressor(n_estimators=10)","20.10 ± 1.07","0.042 ± 0.004","238 ± 0","203 ± 0","35 ± 0","0.0250 ± 0.0002","189,614 ± 94",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","0.91 ± 0.12","0.003 ± 0.001","207 ± 0","201 ± 0","6 ± 0","0.0225 ± 0.0006","32 ± 0",""
-   "(a) x0 + sin(x1), d = 100","QBSPRegressor (defaults)","13.33 ± 0.72","0.003 ± 0.001","756 ± 1","349 ± 1","406 ± 2","0.1208 ± 0.0026","32 ± 0",""
-   "(a) x0 + sin(x1), d = 100","RandomForestRegressor(n_estimators=10)","24.17 ± 1.41","0.049 ± 0.012","259 ± 0","218 ± 0","41 ± 0","0.0389 ± 0.0005","189,614 ± 94",""
-   "(a) x0 + sin(x1), d = 100","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","2.19 ± 0.11","0.005 ± 0.000","228 ± 0","216 ± 0","12 ± 0","0.1632 ± 0.0013","32 ± 0",""
+   "(a) x0 + sin(x1), d = 50","QBSPRegressor (defaults)","37.94 ± 8.88","0.002 ± 0.001","698 ± 4","333 ± 0","365 ± 4","0.1206 ± 0.0021","32 ± 0",""
+   "(a) x0 + sin(x1), d = 50","RandomForestRegressor(n_estimators=10)","19.85 ± 3.67","0.058 ± 0.016","237 ± 0","203 ± 0","35 ± 0","0.0380 ± 0.0003","189,614 ± 94",""
+   "(a) x0 + sin(x1), d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.77 ± 0.42","0.003 ± 0.000","207 ± 0","201 ± 0","6 ± 0","0.1632 ± 0.0005","32 ± 0",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","QBSPRegressor (defaults)","24.96 ± 8.24","0.001 ± 0.000","692 ± 12","334 ± 0","358 ± 12","0.0031 ± 0.0009","32 ± 0",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","RandomForestRegressor(n_estimators=10)","30.85 ± 7.03","0.073 ± 0.018","237 ± 0","202 ± 0","35 ± 0","0.0250 ± 0.0002","189,614 ± 94",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.58 ± 0.23","0.005 ± 0.003","207 ± 0","201 ± 0","6 ± 0","0.0225 ± 0.0006","32 ± 0",""
+   "(a) x0 + sin(x1), d = 100","QBSPRegressor (defaults)","48.06 ± 14.15","0.002 ± 0.000","750 ± 3","349 ± 0","402 ± 3","0.1208 ± 0.0026","32 ± 0",""
+   "(a) x0 + sin(x1), d = 100","RandomForestRegressor(n_estimators=10)","36.20 ± 6.85","0.079 ± 0.023","258 ± 0","218 ± 0","41 ± 0","0.0389 ± 0.0005","189,614 ± 94",""
+   "(a) x0 + sin(x1), d = 100","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","3.39 ± 0.52","0.008 ± 0.002","228 ± 0","216 ± 0","12 ± 0","0.1632 ± 0.0013","32 ± 0",""
 
 
 X ~ U(-2, 2)^d, 30,000 training rows (noise sd 0.1 for (a), 0.05 for (b)), 10,000 noise-free held-out rows. Every fit in a fresh interpreter after the data are drawn (and Q-BSP's kernels warmed up): the RSS before the fit, then the kernel's peak-RSS mark reset to it (``measure_peak_rss``), then the fit; peak RSS is the process's, growth the peak minus the RSS before. Timeout 3600 s per fit; a worker past the resident-memory cap stops itself (BENCH_SCALE_RSS_LIMIT_GB).
@@ -599,8 +599,8 @@ Acrobot-v1 distillation
 
    "Model","Wall time (s)","APER","Leaves","Peak RSS (MiB)","Note"
    "DQN oracle (shipped)","","-76.82 ± 1.39","","",""
-   "Q-BSP, distill (package defaults)","97.3 ± 2.5","-86.20 ± 0.68","64 ± 0","714 ± 4",""
-   "VIPER, same iterations and batch, Q-BSP's leaves","9.4 ± 2.5","-81.70 ± 4.21","64 ± 0","",""
+   "Q-BSP, distill (package defaults)","211.2 ± 65.2","-87.40 ± 6.54","64 ± 0","710 ± 11",""
+   "VIPER, same iterations and batch, Q-BSP's leaves","10.7 ± 4.2","-81.70 ± 4.21","64 ± 0","",""
 
 
 Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes': 20}. APER: mean return of 100 greedy episodes (the gameplay suite's seeds and ``play``). distill runs in a fresh interpreter after its kernels are warmed up, timeout 3600 s; VIPER in the suite's process.
@@ -824,7 +824,7 @@ The iterate with the best return is verified first; if it is not proved, the scr
 Formal verification of one CartPole student
 -------------------------------------------
 
-Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at e694515494; AMD EPYC, 2 CPUs; seeds 0; 2026-12-25T08:30:18+00:00; suite run time 199.73 s. Measured on the current package source (checked when published): yes.
+Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at e694515494; AMD EPYC, 2 CPUs; seeds 0; 2026-12-25T08:30:18+00:00; suite run time 199.73 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 Proofs on the linearised CartPole
 ~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
