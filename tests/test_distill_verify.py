@@ -254,7 +254,7 @@ def test_without_the_screen_the_best_iterate_is_refitted(fits):
     ({"samples": -1}, ValueError, "VerifyGoal.samples must be >= 0"),
     ({"samples": 10, "sample_horizon": 2.0}, TypeError, "VerifyGoal.sample_horizon must be"),
     ({"horizon": 10, "sample_horizon": 5}, ValueError, "sample_horizon must be >= the horizon"),
-    ({"method": "smt"}, ValueError, "verify method of CartPole-v1 must be one of"),
+    ({"method": "smt"}, ValueError, "VerifyGoal.method of CartPole-v1 must be one of"),
     ({"method": 1}, TypeError, "VerifyGoal.method must be a str or None"),
     (3, TypeError, "verify must be a preset name, a dict, a VerifyGoal or True, got int"),
 ])
@@ -272,6 +272,18 @@ def test_a_goal_is_filled_in_from_the_preset():
     assert as_verify_goal({"method": "chained"}, ENV).method == "chained"
     with pytest.raises(ValueError, match="MountainCar-v0 has one proof method"):
         as_verify_goal({"method": "pieces"}, "MountainCar-v0")
+
+
+def test_a_preset_names_a_method_it_does_not_have():
+    """``Preset.run`` and ``VerifyGoal`` check the method by the same rule, ``check_method``;
+    ``run`` names its own argument, before any proof starts."""
+    cartpole, mountain_car = PRESETS[ENV], PRESETS["MountainCar-v0"]
+    assert cartpole.check_method(None) == "pieces" and cartpole.check_method("chained")
+    assert mountain_car.check_method(None) is None
+    with pytest.raises(ValueError, match=r"^method of CartPole-v1 must be one of"):
+        cartpole.run(None, 5, "cartpole", 1.0, "smt")
+    with pytest.raises(ValueError, match="MountainCar-v0 has one proof method; method must"):
+        mountain_car.run(None, 5, "mountaincar", 1.0, "pieces")
 
 
 def test_the_goals_method_reaches_the_verifier(monkeypatch):

@@ -268,11 +268,7 @@ def as_verify_goal(verify, env_id: str) -> VerifyGoal:
     if dynamics not in preset.dynamics:
         raise ValueError(f"verify dynamics of {name} must be one of {preset.dynamics}, got "
                          f"{dynamics!r}")
-    if goal.method is not None and goal.method not in preset.methods:
-        raise ValueError(f"verify method of {name} must be one of {preset.methods}, got "
-                         f"{goal.method!r}" if preset.methods else
-                         f"{name} has one proof method; VerifyGoal.method must be None, got "
-                         f"{goal.method!r}")
+    preset.check_method(goal.method, "VerifyGoal.method")
     horizon = preset.horizon if goal.horizon is None else goal.horizon
     sample_horizon = horizon if goal.sample_horizon is None else goal.sample_horizon
     if sample_horizon < horizon:

@@ -50,6 +50,19 @@ class Preset:
     falsify: Callable | None = None
     methods: tuple[str, ...] = ()
 
+    def check_method(self, method: str | None, name: str = "method") -> str | None:
+        """The method ``run`` proves by for ``method`` (None: the default, or None where
+        there is one method); a ValueError that names ``name`` (the caller's argument) if
+        the preset has no such method."""
+        if method is None:
+            return self.methods[0] if self.methods else None
+        if method not in self.methods:
+            raise ValueError(f"{name} of {self.env_id} must be one of {self.methods}, got "
+                             f"{method!r}" if self.methods else
+                             f"{self.env_id} has one proof method; {name} must be None, got "
+                             f"{method!r}")
+        return method
+
 
 def _check_dynamics(preset: str, dynamics: str, allowed: tuple[str, ...]) -> None:
     if dynamics not in allowed:
@@ -65,17 +78,6 @@ def _cartpole_describe(horizon: int, dynamics: str, *, bound: float = 0.1,
             f"{where}")
 
 
-def _check_method(preset: str, method: str | None, allowed: tuple[str, ...]) -> str | None:
-    if method is None:
-        return allowed[0] if allowed else None
-    if method not in allowed:
-        raise ValueError(f"{preset} is proved by method {' or '.join(map(repr, allowed))}"
-                         f", got {method!r}" if allowed else
-                         f"{preset} has one proof method; method must be None, got "
-                         f"{method!r}")
-    return method
-
-
 def _cartpole_run(policy, horizon: int, dynamics: str = "cartpole", timeout: float = 600.0,
                   method: str | None = None, *, bound: float = 0.1, init: float = 0.05):
     """VIPER's CartPole property: the pole angle stays within ``bound`` rad from every state
@@ -85,7 +87,7 @@ def _cartpole_run(policy, horizon: int, dynamics: str = "cartpole", timeout: flo
     from . import bounded_safety, cartpole_linear
 
     _check_dynamics("CartPole-v1", dynamics, ("cartpole", "linear"))
-    method = _check_method("CartPole-v1", method, _CARTPOLE_METHODS)
+    method = PRESETS["CartPole-v1"].check_method(method)
     A, B, forces = cartpole_linear()
     box = np.array([[-init, init]] * 4)
     return bounded_safety(policy, A, B, forces, box, 2, bound, horizon, timeout=timeout,
@@ -112,7 +114,7 @@ def _mountain_car_run(policy, horizon: int, dynamics: str = "mountaincar",
     from .reach import mountain_car_reach
 
     _check_dynamics("MountainCar-v0", dynamics, ("mountaincar",))
-    _check_method("MountainCar-v0", method, ())
+    PRESETS["MountainCar-v0"].check_method(method)
     return mountain_car_reach(policy, horizon, timeout=timeout)
 
 
