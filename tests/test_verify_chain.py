@@ -27,7 +27,7 @@ GAIN = (0.0, 0.0, 1.0, 0.25)
 
 
 def test_support_bounds_every_real_state_of_the_pieces():
-    """The hulls rest on PiecewiseSearch.support: it must bound ``w @ x_t`` over every state
+    """The hulls rest on PiecewiseSearch.supports: it must bound ``w @ x_t`` over every state
     the real step reaches from the box, in every direction."""
     policy = TreePolicy.linear_switch(GAIN)
     A, B, forces = cartpole_linear()
@@ -43,7 +43,7 @@ def test_support_bounds_every_real_state_of_the_pieces():
         obs = X.astype(np.float32).astype(np.float64)
         X = _cartpole_steps(env, X, policy.act(obs))
     W = whitened_template(X, template_directions(np.ones(4)))
-    bounds = np.array([max(search.support(p, w) for p in search.frontier) for w in W])
+    bounds = np.max([search.supports(p, W) for p in search.frontier], axis=0)
     values = X @ W.T
     reached = values.max(axis=0)
     assert np.all(reached <= bounds)

@@ -9,7 +9,7 @@ pieces start again from a few sets instead of multiplying on.
 
 A hull is a template polytope: the box of its member pieces' certified reach boxes, cut by
 ``w @ x <= e_w`` for every direction ``w``, where ``e_w`` is the largest certified bound of
-``w @ x_t`` over the members (:meth:`PiecewiseSearch.support`, remainder box and outward
+``w @ x_t`` over the members (:meth:`PiecewiseSearch.supports`, remainder box and outward
 margin included). The directions are the normals of the largest facets of the convex hull
 (Qhull, through :class:`scipy.spatial.ConvexHull`) of the members' vertex images, so each
 hull's faces follow its own members; where Qhull gives fewer (a flat set), an octagon
@@ -202,7 +202,9 @@ class ChainedSearch:
                                 for s, piece in members])
             directions = facet_directions(points, N_DIRECTIONS)
             directions = np.vstack((directions, filler[:N_DIRECTIONS - len(directions)]))
-            rows = [(w, max(s.support(piece, w) for s, piece in members)) for w in directions]
+            bounds = np.max([s.supports(piece, directions) for s, piece in members],
+                            axis=0)
+            rows = list(zip(directions, bounds, strict=True))
             search = PiecewiseSearch(policy, A, B, forces, lo[index].min(axis=0),
                                      hi[index].max(axis=0), self.angle, self.bound,
                                      self.remainder, rows)

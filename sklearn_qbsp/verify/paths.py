@@ -91,22 +91,32 @@ class _Bounder:
         rows tight at ``vertex`` (the screen's maximiser): ``q = G_S^T y + r`` with
         ``y >= 0``, so ``q @ x <= y @ h_S + max_box r @ x``, minus nothing and plus the
         rounding margin."""
-        rows = _bits(int(P.inc[vertex]))
-        GS, hS = P.G[rows], P.h[rows]
-        y = np.zeros(len(rows))
-        if len(rows) == q.shape[0]:
-            try:
-                y = np.linalg.solve(GS.T, q)
-            except np.linalg.LinAlgError:
-                y = np.linalg.lstsq(GS.T, q, rcond=None)[0]
-        elif rows:
-            y = np.linalg.lstsq(GS.T, q, rcond=None)[0]
-        y = np.maximum(y, 0.0)
-        r = q - GS.T @ y
-        value = y @ hS + np.maximum(r * self.lo, r * self.hi).sum()
-        mag = (np.abs(y) @ np.abs(hS) + np.abs(r) @ self.xmax
-               + (np.abs(GS).T @ np.abs(y) + np.abs(q)) @ self.xmax)
-        return float(value + _MARGIN * (mag + 1e-300))
+        return float(self.upper_many(P, q[:, None], np.array([vertex]))[0])
+
+    def upper_many(self, P: _Poly, Q: np.ndarray, vertices: np.ndarray) -> np.ndarray:
+        """:meth:`upper` of every column of ``Q`` (shape (d, k)), column ``j`` from the rows
+        tight at ``vertices[j]``: one solve per distinct vertex. Any ``y >= 0`` gives a sound
+        bound, so how the solve rounds costs precision only."""
+        out = np.empty(Q.shape[1])
+        for vertex in np.unique(vertices):
+            cols = np.flatnonzero(vertices == vertex)
+            rows = _bits(int(P.inc[vertex]))
+            GS, hS, Qc = P.G[rows], P.h[rows], Q[:, cols]
+            Y = np.zeros((len(rows), len(cols)))
+            if len(rows) == Q.shape[0]:
+                try:
+                    Y = np.linalg.solve(GS.T, Qc)
+                except np.linalg.LinAlgError:
+                    Y = np.linalg.lstsq(GS.T, Qc, rcond=None)[0]
+            elif rows:
+                Y = np.linalg.lstsq(GS.T, Qc, rcond=None)[0]
+            Y = np.maximum(Y, 0.0)
+            R = Qc - GS.T @ Y
+            value = hS @ Y + np.maximum(R * self.lo[:, None], R * self.hi[:, None]).sum(axis=0)
+            mag = (np.abs(hS) @ Y + self.xmax @ np.abs(R)
+                   + self.xmax @ (np.abs(GS).T @ Y + np.abs(Qc)))
+            out[cols] = value + _MARGIN * (mag + 1e-300)
+        return out
 
 
 def _bits(mask: int) -> list[int]:
@@ -360,15 +370,15 @@ class PiecewiseSearch:
         lo = np.empty((len(self.frontier), d))
         hi = np.empty_like(lo)
         rowmag = self.Mmag @ xmax
+        Q = np.hstack((self.M.T, -self.M.T))  # column i bounds x_t[i], column d + i -x_t[i]
         for n, piece in enumerate(self.frontier):
             P = piece.poly
             values = P.V @ self.M.T
+            vertices = np.concatenate((np.argmax(values, axis=0), np.argmin(values, axis=0)))
+            bounds = self.bounder.upper_many(P, Q, vertices)
             slack = _MARGIN * (rowmag + piece.cmag)
-            for i in range(d):
-                up = self.bounder.upper(P, self.M[i], int(np.argmax(values[:, i])))
-                down = self.bounder.upper(P, -self.M[i], int(np.argmin(values[:, i])))
-                hi[n, i] = up + piece.c[i] + piece.r_hi[i] + slack[i]
-                lo[n, i] = -down + piece.c[i] + piece.r_lo[i] - slack[i]
+            hi[n] = bounds[:d] + piece.c + piece.r_hi + slack
+            lo[n] = -bounds[d:] + piece.c + piece.r_lo - slack
         if self.t > 0:  # step t is proved: every real state has |theta_t| <= bound
             lo[:, self.angle] = np.maximum(lo[:, self.angle], -self.bound)
             hi[:, self.angle] = np.minimum(hi[:, self.angle], self.bound)
@@ -382,17 +392,18 @@ class PiecewiseSearch:
         """The search's counters, with the bounder's uncertified cuts."""
         return dict(self.stats, uncertified_cuts=self.bounder.failed)
 
-    def support(self, piece: _Piece, w: np.ndarray) -> float:
-        """A certified upper bound of ``w @ x_t`` over the states of ``piece`` at the current
-        step ``t``: ``x_t = M_t x_0 + c_t + r`` with ``x_0`` in the piece and ``r`` in its
-        remainder box."""
-        q = self.M.T @ w
+    def supports(self, piece: _Piece, W: np.ndarray) -> np.ndarray:
+        """Certified upper bounds of ``w @ x_t`` for every row ``w`` of ``W`` over the states
+        of ``piece`` at the current step ``t``: ``x_t = M_t x_0 + c_t + r`` with ``x_0`` in
+        the piece and ``r`` in its remainder box."""
+        Q = self.M.T @ W.T
         P = piece.poly
-        value = (self.bounder.upper(P, q, int(np.argmax(P.V @ q))) + w @ piece.c
-                 + np.maximum(w * piece.r_lo, w * piece.r_hi).sum())
-        mag = (np.abs(w) @ self.Mmag @ self.bounder.xmax + np.abs(w) @ piece.cmag
-               + np.abs(w) @ np.maximum(np.abs(piece.r_lo), np.abs(piece.r_hi)))
-        return float(value + _MARGIN * mag)
+        absW = np.abs(W)
+        value = (self.bounder.upper_many(P, Q, np.argmax(P.V @ Q, axis=0)) + W @ piece.c
+                 + np.maximum(W * piece.r_lo, W * piece.r_hi).sum(axis=1))
+        mag = (absW @ (self.Mmag @ self.bounder.xmax) + absW @ piece.cmag
+               + absW @ np.maximum(np.abs(piece.r_lo), np.abs(piece.r_hi)))
+        return value + _MARGIN * mag
 
     def step(self, deadline: float):
         """Extend every piece by one step and bound ``theta`` there. Returns None when the
