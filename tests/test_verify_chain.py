@@ -94,6 +94,32 @@ def test_a_chained_proof_holds_in_rollouts(dynamics):
         assert starts.shape[0] == 0
 
 
+#: A rule whose chained proof needs refinement: with 2 hulls per segment (1 on the linear
+#: loop) a hull may break the bound, and its halves prove the step.
+REFINED_GAIN = (0.05, 0.1, 1.0, 0.1)
+
+
+@pytest.mark.parametrize(("dynamics", "parts"), [("linear", 1), ("cartpole", 2)])
+def test_a_failing_hull_is_refined_and_the_proof_holds(dynamics, parts):
+    from sklearn_qbsp.verify.chain import ChainedSearch
+
+    policy = TreePolicy.linear_switch(REFINED_GAIN)
+    A, B, forces = cartpole_linear()
+    remainder = CartPoleRemainder(A, B, CartPoleEnv()) if dynamics == "cartpole" else None
+    search = ChainedSearch(policy, A, B, forces, INIT[:, 0], INIT[:, 1], 2, 0.1, remainder,
+                           template_directions(np.ones(4)), 5, parts)
+    for _ in range(30):
+        assert search.step(np.inf) is None
+    assert search.stats["splits"] >= 1
+    # The hulls of the last segment, refined ones included, are each at step 30, and their
+    # members are disjoint: no member is searched twice, and each lies in one hull.
+    assert all(search.start + s.t == 30 for s in search.searches)
+    members = np.concatenate(search.groups)
+    assert len(search.groups) == len(search.searches) and len(np.unique(members)) == len(members)
+    starts, _ = cartpole_falsify(policy, 30, n_samples=20_000, seed=6)
+    assert starts.shape[0] == 0
+
+
 def test_chained_and_plain_searches_agree_within_the_first_segment():
     policy = TreePolicy.linear_switch(GAIN)
     A, B, forces = cartpole_linear()
@@ -132,7 +158,8 @@ def test_a_restart_past_the_deadline_is_a_timeout():
         assert search.step(np.inf) is None
     with pytest.raises(TimeoutError):
         search.step(0.0)  # the hulls of step 3 are built first, and the clock has run out
-    assert search.searches == [search.first]  # the restart itself stopped, not a search
+    # The restart itself stopped, before its first hull, not a search.
+    assert search.start == 3 and search.stats["hulls"] == 1 and not search.searches
 
 
 def test_bad_chain_settings_are_value_errors():

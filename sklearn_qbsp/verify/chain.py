@@ -24,10 +24,15 @@ every state of its start set for ``segment`` more steps (with the real dynamics'
 started again at zero, which is exact: the start set holds real states). By induction over the
 segments, no initial state breaks the bound up to the horizon proved.
 
+A hull that may break the bound is refined: the hulls of the two halves (k-means) of its
+members are searched again from the segment's start, and split in turn where they fail. The
+halves cover every member, so the induction above holds for them.
+
 What it gives up: a hull holds states the loop never reaches, so a later segment can find a
-start that breaks the bound without any initial state doing so. Such a step is left undecided,
-unless one of the sampled rollouts from the initial box breaks the bound there, which is then a
-counterexample (replayed exactly, or in the environment).
+start that breaks the bound without any initial state doing so. Where refinement cannot split
+the hull further (one member), such a step is left undecided, unless one of the sampled
+rollouts from the initial box breaks the bound there, which is then a counterexample
+(replayed exactly, or in the environment).
 """
 
 from __future__ import annotations
@@ -99,8 +104,8 @@ def facet_directions(points: np.ndarray, k: int) -> np.ndarray:
 
 
 class ChainedSearch:
-    """Piecewise searches chained every ``segment`` steps through ``parts`` hulls (see the
-    module docstring).
+    """Piecewise searches chained every ``segment`` steps through ``parts`` hulls, a hull
+    that fails split in two (see the module docstring).
 
     Parameters
     ----------
@@ -114,7 +119,7 @@ class ChainedSearch:
     segment : int
         Steps of each piecewise search.
     parts : int
-        Hulls at the end of each segment.
+        Hulls at the end of each segment, before any is refined.
     seed : int, default=0
         Seeds the sampled initial states (they whiten the template and may refute; they
         bound nothing).
@@ -130,11 +135,12 @@ class ChainedSearch:
         self.first = PiecewiseSearch(policy, A, B, forces, lo, hi, angle_index, bound,
                                      remainder)
         self.searches = [self.first]
+        self.groups: list[np.ndarray] = []  # each hull's members (past the first)
         self.t = 0
         self.start = 0  # the step the current searches started from
         self.initial = np.random.default_rng(seed).uniform(lo, hi, (N_SAMPLES, lo.shape[0]))
         self.states = self.initial.copy()
-        self.stats = {"segments": 1, "hulls": 1}
+        self.stats = {"segments": 1, "hulls": 1, "splits": 0}
         self._finished: dict = {}  # the counters of the earlier segments' searches
 
     @property
@@ -166,7 +172,6 @@ class ChainedSearch:
     def _restart(self, deadline: float) -> None:
         """New searches from the hulls of the current pieces; raises TimeoutError past
         ``deadline`` (the bounds of thousands of pieces take a while)."""
-        policy, A, B, forces = self._args
         items, lo, hi = [], [], []
         for s in self.searches:
             box_lo, box_hi = s._reach_boxes(s.bounder.xmax)
@@ -177,41 +182,79 @@ class ChainedSearch:
                           if key not in self.stats}
         self.start = self.t
         self.stats["segments"] += 1
+        self.searches, self.groups = [], []
         if not items:  # every start set certified empty: nothing is reached
-            self.searches = []
             return
-        lo, hi = np.vstack(lo), np.vstack(hi)
-        centres = (lo + hi) / 2
-        k = min(self.parts, len(items))
-        with warnings.catch_warnings():  # an empty cluster only means fewer hulls
-            warnings.simplefilter("ignore")
-            _, label = kmeans2(centres / (centres.std(axis=0) + 1e-12), k, seed=0,
-                               minit="++")
-        filler = whitened_template(self.states, self.template)
-        searches = []
-        for c in range(k):
+        # The members of this segment's hulls; their searches are no longer stepped, so each
+        # piece stays at the restart step and a hull can be rebuilt from any subset later.
+        self._items, self._lo, self._hi = items, np.vstack(lo), np.vstack(hi)
+        centres = (self._lo + self._hi) / 2
+        self._centres = centres / (centres.std(axis=0) + 1e-12)
+        self._filler = whitened_template(self.states, self.template)
+        for group in self._clusters(np.arange(len(items)), self.parts):
             if time.perf_counter() > deadline:
                 raise TimeoutError
-            index = np.flatnonzero(label == c)
-            if not index.size:
-                continue
-            members = [items[i] for i in index]
-            # Where the members' affine parts take their polytopes' vertices (remainder
-            # boxes at their centres): the shape whose faces the hull should follow.
-            points = np.vstack([piece.poly.V @ s.M.T + piece.c + (piece.r_lo + piece.r_hi) / 2
-                                for s, piece in members])
-            directions = facet_directions(points, N_DIRECTIONS)
-            directions = np.vstack((directions, filler[:N_DIRECTIONS - len(directions)]))
-            bounds = np.max([s.supports(piece, directions) for s, piece in members],
-                            axis=0)
-            rows = list(zip(directions, bounds, strict=True))
-            search = PiecewiseSearch(policy, A, B, forces, lo[index].min(axis=0),
-                                     hi[index].max(axis=0), self.angle, self.bound,
-                                     self.remainder, rows)
-            if search.frontier:
-                searches.append(search)
-        self.searches = searches
-        self.stats["hulls"] += len(searches)
+            self._add_hull(group)
+
+    def _clusters(self, group: np.ndarray, k: int) -> list[np.ndarray]:
+        """At most ``k`` nonempty k-means clusters (seeded) of the members ``group``, by
+        their reach boxes' centres."""
+        k = min(k, len(group))
+        with warnings.catch_warnings():  # an empty cluster only means fewer hulls
+            warnings.simplefilter("ignore")
+            _, label = kmeans2(self._centres[group], k, seed=0, minit="++")
+        return [group[label == c] for c in range(k) if np.any(label == c)]
+
+    def _add_hull(self, group: np.ndarray) -> PiecewiseSearch | None:
+        """Start a search from the hull of the members ``group`` (None when its start set is
+        certified empty)."""
+        members = [self._items[i] for i in group]
+        # Where the members' affine parts take their polytopes' vertices (remainder boxes at
+        # their centres): the shape whose faces the hull should follow.
+        points = np.vstack([piece.poly.V @ s.M.T + piece.c + (piece.r_lo + piece.r_hi) / 2
+                            for s, piece in members])
+        directions = facet_directions(points, N_DIRECTIONS)
+        directions = np.vstack((directions, self._filler[:N_DIRECTIONS - len(directions)]))
+        bounds = np.max([s.supports(piece, directions) for s, piece in members], axis=0)
+        rows = list(zip(directions, bounds, strict=True))
+        policy, A, B, forces = self._args
+        search = PiecewiseSearch(policy, A, B, forces, self._lo[group].min(axis=0),
+                                 self._hi[group].max(axis=0), self.angle, self.bound,
+                                 self.remainder, rows)
+        self.stats["hulls"] += 1
+        if not search.frontier:
+            return None
+        self.searches.append(search)
+        self.groups.append(group)
+        return search
+
+    def _refine(self, group: np.ndarray, t: int, deadline: float) -> None:
+        """Replace a hull that may break the bound at step ``t`` by the hulls of two halves
+        of its members, each searched again from the segment's start up to ``t`` (and split
+        again where it fails); raises :class:`HullUndecided` when a failing hull's members
+        cannot be split (one member, or centres that coincide), TimeoutError past
+        ``deadline``."""
+        halves = self._clusters(group, 2)
+        if len(halves) < 2:
+            raise HullUndecided(t, self.start)
+        self.stats["splits"] += 1
+        for half in halves:
+            if time.perf_counter() > deadline:
+                raise TimeoutError
+            search = self._add_hull(half)
+            while search is not None and self.start + search.t < t:
+                if self._failed(search, deadline):
+                    self.searches.pop()
+                    self.groups.pop()
+                    self._refine(half, t, deadline)
+                    break
+
+    def _failed(self, search: PiecewiseSearch, deadline: float) -> bool:
+        """Step a hull's search once: whether the step may break the bound."""
+        try:
+            return search.step(deadline) is not None
+        except Undecided:
+            return True
 
     def _sampled_violation(self, t: int):
         """A sampled initial state whose rollout breaks the bound at step ``t``, confirmed
@@ -240,16 +283,18 @@ class ChainedSearch:
             x0 = self._sampled_violation(t)
             if x0 is not None:
                 return x0
-        for search in self.searches:
-            try:
-                x0 = search.step(deadline)
-            except Undecided as exc:
-                if search is self.first:
-                    raise
-                raise HullUndecided(t, self.start) from exc
+        if not self.start:  # the first segment: the initial box's own search, exact
+            x0 = self.first.step(deadline)
             if x0 is not None:
-                if search is self.first:
-                    return x0
-                raise HullUndecided(t, self.start)
+                return x0
+        else:
+            searches, groups = self.searches, self.groups
+            self.searches, self.groups = [], []
+            for search, group in zip(searches, groups, strict=True):
+                if self._failed(search, deadline):
+                    self._refine(group, t, deadline)
+                else:
+                    self.searches.append(search)
+                    self.groups.append(group)
         self.t = t
         return None

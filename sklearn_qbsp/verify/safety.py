@@ -81,8 +81,9 @@ class SafetyResult:
         (pieces whose vertices crossed the bound), ``fallback`` (Z3 calls),
         ``uncertified_cuts`` (branches kept because the certificate of their emptiness
         failed) and ``saturated`` (pieces left unrefined because they hit 64 inequalities);
-        with ``"chained"`` summed over the segments' searches, and ``segments`` and
-        ``hulls`` (the searches started, the first one counted).
+        with ``"chained"`` summed over the segments' searches, and ``segments``, ``hulls``
+        (the searches started, the first one and refined ones counted) and ``splits`` (hulls
+        refined into two).
     """
 
     status: str
@@ -195,9 +196,11 @@ def bounded_safety(policy, A, B, action_forces, init_box, angle_index: int, boun
         :mod:`~sklearn_qbsp.verify.chain`: the piecewise search, restarted every
         ``segment`` steps from ``parts`` template polytopes that certifiably contain every
         state reached, so the pieces stop multiplying past a segment. It reaches further in
-        the same time; the price is that a step after the first segment which the hulls
-        cannot prove is ``"unknown"``, unless a sampled rollout from the initial box
-        breaks the bound there (then a counterexample, confirmed as above).
+        the same time. A hull that may break the bound is split in two by its members and
+        searched again from the segment's start; the price is that a step after the first
+        segment which no split of the hulls proves is ``"unknown"``, unless a sampled
+        rollout from the initial box breaks the bound there (then a counterexample,
+        confirmed as above).
     ``"smt"``
         One incremental Z3 query per step over the whole unrolled loop. The states are
         linear terms in the initial state and the inputs ``u_0, u_1, ...`` (no variables
@@ -248,7 +251,8 @@ def bounded_safety(policy, A, B, action_forces, init_box, angle_index: int, boun
     segment : int, default=10
         With ``method="chained"``, the steps between restarts.
     parts : int, default=16
-        With ``method="chained"``, the hulls each restart starts from (at most).
+        With ``method="chained"``, the hulls each restart starts from (at most), before
+        any is refined.
 
     Returns
     -------
