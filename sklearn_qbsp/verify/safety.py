@@ -174,7 +174,7 @@ def _violates(value: z3.ArithRef, bound: float) -> z3.BoolRef:
 def bounded_safety(policy, A, B, action_forces, init_box, angle_index: int, bound: float,
                    horizon: int, *, timeout: float = 60.0, method: str = "pieces",
                    assert_bounds: bool = False, dynamics: str = "linear",
-                   env=None, segment: int = 10, parts: int = 16) -> SafetyResult:
+                   env=None, segment: int = 10, parts: int = 32) -> SafetyResult:
     """Prove ``|x_t[angle_index]| <= bound`` for ``t = 1..horizon`` from every initial state.
 
     The methods decide the same exact question (the policy's floats, the dynamics read by
@@ -250,7 +250,7 @@ def bounded_safety(policy, A, B, action_forces, init_box, angle_index: int, boun
         None: a default ``CartPoleEnv()``.
     segment : int, default=10
         With ``method="chained"``, the steps between restarts.
-    parts : int, default=16
+    parts : int, default=32
         With ``method="chained"``, the hulls each restart starts from (at most), before
         any is refined.
 
