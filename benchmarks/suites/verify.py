@@ -197,10 +197,12 @@ def _chained_table(rows: list[dict], limit: float) -> str:
                             "plain search's horizon (other limit)", "segments / hulls",
                             "real rollouts to that horizon"], table)
             + f"\n\nThe chained search (``bounded_safety(..., dynamics=\"cartpole\", "
-            f"method=\"chained\")``, {defaults['segment'].default}-step segments, at most "
+            f"method=\"chained\")``, {defaults['segment'].default}-step segments from "
             f"{defaults['parts'].default} hulls each) restarts the piecewise search from "
-            "certified hulls of its pieces; past the first segment, a step the hulls cannot "
-            "prove is unknown, and the reason names the hull.")
+            "certified hulls of its pieces, and splits a hull that may break the bound in "
+            "two; past the first segment, a step no split of the hulls proves is unknown, "
+            "and the reason names the hull. The hulls column counts every hull searched, "
+            "refined ones included.")
 
 
 def real_rollouts(policy, horizon: int, n_samples: int, seed: int) -> dict:
