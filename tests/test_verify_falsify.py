@@ -9,7 +9,7 @@ pytest.importorskip("z3")
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 
 from sklearn_qbsp.verify import PRESETS, TreePolicy, cartpole_falsify, cartpole_rollout
-from sklearn_qbsp.verify.real import _cartpole_steps
+from sklearn_qbsp.verify.real import _cartpole_replays, _cartpole_steps
 
 
 def test_the_lockstep_update_is_the_envs_own_step():
@@ -26,6 +26,18 @@ def test_the_lockstep_update_is_the_envs_own_step():
         env.step(int(a))
         expected.append(np.array(env.state, dtype=np.float64))
     np.testing.assert_array_equal(_cartpole_steps(env, X, actions), np.array(expected))
+
+
+def test_lockstep_replays_are_each_starts_own_rollout():
+    """The starts replayed together (one policy call per step) end where each one's own
+    cartpole_rollout ends, bit for bit, whatever their step counts (0 included)."""
+    policy = TreePolicy.linear_switch([0.1, 0.3, 1.0, 0.2])
+    rng = np.random.default_rng(3)
+    X0 = rng.uniform(-0.05, 0.05, size=(60, 4))
+    steps = rng.integers(0, 80, size=60)
+    expected = np.array([cartpole_rollout(policy, x0, int(t))[0][-1]
+                         for x0, t in zip(X0, steps, strict=True)])
+    np.testing.assert_array_equal(_cartpole_replays(policy, X0, steps), expected)
 
 
 def test_a_constant_push_breaks_the_property_from_every_start():

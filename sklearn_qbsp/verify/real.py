@@ -290,7 +290,8 @@ def cartpole_falsify(policy, horizon: int, *, bound: float = 0.1, init: float = 
     All samples of ``[-init, init]^4`` step in lockstep through the env's own Euler update,
     the policy acting on their float32 observations; every start whose pole angle leaves
     ``[-bound, bound]`` within ``horizon`` steps is replayed in the environment itself
-    (:func:`cartpole_rollout`) and kept only if the replay breaks the bound too. A quick way
+    (every start's own :func:`cartpole_rollout`, the starts in lockstep so that they share
+    the policy's calls) and kept only if the replay breaks the bound too. A quick way
     to refute a property, or to find where a policy fails long after the horizon a proof
     reaches; it proves nothing when it finds nothing.
 
@@ -335,10 +336,43 @@ def cartpole_falsify(policy, horizon: int, *, bound: float = 0.1, init: float = 
         first[(first == 0) & (np.abs(X[:, 2]) > bound)] = t
     order = np.flatnonzero(first)
     order = order[np.argsort(first[order], kind="stable")]
-    keep = []
-    for i in order:
-        states = cartpole_rollout(policy, X0[i], int(first[i]), env)[0]
-        if np.abs(states[int(first[i]), 2]) > bound:
-            keep.append(i)
-    keep = np.array(keep, dtype=np.int64)
+    replayed = _cartpole_replays(policy, X0[order], first[order], env)
+    keep = order[np.abs(replayed[:, 2]) > bound]
     return X0[keep], first[keep]
+
+
+def _cartpole_replays(policy, X0, steps, env=None) -> np.ndarray:
+    """The state at step ``steps[i]`` of :func:`cartpole_rollout` from every ``X0[i]``.
+
+    The rows are replayed in lockstep: one policy call per step on every row still going,
+    then each row is stepped by the environment's own ``step`` (its state set to the row's).
+    A row's states are therefore those of its own :func:`cartpole_rollout`; only the policy
+    calls, which cost the most, are shared (sampled violations number in the hundreds).
+
+    Parameters
+    ----------
+    policy : TreePolicy or fitted model
+    X0 : array-like of shape (n, 4)
+        Initial states.
+    steps : array-like of int, shape (n,)
+        Steps to replay each row (>= 0).
+    env : gymnasium CartPoleEnv or None, default=None
+
+    Returns
+    -------
+    states : ndarray of shape (n, 4)
+        Row ``i``'s float64 state after ``steps[i]`` steps.
+    """
+    env = _cartpole_env(env)
+    env.reset(seed=0)
+    X = np.array(X0, dtype=np.float64).reshape(-1, 4)
+    steps = np.asarray(steps, dtype=np.int64)
+    for t in range(int(steps.max(initial=0))):
+        live = np.flatnonzero(steps > t)
+        obs = X[live].astype(np.float32).astype(np.float64)
+        for i, a in zip(live, policy_greedy_actions(policy, obs), strict=True):
+            env.state = X[i].copy()
+            env.steps_beyond_terminated = None  # as in cartpole_rollout: past termination
+            env.step(int(a))
+            X[i] = env.state
+    return X
