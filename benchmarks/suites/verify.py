@@ -8,7 +8,8 @@ the rest, so the proof is about ``CartPoleEnv.step``), side by side. For every s
 distils the package's default CartPole student (``distill(..., iterations=6)``, 44 leaves, as
 :mod:`benchmarks.cartpole_proof` does), the same student with ``leaf_model="linear"`` (affine
 leaves, verified exactly as such), a verification-guided student whose rounds first sample
-rollouts of the real environment far past the proved horizon (:data:`GUIDED_CARTPOLE`), and
+rollouts of the real environment far past the proved horizon (:data:`GUIDED_CARTPOLE`,
+each round's proof limited to :data:`GUIDED_LIMIT` seconds), and
 fits VIPER's decision-tree policy
 (:func:`benchmarks.peers.viper`) at a small and at the student's leaf count, then proves
 horizon after horizon with one incremental :func:`~sklearn_qbsp.verify.bounded_safety` call
@@ -83,6 +84,10 @@ GUIDED_ROUNDS = 5
 #: teach the student the margin a longer proof needs (user guide, *Sampled rounds*).
 GUIDED_CARTPOLE = {"horizon": 25, "samples": 5000, "sample_horizon": 500}
 GUIDED_CARTPOLE_QUICK = {"horizon": 5, "samples": 500, "sample_horizon": 50}
+#: Seconds each proof of the sampled-guided CartPole rounds may take (full size): four times
+#: the proof tables' limit. A round's proof to its horizon took most of 60 s on a quiet
+#: machine, so that a busy one timed it out and chose another student than a quiet one did.
+GUIDED_LIMIT = 240.0
 #: Seconds of the chained search (``bounded_safety(..., method="chained")``, its default
 #: segments and hulls) on the real step, for the Q-BSP students in :data:`CHAINED`.
 CHAINED_LIMIT = 240.0
@@ -245,8 +250,8 @@ def _policies(seed: int, quick: bool):
     goal = GUIDED_CARTPOLE_QUICK if quick else GUIDED_CARTPOLE
     guided, history = distill(ENV, iterations=iterations, batch_size=batch, progress=False,
                               eval_episodes=episodes, seed=seed,
-                              verify=VerifyGoal(**goal, timeout=TIME_LIMIT,
-                                                max_rounds=GUIDED_ROUNDS))
+                              verify=VerifyGoal(**goal, max_rounds=GUIDED_ROUNDS,
+                                                timeout=TIME_LIMIT if quick else GUIDED_LIMIT))
     result = history.verification
     log(f"verify CartPole seed {seed}: sampled-guided distill {result.status} after "
         f"{len(result.rounds)} rounds ({', '.join(r['status'] for r in result.rounds)})")
