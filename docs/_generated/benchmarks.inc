@@ -744,7 +744,7 @@ Oblique step at 2 leaves (issue 14)
 Formal verification
 -------------------
 
-Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at e34bc57ef8; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T04:22:44+00:00; suite run time 2195.99 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at 68af6f5186; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T13:40:59+00:00; suite run time 5079.76 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
 
 .. image:: _generated/verify_horizon.png
    :alt: verify_horizon.png
@@ -756,16 +756,37 @@ Verification time, 3 seeds (values per seed)
    :header-rows: 1
 
    "policy","dynamics","leaves","horizon 10","longest horizon within 60 s","sampled rollouts: linearised, first violation (step); real, violations to the proved horizon","return (real CartPole)"
-   "QBSP (default student)","linearised","44 ± 0","3/3 proved, 0.15 ± 0.06 s","38 (time limit); 40 (time limit); 35 (time limit)","116, none in 200, none in 200","499.0 ± 1.6"
-   "QBSP (default student)","real","44 ± 0","3/3 proved, 0.29 ± 0.05 s","28 (time limit); 28 (time limit); 27 (time limit)","0 of 100,000 to step 28 (max abs theta 0.0649), 0 of 100,000 to step 28 (max abs theta 0.0650), 0 of 100,000 to step 27 (max abs theta 0.0550)",""
-   "QBSP (linear leaves)","linearised","44 ± 0","3/3 proved, 1.34 ± 0.90 s","21 (time limit); 32 (time limit); 24 (time limit)","108, 80, none in 200","490.4 ± 16.6"
-   "QBSP (linear leaves)","real","44 ± 0","3/3 proved, 2.26 ± 1.66 s","18 (time limit); 27 (time limit); 21 (time limit)","0 of 100,000 to step 18 (max abs theta 0.0510), 0 of 100,000 to step 27 (max abs theta 0.0510), 0 of 100,000 to step 21 (max abs theta 0.0509)",""
-   "VIPER (max_leaf_nodes=8)","linearised","8 ± 0","3/3 proved, 0.23 ± 0.05 s","44 (time limit); 45 (time limit); 45 (time limit)","none in 200, none in 200, none in 200","499.4 ± 1.1"
-   "VIPER (max_leaf_nodes=8)","real","8 ± 0","3/3 proved, 0.37 ± 0.08 s","30 (time limit); 35 (time limit); 31 (time limit)","0 of 100,000 to step 30 (max abs theta 0.0531), 0 of 100,000 to step 35 (max abs theta 0.0510), 0 of 100,000 to step 31 (max abs theta 0.0509)",""
-   "VIPER (max_leaf_nodes=44)","linearised","27 ± 15","3/3 proved, 1.36 ± 0.09 s","23 (time limit); 30 (time limit); 23 (time limit)","197, 124, none in 200","491.0 ± 6.8"
-   "VIPER (max_leaf_nodes=44)","real","27 ± 15","3/3 proved, 2.22 ± 0.53 s","18 (time limit); 22 (time limit); 18 (time limit)","0 of 100,000 to step 18 (max abs theta 0.0605), 0 of 100,000 to step 22 (max abs theta 0.0616), 0 of 100,000 to step 18 (max abs theta 0.0582)",""
+   "QBSP (default student)","linearised","44 ± 0","3/3 proved, 0.07 ± 0.02 s","42 (time limit); 46 (time limit); 40 (time limit)","116, none in 200, none in 200","499.0 ± 1.6"
+   "QBSP (default student)","real","44 ± 0","3/3 proved, 0.22 ± 0.07 s","29 (time limit); 31 (time limit); 29 (time limit)","0 of 100,000 to step 29 (max abs theta 0.0649), 0 of 100,000 to step 31 (max abs theta 0.0650), 0 of 100,000 to step 29 (max abs theta 0.0551)",""
+   "QBSP (linear leaves)","linearised","44 ± 0","3/3 proved, 1.02 ± 1.02 s","21 (time limit); 35 (time limit); 28 (time limit)","108, 80, none in 200","490.4 ± 16.6"
+   "QBSP (linear leaves)","real","44 ± 0","3/3 proved, 2.35 ± 2.26 s","20 (time limit); 29 (time limit); 23 (time limit)","0 of 100,000 to step 20 (max abs theta 0.0510), 0 of 100,000 to step 29 (max abs theta 0.0510), 0 of 100,000 to step 23 (max abs theta 0.0509)",""
+   "QBSP (guided, sampled to 500 steps)","linearised","44 ± 0","3/3 proved, 0.11 ± 0.03 s","37 (time limit); 39 (time limit); 44 (time limit)","none in 200, none in 200, none in 200","498.3 ± 2.0"
+   "QBSP (guided, sampled to 500 steps)","real","44 ± 0","3/3 proved, 0.20 ± 0.04 s","26 (time limit); 29 (time limit); 31 (time limit)","0 of 100,000 to step 26 (max abs theta 0.0536), 0 of 100,000 to step 29 (max abs theta 0.0515), 0 of 100,000 to step 31 (max abs theta 0.0577)",""
+   "VIPER (max_leaf_nodes=8)","linearised","8 ± 0","3/3 proved, 0.16 ± 0.07 s","49 (time limit); 52 (time limit); 50 (time limit)","none in 200, none in 200, none in 200","499.4 ± 1.1"
+   "VIPER (max_leaf_nodes=8)","real","8 ± 0","3/3 proved, 0.27 ± 0.13 s","32 (time limit); 37 (time limit); 32 (time limit)","0 of 100,000 to step 32 (max abs theta 0.0531), 0 of 100,000 to step 37 (max abs theta 0.0510), 0 of 100,000 to step 32 (max abs theta 0.0509)",""
+   "VIPER (max_leaf_nodes=44)","linearised","27 ± 15","3/3 proved, 0.79 ± 0.38 s","25 (time limit); 34 (time limit); 25 (time limit)","197, 124, none in 200","491.0 ± 6.8"
+   "VIPER (max_leaf_nodes=44)","real","27 ± 15","3/3 proved, 1.29 ± 0.39 s","20 (time limit); 24 (time limit); 19 (time limit)","0 of 100,000 to step 20 (max abs theta 0.0605), 0 of 100,000 to step 24 (max abs theta 0.0616), 0 of 100,000 to step 19 (max abs theta 0.0582)",""
    "QBSP tree (thesis, quoted)","linearised","45","8 steps proved in about 492 s","","",""
    "VIPER (paper, quoted)","linearised","3 nodes","10 steps proved in 1.5 s","","",""
+
+
+Longer horizons on the real step: the chained search (240 s)
+~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
+
+.. csv-table:: Longer horizons on the real step: the chained search (240 s)
+   :header-rows: 1
+
+   "policy","seed","leaves","longest horizon within 240 s","seconds to 50","seconds to 100","plain search's horizon (other limit)","segments / hulls","real rollouts to that horizon"
+   "QBSP (default student)","0","44","83 (unknown: step 84: a hull of the reach set at step 80 may break the bound and no sampled rollout from the initial box does)","15.3","","29","9 / 129","0 of 100,000 to step 83 (max abs theta 0.0649)"
+   "QBSP (guided, sampled to 500 steps)","0","44","110 (unknown: step 111: a hull of the reach set at step 110 may break the bound and no sampled rollout from the initial box does)","14.9","61.0","26","12 / 177","0 of 100,000 to step 110 (max abs theta 0.0536)"
+   "QBSP (default student)","1","44","81 (unknown: step 82: a hull of the reach set at step 80 may break the bound and no sampled rollout from the initial box does)","7.5","","31","9 / 129","0 of 100,000 to step 81 (max abs theta 0.0650)"
+   "QBSP (guided, sampled to 500 steps)","1","44","136 (time limit)","19.8","72.8","29","14 / 209","0 of 100,000 to step 136 (max abs theta 0.0522)"
+   "QBSP (default student)","2","44","100 (time limit)","14.3","238.0","29","11 / 145","0 of 100,000 to step 100 (max abs theta 0.0551)"
+   "QBSP (guided, sampled to 500 steps)","2","44","114 (unknown: step 115: a hull of the reach set at step 110 may break the bound and no sampled rollout from the initial box does)","8.8","73.4","31","12 / 177","0 of 100,000 to step 114 (max abs theta 0.0577)"
+
+
+
+The chained search (\```bounded_safety(..., dynamics="cartpole", method="chained")``\`, 10-step segments, at most 16 hulls each) restarts the piecewise search from certified hulls of its pieces; past the first segment, a step the hulls cannot prove is unknown, and the reason names the hull.
 
 
 Inductive invariant of grid cells on the real step
@@ -775,18 +796,21 @@ Inductive invariant of grid cells on the real step
    :header-rows: 1
 
    "policy","seed","result","cells","seconds","where the search stopped","real rollouts to that horizon"
-   "QBSP (default student)","0","proved to horizon 12","12764","12.3","round 4, step 4: a box left the safe band","0 of 20,000 to step 12 (max abs theta 0.0604)"
-   "QBSP (linear leaves)","0","proved to horizon 4","1819","11.4","timeout","0 of 20,000 to step 4 (max abs theta 0.0509)"
-   "VIPER (max_leaf_nodes=8)","0","proved to horizon 12","12431","11.4","timeout","0 of 20,000 to step 12 (max abs theta 0.0531)"
-   "VIPER (max_leaf_nodes=44)","0","proved to horizon 4","2049","10.6","timeout","0 of 20,000 to step 4 (max abs theta 0.0595)"
-   "QBSP (default student)","1","proved to horizon 16","25648","13.7","round 5, step 1: a box left the safe band","0 of 20,000 to step 16 (max abs theta 0.0606)"
-   "QBSP (linear leaves)","1","proved to horizon 8","5038","17.7","timeout","0 of 20,000 to step 8 (max abs theta 0.0510)"
-   "VIPER (max_leaf_nodes=8)","1","proved to horizon 8","4291","11.1","timeout","0 of 20,000 to step 8 (max abs theta 0.0510)"
-   "VIPER (max_leaf_nodes=44)","1","proved to horizon 12","12025","12.2","timeout","0 of 20,000 to step 12 (max abs theta 0.0560)"
-   "QBSP (default student)","2","proved to horizon 8","4993","12.6","timeout","0 of 20,000 to step 8 (max abs theta 0.0550)"
-   "QBSP (linear leaves)","2","proved to horizon 4","1951","15.2","timeout","0 of 20,000 to step 4 (max abs theta 0.0509)"
-   "VIPER (max_leaf_nodes=8)","2","proved to horizon 40","10120","9.4","round 11, step 2: a box left the domain","0 of 20,000 to step 40 (max abs theta 0.0509)"
-   "VIPER (max_leaf_nodes=44)","2","proved to horizon 12","11374","10.4","timeout","0 of 20,000 to step 12 (max abs theta 0.0566)"
+   "QBSP (default student)","0","proved to horizon 12","12764","12.8","round 4, step 4: a box left the safe band","0 of 20,000 to step 12 (max abs theta 0.0604)"
+   "QBSP (linear leaves)","0","proved to horizon 4","1819","14.3","timeout","0 of 20,000 to step 4 (max abs theta 0.0509)"
+   "QBSP (guided, sampled to 500 steps)","0","proved to horizon 8","4685","10.4","timeout","0 of 20,000 to step 8 (max abs theta 0.0509)"
+   "VIPER (max_leaf_nodes=8)","0","proved to horizon 8","5805","10.6","timeout","0 of 20,000 to step 8 (max abs theta 0.0525)"
+   "VIPER (max_leaf_nodes=44)","0","proved to horizon 4","2049","10.0","timeout","0 of 20,000 to step 4 (max abs theta 0.0595)"
+   "QBSP (default student)","1","proved to horizon 16","25648","13.4","round 5, step 1: a box left the safe band","0 of 20,000 to step 16 (max abs theta 0.0606)"
+   "QBSP (linear leaves)","1","proved to horizon 4","1846","16.6","timeout","0 of 20,000 to step 4 (max abs theta 0.0510)"
+   "QBSP (guided, sampled to 500 steps)","1","proved to horizon 8","4499","10.2","timeout","0 of 20,000 to step 8 (max abs theta 0.0510)"
+   "VIPER (max_leaf_nodes=8)","1","proved to horizon 8","4291","11.5","timeout","0 of 20,000 to step 8 (max abs theta 0.0510)"
+   "VIPER (max_leaf_nodes=44)","1","proved to horizon 12","12025","11.6","timeout","0 of 20,000 to step 12 (max abs theta 0.0560)"
+   "QBSP (default student)","2","proved to horizon 8","4993","12.5","timeout","0 of 20,000 to step 8 (max abs theta 0.0550)"
+   "QBSP (linear leaves)","2","proved to horizon 4","1951","11.8","timeout","0 of 20,000 to step 4 (max abs theta 0.0509)"
+   "QBSP (guided, sampled to 500 steps)","2","proved to horizon 8","5141","10.5","timeout","0 of 20,000 to step 8 (max abs theta 0.0550)"
+   "VIPER (max_leaf_nodes=8)","2","proved to horizon 40","10120","8.7","round 11, step 2: a box left the domain","0 of 20,000 to step 40 (max abs theta 0.0509)"
+   "VIPER (max_leaf_nodes=44)","2","proved to horizon 16","23725","10.8","timeout","0 of 20,000 to step 16 (max abs theta 0.0577)"
 
 
 Mountain Car: reaching the goal from the whole initial range
@@ -796,9 +820,9 @@ Mountain Car: reaching the goal from the whole initial range
    :header-rows: 1
 
    "policy","leaves","goal within 200 steps from every start in [-0.6, -0.4] (per seed)","return","shipped oracle's return, same episodes"
-   "QBSP (default student)","64 ± 0","counterexample: start -0.4828 needs 201 steps (0.6 s); proved in 5.2 s, all arrived by step 112; proved in 5.2 s, all arrived by step 179","-107.24 ± 7.05","-100.49 ± 0.12"
-   "QBSP (verification-guided distill)","64 ± 0","proved in 8.8 s, all arrived by step 164; proved in 4.5 s, all arrived by step 112; proved in 5.2 s, all arrived by step 179","-112.71 ± 15.63","-100.49 ± 0.12"
-   "VIPER (max_leaf_nodes=64)","38 ± 11","proved in 2.8 s, all arrived by step 107; proved in 3.3 s, all arrived by step 107; proved in 3.1 s, all arrived by step 108","-100.58 ± 0.75","-100.49 ± 0.12"
+   "QBSP (default student)","64 ± 0","proved in 5.2 s, all arrived by step 108; proved in 3.0 s, all arrived by step 176; proved in 4.3 s, all arrived by step 109","-100.34 ± 0.30","-100.49 ± 0.12"
+   "QBSP (verification-guided distill)","64 ± 0","proved in 3.2 s, all arrived by step 108; proved in 3.0 s, all arrived by step 176; proved in 3.6 s, all arrived by step 109","-100.34 ± 0.30","-100.49 ± 0.12"
+   "VIPER (max_leaf_nodes=64)","38 ± 11","proved in 2.0 s, all arrived by step 107; proved in 2.2 s, all arrived by step 107; proved in 2.5 s, all arrived by step 108","-100.58 ± 0.75","-100.49 ± 0.12"
 
 
 
@@ -812,9 +836,9 @@ Mountain Car: how each verification-guided distillation ended
    :header-rows: 1
 
    "seed","iterates' returns (distill's episodes, iterate 0 first)","status","iterate returned","other iterates screened","refits","refits' returns","return"
-   "0","-116.5 -119.5 -119.5 -130.7 -150.1 -130.5 -124.2 -131.5","proved","5","2: counterexample, 1: counterexample, 6: counterexample, 5: proved","0","none","-130.03"
-   "1","-134.7 -100.2 -117.9 -100.8 -127.7 -124.8 -124.8 -118.1","proved","1","none","0","none","-99.67"
-   "2","-120.3 -111.1 -146.6 -142.4 -127.9 -125.2 -126.2 -127.0","proved","1","none","0","none","-108.42"
+   "0","-101.7 -107.2 -101.7 -109.5 -110.6 -101.5 -101.5 -102.2","proved","5","none","0","none","-100.34"
+   "1","-107.0 -101.7 -105.7 -102.2 -102.2 -102.2 -100.6 -101.7","proved","6","none","0","none","-100.04"
+   "2","-106.8 -119.7 -101.0 -100.5 -100.8 -100.7 -100.7 -100.7","proved","3","none","0","none","-100.63"
 
 
 
