@@ -120,6 +120,34 @@ def test_a_failing_hull_is_refined_and_the_proof_holds(dynamics, parts):
     assert starts.shape[0] == 0
 
 
+def test_the_counters_of_every_search_are_kept_when_hulls_are_refined(monkeypatch):
+    """search_stats sums the counters of every piecewise search the chain ran, those of the
+    hulls that failed and were replaced by their halves included."""
+    from sklearn_qbsp.verify import chain
+
+    searches = []
+
+    class Recorded(PiecewiseSearch):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            searches.append(self)
+
+    monkeypatch.setattr(chain, "PiecewiseSearch", Recorded)
+    policy = TreePolicy.linear_switch(REFINED_GAIN)
+    A, B, forces = cartpole_linear()
+    search = chain.ChainedSearch(policy, A, B, forces, INIT[:, 0], INIT[:, 1], 2, 0.1, None,
+                                 template_directions(np.ones(4)), 5, 1)
+    for _ in range(30):
+        assert search.step(np.inf) is None
+    assert search.stats["splits"] >= 1 and len(searches) > len(search.searches) + 1
+    totals: dict = {}
+    for s in searches:
+        for key, value in s.search_stats().items():
+            totals[key] = totals.get(key, 0) + value
+    stats = search.search_stats()
+    assert totals and {key: stats[key] for key in totals} == totals
+
+
 def test_chained_and_plain_searches_agree_within_the_first_segment():
     policy = TreePolicy.linear_switch(GAIN)
     A, B, forces = cartpole_linear()
@@ -159,7 +187,28 @@ def test_a_restart_past_the_deadline_is_a_timeout():
     with pytest.raises(TimeoutError):
         search.step(0.0)  # the hulls of step 3 are built first, and the clock has run out
     # The restart itself stopped, before its first hull, not a search.
-    assert search.start == 3 and search.stats["hulls"] == 1 and not search.searches
+    assert search.start == 3 and search.stats["hulls"] == 1
+    # Its hulls are half built (none here): going on would prove the later steps vacuously.
+    with pytest.raises(RuntimeError, match="ended at step 4 with an exception"):
+        search.step(np.inf)
+
+
+def test_a_chained_search_ends_at_its_counterexample():
+    from sklearn_qbsp.verify.chain import ChainedSearch
+
+    policy = TreePolicy.constant(1, 2, 4)
+    A, B, forces = cartpole_linear()
+    point = np.zeros(4)
+    search = ChainedSearch(policy, A, B, forces, point, point, 2, 0.1, None,
+                           template_directions(np.ones(4)), 3, 2)
+    for _ in range(40):  # always pushing right: the pole falls within 40 steps
+        x0 = search.step(np.inf)
+        if x0 is not None:
+            break
+    assert x0 is not None and search.t > 3  # found past the first segment
+    with pytest.raises(RuntimeError,
+                       match=f"ended at step {search.t + 1} with a counterexample"):
+        search.step(np.inf)
 
 
 def test_bad_chain_settings_are_value_errors():

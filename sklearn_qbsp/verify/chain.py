@@ -30,9 +30,9 @@ halves cover every member, so the induction above holds for them.
 
 What it gives up: a hull holds states the loop never reaches, so a later segment can find a
 start that breaks the bound without any initial state doing so. Where refinement cannot split
-the hull further (one member), such a step is left undecided, unless one of the sampled
-rollouts from the initial box breaks the bound there, which is then a counterexample
-(replayed exactly, or in the environment).
+the hull further (one member, or members whose centres coincide), such a step is left
+undecided, unless one of the sampled rollouts from the initial box breaks the bound there,
+which is then a counterexample (replayed exactly, or in the environment).
 """
 
 from __future__ import annotations
@@ -60,8 +60,8 @@ _SAME_DIRECTION = 0.995
 
 
 class HullUndecided(Undecided):
-    """A hull started at step ``start`` may break the bound at step ``t``, and no sampled
-    rollout from the initial box does."""
+    """A hull started at step ``start`` may break the bound at step ``t``, its members
+    cannot be split further, and no sampled rollout from the initial box breaks it."""
 
     def __init__(self, t: int, start: int):
         super().__init__(t)
@@ -142,6 +142,7 @@ class ChainedSearch:
         self.states = self.initial.copy()
         self.stats = {"segments": 1, "hulls": 1, "splits": 0}
         self._finished: dict = {}  # the counters of the earlier segments' searches
+        self._ended: str | None = None  # why step may not be called again
 
     @property
     def n_pieces(self) -> int:
@@ -230,24 +231,31 @@ class ChainedSearch:
 
     def _refine(self, group: np.ndarray, t: int, deadline: float) -> None:
         """Replace a hull that may break the bound at step ``t`` by the hulls of two halves
-        of its members, each searched again from the segment's start up to ``t`` (and split
-        again where it fails); raises :class:`HullUndecided` when a failing hull's members
+        of its members, each searched again from the segment's start up to ``t`` and split
+        again where it fails; raises :class:`HullUndecided` when a failing hull's members
         cannot be split (one member, or centres that coincide), TimeoutError past
         ``deadline``."""
-        halves = self._clusters(group, 2)
-        if len(halves) < 2:
-            raise HullUndecided(t, self.start)
-        self.stats["splits"] += 1
-        for half in halves:
-            if time.perf_counter() > deadline:
-                raise TimeoutError
-            search = self._add_hull(half)
-            while search is not None and self.start + search.t < t:
-                if self._failed(search, deadline):
-                    self.searches.pop()
-                    self.groups.pop()
-                    self._refine(half, t, deadline)
-                    break
+        failing = [group]  # a worklist, not recursion: lopsided splits can go deep
+        while failing:
+            halves = self._clusters(failing.pop(), 2)
+            if len(halves) < 2:
+                raise HullUndecided(t, self.start)
+            self.stats["splits"] += 1
+            for half in halves:
+                if time.perf_counter() > deadline:
+                    raise TimeoutError
+                search = self._add_hull(half)
+                while search is not None and self.start + search.t < t:
+                    if self._failed(search, deadline):
+                        self._discard(self.searches.pop())
+                        self.groups.pop()
+                        failing.append(half)
+                        break
+
+    def _discard(self, search: PiecewiseSearch) -> None:
+        """Keep the counters of a search that is dropped (its hull failed)."""
+        for key, value in search.search_stats().items():
+            self._finished[key] = self._finished.get(key, 0) + value
 
     def _failed(self, search: PiecewiseSearch, deadline: float) -> bool:
         """Step a hull's search once: whether the step may break the bound."""
@@ -274,7 +282,21 @@ class ChainedSearch:
         """Prove step ``t + 1``: None when proved; an initial state (exact Fractions in the
         first segment, floats of a sampled start later) whose rollout breaks the bound; or
         raises TimeoutError, :class:`~sklearn_qbsp.verify.paths.Undecided` (first segment)
-        or :class:`HullUndecided`."""
+        or :class:`HullUndecided`.
+
+        Anything but None ends the search: later calls raise RuntimeError. A step that
+        raised has left its hulls half rebuilt, and going on from them could prove steps
+        vacuously; start a new search instead (with a later deadline, say).
+        """
+        if self._ended is not None:
+            raise RuntimeError(f"this ChainedSearch ended at step {self.t + 1} "
+                               f"with {self._ended}; start a new one")
+        self._ended = "an exception"
+        x0 = self._step(deadline)
+        self._ended = None if x0 is None else "a counterexample"
+        return x0
+
+    def _step(self, deadline: float):
         if self.t and self.t % self.segment == 0:
             self._restart(deadline)
         self._advance_samples()
@@ -292,6 +314,7 @@ class ChainedSearch:
             self.searches, self.groups = [], []
             for search, group in zip(searches, groups, strict=True):
                 if self._failed(search, deadline):
+                    self._discard(search)
                     self._refine(group, t, deadline)
                 else:
                     self.searches.append(search)

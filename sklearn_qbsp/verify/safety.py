@@ -391,8 +391,8 @@ def _pieces_safety(search, policy, A, B, forces, lo, hi, angle_index: int, bound
             result.step_times.append(time.perf_counter() - step_start)
             result.status = "unknown"
             result.reason = (f"step {exc.t}: a hull of the reach set at step {exc.start} may "
-                             "break the bound and no sampled rollout from the initial box "
-                             "does")
+                             "break the bound, it cannot be split further, and no sampled "
+                             "rollout from the initial box does")
             break
         except Undecided as exc:
             result.step_times.append(time.perf_counter() - step_start)
