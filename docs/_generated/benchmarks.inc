@@ -3,7 +3,7 @@
 Fidelity to the oracle
 ----------------------
 
-Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at 742929a4e5; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T08:26:15+00:00; suite run time 703.15 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/fidelity.md``, stamp from ``benchmarks/results/fidelity.json``: sklearn-qbsp 0.1.0 at 183f90396f + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T15:58:21+00:00; suite run time 3283.66 s. Measured on the current package source (checked when published): yes.
 
 Fidelity on CartPole-v1
 ~~~~~~~~~~~~~~~~~~~~~~~
@@ -12,20 +12,20 @@ Fidelity on CartPole-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","0.012 ± 0.001","0.022 ± 0.002","44 ± 0","0.945 ± 0.004","43.33 ± 52.70","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","0.008 ± 0.001","0.017 ± 0.001","44 ± 0","0.986 ± 0.001","19.15 ± 0.26","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.749 ± 0.005","0.16 ± 0.00","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","0.081 ± 0.003","0.120 ± 0.006","44 ± 0","0.935 ± 0.001","0.16 ± 0.00","measured, 3 seed(s)"
-   "CART (unrestricted)","0.019 ± 0.001","0.041 ± 0.003","59925 ± 2","0.881 ± 0.003","0.35 ± 0.00","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.018 ± 0.002","0.038 ± 0.003","59843 ± 7","0.972 ± 0.002","0.37 ± 0.01","measured, 3 seed(s)"
-   "M5P (Weka defaults, M=4)","0.012 ± 0.001","0.027 ± 0.003","347 ± 19","0.915 ± 0.003","50.25 ± 6.95","measured, 3 seed(s)"
-   "M5P (Weka defaults, M=4) on (V, gap)","0.013 ± 0.001","0.027 ± 0.001","314 ± 25","0.975 ± 0.005","42.81 ± 3.24","measured, 3 seed(s)"
-   "M5P (M=220)","0.026 ± 0.002","0.065 ± 0.002","55 ± 8","0.854 ± 0.035","52.63 ± 4.30","measured, 3 seed(s)"
-   "M5P (M=220) on (V, gap)","0.023 ± 0.002","0.063 ± 0.002","72 ± 15","0.946 ± 0.008","46.14 ± 2.66","measured, 3 seed(s)"
-   "HTR (River, model leaves)","0.191 ± 0.112","0.283 ± 0.115","189 ± 14","0.675 ± 0.034","1.59 ± 0.07","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","0.190 ± 0.114","0.279 ± 0.129","179 ± 4","0.807 ± 0.006","1.57 ± 0.04","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.004","600000 ± 0","0.908 ± 0.002","2.42 ± 0.16","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.036 ± 0.002","0.057 ± 0.004","600000 ± 0","0.872 ± 0.023","2.42 ± 0.09","measured, 3 seed(s)"
+   "Q-BSP (default student)","0.012 ± 0.001","0.022 ± 0.002","44 ± 0","0.945 ± 0.004","16.78 ± 6.47","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","0.008 ± 0.001","0.017 ± 0.001","44 ± 0","0.986 ± 0.001","20.48 ± 8.67","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","0.079 ± 0.004","0.119 ± 0.008","44 ± 0","0.749 ± 0.005","0.16 ± 0.01","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","0.081 ± 0.003","0.120 ± 0.006","44 ± 0","0.935 ± 0.001","0.15 ± 0.02","measured, 3 seed(s)"
+   "CART (unrestricted)","0.019 ± 0.001","0.041 ± 0.003","59925 ± 2","0.881 ± 0.003","0.36 ± 0.05","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.018 ± 0.002","0.038 ± 0.003","59843 ± 7","0.972 ± 0.002","0.38 ± 0.07","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4)","0.012 ± 0.001","0.027 ± 0.003","347 ± 19","0.915 ± 0.003","62.39 ± 27.07","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4) on (V, gap)","0.013 ± 0.001","0.027 ± 0.001","314 ± 25","0.975 ± 0.005","54.08 ± 20.57","measured, 3 seed(s)"
+   "M5P (M=220)","0.026 ± 0.002","0.065 ± 0.002","55 ± 8","0.854 ± 0.035","56.70 ± 11.90","measured, 3 seed(s)"
+   "M5P (M=220) on (V, gap)","0.023 ± 0.002","0.063 ± 0.002","72 ± 15","0.946 ± 0.008","43.94 ± 2.75","measured, 3 seed(s)"
+   "HTR (River, model leaves)","0.191 ± 0.112","0.283 ± 0.115","189 ± 14","0.675 ± 0.034","1.62 ± 0.47","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","0.190 ± 0.114","0.279 ± 0.129","179 ± 4","0.807 ± 0.006","1.57 ± 0.46","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.036 ± 0.002","0.056 ± 0.004","600000 ± 0","0.908 ± 0.002","2.16 ± 0.74","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.036 ± 0.002","0.057 ± 0.004","600000 ± 0","0.872 ± 0.023","2.31 ± 0.77","measured, 3 seed(s)"
    "FIMT-DD","32.744","62.862","2195","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","14.230","43.847","416","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","2.222","3.700","45","","","quoted, thesis; its own DQN so different Q scale"
@@ -38,20 +38,20 @@ Fidelity on MountainCar-v0
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","0.305 ± 0.016","0.591 ± 0.137","64 ± 0","0.980 ± 0.001","8.55 ± 0.44","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","0.290 ± 0.013","0.643 ± 0.116","64 ± 0","0.975 ± 0.016","19.46 ± 0.74","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.10 ± 0.00","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","1.509 ± 0.003","1.977 ± 0.003","64 ± 0","0.918 ± 0.000","0.13 ± 0.00","measured, 3 seed(s)"
-   "CART (unrestricted)","0.014 ± 0.000","0.070 ± 0.001","89717 ± 1","0.995 ± 0.000","0.22 ± 0.00","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.015 ± 0.000","0.072 ± 0.003","119246 ± 2","0.999 ± 0.000","0.31 ± 0.01","measured, 3 seed(s)"
-   "M5P (Weka defaults, M=4)","0.219 ± 0.001","0.313 ± 0.002","247 ± 1","0.895 ± 0.005","50.82 ± 1.88","measured, 3 seed(s)"
-   "M5P (Weka defaults, M=4) on (V, gap)","0.219 ± 0.001","0.310 ± 0.001","1537 ± 8","0.990 ± 0.000","81.39 ± 8.36","measured, 3 seed(s)"
-   "M5P (M=506)","0.437 ± 0.005","0.632 ± 0.007","75 ± 1","0.847 ± 0.014","52.81 ± 3.89","measured, 3 seed(s)"
-   "M5P (M=506) on (V, gap)","0.432 ± 0.001","0.623 ± 0.001","174 ± 2","0.973 ± 0.000","99.00 ± 7.71","measured, 3 seed(s)"
-   "HTR (River, model leaves)","4.303 ± 0.048","6.298 ± 0.093","258 ± 14","0.739 ± 0.027","1.86 ± 0.10","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","4.378 ± 0.172","6.353 ± 0.070","349 ± 28","0.841 ± 0.043","2.51 ± 0.07","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","2.69 ± 0.19","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.053 ± 0.000","0.075 ± 0.001","1200000 ± 0","0.974 ± 0.004","3.83 ± 0.39","measured, 3 seed(s)"
+   "Q-BSP (default student)","0.305 ± 0.016","0.591 ± 0.137","64 ± 0","0.980 ± 0.001","8.64 ± 0.59","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","0.290 ± 0.013","0.643 ± 0.116","64 ± 0","0.975 ± 0.016","13.36 ± 2.50","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","1.297 ± 0.002","1.721 ± 0.002","63 ± 0","0.777 ± 0.000","0.10 ± 0.02","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","1.509 ± 0.003","1.977 ± 0.003","64 ± 0","0.918 ± 0.000","0.14 ± 0.05","measured, 3 seed(s)"
+   "CART (unrestricted)","0.014 ± 0.000","0.070 ± 0.001","89717 ± 1","0.995 ± 0.000","0.24 ± 0.07","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.015 ± 0.000","0.072 ± 0.003","119246 ± 2","0.999 ± 0.000","0.34 ± 0.11","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4)","0.219 ± 0.001","0.313 ± 0.002","247 ± 1","0.895 ± 0.005","52.33 ± 10.23","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4) on (V, gap)","0.219 ± 0.001","0.310 ± 0.001","1537 ± 8","0.990 ± 0.000","96.57 ± 15.30","measured, 3 seed(s)"
+   "M5P (M=506)","0.437 ± 0.005","0.632 ± 0.007","75 ± 1","0.847 ± 0.014","57.83 ± 7.11","measured, 3 seed(s)"
+   "M5P (M=506) on (V, gap)","0.432 ± 0.001","0.623 ± 0.001","174 ± 2","0.973 ± 0.000","89.88 ± 17.18","measured, 3 seed(s)"
+   "HTR (River, model leaves)","4.303 ± 0.048","6.298 ± 0.093","258 ± 14","0.739 ± 0.027","1.62 ± 0.18","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","4.378 ± 0.172","6.353 ± 0.070","349 ± 28","0.841 ± 0.043","2.34 ± 0.29","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.046 ± 0.000","0.064 ± 0.001","900000 ± 0","0.996 ± 0.000","3.69 ± 0.53","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.053 ± 0.000","0.075 ± 0.001","1200000 ± 0","0.974 ± 0.004","4.88 ± 0.63","measured, 3 seed(s)"
    "FIMT-DD","3.735","5.002","1021","","","quoted, thesis; its own DQN so different Q scale"
    "LMUT","0.475","1.015","453","","","quoted, thesis; its own DQN so different Q scale"
    "Q-BSP tree","0.461","0.984","68","","","quoted, thesis; its own DQN so different Q scale"
@@ -64,20 +64,20 @@ Fidelity on Acrobot-v1
    :header-rows: 1
 
    "Model","MAE","RMSE","Leaves","Greedy-action agreement","Fit time (s)","Source"
-   "Q-BSP (default student)","1.753 ± 0.060","2.994 ± 0.159","64 ± 0","0.886 ± 0.010","24.05 ± 7.37","measured, 3 seed(s)"
-   "Q-BSP (linear leaves)","1.744 ± 0.057","2.991 ± 0.159","64 ± 0","0.902 ± 0.007","45.44 ± 13.84","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves","4.167 ± 0.021","5.819 ± 0.019","63 ± 0","0.563 ± 0.007","0.34 ± 0.00","measured, 3 seed(s)"
-   "CART @ Q-BSP leaves on (V, gap)","4.716 ± 0.005","6.401 ± 0.011","64 ± 0","0.849 ± 0.014","0.38 ± 0.00","measured, 3 seed(s)"
-   "CART (unrestricted)","0.774 ± 0.004","2.252 ± 0.003","89997 ± 0","0.832 ± 0.006","0.80 ± 0.01","measured, 3 seed(s)"
-   "CART (unrestricted) on (V, gap)","0.785 ± 0.012","2.266 ± 0.040","119990 ± 1","0.960 ± 0.002","1.03 ± 0.01","measured, 3 seed(s)"
-   "M5P (Weka defaults, M=4)","1.186 ± 0.009","2.567 ± 0.011","2423 ± 32","0.675 ± 0.042","95.69 ± 8.17","measured, 3 seed(s)"
-   "M5P (Weka defaults, M=4) on (V, gap)","1.135 ± 0.009","2.520 ± 0.017","3277 ± 63","0.945 ± 0.001","112.71 ± 2.63","measured, 3 seed(s)"
-   "M5P (M=1637)","3.737 ± 0.088","5.651 ± 0.075","64 ± 2","0.450 ± 0.070","89.93 ± 4.56","measured, 3 seed(s)"
-   "M5P (M=1637) on (V, gap)","3.629 ± 0.003","5.549 ± 0.006","57 ± 4","0.879 ± 0.001","114.69 ± 7.12","measured, 3 seed(s)"
-   "HTR (River, model leaves)","2.724 ± 0.096","5.203 ± 1.238","238 ± 10","0.501 ± 0.045","6.46 ± 0.32","measured, 3 seed(s)"
-   "HTR (River, model leaves) on (V, gap)","2.887 ± 0.197","6.143 ± 1.120","329 ± 12","0.894 ± 0.007","8.48 ± 0.24","measured, 3 seed(s)"
-   "AMF (River, 10 trees)","0.716 ± 0.015","1.656 ± 0.050","900000 ± 0","0.954 ± 0.001","4.56 ± 0.44","measured, 3 seed(s)"
-   "AMF (River, 10 trees) on (V, gap)","0.723 ± 0.014","1.659 ± 0.049","1200000 ± 0","0.924 ± 0.002","6.62 ± 0.54","measured, 3 seed(s)"
+   "Q-BSP (default student)","1.753 ± 0.060","2.994 ± 0.159","64 ± 0","0.886 ± 0.010","27.45 ± 0.95","measured, 3 seed(s)"
+   "Q-BSP (linear leaves)","1.744 ± 0.057","2.991 ± 0.159","64 ± 0","0.902 ± 0.007","33.82 ± 2.86","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves","4.167 ± 0.021","5.819 ± 0.019","63 ± 0","0.563 ± 0.007","0.39 ± 0.02","measured, 3 seed(s)"
+   "CART @ Q-BSP leaves on (V, gap)","4.716 ± 0.005","6.401 ± 0.011","64 ± 0","0.849 ± 0.014","0.43 ± 0.03","measured, 3 seed(s)"
+   "CART (unrestricted)","0.774 ± 0.004","2.252 ± 0.003","89997 ± 0","0.832 ± 0.006","0.83 ± 0.03","measured, 3 seed(s)"
+   "CART (unrestricted) on (V, gap)","0.785 ± 0.012","2.266 ± 0.040","119990 ± 1","0.960 ± 0.002","1.00 ± 0.03","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4)","1.186 ± 0.009","2.567 ± 0.011","2423 ± 32","0.675 ± 0.042","95.70 ± 8.70","measured, 3 seed(s)"
+   "M5P (Weka defaults, M=4) on (V, gap)","1.135 ± 0.009","2.520 ± 0.017","3277 ± 63","0.945 ± 0.001","105.12 ± 13.24","measured, 3 seed(s)"
+   "M5P (M=1637)","3.737 ± 0.088","5.651 ± 0.075","64 ± 2","0.450 ± 0.070","74.66 ± 13.22","measured, 3 seed(s)"
+   "M5P (M=1637) on (V, gap)","3.629 ± 0.003","5.549 ± 0.006","57 ± 4","0.879 ± 0.001","103.57 ± 20.24","measured, 3 seed(s)"
+   "HTR (River, model leaves)","2.724 ± 0.096","5.203 ± 1.238","238 ± 10","0.501 ± 0.045","6.59 ± 2.96","measured, 3 seed(s)"
+   "HTR (River, model leaves) on (V, gap)","2.887 ± 0.197","6.143 ± 1.120","329 ± 12","0.894 ± 0.007","8.86 ± 2.48","measured, 3 seed(s)"
+   "AMF (River, 10 trees)","0.716 ± 0.015","1.656 ± 0.050","900000 ± 0","0.954 ± 0.001","6.89 ± 2.52","measured, 3 seed(s)"
+   "AMF (River, 10 trees) on (V, gap)","0.723 ± 0.014","1.659 ± 0.049","1200000 ± 0","0.924 ± 0.002","10.64 ± 2.66","measured, 3 seed(s)"
 
 
 Where Q-BSP does not beat a peer
@@ -416,7 +416,7 @@ First-call latency
 Streaming (partial_fit)
 -----------------------
 
-Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at d7a3414d75 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-24T22:11:30+00:00; suite run time 304.5 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/stream.md``, stamp from ``benchmarks/results/stream.json``: sklearn-qbsp 0.1.0 at 183f90396f + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T14:39:48+00:00; suite run time 267.86 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/stream_cost.png
    :alt: stream_cost.png
@@ -430,10 +430,10 @@ Targets of the online learner
    "Figure","Value","Target","Met"
    "Held-out MAE, last batch / first batch","0.9746 ± 0.01186","<= 1","yes"
    "Held-out MAE, last batch / fit on the whole stream (same leaves)","0.943 ± 0.04359","<= 1.03","yes"
-   "Seconds per partial_fit batch, mean of the last 20 / the first 20","0.9844 ± 0.1337","<= 1.3","yes"
-   "One-row partial_fit rows/s, Q-BSP / SGDRegressor","0.7283 ± 0.08693",">= 1","no"
+   "Seconds per partial_fit batch, mean of the last 20 / the first 20","0.803 ± 0.1237","<= 1.3","yes"
+   "One-row partial_fit rows/s, Q-BSP / SGDRegressor","0.7922 ± 0.2054",">= 1","no"
    "Pickle size, 1,000,000 / 20,000 samples streamed","0.9814 ± 0.007126","<= 1.5","yes"
-   "Peak RSS growth, 1,000,000 / 20,000 samples streamed","1.305 ± 0.04369","<= 1.5","yes"
+   "Peak RSS growth, 1,000,000 / 20,000 samples streamed","1.335 ± 0.04269","<= 1.5","yes"
 
 
 Mean ± standard deviation over 3 seed(s); met: every seed meets the target. Each ratio is taken per seed between figures of the same run.
@@ -468,10 +468,10 @@ Seconds per partial_fit batch
    :header-rows: 1
 
    "Figure","Value"
-   "Mean seconds per batch, first 20","0.1727 ± 0.0193"
-   "Mean seconds per batch, last 20","0.1684 ± 0.0077"
-   "Last / first","0.984 ± 0.134"
-   "Total seconds","32.1 ± 1.0"
+   "Mean seconds per batch, first 20","0.1667 ± 0.0213"
+   "Mean seconds per batch, last 20","0.1322 ± 0.0068"
+   "Last / first","0.803 ± 0.124"
+   "Total seconds","31.3 ± 4.2"
    "Leaves at the end","32 ± 0"
 
 
@@ -485,9 +485,9 @@ One row at a time
    :header-rows: 1
 
    "Model","One-row calls","Rows/s","Median call (ms)","Slowest call (ms)"
-   "QBSPRegressor.partial_fit","5,000 ± 0","975 ± 239","0.951 ± 0.300","312.356 ± 181.157"
-   "SGDRegressor.partial_fit","5,000 ± 0","1,338 ± 270","0.787 ± 0.265","1.492 ± 0.312"
-   "Q-BSP / SGDRegressor","","0.728 ± 0.0869","",""
+   "QBSPRegressor.partial_fit","5,000 ± 0","2,366 ± 653","0.339 ± 0.111","369.267 ± 356.582"
+   "SGDRegressor.partial_fit","5,000 ± 0","2,983 ± 259","0.298 ± 0.007","4.866 ± 1.431"
+   "Q-BSP / SGDRegressor","","0.792 ± 0.205","",""
 
 
 After a first partial_fit of 1,000 rows (untimed), 5,000 one-row calls; rows/s counts every call, refreshes included.
@@ -500,9 +500,9 @@ Memory (fresh interpreter per run)
    :header-rows: 1
 
    "Stream","Peak RSS growth (MiB)","Pickle (bytes)","Leaves","Note"
-   "20,000 samples","14.0 ± 0.3","489,141 ± 3,403","33 ± 1",""
-   "1,000,000 samples","18.3 ± 0.3","480,016 ± 2,529","32 ± 0",""
-   "long / short","1.305 ± 0.044","0.981 ± 0.007","","ratio"
+   "20,000 samples","13.6 ± 0.5","489,141 ± 3,403","33 ± 1",""
+   "1,000,000 samples","18.1 ± 0.4","480,016 ± 2,529","32 ± 0",""
+   "long / short","1.335 ± 0.043","0.981 ± 0.007","","ratio"
 
 
 A fresh model streams the rows in batches of 5,000, each run in a fresh interpreter after the imports and a warm-up; growth = the kernel's peak-RSS mark minus the RSS before streaming.
@@ -511,7 +511,7 @@ A fresh model streams the rows in batches of 5,000, each run in a fresh interpre
 Scaling (curved stream, high dimension, Acrobot distillation)
 -------------------------------------------------------------
 
-Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at 9a96bfc0f6 + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T09:51:32+00:00; suite run time 1522.24 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/scale.md``, stamp from ``benchmarks/results/scale.json``: sklearn-qbsp 0.1.0 at 183f90396f + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T16:08:07+00:00; suite run time 572.94 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/scale_curve.png
    :alt: scale_curve.png
@@ -523,23 +523,23 @@ Targets and ratios of the scale suite
    :header-rows: 1
 
    "Figure","Value","Target","Met"
-   "Curved stream: seconds per partial_fit batch, mean of the last 5 / the first 5","0.388 ± 0.03904","<= 1.3","yes"
+   "Curved stream: seconds per partial_fit batch, mean of the last 5 / the first 5","0.4121 ± 0.06805","<= 1.3","yes"
    "Curved stream: largest pickle of the last 5 batches / of the first 5","1.008 ± 0.007208","<= 1.3","yes"
    "Curved stream: pickle size after the last / the first batch","2.701 ± 0.05989","(reported)",""
    "Curved stream: held-out MAE after the last batch","0.05525 ± 0.00122","(reported)",""
    "Curved stream: held-out MAE after the last batch, Q-BSP / CART at its leaves (fit on the whole stream)","0.9806 ± 0.01114","(reported)",""
-   "(a) x0 + sin(x1), d = 50: fit seconds, Q-BSP / RF(10)","1.909 ± 0.2102","<= 5","yes"
-   "(a) x0 + sin(x1), d = 50: peak RSS of the Q-BSP fit (GB)","0.732 ± 0.0042","<= 2","yes"
+   "(a) x0 + sin(x1), d = 50: fit seconds, Q-BSP / RF(10)","0.9247 ± 0.1748","<= 5","yes"
+   "(a) x0 + sin(x1), d = 50: peak RSS of the Q-BSP fit (GB)","0.7211 ± 0.01835","<= 2","yes"
    "(a) x0 + sin(x1), d = 50: held-out MAE, Q-BSP / CART at its leaves","0.7389 ± 0.01494","<= 1","yes"
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: fit seconds, Q-BSP / RF(10)","0.7984 ± 0.08527","<= 5","yes"
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: peak RSS of the Q-BSP fit (GB)","0.7256 ± 0.01223","<= 2","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: fit seconds, Q-BSP / RF(10)","0.3683 ± 0.08494","<= 5","yes"
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: peak RSS of the Q-BSP fit (GB)","0.7231 ± 0.02156","<= 2","yes"
    "(b) 1[x3 + 0.7 x17 > 0.2], d = 50: held-out MAE, Q-BSP / CART at its leaves","0.1373 ± 0.04397","<= 1","yes"
    "(a) x0 + sin(x1), d = 100: Q-BSP fit and predict succeed","3 of 3 seeds","succeeds","yes"
-   "(a) x0 + sin(x1), d = 100: fit seconds, Q-BSP / RF(10)","1.318 ± 0.2487","(reported)",""
-   "(a) x0 + sin(x1), d = 100: peak RSS of the Q-BSP fit (GB)","0.7864 ± 0.003321","(reported)",""
-   "Acrobot-v1: distill wall time (s)","211.2 ± 65.2","<= 120","no"
+   "(a) x0 + sin(x1), d = 100: fit seconds, Q-BSP / RF(10)","0.5458 ± 0.04874","(reported)",""
+   "(a) x0 + sin(x1), d = 100: peak RSS of the Q-BSP fit (GB)","0.794 ± 0.003283","(reported)",""
+   "Acrobot-v1: distill wall time (s)","69.15 ± 3.503","<= 120","yes"
    "Acrobot-v1: APER shortfall, (oracle - Q-BSP) / abs(oracle)","0.137 ± 0.065","<= 0.05","no"
-   "Acrobot-v1: wall time, distill / VIPER on the same budget","20.22 ± 2.124","(reported)",""
+   "Acrobot-v1: wall time, distill / VIPER on the same budget","16.52 ± 2.538","(reported)",""
 
 
 Mean ± standard deviation over 3 seed(s); met: every seed meets the target; each ratio is taken per seed between figures of the same run. Q-BSP uses every CPU, RF and CART one.
@@ -553,10 +553,10 @@ Curved stream (features on a circle)
 
    "Figure","Value"
    "Batches made","20 ± 0"
-   "Mean seconds per batch, first 5","0.4782 ± 0.0260"
-   "Mean seconds per batch, last 5","0.1862 ± 0.0285"
-   "Last / first","0.388 ± 0.039"
-   "Total seconds","5.8 ± 0.4"
+   "Mean seconds per batch, first 5","0.1052 ± 0.0119"
+   "Mean seconds per batch, last 5","0.0428 ± 0.0027"
+   "Last / first","0.412 ± 0.068"
+   "Total seconds","1.3 ± 0.0"
    "Pickle after the first batch (MiB)","0.108 ± 0.003"
    "Pickle after the last batch (MiB)","0.293 ± 0.002"
    "Last / first pickle","2.701 ± 0.060"
@@ -577,15 +577,15 @@ High dimension (fresh interpreter per fit)
    :header-rows: 1
 
    "Data","Model","Fit (s)","Predict (s)","Peak RSS (MiB)","RSS before fit (MiB)","Peak growth (MiB)","Held-out MAE","Leaves","Note"
-   "(a) x0 + sin(x1), d = 50","QBSPRegressor (defaults)","37.94 ± 8.88","0.002 ± 0.001","698 ± 4","333 ± 0","365 ± 4","0.1206 ± 0.0021","32 ± 0",""
-   "(a) x0 + sin(x1), d = 50","RandomForestRegressor(n_estimators=10)","19.85 ± 3.67","0.058 ± 0.016","237 ± 0","203 ± 0","35 ± 0","0.0380 ± 0.0003","189,614 ± 94",""
-   "(a) x0 + sin(x1), d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.77 ± 0.42","0.003 ± 0.000","207 ± 0","201 ± 0","6 ± 0","0.1632 ± 0.0005","32 ± 0",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","QBSPRegressor (defaults)","24.96 ± 8.24","0.001 ± 0.000","692 ± 12","334 ± 0","358 ± 12","0.0031 ± 0.0009","32 ± 0",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","RandomForestRegressor(n_estimators=10)","30.85 ± 7.03","0.073 ± 0.018","237 ± 0","202 ± 0","35 ± 0","0.0250 ± 0.0002","189,614 ± 94",""
-   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.58 ± 0.23","0.005 ± 0.003","207 ± 0","201 ± 0","6 ± 0","0.0225 ± 0.0006","32 ± 0",""
-   "(a) x0 + sin(x1), d = 100","QBSPRegressor (defaults)","48.06 ± 14.15","0.002 ± 0.000","750 ± 3","349 ± 0","402 ± 3","0.1208 ± 0.0026","32 ± 0",""
-   "(a) x0 + sin(x1), d = 100","RandomForestRegressor(n_estimators=10)","36.20 ± 6.85","0.079 ± 0.023","258 ± 0","218 ± 0","41 ± 0","0.0389 ± 0.0005","189,614 ± 94",""
-   "(a) x0 + sin(x1), d = 100","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","3.39 ± 0.52","0.008 ± 0.002","228 ± 0","216 ± 0","12 ± 0","0.1632 ± 0.0013","32 ± 0",""
+   "(a) x0 + sin(x1), d = 50","QBSPRegressor (defaults)","8.38 ± 2.12","0.002 ± 0.001","688 ± 17","339 ± 1","349 ± 18","0.1206 ± 0.0021","32 ± 0",""
+   "(a) x0 + sin(x1), d = 50","RandomForestRegressor(n_estimators=10)","8.98 ± 0.68","0.035 ± 0.005","239 ± 0","204 ± 0","35 ± 0","0.0380 ± 0.0003","189,614 ± 94",""
+   "(a) x0 + sin(x1), d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","0.80 ± 0.08","0.002 ± 0.000","208 ± 0","202 ± 0","6 ± 0","0.1632 ± 0.0005","32 ± 0",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","QBSPRegressor (defaults)","6.16 ± 1.47","0.002 ± 0.001","690 ± 21","340 ± 0","350 ± 21","0.0031 ± 0.0009","32 ± 0",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","RandomForestRegressor(n_estimators=10)","16.70 ± 0.70","0.047 ± 0.003","239 ± 0","204 ± 0","35 ± 0","0.0250 ± 0.0002","189,614 ± 94",""
+   "(b) 1[x3 + 0.7 x17 > 0.2], d = 50","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","0.72 ± 0.08","0.002 ± 0.001","208 ± 0","202 ± 0","6 ± 0","0.0225 ± 0.0006","32 ± 0",""
+   "(a) x0 + sin(x1), d = 100","QBSPRegressor (defaults)","10.93 ± 0.98","0.002 ± 0.000","757 ± 3","354 ± 0","403 ± 3","0.1208 ± 0.0026","32 ± 0",""
+   "(a) x0 + sin(x1), d = 100","RandomForestRegressor(n_estimators=10)","20.02 ± 0.05","0.050 ± 0.006","260 ± 0","220 ± 0","41 ± 0","0.0389 ± 0.0005","189,614 ± 94",""
+   "(a) x0 + sin(x1), d = 100","DecisionTreeRegressor(max_leaf_nodes=Q-BSP's)","1.97 ± 0.23","0.005 ± 0.001","229 ± 0","218 ± 0","12 ± 0","0.1632 ± 0.0013","32 ± 0",""
 
 
 X ~ U(-2, 2)^d, 30,000 training rows (noise sd 0.1 for (a), 0.05 for (b)), 10,000 noise-free held-out rows. Every fit in a fresh interpreter after the data are drawn (and Q-BSP's kernels warmed up): the RSS before the fit, then the kernel's peak-RSS mark reset to it (``measure_peak_rss``), then the fit; peak RSS is the process's, growth the peak minus the RSS before. Timeout 3600 s per fit; a worker past the resident-memory cap stops itself (BENCH_SCALE_RSS_LIMIT_GB).
@@ -599,8 +599,8 @@ Acrobot-v1 distillation
 
    "Model","Wall time (s)","APER","Leaves","Peak RSS (MiB)","Note"
    "DQN oracle (shipped)","","-76.82 ± 1.39","","",""
-   "Q-BSP, distill (package defaults)","211.2 ± 65.2","-87.40 ± 6.54","64 ± 0","710 ± 11",""
-   "VIPER, same iterations and batch, Q-BSP's leaves","10.7 ± 4.2","-81.70 ± 4.21","64 ± 0","",""
+   "Q-BSP, distill (package defaults)","69.1 ± 3.5","-87.40 ± 6.54","64 ± 0","713 ± 11",""
+   "VIPER, same iterations and batch, Q-BSP's leaves","4.2 ± 0.4","-81.70 ± 4.21","64 ± 0","",""
 
 
 Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes': 20}. APER: mean return of 100 greedy episodes (the gameplay suite's seeds and ``play``). distill runs in a fresh interpreter after its kernels are warmed up, timeout 3600 s; VIPER in the suite's process.
@@ -609,7 +609,7 @@ Budget: {'iterations': 8, 'batch_size': 5000, 'test_size': 10000, 'eval_episodes
 General regression
 ------------------
 
-Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at 040d29053d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T08:12:42+00:00; suite run time 345.57 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/regression.md``, stamp from ``benchmarks/results/regression.json``: sklearn-qbsp 0.1.0 at 183f90396f + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T16:13:48+00:00; suite run time 338.32 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/regression_r2.png
    :alt: regression_r2.png
@@ -656,7 +656,7 @@ Held-out RMSE
    "CART (leaves of QBSP 32)","75.2 ± 6.65","2.84 ± 0.0774","145 ± 4.34","0.155 ± 0.00849","53.8 ± 5.04","0.634 ± 0.0282"
    "CART (leaves of QBSP 64)","80.4 ± 7.11","2.77 ± 0.102","149 ± 3.97","0.151 ± 0.0106","48.6 ± 4.12","0.606 ± 0.0186"
    "CART (unrestricted)","83.9 ± 7.01","2.97 ± 0.128","181 ± 6.32","0.175 ± 0.0113","48.4 ± 4.14","0.641 ± 0.0184"
-   "RandomForest (100 trees)","59.5 ± 3.69","1.94 ± 0.0962","133 ± 3.4","0.122 ± 0.00484","30 ± 3.02","0.453 ± 0.0206"
+   "RandomForest (100 trees)","59.5 ± 3.69","1.94 ± 0.0962","133 ± 3.4","0.122 ± 0.00483","30 ± 3.02","0.453 ± 0.0206"
    "ExtraTrees (100 trees)","57.6 ± 2.19","1.84 ± 0.0426","136 ± 3.23","0.117 ± 0.00452","24.3 ± 2.36","0.427 ± 0.0173"
    "River AMF (10 trees, one pass)","60.5 ± 2.66","3.15 ± 0.138","152 ± 2.66","0.216 ± 0.0139","65.7 ± 7.25","0.682 ± 0.0284"
    "Weka M5P (defaults)","54.9 ± 1.73","2.24 ± 0.0936","129 ± 3.07","0.123 ± 0.00264","10.1 ± 0.37","0.578 ± 0.0308"
@@ -693,20 +693,20 @@ Fit time (s)
    :header-rows: 1
 
    "Model","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (8 leaves)","0.069 ± 0.006","0.214 ± 0.015","0.080 ± 0.008","0.085 ± 0.007","0.168 ± 0.013","0.086 ± 0.004"
-   "QBSPRegressor (default, 32 leaves)","0.145 ± 0.009","0.351 ± 0.006","0.152 ± 0.008","0.155 ± 0.017","0.306 ± 0.022","0.169 ± 0.007"
-   "QBSPRegressor (64 leaves)","0.225 ± 0.014","0.470 ± 0.018","0.227 ± 0.004","0.231 ± 0.012","0.456 ± 0.037","0.257 ± 0.019"
-   "QBSPRegressor (linear leaves, 32 leaves)","2.502 ± 0.115","3.374 ± 0.083","1.118 ± 0.036","1.159 ± 0.028","5.042 ± 0.361","1.740 ± 0.086"
-   "QBSPForestRegressor (default, 10 trees)","0.824 ± 0.036","2.357 ± 0.047","0.746 ± 0.035","0.733 ± 0.032","2.000 ± 0.237","0.902 ± 0.045"
-   "CART (leaves of QBSP 8)","0.001 ± 0.000","0.004 ± 0.000","0.002 ± 0.000","0.002 ± 0.000","0.004 ± 0.001","0.002 ± 0.000"
-   "CART (leaves of QBSP 32)","0.002 ± 0.000","0.005 ± 0.000","0.002 ± 0.000","0.002 ± 0.000","0.005 ± 0.001","0.003 ± 0.000"
-   "CART (leaves of QBSP 64)","0.002 ± 0.000","0.005 ± 0.000","0.002 ± 0.000","0.003 ± 0.000","0.005 ± 0.001","0.004 ± 0.001"
-   "CART (unrestricted)","0.002 ± 0.000","0.007 ± 0.000","0.003 ± 0.000","0.004 ± 0.000","0.007 ± 0.001","0.005 ± 0.001"
-   "RandomForest (100 trees)","0.171 ± 0.005","0.459 ± 0.009","0.253 ± 0.004","0.288 ± 0.020","0.481 ± 0.072","0.346 ± 0.021"
-   "ExtraTrees (100 trees)","0.108 ± 0.002","0.261 ± 0.008","0.162 ± 0.007","0.163 ± 0.005","0.261 ± 0.027","0.196 ± 0.012"
-   "River AMF (10 trees, one pass)","0.010 ± 0.001","0.035 ± 0.002","0.023 ± 0.002","0.025 ± 0.002","0.038 ± 0.003","0.030 ± 0.002"
-   "Weka M5P (defaults)","0.003 ± 0.000","0.009 ± 0.001","0.005 ± 0.000","0.005 ± 0.000","0.009 ± 0.000","0.007 ± 0.001"
-   "QBSPRegressor (linear leaves, M5P's leaves)","0.172 ± 0.112","1.402 ± 0.122","0.462 ± 0.051","0.723 ± 0.088","0.251 ± 0.026","1.692 ± 0.286"
+   "QBSPRegressor (8 leaves)","0.071 ± 0.011","0.215 ± 0.018","0.074 ± 0.009","0.070 ± 0.016","0.151 ± 0.016","0.088 ± 0.015"
+   "QBSPRegressor (default, 32 leaves)","0.158 ± 0.015","0.360 ± 0.040","0.154 ± 0.023","0.150 ± 0.020","0.284 ± 0.032","0.182 ± 0.035"
+   "QBSPRegressor (64 leaves)","0.250 ± 0.026","0.477 ± 0.061","0.248 ± 0.036","0.239 ± 0.043","0.433 ± 0.043","0.298 ± 0.052"
+   "QBSPRegressor (linear leaves, 32 leaves)","2.472 ± 0.221","3.569 ± 0.536","1.224 ± 0.196","1.235 ± 0.215","4.944 ± 0.655","1.912 ± 0.239"
+   "QBSPForestRegressor (default, 10 trees)","0.817 ± 0.085","2.343 ± 0.272","0.772 ± 0.132","0.735 ± 0.138","1.922 ± 0.213","0.926 ± 0.156"
+   "CART (leaves of QBSP 8)","0.001 ± 0.000","0.004 ± 0.001","0.002 ± 0.001","0.002 ± 0.000","0.004 ± 0.001","0.002 ± 0.000"
+   "CART (leaves of QBSP 32)","0.002 ± 0.000","0.005 ± 0.001","0.002 ± 0.001","0.003 ± 0.001","0.005 ± 0.001","0.003 ± 0.001"
+   "CART (leaves of QBSP 64)","0.002 ± 0.000","0.006 ± 0.001","0.002 ± 0.001","0.003 ± 0.001","0.005 ± 0.001","0.003 ± 0.001"
+   "CART (unrestricted)","0.002 ± 0.000","0.008 ± 0.001","0.004 ± 0.001","0.004 ± 0.001","0.007 ± 0.001","0.005 ± 0.001"
+   "RandomForest (100 trees)","0.151 ± 0.030","0.514 ± 0.097","0.274 ± 0.086","0.296 ± 0.047","0.495 ± 0.112","0.365 ± 0.080"
+   "ExtraTrees (100 trees)","0.098 ± 0.017","0.275 ± 0.049","0.162 ± 0.051","0.173 ± 0.023","0.261 ± 0.048","0.201 ± 0.043"
+   "River AMF (10 trees, one pass)","0.017 ± 0.022","0.040 ± 0.009","0.027 ± 0.011","0.028 ± 0.006","0.041 ± 0.010","0.036 ± 0.009"
+   "Weka M5P (defaults)","0.004 ± 0.001","0.011 ± 0.002","0.006 ± 0.002","0.006 ± 0.001","0.011 ± 0.003","0.009 ± 0.002"
+   "QBSPRegressor (linear leaves, M5P's leaves)","0.130 ± 0.018","1.510 ± 0.143","0.502 ± 0.105","0.717 ± 0.085","0.238 ± 0.038","1.856 ± 0.406"
 
 
 Fit time against a peer on the same fold (model / peer; above 1: model slower)
@@ -716,11 +716,11 @@ Fit time against a peer on the same fold (model / peer; above 1: model slower)
    :header-rows: 1
 
    "Model","Peer","diabetes","friedman1","friedman2","friedman3","make_regression","oblique"
-   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","92.5 ± 11.7","74.3 ± 4.3","69.1 ± 3.2","65.3 ± 6.3","64.6 ± 7.1","53.0 ± 5.6"
-   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","0.8 ± 0.1","0.8 ± 0.0","0.6 ± 0.0","0.5 ± 0.0","0.6 ± 0.1","0.5 ± 0.0"
-   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","48.4 ± 4.4","55.9 ± 5.8","41.3 ± 3.6","42.5 ± 5.1","43.4 ± 4.6","34.6 ± 2.1"
-   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","130.9 ± 9.6","89.8 ± 4.1","93.0 ± 4.7","86.0 ± 4.7","87.4 ± 9.6","71.9 ± 9.1"
-   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","4.8 ± 0.2","5.1 ± 0.1","2.9 ± 0.1","2.6 ± 0.1","4.2 ± 0.3","2.6 ± 0.1"
+   "QBSPRegressor (default, 32 leaves)","CART (leaves of QBSP 32)","107.8 ± 19.5","76.0 ± 14.6","67.6 ± 15.3","60.8 ± 13.5","60.9 ± 9.2","60.7 ± 12.5"
+   "QBSPRegressor (default, 32 leaves)","RandomForest (100 trees)","1.1 ± 0.2","0.7 ± 0.1","0.6 ± 0.1","0.5 ± 0.1","0.6 ± 0.1","0.5 ± 0.1"
+   "QBSPRegressor (8 leaves)","CART (leaves of QBSP 8)","49.2 ± 10.2","55.2 ± 10.8","35.1 ± 7.7","32.4 ± 5.3","38.7 ± 5.9","36.9 ± 5.9"
+   "QBSPRegressor (64 leaves)","CART (leaves of QBSP 64)","155.9 ± 26.9","87.6 ± 14.7","104.5 ± 22.3","90.2 ± 17.8","85.2 ± 12.6","90.5 ± 17.6"
+   "QBSPForestRegressor (default, 10 trees)","RandomForest (100 trees)","5.5 ± 0.9","4.7 ± 0.7","2.9 ± 0.4","2.5 ± 0.4","4.0 ± 0.5","2.6 ± 0.3"
 
 
 Oblique step at 2 leaves (issue 14)
@@ -730,12 +730,12 @@ Oblique step at 2 leaves (issue 14)
    :header-rows: 1
 
    "Model","Seeds","Held-out R^2 per seed","Root cut angle (deg)","R^2 >= 0.98 on every seed","Fit time (s)"
-   "QBSPRegressor (2 leaves, default: no move step)","development","0: 0.9578, 1: 0.9493, 2: 0.9686","1.0, 1.7, 0.5","no","0.152 ± 0.010"
-   "QBSPRegressor (2 leaves, default: no move step)","held out","1000: 0.9842, 1001: 0.9876, 1002: 0.9807","0.2, 0.1, 0.2","yes","0.153 ± 0.010"
-   "QBSPRegressor (2 leaves, n_moves=10)","development","0: 0.9825, 1: 0.9883, 2: 0.9809","0.2, 0.0, 0.3","yes","0.191 ± 0.007"
-   "QBSPRegressor (2 leaves, n_moves=10)","held out","1000: 0.9868, 1001: 0.9877, 1002: 0.9801","0.0, 0.0, 0.2","yes","0.186 ± 0.008"
-   "CART (2 leaves)","development","0: 0.3261, 1: 0.3593, 2: 0.3652","38.7, 38.7, 38.7","no","0.006 ± 0.000"
-   "CART (2 leaves)","held out","1000: 0.3493, 1001: 0.3382, 1002: 0.3326","38.7, 38.7, 38.7","no","0.005 ± 0.000"
+   "QBSPRegressor (2 leaves, default: no move step)","development","0: 0.9578, 1: 0.9493, 2: 0.9686","1.0, 1.7, 0.5","no","0.148 ± 0.013"
+   "QBSPRegressor (2 leaves, default: no move step)","held out","1000: 0.9842, 1001: 0.9876, 1002: 0.9807","0.2, 0.1, 0.2","yes","0.152 ± 0.012"
+   "QBSPRegressor (2 leaves, n_moves=10)","development","0: 0.9825, 1: 0.9883, 2: 0.9809","0.2, 0.0, 0.3","yes","0.184 ± 0.013"
+   "QBSPRegressor (2 leaves, n_moves=10)","held out","1000: 0.9868, 1001: 0.9877, 1002: 0.9801","0.0, 0.0, 0.2","yes","0.193 ± 0.011"
+   "CART (2 leaves)","development","0: 0.3261, 1: 0.3593, 2: 0.3652","38.7, 38.7, 38.7","no","0.007 ± 0.000"
+   "CART (2 leaves)","held out","1000: 0.3493, 1001: 0.3382, 1002: 0.3326","38.7, 38.7, 38.7","no","0.007 ± 0.000"
 
 
 ``y = 1[x0 + 0.8 x2 > 0.15] + N(0, 0.05^2)`` on ``[-1, 1]^4``, 6,000 rows to fit and 6,000 to test per seed, ``max_leaf_nodes=2``. Development seeds are those ``n_moves=10`` was chosen on; each held-out seed is a development seed + 1000. The angle is between the root cut's normal and the true normal (0.781, 0, 0.625, 0).
@@ -744,7 +744,7 @@ Oblique step at 2 leaves (issue 14)
 Formal verification
 -------------------
 
-Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at 68af6f5186; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T13:40:59+00:00; suite run time 5079.76 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/verify.md``, stamp from ``benchmarks/results/verify.json``: sklearn-qbsp 0.1.0 at 183f90396f + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T15:12:15+00:00; suite run time 3909.34 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/verify_horizon.png
    :alt: verify_horizon.png
@@ -756,16 +756,16 @@ Verification time, 3 seeds (values per seed)
    :header-rows: 1
 
    "policy","dynamics","leaves","horizon 10","longest horizon within 60 s","sampled rollouts: linearised, first violation (step); real, violations to the proved horizon","return (real CartPole)"
-   "QBSP (default student)","linearised","44 ± 0","3/3 proved, 0.07 ± 0.02 s","42 (time limit); 46 (time limit); 40 (time limit)","116, none in 200, none in 200","499.0 ± 1.6"
-   "QBSP (default student)","real","44 ± 0","3/3 proved, 0.22 ± 0.07 s","29 (time limit); 31 (time limit); 29 (time limit)","0 of 100,000 to step 29 (max abs theta 0.0649), 0 of 100,000 to step 31 (max abs theta 0.0650), 0 of 100,000 to step 29 (max abs theta 0.0551)",""
-   "QBSP (linear leaves)","linearised","44 ± 0","3/3 proved, 1.02 ± 1.02 s","21 (time limit); 35 (time limit); 28 (time limit)","108, 80, none in 200","490.4 ± 16.6"
-   "QBSP (linear leaves)","real","44 ± 0","3/3 proved, 2.35 ± 2.26 s","20 (time limit); 29 (time limit); 23 (time limit)","0 of 100,000 to step 20 (max abs theta 0.0510), 0 of 100,000 to step 29 (max abs theta 0.0510), 0 of 100,000 to step 23 (max abs theta 0.0509)",""
-   "QBSP (guided, sampled to 500 steps)","linearised","44 ± 0","3/3 proved, 0.11 ± 0.03 s","37 (time limit); 39 (time limit); 44 (time limit)","none in 200, none in 200, none in 200","498.3 ± 2.0"
-   "QBSP (guided, sampled to 500 steps)","real","44 ± 0","3/3 proved, 0.20 ± 0.04 s","26 (time limit); 29 (time limit); 31 (time limit)","0 of 100,000 to step 26 (max abs theta 0.0536), 0 of 100,000 to step 29 (max abs theta 0.0515), 0 of 100,000 to step 31 (max abs theta 0.0577)",""
-   "VIPER (max_leaf_nodes=8)","linearised","8 ± 0","3/3 proved, 0.16 ± 0.07 s","49 (time limit); 52 (time limit); 50 (time limit)","none in 200, none in 200, none in 200","499.4 ± 1.1"
-   "VIPER (max_leaf_nodes=8)","real","8 ± 0","3/3 proved, 0.27 ± 0.13 s","32 (time limit); 37 (time limit); 32 (time limit)","0 of 100,000 to step 32 (max abs theta 0.0531), 0 of 100,000 to step 37 (max abs theta 0.0510), 0 of 100,000 to step 32 (max abs theta 0.0509)",""
-   "VIPER (max_leaf_nodes=44)","linearised","27 ± 15","3/3 proved, 0.79 ± 0.38 s","25 (time limit); 34 (time limit); 25 (time limit)","197, 124, none in 200","491.0 ± 6.8"
-   "VIPER (max_leaf_nodes=44)","real","27 ± 15","3/3 proved, 1.29 ± 0.39 s","20 (time limit); 24 (time limit); 19 (time limit)","0 of 100,000 to step 20 (max abs theta 0.0605), 0 of 100,000 to step 24 (max abs theta 0.0616), 0 of 100,000 to step 19 (max abs theta 0.0582)",""
+   "QBSP (default student)","linearised","44 ± 0","3/3 proved, 0.12 ± 0.07 s","40 (time limit); 43 (time limit); 37 (time limit)","116, none in 200, none in 200","499.0 ± 1.6"
+   "QBSP (default student)","real","44 ± 0","3/3 proved, 0.21 ± 0.05 s","30 (time limit); 30 (time limit); 28 (time limit)","0 of 100,000 to step 30 (max abs theta 0.0649), 0 of 100,000 to step 30 (max abs theta 0.0650), 0 of 100,000 to step 28 (max abs theta 0.0551)",""
+   "QBSP (linear leaves)","linearised","44 ± 0","3/3 proved, 1.10 ± 0.94 s","22 (time limit); 34 (time limit); 27 (time limit)","108, 80, none in 200","490.4 ± 16.6"
+   "QBSP (linear leaves)","real","44 ± 0","3/3 proved, 1.77 ± 1.63 s","19 (time limit); 29 (time limit); 23 (time limit)","0 of 100,000 to step 19 (max abs theta 0.0510), 0 of 100,000 to step 29 (max abs theta 0.0510), 0 of 100,000 to step 23 (max abs theta 0.0509)",""
+   "QBSP (guided, sampled to 500 steps)","linearised","44 ± 0","3/3 proved, 0.66 ± 0.92 s","34 (time limit); 38 (time limit); 41 (time limit)","none in 200, none in 200, none in 200","498.3 ± 2.0"
+   "QBSP (guided, sampled to 500 steps)","real","44 ± 0","3/3 proved, 0.23 ± 0.09 s","25 (time limit); 28 (time limit); 31 (time limit)","0 of 100,000 to step 25 (max abs theta 0.0536), 0 of 100,000 to step 28 (max abs theta 0.0515), 0 of 100,000 to step 31 (max abs theta 0.0577)",""
+   "VIPER (max_leaf_nodes=8)","linearised","8 ± 0","3/3 proved, 0.13 ± 0.03 s","48 (time limit); 50 (time limit); 46 (time limit)","none in 200, none in 200, none in 200","499.4 ± 1.1"
+   "VIPER (max_leaf_nodes=8)","real","8 ± 0","3/3 proved, 0.24 ± 0.04 s","32 (time limit); 36 (time limit); 32 (time limit)","0 of 100,000 to step 32 (max abs theta 0.0531), 0 of 100,000 to step 36 (max abs theta 0.0510), 0 of 100,000 to step 32 (max abs theta 0.0509)",""
+   "VIPER (max_leaf_nodes=44)","linearised","27 ± 15","3/3 proved, 0.83 ± 0.24 s","25 (time limit); 33 (time limit); 24 (time limit)","197, 124, none in 200","491.0 ± 6.8"
+   "VIPER (max_leaf_nodes=44)","real","27 ± 15","3/3 proved, 1.44 ± 0.64 s","20 (time limit); 24 (time limit); 19 (time limit)","0 of 100,000 to step 20 (max abs theta 0.0605), 0 of 100,000 to step 24 (max abs theta 0.0616), 0 of 100,000 to step 19 (max abs theta 0.0582)",""
    "QBSP tree (thesis, quoted)","linearised","45","8 steps proved in about 492 s","","",""
    "VIPER (paper, quoted)","linearised","3 nodes","10 steps proved in 1.5 s","","",""
 
@@ -777,16 +777,16 @@ Longer horizons on the real step: the chained search (240 s)
    :header-rows: 1
 
    "policy","seed","leaves","longest horizon within 240 s","seconds to 50","seconds to 100","plain search's horizon (other limit)","segments / hulls","real rollouts to that horizon"
-   "QBSP (default student)","0","44","83 (unknown: step 84: a hull of the reach set at step 80 may break the bound and no sampled rollout from the initial box does)","15.3","","29","9 / 129","0 of 100,000 to step 83 (max abs theta 0.0649)"
-   "QBSP (guided, sampled to 500 steps)","0","44","110 (unknown: step 111: a hull of the reach set at step 110 may break the bound and no sampled rollout from the initial box does)","14.9","61.0","26","12 / 177","0 of 100,000 to step 110 (max abs theta 0.0536)"
-   "QBSP (default student)","1","44","81 (unknown: step 82: a hull of the reach set at step 80 may break the bound and no sampled rollout from the initial box does)","7.5","","31","9 / 129","0 of 100,000 to step 81 (max abs theta 0.0650)"
-   "QBSP (guided, sampled to 500 steps)","1","44","136 (time limit)","19.8","72.8","29","14 / 209","0 of 100,000 to step 136 (max abs theta 0.0522)"
-   "QBSP (default student)","2","44","100 (time limit)","14.3","238.0","29","11 / 145","0 of 100,000 to step 100 (max abs theta 0.0551)"
-   "QBSP (guided, sampled to 500 steps)","2","44","114 (unknown: step 115: a hull of the reach set at step 110 may break the bound and no sampled rollout from the initial box does)","8.8","73.4","31","12 / 177","0 of 100,000 to step 114 (max abs theta 0.0577)"
+   "QBSP (default student)","0","44","93 (unknown: step 94: a hull of the reach set at step 90 may break the bound, it cannot be split further, and no sampled rollout from the initial box does)","15.2","","30","10 / 315","0 of 100,000 to step 93 (max abs theta 0.0791)"
+   "QBSP (guided, sampled to 500 steps)","0","44","134 (unknown: step 135: a hull of the reach set at step 130 may break the bound, it cannot be split further, and no sampled rollout from the initial box does)","16.6","62.4","25","14 / 461","0 of 100,000 to step 134 (max abs theta 0.0538)"
+   "QBSP (default student)","1","44","94 (unknown: step 95: a hull of the reach set at step 90 may break the bound, it cannot be split further, and no sampled rollout from the initial box does)","12.4","","30","10 / 301","0 of 100,000 to step 94 (max abs theta 0.0672)"
+   "QBSP (guided, sampled to 500 steps)","1","44","150 (unknown: step 151: a hull of the reach set at step 150 may break the bound, it cannot be split further, and no sampled rollout from the initial box does)","18.4","75.2","28","16 / 489","0 of 100,000 to step 150 (max abs theta 0.0522)"
+   "QBSP (default student)","2","44","100 (time limit)","14.0","239.0","28","11 / 289","0 of 100,000 to step 100 (max abs theta 0.0551)"
+   "QBSP (guided, sampled to 500 steps)","2","44","134 (time limit)","14.6","50.0","31","14 / 421","0 of 100,000 to step 134 (max abs theta 0.0577)"
 
 
 
-The chained search (\```bounded_safety(..., dynamics="cartpole", method="chained")``\`, 10-step segments, at most 16 hulls each) restarts the piecewise search from certified hulls of its pieces; past the first segment, a step the hulls cannot prove is unknown, and the reason names the hull.
+The chained search (\```bounded_safety(..., dynamics="cartpole", method="chained")``\`, 10-step segments from 32 hulls each) restarts the piecewise search from certified hulls of its pieces, and splits a hull that may break the bound in two; past the first segment, a step no split of the hulls proves is unknown, and the reason names the hull. The hulls column counts every hull searched, refined ones included.
 
 
 Inductive invariant of grid cells on the real step
@@ -796,21 +796,21 @@ Inductive invariant of grid cells on the real step
    :header-rows: 1
 
    "policy","seed","result","cells","seconds","where the search stopped","real rollouts to that horizon"
-   "QBSP (default student)","0","proved to horizon 12","12764","12.8","round 4, step 4: a box left the safe band","0 of 20,000 to step 12 (max abs theta 0.0604)"
-   "QBSP (linear leaves)","0","proved to horizon 4","1819","14.3","timeout","0 of 20,000 to step 4 (max abs theta 0.0509)"
-   "QBSP (guided, sampled to 500 steps)","0","proved to horizon 8","4685","10.4","timeout","0 of 20,000 to step 8 (max abs theta 0.0509)"
-   "VIPER (max_leaf_nodes=8)","0","proved to horizon 8","5805","10.6","timeout","0 of 20,000 to step 8 (max abs theta 0.0525)"
-   "VIPER (max_leaf_nodes=44)","0","proved to horizon 4","2049","10.0","timeout","0 of 20,000 to step 4 (max abs theta 0.0595)"
-   "QBSP (default student)","1","proved to horizon 16","25648","13.4","round 5, step 1: a box left the safe band","0 of 20,000 to step 16 (max abs theta 0.0606)"
-   "QBSP (linear leaves)","1","proved to horizon 4","1846","16.6","timeout","0 of 20,000 to step 4 (max abs theta 0.0510)"
-   "QBSP (guided, sampled to 500 steps)","1","proved to horizon 8","4499","10.2","timeout","0 of 20,000 to step 8 (max abs theta 0.0510)"
-   "VIPER (max_leaf_nodes=8)","1","proved to horizon 8","4291","11.5","timeout","0 of 20,000 to step 8 (max abs theta 0.0510)"
-   "VIPER (max_leaf_nodes=44)","1","proved to horizon 12","12025","11.6","timeout","0 of 20,000 to step 12 (max abs theta 0.0560)"
-   "QBSP (default student)","2","proved to horizon 8","4993","12.5","timeout","0 of 20,000 to step 8 (max abs theta 0.0550)"
-   "QBSP (linear leaves)","2","proved to horizon 4","1951","11.8","timeout","0 of 20,000 to step 4 (max abs theta 0.0509)"
-   "QBSP (guided, sampled to 500 steps)","2","proved to horizon 8","5141","10.5","timeout","0 of 20,000 to step 8 (max abs theta 0.0550)"
-   "VIPER (max_leaf_nodes=8)","2","proved to horizon 40","10120","8.7","round 11, step 2: a box left the domain","0 of 20,000 to step 40 (max abs theta 0.0509)"
-   "VIPER (max_leaf_nodes=44)","2","proved to horizon 16","23725","10.8","timeout","0 of 20,000 to step 16 (max abs theta 0.0577)"
+   "QBSP (default student)","0","proved to horizon 12","12764","11.4","round 4, step 4: a box left the safe band","0 of 20,000 to step 12 (max abs theta 0.0604)"
+   "QBSP (linear leaves)","0","proved to horizon 4","1819","11.6","timeout","0 of 20,000 to step 4 (max abs theta 0.0509)"
+   "QBSP (guided, sampled to 500 steps)","0","proved to horizon 12","19023","10.2","timeout","0 of 20,000 to step 12 (max abs theta 0.0509)"
+   "VIPER (max_leaf_nodes=8)","0","proved to horizon 12","12431","12.9","timeout","0 of 20,000 to step 12 (max abs theta 0.0531)"
+   "VIPER (max_leaf_nodes=44)","0","proved to horizon 4","2049","11.9","timeout","0 of 20,000 to step 4 (max abs theta 0.0595)"
+   "QBSP (default student)","1","proved to horizon 16","25648","16.3","round 5, step 1: a box left the safe band","0 of 20,000 to step 16 (max abs theta 0.0606)"
+   "QBSP (linear leaves)","1","proved to horizon 8","5038","19.8","timeout","0 of 20,000 to step 8 (max abs theta 0.0510)"
+   "QBSP (guided, sampled to 500 steps)","1","proved to horizon 12","11138","11.8","timeout","0 of 20,000 to step 12 (max abs theta 0.0510)"
+   "VIPER (max_leaf_nodes=8)","1","proved to horizon 8","4291","10.8","timeout","0 of 20,000 to step 8 (max abs theta 0.0510)"
+   "VIPER (max_leaf_nodes=44)","1","proved to horizon 12","12025","11.0","timeout","0 of 20,000 to step 12 (max abs theta 0.0560)"
+   "QBSP (default student)","2","proved to horizon 8","4993","11.5","timeout","0 of 20,000 to step 8 (max abs theta 0.0550)"
+   "QBSP (linear leaves)","2","proved to horizon 8","5686","25.4","timeout","0 of 20,000 to step 8 (max abs theta 0.0509)"
+   "QBSP (guided, sampled to 500 steps)","2","proved to horizon 8","5141","12.3","timeout","0 of 20,000 to step 8 (max abs theta 0.0550)"
+   "VIPER (max_leaf_nodes=8)","2","proved to horizon 40","10120","8.9","round 11, step 2: a box left the domain","0 of 20,000 to step 40 (max abs theta 0.0509)"
+   "VIPER (max_leaf_nodes=44)","2","proved to horizon 16","23725","10.7","timeout","0 of 20,000 to step 16 (max abs theta 0.0577)"
 
 
 Mountain Car: reaching the goal from the whole initial range
@@ -820,9 +820,9 @@ Mountain Car: reaching the goal from the whole initial range
    :header-rows: 1
 
    "policy","leaves","goal within 200 steps from every start in [-0.6, -0.4] (per seed)","return","shipped oracle's return, same episodes"
-   "QBSP (default student)","64 ± 0","proved in 5.2 s, all arrived by step 108; proved in 3.0 s, all arrived by step 176; proved in 4.3 s, all arrived by step 109","-100.34 ± 0.30","-100.49 ± 0.12"
-   "QBSP (verification-guided distill)","64 ± 0","proved in 3.2 s, all arrived by step 108; proved in 3.0 s, all arrived by step 176; proved in 3.6 s, all arrived by step 109","-100.34 ± 0.30","-100.49 ± 0.12"
-   "VIPER (max_leaf_nodes=64)","38 ± 11","proved in 2.0 s, all arrived by step 107; proved in 2.2 s, all arrived by step 107; proved in 2.5 s, all arrived by step 108","-100.58 ± 0.75","-100.49 ± 0.12"
+   "QBSP (default student)","64 ± 0","proved in 3.5 s, all arrived by step 108; proved in 5.3 s, all arrived by step 176; proved in 5.2 s, all arrived by step 109","-100.34 ± 0.30","-100.49 ± 0.12"
+   "QBSP (verification-guided distill)","64 ± 0","proved in 3.6 s, all arrived by step 108; proved in 6.0 s, all arrived by step 176; proved in 3.3 s, all arrived by step 109","-100.34 ± 0.30","-100.49 ± 0.12"
+   "VIPER (max_leaf_nodes=64)","38 ± 11","proved in 2.0 s, all arrived by step 107; proved in 2.5 s, all arrived by step 107; proved in 2.8 s, all arrived by step 108","-100.58 ± 0.75","-100.49 ± 0.12"
 
 
 
@@ -848,7 +848,7 @@ The iterate with the best return is verified first; if it is not proved, the scr
 Formal verification of one CartPole student
 -------------------------------------------
 
-Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at e694515494; AMD EPYC, 2 CPUs; seeds 0; 2026-12-25T08:30:18+00:00; suite run time 199.73 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/cartpole_proof.md``, stamp from ``benchmarks/results/cartpole_proof.json``: sklearn-qbsp 0.1.0 at 183f90396f + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0; 2026-12-25T15:34:43+00:00; suite run time 189.43 s. Measured on the current package source (checked when published): yes.
 
 Proofs on the linearised CartPole
 ~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~~
@@ -859,21 +859,21 @@ The default student of ``distill("CartPole-v1", iterations=6, seed=0)`` on the l
    :header-rows: 1
 
    "check","result","figures"
-   "distilled student","44 leaves (22 in the advantage tree that acts)","22 s; return 500.0, agreement 0.943"
-   "bounded safety, horizon 10 (pieces, the default)","proved","0.10 s"
-   "cumulative time per horizon (s)","1: 0.003, 2: 0.004, 3: 0.009, 4: 0.011, 5: 0.020, 6: 0.024, 7: 0.043, 8: 0.050, 9: 0.087, 10: 0.101","level by level"
+   "distilled student","44 leaves (22 in the advantage tree that acts)","23 s; return 500.0, agreement 0.943"
+   "bounded safety, horizon 10 (pieces, the default)","proved","0.07 s"
+   "cumulative time per horizon (s)","1: 0.002, 2: 0.003, 3: 0.006, 4: 0.007, 5: 0.014, 6: 0.016, 7: 0.029, 8: 0.034, 9: 0.058, 10: 0.071","level by level"
    "pieces alive per step","5, 5, 10, 10, 24, 24, 48, 48, 91, 91","convex sets of initial states with one action sequence"
-   "bounded safety, horizon 10 (method=""smt"", the former default)","proved","53.82 s, same machine"
-   "bounded safety, horizon 10","proved","0.10 s (cumulative); 91 pieces"
-   "bounded safety, horizon 20","proved","1.76 s (cumulative); 956 pieces"
-   "bounded safety, horizon 30","proved","12.75 s (cumulative); 4739 pieces"
-   "bounded safety, horizon 40","proved","57.59 s (cumulative); 17022 pieces"
-   "longest horizon proved within 60 s","unknown (timeout) after proving 40 steps","40 steps, 60.01 s; longest multiple of 10: 40"
-   "growth of the pieces","x1.119 per step over the last 10","exponential: the cost of every exact enumeration of the action sequences"
+   "bounded safety, horizon 10 (method=""smt"", the former default)","proved","46.72 s, same machine"
+   "bounded safety, horizon 10","proved","0.07 s (cumulative); 91 pieces"
+   "bounded safety, horizon 20","proved","1.31 s (cumulative); 956 pieces"
+   "bounded safety, horizon 30","proved","11.45 s (cumulative); 4739 pieces"
+   "bounded safety, horizon 40","proved","48.15 s (cumulative); 17022 pieces"
+   "longest horizon proved within 60 s","unknown (timeout) after proving 41 steps","41 steps, 60.03 s; longest multiple of 10: 40"
+   "growth of the pieces","x1.144 per step over the last 10","exponential: the cost of every exact enumeration of the action sequences"
    "sampled rollouts (100,000 initial states, 200 steps)","first violation at step 116","max abs(theta) 0.1003; x0 = [-0.0019 -0.0396 -0.0467  0.0461]"
    "exact rational replay of that initial state","breaks the bound at step 116","so bounded safety is false from this horizon on, and no inductive invariant containing the initial box lies inside abs(theta) <= 0.1"
    "inductive invariant: the initial box","counterexample (leaves)","0.03 s"
-   "invariant search, octagon template (32 faces)","not found (iteration 40: candidate counterexample (leaves); the one-step image leaves the safe set)","40 iterations, 62 s"
+   "invariant search, octagon template (32 faces)","not found (iteration 40: candidate counterexample (leaves); the one-step image leaves the safe set)","40 iterations, 58 s"
    "last state that leaves","[-2.2036 -2.2913  0.1     0.1807]","to [-2.2494 -2.4878  0.1036  0.505 ]"
 
 
@@ -885,7 +885,7 @@ No unbounded proof can exist when the exact rational replay confirms a sampled v
 Influence
 ---------
 
-Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at 040d29053d + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T08:06:56+00:00; suite run time 161.63 s. Measured on the current package source (checked when published): **no: the package changed since, these results may be stale**.
+Tables from ``benchmarks/results/influence.md``, stamp from ``benchmarks/results/influence.json``: sklearn-qbsp 0.1.0 at 183f90396f + uncommitted changes; AMD EPYC, 2 CPUs; seeds 0, 1, 2; 2026-12-25T15:03:37+00:00; suite run time 518.2 s. Measured on the current package source (checked when published): yes.
 
 .. image:: _generated/influence_bars.png
    :alt: influence_bars.png
